@@ -1,0 +1,31 @@
+"""Where the harness keeps its on-disk caches.
+
+Owns one decision: the cache root. Every cache (LLM answers under ``<root>/llm/``, perception
+and others beside it) lives below the directory this module returns, so one environment
+variable moves all of them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+#: Environment variable that overrides the cache root.
+CACHE_DIR_ENV = "HARNESS_CACHE_DIR"
+
+# harness/config.py -> repository root (the directory holding pyproject.toml).
+_REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def cache_root(override: str | Path | None = None) -> Path:
+    """Return the cache root directory (not created here).
+
+    Precedence: ``override`` (e.g. a CLI option), then ``$HARNESS_CACHE_DIR``, then
+    ``<repo root>/.harness-cache`` (git-ignored).
+    """
+    if override is not None and str(override) != "":
+        return Path(override).expanduser()
+    env = os.environ.get(CACHE_DIR_ENV, "")
+    if env:
+        return Path(env).expanduser()
+    return _REPO_ROOT / ".harness-cache"
