@@ -1,0 +1,33 @@
+"""Project-wide error types: each names the file, scan, viewpoint or episode it is about."""
+
+from __future__ import annotations
+
+
+class HarnessError(Exception):
+    """Base class of every error the harness raises on purpose."""
+
+
+class WorldError(HarnessError):
+    """A world file is malformed or inconsistent.
+
+    The message always starts with the offending file, then the scan / viewpoint / episode.
+    """
+
+    def __init__(self, file: object, message: str, *, scan: str | None = None,
+                 viewpoint: str | None = None, episode: str | None = None) -> None:
+        self.file = str(file)
+        self.scan = scan
+        self.viewpoint = viewpoint
+        self.episode = episode
+        where = [f"scan {scan}" if scan else "", f"viewpoint {viewpoint}" if viewpoint else "",
+                 f"episode {episode}" if episode else ""]
+        loc = ", ".join(w for w in where if w)
+        super().__init__(f"{self.file}: {loc + ': ' if loc else ''}{message}")
+
+
+class IllegalMoveError(HarnessError):
+    """An agent or a prediction moved between two viewpoints that are not joined by an edge."""
+
+
+class PredictionError(HarnessError):
+    """A predictions file (REVERIE submission format) cannot be scored; names the instr_id."""

@@ -1,0 +1,116 @@
+"""Readers of REVERIE files: episodes (``REVERIE_<split>.json``) and object visibility (``BBox``).
+
+Object visibility lives in one file per viewpoint, ``reverie/BBox/<scan>_<viewpoint>.json``,
+shaped ``{viewpoint: {objId: {name, visible_pos: [view indices], bbox2d: [[x, y, w, h], ...]}}}``.
+A viewpoint without a file sees no annotated object (REVERIE ships no file for such viewpoints).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from harness.errors import WorldError
+from harness.world.mp3d import read_json
+from harness.world.types import N_VIEWS, ObjectSighting, ReverieEpisode
+
+SPLITS = ("train", "val_seen", "val_unseen")
+
+
+def episodes_path(root: Path, split: str) -> Path:
+    return root / "reverie" / "data_v2" / f"REVERIE_{split}.json"
+
+
+def bbox_dir(root: Path) -> Path:
+    return root / "reverie" / "BBox"
+
+
+def load_reverie_episodes(path: Path) -> list[ReverieEpisode]:
+    """Read one REVERIE split file; every field is type-checked, errors name the episode."""
+    data = read_json(path)
+    if not isinstance(data, list):
+        raise WorldError(path, "expected a JSON list of episodes")
+    out: list[ReverieEpisode] = []
+    seen: set[str] = set()
+    for i, item in enumerate(data):
+        if not isinstance(item, dict):
+            raise WorldError(path, f"entry {i} is not an object")
+        eid = item.get("id")
+        label = eid if isinstance(eid, str) else f"#{i}"
+        scan = item.get("scan")
+        if not isinstance(eid, str) or not eid:
+            raise WorldError(path, "id must be a non-empty string", episode=label)
+        if eid in seen:
+            raise WorldError(path, "duplicate episode id", episode=eid)
+        seen.add(eid)
+        if not isinstance(scan, str) or not scan:
+            raise WorldError(path, "scan must be a string", episode=eid)
+        p = item.get("path")
+        if not isinstance(p, list) or not p or not all(isinstance(v, str) for v in p):
+            raise WorldError(path, "path must be a non-empty list of viewpoint ids", scan=scan,
+                             episode=eid)
+        heading = item.get("heading")
+        if not isinstance(heading, int | float) or isinstance(heading, bool) or not math.isfinite(
+                heading):
+            raise WorldError(path, "heading must be a number", scan=scan, episode=eid)
+        obj = item.get("objId")
+        if isinstance(obj, bool) or not isinstance(obj, int | str):
+            raise WorldError(path, "objId must be an integer", scan=scan, episode=eid)
+        instr = item.get("instructions")
+        if not isinstance(instr, list) or not instr or not all(
+                isinstance(s, str) and s.strip() for s in instr):
+            raise WorldError(path, "instructions must be a non-empty list of strings", scan=scan,
+                             episode=eid)
+        path_id = item.get("path_id", -1)
+        if isinstance(path_id, bool) or not isinstance(path_id, int):
+            raise WorldError(path, "path_id must be an integer", scan=scan, episode=eid)
+        out.append(ReverieEpisode(id=eid, path_id=path_id, scan=scan, path=tuple(p),
+                                  heading=float(heading), obj_id=str(obj),
+                                  instructions=tuple(instr)))
+    return out
+
+
+def load_bbox_file(path: Path, scan: str, viewpoint: str) -> dict[str, ObjectSighting]:
+    """Read one viewpoint's visibility file into object id -> sighting."""
+    data = read_json(path, scan=scan)
+    if not isinstance(data, dict) or set(data) != {viewpoint}:
+        raise WorldError(path, "expected one key, the viewpoint id of the file name", scan=scan,
+                         viewpoint=viewpoint)
+    objs = data[viewpoint]
+    if not isinstance(objs, dict):
+        raise WorldError(path, "objects must be a JSON object", scan=scan, viewpoint=viewpoint)
+    out: dict[str, ObjectSighting] = {}
+    for oid, rec in objs.items():
+        where = f"object {oid}"
+        if not isinstance(rec, dict) or not isinstance(rec.get("name"), str):
+            raise WorldError(path, f"{where}: needs a string name", scan=scan, viewpoint=viewpoint)
+        views = rec.get("visible_pos", [])
+        boxes = rec.get("bbox2d", [])
+        if not isinstance(views, list) or not all(
+                isinstance(v, int) and not isinstance(v, bool) and 0 <= v < N_VIEWS for v in views):
+            raise WorldError(path, f"{where}: visible_pos must be view indices 0..35", scan=scan,
+                             viewpoint=viewpoint)
+        if not isinstance(boxes, list) or len(boxes) != len(views) or not all(
+                isinstance(b, list) and len(b) == 4
+                and all(isinstance(x, int | float) and not isinstance(x, bool) for x in b)
+                for b in boxes):
+            raise WorldError(path, f"{where}: bbox2d must hold one [x, y, w, h] per visible view",
+                             scan=scan, viewpoint=viewpoint)
+        out[str(oid)] = ObjectSighting(
+            obj_id=str(oid), name=rec["name"], views=tuple(views),
+            boxes=tuple((float(b[0]), float(b[1]), float(b[2]), float(b[3])) for b in boxes))
+    return out
+
+
+def load_scan_sightings(root: Path, scan: str, viewpoints: list[str]
+                        ) -> dict[str, dict[str, ObjectSighting]]:
+    """Visibility of every viewpoint of a scan that has a BBox file."""
+    d = bbox_dir(root)
+    out: dict[str, dict[str, ObjectSighting]] = {}
+    for vp in viewpoints:
+        p = d / f"{scan}_{vp}.json"
+        if p.exists():
+            sightings = load_bbox_file(p, scan, vp)
+            if sightings:
+                out[vp] = sightings
+    return out
