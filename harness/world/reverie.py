@@ -2,7 +2,8 @@
 
 Object visibility lives in one file per viewpoint, ``reverie/BBox/<scan>_<viewpoint>.json``,
 shaped ``{viewpoint: {objId: {name, visible_pos: [view indices], bbox2d: [[x, y, w, h], ...]}}}``.
-A viewpoint without a file sees no annotated object (REVERIE ships no file for such viewpoints).
+A viewpoint without a file sees no annotated object (REVERIE ships no file for such viewpoints),
+and an entry with an empty ``visible_pos`` is not a sighting, as in REVERIE's evaluation.
 """
 
 from __future__ import annotations
@@ -96,6 +97,10 @@ def load_bbox_file(path: Path, scan: str, viewpoint: str) -> dict[str, ObjectSig
                 for b in boxes):
             raise WorldError(path, f"{where}: bbox2d must hold one [x, y, w, h] per visible view",
                              scan=scan, viewpoint=viewpoint)
+        if not views:
+            # REVERIE's evaluation counts an object as visible only with a non-empty
+            # visible_pos; about a quarter of the real entries have none.
+            continue
         out[str(oid)] = ObjectSighting(
             obj_id=str(oid), name=rec["name"], views=tuple(views),
             boxes=tuple((float(b[0]), float(b[1]), float(b[2]), float(b[3])) for b in boxes))

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import cached_property
 
 import networkx as nx
 
@@ -117,7 +118,9 @@ class Scan:
         """ObjectsVisible(v) of the paper: ids of the objects in v's visibility file."""
         return frozenset(self.sightings.get(viewpoint, {}))
 
-    def objects_visible_map(self) -> dict[str, frozenset[str]]:
+    @cached_property
+    def visibility(self) -> dict[str, frozenset[str]]:
+        """viewpoint -> ObjectsVisible(v), for every viewpoint that sees something."""
         return {vp: frozenset(objs) for vp, objs in self.sightings.items()}
 
     def viewpoints_seeing(self, obj_id: str) -> frozenset[str]:

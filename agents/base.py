@@ -1,0 +1,80 @@
+"""The one agent interface, and the registry of agent factories by name.
+
+An agent is anything with ``reset(episode)`` and ``act(observation) -> Action`` (habitat-lab's
+shape). Each agent module registers a factory with ``@agent("name")``; the factory receives an
+``AgentContext`` (what the world offers the agent: scans, the reference paths, the step budget,
+the run seed) plus keyword arguments, and those keyword arguments are written into the run
+manifest so a run can be rebuilt exactly.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+from harness.env import Action, Observation
+from harness.world.types import Episode, Scan
+
+
+@runtime_checkable
+class Agent(Protocol):
+    def reset(self, episode: Episode) -> None: ...
+
+    def act(self, observation: Observation) -> Action: ...
+
+
+@dataclass(frozen=True)
+class AgentContext:
+    """What an agent factory may use.
+
+    scan: scan id -> Scan (the world's lazy loader).
+    reference: episode -> its reference paths (``harness.reference.Reference``); only oracle
+        agents may use it, since the reference is never exposed to a real agent.
+    max_steps: the run's step budget.
+    seed: the run seed; agents derive per-episode randomness from (seed, instr_id).
+    """
+
+    scan: Callable[[str], Scan]
+    reference: Callable[[Episode], Any]
+    max_steps: int
+    seed: int
+
+
+AgentFactory = Callable[..., Agent]
+_REGISTRY: dict[str, AgentFactory] = {}
+# Modules that register agents; imported on first lookup so the registry is complete.
+_AGENT_MODULES = ("agents.oracle", "agents.random_walk")
+
+
+def agent(name: str) -> Callable[[AgentFactory], AgentFactory]:
+    """Register an agent factory under ``name``."""
+
+    def deco(factory: AgentFactory) -> AgentFactory:
+        if name in _REGISTRY and _REGISTRY[name] is not factory:
+            raise ValueError(f"agent {name!r} is registered twice")
+        _REGISTRY[name] = factory
+        return factory
+
+    return deco
+
+
+def _load_all() -> None:
+    for mod in _AGENT_MODULES:
+        importlib.import_module(mod)
+
+
+def agent_names() -> list[str]:
+    _load_all()
+    return sorted(_REGISTRY)
+
+
+def make_agent(name: str, context: AgentContext, **kwargs: Any) -> Agent:
+    _load_all()
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown agent {name!r}; known agents: {', '.join(sorted(_REGISTRY))}"
+                       ) from None
+    return factory(context, **kwargs)

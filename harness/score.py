@@ -1,0 +1,184 @@
+"""Scoring: run records or foreign predictions -> per-episode scores -> aggregates.
+
+Scoring only reads: it never runs an agent or a model (STYLE 4). An episode is *evaluable* when
+its reference paths can be built and pass the minimum-coverage filter at the chosen threshold
+(0.85 by default, the paper's; 0.90 / 0.95 for the sensitivity table); the others are listed
+with their reason and left out of every mean, as the paper's dataset leaves them out.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from harness.errors import PredictionError
+from harness.metrics import EpisodeScore, FoundRule, aggregate, score_episode
+from harness.records import EpisodeRecord
+from harness.reference import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
+from harness.world.types import Decision, Episode, Scan
+from harness.world.world import World
+
+
+def episode_reference(scan: Scan, episode: Episode) -> Reference:
+    """The reference reach + exploration paths of one episode (paper, section 3.2)."""
+    room = scan.room(episode.goal).viewpoints
+    return compute_reference(scan.graph, episode.gt_path, room, scan.visibility,
+                             protocol=str(episode.protocol), target_obj_id=episode.obj_id)
+
+
+class References:
+    """Memoised references of a world's episodes; a failure is kept as its reason."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self._memo: dict[str, Reference | str] = {}
+
+    def get(self, episode: Episode) -> Reference | str:
+        if episode.instr_id not in self._memo:
+            try:
+                self._memo[episode.instr_id] = episode_reference(self.world.scan(episode.scan),
+                                                                 episode)
+            except (ValueError, KeyError) as e:
+                self._memo[episode.instr_id] = f"no reference: {e}"
+        return self._memo[episode.instr_id]
+
+    def __call__(self, episode: Episode) -> Reference:
+        ref = self.get(episode)
+        if isinstance(ref, str):
+            raise ValueError(f"episode {episode.instr_id}: {ref}")
+        return ref
+
+    def excluded_reason(self, episode: Episode, threshold: float) -> str | None:
+        ref = self.get(episode)
+        if isinstance(ref, str):
+            return ref
+        if not ref.passes(threshold):
+            return f"reference coverage {ref.coverage:.3f} < {threshold}"
+        return None
+
+
+@dataclass(frozen=True)
+class Scored:
+    """Scores of one set of trajectories.
+
+    scores: per evaluable episode. excluded: instr_id -> why it was left out.
+    summary: ``aggregate(scores)`` plus ``excluded`` (count).
+    """
+
+    scores: tuple[EpisodeScore, ...]
+    excluded: dict[str, str]
+    summary: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """What is scored of one episode, from a run record or a predictions file."""
+
+    instr_id: str
+    viewpoints: tuple[str, ...]
+    decision: Decision | None
+    pred_obj_id: str | None
+
+
+def from_record(r: EpisodeRecord) -> Trajectory:
+    return Trajectory(r.instr_id, r.trajectory, Decision(r.decision) if r.decision else None,
+                      r.pred_obj_id)
+
+
+def score_trajectories(world: World, episodes: Sequence[Episode],
+                       trajectories: Iterable[Trajectory], *,
+                       threshold: float = DEFAULT_COVERAGE_THRESHOLD,
+                       found_rule: FoundRule = "decision",
+                       references: References | None = None) -> Scored:
+    """Score trajectories against episodes; every trajectory must be a valid walk."""
+    refs = references or References(world)
+    by_id = {t.instr_id: t for t in trajectories}
+    scores: list[EpisodeScore] = []
+    excluded: dict[str, str] = {}
+    for ep in episodes:
+        reason = refs.excluded_reason(ep, threshold)
+        if reason is not None:
+            excluded[ep.instr_id] = reason
+            continue
+        t = by_id[ep.instr_id]
+        scores.append(score_episode(ep, t.viewpoints, t.decision, t.pred_obj_id,
+                                    world.scan(ep.scan), refs(ep), found_rule))
+    summary = aggregate(scores)
+    summary["excluded"] = float(len(excluded))
+    return Scored(tuple(scores), excluded, summary)
+
+
+# ---- predictions made elsewhere (REVERIE submission format + decision) -----------------------
+
+def load_predictions(path: Path) -> list[Trajectory]:
+    """Read ``[{"instr_id", "trajectory": [[vp, heading, elevation], ...], "predObjId",
+    "decision"}]``; consecutive repeats of a viewpoint (turning in place) collapse to one."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise PredictionError(f"{path}: file not found") from None
+    except json.JSONDecodeError as e:
+        raise PredictionError(f"{path}: bad JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(data, list):
+        raise PredictionError(f"{path}: expected a JSON list of predictions")
+    out: list[Trajectory] = []
+    problems: list[str] = []
+    seen: set[str] = set()
+    for i, item in enumerate(data):
+        iid = item.get("instr_id") if isinstance(item, dict) else None
+        if not isinstance(iid, str):
+            problems.append(f"entry {i}: instr_id must be a string")
+            continue
+        if iid in seen:
+            problems.append(f"{iid}: predicted twice")
+            continue
+        seen.add(iid)
+        traj = item.get("trajectory")
+        if not isinstance(traj, list) or not traj or not all(
+                isinstance(s, list | tuple) and s and isinstance(s[0], str) for s in traj):
+            problems.append(f"{iid}: trajectory must be a non-empty list of [viewpoint, heading, "
+                            "elevation]")
+            continue
+        vps: list[str] = []
+        for s in traj:
+            if not vps or vps[-1] != s[0]:
+                vps.append(s[0])
+        dec = item.get("decision")
+        if dec is not None and dec not in ("FOUND", "NOT-FOUND", "NOT_FOUND"):
+            problems.append(f"{iid}: decision must be FOUND or NOT-FOUND, got {dec!r}")
+            continue
+        decision = None if dec is None else (Decision.FOUND if dec == "FOUND"
+                                             else Decision.NOT_FOUND)
+        pred = item.get("predObjId")
+        out.append(Trajectory(iid, tuple(vps), decision, None if pred is None else str(pred)))
+    if problems:
+        raise PredictionError(f"{path}: {len(problems)} bad predictions:\n  " + "\n  ".join(
+            problems))
+    return out
+
+
+def check_trajectories(world: World, episodes: Sequence[Episode],
+                       trajectories: Sequence[Trajectory], source: str) -> None:
+    """Report, by id, unknown and missing episodes and any non-edge move or wrong start."""
+    by_ep = {e.instr_id: e for e in episodes}
+    problems: list[str] = []
+    for t in trajectories:
+        ep = by_ep.get(t.instr_id)
+        if ep is None:
+            problems.append(f"{t.instr_id}: unknown episode")
+            continue
+        scan = world.scan(ep.scan)
+        if t.viewpoints[0] != ep.start:
+            problems.append(f"{t.instr_id}: starts at {t.viewpoints[0]}, not the episode start "
+                            f"{ep.start}")
+            continue
+        for a, b in zip(t.viewpoints, t.viewpoints[1:], strict=False):
+            if not scan.graph.has_edge(a, b):
+                problems.append(f"{t.instr_id}: move {a} -> {b} is not an edge of scan {scan.id}")
+                break
+    missing = sorted(set(by_ep) - {t.instr_id for t in trajectories})
+    problems += [f"{m}: missing episode" for m in missing]
+    if problems:
+        raise PredictionError(f"{source}: {len(problems)} problems:\n  " + "\n  ".join(problems))
