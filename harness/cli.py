@@ -1,0 +1,269 @@
+"""The ``harness`` command line.
+
+Every option that selects the world has a ``HARNESS_*`` environment variable; commands that read
+a world share one decorator. ``harness --help`` and ``harness COMMAND --help`` explain each one.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+from harness.config import cache_root
+from harness.errors import HarnessError
+
+DEFAULT_FIXTURE_SIZE = "small"
+DEFAULT_FIXTURE_SEED = 0
+
+
+def _default_fixture_root(cache_dir: str | None) -> Path:
+    from fixtures import default_world_dir
+
+    return default_world_dir(cache_root(cache_dir), DEFAULT_FIXTURE_SIZE, DEFAULT_FIXTURE_SEED)
+
+
+def world_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    """--source / --root / --dataset / --cache-dir, shared by every command that reads a world."""
+    f = click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+                     help="Root of every cache of the project (default: <repo>/.harness-cache).")(f)
+    f = click.option("--dataset", envvar="HARNESS_DATASET", default=None,
+                     type=click.Path(file_okay=False),
+                     help="Folder with VLNNF_<split>.json paired episodes "
+                          "(default: <root>/vlnnf if present).")(f)
+    f = click.option("--root", envvar="HARNESS_ROOT", default=None,
+                     type=click.Path(file_okay=False),
+                     help="World folder laid out like ../shared/data (default for fixture: the "
+                          "built small fixture world under the cache dir).")(f)
+    f = click.option("--source", envvar="HARNESS_SOURCE", default="fixture", show_default=True,
+                     type=click.Choice(["fixture", "reverie"]),
+                     help="fixture: the generated world; reverie: real MP3D/REVERIE files.")(f)
+    return f
+
+
+def open_world(source: str, root: str | None, dataset: str | None, cache_dir: str | None):
+    from harness.world import World
+
+    if root is None:
+        if source == "reverie":
+            raise click.UsageError("--source reverie needs --root (e.g. ../shared/data)")
+        path = _default_fixture_root(cache_dir)
+        if not path.exists():
+            raise click.UsageError(f"no fixture world at {path}; build it with "
+                                   "`harness fixtures build` (or `make setup`)")
+        root = str(path)
+    return World(root, source, dataset=dataset)
+
+
+class HarnessGroup(click.Group):
+    """Turns the harness's own errors into one clear line and exit status 1."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except HarnessError as e:
+            click.echo(f"error: {e}", err=True)
+            sys.exit(1)
+
+
+@click.group(cls=HarnessGroup)
+def main() -> None:
+    """VLN-NF replay harness: worlds, reference paths, replays, scores and the paper's tables."""
+
+
+# ---- fixtures --------------------------------------------------------------------------------
+@main.group()
+def fixtures() -> None:
+    """The generated fixture world (Matterport3D cannot be shipped)."""
+
+
+@fixtures.command("build")
+@click.option("--size", type=click.Choice(["small", "paper"]), default=DEFAULT_FIXTURE_SIZE,
+              show_default=True, help="small: seconds, for tests; paper: val_unseen-sized.")
+@click.option("--seed", type=int, default=DEFAULT_FIXTURE_SEED, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder (default: <cache dir>/worlds/fixture-<size>-s<seed>).")
+@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None)
+def fixtures_build(size: str, seed: int, out: str | None, cache_dir: str | None) -> None:
+    """Generate the fixture world in the real MP3D/REVERIE formats (deterministic per seed)."""
+    from fixtures import build_fixture_world, default_world_dir
+
+    dest = Path(out) if out else default_world_dir(cache_root(cache_dir), size, seed)
+    path = build_fixture_world(dest, size, seed)
+    click.echo(str(path))
+
+
+# ---- world -----------------------------------------------------------------------------------
+@main.group()
+def world() -> None:
+    """Inspect a world folder."""
+
+
+@world.command("check")
+@world_options
+def world_check(source: str, root: str | None, dataset: str | None, cache_dir: str | None
+                ) -> None:
+    """Load every scan and episode, cross-check them and print counts; fails on the first
+    inconsistency with the file and the scan / viewpoint / episode it is about."""
+    w = open_world(source, root, dataset, cache_dir)
+    s = w.check(progress=sys.stderr.isatty())
+    click.echo(f"world: {s.source} at {s.root}")
+    click.echo(f"scans: {s.scans}   viewpoints (included): {s.viewpoints}   edges: {s.edges}   "
+               f"rooms: {s.rooms}")
+    click.echo(f"viewpoints seeing objects: {s.viewpoints_with_objects}   objects: {s.objects}")
+    for split, n in s.episodes.items():
+        nf = f"   VLN-NF episodes: {s.vlnnf_episodes[split]}" if split in s.vlnnf_episodes else ""
+        click.echo(f"{split}: REVERIE episodes {n}, instructions {s.instructions[split]}{nf}")
+    for warn in s.warnings:
+        click.echo(f"warning: {warn}")
+    click.echo("ok")
+
+
+# ---- reference -------------------------------------------------------------------------------
+@main.command()
+@world_options
+@click.option("--split", default="val_unseen", show_default=True)
+@click.option("--protocol", type=click.Choice(["auto", "localized", "coverage"]), default="auto",
+              show_default=True, help="auto: each episode's own protocol (landmark cue -> "
+                                      "localized).")
+@click.option("--threshold", type=float, default=0.85, show_default=True,
+              help="Minimum reference coverage of the filter.")
+@click.option("--out", type=click.Path(dir_okay=False), required=True,
+              help="Parquet file to write (atomically).")
+def reference(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
+              split: str, protocol: str, threshold: float, out: str) -> None:
+    """Write each episode's reference reach and exploration paths, lengths and coverage."""
+    from harness.reference_export import write_references
+
+    w = open_world(source, root, dataset, cache_dir)
+    stats = write_references(w, split, protocol, threshold, Path(out),
+                             progress=sys.stderr.isatty())
+    click.echo(f"{out}: {stats['episodes']} episodes, {stats['passes']} pass the {threshold} "
+               f"filter, {stats['failed']} without a reference")
+
+
+# ---- replay ----------------------------------------------------------------------------------
+@main.command()
+@world_options
+@click.option("--agent", "agent_name", required=True, help="Registered agent (oracle, random, ...).")
+@click.option("--arg", "agent_args", multiple=True, metavar="KEY=VALUE",
+              help="Agent factory argument (JSON value), repeatable.")
+@click.option("--split", default="val_unseen", show_default=True)
+@click.option("--max-steps", type=int, default=None, help="Step budget per episode.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--limit", type=int, default=None, help="Replay only the first N episodes.")
+@click.option("--all-episodes", is_flag=True,
+              help="Also replay episodes that fail the 0.85 reference-coverage filter.")
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
+def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
+           agent_name: str, agent_args: tuple[str, ...], split: str, max_steps: int | None,
+           seed: int, limit: int | None, all_episodes: bool, runs_dir: str) -> None:
+    """Run an agent over a split and write one run (manifest + one Parquet row per episode)."""
+    from harness.env import DEFAULT_MAX_STEPS
+    from harness.replay import ReplayConfig
+    from harness.replay import replay as do_replay
+
+    w = open_world(source, root, dataset, cache_dir)
+    args: dict[str, Any] = {}
+    for kv in agent_args:
+        key, sep, val = kv.partition("=")
+        if not sep:
+            raise click.UsageError(f"--arg {kv!r} is not KEY=VALUE")
+        try:
+            args[key] = json.loads(val)
+        except json.JSONDecodeError:
+            args[key] = val
+    cfg = ReplayConfig(split=split, source=source, root=str(w.root),
+                       max_steps=max_steps or DEFAULT_MAX_STEPS, seed=seed,
+                       threshold=None if all_episodes else 0.85, limit=limit)
+    path = do_replay(w, cfg, agent_name, args, Path(runs_dir), progress=sys.stderr.isatty())
+    click.echo(str(path))
+
+
+# ---- score -----------------------------------------------------------------------------------
+@main.command()
+@world_options
+@click.option("--predictions", type=click.Path(dir_okay=False), default=None,
+              help="REVERIE-format predictions with a decision field, from any codebase.")
+@click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
+              help="A run folder written by `harness replay`.")
+@click.option("--split", default="val_unseen", show_default=True)
+@click.option("--threshold", type=float, default=0.85, show_default=True)
+@click.option("--found-rule", type=click.Choice(["decision", "visible", "grounded"]),
+              default="decision", show_default=True,
+              help="What a correct FOUND needs beyond the decision (see harness.metrics).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object of the metrics.")
+def score(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
+          predictions: str | None, run_dir: str | None, split: str, threshold: float,
+          found_rule: str, as_json: bool) -> None:
+    """Score predictions (or a run) with the VLN-NF and REVERIE metrics."""
+    from harness.records import read_records
+    from harness.score import (
+        check_trajectories,
+        from_record,
+        load_predictions,
+        score_trajectories,
+    )
+
+    if (predictions is None) == (run_dir is None):
+        raise click.UsageError("give exactly one of --predictions and --run")
+    w = open_world(source, root, dataset, cache_dir)
+    episodes = w.episodes(split)
+    if predictions:
+        trajs = load_predictions(Path(predictions))
+        check_trajectories(w, episodes, trajs, predictions)
+    else:
+        trajs = [from_record(r) for r in read_records(Path(run_dir))]  # type: ignore[arg-type]
+        have = {t.instr_id for t in trajs}
+        episodes = [e for e in episodes if e.instr_id in have]
+        check_trajectories(w, episodes, trajs, str(run_dir))
+    scored = score_trajectories(w, episodes, trajs, threshold=threshold,
+                                found_rule=found_rule)  # type: ignore[arg-type]
+    if as_json:
+        click.echo(json.dumps(scored.summary, sort_keys=True))
+        return
+    from harness.metrics import RATE_FIELDS
+
+    for k, v in scored.summary.items():
+        shown = f"{100 * v:.2f}%" if k in RATE_FIELDS else f"{v:.2f}"
+        click.echo(f"{k:>22}: {shown}")
+
+
+# ---- tables ----------------------------------------------------------------------------------
+@main.command()
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
+@click.option("--split", default=None, help="Only runs of this split.")
+@click.option("--table", "names", multiple=True, type=click.Choice(["main", "sensitivity",
+                                                                     "reverie"]),
+              help="Which tables (default: all).")
+@click.option("--format", "fmt", type=click.Choice(["md", "latex", "csv"]), default="md",
+              show_default=True)
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Also write every table in all three formats into this folder.")
+def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
+           out: str | None) -> None:
+    """Print the paper's tables over the runs present (reads run records only)."""
+    from harness import tables as T
+
+    runs = T.load_runs(Path(runs_dir), split)
+    if not runs:
+        raise click.UsageError(f"no runs under {runs_dir}; run `harness replay` first")
+    render = {"md": T.to_markdown, "latex": T.to_latex, "csv": T.to_csv}[fmt]
+    for name in names or tuple(T.TABLES):
+        df = T.TABLES[name](runs)
+        click.echo(f"## {name}\n")
+        click.echo(render(df))
+        if out:
+            d = Path(out)
+            d.mkdir(parents=True, exist_ok=True)
+            (d / f"{name}.md").write_text(T.to_markdown(df))
+            (d / f"{name}.tex").write_text(T.to_latex(df, caption=name))
+            (d / f"{name}.csv").write_text(T.to_csv(df))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,169 @@
+"""The paper's tables, computed from run records only (never by running an agent).
+
+* ``main``: the main comparison (paper, Table "baseline"): Setting, Method, Coverage,
+  Len (reach), Len (explore), Reach SR, Reach&Decision SR, Reach SPL, REV-SPL.
+* ``sensitivity``: Reach&Decision SR / REV-SPL per method at minimum reference coverage
+  0.85 / 0.90 / 0.95, with the retained share relative to 0.85 (paper, appendix table).
+* ``reverie``: feasible-only transfer (paper, REVERIE table) on FOUND episodes: Reach SR, Reach
+  SPL, SR, SPL, plus OSR, RGS, RGSPL and the strict RGS/RGSPL.
+
+Each table is a polars DataFrame, rendered as Markdown, LaTeX (booktabs) or CSV.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import polars as pl
+
+from harness.records import RunManifest, list_runs, read_manifest, read_records
+from harness.score import Scored, from_record, score_trajectories
+from harness.world.types import Decision
+from harness.world.world import World
+
+# Agent name -> (setting, method label) as the paper's first two columns name them.
+SETTINGS: dict[str, tuple[str, str]] = {
+    "oracle": ("reference", "Oracle (reference paths)"),
+    "random": ("sanity", "Random walk"),
+    "duet": ("supervised", "DUET"),
+    "navgpt": ("unsupervised", "NavGPT"),
+    "mapgpt": ("unsupervised", "MapGPT"),
+    "som": ("unsupervised", "SoM"),
+    "roam": ("hybrid", "ROAM"),
+}
+THRESHOLDS = (0.85, 0.90, 0.95)
+
+
+@dataclass(frozen=True)
+class LoadedRun:
+    manifest: RunManifest
+    world: World
+    scored: Scored  # at the 0.85 threshold
+
+
+def load_runs(runs_dir: Path, split: str | None = None) -> list[LoadedRun]:
+    """Read and score every run under ``runs_dir`` (optionally of one split)."""
+    worlds: dict[tuple[str, str], World] = {}
+    out = []
+    for d in list_runs(runs_dir):
+        m = read_manifest(d)
+        if split is not None and m.config.get("split") != split:
+            continue
+        key = (m.config["source"], m.config["root"])
+        if key not in worlds:
+            worlds[key] = World(m.config["root"], m.config["source"])
+        w = worlds[key]
+        records = read_records(d)
+        have = {r.instr_id for r in records}
+        eps = [e for e in w.episodes(m.config["split"]) if e.instr_id in have]
+        scored = score_trajectories(w, eps, [from_record(r) for r in records])
+        out.append(LoadedRun(m, w, scored))
+    return out
+
+
+def _label(m: RunManifest) -> tuple[str, str]:
+    setting, method = SETTINGS.get(m.agent, ("other", m.agent))
+    if m.agent_args:
+        args = ", ".join(f"{k}={v}" for k, v in sorted(m.agent_args.items()))
+        method = f"{method} ({args})"
+    return setting, method
+
+
+def _pct(x: float) -> float:
+    return round(100.0 * x, 1) if not math.isnan(x) else float("nan")
+
+
+def main_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
+    rows = []
+    for r in runs:
+        s = r.scored.summary
+        setting, method = _label(r.manifest)
+        rows.append({"Setting": setting, "Method": method, "Split": r.manifest.config["split"],
+                     "Episodes": int(s["episodes"]), "Coverage": _pct(s["coverage"]),
+                     "Len (reach)": round(s["len_reach"], 1),
+                     "Len (explore)": round(s["len_explore"], 1),
+                     "Reach SR": _pct(s["reached"]), "Reach&Decision SR": _pct(s["rd_success"]),
+                     "Reach SPL": _pct(s["reach_spl"]), "REV-SPL": _pct(s["rev_spl"])})
+    return pl.DataFrame(rows)
+
+
+def sensitivity_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
+    """R&D SR / REV-SPL on the subsets retained at stricter minimum reference coverage."""
+    rows = []
+    for th in THRESHOLDS:
+        row: dict[str, object] = {"th": f"{round(th * 100)}%"}
+        retained = None
+        for r in runs:
+            sub = [s for s in r.scored.scores if s.ref_coverage >= th]
+            base = len(r.scored.scores)
+            rd = sum(s.rd_success for s in sub) / len(sub) if sub else float("nan")
+            rev = sum(s.rev_spl for s in sub) / len(sub) if sub else float("nan")
+            _, method = _label(r.manifest)
+            row[f"{method} R&D / REV"] = f"{_pct(rd)} / {_pct(rev)}"
+            share = len(sub) / base if base else float("nan")
+            retained = share if retained is None else retained
+        row["Retained episodes"] = f"{_pct(retained) if retained is not None else 'n/a'}%"
+        rows.append(row)
+    return pl.DataFrame(rows)
+
+
+def reverie_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
+    rows = []
+    for r in runs:
+        found = [s for s in r.scored.scores if s.label == str(Decision.FOUND)]
+        if not found:
+            continue
+
+        def mean(name: str, pool: Sequence = found) -> float:
+            return _pct(sum(getattr(s, name) for s in pool) / len(pool))
+
+        _, method = _label(r.manifest)
+        rows.append({"Method": method, "Episodes": len(found), "Reach SR": mean("reached"),
+                     "Reach SPL": mean("reach_spl"), "SR": mean("sr"), "SPL": mean("spl"),
+                     "OSR": mean("osr"), "RGS": mean("rgs"), "RGSPL": mean("rgspl"),
+                     "RGS (strict)": mean("rgs_strict"), "RGSPL (strict)": mean("rgspl_strict")})
+    return pl.DataFrame(rows)
+
+
+TABLES = {"main": main_table, "sensitivity": sensitivity_table, "reverie": reverie_table}
+
+
+def _cell(v: object) -> str:
+    if isinstance(v, float):
+        return "n/a" if math.isnan(v) else f"{v:.1f}"
+    return str(v)
+
+
+def to_markdown(df: pl.DataFrame) -> str:
+    if df.is_empty():
+        return "(no runs)\n"
+    head = "| " + " | ".join(df.columns) + " |"
+    sep = "|" + "|".join("---" for _ in df.columns) + "|"
+    body = ["| " + " | ".join(_cell(v) for v in row) + " |" for row in df.iter_rows()]
+    return "\n".join([head, sep, *body]) + "\n"
+
+
+def _tex(s: str) -> str:
+    for a, b in (("\\", "\\textbackslash{}"), ("&", "\\&"), ("%", "\\%"), ("_", "\\_"),
+                 ("#", "\\#")):
+        s = s.replace(a, b)
+    return s
+
+
+def to_latex(df: pl.DataFrame, caption: str = "") -> str:
+    cols = "l" * 2 + "r" * max(0, len(df.columns) - 2)
+    lines = ["\\begin{table}[t]", "\\centering", "\\small", f"\\begin{{tabular}}{{@{{}}{cols}@{{}}}}",
+             "\\toprule", " & ".join(_tex(c) for c in df.columns) + " \\\\", "\\midrule"]
+    lines += [" & ".join(_tex(_cell(v)) for v in row) + " \\\\" for row in df.iter_rows()]
+    lines += ["\\bottomrule", "\\end{tabular}"]
+    if caption:
+        lines.append(f"\\caption{{{_tex(caption)}}}")
+    lines.append("\\end{table}")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(df: pl.DataFrame) -> str:
+    return df.write_csv()
