@@ -17,7 +17,7 @@ from typing import Any
 from tqdm import tqdm
 
 from agents.base import AgentContext, make_agent
-from harness.env import DEFAULT_MAX_STEPS, GraphEnv, Outcome
+from harness.env import DEFAULT_MAX_STEPS, GraphEnv, Observation, Outcome
 from harness.errors import HarnessError
 from harness.records import (
     FORMAT_VERSION,
@@ -65,7 +65,7 @@ def run_episode(world: World, agent: Any, episode: Episode, max_steps: int) -> E
     events: list[dict[str, Any]] = []
     try:
         agent.reset(episode)
-        obs = env.reset()
+        obs: Observation | None = env.reset()
         while obs is not None:
             obs = env.step(agent.act(obs))
         error = None

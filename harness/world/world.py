@@ -229,7 +229,8 @@ def load_dataset(path: Path, split: str) -> list[Episode]:
     for i, item in enumerate(data):
         if not isinstance(item, dict):
             raise WorldError(path, f"entry {i} is not an object")
-        iid = item.get("instr_id") if isinstance(item.get("instr_id"), str) else f"#{i}"
+        raw_id = item.get("instr_id")
+        iid: str = raw_id if isinstance(raw_id, str) else f"#{i}"
         for key, typ in _DATASET_FIELDS.items():
             if not isinstance(item.get(key), typ):
                 raise WorldError(path, f"field {key!r} must be a {typ.__name__}", episode=iid)
