@@ -1,0 +1,339 @@
+"""The on-disk LLM answer cache, its strict replay mode, and its Parquet export/import.
+
+Owns ``CachedLLM`` (the one door every model call of the project goes through), the stored
+value format (JSON, never pickles), and ``export_cache``/``import_cache`` (one Parquet file with
+columns ``key, request_json, response_json``, so one user's paid run replays for another).
+
+Modes: ``off`` (no cache at all), ``read-write`` (hit, else call and store), ``replay`` (hit,
+else ``CacheMissError``). Entries never expire (no eviction); failed calls are never stored.
+The store is ``diskcache`` (SQLite underneath), safe for several processes sharing one
+directory; when two processes miss the same key at once, the first stored answer wins and both
+return it, so every process sees the answer the cache will replay.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, NamedTuple, TypeAlias
+
+import diskcache
+
+from cache.llm.backends import LLMBackend
+from cache.llm.errors import CacheImportError, CacheMissError, LLMCallError, LLMError
+from cache.llm.key import canonical_json, key_parts, payload_key, request_key, request_payload
+from cache.llm.types import CacheStatus, LLMEvent, LLMRequest, LLMResponse, Message
+from harness.config import cache_root
+
+CacheMode: TypeAlias = Literal["off", "read-write", "replay"]
+CACHE_MODES: tuple[str, ...] = ("off", "read-write", "replay")
+
+#: Version of the stored value's JSON layout; bump if it changes.
+VALUE_FORMAT = 1
+
+#: Column names of a cache export.
+EXPORT_COLUMNS: tuple[str, str, str] = ("key", "request_json", "response_json")
+
+
+def default_cache_dir(root: str | Path | None = None) -> Path:
+    """``<cache root>/llm`` (see ``harness.config.cache_root``)."""
+    return cache_root(root) / "llm"
+
+
+def _open_store(directory: Path) -> diskcache.Cache:
+    # eviction_policy "none": benchmark answers never expire or get culled for size.
+    return diskcache.Cache(str(directory), eviction_policy="none", statistics=False)
+
+
+def _stored_value(request_obj: Any, response: LLMResponse) -> str:
+    return canonical_json({"format": VALUE_FORMAT, "request": request_obj,
+                           "response": response.to_json_dict()})
+
+
+def _parse_stored(raw: Any, key: str, where: Path) -> tuple[dict[str, Any], LLMResponse]:
+    """(request payload, response) of a stored value; a malformed entry is an error."""
+    try:
+        if not isinstance(raw, str):
+            raise ValueError(f"value is {type(raw).__name__}, not JSON text")
+        obj = json.loads(raw)
+        if obj.get("format") != VALUE_FORMAT:
+            raise ValueError(f"unknown value format {obj.get('format')!r}")
+        return obj["request"], LLMResponse.from_json_dict(obj["response"], cache="hit")
+    except (ValueError, KeyError, AttributeError, TypeError) as exc:
+        raise LLMError(f"{where}: corrupt LLM cache entry {key}: {exc}") from None
+
+
+class LLMResult(NamedTuple):
+    """What one call returns: the answer and the event to record."""
+
+    response: LLMResponse
+    event: LLMEvent
+
+
+def _event(request: LLMRequest, key: str, status: CacheStatus,
+           response: LLMResponse | None = None, error: str | None = None) -> LLMEvent:
+    return LLMEvent(
+        key=key, backend=request.backend, model=request.model,
+        prompt_version=request.prompt_version, cache=status,
+        prompt_tokens=response.prompt_tokens if response else 0,
+        completion_tokens=response.completion_tokens if response else 0,
+        cost_usd=response.cost_usd if response else None,
+        latency_s=response.latency_s if response else 0.0, error=error)
+
+
+class CachedLLM:
+    """A backend behind the disk cache.
+
+    Args:
+        backend: any ``LLMBackend``.
+        cache_dir: the cache directory; default ``<cache root>/llm``. Not created in ``off``.
+        mode: ``"off"``, ``"read-write"`` or ``"replay"``.
+    """
+
+    def __init__(self, backend: LLMBackend, cache_dir: str | Path | None = None,
+                 mode: CacheMode = "read-write") -> None:
+        if mode not in CACHE_MODES:
+            raise ValueError(f"LLM cache mode must be one of {CACHE_MODES}, got {mode!r}")
+        self.backend = backend
+        self.mode: CacheMode = mode
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        self._store: diskcache.Cache | None = None
+        if mode != "off":
+            self.cache_dir.mkdir(parents=True, exist_ok=True)
+            self._store = _open_store(self.cache_dir)
+
+    @property
+    def name(self) -> str:
+        return self.backend.name
+
+    @property
+    def model(self) -> str:
+        return self.backend.model
+
+    def describe(self) -> dict[str, Any]:
+        """Backend spec plus cache settings, for a run manifest."""
+        return {**self.backend.describe(), "cache_mode": self.mode,
+                "cache_dir": str(self.cache_dir)}
+
+    def request(self, messages: Sequence[Message] | Message, *, temperature: float = 0.0,
+                max_tokens: int = 256, stop: Sequence[str] = (), seed: int | None = 0,
+                prompt_version: str = "", sample_index: int = 0) -> LLMRequest:
+        """A request for this backend's name and model."""
+        msgs = (messages,) if isinstance(messages, Message) else tuple(messages)
+        return LLMRequest(backend=self.backend.name, model=self.backend.model, messages=msgs,
+                          temperature=temperature, max_tokens=max_tokens, stop=tuple(stop),
+                          seed=seed, prompt_version=prompt_version, sample_index=sample_index)
+
+    def chat(self, messages: Sequence[Message] | Message, **options: Any) -> LLMResult:
+        """``complete(self.request(messages, **options))``."""
+        return self.complete(self.request(messages, **options))
+
+    def _call_backend(self, request: LLMRequest, key: str, status: CacheStatus) -> LLMResponse:
+        try:
+            return self.backend.complete(request)
+        except Exception as exc:
+            event = _event(request, key, status, error=f"{type(exc).__name__}: {exc}")
+            raise LLMCallError(f"{request.backend}/{request.model} call failed for key {key}: "
+                               f"{type(exc).__name__}: {exc}", event) from exc
+
+    def complete(self, request: LLMRequest) -> LLMResult:
+        """Answer a request through the cache; raises ``CacheMissError`` in replay on a miss,
+        ``LLMCallError`` (with ``.event``) when the backend fails."""
+        if request.backend != self.backend.name or request.model != self.backend.model:
+            raise ValueError(f"request is for {request.backend}/{request.model}, "
+                             f"this CachedLLM wraps {self.backend.name}/{self.backend.model}")
+        payload = request_payload(request)
+        key = payload_key(payload)
+        if self._store is None:
+            response = self._call_backend(request, key, "off")
+            response = _with_status(response, "off")
+            return LLMResult(response, _event(request, key, "off", response))
+
+        raw = self._store.get(key, default=None, retry=True)
+        if raw is not None:
+            _, response = _parse_stored(raw, key, self.cache_dir)
+            return LLMResult(response, _event(request, key, "hit", response))
+        if self.mode == "replay":
+            raise CacheMissError(key_parts(request))
+
+        response = self._call_backend(request, key, "miss")
+        stored = _stored_value(payload, response)
+        if not self._store.add(key, stored, retry=True):
+            # Another process stored this key first: use its answer, the one that will replay.
+            raw = self._store.get(key, default=None, retry=True)
+            if raw is not None:
+                _, response = _parse_stored(raw, key, self.cache_dir)
+        response = _with_status(response, "miss")
+        return LLMResult(response, _event(request, key, "miss", response))
+
+    def contains(self, request: LLMRequest) -> bool:
+        """Whether the request has a cached answer (always ``False`` in ``off``)."""
+        return self._store is not None and request_key(request) in self._store
+
+    def __len__(self) -> int:
+        return 0 if self._store is None else len(self._store)
+
+    def close(self) -> None:
+        if self._store is not None:
+            self._store.close()
+
+    def __enter__(self) -> CachedLLM:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _with_status(response: LLMResponse, status: CacheStatus) -> LLMResponse:
+    return LLMResponse(text=response.text, prompt_tokens=response.prompt_tokens,
+                       completion_tokens=response.completion_tokens,
+                       latency_s=response.latency_s, created=response.created,
+                       cost_usd=response.cost_usd, cache=status)
+
+
+# ----------------------------------------------------------------------- maintenance, export
+
+
+@dataclass(frozen=True)
+class CacheStats:
+    """Size of an LLM cache directory.
+
+    Attributes:
+        directory: the cache directory.
+        entries: number of stored answers.
+        volume_bytes: bytes on disk (SQLite file plus any value files).
+    """
+
+    directory: Path
+    entries: int
+    volume_bytes: int
+
+
+def cache_stats(cache_dir: str | Path | None = None) -> CacheStats:
+    """Entries and size of a cache directory (an absent directory has 0 of both)."""
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    if not directory.exists():
+        return CacheStats(directory, 0, 0)
+    with _open_store(directory) as store:
+        return CacheStats(directory, len(store), int(store.volume()))
+
+
+def clear_cache(cache_dir: str | Path | None = None) -> int:
+    """Delete every entry of a cache directory; returns how many were removed."""
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    if not directory.exists():
+        return 0
+    with _open_store(directory) as store:
+        return int(store.clear(retry=True))
+
+
+def _iter_entries(store: diskcache.Cache, where: Path) -> Iterator[tuple[str, str, str]]:
+    for key in sorted(store.iterkeys()):
+        raw = store.get(key, default=None, retry=True)
+        if raw is None:  # removed while iterating
+            continue
+        request_obj, response = _parse_stored(raw, str(key), where)
+        yield (str(key), canonical_json(request_obj), canonical_json(response.to_json_dict()))
+
+
+def export_cache(out_path: str | Path, cache_dir: str | Path | None = None) -> int:
+    """Write every entry to one Parquet file (sorted by key); returns the row count.
+
+    Written to a temporary name and renamed, so a failed export leaves no half-written file.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    out = Path(out_path)
+    rows: list[tuple[str, str, str]] = []
+    if directory.exists():
+        with _open_store(directory) as store:
+            rows = list(_iter_entries(store, directory))
+    table = pa.table({name: pa.array([r[i] for r in rows], type=pa.string())
+                      for i, name in enumerate(EXPORT_COLUMNS)})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
+    try:
+        pq.write_table(table, str(tmp))
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return len(rows)
+
+
+@dataclass(frozen=True)
+class ImportStats:
+    """Outcome of ``import_cache``.
+
+    Attributes:
+        added: rows stored that were absent.
+        replaced: rows that overwrote a different stored answer (only with ``overwrite``).
+        skipped: rows whose key was already present (kept as it was).
+    """
+
+    added: int
+    replaced: int
+    skipped: int
+
+
+def import_cache(in_path: str | Path, cache_dir: str | Path | None = None, *,
+                 overwrite: bool = False) -> ImportStats:
+    """Load a Parquet export into a cache directory.
+
+    Every row is checked before anything is written: its key must be the sha256 of its
+    request's canonical JSON and its response must be well formed; otherwise
+    ``CacheImportError`` names the file and the row, and the cache is left untouched.
+    Existing keys are kept unless ``overwrite``.
+    """
+    import pyarrow.parquet as pq
+
+    src = Path(in_path)
+    try:
+        table = pq.read_table(str(src))
+    except Exception as exc:
+        raise CacheImportError(f"{src}: not a readable Parquet file: {exc}") from None
+    missing = [c for c in EXPORT_COLUMNS if c not in table.column_names]
+    if missing:
+        raise CacheImportError(f"{src}: missing column(s) {missing}; "
+                               f"expected {list(EXPORT_COLUMNS)}")
+    cols = {c: table.column(c).to_pylist() for c in EXPORT_COLUMNS}
+    checked: list[tuple[str, str]] = []
+    for i in range(table.num_rows):
+        key, req_text, resp_text = (cols[c][i] for c in EXPORT_COLUMNS)
+        where = f"{src}: row {i} (key {key})"
+        if not isinstance(key, str) or not isinstance(req_text, str) \
+                or not isinstance(resp_text, str):
+            raise CacheImportError(f"{where}: null or non-string cell")
+        try:
+            request_obj = json.loads(req_text)
+            response_obj = json.loads(resp_text)
+        except ValueError as exc:
+            raise CacheImportError(f"{where}: invalid JSON: {exc}") from None
+        expected = payload_key(request_obj)
+        if key != expected:
+            raise CacheImportError(f"{where}: key does not match the sha256 of its request_json "
+                                   f"(that is {expected}); refusing the import")
+        try:
+            response = LLMResponse.from_json_dict(response_obj)
+        except ValueError as exc:
+            raise CacheImportError(f"{where}: {exc}") from None
+        checked.append((key, _stored_value(request_obj, response)))
+
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    added = replaced = skipped = 0
+    with _open_store(directory) as store:
+        for key, value in checked:
+            if store.add(key, value, retry=True):
+                added += 1
+            elif overwrite and store.get(key, retry=True) != value:
+                store.set(key, value, retry=True)
+                replaced += 1
+            else:
+                skipped += 1
+    return ImportStats(added, replaced, skipped)

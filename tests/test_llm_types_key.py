@@ -1,0 +1,147 @@
+"""LLM layer: request types, the cache key, prices and the Usage accumulator."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+import pytest
+
+from cache.llm import (
+    ImagePart,
+    LLMEvent,
+    LLMRequest,
+    LLMResponse,
+    Message,
+    TextPart,
+    Usage,
+    cost_usd,
+    key_parts,
+    price_of,
+    request_key,
+    request_payload,
+)
+from cache.llm.key import canonical_json, payload_key
+
+PNG_BYTES = b"\x89PNG\r\n\x1a\nnot really a png but bytes are bytes"
+
+
+def make_request(**overrides: object) -> LLMRequest:
+    fields: dict[str, object] = dict(
+        backend="openai", model="gpt-4o",
+        messages=(Message.system("You are terse."), Message.user("Describe:", ImagePart(PNG_BYTES))),
+        temperature=0.0, max_tokens=64, stop=("\nObservation:",), seed=7,
+        prompt_version="explorer-v1", sample_index=0)
+    fields.update(overrides)
+    return LLMRequest(**fields)  # type: ignore[arg-type]
+
+
+def test_types_are_frozen_and_normalised() -> None:
+    msg = Message("user", "hello")  # type: ignore[arg-type]
+    assert msg.content == (TextPart("hello"),)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        msg.role = "system"  # type: ignore[misc]
+    req = make_request(stop="STOP", temperature=0)
+    assert req.stop == ("STOP",) and isinstance(req.temperature, float)
+    with pytest.raises(ValueError):
+        Message("robot", "hi")  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        make_request(max_tokens=0)
+    with pytest.raises(ValueError):
+        make_request(messages=())
+
+
+def test_image_part_hash_and_repr() -> None:
+    part = ImagePart(PNG_BYTES)
+    assert part.sha256 == hashlib.sha256(PNG_BYTES).hexdigest()
+    assert "PNG" not in repr(part)  # raw bytes are never printed
+
+
+def test_key_is_sha256_of_canonical_json_worked_out_by_hand() -> None:
+    req = LLMRequest(backend="mock", model="m", messages=(Message.user("hi"),))
+    # Written out independently of request_payload: sorted keys, no spaces.
+    expected_json = (
+        '{"backend":"mock","key_format":1,"max_tokens":256,'
+        '"messages":[{"content":[{"text":"hi","type":"text"}],"role":"user"}],'
+        '"model":"m","prompt_version":"","sample_index":0,"seed":0,"stop":[],'
+        '"temperature":0.0}')
+    assert request_key(req) == hashlib.sha256(expected_json.encode()).hexdigest()
+
+
+def test_key_is_stable_across_dict_ordering() -> None:
+    payload = request_payload(make_request())
+    reordered = dict(reversed(list(payload.items())))
+    assert list(reordered) != list(payload)
+    assert payload_key(reordered) == payload_key(payload) == request_key(make_request())
+    # json.dumps without sort_keys would differ: the canonical form is what makes it stable.
+    assert json.dumps(reordered) != json.dumps(payload)
+
+
+@pytest.mark.parametrize("field,value", [
+    ("temperature", 0.7), ("model", "gpt-4o-mini"), ("backend", "mock"), ("max_tokens", 65),
+    ("stop", ()), ("seed", 8), ("seed", None), ("prompt_version", "explorer-v2"),
+    ("sample_index", 1),
+    ("messages", (Message.system("You are terse."), Message.user("Describe:"))),
+    ("messages", (Message.system("You are terse."),
+                  Message.user("Describe:", ImagePart(PNG_BYTES + b"!")))),
+])
+def test_key_changes_with_every_output_relevant_field(field: str, value: object) -> None:
+    assert request_key(make_request(**{field: value})) != request_key(make_request())
+
+
+def test_key_uses_image_hash_not_bytes() -> None:
+    text = canonical_json(request_payload(make_request()))
+    assert hashlib.sha256(PNG_BYTES).hexdigest() in text
+    assert "PNG" not in text and "not really" not in text
+
+
+def test_key_parts_for_messages() -> None:
+    long = "x" * 500
+    parts = key_parts(make_request(messages=(Message.user(long),)))
+    assert parts["backend"] == "openai" and parts["model"] == "gpt-4o"
+    assert parts["prompt_version"] == "explorer-v1"
+    assert parts["last_message"] == "x" * 200
+    assert parts["key"] == request_key(make_request(messages=(Message.user(long),)))
+
+
+def test_prices() -> None:
+    # 1M input + 1M output tokens of gpt-4o at 2.50 + 10.00 USD.
+    assert cost_usd("openai", "gpt-4o", 1_000_000, 1_000_000) == pytest.approx(12.5)
+    assert cost_usd("openai", "gpt-3.5-turbo", 2000, 1000) == pytest.approx(0.0025)
+    # Dated snapshots use their family; the longest family wins.
+    assert price_of("gpt-4o-mini-2024-07-18") == price_of("gpt-4o-mini")
+    assert price_of("gpt-4o-2024-08-06") == price_of("gpt-4o")
+    assert cost_usd("mock", "anything", 10, 10) == 0.0
+    assert cost_usd("hf", "SmolLM2", 10, 10) == 0.0
+    assert cost_usd("openai", "Qwen/Qwen2.5-7B-Instruct", 10, 10) is None
+
+
+def event(cache: str, cost: float | None, p: int = 10, c: int = 5,
+          error: str | None = None) -> LLMEvent:
+    return LLMEvent(key="k", backend="openai", model="gpt-4o", prompt_version="v", cache=cache,  # type: ignore[arg-type]
+                    prompt_tokens=p, completion_tokens=c, cost_usd=cost, latency_s=1.0,
+                    error=error)
+
+
+def test_usage_sums_episode_and_run() -> None:
+    ep1 = Usage.of([event("miss", 0.25), event("hit", 0.25)])
+    ep2 = Usage.of([event("off", None), event("miss", None, p=0, c=0, error="boom")])
+    run = ep1 + ep2
+    assert (ep1.calls, ep1.hits, ep1.misses, ep1.total_tokens) == (2, 1, 1, 30)
+    assert ep1.cost_usd == pytest.approx(0.5) and ep1.spent_usd == pytest.approx(0.25)
+    assert (ep2.errors, ep2.unpriced_calls, ep2.cost_usd) == (1, 1, 0.0)
+    assert run.calls == 4 and run.prompt_tokens == 30 and run.completion_tokens == 15
+    assert run.cost_usd == pytest.approx(0.5) and run.spent_usd == pytest.approx(0.25)
+    assert run.unpriced_calls == 1 and run.errors == 1 and run.uncached == 1
+    assert ep1.calls == 2  # __add__ does not change its operands
+
+
+def test_response_and_event_round_trip() -> None:
+    resp = LLMResponse("hi", 3, 1, 0.5, 1700000000.0, None, "miss")
+    back = LLMResponse.from_json_dict(json.loads(json.dumps(resp.to_json_dict())), cache="miss")
+    assert back == resp
+    ev = event("hit", 0.1)
+    assert LLMEvent.from_dict(json.loads(json.dumps(ev.to_dict()))) == ev
+    with pytest.raises(ValueError):
+        LLMResponse.from_json_dict({"text": 3})
