@@ -204,3 +204,15 @@ def test_configuration_from_env(env: pytest.MonkeyPatch) -> None:
     # The key comes from the environment only: there is no option for it.
     with pytest.raises(TypeError):
         OpenAIBackend(model="gpt-4o", api_key="sk-x")  # type: ignore[call-arg]
+
+
+def test_server_errors_back_off_exponentially(server: tuple[str, Script],
+                                              env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    script.replies = [(500, {}, "oops"), (503, {}, "busy"), (502, {}, "bad gateway"),
+                      (200, {}, ok_body("ok"))]
+    sleeps: list[float] = []
+    be = OpenAIBackend(model="gpt-4o", base_url=url, backoff_s=1.0, max_backoff_s=3.0,
+                       sleep=sleeps.append)
+    assert CachedLLM(be, mode="off").chat(Message.user("x")).response.text == "ok"
+    assert sleeps == [1.0, 2.0, 3.0]  # doubling, capped at max_backoff_s

@@ -368,9 +368,10 @@ class HFBackend:
         torch_dtype = getattr(torch, dtype, None)
         if not isinstance(torch_dtype, torch.dtype):
             raise ValueError(f"hf backend: unknown dtype {dtype!r}")
-        self._tokenizer = AutoTokenizer.from_pretrained(str(self.path), **kwargs)
-        self._lm = AutoModelForCausalLM.from_pretrained(str(self.path), dtype=torch_dtype,
-                                                        **kwargs)
+        # Any: transformers' own annotations do not describe these objects usefully.
+        self._tokenizer: Any = AutoTokenizer.from_pretrained(str(self.path), **kwargs)
+        loader: Any = AutoModelForCausalLM
+        self._lm: Any = loader.from_pretrained(str(self.path), dtype=torch_dtype, **kwargs)
         self._lm.to(device)
         self._lm.eval()
 
@@ -429,7 +430,7 @@ class HFBackend:
                                     tokenizer=tok if request.stop else None)
         latency = time.perf_counter() - start
         new_ids = out[0, input_ids.shape[1]:]
-        text = tok.decode(new_ids, skip_special_tokens=True)
+        text = str(tok.decode(new_ids, skip_special_tokens=True))
         text = _truncate_at_stop(text, request.stop)
         return LLMResponse(text=text, prompt_tokens=int(input_ids.shape[1]),
                            completion_tokens=int(new_ids.shape[0]), latency_s=latency,

@@ -72,6 +72,10 @@ class ImagePart:
 Part: TypeAlias = TextPart | ImagePart
 
 
+def _parts(content: Iterable[str | Part]) -> tuple[Part, ...]:
+    return tuple(TextPart(c) if isinstance(c, str) else c for c in content)
+
+
 @dataclass(frozen=True)
 class Message:
     """One chat message.
@@ -104,15 +108,15 @@ class Message:
 
     @classmethod
     def system(cls, *content: str | Part) -> Message:
-        return cls("system", tuple(content))
+        return cls("system", _parts(content))
 
     @classmethod
     def user(cls, *content: str | Part) -> Message:
-        return cls("user", tuple(content))
+        return cls("user", _parts(content))
 
     @classmethod
     def assistant(cls, *content: str | Part) -> Message:
-        return cls("assistant", tuple(content))
+        return cls("assistant", _parts(content))
 
     @property
     def text(self) -> str:
