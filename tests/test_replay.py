@@ -1,0 +1,385 @@
+"""Replay on the hand-built HOUSE with its VLN-NF pairs (tests/worldkit.py): the oracle agent as a
+check of the metrics, reproducible run folders, run records, the atomic write, agents that fail,
+and ``harness tables`` over the runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+import pytest
+import worldkit as wk
+from click.testing import CliRunner
+
+from agents.base import AgentContext, agent
+from harness.cli import main
+from harness.env import Action, Observation
+from harness.errors import HarnessError
+from harness.records import (
+    FORMAT_VERSION,
+    EpisodeRecord,
+    RunManifest,
+    list_runs,
+    read_manifest,
+    read_records,
+    write_run,
+)
+from harness.reference import compute_reference
+from harness.replay import ReplayConfig, replay
+from harness.score import from_record, score_trajectories
+from harness.world import Episode, World
+
+MAIN_COLUMNS = ["Setting", "Method", "Split", "Episodes", "Coverage", "Len (reach)",
+                "Len (explore)", "Reach SR", "Reach&Decision SR", "Reach SPL", "REV-SPL"]
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return wk.write_house(tmp_path_factory.mktemp("house") / "world")
+
+
+def config(root: Path, **kw: Any) -> ReplayConfig:
+    return ReplayConfig(split="val_unseen", source="reverie", root=str(root), **kw)
+
+
+def run(root: Path, runs: Path, agent_name: str, args: dict[str, Any] | None = None,
+        **kw: Any) -> Path:
+    return replay(World(root), config(root, **kw), agent_name, args or {}, runs, progress=False)
+
+
+# ---- the oracle ------------------------------------------------------------------------------
+
+def independent_mean_coverage(world: World, threshold: float = 0.85) -> tuple[float, int]:
+    """Mean reference coverage over the evaluable episodes, straight from compute_reference."""
+    covs = []
+    for ep in world.episodes("val_unseen"):
+        scan = world.scan(ep.scan)
+        try:
+            ref = compute_reference(scan.graph, ep.gt_path, scan.room(ep.gt_path[-1]).viewpoints,
+                                    scan.visibility, protocol=ep.protocol.value,
+                                    target_obj_id=ep.obj_id)
+        except ValueError:
+            continue
+        if ref.coverage >= threshold:
+            covs.append(ref.coverage)
+    return sum(covs) / len(covs), len(covs)
+
+
+def test_oracle(root: Path, tmp_path: Path) -> None:
+    d = run(root, tmp_path, "oracle")
+    recs = {r.instr_id: r for r in read_records(d)}
+    # 3_5_0 has no reference (room without objects): not replayed.
+    assert sorted(recs) == ["1_2_0", "1_2_0_nf", "2_9_0", "2_9_0_nf", "4_11_0", "4_11_0_nf"]
+    r = recs["1_2_0"]
+    assert r.trajectory == ("h0", "h1", "b0", "b1", "b2")  # reach h0 h1 b0 + explore b1 b2
+    assert (r.outcome, r.decision, r.pred_obj_id, r.steps) == ("FOUND", "FOUND", "2", 4)
+    assert recs["2_9_0_nf"].trajectory == ("h0", "k0", "k1")  # localized: k0 -> k1
+    assert (recs["2_9_0_nf"].outcome, recs["2_9_0_nf"].decision) == ("NOT_FOUND", "NOT_FOUND")
+    assert recs["4_11_0"].error is None and recs["4_11_0"].events == "[]"
+
+    w = World(root)
+    eps = [e for e in w.episodes("val_unseen") if e.instr_id in recs]
+    s = score_trajectories(w, eps, [from_record(x) for x in recs.values()]).summary
+    mean, n = independent_mean_coverage(w)
+    assert n == 6 and mean == pytest.approx(wk.HOUSE_MEAN_REF_COVERAGE)  # 20/21 by hand
+    assert s["episodes"] == 6
+    assert s["reached"] == 1.0 and s["rd_success"] == 1.0 and s["reach_spl"] == 1.0
+    assert s["rev_spl"] == pytest.approx(mean, abs=1e-12)
+    assert s["coverage"] == pytest.approx(mean, abs=1e-12)
+
+    m = read_manifest(d)
+    assert (m.format_version, m.agent, m.agent_args, m.episodes) == (FORMAT_VERSION, "oracle",
+                                                                     {}, 6)
+    assert m.config["split"] == "val_unseen" and m.config["threshold"] == 0.85
+    assert m.run_id == d.name and d.name.startswith("oracle-val_unseen-")
+    assert m.data_version == w.version
+
+
+def test_all_episodes_keeps_the_one_without_reference_as_error(root: Path,
+                                                               tmp_path: Path) -> None:
+    # threshold None replays 3_5_0 too; the oracle cannot build its plan: ERROR, run goes on.
+    recs = {r.instr_id: r for r in read_records(run(root, tmp_path, "oracle", threshold=None))}
+    assert len(recs) == 7
+    bad = recs["3_5_0"]
+    assert bad.outcome == "ERROR" and bad.decision is None
+    assert "no reference" in bad.error and bad.trajectory == ("h0",)
+    assert recs["4_11_0"].outcome == "FOUND"
+
+
+def test_limit(root: Path, tmp_path: Path) -> None:
+    recs = read_records(run(root, tmp_path, "oracle", limit=2))
+    assert [r.instr_id for r in recs] == ["1_2_0", "1_2_0_nf"]
+
+
+# ---- reproducibility -------------------------------------------------------------------------
+
+def _bytes(d: Path) -> tuple[bytes, bytes]:
+    return (d / "episodes.parquet").read_bytes(), (d / "manifest.json").read_bytes()
+
+
+@pytest.mark.parametrize("agent_name", ["oracle", "random"])
+def test_same_seed_byte_identical(root: Path, tmp_path: Path, agent_name: str) -> None:
+    a = run(root, tmp_path / "a", agent_name, seed=3)
+    b = run(root, tmp_path / "b", agent_name, seed=3)
+    assert a.name == b.name
+    assert _bytes(a) == _bytes(b)
+
+
+def test_random_other_seed_differs(root: Path, tmp_path: Path) -> None:
+    a = run(root, tmp_path / "a", "random", seed=0)
+    b = run(root, tmp_path / "b", "random", seed=1)
+    assert a.name != b.name  # the seed is in the config hash
+    pa, ma = _bytes(a)
+    pb, mb = _bytes(b)
+    assert ma != mb
+    assert pa != pb
+    ta = [r.trajectory for r in read_records(a)]
+    tb = [r.trajectory for r in read_records(b)]
+    assert ta != tb
+    # Every random walk is a legal walk from the start, ending with a decision.
+    w = World(root)
+    g = w.scan(wk.HOUSE_SCAN).graph
+    for r in read_records(a) + read_records(b):
+        assert r.trajectory[0] == "h0" and r.outcome in ("FOUND", "NOT_FOUND")
+        assert all(g.has_edge(x, y) for x, y in zip(r.trajectory, r.trajectory[1:], strict=False))
+
+
+def test_random_agent_args_in_manifest(root: Path, tmp_path: Path) -> None:
+    d = run(root, tmp_path, "random", {"stop_prob": 1.0})
+    m = read_manifest(d)
+    assert m.agent_args == {"stop_prob": 1.0}
+    # stop_prob 1: the first observation (step 0) never stops, so exactly one move each.
+    assert all(r.steps == 1 for r in read_records(d))
+
+
+# ---- records ---------------------------------------------------------------------------------
+
+def _manifest(run_id: str = "r1", episodes: int = 2) -> RunManifest:
+    return RunManifest(format_version=FORMAT_VERSION, run_id=run_id, agent="oracle",
+                       agent_args={"k": [1, 2]}, config={"split": "val_unseen", "seed": 0},
+                       config_hash="ab" * 32, data_version="d" * 16, code_version="c" * 16,
+                       episodes=episodes, cache_stats={"read": 3})
+
+
+RECORDS = [
+    EpisodeRecord(instr_id="e1", trajectory=("h0", "h1"), outcome="FOUND", decision="FOUND",
+                  pred_obj_id="2", steps=1, events='[{"cache": "read"}]', prompt_tokens=12,
+                  completion_tokens=3, cost_usd=0.25),
+    EpisodeRecord(instr_id="e2", trajectory=("h0",), outcome="ERROR", decision=None,
+                  pred_obj_id=None, steps=0, error="IllegalMoveError: h0 -> b0"),
+]
+
+
+def test_records_round_trip(tmp_path: Path) -> None:
+    d = write_run(tmp_path / "runs" / "r1", _manifest(), RECORDS)
+    assert read_records(d) == RECORDS
+    assert read_manifest(d) == _manifest()
+    assert list_runs(tmp_path / "runs") == [d]
+    # Overwriting replaces the run and leaves no temporary folder behind.
+    write_run(d, _manifest(episodes=1), RECORDS[:1])
+    assert read_records(d) == RECORDS[:1]
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["r1"]
+
+
+def test_read_errors(tmp_path: Path) -> None:
+    with pytest.raises(HarnessError, match="no manifest.json"):
+        read_manifest(tmp_path)
+    with pytest.raises(HarnessError, match="cannot read run records"):
+        read_records(tmp_path)
+    d = write_run(tmp_path / "r", _manifest(), RECORDS)
+    m = json.loads((d / "manifest.json").read_text())
+    m["format_version"] = FORMAT_VERSION + 1
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(HarnessError, match="re-run"):
+        read_manifest(d)
+
+
+def test_list_runs_skips_hidden_and_incomplete(tmp_path: Path) -> None:
+    write_run(tmp_path / "r1", _manifest(), RECORDS)
+    (tmp_path / ".r2.tmp-1").mkdir()
+    (tmp_path / ".r2.tmp-1" / "manifest.json").write_text("{}")
+    (tmp_path / "no-manifest").mkdir()
+    assert [p.name for p in list_runs(tmp_path)] == ["r1"]
+    assert list_runs(tmp_path / "absent") == []
+
+
+def _fail_rename_into(monkeypatch: pytest.MonkeyPatch, prefix: str) -> None:
+    """Make renames onto a folder whose name starts with ``prefix`` crash."""
+    real = pathlib.Path.rename
+
+    def rename(self: Path, target: Any) -> Any:
+        if Path(target).name.startswith(prefix):
+            raise OSError("simulated crash while renaming into place")
+        return real(self, target)
+
+    monkeypatch.setattr(pathlib.Path, "rename", rename)
+
+
+def test_interrupted_write_leaves_no_visible_run(root: Path, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    runs = tmp_path / "runs"
+    _fail_rename_into(monkeypatch, "oracle-")
+    with pytest.raises(OSError, match="simulated crash"):
+        run(root, runs, "oracle")
+    assert list_runs(runs) == []
+    # The written-but-not-renamed folder is hidden (a dot-name), so no reader picks it up.
+    left = list(runs.iterdir())
+    assert left and all(p.name.startswith(".") for p in left)
+    monkeypatch.undo()
+    d = run(root, runs, "oracle")
+    assert list_runs(runs) == [d]
+
+
+def test_interrupted_overwrite_shows_no_half_written_run(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    d = write_run(tmp_path / "r1", _manifest(), RECORDS)
+    _fail_rename_into(monkeypatch, "r1")
+    with pytest.raises(OSError):
+        write_run(d, _manifest(episodes=1), RECORDS[:1])
+    # Whatever is visible is a complete run: the old one, or (as now) none.
+    for p in list_runs(tmp_path):
+        assert read_records(p) == RECORDS
+
+
+# ---- agents that fail ------------------------------------------------------------------------
+
+class Teleporter:
+    """Jumps h0 -> b1 (no edge) on 1_2_0, raises a plain bug on 2_9_0, else NOT-FOUND."""
+
+    def __init__(self) -> None:
+        self.ep: Episode | None = None
+
+    def reset(self, episode: Episode) -> None:
+        self.ep = episode
+
+    def act(self, observation: Observation) -> Action:
+        assert self.ep is not None
+        if self.ep.instr_id == "1_2_0":
+            if observation.viewpoint == "h0" and observation.step == 0:
+                return Action.move("h1")
+            return Action.move("b1")  # from h1: not an edge
+        if self.ep.instr_id == "2_9_0":
+            raise RuntimeError("agent bug")
+        return Action.not_found()
+
+
+@agent("test-teleporter")
+def make_teleporter(context: AgentContext, **_: Any) -> Teleporter:
+    return Teleporter()
+
+
+def test_illegal_move_is_an_error_record_and_the_run_goes_on(root: Path, tmp_path: Path) -> None:
+    recs = {r.instr_id: r for r in read_records(run(root, tmp_path, "test-teleporter"))}
+    assert len(recs) == 6
+    bad = recs["1_2_0"]
+    assert bad.outcome == "ERROR" and bad.decision is None
+    assert bad.error.startswith("IllegalMoveError: ")
+    assert "h1 -> b1 is not an edge" in bad.error and "1_2_0" in bad.error
+    assert bad.trajectory == ("h0", "h1") and bad.steps == 1
+    assert recs["2_9_0"].outcome == "ERROR" and recs["2_9_0"].error == "RuntimeError: agent bug"
+    for iid in ("1_2_0_nf", "2_9_0_nf", "4_11_0", "4_11_0_nf"):
+        assert recs[iid].outcome == "NOT_FOUND" and recs[iid].error is None
+
+
+def test_unknown_agent(root: Path, tmp_path: Path) -> None:
+    with pytest.raises(KeyError, match="unknown agent 'nobody'"):
+        run(root, tmp_path, "nobody")
+
+
+# ---- tables ----------------------------------------------------------------------------------
+
+def test_cli_tables_main(root: Path, tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    run(root, runs, "oracle")
+    run(root, runs, "random", seed=1)
+    res = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs), "--table", "main"])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    head = next(ln for ln in lines if ln.startswith("| Setting"))
+    assert [c.strip() for c in head.strip("|").split("|")] == MAIN_COLUMNS
+    oracle = next(ln for ln in lines if "Oracle" in ln)
+    cells = dict(zip(MAIN_COLUMNS, (c.strip() for c in oracle.strip("|").split("|")),
+                     strict=True))
+    # Six episodes; coverage and REV-SPL = 20/21 = 95.2%; reach lengths (7+7+4+4+6+6)/6 = 5.7,
+    # explore lengths (6+6+3+3+3+3)/6 = 4.0.
+    assert cells["Episodes"] == "6"
+    assert cells["Reach SR"] == cells["Reach&Decision SR"] == cells["Reach SPL"] == "100.0"
+    assert cells["REV-SPL"] == cells["Coverage"] == "95.2"
+    assert (cells["Len (reach)"], cells["Len (explore)"]) == ("5.7", "4.0")
+    assert any("Random walk" in ln for ln in lines)
+
+
+def test_cli_score_run(root: Path, tmp_path: Path) -> None:
+    # Scoring reads the run's records only; the oracle's numbers as in test_oracle.
+    d = run(root, tmp_path, "oracle")
+    res = CliRunner().invoke(main, ["score", "--run", str(d), "--source", "reverie", "--root",
+                                    str(root), "--json"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.output)
+    assert (s["episodes"], s["reached"], s["rd_success"]) == (6, 1.0, 1.0)
+    assert s["rev_spl"] == pytest.approx(wk.HOUSE_MEAN_REF_COVERAGE)
+    # Budget and error records carry no decision: scored as wrong.
+    recs = read_records(d)
+    broken = [dataclasses.replace(r, outcome="BUDGET", decision=None, pred_obj_id=None)
+              if r.instr_id == "1_2_0" else r for r in recs]
+    write_run(d, read_manifest(d), broken)
+    s = json.loads(CliRunner().invoke(main, ["score", "--run", str(d), "--source", "reverie",
+                                             "--root", str(root), "--json"]).output)
+    assert s["rd_success"] == pytest.approx(5 / 6)
+    assert s["rev_spl"] == pytest.approx(wk.HOUSE_MEAN_REF_COVERAGE - 1 / 6)  # 1_2_0's 1 lost
+
+
+def test_cli_tables_without_runs(tmp_path: Path) -> None:
+    res = CliRunner().invoke(main, ["tables", "--runs-dir", str(tmp_path)])
+    assert res.exit_code != 0 and "no runs" in res.output
+
+
+@pytest.mark.xfail(strict=True, reason="ReplayConfig/manifest do not record --dataset, and "
+                   "tables.load_runs rebuilds World(root, source) without it, so a run replayed "
+                   "on an external VLN-NF dataset is scored against <root>/vlnnf or FOUND-only "
+                   "REVERIE episodes")
+def test_tables_score_a_run_on_its_own_dataset(tmp_path: Path) -> None:
+    root = wk.write_house(tmp_path / "world", with_vlnnf=False)
+    ds = tmp_path / "dataset"
+    wk.write_json(ds / "VLNNF_val_unseen.json", wk.HOUSE_VLNNF)
+    runs = tmp_path / "runs"
+    res = CliRunner().invoke(main, ["replay", "--source", "reverie", "--root", str(root),
+                                    "--dataset", str(ds), "--agent", "oracle",
+                                    "--runs-dir", str(runs)])
+    assert res.exit_code == 0, res.output
+    assert read_manifest(Path(res.output.strip())).episodes == 6
+    res = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs), "--table", "main"])
+    oracle = next(ln for ln in res.output.splitlines() if "Oracle" in ln)
+    cells = dict(zip(MAIN_COLUMNS, (c.strip() for c in oracle.strip("|").split("|")),
+                     strict=True))
+    # The oracle on its own six episodes: 6 episodes, REV-SPL 95.2 (now: 3 and 61.9).
+    assert (cells["Episodes"], cells["REV-SPL"]) == ("6", "95.2")
+
+
+@pytest.mark.xfail(strict=True, reason="harness replay stores --root as given (cli.py "
+                   "ReplayConfig(root=str(w.root)), not resolved), so a run replayed with a "
+                   "relative --root cannot be read by harness tables from another directory")
+def test_tables_after_replay_with_relative_root(tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    wk.write_house(tmp_path / "world")
+    runs = tmp_path / "runs"
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(main, ["replay", "--source", "reverie", "--root", "world",
+                                    "--agent", "oracle", "--runs-dir", str(runs)])
+    assert res.exit_code == 0, res.output
+    monkeypatch.chdir(runs)
+    res = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs), "--table", "main"])
+    assert res.exit_code == 0, res.output
+    assert "Oracle" in res.output
+
+
+def test_parquet_schema(root: Path, tmp_path: Path) -> None:
+    t = pq.read_table(run(root, tmp_path, "oracle") / "episodes.parquet")
+    assert t.column_names == ["instr_id", "trajectory", "outcome", "decision", "pred_obj_id",
+                              "steps", "error", "events", "prompt_tokens", "completion_tokens",
+                              "cost_usd"]
+    assert t.num_rows == 6

@@ -1,0 +1,229 @@
+"""Scoring foreign predictions (REVERIE submission format + decision) on the hand-built HOUSE.
+
+``load_predictions`` and ``check_trajectories`` report every problem at once, by instr_id;
+``harness score --predictions`` gives the numbers worked out by hand below (edge lengths and
+reference paths: see tests/worldkit.py and the docstring of tests/test_metrics.py).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import worldkit as wk
+from click.testing import CliRunner
+
+from harness.cli import main
+from harness.errors import PredictionError
+from harness.score import (
+    Trajectory,
+    check_trajectories,
+    load_predictions,
+    score_trajectories,
+)
+from harness.world import Decision, World
+
+
+def steps(*vps: str) -> list[list[Any]]:
+    return [[v, 0.0, 0.0] for v in vps]
+
+
+def write_preds(path: Path, preds: Any) -> Path:
+    path.write_text(json.dumps(preds))
+    return path
+
+
+@pytest.fixture
+def root(tmp_path: Path) -> Path:
+    # REVERIE only: one FOUND episode per instruction, 1_2_0 1_2_1 2_9_0 3_5_0 4_11_0.
+    return wk.write_house(tmp_path / "world", with_vlnnf=False)
+
+
+# ---- load_predictions ------------------------------------------------------------------------
+
+def test_repeats_collapse_and_fields(tmp_path: Path) -> None:
+    # Turning in place repeats a viewpoint with other headings: h0 h0 h1 h1 h1 b0 -> h0 h1 b0.
+    # A later return to h0 is a real move and stays.
+    p = write_preds(tmp_path / "p.json", [
+        {"instr_id": "a", "trajectory": [["h0", 0.0, 0.0], ["h0", 0.5, 0.0], ["h1", 1.5, 0.0],
+                                         ["h1", 2.0, 0.1], ["h1", 2.0, 0.0], ["b0", 0.0, 0.0],
+                                         ["h1", 0, 0], ["h0", 0, 0]],
+         "predObjId": 2, "decision": "FOUND"},
+        {"instr_id": "b", "trajectory": steps("h0"), "decision": "NOT-FOUND"},
+        {"instr_id": "c", "trajectory": steps("h0"), "decision": "NOT_FOUND",
+         "predObjId": None},
+        {"instr_id": "d", "trajectory": steps("h0")},
+    ])
+    a, b, c, d = load_predictions(p)
+    assert a == Trajectory("a", ("h0", "h1", "b0", "h1", "h0"), Decision.FOUND, "2")
+    assert (b.decision, c.decision, d.decision) == (Decision.NOT_FOUND, Decision.NOT_FOUND, None)
+    assert b.pred_obj_id is None and d.viewpoints == ("h0",)
+
+
+def test_load_problems_reported_together(tmp_path: Path) -> None:
+    p = write_preds(tmp_path / "p.json", [
+        {"instr_id": "ok", "trajectory": steps("h0")},
+        {"instr_id": "bad_dec", "trajectory": steps("h0"), "decision": "MAYBE"},
+        {"instr_id": "bad_traj", "trajectory": []},
+        {"instr_id": "bad_step", "trajectory": [[3, 0, 0]]},
+        {"trajectory": steps("h0")},
+        {"instr_id": "ok", "trajectory": steps("h0")},
+    ])
+    with pytest.raises(PredictionError) as e:
+        load_predictions(p)
+    msg = str(e.value)
+    assert msg.startswith(f"{p}: 5 bad predictions")
+    assert "bad_dec: decision must be FOUND or NOT-FOUND, got 'MAYBE'" in msg
+    assert "bad_traj: trajectory" in msg and "bad_step: trajectory" in msg
+    assert "entry 4: instr_id must be a string" in msg
+    assert "ok: predicted twice" in msg
+
+
+@pytest.mark.parametrize(("text", "what"), [("[", "bad JSON"), ('{"a": 1}', "JSON list")])
+def test_load_bad_file(tmp_path: Path, text: str, what: str) -> None:
+    p = tmp_path / "p.json"
+    p.write_text(text)
+    with pytest.raises(PredictionError, match=what):
+        load_predictions(p)
+    with pytest.raises(PredictionError, match="not found"):
+        load_predictions(tmp_path / "missing.json")
+
+
+# ---- check_trajectories ----------------------------------------------------------------------
+
+def test_check_problems_reported_together_by_id(root: Path) -> None:
+    w = World(root, "reverie")
+    eps = w.episodes("val_unseen")
+    trajs = [
+        Trajectory("1_2_0", ("h0", "h1", "b0", "b1"), Decision.FOUND, "2"),  # fine
+        Trajectory("1_2_1", ("h0", "h1", "b1"), Decision.FOUND, None),  # h1 -> b1 no edge
+        Trajectory("2_9_0", ("k0", "k1"), Decision.FOUND, None),  # starts at k0, not h0
+        Trajectory("3_5_0", ("h0", "x0"), Decision.FOUND, None),  # x0 is not in the graph
+        Trajectory("9_9_9", ("h0",), Decision.FOUND, None),  # no such episode
+    ]  # 4_11_0 missing
+    with pytest.raises(PredictionError) as e:
+        check_trajectories(w, eps, trajs, "preds.json")
+    msg = str(e.value)
+    assert msg.startswith("preds.json: 5 problems")
+    lines = {ln.strip() for ln in msg.splitlines()[1:]}
+    assert lines == {
+        "1_2_1: move h1 -> b1 is not an edge of scan house1",
+        "2_9_0: starts at k0, not the episode start h0",
+        "3_5_0: move h0 -> x0 is not an edge of scan house1",
+        "9_9_9: unknown episode",
+        "4_11_0: missing episode",
+    }
+
+
+def test_check_accepts_valid_trajectories(root: Path) -> None:
+    w = World(root, "reverie")
+    eps = w.episodes("val_unseen")
+    trajs = [Trajectory(e.instr_id, e.gt_path, Decision.FOUND, None) for e in eps]
+    check_trajectories(w, eps, trajs, "x")  # no exception
+
+
+# ---- scoring ---------------------------------------------------------------------------------
+
+# Predictions for the five REVERIE instructions, and their scores worked out by hand:
+#  1_2_0  h0 h0 h1 b0 b1 b1 -> h0 h1 b0 b1, FOUND, predObjId 2 (label FOUND).
+#         reached, correct; p_reach 7 = l_reach -> Reach SPL 1; suffix b0 b1: p 2, C {1,2}/4 = .5;
+#         REV-SPL .5 * 1 * 2/6 = 1/6. REVERIE: length 9 = sp, ends b1: SR 1 OSR 1 SPL 1 RGS 1
+#         RGSPL 1, strict 1 / 1.
+#  1_2_1  h0 h1 b0 b3 b2 b1, NOT-FOUND, predObjId 3: reached, wrong decision -> R&D 0, REV 0;
+#         Reach SPL 1; p = 10, C 1. REVERIE: length 17, ends b1: SR 1, OSR 1, SPL 9/17, RGS 0.
+#  2_9_0  h0 k0 k1, FOUND, 9. The REVERIE-only episode is a coverage one: l = 0 (k0 sees all),
+#         p = 3 > 0 -> REV 0; C 1; Reach SPL 4/4. REVERIE: length 7, sp 4, k1 sees 9: SR 1,
+#         SPL 4/7, RGS 1, RGSPL 4/7, strict 1 / 4/7.
+#  3_5_0  excluded (room {b4} has no objects: no reference), whatever is predicted.
+#  4_11_0 h0 b4, NOT-FOUND: never reaches the living room: Reach 0, p_reach 3, wrong decision;
+#         C and p left out of the reached-only means. REVERIE: length 3, SR/OSR/SPL/RGS 0.
+#         Reference: l_reach 6, l 3, coverage 6/7.
+PREDICTIONS = [
+    {"instr_id": "1_2_0", "trajectory": steps("h0", "h0", "h1", "b0", "b1", "b1"),
+     "predObjId": 2, "decision": "FOUND"},
+    {"instr_id": "1_2_1", "trajectory": steps("h0", "h1", "b0", "b3", "b2", "b1"),
+     "predObjId": 3, "decision": "NOT-FOUND"},
+    {"instr_id": "2_9_0", "trajectory": steps("h0", "k0", "k1"), "predObjId": 9,
+     "decision": "FOUND"},
+    {"instr_id": "3_5_0", "trajectory": steps("h0", "b4"), "decision": "FOUND"},
+    {"instr_id": "4_11_0", "trajectory": steps("h0", "b4"), "decision": "NOT-FOUND"},
+]
+EXPECTED = {
+    "episodes": 4, "reached_episodes": 3, "excluded": 1,
+    "reached": 3 / 4, "decision_correct": 2 / 4, "rd_success": 2 / 4,
+    "reach_spl": (1 + 1 + 1 + 0) / 4,
+    "coverage": (0.5 + 1 + 1) / 3,  # reached only
+    "rev_spl": (1 / 6 + 0 + 0 + 0) / 4,
+    "len_reach": (7 + 7 + 4 + 3) / 4,
+    "len_explore": (2 + 10 + 3) / 3,  # reached only
+    "ref_reach": (7 + 7 + 4 + 6) / 4, "ref_explore": (6 + 6 + 0 + 3) / 4,
+    "ref_coverage": (1 + 1 + 1 + 6 / 7) / 4,
+    "sr": 3 / 4, "osr": 3 / 4, "spl": (1 + 9 / 17 + 4 / 7 + 0) / 4,
+    "rgs": 2 / 4, "rgspl": (1 + 0 + 4 / 7 + 0) / 4,
+    "rgs_strict": 2 / 4, "rgspl_strict": (1 + 0 + 4 / 7 + 0) / 4,
+    "trajectory_length": (9 + 17 + 7 + 3) / 4,
+}
+
+
+def test_score_trajectories_by_hand(root: Path, tmp_path: Path) -> None:
+    w = World(root, "reverie")
+    trajs = load_predictions(write_preds(tmp_path / "p.json", PREDICTIONS))
+    scored = score_trajectories(w, w.episodes("val_unseen"), trajs)
+    assert list(scored.excluded) == ["3_5_0"]
+    assert "no reference" in scored.excluded["3_5_0"]
+    assert [s.instr_id for s in scored.scores] == ["1_2_0", "1_2_1", "2_9_0", "4_11_0"]
+    assert scored.summary == pytest.approx(EXPECTED)
+
+
+def test_cli_score_predictions_json(root: Path, tmp_path: Path) -> None:
+    preds = write_preds(tmp_path / "preds.json", PREDICTIONS)
+    res = CliRunner().invoke(main, ["score", "--predictions", str(preds), "--source", "reverie",
+                                    "--root", str(root), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output) == pytest.approx(EXPECTED)
+
+
+def test_cli_score_threshold_excludes_partial_references(root: Path, tmp_path: Path) -> None:
+    # At 0.9 the living-room episode (reference coverage 6/7 = 0.857) is excluded too; the
+    # three left have all reached: rev_spl (1/6 + 0 + 0)/3, reached 1.
+    preds = write_preds(tmp_path / "preds.json", PREDICTIONS)
+    res = CliRunner().invoke(main, ["score", "--predictions", str(preds), "--source", "reverie",
+                                    "--root", str(root), "--threshold", "0.9", "--json"])
+    assert res.exit_code == 0, res.output
+    got = json.loads(res.output)
+    assert (got["episodes"], got["excluded"], got["reached"]) == (3, 2, 1.0)
+    assert got["rev_spl"] == pytest.approx(1 / 18)
+
+
+def test_cli_score_found_rule_grounded(root: Path, tmp_path: Path) -> None:
+    # 1_2_0 (pred 2) and 2_9_0 (pred 9) name the target: still 2 of 4 correct. Drop 1_2_0's id:
+    # grounded makes its FOUND wrong -> 1 of 4; the default rule keeps 2 of 4.
+    preds = [dict(p) for p in PREDICTIONS]
+    preds[0]["predObjId"] = None
+    f = write_preds(tmp_path / "preds.json", preds)
+    args = ["score", "--predictions", str(f), "--source", "reverie", "--root", str(root),
+            "--json"]
+    plain = json.loads(CliRunner().invoke(main, args).output)
+    strict = json.loads(CliRunner().invoke(main, [*args, "--found-rule", "grounded"]).output)
+    assert plain["decision_correct"] == 0.5 and strict["decision_correct"] == 0.25
+    assert plain["rev_spl"] == pytest.approx(1 / 24) and strict["rev_spl"] == 0.0
+
+
+def test_cli_score_reports_bad_predictions(root: Path, tmp_path: Path) -> None:
+    preds = [dict(p) for p in PREDICTIONS[:4]]  # 4_11_0 missing
+    preds[1]["trajectory"] = steps("h0", "b0")  # not an edge
+    preds[2]["decision"] = "YES"
+    f = write_preds(tmp_path / "preds.json", preds)
+    args = ["score", "--predictions", str(f), "--source", "reverie", "--root", str(root)]
+    res = CliRunner().invoke(main, args)
+    # load_predictions reports the bad decision first (one problem) and stops there.
+    assert res.exit_code == 1
+    assert "2_9_0: decision must be FOUND or NOT-FOUND, got 'YES'" in res.output
+    preds[2]["decision"] = "FOUND"
+    write_preds(f, preds)
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 1
+    assert "1_2_1: move h0 -> b0 is not an edge of scan house1" in res.output
+    assert "4_11_0: missing episode" in res.output
