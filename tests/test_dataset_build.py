@@ -130,7 +130,7 @@ class QueueLLM:
 
 
 def rw(target: str, instruction: str) -> str:
-    return "{'new_target_object': %r, 'new_instruction': %r}" % (target, instruction)
+    return f"{{'new_target_object': {target!r}, 'new_instruction': {instruction!r}}}"
 
 
 MIRROR = rw("the mirror", "Go to the bedroom and clean the mirror")
