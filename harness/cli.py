@@ -177,7 +177,8 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
             args[key] = json.loads(val)
         except json.JSONDecodeError:
             args[key] = val
-    cfg = ReplayConfig(split=split, source=source, root=str(w.root),
+    cfg = ReplayConfig(split=split, source=source, root=str(w.root.resolve()),
+                       dataset=str(Path(dataset).resolve()) if dataset else None,
                        max_steps=max_steps or DEFAULT_MAX_STEPS, seed=seed,
                        threshold=None if all_episodes else 0.85, limit=limit)
     path = do_replay(w, cfg, agent_name, args, Path(runs_dir), progress=sys.stderr.isatty())

@@ -174,15 +174,15 @@ class GraphEnv:
         if action.kind is ActionKind.NOT_FOUND:
             self.outcome = Outcome.NOT_FOUND
             return None
-        if self.steps >= self.max_steps:
-            # The budget is spent: the agent could still decide here, but asked to move.
-            self.outcome = Outcome.BUDGET
-            return None
         here = self.trajectory[-1]
         to = action.viewpoint
         if to is None or not self.scan.graph.has_edge(here, to):
             raise IllegalMoveError(f"episode {self.episode.instr_id}: scan {self.scan.id}: "
                                    f"{here} -> {to} is not an edge of the navigation graph")
+        if self.steps >= self.max_steps:
+            # The budget is spent: the agent could still decide here, but asked to move.
+            self.outcome = Outcome.BUDGET
+            return None
         self.heading, _, _ = absolute_heading_elevation(self.scan.viewpoints[here].position,
                                                         self.scan.viewpoints[to].position)
         self.trajectory.append(to)

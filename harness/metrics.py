@@ -184,6 +184,8 @@ RATE_FIELDS = frozenset({"reached", "decision_correct", "rd_success", "reach_spl
 # Diagnostics the paper can only mean over episodes that entered the room (its Coverage exceeds
 # its Reach SR, so it cannot be a mean over all episodes).
 REACHED_ONLY = frozenset({"coverage", "len_explore"})
+REVERIE_FIELDS = frozenset({"sr", "osr", "spl", "rgs", "rgspl", "rgs_strict", "rgspl_strict",
+                            "trajectory_length"})
 
 
 def aggregate(scores: Sequence[EpisodeScore]) -> dict[str, float]:
@@ -191,13 +193,18 @@ def aggregate(scores: Sequence[EpisodeScore]) -> dict[str, float]:
 
     Coverage and Len(explore) are means over the episodes that reached the target room (the
     paper's DUET row has Coverage 69.5% at Reach SR 53.8%, which rules out a mean over all
-    episodes); NaN when none did. Everything else, REV-SPL included, is a mean over all.
+    episodes); NaN when none did. REVERIE's metrics (SR, OSR, SPL, RGS, RGSPL, strict RGS/RGSPL,
+    trajectory length) are means over the FOUND (feasible) episodes only, as REVERIE has no
+    infeasible episodes. Everything else, REV-SPL included, is a mean over all.
     ``episodes`` is the count, ``reached_episodes`` the count that entered the room.
     """
     n = len(scores)
     reached = [s for s in scores if s.reached]
-    out: dict[str, float] = {"episodes": float(n), "reached_episodes": float(len(reached))}
+    found = [s for s in scores if s.label == str(Decision.FOUND)]
+    out: dict[str, float] = {"episodes": float(n), "reached_episodes": float(len(reached)),
+                             "found_episodes": float(len(found))}
     for name in METRIC_FIELDS:
-        pool = reached if name in REACHED_ONLY else scores
+        pool = (reached if name in REACHED_ONLY else found if name in REVERIE_FIELDS
+                else scores)
         out[name] = sum(getattr(s, name) for s in pool) / len(pool) if pool else float("nan")
     return out

@@ -37,7 +37,9 @@ from harness.world.world import World
 class ReplayConfig:
     """Everything that changes a replay's output (it all goes into the manifest and its hash).
 
-    split: dataset split. source, root: the world. max_steps: step budget per episode.
+    split: dataset split. source, root: the world (root resolved to an absolute path).
+    dataset: the VLN-NF dataset folder (resolved), None for ``<root>/vlnnf`` or REVERIE-only.
+    max_steps: step budget per episode.
     seed: run seed. threshold: minimum reference coverage of the replayed set (None = all
     episodes). limit: replay only the first N episodes (None = all).
     """
@@ -45,6 +47,7 @@ class ReplayConfig:
     split: str
     source: str
     root: str
+    dataset: str | None = None
     max_steps: int = DEFAULT_MAX_STEPS
     seed: int = 0
     threshold: float | None = DEFAULT_COVERAGE_THRESHOLD

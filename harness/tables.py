@@ -46,15 +46,16 @@ class LoadedRun:
 
 def load_runs(runs_dir: Path, split: str | None = None) -> list[LoadedRun]:
     """Read and score every run under ``runs_dir`` (optionally of one split)."""
-    worlds: dict[tuple[str, str], World] = {}
+    worlds: dict[tuple[str, str, str | None], World] = {}
     out = []
     for d in list_runs(runs_dir):
         m = read_manifest(d)
         if split is not None and m.config.get("split") != split:
             continue
-        key = (m.config["source"], m.config["root"])
+        key = (m.config["source"], m.config["root"], m.config.get("dataset"))
         if key not in worlds:
-            worlds[key] = World(m.config["root"], m.config["source"])
+            worlds[key] = World(m.config["root"], m.config["source"],
+                                dataset=m.config.get("dataset"))
         w = worlds[key]
         records = read_records(d)
         have = {r.instr_id for r in records}

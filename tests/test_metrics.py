@@ -384,3 +384,18 @@ def test_score_episode_uses_the_given_reference(scan: Scan, eps: dict[str, Episo
 def test_trajectory_must_be_a_walk(scan: Scan, eps: dict[str, Episode]) -> None:
     with pytest.raises(ValueError, match="not a walk"):
         score(scan, eps["1_2_0"], ["h0", "b0"], F)
+
+
+def _score(label: str, sr: float, rev: float) -> EpisodeScore:
+    base = {f.name: 0.0 for f in dataclasses.fields(EpisodeScore)}
+    return EpisodeScore(**{**base, "instr_id": f"x{label}", "label": label, "reached": 1.0,
+                           "sr": sr, "rev_spl": rev})
+
+
+def test_aggregate_reverie_metrics_over_found_episodes_only() -> None:
+    # One FOUND episode with SR 1 and one NF episode whose (meaningless) SR is 0: REVERIE's SR
+    # is a mean over FOUND episodes only -> 1.0; REV-SPL is a mean over both -> (0.5 + 0.1)/2.
+    agg = aggregate([_score("FOUND", 1.0, 0.5), _score("NOT_FOUND", 0.0, 0.1)])
+    assert agg["found_episodes"] == 1
+    assert agg["sr"] == 1.0
+    assert agg["rev_spl"] == pytest.approx(0.3)

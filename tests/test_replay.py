@@ -338,10 +338,6 @@ def test_cli_tables_without_runs(tmp_path: Path) -> None:
     assert res.exit_code != 0 and "no runs" in res.output
 
 
-@pytest.mark.xfail(strict=True, reason="ReplayConfig/manifest do not record --dataset, and "
-                   "tables.load_runs rebuilds World(root, source) without it, so a run replayed "
-                   "on an external VLN-NF dataset is scored against <root>/vlnnf or FOUND-only "
-                   "REVERIE episodes")
 def test_tables_score_a_run_on_its_own_dataset(tmp_path: Path) -> None:
     root = wk.write_house(tmp_path / "world", with_vlnnf=False)
     ds = tmp_path / "dataset"
@@ -356,13 +352,10 @@ def test_tables_score_a_run_on_its_own_dataset(tmp_path: Path) -> None:
     oracle = next(ln for ln in res.output.splitlines() if "Oracle" in ln)
     cells = dict(zip(MAIN_COLUMNS, (c.strip() for c in oracle.strip("|").split("|")),
                      strict=True))
-    # The oracle on its own six episodes: 6 episodes, REV-SPL 95.2 (now: 3 and 61.9).
+    # The oracle on its own six episodes: 6 episodes, REV-SPL 95.2.
     assert (cells["Episodes"], cells["REV-SPL"]) == ("6", "95.2")
 
 
-@pytest.mark.xfail(strict=True, reason="harness replay stores --root as given (cli.py "
-                   "ReplayConfig(root=str(w.root)), not resolved), so a run replayed with a "
-                   "relative --root cannot be read by harness tables from another directory")
 def test_tables_after_replay_with_relative_root(tmp_path: Path,
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     wk.write_house(tmp_path / "world")

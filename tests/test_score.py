@@ -151,7 +151,7 @@ PREDICTIONS = [
     {"instr_id": "4_11_0", "trajectory": steps("h0", "b4"), "decision": "NOT-FOUND"},
 ]
 EXPECTED = {
-    "episodes": 4, "reached_episodes": 3, "excluded": 1,
+    "episodes": 4, "reached_episodes": 3, "found_episodes": 4, "excluded": 1,
     "reached": 3 / 4, "decision_correct": 2 / 4, "rd_success": 2 / 4,
     "reach_spl": (1 + 1 + 1 + 0) / 4,
     "coverage": (0.5 + 1 + 1) / 3,  # reached only

@@ -56,7 +56,8 @@ def load_reverie_episodes(path: Path) -> list[ReverieEpisode]:
             raise WorldError(path, "heading must be a number", scan=scan, episode=eid)
         obj = item.get("objId")
         if isinstance(obj, bool) or not isinstance(obj, int | str):
-            raise WorldError(path, "objId must be an integer", scan=scan, episode=eid)
+            raise WorldError(path, "objId must be an integer (or a string of one)", scan=scan,
+                             episode=eid)
         instr = item.get("instructions")
         if not isinstance(instr, list) or not instr or not all(
                 isinstance(s, str) and s.strip() for s in instr):

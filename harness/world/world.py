@@ -119,13 +119,18 @@ class World:
     # ---- provenance --------------------------------------------------------------------------
     @cached_property
     def version(self) -> str:
-        """Content hash of the world's files: what a run manifest records as the data version."""
+        """Content hash of the world's files (and of the dataset folder when it lies outside the
+        root): what a run manifest records as the data version."""
         h = hashlib.sha256()
-        files = sorted(p for p in self.root.rglob("*") if p.is_file())
-        for p in files:
-            h.update(str(p.relative_to(self.root)).encode())
-            h.update(b"\0")
-            h.update(hashlib.sha256(p.read_bytes()).digest())
+        folders = [self.root]
+        if self.dataset_dir.is_dir() and not self.dataset_dir.resolve().is_relative_to(
+                self.root.resolve()):
+            folders.append(self.dataset_dir)
+        for k, folder in enumerate(folders):
+            for p in sorted(p for p in folder.rglob("*") if p.is_file()):
+                h.update(f"{k}:{p.relative_to(folder)}".encode())
+                h.update(b"\0")
+                h.update(hashlib.sha256(p.read_bytes()).digest())
         return h.hexdigest()[:16]
 
     # ---- validation --------------------------------------------------------------------------
