@@ -266,5 +266,14 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
             (d / f"{name}.csv").write_text(T.to_csv(df))
 
 
+def _register_stage_commands() -> None:
+    """Commands owned by later stages, each defined beside the code it drives."""
+    from harness.dataset.cli import build_dataset_command
+
+    main.add_command(build_dataset_command)
+
+
+_register_stage_commands()
+
 if __name__ == "__main__":
     main()
