@@ -1,0 +1,113 @@
+"""End to end on the small fixture world: mock LLM, ``harness build-dataset``, determinism."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from click.testing import CliRunner
+
+from harness.dataset import avoid_conflict, build_dataset_command, object_phrase
+from harness.score import episode_reference
+from harness.world import World, load_dataset
+
+
+def _builder() -> Any:
+    try:
+        from fixtures import build_fixture_world
+    except ImportError:
+        try:  # where the generator lives until the package exports it
+            from fixtures.generate import build_fixture_world
+        except ImportError as exc:
+            pytest.skip(f"fixtures.build_fixture_world is not importable yet: {exc}")
+    return build_fixture_world
+
+
+@pytest.fixture(scope="module")
+def world_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("fixture-world") / "small-s0"
+    return Path(_builder()(root, "small", 0))
+
+
+def _build(root: Path, out: Path, cache: Path, *extra: str) -> tuple[str, float]:
+    t0 = time.perf_counter()
+    res = CliRunner().invoke(build_dataset_command, [
+        "--source", "fixture", "--root", str(root), "--out", str(out), "--cache-dir", str(cache),
+        "--llm-backend", "mock", "--verifier", "annotations", *extra], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    return res.output, time.perf_counter() - t0
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+@pytest.fixture(scope="module")
+def built(world_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    tmp = tmp_path_factory.mktemp("builds")
+    out1, t1 = _build(world_root, tmp / "a", tmp / "cache-a")
+    out2, _ = _build(world_root, tmp / "b", tmp / "cache-b")
+    out3, _ = _build(world_root, tmp / "c", tmp / "cache-a", "--llm-cache")
+    return {"root": world_root, "dirs": [tmp / "a", tmp / "b", tmp / "c"],
+            "outputs": [out1, out2, out3], "seconds": t1}
+
+
+def test_runs_in_seconds_and_is_byte_identical(built: dict[str, Any]) -> None:
+    a, b, c = (_files(d) for d in built["dirs"])
+    assert built["seconds"] < 30
+    assert "VLNNF_val_unseen.json" in a and "manifest.json" in a
+    # A fresh cache (answers computed again) and a replay-only run give the same bytes.
+    assert a == b
+    assert a == c
+    assert "misses 0" in built["outputs"][2]
+
+
+def test_pairs_share_context_and_nf_targets_are_absent(built: dict[str, Any]) -> None:
+    out = built["dirs"][0]
+    world = World(built["root"], "fixture", dataset=out)
+    report = json.loads((out / "filtering_report.json").read_text())
+    for split in world.splits():
+        eps = load_dataset(out / f"VLNNF_{split}.json", split)
+        assert eps, split
+        assert eps == world.episodes(split)
+        rows = {r["instr_id"]: r for r in json.loads((out / f"VLNNF_{split}.json").read_text())}
+        found = {e.pair_id: e for e in eps if e.label.value == "FOUND"}
+        nf = [e for e in eps if e.label.value == "NOT_FOUND"]
+        assert len(found) == len(nf) == report[split]["kept_pairs"]
+        rep = report[split]
+        assert rep["kept_pairs"] + sum(rep["dropped"].values()) == rep["reverie_instructions"]
+        for e in nf:
+            f = found[e.pair_id]
+            assert e.instr_id == f.instr_id + "_nf" and f.instr_id == f.pair_id
+            assert (e.scan, e.start, e.heading, e.gt_path, e.obj_id, e.protocol) == \
+                (f.scan, f.start, f.heading, f.gt_path, f.obj_id, f.protocol)
+            scan = world.scan(e.scan)
+            room = scan.room(e.goal)
+            assert rows[e.instr_id]["target_room"] == room.id
+            names = {object_phrase(s.name) for vp in room.viewpoints
+                     for s in scan.sightings.get(vp, {}).values()}
+            assert avoid_conflict(e.target, sorted(names)) is None, (e.instr_id, e.target)
+            ref = episode_reference(scan, e)
+            assert ref.explore_path == tuple(rows[e.instr_id]["explore_path"])
+            assert ref.explore_length == pytest.approx(rows[e.instr_id]["explore_length"])
+            assert ref.passes(0.85)
+
+
+def test_tables_and_audit(built: dict[str, Any]) -> None:
+    out = built["dirs"][0]
+    stats = (out / "stats.csv").read_text().splitlines()
+    assert stats[0] == "Split,#Scans,#Pairs,#Instr.,#FOUND,#NF"
+    assert [line.split(",")[0] for line in stats[1:]] == ["Train", "Val-seen", "Val-unseen"]
+    shift = json.loads((out / "distribution_shift.json").read_text())
+    assert set(shift["all"]) == {"filtering_only", "final"}
+    assert len(shift["all"]["final"]) == 7
+    audit = json.loads((out / "audit_sample.json").read_text())
+    pairs = {s: json.loads((out / "filtering_report.json").read_text())[s]["kept_pairs"]
+             for s in ("train", "val_seen", "val_unseen")}
+    import math
+
+    assert len(audit) == sum(math.ceil(0.05 * n) for n in pairs.values())
+    assert all(row["room_viewpoints"] and row["new_object"] for row in audit)
