@@ -8,7 +8,7 @@ SEED ?= 0
 SPLIT ?= val_unseen
 RUNS ?= runs
 
-.PHONY: setup fixtures tables test check clean
+.PHONY: setup fixtures tables test check golden clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -35,3 +35,6 @@ check: $(PY)  ## lint and type-check
 
 clean:
 	rm -rf $(RUNS) .pytest_cache
+
+golden: $(PY)  ## regenerate fixtures/golden/ (after an intended change of behaviour)
+	$(PY) -m fixtures.golden
