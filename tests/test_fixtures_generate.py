@@ -332,10 +332,13 @@ def test_reverie_paths_are_shortest_walks_to_a_viewpoint_seeing_the_object(world
     graphs = {s: _graph(_conn(world, s)) for s in _scans(world)}
     geoms = {s: load_geometry(world, s) for s in _scans(world)}
     ids: list[str] = []
+    starts: set[tuple[str, str, int]] = set()
     for split in SPLITS:
         for e in _json(world / "reverie" / "data_v2" / f"REVERIE_{split}.json"):
             g, geom, path, obj = graphs[e["scan"]], geoms[e["scan"]], e["path"], str(e["objId"])
             ids.append(e["id"])
+            assert (e["scan"], path[0], e["objId"]) not in starts  # no episode twice, any split
+            starts.add((e["scan"], path[0], e["objId"]))
             assert e["id"] == f"{e['path_id']}_{e['objId']}"
             assert 1 <= len(e["instructions"]) <= 3
             assert 0 <= e["heading"] < 2 * math.pi
