@@ -1,0 +1,56 @@
+"""The perception cache: every perception output of every viewpoint, computed once.
+
+For each viewpoint and its 36 views: captions, open-vocabulary detections over a growing
+vocabulary, floor and door-frame masks (RLE), FREE clearance per (viewpoint, neighbour) and
+per-view feature vectors, in Parquet shards hive-partitioned by backend, kind and scan, with a
+DuckDB catalogue of their provenance (``store``). ``precompute`` fills it resumably from a
+backend (``sim`` or ``hf``, ``backends``); ``PerceptionCache`` serves one viewpoint's
+observation to the replay loop (``lookup``); ``free`` is the paper's FREE raycasting.
+"""
+
+from cache.perception.backends import (
+    PerceptionBackend,
+    ViewpointOutput,
+    backend_names,
+    make_backend,
+    register_backend,
+)
+from cache.perception.errors import (
+    BackendError,
+    CacheMissError,
+    CatalogError,
+    CorruptShardError,
+    ImageSizeError,
+    ModelLoadError,
+    PerceptionError,
+    PrecomputeLockedError,
+    UnavailableError,
+)
+from cache.perception.free import FreeConfig, free_rays
+from cache.perception.info import CacheInfo, cache_info, format_info
+from cache.perception.lookup import PerceptionCache
+from cache.perception.precompute import PrecomputeConfig, PrecomputeReport, precompute
+from cache.perception.store import Catalog, ShardRecord, perception_dir
+from cache.perception.types import (
+    CAPTIONS,
+    DETECTIONS,
+    FEATURES,
+    FREE,
+    KINDS,
+    MASKS,
+    Detection,
+    FreeRay,
+    ViewMasks,
+    ViewpointPerception,
+)
+from cache.perception.vocab import canonical_label, world_vocabulary
+
+__all__ = [
+    "CAPTIONS", "DETECTIONS", "FEATURES", "FREE", "KINDS", "MASKS", "BackendError", "CacheInfo",
+    "CacheMissError", "Catalog", "CatalogError", "CorruptShardError", "Detection", "FreeConfig",
+    "FreeRay", "ImageSizeError", "ModelLoadError", "PerceptionBackend", "PerceptionCache",
+    "PerceptionError", "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport",
+    "ShardRecord", "UnavailableError", "ViewMasks", "ViewpointOutput", "ViewpointPerception",
+    "backend_names", "cache_info", "canonical_label", "format_info", "free_rays", "make_backend",
+    "perception_dir", "precompute", "register_backend", "world_vocabulary",
+]

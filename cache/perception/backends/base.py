@@ -1,0 +1,105 @@
+"""One interface for every perception backend, and the registry that names them.
+
+A backend turns one viewpoint of a scan into captions, detections, masks and features (FREE is
+computed from the masks by ``cache.perception.free``, the same for every backend). Factories are
+registered by name (``@register_backend("sim")``); ``make_backend(name, **options)`` builds one.
+A backend instance is pickled to worker processes, so it loads heavy models lazily.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from cache.perception.errors import BackendError
+from cache.perception.inputs import ScanContext
+from cache.perception.types import Detection, ViewMasks
+
+
+@dataclass(frozen=True, eq=False)
+class ViewpointOutput:
+    """A backend's answer for one viewpoint; a field is None when its kind was not asked for.
+
+    captions: 36 strings (by view). detections: over the asked labels. masks: 36 ViewMasks.
+    features: (36, D) float32.
+    """
+
+    captions: list[str] | None = None
+    detections: list[Detection] | None = None
+    masks: list[ViewMasks] | None = None
+    features: np.ndarray | None = None
+
+
+@runtime_checkable
+class PerceptionBackend(Protocol):
+    """What precompute needs from a backend.
+
+    name: registry name, also the ``backend=`` partition of the store.
+    kind_spec(kind): everything that changes that kind's output (model ids and revisions,
+        thresholds, prompts, error-model parameters, image size, algorithm version), as JSON-able
+        dicts under ``models``, ``thresholds``, ``prompts`` and ``params``; hashed into the
+        shard's spec hash.
+    unavailable(ctx, kind): None when the kind can be computed for this scan, else why not.
+    prepare(labels, names, workdir): parent-side set-up before work is sent to workers (e.g.
+        embedding the vocabulary once; ``workdir`` is the perception folder, for such state).
+    perceive(ctx, viewpoint, kinds, labels): one viewpoint's output.
+    device: where it runs (``cpu``, ``cuda:0``).
+    """
+
+    name: str
+
+    def kind_spec(self, kind: str) -> dict[str, Any]: ...
+
+    def unavailable(self, ctx: ScanContext, kind: str) -> str | None: ...
+
+    def prepare(self, labels: Sequence[str], names: Sequence[str],
+                workdir: Path | None = None) -> None: ...
+
+    def perceive(self, ctx: ScanContext, viewpoint: str, kinds: frozenset[str],
+                 labels: Sequence[str]) -> ViewpointOutput: ...
+
+    @property
+    def device(self) -> str: ...
+
+
+_REGISTRY: dict[str, Callable[..., PerceptionBackend]] = {}
+
+
+def register_backend(name: str) -> Callable[[Callable[..., PerceptionBackend]],
+                                            Callable[..., PerceptionBackend]]:
+    def deco(factory: Callable[..., PerceptionBackend]) -> Callable[..., PerceptionBackend]:
+        _REGISTRY[name] = factory
+        return factory
+    return deco
+
+
+def backend_names() -> list[str]:
+    _load_builtin()
+    return sorted(_REGISTRY)
+
+
+def make_backend(name: str, **options: Any) -> PerceptionBackend:
+    """Build the backend registered as ``name`` with ``options``."""
+    _load_builtin()
+    if name not in _REGISTRY:
+        raise BackendError(f"unknown perception backend {name!r}; registered: "
+                           f"{', '.join(sorted(_REGISTRY))}")
+    try:
+        return _REGISTRY[name](**options)
+    except TypeError as e:
+        raise BackendError(f"backend {name!r}: bad options {sorted(options)} ({e})") from None
+
+
+def _load_builtin() -> None:
+    import importlib
+
+    for mod in ("sim", "hf"):
+        try:
+            importlib.import_module(f"cache.perception.backends.{mod}")
+        except ModuleNotFoundError as e:
+            if e.name != f"cache.perception.backends.{mod}":
+                raise

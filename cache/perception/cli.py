@@ -1,0 +1,257 @@
+"""Command line of the perception cache: ``harness cache info|path|clear`` and
+``harness precompute``. The lead's ``harness`` CLI registers ``cache_group`` and
+``precompute_command``; both also run standalone (click's CliRunner in the tests).
+
+Every option has a ``HARNESS_*`` environment variable; the world options are the same as the
+rest of the CLI's (``--source``, ``--root``, ``--dataset``, ``--cache-dir``).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import click
+
+from harness.config import cache_root
+from harness.errors import HarnessError
+
+
+def _harness_errors(f: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn the harness's own errors into click errors (one line, exit status 1)."""
+    import functools
+
+    @functools.wraps(f)
+    def wrapper(*a: Any, **kw: Any) -> Any:
+        try:
+            return f(*a, **kw)
+        except HarnessError as e:
+            raise click.ClickException(str(e)) from None
+    return wrapper
+
+
+def _world_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    f = click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+                     help="Root of every cache of the project (default: <repo>/.harness-cache); "
+                          "the perception cache is <root>/perception.")(f)
+    f = click.option("--dataset", envvar="HARNESS_DATASET", default=None,
+                     type=click.Path(file_okay=False),
+                     help="Folder with VLNNF_<split>.json (default: <root>/vlnnf).")(f)
+    f = click.option("--root", envvar="HARNESS_ROOT", default=None,
+                     type=click.Path(file_okay=False),
+                     help="World folder laid out like ../shared/data (default for fixture: the "
+                          "built small fixture world under the cache dir).")(f)
+    f = click.option("--source", envvar="HARNESS_SOURCE", default="fixture", show_default=True,
+                     type=click.Choice(["fixture", "reverie"]),
+                     help="fixture: the generated world; reverie: real MP3D/REVERIE files.")(f)
+    return f
+
+
+def _open_world(source: str, root: str | None, dataset: str | None, cache_dir: str | None
+                ) -> Any:
+    from harness.world import World
+
+    if root is None:
+        if source == "reverie":
+            raise click.UsageError("--source reverie needs --root (e.g. ../shared/data)")
+        from fixtures.generate import default_world_dir
+
+        path = default_world_dir(cache_root(cache_dir), "small", 0)
+        if not path.exists():
+            raise click.UsageError(f"no fixture world at {path}; build it with "
+                                   "`harness fixtures build` (or `make setup`)")
+        root = str(path)
+    return World(root, source, dataset=dataset)
+
+
+def _split_list(values: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(x.strip() for v in values for x in v.split(",") if x.strip())
+
+
+# ---- harness cache -----------------------------------------------------------------------------
+
+@click.group("cache")
+def cache_group() -> None:
+    """The on-disk caches: perception (Parquet + DuckDB catalogue) and the others beside it."""
+
+
+@cache_group.command("info")
+@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+              help="Root of every cache of the project.")
+@click.option("--verify", is_flag=True, envvar="HARNESS_CACHE_VERIFY",
+              help="Also check every shard's size and sha256 against the catalogue.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@_harness_errors
+def cache_info_cmd(cache_dir: str | None, verify: bool, as_json: bool) -> None:
+    """What is cached, from which models and settings, how big, and how fast it was made."""
+    from cache.perception.info import cache_info, format_info
+
+    info = cache_info(cache_dir, verify=verify)
+    if as_json:
+        click.echo(json.dumps(asdict(info), default=str, sort_keys=True))
+    else:
+        click.echo(format_info(info))
+    if info.corrupt:
+        sys.exit(1)
+
+
+@cache_group.command("path")
+@click.argument("which", required=False, default=None)
+@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+              help="Root of every cache of the project.")
+def cache_path_cmd(which: str | None, cache_dir: str | None) -> None:
+    """Print the cache root, or the folder of one cache (e.g. `perception`, `llm`)."""
+    root = cache_root(cache_dir)
+    click.echo(str(root / which if which else root))
+
+
+@cache_group.command("clear")
+@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+              help="Root of every cache of the project.")
+@click.option("--backend", default=None, help="Only this backend's shards.")
+@click.option("--kind", "kinds", multiple=True, help="Only these kinds (repeat or comma-list).")
+@click.option("--scans", "scans", multiple=True, help="Only these scans (repeat or comma-list).")
+@click.option("--orphans", is_flag=True,
+              help="Only remove files the catalogue does not list (and temporary files).")
+@click.option("--yes", is_flag=True, help="Do not ask for confirmation.")
+@_harness_errors
+def cache_clear_cmd(cache_dir: str | None, backend: str | None, kinds: tuple[str, ...],
+                    scans: tuple[str, ...], orphans: bool, yes: bool) -> None:
+    """Remove perception shards (all of them, or those matching the filters). The LLM cache is
+    never touched here: its answers cost money."""
+    from cache.perception.info import cache_info
+    from cache.perception.precompute import _Lock
+    from cache.perception.store import CATALOG_NAME, LOCK_NAME, Catalog, perception_dir
+
+    pdir = perception_dir(cache_dir)
+    if not pdir.exists():
+        click.echo(f"{pdir}: nothing to clear")
+        return
+    kinds_l, scans_l = _split_list(kinds), _split_list(scans)
+    with _Lock(pdir / LOCK_NAME):
+        if orphans:
+            info = cache_info(cache_dir)
+            for rel in info.orphans + info.temporary:
+                (pdir / rel).unlink(missing_ok=True)
+            click.echo(f"removed {len(info.orphans) + len(info.temporary)} unlisted file(s)")
+            return
+        if not (backend or kinds_l or scans_l):
+            if not yes:
+                click.confirm(f"remove the whole perception cache at {pdir}?", abort=True)
+            for p in pdir.iterdir():
+                if p.name == LOCK_NAME:
+                    continue
+                if p.is_dir():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
+            click.echo(f"cleared {pdir}")
+            return
+        cat = Catalog(pdir / CATALOG_NAME)
+        rows = [r for r in cat.records(backend=backend)
+                if (not kinds_l or r.kind in kinds_l) and (not scans_l or r.scan in scans_l)]
+        if not yes and rows:
+            click.confirm(f"remove {len(rows)} shard(s)?", abort=True)
+        cat.apply(deletes=[(r.backend, r.kind, r.scan, r.part) for r in rows])
+        for r in rows:
+            if r.path:
+                (pdir / r.path).unlink(missing_ok=True)
+        click.echo(f"removed {len(rows)} shard(s)")
+
+
+# ---- harness precompute ------------------------------------------------------------------------
+
+def _image_size(value: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not WIDTHxHEIGHT (e.g. 64x48)") from None
+    if w < 8 or h < 8:
+        raise click.BadParameter("image size must be at least 8x8")
+    return w, h
+
+
+@click.command("precompute")
+@_world_options
+@click.option("--split", envvar="HARNESS_SPLIT", default=None,
+              help="Only the scans of this split's episodes (e.g. val_unseen).")
+@click.option("--scans", multiple=True, envvar="HARNESS_SCANS",
+              help="Only these scans (repeat or comma-list).")
+@click.option("--backend", envvar="HARNESS_PERCEPTION_BACKEND", default="sim",
+              show_default=True, type=click.Choice(["sim", "hf"]),
+              help="sim: ground truth with seeded realistic error; hf: BLIP + Grounding-DINO + SAM.")
+@click.option("--kinds", multiple=True, envvar="HARNESS_PERCEPTION_KINDS",
+              help="Kinds to fill (default all: captions, detections, masks, free, features).")
+@click.option("--labels", multiple=True, envvar="HARNESS_PERCEPTION_LABELS",
+              help="Labels to add to the detection vocabulary (repeat or comma-list).")
+@click.option("--workers", type=int, default=1, show_default=True,
+              envvar="HARNESS_PRECOMPUTE_WORKERS", help="Local processes (one scan each).")
+@click.option("--image-size", default="64x48", show_default=True, envvar="HARNESS_IMAGE_SIZE",
+              help="Render size of the views (masks and the hf models' input).")
+@click.option("--seed", type=int, default=0, show_default=True, envvar="HARNESS_PERCEPTION_SEED",
+              help="sim: seed of the simulated error.")
+@click.option("--captioner", envvar="HARNESS_CAPTIONER", default=None,
+              help="hf: BLIP captioner id or local folder.")
+@click.option("--detector", envvar="HARNESS_DETECTOR", default=None,
+              help="hf: Grounding-DINO id or local folder.")
+@click.option("--segmenter", envvar="HARNESS_SEGMENTER", default=None,
+              help="hf: SAM id or local folder.")
+@click.option("--device", envvar="HARNESS_DEVICE", default="auto", show_default=True,
+              help="hf: cpu, cuda, cuda:1 or auto.")
+@click.option("--batch-size", type=int, default=12, show_default=True,
+              envvar="HARNESS_BATCH_SIZE", help="hf: views per model batch.")
+@click.option("--max-distance", type=float, default=20.0, show_default=True,
+              envvar="HARNESS_FREE_MAX_DISTANCE", help="FREE: cap on a ray, metres.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+@_harness_errors
+def precompute_command(source: str, root: str | None, dataset: str | None,
+                       cache_dir: str | None, split: str | None, scans: tuple[str, ...],
+                       backend: str, kinds: tuple[str, ...], labels: tuple[str, ...],
+                       workers: int, image_size: str, seed: int, captioner: str | None,
+                       detector: str | None, segmenter: str | None, device: str,
+                       batch_size: int, max_distance: float, no_progress: bool) -> None:
+    """Fill the perception cache for every viewpoint (36 views each) of the chosen scans.
+    Resumable: stop it at any moment and run it again to finish."""
+    from cache.perception.free import FreeConfig
+    from cache.perception.precompute import PrecomputeConfig, precompute
+    from cache.perception.types import KINDS
+
+    w, h = _image_size(image_size)
+    kinds_t = _split_list(kinds) or KINDS
+    bad = sorted(set(kinds_t) - set(KINDS))
+    if bad:
+        raise click.BadParameter(f"unknown kind(s) {bad}; kinds: {', '.join(KINDS)}",
+                                 param_hint="--kinds")
+    options: dict[str, Any] = {"width": w, "height": h}
+    if backend == "sim":
+        options["seed"] = seed
+        for name, val in (("--captioner", captioner), ("--detector", detector),
+                          ("--segmenter", segmenter)):
+            if val:
+                raise click.UsageError(f"{name} is an hf option; add --backend hf")
+    else:
+        options.update(device=device, batch_size=batch_size)
+        for key, val in (("captioner", captioner), ("detector", detector),
+                         ("segmenter", segmenter)):
+            if val:
+                options[key] = val
+    world = _open_world(source, root, dataset, cache_dir)
+    if backend == "hf" and source == "reverie":
+        from cache.perception.backends.hf import NO_IMAGES
+
+        raise click.UsageError(NO_IMAGES)
+    cfg = PrecomputeConfig(backend=backend, options=options, kinds=tuple(kinds_t),
+                           scans=_split_list(scans) or None, split=split,
+                           labels=_split_list(labels), workers=workers,
+                           free=FreeConfig(max_distance=max_distance),
+                           progress=not no_progress and sys.stderr.isatty())
+    rep = precompute(world, cache_dir, cfg)
+    click.echo(f"precompute {rep.backend}: {rep.scans} scan(s); {rep.computed} shard(s) "
+               f"computed, {rep.skipped} already there and valid, {rep.unavailable} "
+               f"unavailable, {rep.stale_removed} stale removed; {rep.views} views in "
+               f"{rep.seconds:.1f} s ({rep.views_per_s:.1f} views/s per worker)")

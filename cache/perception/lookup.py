@@ -1,0 +1,239 @@
+"""The replay-side lookup: one viewpoint's cached perception, no SQL round trip per step.
+
+``PerceptionCache.open(cache_dir)`` reads the catalogue once. The first lookup in a scan loads
+and checks that scan's shards (size, sha256, row count and schema against the catalogue) and
+indexes them by viewpoint; every later lookup in the scan is a dictionary access. A lookup of
+anything not cached raises ``CacheMissError`` naming the scan, viewpoint, what is missing and
+the command that fills it; a damaged shard raises ``CorruptShardError``; a kind that cannot exist
+for the scan (FREE on real REVERIE data) is None in the observation with the reason in
+``unavailable``, and asking for it raises ``UnavailableError``.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from cache.perception import schema
+from cache.perception.errors import BackendError, CacheMissError
+from cache.perception.store import (
+    CATALOG_NAME,
+    OK,
+    UNAVAILABLE,
+    Catalog,
+    ShardRecord,
+    perception_dir,
+    read_shard,
+    shard_viewpoints,
+)
+from cache.perception.types import (
+    CAPTIONS,
+    DETECTIONS,
+    FEATURES,
+    FREE,
+    KINDS,
+    MASKS,
+    N_VIEWS,
+    Detection,
+    FreeRay,
+    ViewMasks,
+    ViewpointPerception,
+)
+
+
+@dataclass
+class _ScanData:
+    captions: dict[str, dict[int, str]] | None
+    detections: dict[str, list[Detection]] | None
+    labels: frozenset[str]
+    masks: dict[str, dict[int, ViewMasks]] | None
+    free: dict[str, dict[str, FreeRay]] | None
+    features: dict[str, np.ndarray] | None
+    unavailable: dict[str, str]
+    missing: dict[str, str]
+    viewpoints: set[str]
+
+
+class PerceptionCache:
+    """Read-only access to a perception cache (see the module docstring).
+
+    backend: which backend's shards to serve (default: the only one present).
+    kinds: the kinds a lookup needs (default: all five); a missing one is a CacheMissError.
+    world: if given, each shard's input hash is checked against the world's files, so a cache
+        computed from other world files is reported stale instead of being used.
+    max_scans: loaded scans kept in memory (least recently used are dropped).
+    """
+
+    def __init__(self, pdir: Path, records: list[ShardRecord], backend: str | None = None,
+                 kinds: Iterable[str] = KINDS, world: Any = None, max_scans: int = 8) -> None:
+        self.dir = pdir
+        self.kinds = tuple(kinds)
+        for k in self.kinds:
+            if k not in KINDS:
+                raise ValueError(f"unknown perception kind {k!r}; kinds: {', '.join(KINDS)}")
+        present = sorted({r.backend for r in records})
+        if backend is None:
+            if len(present) > 1:
+                raise BackendError(f"{pdir}: holds perception from backends {present}; choose "
+                                   "one (backend=...)")
+            backend = present[0] if present else "sim"
+        self.backend = backend
+        self._records = [r for r in records if r.backend == backend]
+        self._by_scan: dict[str, list[ShardRecord]] = {}
+        for r in self._records:
+            self._by_scan.setdefault(r.scan, []).append(r)
+        self.world = world
+        self.max_scans = max_scans
+        self._loaded: OrderedDict[str, _ScanData] = OrderedDict()
+        self._obs: dict[tuple[str, str], ViewpointPerception] = {}
+
+    @classmethod
+    def open(cls, cache_dir: str | Path | None = None, backend: str | None = None,
+             kinds: Iterable[str] = KINDS, world: Any = None,
+             max_scans: int = 8) -> PerceptionCache:
+        """Open the perception cache under cache root ``cache_dir`` (``--cache-dir``;
+        default ``$HARNESS_CACHE_DIR`` or ``<repo>/.harness-cache``)."""
+        pdir = perception_dir(cache_dir)
+        records = Catalog(pdir / CATALOG_NAME).records()
+        return cls(pdir, records, backend=backend, kinds=kinds, world=world,
+                   max_scans=max_scans)
+
+    # ---- what is there ---------------------------------------------------------------------
+    def scans(self) -> list[str]:
+        return sorted(self._by_scan)
+
+    def records(self, scan: str | None = None) -> list[ShardRecord]:
+        return [r for r in self._records if scan is None or r.scan == scan]
+
+    def fill_command(self, scan: str) -> str:
+        return f"harness precompute --scans {scan} --backend {self.backend}"
+
+    # ---- lookup ----------------------------------------------------------------------------
+    def __call__(self, scan: str, viewpoint: str) -> ViewpointPerception:
+        """The environment's observer signature: (scan, viewpoint) -> perception."""
+        return self.observation(scan, viewpoint)
+
+    def observation(self, scan: str, viewpoint: str) -> ViewpointPerception:
+        key = (scan, viewpoint)
+        hit = self._obs.get(key)
+        if hit is not None:
+            return hit
+        data = self._scan(scan)
+        if data.missing:
+            kind, why = next(iter(data.missing.items()))
+            raise CacheMissError(why, scan=scan, viewpoint=viewpoint, missing=kind,
+                                 command=self.fill_command(scan))
+        if viewpoint not in data.viewpoints:
+            raise CacheMissError(f"viewpoint is not in the cached shards of backend "
+                                 f"{self.backend} (not an included viewpoint of this scan, or "
+                                 "the world changed since precompute)", scan=scan,
+                                 viewpoint=viewpoint, missing="viewpoint",
+                                 command=self.fill_command(scan))
+        obs = ViewpointPerception(
+            scan=scan, viewpoint=viewpoint, backend=self.backend,
+            captions=self._captions(data, scan, viewpoint),
+            detections=tuple(data.detections.get(viewpoint, ()))
+            if data.detections is not None else None,
+            labels=data.labels,
+            masks=self._masks(data, scan, viewpoint),
+            free=MappingProxyType(dict(data.free.get(viewpoint, {})))
+            if data.free is not None else None,
+            features=data.features.get(viewpoint) if data.features is not None else None,
+            unavailable=MappingProxyType(dict(data.unavailable)))
+        if len(self._obs) > 50_000:
+            self._obs.clear()
+        self._obs[key] = obs
+        return obs
+
+    def _captions(self, data: _ScanData, scan: str, vp: str) -> tuple[str, ...] | None:
+        if data.captions is None:
+            return None
+        caps = data.captions.get(vp, {})
+        if len(caps) != N_VIEWS:
+            raise CacheMissError(f"captions cover {len(caps)} of 36 views", scan=scan,
+                                 viewpoint=vp, missing=CAPTIONS, command=self.fill_command(scan))
+        return tuple(caps[i] for i in range(N_VIEWS))
+
+    def _masks(self, data: _ScanData, scan: str, vp: str) -> tuple[ViewMasks, ...] | None:
+        if data.masks is None:
+            return None
+        m = data.masks.get(vp, {})
+        if len(m) != N_VIEWS:
+            raise CacheMissError(f"masks cover {len(m)} of 36 views", scan=scan, viewpoint=vp,
+                                 missing=MASKS, command=self.fill_command(scan))
+        return tuple(m[i] for i in range(N_VIEWS))
+
+    def _scan(self, scan: str) -> _ScanData:
+        if scan in self._loaded:
+            self._loaded.move_to_end(scan)
+            return self._loaded[scan]
+        data = self._load(scan)
+        self._loaded[scan] = data
+        while len(self._loaded) > self.max_scans:
+            self._loaded.popitem(last=False)
+        return data
+
+    def _load(self, scan: str) -> _ScanData:
+        recs = self._by_scan.get(scan, [])
+        expected = None
+        if self.world is not None:
+            from cache.perception.inputs import input_hash
+
+            expected = input_hash(self.world, scan)
+        data = _ScanData(None, None, frozenset(), None, None, None, {}, {}, set())
+        labels: set[str] = set()
+        for kind in self.kinds:
+            rows = [r for r in recs if r.kind == kind]
+            unavailable = [r for r in rows if r.status == UNAVAILABLE]
+            ok = [r for r in rows if r.status == OK]
+            if unavailable and not ok:
+                data.unavailable[kind] = unavailable[0].reason
+                continue
+            if not ok:
+                data.missing[kind] = f"no {kind} cached for backend {self.backend}"
+                continue
+            if expected is not None:
+                stale = [r for r in ok if r.input_hash != expected]
+                if stale:
+                    data.missing[kind] = (f"{kind} was computed from other world files (input "
+                                          f"hash {stale[0].input_hash}, the world has "
+                                          f"{expected}): stale")
+                    continue
+            tables = [read_shard(self.dir, r) for r in ok]
+            for t in tables:
+                data.viewpoints |= set(shard_viewpoints(t))
+            if kind == CAPTIONS:
+                data.captions = {}
+                for t in tables:
+                    data.captions.update(schema.captions_by_viewpoint(t))
+            elif kind == DETECTIONS:
+                data.detections = {}
+                for r, t in zip(ok, tables, strict=True):
+                    labels |= set(r.labels)
+                    for vp, dets in schema.detections_by_viewpoint(t).items():
+                        data.detections.setdefault(vp, []).extend(dets)
+                for dets in data.detections.values():
+                    dets.sort(key=lambda d: (d.view, d.label, -d.score))
+            elif kind == MASKS:
+                data.masks = {}
+                for t in tables:
+                    data.masks.update(schema.masks_by_viewpoint(t))
+            elif kind == FREE:
+                data.free = {}
+                for t in tables:
+                    data.free.update(schema.free_by_viewpoint(t))
+            elif kind == FEATURES:
+                data.features = {}
+                for t in tables:
+                    data.features.update(schema.features_by_viewpoint(t))
+        data.labels = frozenset(labels)
+        if not recs:
+            data.missing = {k: f"nothing is cached for this scan from backend {self.backend}"
+                            for k in self.kinds}
+        return data

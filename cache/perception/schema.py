@@ -1,0 +1,153 @@
+"""Arrow schemas of the five shard kinds, and conversions between rows and data types.
+
+One Parquet file holds one (backend, kind, scan[, label set]) shard; rows are sorted so the bytes
+are a pure function of the content (resume and fresh runs give identical files).
+
+    captions    viewpoint, view, caption
+    detections  viewpoint, view, label, score, x, y, w, h, obj_id (nullable)
+    masks       viewpoint, view, height, width, floor (RLE), door (RLE), door_boxes, door_scores
+    free        viewpoint, neighbour, clearance, steps, stop, view
+    features    viewpoint, view, vector (list<float32>, one length per shard)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pyarrow as pa
+
+from cache.perception.types import (
+    CAPTIONS,
+    DETECTIONS,
+    FEATURES,
+    FREE,
+    MASKS,
+    Detection,
+    FreeRay,
+    ViewMasks,
+)
+
+SCHEMAS: dict[str, pa.Schema] = {
+    CAPTIONS: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()),
+                         ("caption", pa.string())]),
+    DETECTIONS: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()),
+                           ("label", pa.string()), ("score", pa.float32()),
+                           ("x", pa.float32()), ("y", pa.float32()), ("w", pa.float32()),
+                           ("h", pa.float32()), ("obj_id", pa.string())]),
+    MASKS: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()), ("height", pa.int16()),
+                      ("width", pa.int16()), ("floor", pa.list_(pa.int32())),
+                      ("door", pa.list_(pa.int32())),
+                      ("door_boxes", pa.list_(pa.list_(pa.float32(), 4))),
+                      ("door_scores", pa.list_(pa.float32()))]),
+    FREE: pa.schema([("viewpoint", pa.string()), ("neighbour", pa.string()),
+                     ("clearance", pa.float32()), ("steps", pa.int16()), ("stop", pa.string()),
+                     ("view", pa.int8())]),
+    FEATURES: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()),
+                         ("vector", pa.list_(pa.float32()))]),
+}
+
+
+def captions_table(rows: Sequence[tuple[str, int, str]]) -> pa.Table:
+    rows = sorted(rows)
+    return pa.table({"viewpoint": [r[0] for r in rows], "view": [r[1] for r in rows],
+                     "caption": [r[2] for r in rows]}, schema=SCHEMAS[CAPTIONS])
+
+
+def detections_table(rows: Sequence[tuple[str, Detection]]) -> pa.Table:
+    rows = sorted(rows, key=lambda r: (r[0], r[1].view, r[1].label, -r[1].score, r[1].box,
+                                       r[1].obj_id or ""))
+    d = [r[1] for r in rows]
+    return pa.table({"viewpoint": [r[0] for r in rows], "view": [x.view for x in d],
+                     "label": [x.label for x in d], "score": [x.score for x in d],
+                     "x": [x.box[0] for x in d], "y": [x.box[1] for x in d],
+                     "w": [x.box[2] for x in d], "h": [x.box[3] for x in d],
+                     "obj_id": [x.obj_id for x in d]}, schema=SCHEMAS[DETECTIONS])
+
+
+def masks_table(rows: Sequence[tuple[str, ViewMasks]]) -> pa.Table:
+    rows = sorted(rows, key=lambda r: (r[0], r[1].view))
+    m = [r[1] for r in rows]
+    return pa.table({"viewpoint": [r[0] for r in rows], "view": [x.view for x in m],
+                     "height": [x.height for x in m], "width": [x.width for x in m],
+                     "floor": [list(x.floor) for x in m], "door": [list(x.door) for x in m],
+                     "door_boxes": [[list(b) for b in x.door_boxes] for x in m],
+                     "door_scores": [list(x.door_scores) for x in m]}, schema=SCHEMAS[MASKS])
+
+
+def free_table(rows: Sequence[tuple[str, str, FreeRay]]) -> pa.Table:
+    rows = sorted(rows, key=lambda r: (r[0], r[1]))
+    f = [r[2] for r in rows]
+    return pa.table({"viewpoint": [r[0] for r in rows], "neighbour": [r[1] for r in rows],
+                     "clearance": [x.clearance for x in f], "steps": [x.steps for x in f],
+                     "stop": [x.stop for x in f], "view": [x.view for x in f]},
+                    schema=SCHEMAS[FREE])
+
+
+def features_table(rows: Sequence[tuple[str, int, np.ndarray]]) -> pa.Table:
+    rows = sorted(rows, key=lambda r: (r[0], r[1]))
+    return pa.table({"viewpoint": [r[0] for r in rows], "view": [r[1] for r in rows],
+                     "vector": [np.asarray(r[2], dtype=np.float32).tolist() for r in rows]},
+                    schema=SCHEMAS[FEATURES])
+
+
+# ---- back to data types (used by the lookup) ---------------------------------------------------
+
+def captions_by_viewpoint(t: pa.Table) -> dict[str, dict[int, str]]:
+    out: dict[str, dict[int, str]] = {}
+    for vp, view, cap in zip(t.column("viewpoint").to_pylist(), t.column("view").to_pylist(),
+                             t.column("caption").to_pylist(), strict=True):
+        out.setdefault(vp, {})[view] = cap
+    return out
+
+
+def detections_by_viewpoint(t: pa.Table) -> dict[str, list[Detection]]:
+    out: dict[str, list[Detection]] = {}
+    cols = [t.column(c).to_pylist() for c in ("viewpoint", "view", "label", "score", "x", "y",
+                                               "w", "h", "obj_id")]
+    for vp, view, label, score, x, y, w, h, oid in zip(*cols, strict=True):
+        out.setdefault(vp, []).append(Detection(view, label, float(score), (x, y, w, h), oid))
+    return out
+
+
+def masks_by_viewpoint(t: pa.Table) -> dict[str, dict[int, ViewMasks]]:
+    out: dict[str, dict[int, ViewMasks]] = {}
+    cols = [t.column(c).to_pylist() for c in ("viewpoint", "view", "height", "width", "floor",
+                                               "door", "door_boxes", "door_scores")]
+    for vp, view, h, w, fl, dr, boxes, scores in zip(*cols, strict=True):
+        out.setdefault(vp, {})[view] = ViewMasks(
+            view, h, w, tuple(fl), tuple(dr),
+            tuple((b[0], b[1], b[2], b[3]) for b in boxes), tuple(scores))
+    return out
+
+
+def free_by_viewpoint(t: pa.Table) -> dict[str, dict[str, FreeRay]]:
+    out: dict[str, dict[str, FreeRay]] = {}
+    cols = [t.column(c).to_pylist() for c in ("viewpoint", "neighbour", "clearance", "steps",
+                                               "stop", "view")]
+    for vp, nb, cl, steps, stop, view in zip(*cols, strict=True):
+        out.setdefault(vp, {})[nb] = FreeRay(round(float(cl), 6), steps, stop, view)
+    return out
+
+
+def features_by_viewpoint(t: pa.Table) -> dict[str, np.ndarray]:
+    vps = t.column("viewpoint").to_pylist()
+    views = t.column("view").to_pylist()
+    vec = t.column("vector").combine_chunks()
+    if len(vec) == 0:
+        return {}
+    lengths = np.diff(vec.offsets.to_numpy())
+    if lengths.min() != lengths.max():
+        raise ValueError("feature vectors of one shard differ in length")
+    dim = int(lengths[0])
+    flat = vec.values.to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, dim)
+    out: dict[str, np.ndarray] = {}
+    idx: dict[str, list[tuple[int, int]]] = {}
+    for i, (vp, view) in enumerate(zip(vps, views, strict=True)):
+        idx.setdefault(vp, []).append((view, i))
+    for vp, pairs in idx.items():
+        pairs.sort()
+        arr = flat[[i for _, i in pairs]].copy()
+        arr.setflags(write=False)
+        out[vp] = arr
+    return out

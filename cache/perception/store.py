@@ -1,0 +1,437 @@
+"""On-disk layout of the perception cache: Parquet shards and the DuckDB catalogue.
+
+    <cache root>/perception/
+        catalog.duckdb                                  provenance of every shard, runs, timing
+        data/backend=<b>/kind=<k>/scan=<s>/part-<p>.parquet
+        .precompute.lock                                held (flock) while a precompute runs
+
+A shard is written to a temporary name in its final folder, fsynced and renamed; only then is
+its catalogue row written. Readers use only files the catalogue lists, and check each file's
+size, sha256 and row count against its row before use, so a half-written, truncated or swapped
+file is never read. Files without a catalogue row (a run killed between rename and catalogue
+write) are ignored and overwritten by the next precompute with identical bytes.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import io
+import json
+import os
+import subprocess
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cache.perception.errors import CatalogError, CorruptShardError
+from cache.perception.schema import SCHEMAS
+from harness.config import cache_root
+
+FORMAT_VERSION = 1
+CATALOG_NAME = "catalog.duckdb"
+DATA_DIR = "data"
+LOCK_NAME = ".precompute.lock"
+TMP_MARK = ".tmp-"
+OK = "ok"
+UNAVAILABLE = "unavailable"
+ALL_PART = "all"
+
+
+def perception_dir(cache_dir: str | Path | None = None) -> Path:
+    """``<cache root>/perception`` for a cache root (``--cache-dir``/``HARNESS_CACHE_DIR``)."""
+    return cache_root(cache_dir) / "perception"
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def spec_hash(spec: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of everything that changes a shard's content."""
+    return hashlib.sha256(canonical_json(spec).encode()).hexdigest()[:16]
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """``perception-v<format>+<git sha>[-dirty]`` (informational; validity uses spec hashes)."""
+    repo = Path(__file__).resolve().parents[2]
+    sha = "nogit"
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=repo,
+                             capture_output=True, text=True, timeout=5)
+        if out.returncode == 0:
+            sha = out.stdout.strip()
+            st = subprocess.run(["git", "status", "--porcelain", "--", "cache/perception"],
+                                cwd=repo, capture_output=True, text=True, timeout=5)
+            if st.returncode == 0 and st.stdout.strip():
+                sha += "-dirty"
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return f"perception-v{FORMAT_VERSION}+{sha}"
+
+
+def shard_relpath(backend: str, kind: str, scan: str, part: str) -> str:
+    return f"{DATA_DIR}/backend={backend}/kind={kind}/scan={scan}/part-{part}.parquet"
+
+
+def labels_part(labels: Sequence[str]) -> str:
+    """Part name of a detection shard covering ``labels`` (a hash of the sorted set)."""
+    h = hashlib.sha256("\n".join(sorted(set(labels))).encode()).hexdigest()[:12]
+    return f"labels-{h}"
+
+
+# ---- writing and reading shard files ----------------------------------------------------------
+
+@dataclass(frozen=True)
+class WrittenShard:
+    """What a worker reports after writing a shard file (the catalogue row is the parent's)."""
+
+    backend: str
+    kind: str
+    scan: str
+    part: str
+    path: str
+    rows: int
+    bytes: int
+    sha256: str
+    labels: tuple[str, ...] = ()
+
+
+def table_bytes(table: pa.Table, meta: dict[str, Any]) -> bytes:
+    """Deterministic Parquet bytes of ``table`` with ``meta`` in the file's key-value metadata."""
+    md = dict(table.schema.metadata or {})
+    md[b"vln_nf_perception"] = canonical_json(meta).encode()
+    table = table.replace_schema_metadata(md)
+    buf = io.BytesIO()
+    pq.write_table(table, buf, compression="zstd", use_dictionary=True, write_statistics=False,
+                   row_group_size=1 << 20)
+    return buf.getvalue()
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder, fsync and rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}-{time.monotonic_ns()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        view = memoryview(data)
+        while view:
+            n = os.write(fd, view)
+            view = view[n:]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    try:
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+def write_shard(pdir: Path, backend: str, kind: str, scan: str, part: str, table: pa.Table,
+                spec_digest: str, labels: Sequence[str] = (),
+                viewpoints: Sequence[str] = ()) -> WrittenShard:
+    if table.schema.remove_metadata() != SCHEMAS[kind]:
+        raise ValueError(f"{kind} table has schema {table.schema}, expected {SCHEMAS[kind]}")
+    rel = shard_relpath(backend, kind, scan, part)
+    data = table_bytes(table, {"format_version": FORMAT_VERSION, "backend": backend,
+                               "kind": kind, "scan": scan, "part": part,
+                               "spec_hash": spec_digest, "labels": sorted(labels),
+                               "viewpoints": sorted(viewpoints)})
+    atomic_write(pdir / rel, data)
+    return WrittenShard(backend, kind, scan, part, rel, table.num_rows, len(data),
+                        hashlib.sha256(data).hexdigest(), tuple(sorted(labels)))
+
+
+def read_shard(pdir: Path, rec: ShardRecord) -> pa.Table:
+    """Read and check one catalogued shard; CorruptShardError on any disagreement."""
+    path = pdir / rec.path
+    fix = f"rerun: harness precompute --scans {rec.scan} --backend {rec.backend}"
+    where = f"{path} (scan {rec.scan}, {rec.kind}, backend {rec.backend})"
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CorruptShardError(f"{where}: listed in the catalogue but the file is missing; "
+                                f"{fix}") from None
+    if len(data) != rec.bytes:
+        raise CorruptShardError(f"{where}: {len(data)} bytes, the catalogue says {rec.bytes} "
+                                f"(truncated or replaced); {fix}")
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != rec.sha256:
+        raise CorruptShardError(f"{where}: content hash {digest[:12]} differs from the "
+                                f"catalogue's {rec.sha256[:12]}; {fix}")
+    try:
+        table = pq.read_table(io.BytesIO(data))
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise CorruptShardError(f"{where}: not a readable Parquet file ({e}); {fix}") from None
+    if table.num_rows != rec.rows:
+        raise CorruptShardError(f"{where}: {table.num_rows} rows, the catalogue says {rec.rows}; "
+                                f"{fix}")
+    if table.schema.remove_metadata() != SCHEMAS[rec.kind]:
+        raise CorruptShardError(f"{where}: schema differs from the {rec.kind} schema; {fix}")
+    meta = json.loads((table.schema.metadata or {}).get(b"vln_nf_perception", b"{}"))
+    if (meta.get("kind"), meta.get("scan"), meta.get("backend")) != (rec.kind, rec.scan,
+                                                                      rec.backend):
+        raise CorruptShardError(f"{where}: the file says it holds {meta.get('kind')} of scan "
+                                f"{meta.get('scan')} from {meta.get('backend')}; {fix}")
+    return table
+
+
+def shard_viewpoints(table: pa.Table) -> list[str]:
+    """The viewpoints a shard was computed over (from its file metadata)."""
+    meta = json.loads((table.schema.metadata or {}).get(b"vln_nf_perception", b"{}"))
+    return list(meta.get("viewpoints", []))
+
+
+def verify_file(pdir: Path, rec: ShardRecord) -> str | None:
+    """None when the file matches its row, else why not (cheap checks first)."""
+    path = pdir / rec.path
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        return "file missing"
+    if size != rec.bytes:
+        return f"{size} bytes, catalogue says {rec.bytes}"
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    if digest != rec.sha256:
+        return "content hash differs from the catalogue"
+    return None
+
+
+# ---- the catalogue --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ShardRecord:
+    """One catalogue row: a shard's provenance.
+
+    backend, kind, scan, part: the shard's key (part: ``all`` or ``labels-<hash>``).
+    status: ``ok`` (a file) or ``unavailable`` (cannot exist for this scan; ``reason`` says why).
+    path: the file, relative to the perception folder (empty when unavailable).
+    labels: the detection vocabulary this part covers (detections only).
+    spec_hash/spec: hash and canonical JSON of everything that changes the content.
+    models/thresholds/prompts: JSON excerpts of the spec, for people and SQL.
+    code_version: the code that wrote it. input_hash: hash of the scan's world files used.
+    rows/bytes/sha256: the file's row count, size and content hash.
+    viewpoints/views: how much it covers. seconds: compute time of its scan task (shared by
+    the kinds computed together). device: where it ran. created: UTC timestamp.
+    """
+
+    backend: str
+    kind: str
+    scan: str
+    part: str
+    status: str
+    reason: str = ""
+    path: str = ""
+    labels: tuple[str, ...] = ()
+    spec_hash: str = ""
+    spec: str = "{}"
+    models: str = "{}"
+    thresholds: str = "{}"
+    prompts: str = "{}"
+    code_version: str = ""
+    input_hash: str = ""
+    rows: int = 0
+    bytes: int = 0
+    sha256: str = ""
+    viewpoints: int = 0
+    views: int = 0
+    seconds: float = 0.0
+    device: str = ""
+    created: str = field(default_factory=lambda: _dt.datetime.now(_dt.UTC).strftime(
+        "%Y-%m-%d %H:%M:%S"))
+
+
+_COLUMNS = [f for f in ShardRecord.__dataclass_fields__]
+_DDL = """
+CREATE TABLE IF NOT EXISTS meta (key VARCHAR PRIMARY KEY, value VARCHAR);
+CREATE TABLE IF NOT EXISTS shards (
+    backend VARCHAR, kind VARCHAR, scan VARCHAR, part VARCHAR, status VARCHAR, reason VARCHAR,
+    path VARCHAR, labels VARCHAR[], spec_hash VARCHAR, spec VARCHAR, models VARCHAR,
+    thresholds VARCHAR, prompts VARCHAR, code_version VARCHAR, input_hash VARCHAR, rows BIGINT,
+    bytes BIGINT, sha256 VARCHAR, viewpoints INTEGER, views INTEGER, seconds DOUBLE,
+    device VARCHAR, created TIMESTAMP, PRIMARY KEY (backend, kind, scan, part));
+CREATE TABLE IF NOT EXISTS runs (
+    run_id VARCHAR PRIMARY KEY, backend VARCHAR, scans INTEGER, views BIGINT,
+    compute_seconds DOUBLE, wall_seconds DOUBLE, workers INTEGER, device VARCHAR,
+    started TIMESTAMP, finished TIMESTAMP, settings VARCHAR);
+CREATE TABLE IF NOT EXISTS scan_timing (
+    run_id VARCHAR, backend VARCHAR, scan VARCHAR, kinds VARCHAR, viewpoints INTEGER,
+    views BIGINT, seconds DOUBLE, device VARCHAR);
+"""
+
+
+@dataclass(frozen=True)
+class Throughput:
+    """Views per second of one backend: compute-time rate over every timed scan task, and
+    the wall-clock rate of its latest run (which includes worker parallelism)."""
+
+    backend: str
+    views: int
+    compute_seconds: float
+    views_per_s: float
+    last_run_views: int
+    last_run_wall_s: float
+    last_run_views_per_s: float
+    last_run_workers: int
+    device: str
+
+
+class Catalog:
+    """The DuckDB catalogue. Connections are short-lived (open, one transaction, close), so a
+    reader (``harness cache info``) and the precompute writer can take turns on the file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+
+    def _connect(self, read_only: bool):  # type: ignore[no-untyped-def]
+        import duckdb
+
+        last: Exception | None = None
+        for attempt in range(60):
+            try:
+                con = duckdb.connect(str(self.path), read_only=read_only)
+                if not read_only:
+                    con.execute(_DDL)
+                    con.execute("INSERT OR IGNORE INTO meta VALUES ('format_version', ?)",
+                                [str(FORMAT_VERSION)])
+                fv = con.execute("SELECT value FROM meta WHERE key='format_version'").fetchone()
+                if fv is not None and fv[0] != str(FORMAT_VERSION):
+                    con.close()
+                    raise CatalogError(f"{self.path}: catalogue format version {fv[0]}, this "
+                                       f"code reads {FORMAT_VERSION}; clear it with "
+                                       "`harness cache clear`")
+                return con
+            except CatalogError:
+                raise
+            except duckdb.IOException as e:  # locked by another process: wait and retry
+                last = e
+                time.sleep(min(0.05 * (attempt + 1), 0.5))
+            except duckdb.Error as e:
+                raise CatalogError(f"{self.path}: unreadable catalogue ({e}); clear it with "
+                                   "`harness cache clear`") from None
+        raise CatalogError(f"{self.path}: could not open the catalogue ({last})")
+
+    def exists(self) -> bool:
+        return self.path.is_file()
+
+    def records(self, backend: str | None = None, scan: str | None = None) -> list[ShardRecord]:
+        if not self.exists():
+            return []
+        con = self._connect(read_only=True)
+        try:
+            tables = {r[0] for r in con.execute(
+                "SELECT table_name FROM information_schema.tables").fetchall()}
+            if "shards" not in tables:
+                return []
+            q = f"SELECT {', '.join(_COLUMNS)} FROM shards WHERE 1=1"
+            args: list[Any] = []
+            if backend is not None:
+                q += " AND backend = ?"
+                args.append(backend)
+            if scan is not None:
+                q += " AND scan = ?"
+                args.append(scan)
+            rows = con.execute(q + " ORDER BY backend, kind, scan, part", args).fetchall()
+        finally:
+            con.close()
+        out = []
+        for r in rows:
+            d = dict(zip(_COLUMNS, r, strict=True))
+            d["labels"] = tuple(d["labels"] or ())
+            d["created"] = str(d["created"])
+            for k in ("reason", "path", "spec_hash", "spec", "models", "thresholds", "prompts",
+                      "code_version", "input_hash", "sha256", "device"):
+                d[k] = d[k] or ""
+            out.append(ShardRecord(**d))
+        return out
+
+    def apply(self, upserts: Iterable[ShardRecord] = (),
+              deletes: Iterable[tuple[str, str, str, str]] = (),
+              timing: Iterable[tuple[Any, ...]] = ()) -> None:
+        """One transaction: delete keys, insert-or-replace rows, append timing rows."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        con = self._connect(read_only=False)
+        try:
+            con.execute("BEGIN TRANSACTION")
+            for key in deletes:
+                con.execute("DELETE FROM shards WHERE backend=? AND kind=? AND scan=? AND part=?",
+                            list(key))
+            for rec in upserts:
+                d = asdict(rec)
+                d["labels"] = list(rec.labels)
+                con.execute("DELETE FROM shards WHERE backend=? AND kind=? AND scan=? AND part=?",
+                            [rec.backend, rec.kind, rec.scan, rec.part])
+                con.execute(f"INSERT INTO shards ({', '.join(_COLUMNS)}) VALUES "
+                            f"({', '.join('?' for _ in _COLUMNS)})", [d[c] for c in _COLUMNS])
+            for t in timing:
+                con.execute("INSERT INTO scan_timing VALUES (?, ?, ?, ?, ?, ?, ?, ?)", list(t))
+            con.execute("COMMIT")
+        except Exception:
+            con.execute("ROLLBACK")
+            raise
+        finally:
+            con.close()
+
+    def record_run(self, run_id: str, backend: str, scans: int, views: int,
+                   compute_seconds: float, wall_seconds: float, workers: int, device: str,
+                   started: str, finished: str, settings: dict[str, Any]) -> None:
+        con = self._connect(read_only=False)
+        try:
+            con.execute("INSERT OR REPLACE INTO runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [run_id, backend, scans, views, compute_seconds, wall_seconds, workers,
+                         device, started, finished, canonical_json(settings)])
+        finally:
+            con.close()
+
+    def throughput(self) -> list[Throughput]:
+        if not self.exists():
+            return []
+        con = self._connect(read_only=True)
+        try:
+            tables = {r[0] for r in con.execute(
+                "SELECT table_name FROM information_schema.tables").fetchall()}
+            if "scan_timing" not in tables:
+                return []
+            agg = con.execute(
+                "SELECT backend, sum(views), sum(seconds), string_agg(DISTINCT device, ',') "
+                "FROM scan_timing WHERE views > 0 GROUP BY backend ORDER BY backend").fetchall()
+            out = []
+            for backend, views, secs, device in agg:
+                last = con.execute(
+                    "SELECT views, wall_seconds, workers FROM runs WHERE backend=? AND views>0 "
+                    "ORDER BY finished DESC LIMIT 1", [backend]).fetchone()
+                lv, lw, lk = last if last else (0, 0.0, 0)
+                out.append(Throughput(backend, int(views), float(secs),
+                                      float(views) / float(secs) if secs else 0.0, int(lv),
+                                      float(lw), float(lv) / float(lw) if lw else 0.0, int(lk),
+                                      device or ""))
+            return out
+        finally:
+            con.close()
+
+    def query(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
+        """Read-only SQL over the catalogue (for ``cache info`` and analysis)."""
+        if not self.exists():
+            return []
+        con = self._connect(read_only=True)
+        try:
+            return con.execute(sql, list(args)).fetchall()
+        finally:
+            con.close()
+
+
+def files_on_disk(pdir: Path) -> list[Path]:
+    d = pdir / DATA_DIR
+    return sorted(p for p in d.rglob("*") if p.is_file()) if d.is_dir() else []

@@ -1,0 +1,177 @@
+"""Data types of the perception cache: what a lookup returns for one viewpoint.
+
+Everything here is frozen. Boxes are ``(x, y, w, h)`` in 640x480 view pixels, REVERIE's
+``bbox2d`` convention, whatever resolution a backend looked at; masks keep their own resolution
+(``height`` x ``width``) and are run-length encoded (see ``rle``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+import numpy as np
+
+from cache.perception import rle
+
+#: The five kinds of perception output, one shard family each.
+CAPTIONS = "captions"
+DETECTIONS = "detections"
+MASKS = "masks"
+FREE = "free"
+FEATURES = "features"
+KINDS: tuple[str, ...] = (CAPTIONS, DETECTIONS, MASKS, FREE, FEATURES)
+
+#: REVERIE's view size: the frame every stored box is expressed in.
+VIEW_WIDTH, VIEW_HEIGHT = 640, 480
+N_VIEWS = 36
+
+Box = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One open-vocabulary detection in one view.
+
+    view: view index 0..35 (elevation_idx * 12 + heading_idx).
+    label: the queried vocabulary label (canonical form, see ``vocab.canonical_label``).
+    score: detector confidence in [0, 1].
+    box: (x, y, w, h) in 640x480 view pixels.
+    obj_id: the annotated REVERIE object whose box in this view best matches (IoU >= 0.5),
+        None when none does (a false positive, or a world without annotations).
+    """
+
+    view: int
+    label: str
+    score: float
+    box: Box
+    obj_id: str | None = None
+
+
+@dataclass(frozen=True)
+class ViewMasks:
+    """Floor and door-frame segmentation of one view.
+
+    view: view index 0..35. height/width: mask resolution.
+    floor: RLE counts of the walkable-floor mask (prompt "the floor, the ground, the carpet").
+    door: RLE counts of the door-frame mask (prompt "the door frame").
+    door_boxes: door-frame boxes (x, y, w, h) in 640x480 view pixels (FREE stops inside them).
+    door_scores: one confidence per door box.
+    """
+
+    view: int
+    height: int
+    width: int
+    floor: tuple[int, ...]
+    door: tuple[int, ...]
+    door_boxes: tuple[Box, ...] = ()
+    door_scores: tuple[float, ...] = ()
+
+    def floor_mask(self) -> np.ndarray:
+        """The floor mask, (height, width) bool."""
+        return rle.decode(self.floor, self.height, self.width)
+
+    def door_mask(self) -> np.ndarray:
+        """The door-frame mask, (height, width) bool."""
+        return rle.decode(self.door, self.height, self.width)
+
+
+@dataclass(frozen=True)
+class FreeRay:
+    """FREE's answer for one (viewpoint, neighbour) pair (paper, section 4.3 and appendix).
+
+    clearance: valid 10 cm steps x step length, metres.
+    steps: number of valid steps.
+    stop: why the ray ended: ``floor`` (left the floor mask), ``door`` (entered a door-frame
+        box), ``unseen`` (the point falls in no view) or ``max`` (reached the distance cap).
+    view: the view in which the stopping point was tested (-1 when none).
+    """
+
+    clearance: float
+    steps: int
+    stop: str
+    view: int
+
+
+def _frozen(m: Mapping[str, str] | None) -> Mapping[str, str]:
+    return MappingProxyType(dict(m or {}))
+
+
+@dataclass(frozen=True)
+class ViewpointPerception:
+    """Everything the cache holds for one viewpoint, from one backend.
+
+    scan, viewpoint: where. backend: which backend produced it (``sim``, ``hf``).
+    captions: one caption per view, indexed by view (36), None if the kind is unavailable.
+    detections: every stored detection over the queried vocabulary, sorted by (view, label).
+    labels: the vocabulary the detections cover: a label in here without a detection was
+        queried and not found; a label outside it was never queried (``score`` raises).
+    masks: one ``ViewMasks`` per view (36), None if unavailable.
+    free: neighbour id -> ``FreeRay``, None if unavailable.
+    features: (36, D) float32 per-view feature vectors (read-only), None if unavailable.
+    unavailable: kind -> why it cannot exist here (e.g. real data has no depth/masks).
+    """
+
+    scan: str
+    viewpoint: str
+    backend: str
+    captions: tuple[str, ...] | None
+    detections: tuple[Detection, ...] | None
+    labels: frozenset[str]
+    masks: tuple[ViewMasks, ...] | None
+    free: Mapping[str, FreeRay] | None
+    features: np.ndarray | None = field(default=None, compare=False, repr=False)
+    unavailable: Mapping[str, str] = field(default_factory=lambda: _frozen(None))
+
+    def _fill(self) -> str:
+        return f"harness precompute --scans {self.scan} --backend {self.backend}"
+
+    def _need(self, kind: str) -> None:
+        from cache.perception.errors import UnavailableError
+
+        if kind in self.unavailable:
+            raise UnavailableError(f"{kind} is unavailable for backend {self.backend}: "
+                                   f"{self.unavailable[kind]}", scan=self.scan,
+                                   viewpoint=self.viewpoint, missing=kind)
+
+    def clearance(self, neighbour: str) -> float:
+        """FREE clearance d_free(v_t -> neighbour), metres."""
+        from cache.perception.errors import CacheMissError
+
+        self._need(FREE)
+        assert self.free is not None
+        ray = self.free.get(neighbour)
+        if ray is None:
+            raise CacheMissError(f"no FREE clearance toward {neighbour} (not a neighbour in the "
+                                 "cached graph)", scan=self.scan, viewpoint=self.viewpoint,
+                                 missing=f"free:{neighbour}", command=self._fill())
+        return ray.clearance
+
+    def detections_of(self, label: str) -> tuple[Detection, ...]:
+        """Detections of ``label`` (any form; canonicalised), every view."""
+        from cache.perception.vocab import canonical_label
+
+        lab = canonical_label(label)
+        self._check_label(lab)
+        assert self.detections is not None
+        return tuple(d for d in self.detections if d.label == lab)
+
+    def score(self, label: str, views: tuple[int, ...] | None = None) -> float:
+        """D(v, o'): the highest confidence for ``label`` over ``views`` (all 36 by default),
+        0.0 when it was queried and nothing was detected (paper, section 4.2)."""
+        best = 0.0
+        for d in self.detections_of(label):
+            if views is None or d.view in views:
+                best = max(best, d.score)
+        return best
+
+    def _check_label(self, lab: str) -> None:
+        from cache.perception.errors import CacheMissError
+
+        self._need(DETECTIONS)
+        if lab not in self.labels:
+            raise CacheMissError(f"label {lab!r} is not in the cached detection vocabulary "
+                                 f"({len(self.labels)} labels)", scan=self.scan,
+                                 viewpoint=self.viewpoint, missing=f"detections:{lab}",
+                                 command=self._fill() + f" --labels {lab!r}")
