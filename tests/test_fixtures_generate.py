@@ -463,3 +463,34 @@ def test_paper_size_world(tmp_path: Path) -> None:
     assert set(_splits(root)["val_seen"]) < set(_splits(root)["train"])
     for scan in _splits(root)["val_unseen"]:
         assert nx.is_connected(_graph(_conn(root, scan)))
+
+
+def test_bbox_agrees_with_the_renderer(world: Path) -> None:
+    """Two independent computations of what a view shows: the renderer's per-pixel ray casting
+    and the generator's box projections. Every object the renderer draws within 5 m must be in
+    that view's BBox entries, and its pixels must lie inside its bbox2d (one 160x120 render
+    pixel is 4x4 BBox pixels)."""
+    from fixtures import render_view
+
+    rng = np.random.default_rng(7)
+    drawn = 0
+    for scan in _scans(world):
+        geom = load_geometry(world, scan)
+        for k in rng.choice(len(geom.viewpoints), size=4, replace=False):
+            vp = geom.viewpoints[int(k)]
+            ent = _bbox(world, scan, vp.id)
+            cam = np.array(vp.position)
+            for view in rng.choice(36, size=3, replace=False):
+                r = render_view(geom, vp.id, int(view), 160, 120)
+                for oid in np.unique(r.object_id[r.object_id >= 0]):
+                    o = geom.object(str(oid))
+                    if np.linalg.norm(np.clip(cam, o.box.min, o.box.max) - cam) > 5.0:
+                        continue
+                    e = ent.get(str(oid))
+                    assert e is not None and int(view) in e["visible_pos"], (scan, vp.id, view, oid)
+                    x, y, w, h = e["bbox2d"][e["visible_pos"].index(int(view))]
+                    rows, cols = np.nonzero(r.object_id == oid)
+                    assert cols.min() * 4 >= x - 4 and (cols.max() + 1) * 4 <= x + w + 4
+                    assert rows.min() * 4 >= y - 4 and (rows.max() + 1) * 4 <= y + h + 4
+                    drawn += 1
+    assert drawn > 30
