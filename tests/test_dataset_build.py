@@ -297,7 +297,8 @@ def _mixed_world() -> FakeWorld:
 
 
 def test_mixed_build_counts_every_drop_and_writes_a_loadable_dataset(tmp_path: Path) -> None:
-    llm = QueueLLM([MIRROR, STOOL, "garbage"] + ["garbage"] * 5)
+    # Rounds: attempt 0 of 1_1_0 then of 1_1_2, then attempt 1 of each still open, ...
+    llm = QueueLLM([MIRROR, "garbage", STOOL] + ["garbage"] * 5)
     ver = ScriptedVerifier({"mirror": 0.9})
     summary = build_dataset(_mixed_world(), ["val_unseen"], CachedLLM(llm, mode="off"), ver,
                             tmp_path / "out", BuildConfig(max_retries=5))
@@ -319,6 +320,7 @@ def test_mixed_build_counts_every_drop_and_writes_a_loadable_dataset(tmp_path: P
     assert [(e.instr_id, e.label.value) for e in eps] == [("1_1_0", "FOUND"),
                                                           ("1_1_0_nf", "NOT_FOUND")]
     assert eps[1].obj_id == "1" and eps[1].target == "stool"
+    assert json.loads(eps[1].provenance)["blacklisted"] == ["mirror"]
     assert json.loads(eps[1].provenance)["verifier"] == {"backend": "scripted", "threshold": 0.7}
     report = json.loads((out / "filtering_report.json").read_text())
     assert report["val_unseen"]["dropped"] == rep["dropped"]

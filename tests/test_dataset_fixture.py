@@ -1,4 +1,8 @@
-"""End to end on the small fixture world: mock LLM, ``harness build-dataset``, determinism."""
+"""End to end on the small fixture world: mock LLM, sim detector, ``harness build-dataset``.
+
+Three builds: ``a`` with empty caches (every LLM answer and every detection computed), ``b``
+with other empty caches, ``c`` replay-only on ``a``'s caches. All three must be byte-identical.
+"""
 
 from __future__ import annotations
 
@@ -36,7 +40,8 @@ def _build(root: Path, out: Path, cache: Path, *extra: str) -> tuple[str, float]
     t0 = time.perf_counter()
     res = CliRunner().invoke(build_dataset_command, [
         "--source", "fixture", "--root", str(root), "--out", str(out), "--cache-dir", str(cache),
-        "--llm-backend", "mock", "--verifier", "annotations", *extra], catch_exceptions=False)
+        "--llm-backend", "mock", "--verifier", "perception", "--detector", "sim", *extra],
+        catch_exceptions=False)
     assert res.exit_code == 0, res.output
     return res.output, time.perf_counter() - t0
 
@@ -52,16 +57,20 @@ def built(world_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[st
     out2, _ = _build(world_root, tmp / "b", tmp / "cache-b")
     out3, _ = _build(world_root, tmp / "c", tmp / "cache-a", "--llm-cache")
     return {"root": world_root, "dirs": [tmp / "a", tmp / "b", tmp / "c"],
-            "outputs": [out1, out2, out3], "seconds": t1}
+            "caches": [tmp / "cache-a", tmp / "cache-b"], "outputs": [out1, out2, out3],
+            "seconds": t1}
 
 
 def test_runs_in_seconds_and_is_byte_identical(built: dict[str, Any]) -> None:
     a, b, c = (_files(d) for d in built["dirs"])
-    assert built["seconds"] < 30
+    # Seconds when the machine is idle (about 5 s with empty caches); the bound only catches
+    # a pathological slowdown on a loaded machine.
+    assert built["seconds"] < 120
     assert "VLNNF_val_unseen.json" in a and "manifest.json" in a
     # A fresh cache (answers computed again) and a replay-only run give the same bytes.
-    assert a == b
-    assert a == c
+    assert sorted(a) == sorted(b) == sorted(c)
+    assert [n for n in a if a[n] != b[n]] == []
+    assert [n for n in a if a[n] != c[n]] == []
     assert "misses 0" in built["outputs"][2]
 
 
@@ -111,3 +120,36 @@ def test_tables_and_audit(built: dict[str, Any]) -> None:
 
     assert len(audit) == sum(math.ceil(0.05 * n) for n in pairs.values())
     assert all(row["room_viewpoints"] and row["new_object"] for row in audit)
+
+
+def test_verifier_labels_are_cached_for_replays(built: dict[str, Any]) -> None:
+    from cache.perception.lookup import PerceptionCache
+    from cache.perception.types import DETECTIONS
+    from harness.dataset import PerceptionVerifier
+
+    out, cache_root = built["dirs"][0], built["caches"][0]
+    world = World(built["root"], "fixture")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["verifier"]["backend"] == "perception"
+    assert manifest["verifier"]["detector"] == "sim"
+    report = json.loads((out / "filtering_report.json").read_text())
+    # The sim detector's confusions make the verifier reject some candidates.
+    assert sum(r["rejected_attempts"]["verifier_detected"] for r in report.values()) > 0
+    cache = PerceptionCache.open(cache_root, backend="sim", kinds=(DETECTIONS,), world=world)
+    for split in world.splits():
+        for row in json.loads((out / f"VLNNF_{split}.json").read_text()):
+            if row["label"] != "NOT_FOUND":
+                continue
+            labels = set().union(*[set(r.labels) for r in cache.records(row["scan"])
+                                   if r.kind == DETECTIONS])
+            assert row["target"] in labels, (row["instr_id"], row["target"])
+            for vp in row["provenance"]["blacklisted"]:
+                assert vp in labels
+    # A replay of one verification finds everything cached: no precompute run.
+    nf = next(r for r in json.loads((out / "VLNNF_val_unseen.json").read_text())
+              if r["label"] == "NOT_FOUND")
+    ver = PerceptionVerifier(world, str(cache_root), "sim")
+    room = world.scan(nf["scan"]).room(nf["path"][-1])
+    score = ver.max_scores(nf["scan"], sorted(room.viewpoints), [nf["target"]])[nf["target"]]
+    assert ver.precompute_runs == 0
+    assert score == nf["provenance"]["verifier_max_score"]

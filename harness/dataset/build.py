@@ -379,6 +379,28 @@ def _llm_call(llm: CachedLLM, prompt: str, *, version: str, index: int, cfg: Bui
     return res.response.text, res.event.key
 
 
+@dataclass
+class _Job:
+    """One instruction that reached rewrite-and-verify (mutable while its rounds run)."""
+
+    order: int
+    ep: ReverieEpisode
+    ctx: _EpisodeContext
+    text: str
+    span: TargetSpan
+    instr_id: str
+    has_landmark: bool
+    landmark_key: str
+    ref: Reference
+    attempts: list[Attempt] = field(default_factory=list)
+    blacklist: list[str] = field(default_factory=list)
+    proposal: Attempt | None = None  # passed every check but the verifier, this round
+
+    @property
+    def accepted(self) -> bool:
+        return bool(self.attempts) and self.attempts[-1].cause == "accepted"
+
+
 class _Builder:
     def __init__(self, world: WorldLike, split: str, llm: CachedLLM, verifier: Verifier,
                  cfg: BuildConfig) -> None:
@@ -386,8 +408,8 @@ class _Builder:
         self.rejections: Counter[str] = Counter()
         self.usage = Usage()
         self.calls: Counter[str] = Counter()
-        self.entries: list[DatasetEntry] = []
-        self.drops: list[Drop] = []
+        self.entries: list[tuple[int, DatasetEntry]] = []
+        self.drops: list[tuple[int, Drop]] = []
         self.audit: dict[str, dict[str, Any]] = {}
         self._scores: dict[tuple[str, tuple[str, ...], str], float] = {}
         self.base_provenance = {
@@ -416,6 +438,35 @@ class _Builder:
                 error = str(exc)
         return None, "", error
 
+    def propose(self, job: _Job, i: int) -> None:
+        """Attempt ``i`` up to the verifier: a rejection is recorded, a survivor is left in
+        ``job.proposal`` for this round's verification."""
+        avoid = [*job.ctx.avoid, *job.blacklist]
+        prompt = build_rewriter_prompt(job.text, job.span.phrase, avoid)
+        self.calls["rewriter_calls"] += 1
+        answer, key = _llm_call(self.llm, prompt, version=REWRITER.version, index=i,
+                                cfg=self.cfg, max_tokens=self.cfg.rewriter_max_tokens,
+                                instr_id=job.instr_id, usage=self.usage)
+        if answer is None:
+            job.attempts.append(Attempt(i, "refused", key=key))
+            return
+        try:
+            candidate, new_text = parse_rewriter_answer(answer)
+        except ParseError as exc:
+            job.attempts.append(Attempt(i, "unparseable", detail=str(exc), key=key))
+            return
+        hit = avoid_conflict(candidate, avoid)
+        if hit is not None:
+            job.attempts.append(Attempt(i, "avoided_object", candidate, new_text,
+                                        detail=f"same kind as avoid-list entry {hit!r}",
+                                        key=key))
+            return
+        reason = check_rewrite(job.text, new_text, job.span, candidate, self.cfg.max_verb_words)
+        if reason is not None:
+            job.attempts.append(Attempt(i, reason, candidate, new_text, key=key))
+            return
+        job.proposal = Attempt(i, "accepted", candidate, new_text, key=key)
+
     def score(self, scan: str, vps: tuple[str, ...], label: str) -> float:
         k = (scan, vps, label)
         if k not in self._scores:
@@ -424,67 +475,67 @@ class _Builder:
                                             self.cfg.threshold).max_score
         return self._scores[k]
 
-    def rewrite(self, ep: ReverieEpisode, ctx: _EpisodeContext, text: str, span: TargetSpan,
-                instr_id: str) -> tuple[list[Attempt], list[str]]:
-        """Attempts until one is accepted (the last) or the budget is spent; and the blacklist."""
-        attempts: list[Attempt] = []
-        blacklist: list[str] = []
-        for i in range(self.cfg.max_retries + 1):
-            avoid = [*ctx.avoid, *blacklist]
-            prompt = build_rewriter_prompt(text, span.phrase, avoid)
-            self.calls["rewriter_calls"] += 1
-            answer, key = _llm_call(self.llm, prompt, version=REWRITER.version, index=i,
-                                    cfg=self.cfg, max_tokens=self.cfg.rewriter_max_tokens,
-                                    instr_id=instr_id, usage=self.usage)
-            if answer is None:
-                attempts.append(Attempt(i, "refused", key=key))
-                continue
-            try:
-                candidate, new_text = parse_rewriter_answer(answer)
-            except ParseError as exc:
-                attempts.append(Attempt(i, "unparseable", detail=str(exc), key=key))
-                continue
-            label = normalize_candidate(candidate)
-            hit = avoid_conflict(candidate, avoid)
-            if hit is not None:
-                attempts.append(Attempt(i, "avoided_object", candidate, new_text,
-                                        detail=f"same kind as avoid-list entry {hit!r}", key=key))
-                continue
-            reason = check_rewrite(text, new_text, span, candidate, self.cfg.max_verb_words)
-            if reason is not None:
-                attempts.append(Attempt(i, reason, candidate, new_text, key=key))
-                continue
-            score = self.score(ep.scan, ctx.room_vps, label)
-            if score >= self.cfg.threshold:
-                blacklist.append(label)
-                attempts.append(Attempt(i, "verifier_detected", candidate, new_text, score,
+    def verify(self, job: _Job) -> None:
+        p = job.proposal
+        assert p is not None and p.candidate is not None
+        job.proposal = None
+        label = normalize_candidate(p.candidate)
+        score = self.score(job.ep.scan, job.ctx.room_vps, label)
+        if score >= self.cfg.threshold:
+            job.blacklist.append(label)
+            job.attempts.append(Attempt(p.sample_index, "verifier_detected", p.candidate,
+                                        p.instruction, score,
                                         detail=f"max confidence {score:.4f} >= "
-                                               f"{self.cfg.threshold}", key=key))
-                continue
-            attempts.append(Attempt(i, "accepted", candidate, new_text, score, key=key))
-            break
-        for a in attempts:
-            if a.cause != "accepted":
-                self.rejections[a.cause] += 1
-        return attempts, blacklist
+                                               f"{self.cfg.threshold}", key=p.key))
+        else:
+            job.attempts.append(Attempt(p.sample_index, "accepted", p.candidate, p.instruction,
+                                        score, key=p.key))
+
+    def rewrite_and_verify(self, jobs: Sequence[_Job]) -> None:
+        """Round ``i`` asks every unfinished job's attempt ``i``, then verifies the survivors
+        together, so a perception-backed verifier detects each round's new labels in one
+        batch (``Verifier.prepare``). Each job's attempts depend only on its own answers."""
+        pending = list(jobs)
+        for i in range(self.cfg.max_retries + 1):
+            if not pending:
+                break
+            for job in pending:
+                self.propose(job, i)
+            proposed = [j for j in pending if j.proposal is not None]
+            queries = sorted({(j.ep.scan, j.ctx.room_vps,
+                               normalize_candidate(j.proposal.candidate or ""))
+                              for j in proposed if j.proposal is not None} - set(self._scores))
+            prepare = getattr(self.verifier, "prepare", None)
+            if queries and callable(prepare):
+                prepare(queries)
+            for job in proposed:
+                self.verify(job)
+            pending = [j for j in pending if not j.accepted]
+        for job in jobs:
+            for a in job.attempts:
+                if a.cause != "accepted":
+                    self.rejections[a.cause] += 1
 
     # -- one instruction ------------------------------------------------------------------
-    def drop(self, instr_id: str, ep: ReverieEpisode, rule: str, detail: str,
+    def drop(self, order: int, instr_id: str, ep: ReverieEpisode, rule: str, detail: str,
              attempts: Sequence[Attempt] = ()) -> None:
-        self.drops.append(Drop(instr_id, ep.id, ep.scan, rule, detail, tuple(attempts)))
+        self.drops.append((order, Drop(instr_id, ep.id, ep.scan, rule, detail,
+                                       tuple(attempts))))
 
-    def instruction(self, scan: Scan, ep: ReverieEpisode, ctx: _EpisodeContext, k: int,
-                    text: str, refs: dict[str, Reference | str]) -> None:
+    def prepare_instruction(self, order: int, scan: Scan, ep: ReverieEpisode,
+                            ctx: _EpisodeContext, k: int, text: str,
+                            refs: dict[str, Reference | str]) -> _Job | None:
+        """Steps before the rewriter; a job for rewrite-and-verify, or None (dropped)."""
         instr_id = f"{ep.id}_{k}"
         span = find_target(text, ctx.obj_name)
         if span is None:
-            self.drop(instr_id, ep, "target_not_in_instruction",
+            self.drop(order, instr_id, ep, "target_not_in_instruction",
                       f"neither {object_phrase(ctx.obj_name)!r} nor its head word occurs")
-            return
+            return None
         has_lm, lm_key, error = self.landmark(text, instr_id)
         if has_lm is None:
-            self.drop(instr_id, ep, "landmark_unparseable", error)
-            return
+            self.drop(order, instr_id, ep, "landmark_unparseable", error)
+            return None
         protocol = RefProtocol.LOCALIZED if has_lm else RefProtocol.COVERAGE
         if protocol.value not in refs:
             try:
@@ -495,75 +546,91 @@ class _Builder:
                 refs[protocol.value] = str(exc)
         ref = refs[protocol.value]
         if isinstance(ref, str):
-            self.drop(instr_id, ep, "reference_unavailable", f"{protocol.value}: {ref}")
-            return
+            self.drop(order, instr_id, ep, "reference_unavailable", f"{protocol.value}: {ref}")
+            return None
         if not ref.passes(self.cfg.min_coverage):
-            self.drop(instr_id, ep, "coverage_below_min",
+            self.drop(order, instr_id, ep, "coverage_below_min",
                       f"{protocol.value} reference coverage {ref.coverage:.4f} < "
                       f"{self.cfg.min_coverage}")
-            return
-        attempts, blacklist = self.rewrite(ep, ctx, text, span, instr_id)
-        last = attempts[-1]
+            return None
+        return _Job(order=order, ep=ep, ctx=ctx, text=text, span=span, instr_id=instr_id,
+                    has_landmark=has_lm, landmark_key=lm_key, ref=ref)
+
+    def finish(self, job: _Job) -> None:
+        """The pair of an accepted job, or its drop named after its last rejection."""
+        last = job.attempts[-1]
+        ep, ctx, ref, instr_id = job.ep, job.ctx, job.ref, job.instr_id
         if last.cause != "accepted":
-            self.drop(instr_id, ep, REJECTION_CAUSES[last.cause],
-                      f"no accepted rewrite in {len(attempts)} attempts; last: {last.cause}"
-                      + (f" ({last.detail})" if last.detail else ""), attempts)
+            self.drop(job.order, instr_id, ep, REJECTION_CAUSES[last.cause],
+                      f"no accepted rewrite in {len(job.attempts)} attempts; last: {last.cause}"
+                      + (f" ({last.detail})" if last.detail else ""), job.attempts)
             return
         assert last.candidate is not None and last.instruction is not None
-        found_prov = {**self.base_provenance, "source": "reverie", "landmark_key": lm_key}
+        found_prov = {**self.base_provenance, "source": "reverie",
+                      "landmark_key": job.landmark_key}
         nf_prov = {**self.base_provenance, "source": "rewrite-and-verify",
-                   "landmark_key": lm_key, "rewriter_key": last.key,
+                   "landmark_key": job.landmark_key, "rewriter_key": last.key,
                    "rewriter_sample_index": last.sample_index,
-                   "original_instruction": text, "original_target": span.phrase,
+                   "original_instruction": job.text, "original_target": job.span.phrase,
                    "new_target_answer": last.candidate,
-                   "avoid_objects": [*ctx.avoid, *blacklist], "blacklisted": blacklist,
+                   "avoid_objects": [*ctx.avoid, *job.blacklist], "blacklisted": job.blacklist,
                    "verifier_max_score": last.score}
-        common = dict(pair_id=instr_id, reverie_id=ep.id, split=self.split, scan=ep.scan,
-                      start=ep.path[0], heading=ep.heading, obj_id=ep.obj_id,
-                      obj_name=ctx.obj_name, path=ep.path, target_room=ctx.room.id,
-                      reach_path=ref.reach_path, reach_length=ref.reach_length,
-                      explore_path=ref.explore_path, explore_length=ref.explore_length,
-                      reference_coverage=ref.coverage, protocol=protocol.value,
-                      has_landmark=has_lm)
-        self.entries.append(DatasetEntry(instr_id=instr_id, instruction=text,
-                                         target=span.phrase, label="FOUND",
-                                         provenance=found_prov, **common))  # type: ignore[arg-type]
-        self.entries.append(DatasetEntry(instr_id=f"{instr_id}_nf", instruction=last.instruction,
-                                         target=normalize_candidate(last.candidate),
-                                         label="NOT_FOUND", provenance=nf_prov,
-                                         **common))  # type: ignore[arg-type]
+        protocol = RefProtocol.LOCALIZED if job.has_landmark else RefProtocol.COVERAGE
+
+        def entry(iid: str, text: str, target: str, label: str,
+                  prov: dict[str, Any]) -> DatasetEntry:
+            return DatasetEntry(
+                instr_id=iid, pair_id=instr_id, reverie_id=ep.id, split=self.split,
+                scan=ep.scan, start=ep.path[0], heading=ep.heading, instruction=text,
+                target=target, obj_id=ep.obj_id, obj_name=ctx.obj_name, label=label,
+                path=ep.path, target_room=ctx.room.id, reach_path=ref.reach_path,
+                reach_length=ref.reach_length, explore_path=ref.explore_path,
+                explore_length=ref.explore_length, reference_coverage=ref.coverage,
+                protocol=protocol.value, has_landmark=job.has_landmark, provenance=prov)
+
+        self.entries.append((job.order, entry(instr_id, job.text, job.span.phrase, "FOUND",
+                                              found_prov)))
+        self.entries.append((job.order, entry(f"{instr_id}_nf", last.instruction,
+                                              normalize_candidate(last.candidate), "NOT_FOUND",
+                                              nf_prov)))
         self.audit[instr_id] = {"room_viewpoints": list(ctx.room_vps),
                                 "region": ctx.room.region_name, "avoid_objects": list(ctx.avoid),
-                                "blacklisted": blacklist, "verifier_max_score": last.score,
-                                "attempts": len(attempts)}
+                                "blacklisted": job.blacklist, "verifier_max_score": last.score,
+                                "attempts": len(job.attempts)}
 
     # -- the split ------------------------------------------------------------------------
     def run(self, progress: Callable[[Sequence[ReverieEpisode]], Any] | None) -> SplitResult:
         episodes = self.world.reverie_episodes(self.split)
         source: list[tuple[str, str]] = []
-        n_instr = 0
+        jobs: list[_Job] = []
+        order = 0
         for ep in (progress(episodes) if progress else episodes):
             scan = self.world.scan(ep.scan)
             names = scan.object_names()
             source.extend((t, object_phrase(names.get(ep.obj_id, ""))) for t in ep.instructions)
-            n_instr += len(ep.instructions)
             ctx = _episode_context(scan, ep)
-            if not isinstance(ctx, _EpisodeContext):
-                rule, detail = ctx
-                for k in range(len(ep.instructions)):
-                    self.drop(f"{ep.id}_{k}", ep, rule, detail)
-                continue
             refs: dict[str, Reference | str] = {}
             for k, text in enumerate(ep.instructions):
-                self.instruction(scan, ep, ctx, k, text, refs)
-        counts = {"episodes": len(episodes), "instructions": n_instr,
+                if isinstance(ctx, _EpisodeContext):
+                    job = self.prepare_instruction(order, scan, ep, ctx, k, text, refs)
+                    if job is not None:
+                        jobs.append(job)
+                else:
+                    self.drop(order, f"{ep.id}_{k}", ep, *ctx)
+                order += 1
+        self.rewrite_and_verify(jobs)
+        for job in jobs:
+            self.finish(job)
+        counts = {"episodes": len(episodes), "instructions": order,
                   "landmark_calls": self.calls["landmark_calls"],
                   "rewriter_calls": self.calls["rewriter_calls"],
                   "verifier_calls": self.calls["verifier_calls"]}
-        return SplitResult(split=self.split, entries=tuple(self.entries),
-                           drops=tuple(self.drops), rejections=dict(self.rejections),
-                           counts=counts, source=tuple(source), audit_context=self.audit,
-                           usage=self.usage)
+        # Stable sorts by instruction order: a pair's FOUND stays before its NF.
+        entries = [e for _, e in sorted(self.entries, key=lambda oe: oe[0])]
+        drops = [d for _, d in sorted(self.drops, key=lambda od: od[0])]
+        return SplitResult(split=self.split, entries=tuple(entries), drops=tuple(drops),
+                           rejections=dict(self.rejections), counts=counts,
+                           source=tuple(source), audit_context=self.audit, usage=self.usage)
 
 
 def build_split(world: WorldLike, split: str, llm: CachedLLM, verifier: Verifier,

@@ -37,14 +37,13 @@ def make_llm(backend: str, model: str | None, cache_mode: str, cache_dir: str | 
     return CachedLLM(be, default_cache_dir(cache_dir), mode=cache_mode)  # type: ignore[arg-type]
 
 
-def make_verifier(name: str, world: Any, cache_dir: str | None, detector: str,
-                  seed: int) -> Verifier:
+def make_verifier(name: str, world: Any, cache_dir: str | None, detector: str) -> Verifier:
     """The verifier for ``--verifier``: the perception cache's detector or the annotations."""
     if name == "annotations":
         return AnnotationVerifier(world)
     from harness.dataset.verify import perception_verifier
 
-    return perception_verifier(world, cache_dir, detector, seed)
+    return perception_verifier(world, cache_dir, detector)
 
 
 def _splits(requested: Sequence[str], available: Sequence[str]) -> list[str]:
@@ -118,7 +117,7 @@ def build_dataset_command(splits: tuple[str, ...], out: str, source: str, root: 
     world = open_world(source, root, None, cache_dir)
     todo = _splits(splits, world.splits())
     llm = make_llm(llm_backend, llm_model, "replay" if llm_replay else llm_cache_mode, cache_dir)
-    ver = make_verifier(verifier, world, cache_dir, detector, seed)
+    ver = make_verifier(verifier, world, cache_dir, detector)
 
     progress: Callable[[str], Callable[[Sequence[Any]], Any]] | None = None
     if sys.stderr.isatty():

@@ -8,7 +8,7 @@ the threshold.
 
 Implementations:
 
-* ``PerceptionVerifier``: the project's perception cache (``cache.perception``), so labels not
+* ``PerceptionVerifier``: the project's perception cache (``cache.perception``); labels not
   yet cached are detected through the same precompute path and cached for later replays.
 * ``AnnotationVerifier``: an exact detector read from the world's own object annotations
   (REVERIE BBox files): a label scores 1.0 in a view where an annotated object of the same kind
@@ -42,7 +42,12 @@ DEFAULT_THRESHOLD = 0.7
 
 @runtime_checkable
 class Verifier(Protocol):
-    """Open-vocabulary detection over whole rooms."""
+    """Open-vocabulary detection over whole rooms.
+
+    An implementation may also define ``prepare(queries)``, called with every
+    ``(scan, viewpoints, label)`` of a round before that round's ``max_scores`` calls, to
+    detect new labels in one batch.
+    """
 
     def max_scores(self, scan: str, viewpoints: Sequence[str],
                    labels: Sequence[str]) -> dict[str, float]:
@@ -84,18 +89,23 @@ def verify_absent(verifier: Verifier, scan: str, viewpoints: Sequence[str], labe
 class ScriptedVerifier:
     """Fixed confidences per label (anywhere), ``default`` for every other label; for tests.
 
-    ``calls`` records every ``(scan, viewpoints, labels)`` asked.
+    ``calls`` records every ``(scan, viewpoints, labels)`` asked, ``prepared`` every batch
+    passed to ``prepare``.
     """
 
     def __init__(self, scores: Mapping[str, float] | None = None, default: float = 0.0) -> None:
         self.scores = dict(scores or {})
         self.default = float(default)
         self.calls: list[tuple[str, tuple[str, ...], tuple[str, ...]]] = []
+        self.prepared: list[list[tuple[str, tuple[str, ...], str]]] = []
 
     def max_scores(self, scan: str, viewpoints: Sequence[str],
                    labels: Sequence[str]) -> dict[str, float]:
         self.calls.append((scan, tuple(viewpoints), tuple(labels)))
         return {lb: float(self.scores.get(lb, self.default)) for lb in labels}
+
+    def prepare(self, queries: Sequence[tuple[str, Sequence[str], str]]) -> None:
+        self.prepared.append([(s, tuple(v), lb) for s, v, lb in queries])
 
     def describe(self) -> dict[str, Any]:
         return {"backend": "scripted"}
@@ -129,58 +139,116 @@ class AnnotationVerifier:
 
 
 class PerceptionVerifier:
-    """The perception cache's open-vocabulary detector behind the ``Verifier`` protocol.
+    """The perception cache's open-vocabulary detector (``cache.perception``) as a Verifier.
 
-    ``store`` is the perception cache's detection interface. It is called as
-    ``store.detect(scan, viewpoints, labels)`` and must return, per label, either a float (the
-    maximum confidence over every view of every viewpoint) or an iterable of per-view
-    detections with a ``score`` attribute or key; labels missing from the cache are detected and
-    cached by the store itself (the same precompute path replays use).
+    Scores are read from the cache (``PerceptionCache``): ``D(v, o')`` is the highest
+    confidence of the label over the 36 views of viewpoint ``v`` and the room's score is the
+    maximum over its viewpoints. Labels the cache does not hold yet for a scan are detected
+    through the precompute path (``cache.perception.precompute`` with the new labels as the
+    vocabulary, detections only), which stores them, so later replays and builds find them.
+    ``prepare`` does that for a whole round of candidates at once.
+
+    A viewpoint of a scan whose detections cover the label but that has no detection at all
+    (of any label) is absent from the lookup's index; it scores 0.0, since its shard was
+    computed over it (the catalogue's label set covers the label for the scan).
+
+    Args:
+        world: a ``harness.world.World`` (precompute reads its files).
+        cache_dir: cache root (``--cache-dir``), as for every cache of the project.
+        backend: perception backend name (``sim``, ``hf``); options: its factory options.
     """
 
-    def __init__(self, store: Any, description: Mapping[str, Any] | None = None) -> None:
-        self._store = store
-        self._description = dict(description or {})
+    def __init__(self, world: Any, cache_dir: str | None = None, backend: str = "sim",
+                 options: Mapping[str, Any] | None = None) -> None:
+        from cache.perception.backends.base import make_backend
+        from cache.perception.types import DETECTIONS
+
+        self.world = world
+        self.cache_dir = cache_dir
+        self.backend = backend
+        self.options = dict(options or {})
+        # One backend for every precompute run: its label embedder loads once.
+        self._backend = make_backend(backend, **self.options)
+        self._spec = self._backend.kind_spec(DETECTIONS)
+        self._cache: Any = None
+        self.precompute_runs = 0
+
+    def _open(self) -> Any:
+        if self._cache is None:
+            from cache.perception.lookup import PerceptionCache
+            from cache.perception.store import CATALOG_NAME, perception_dir
+            from cache.perception.types import DETECTIONS
+
+            if not (perception_dir(self.cache_dir) / CATALOG_NAME).exists():
+                return None
+            self._cache = PerceptionCache.open(self.cache_dir, backend=self.backend,
+                                               kinds=(DETECTIONS,), world=self.world)
+        return self._cache
+
+    def _covered(self, scan: str) -> set[str]:
+        from cache.perception.store import OK
+        from cache.perception.types import DETECTIONS
+
+        cache = self._open()
+        if cache is None:
+            return set()
+        out: set[str] = set()
+        for r in cache.records(scan):
+            if r.kind == DETECTIONS and r.status == OK:
+                out |= set(r.labels)
+        return out
+
+    def prepare(self, queries: Sequence[tuple[str, Sequence[str], str]]) -> None:
+        """Detect and cache, in one precompute run, every queried label a scan lacks."""
+        from cache.perception.precompute import PrecomputeConfig, precompute
+        from cache.perception.types import DETECTIONS
+        from cache.perception.vocab import canonical_label
+
+        need: dict[str, set[str]] = {}
+        covered: dict[str, set[str]] = {}
+        for scan, _, label in queries:
+            if scan not in covered:
+                covered[scan] = self._covered(scan)
+            lab = canonical_label(label)
+            if lab and lab not in covered[scan]:
+                need.setdefault(scan, set()).add(lab)
+        if not need:
+            return
+        labels = tuple(sorted(set().union(*need.values())))
+        precompute(self.world, self.cache_dir, PrecomputeConfig(
+            backend=self.backend, options=self.options, kinds=(DETECTIONS,),
+            scans=tuple(sorted(need)), vocabulary=labels, progress=False), backend=self._backend)
+        self.precompute_runs += 1
+        self._cache = None  # the catalogue is read once per open: reopen to see the new rows
 
     def max_scores(self, scan: str, viewpoints: Sequence[str],
                    labels: Sequence[str]) -> dict[str, float]:
-        raw = self._store.detect(scan, list(viewpoints), list(labels))
+        from cache.perception.errors import CacheMissError
+        from cache.perception.vocab import canonical_label
+
+        self.prepare([(scan, viewpoints, lb) for lb in labels])
+        cache = self._open()
+        covered = self._covered(scan)
         out: dict[str, float] = {}
         for lb in labels:
-            value = raw.get(lb, 0.0) if isinstance(raw, Mapping) else 0.0
-            if isinstance(value, int | float):
-                out[lb] = float(value)
-                continue
+            lab = canonical_label(lb)
             best = 0.0
-            for det in value or ():
-                score: Any = det.get("score") if isinstance(det, Mapping) else det.score
-                best = max(best, float(score))
+            for vp in viewpoints:
+                try:
+                    obs = cache.observation(scan, vp)
+                except CacheMissError as exc:
+                    if exc.missing == "viewpoint" and lab in covered:
+                        continue  # computed over, nothing detected there
+                    raise
+                best = max(best, obs.score(lab))
             out[lb] = best
         return out
 
     def describe(self) -> dict[str, Any]:
-        if self._description:
-            return dict(self._description)
-        describe = getattr(self._store, "describe", None)
-        return dict(describe()) if callable(describe) else {"backend": "perception"}
+        return {"backend": "perception", "detector": self.backend, "spec": self._spec}
 
 
 def perception_verifier(world: Any, cache_dir: str | None, detector: str = "sim",
-                        seed: int = 0) -> Verifier:
-    """The ``PerceptionVerifier`` over the project's perception cache for ``world``.
-
-    Raises ``HarnessError`` when the perception cache cannot be opened (use
-    ``--verifier annotations`` then).
-    """
-    from harness.errors import HarnessError
-
-    try:
-        import cache.perception as perception
-    except ImportError as exc:
-        raise HarnessError(f"the perception cache is not available ({exc}); "
-                           "use --verifier annotations") from None
-    opener = getattr(perception, "open_detector", None)
-    if opener is None:
-        raise HarnessError("cache.perception has no detector interface yet; "
-                           "use --verifier annotations")
-    return PerceptionVerifier(opener(world, cache_dir=cache_dir, backend=detector, seed=seed))
+                        options: Mapping[str, Any] | None = None) -> Verifier:
+    """The ``PerceptionVerifier`` over the project's perception cache for ``world``."""
+    return PerceptionVerifier(world, cache_dir, detector, options)
