@@ -367,3 +367,18 @@ def test_never_writes_a_half_dataset(tmp_path: Path, monkeypatch: pytest.MonkeyP
     with pytest.raises(OutputError):
         write_build(other, [res], {})
     assert (other / "notes.txt").read_text() == "keep"
+
+
+def test_each_round_is_verified_in_one_prepared_batch() -> None:
+    # Two instructions; round 0: both propose (mirror is detected for the first), round 1:
+    # only the first is still open.
+    world = FakeWorld({"S": _scan()}, [_episode(instructions=(INSTR, INSTR + " please"))])
+    ver = ScriptedVerifier({"mirror": 0.9})
+    stool_please = rw("the stool", "Go to the bedroom and sit on the stool please")
+    res = run(QueueLLM([MIRROR, stool_please, STOOL]), ver, world=world)
+    assert check_counts(res)["kept_pairs"] == 2
+    room = ("b1", "b2", "b3")
+    assert ver.prepared == [[("S", room, "mirror"), ("S", room, "stool")]]
+    # Round 1's stool was already scored in round 0: nothing new to prepare or detect.
+    assert [labels for _, _, labels in ver.calls] == [("mirror",), ("stool",)]
+    assert res.counts["verifier_calls"] == 2
