@@ -28,8 +28,19 @@ landmark classification (the LLM; decides the reference protocol)
     ``verifier_detected_target``  the verifier saw the new target in the room (never verified).
 
 A target the verifier detects is blacklisted: added to the avoid list of every later attempt.
-References are built before the rewriter is asked, so no LLM call is spent on an episode the
-coverage filter drops. Every attempt is recorded with its cause.
+Within an attempt the cheap checks run first (parse, avoid list, ``check_rewrite``), the
+verifier last. References are built before the rewriter is asked, so no LLM call is spent on
+an episode the coverage filter drops. Every attempt is recorded with its cause.
+
+Rewrite-and-verify runs in rounds over all instructions of a split: round ``i`` asks attempt
+``i`` of every instruction still open, then verifies that round's candidates together (one
+perception precompute per round for labels not yet cached). An instruction's attempts depend
+only on its own answers, so the result equals a one-by-one run; entries and drops are written
+in REVERIE file order.
+
+The temperature is 0 for attempt 0 and ``resample_temperature`` for resamples; the request
+seed is ``seed`` and the ``sample_index`` the attempt number, so every answer is a cache entry
+of its own and a replay-only rerun reproduces the build exactly.
 """
 
 from __future__ import annotations
