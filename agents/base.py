@@ -34,12 +34,15 @@ class AgentContext:
         agents may use it, since the reference is never exposed to a real agent.
     max_steps: the run's step budget.
     seed: the run seed; agents derive per-episode randomness from (seed, instr_id).
+    llm: opens the run's cached LLM (``cache.llm.CachedLLM``) on first call; agents record each
+        call's event and hand them over through an optional ``take_events()`` method.
     """
 
     scan: Callable[[str], Scan]
     reference: Callable[[Episode], Any]
     max_steps: int
     seed: int
+    llm: Callable[[], Any] | None = None
 
 
 AgentFactory = Callable[..., Agent]

@@ -159,9 +159,19 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--all-episodes", is_flag=True,
               help="Also replay episodes that fail the 0.85 reference-coverage filter.")
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
+@click.option("--llm-backend", envvar="HARNESS_LLM_BACKEND", default="mock", show_default=True,
+              help="LLM backend of LLM agents: mock, openai, hf.")
+@click.option("--llm-model", envvar="HARNESS_LLM_MODEL", default=None,
+              help="Model id (openai/mock) or model directory (hf).")
+@click.option("--llm-cache", "llm_replay_only", is_flag=True,
+              help="Replay-only: every LLM answer must come from the cache; a miss is an error "
+                   "that names the request.")
+@click.option("--llm-cache-mode", type=click.Choice(["off", "read-write", "replay"]),
+              default="read-write", show_default=True)
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str, agent_args: tuple[str, ...], split: str, max_steps: int | None,
-           seed: int, limit: int | None, all_episodes: bool, runs_dir: str) -> None:
+           seed: int, limit: int | None, all_episodes: bool, runs_dir: str, llm_backend: str,
+           llm_model: str | None, llm_replay_only: bool, llm_cache_mode: str) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode)."""
     from harness.env import DEFAULT_MAX_STEPS
     from harness.replay import ReplayConfig
@@ -180,8 +190,11 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     cfg = ReplayConfig(split=split, source=source, root=str(w.root.resolve()),
                        dataset=str(Path(dataset).resolve()) if dataset else None,
                        max_steps=max_steps or DEFAULT_MAX_STEPS, seed=seed,
-                       threshold=None if all_episodes else 0.85, limit=limit)
-    path = do_replay(w, cfg, agent_name, args, Path(runs_dir), progress=sys.stderr.isatty())
+                       threshold=None if all_episodes else 0.85, limit=limit,
+                       llm_backend=llm_backend, llm_model=llm_model)
+    path = do_replay(w, cfg, agent_name, args, Path(runs_dir), progress=sys.stderr.isatty(),
+                     llm_cache_mode="replay" if llm_replay_only else llm_cache_mode,
+                     cache_dir=cache_dir)
     click.echo(str(path))
 
 

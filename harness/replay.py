@@ -40,7 +40,8 @@ class ReplayConfig:
     split: dataset split. source, root: the world (root resolved to an absolute path).
     dataset: the VLN-NF dataset folder (resolved), None for ``<root>/vlnnf`` or REVERIE-only.
     max_steps: step budget per episode.
-    seed: run seed. threshold: minimum reference coverage of the replayed set (None = all
+    seed: run seed. llm_backend, llm_model: the LLM agents call (unused by oracle/random).
+    threshold: minimum reference coverage of the replayed set (None = all
     episodes). limit: replay only the first N episodes (None = all).
     """
 
@@ -52,6 +53,8 @@ class ReplayConfig:
     seed: int = 0
     threshold: float | None = DEFAULT_COVERAGE_THRESHOLD
     limit: int | None = None
+    llm_backend: str = "mock"
+    llm_model: str | None = None
 
 
 def select_episodes(world: World, config: ReplayConfig, refs: References) -> list[Episode]:
@@ -91,11 +94,26 @@ def run_episode(world: World, agent: Any, episode: Episode, max_steps: int) -> E
 
 
 def replay(world: World, config: ReplayConfig, agent_name: str, agent_args: dict[str, Any],
-           runs_dir: Path, progress: bool = True) -> Path:
-    """Run ``agent_name`` over the selected episodes; returns the run folder."""
+           runs_dir: Path, progress: bool = True, llm_cache_mode: str = "read-write",
+           cache_dir: str | None = None) -> Path:
+    """Run ``agent_name`` over the selected episodes; returns the run folder.
+
+    ``llm_cache_mode`` (``replay`` for ``--llm-cache``) and ``cache_dir`` say where answers
+    come from, not what they are, so they stay out of the config hash.
+    """
     refs = References(world)
+    opened: list[Any] = []
+
+    def llm() -> Any:
+        if not opened:
+            from cache.llm import open_llm
+
+            opened.append(open_llm(config.llm_backend, config.llm_model, llm_cache_mode,
+                                   cache_dir))
+        return opened[0]
+
     context = AgentContext(scan=world.scan, reference=refs, max_steps=config.max_steps,
-                           seed=config.seed)
+                           seed=config.seed, llm=llm)
     agent = make_agent(agent_name, context, **agent_args)
     episodes = select_episodes(world, config, refs)
     if not episodes:
@@ -105,7 +123,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str, agent_args: dict
     cfg = asdict(config)
     chash = config_hash(agent_name, agent_args, cfg)
     run_id = f"{agent_name}-{config.split}-{chash[:10]}"
-    cache_stats: dict[str, int] = {}
+    cache_stats: dict[str, Any] = {"llm_cache_mode": llm_cache_mode}
     for r in records:
         for e in json.loads(r.events):
             key = str(e.get("cache", "none"))

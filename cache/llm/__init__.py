@@ -28,6 +28,7 @@ from cache.llm.cache import (
     default_cache_dir,
     export_cache,
     import_cache,
+    open_llm,
 )
 from cache.llm.errors import (
     CacheImportError,
@@ -57,7 +58,7 @@ __all__ = [
     "CACHE_MODES", "PRICES",
     "CacheImportError", "CacheMissError", "CacheMode", "CacheStats", "CacheStatus", "CachedLLM",
     "HFBackend", "ImagePart", "ImportStats", "LLMBackend", "LLMBackendError", "LLMCallError",
-    "LLMError", "LLMEvent", "LLMRefusalError", "LLMRequest", "LLMResponse", "LLMResult",
+    "LLMError", "LLMEvent", "open_llm", "LLMRefusalError", "LLMRequest", "LLMResponse", "LLMResult",
     "Message", "ModelPrice", "OpenAIBackend", "Part", "TextPart", "UnknownBackendError", "Usage",
     "backend", "backend_names", "cache_stats", "canonical_json", "clear_cache", "cost_usd",
     "create_backend", "default_cache_dir", "export_cache", "import_cache", "key_parts",

@@ -188,6 +188,24 @@ class CachedLLM:
         self.close()
 
 
+def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "read-write",
+             cache_root_dir: str | Path | None = None) -> CachedLLM:
+    """The cached LLM every command opens from its options (``--llm-backend``, ``--llm-model``,
+    ``--llm-cache-mode`` / ``--llm-cache``, ``--cache-dir``). For ``hf`` the model is the model
+    directory; for the others it is the model id (default: the backend's own)."""
+    from cache.llm.backends import create_backend
+
+    if mode not in CACHE_MODES:
+        raise ValueError(f"unknown LLM cache mode {mode!r}; expected one of {CACHE_MODES}")
+    if backend == "hf":
+        if not model:
+            raise ValueError("the hf backend needs a model directory (--llm-model)")
+        be = create_backend("hf", path=model)
+    else:
+        be = create_backend(backend, **({"model": model} if model else {}))
+    return CachedLLM(be, default_cache_dir(cache_root_dir), mode=mode)  # type: ignore[arg-type]
+
+
 def _with_status(response: LLMResponse, status: CacheStatus) -> LLMResponse:
     return LLMResponse(text=response.text, prompt_tokens=response.prompt_tokens,
                        completion_tokens=response.completion_tokens,
