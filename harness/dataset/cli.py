@@ -23,18 +23,14 @@ VERIFIERS = ("perception", "annotations")
 
 
 def make_llm(backend: str, model: str | None, cache_mode: str, cache_dir: str | None) -> Any:
-    """A ``CachedLLM`` for the options (``hf``: ``model`` is the model directory)."""
-    from cache.llm import CachedLLM, create_backend, default_cache_dir
+    """A ``CachedLLM`` for the options, opened as every command opens it
+    (``cache.llm.open_llm``; ``hf``: ``model`` is the model directory)."""
+    from cache.llm import open_llm
 
-    if backend == "hf":
-        if not model:
-            raise click.UsageError("--llm-backend hf needs --llm-model <model directory>")
-        be = create_backend("hf", path=model)
-    elif model:
-        be = create_backend(backend, model=model)
-    else:
-        be = create_backend(backend)
-    return CachedLLM(be, default_cache_dir(cache_dir), mode=cache_mode)  # type: ignore[arg-type]
+    try:
+        return open_llm(backend, model, cache_mode, cache_dir)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
 
 
 def make_verifier(name: str, world: Any, cache_dir: str | None, detector: str) -> Verifier:
