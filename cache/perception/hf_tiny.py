@@ -59,7 +59,7 @@ def build_tiny_models(out: Path | str, seed: int = 0, extra_words: tuple[str, ..
     gcfg = GroundingDinoConfig(backbone_config=swin, text_config=bert, d_model=32,
                                encoder_layers=1, decoder_layers=2, encoder_ffn_dim=32,
                                decoder_ffn_dim=32, encoder_attention_heads=2,
-                               decoder_attention_heads=2, num_queries=20, num_feature_levels=4,
+                               decoder_attention_heads=2, num_queries=6, num_feature_levels=4,
                                encoder_n_points=2, decoder_n_points=2, max_text_len=32)
     GroundingDinoForObjectDetection(gcfg).save_pretrained(paths["detector"])
     GroundingDinoProcessor(image_processor=GroundingDinoImageProcessorPil(

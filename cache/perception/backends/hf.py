@@ -177,10 +177,12 @@ class HfBackend:
         cls = {"captioner": AutoModelForImageTextToText,
                "detector": AutoModelForZeroShotObjectDetection,
                "segmenter": AutoModelForMaskGeneration}[role]
-        src, _ = self.resolved[role]
+        src, rev = self.resolved[role]
+        local = not rev.startswith("hub:")  # a local folder: never ask the Hub about it
         try:
-            proc = AutoProcessor.from_pretrained(src)
-            model = cls.from_pretrained(src, dtype=torch.float32).eval().to(self.device)
+            proc = AutoProcessor.from_pretrained(src, local_files_only=local)
+            model = cls.from_pretrained(src, dtype=torch.float32, local_files_only=local)
+            model = model.eval().to(self.device)
         except (OSError, ValueError, KeyError) as e:
             raise ModelLoadError(f"{role} model {self.roles[role]!r} could not be loaded "
                                  f"({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
@@ -345,28 +347,44 @@ class HfBackend:
             out.append(row)
         return out
 
-    def _segment(self, pil: list[Any], boxes: list[list[tuple[tuple[float, float, float, float],
-                                                            float]]]) -> list[np.ndarray]:
-        """Union of SAM's masks of each view's boxes, at the image size."""
+    def _segment(self, pil: list[Any], prompts: list[list[list[tuple[tuple[float, float, float,
+                                                                        float], float]]]]
+                 ) -> list[list[np.ndarray]]:
+        """For each prompt's per-view boxes, the union of SAM's masks of each view's boxes at
+        the image size. One image-encoder pass per batch of views serves every prompt; the
+        boxes of a batch are padded to one count (padding masks are dropped)."""
         import torch
 
         proc, model = self._load("segmenter")
-        out: list[np.ndarray] = []
-        for v, im in enumerate(pil):
-            m = np.zeros((self.height, self.width), dtype=bool)
-            if boxes[v]:
-                sx, sy = self.width / VIEW_WIDTH, self.height / VIEW_HEIGHT
-                xyxy = [[b[0] * sx, b[1] * sy, (b[0] + b[2]) * sx, (b[1] + b[3]) * sy]
-                        for b, _ in boxes[v]]
-                enc = proc(images=[im], input_boxes=[xyxy], return_tensors="pt")
+        sx, sy = self.width / VIEW_WIDTH, self.height / VIEW_HEIGHT
+        out: list[list[np.ndarray]] = [[] for _ in prompts]
+        for b in self._batches(len(pil)):
+            images = [pil[i] for i in b]
+            emb = None
+            for p, boxes in enumerate(prompts):
+                nmax = max(len(boxes[i]) for i in b)
+                if nmax == 0:
+                    out[p] += [np.zeros((self.height, self.width), bool) for _ in b]
+                    continue
+                padded = []
+                for i in b:
+                    xyxy = [[x * sx, y * sy, (x + w) * sx, (y + h) * sy]
+                            for (x, y, w, h), _ in boxes[i]]
+                    xyxy = xyxy or [[0.0, 0.0, float(self.width), float(self.height)]]
+                    padded.append(xyxy + [xyxy[0]] * (nmax - len(xyxy)))
+                enc = proc(images=images, input_boxes=padded, return_tensors="pt")
                 with torch.no_grad():
-                    emb = model.get_image_embeddings(enc["pixel_values"].to(self.device))
-                    res = model(image_embeddings=emb, input_boxes=enc["input_boxes"].to(
-                        self.device), multimask_output=False)
+                    if emb is None:
+                        emb = model.get_image_embeddings(enc["pixel_values"].to(self.device))
+                    res = model(image_embeddings=emb,
+                                input_boxes=enc["input_boxes"].to(self.device),
+                                multimask_output=False)
                 masks = proc.image_processor.post_process_masks(
-                    res.pred_masks.cpu(), enc["original_sizes"], enc["reshaped_input_sizes"])[0]
-                m = np.asarray(masks.numpy()).reshape(-1, self.height, self.width).any(axis=0)
-            out.append(m)
+                    res.pred_masks.cpu(), enc["original_sizes"], enc["reshaped_input_sizes"])
+                for j, i in enumerate(b):
+                    m = np.asarray(masks[j].numpy()).reshape(-1, self.height, self.width)
+                    out[p].append(m[:len(boxes[i])].any(axis=0) if boxes[i]
+                                  else np.zeros((self.height, self.width), bool))
         return out
 
     def _masks(self, pil: list[Any]) -> list[ViewMasks]:
@@ -374,8 +392,7 @@ class HfBackend:
                                          self.th["floor_text"])
         door_boxes = self._phrase_boxes(pil, self.prompts["door_frame"], self.th["door_box"],
                                         self.th["door_text"])
-        floor = self._segment(pil, floor_boxes)
-        door = self._segment(pil, door_boxes)
+        floor, door = self._segment(pil, [floor_boxes, door_boxes])
         return [ViewMasks(v, self.height, self.width, tuple(rle.encode(floor[v])),
                           tuple(rle.encode(door[v])), tuple(b for b, _ in door_boxes[v]),
                           tuple(s for _, s in door_boxes[v])) for v in range(len(pil))]
