@@ -281,9 +281,11 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
 
 def _register_stage_commands() -> None:
     """Commands owned by later stages, each defined beside the code it drives."""
+    from cache.llm.cli import llm_group
     from harness.dataset.cli import build_dataset_command
 
     main.add_command(build_dataset_command)
+    main.add_command(llm_group)
 
 
 _register_stage_commands()

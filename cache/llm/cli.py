@@ -1,0 +1,57 @@
+"""``harness llm``: inspect, export, import and clear the LLM answer cache.
+
+Export/import move a cache as one Parquet file, so one user's paid run replays for another
+(``harness replay --llm-cache`` then needs no network and no key).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cache.llm.cache import cache_stats, clear_cache, default_cache_dir, export_cache, import_cache
+
+_cache_dir = click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+                          help="Root of every cache of the project (LLM answers in <root>/llm).")
+
+
+@click.group("llm")
+def llm_group() -> None:
+    """The LLM answer cache (diskcache under <cache dir>/llm)."""
+
+
+@llm_group.command("info")
+@_cache_dir
+def llm_info(cache_dir: str | None) -> None:
+    """Where the LLM cache is, how many answers it holds and its size."""
+    s = cache_stats(default_cache_dir(cache_dir))
+    click.echo(f"{s.directory}: {s.entries} answers, {s.volume_bytes / 1e6:.2f} MB")
+
+
+@llm_group.command("export")
+@click.argument("out", type=click.Path(dir_okay=False))
+@_cache_dir
+def llm_export(out: str, cache_dir: str | None) -> None:
+    """Write every cached answer to one Parquet file OUT."""
+    n = export_cache(Path(out), default_cache_dir(cache_dir))
+    click.echo(f"{out}: {n} answers")
+
+
+@llm_group.command("import")
+@click.argument("src", type=click.Path(dir_okay=False, exists=True))
+@click.option("--overwrite", is_flag=True, help="Replace answers already cached under a key.")
+@_cache_dir
+def llm_import(src: str, overwrite: bool, cache_dir: str | None) -> None:
+    """Add the answers of a Parquet export SRC (rows whose key does not match are refused)."""
+    s = import_cache(Path(src), default_cache_dir(cache_dir), overwrite=overwrite)
+    click.echo(f"added {s.added}, replaced {s.replaced}, kept {s.skipped}")
+
+
+@llm_group.command("clear")
+@_cache_dir
+@click.confirmation_option(prompt="Delete every cached LLM answer?")
+def llm_clear(cache_dir: str | None) -> None:
+    """Delete every cached answer."""
+    n = clear_cache(default_cache_dir(cache_dir))
+    click.echo(f"deleted {n} answers")
