@@ -93,10 +93,9 @@ def test_mask_of_the_wrong_size_is_an_error() -> None:
 
 
 def _errors(world, scan, noisy: bool):  # type: ignore[no-untyped-def]
-    from fixtures.render import true_clearance
-
     from cache.perception.backends.sim import SimBackend, SimErrorModel
     from cache.perception.inputs import open_context
+    from fixtures.render import true_clearance
 
     ctx = open_context(world, scan, W, H)
     exact = SimBackend(errors=SimErrorModel(mask_noise=False), similarity="fallback")

@@ -69,7 +69,7 @@ def test_detections_come_from_visible_objects(tmp_path_factory) -> None:  # type
                 s = seen[d.obj_id]
                 assert d.view in s.views  # only where the annotations say it is visible
         for oid, s in seen.items():
-            for v, (x, y, w, h) in zip(s.views, s.boxes, strict=True):
+            for v, (_x, _y, w, h) in zip(s.views, s.boxes, strict=True):
                 if w * h >= 0.03 * 640 * 480:  # big boxes: size term >= 0.88
                     total += 1
                     own = canonical_label(s.name)

@@ -112,19 +112,19 @@ def free_rays(start: np.ndarray, targets: Sequence[np.ndarray], cameras: Sequenc
             hit |= (U >= bx) & (U < bx + bw) & (V >= by) & (V < by + bh)
         in_door[sel] = hit
 
-    seen = seen.reshape(len(dirs), n)
-    floor_ok = floor_ok.reshape(len(dirs), n)
-    in_door = in_door.reshape(len(dirs), n)
+    seen2 = seen.reshape(len(dirs), n)
+    floor2 = floor_ok.reshape(len(dirs), n)
+    door2 = in_door.reshape(len(dirs), n)
     view = best_view.reshape(len(dirs), n)
     out: list[FreeRay] = []
     for r in range(len(dirs)):
         if not dv[r].any():
             out.append(FreeRay(0.0, 0, STOP_UNSEEN, -1))
             continue
-        s = seen[r]
+        s = seen2[r]
         first_seen = int(np.argmax(s)) if s.any() else n
         blind = np.arange(n) < first_seen
-        valid = blind | (s & floor_ok[r] & ~in_door[r])
+        valid = blind | (s & floor2[r] & ~door2[r])
         bad = np.flatnonzero(~valid)
         if bad.size == 0:
             out.append(FreeRay(round(n * config.step, 6), n, STOP_MAX, -1))
@@ -132,7 +132,7 @@ def free_rays(start: np.ndarray, targets: Sequence[np.ndarray], cameras: Sequenc
         j = int(bad[0])
         if not s[j]:
             stop = STOP_UNSEEN
-        elif in_door[r, j]:
+        elif door2[r, j]:
             stop = STOP_DOOR
         else:
             stop = STOP_FLOOR

@@ -52,8 +52,9 @@ def build_tiny_models(out: Path | str, seed: int = 0, extra_words: tuple[str, ..
     torch.manual_seed(seed)
     paths = {"captioner": out / "blip", "detector": out / "grounding-dino", "segmenter": out / "sam"}
 
+    swin_kw: dict = {"out_features": ["stage2", "stage3", "stage4"]}
     swin = SwinConfig(image_size=224, embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 1, 1, 1],
-                      window_size=7, out_features=["stage2", "stage3", "stage4"])
+                      window_size=7, **swin_kw)
     bert = BertConfig(vocab_size=len(vocab), hidden_size=32, num_hidden_layers=1,
                       num_attention_heads=2, intermediate_size=64, max_position_embeddings=64)
     gcfg = GroundingDinoConfig(backbone_config=swin, text_config=bert, d_model=32,

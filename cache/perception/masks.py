@@ -18,7 +18,7 @@ from cache.perception.types import VIEW_HEIGHT, VIEW_WIDTH, Box
 
 def walkable_mask(render: object, walkable_ids: np.ndarray) -> np.ndarray:
     """Floor pixels plus pixels of floor-covering objects."""
-    floor = np.asarray(render.floor_mask, dtype=bool)  # type: ignore[attr-defined]
+    floor: np.ndarray = np.array(render.floor_mask, dtype=np.bool_)  # type: ignore[attr-defined]
     if walkable_ids.size:
         floor = floor | np.isin(render.object_id, walkable_ids)  # type: ignore[attr-defined]
     return floor
@@ -39,7 +39,7 @@ def _box_edge_points(lo: np.ndarray, hi: np.ndarray, samples: int = 17) -> np.nd
 def door_boxes(render: object, geometry: object, min_pixels: int = 1) -> list[tuple[str, Box]]:
     """(door id, box) for every door with at least ``min_pixels`` frame pixels in the view;
     boxes in 640x480 view pixels."""
-    dm = np.asarray(render.door_frame_mask, dtype=bool)  # type: ignore[attr-defined]
+    dm = np.array(render.door_frame_mask, dtype=np.bool_)  # type: ignore[attr-defined]
     if not dm.any():
         return []
     cam = render.camera  # type: ignore[attr-defined]

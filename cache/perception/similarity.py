@@ -17,6 +17,7 @@ import io
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,8 +41,8 @@ class LabelEmbedder:
         self._dir = _minilm_dir() if prefer_minilm else None
         self._cache: dict[str, np.ndarray] = {}
         self.store_dir = store_dir
-        self._model = None
-        self._tok = None
+        self._model: Any = None
+        self._tok: Any = None
         if self._dir is not None:
             self.model_id = "sentence-transformers/all-MiniLM-L6-v2"
             weights = self._dir / "model.safetensors"

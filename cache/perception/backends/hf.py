@@ -383,7 +383,8 @@ class HfBackend:
                     res.pred_masks.cpu(), enc["original_sizes"], enc["reshaped_input_sizes"])
                 for j, i in enumerate(b):
                     m = np.asarray(masks[j].numpy()).reshape(-1, self.height, self.width)
-                    out[p].append(m[:len(boxes[i])].any(axis=0) if boxes[i]
+                    union = np.asarray(m[:len(boxes[i])].any(axis=0), dtype=bool)
+                    out[p].append(union if boxes[i]
                                   else np.zeros((self.height, self.width), bool))
         return out
 

@@ -294,11 +294,11 @@ class SimBackend:
         for v, j in zip(*np.nonzero(fire), strict=True):
             k = k_vl[v, j]
             u = [float(noise.uniform(noise.mix(k, 10 + i))) for i in range(5)]
-            score = round(em.min_score + (em.fp_max_score - em.min_score) * u[0], 4)
+            fp_score = round(em.min_score + (em.fp_max_score - em.min_score) * u[0], 4)
             w, h = 40 + 160 * u[1], 40 + 160 * u[2]
             x = min(max(0.0, u[3] * VIEW_WIDTH - w / 2), VIEW_WIDTH - w)
             y = min(max(0.0, u[4] * VIEW_HEIGHT - h / 2), VIEW_HEIGHT - h)
-            out.append(Detection(int(v), labels[j], score,
+            out.append(Detection(int(v), labels[j], fp_score,
                                  (round(x, 1), round(y, 1), round(w, 1), round(h, 1)), None))
         return out
 

@@ -1,0 +1,96 @@
+"""``harness cache info|path|clear`` and ``harness precompute``, standalone through CliRunner,
+on the fixture world and on the real REVERIE data (where masks and FREE are unavailable)."""
+
+from __future__ import annotations
+
+import json
+
+from click.testing import CliRunner
+from test_perception_support import fixture_world, real_world, smallest_scans
+
+from cache.perception import PerceptionCache, UnavailableError
+from cache.perception.cli import cache_group, precompute_command
+
+
+def _run(cmd, args):  # type: ignore[no-untyped-def]
+    r = CliRunner().invoke(cmd, [str(a) for a in args], catch_exceptions=False)
+    return r
+
+
+def test_precompute_info_clear_on_the_fixture_world(tmp_path, tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
+    world = fixture_world(tmp_path_factory)
+    scan = smallest_scans(world, 1)[0]
+    args = ["--root", world.root, "--cache-dir", tmp_path, "--scans", scan, "--image-size",
+            "32x24", "--similarity", "fallback", "--kinds", "captions,detections",
+            "--labels", "spaceship"]
+    r = _run(precompute_command, args)
+    assert r.exit_code == 0, r.output
+    assert "2 shard(s) computed" in r.output
+    r = _run(precompute_command, args)
+    assert "0 shard(s) computed, 2 already there and valid" in r.output
+    info = _run(cache_group, ["info", "--cache-dir", tmp_path])
+    assert info.exit_code == 0
+    assert "backend sim: 1 scan(s)" in info.output and "captions" in info.output
+    assert "trigram-hash-384" in info.output and "FALLBACK" in info.output
+    assert "views/s" in info.output
+    js = json.loads(_run(cache_group, ["info", "--cache-dir", tmp_path, "--json"]).output)
+    assert js["backends"][0]["backend"] == "sim"
+    assert _run(cache_group, ["path", "--cache-dir", tmp_path]).output.strip() == str(tmp_path)
+    assert _run(cache_group, ["path", "perception", "--cache-dir", tmp_path]).output.strip() \
+        == str(tmp_path / "perception")
+    r = _run(cache_group, ["clear", "--cache-dir", tmp_path, "--kind", "captions", "--yes"])
+    assert "removed 1 shard(s)" in r.output
+    assert "captions" not in _run(cache_group, ["info", "--cache-dir", tmp_path]).output
+    r = _run(cache_group, ["clear", "--cache-dir", tmp_path, "--yes"])
+    assert "empty" in _run(cache_group, ["info", "--cache-dir", tmp_path]).output
+
+
+def test_bad_options_are_clear_errors(tmp_path, tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
+    world = fixture_world(tmp_path_factory)
+    base = ["--root", world.root, "--cache-dir", tmp_path]
+    r = CliRunner().invoke(precompute_command, [str(a) for a in base] + ["--kinds", "nope"])
+    assert r.exit_code != 0 and "unknown kind" in r.output
+    r = CliRunner().invoke(precompute_command, [str(a) for a in base] + ["--image-size", "64"])
+    assert r.exit_code != 0 and "WIDTHxHEIGHT" in r.output
+    r = CliRunner().invoke(precompute_command, [str(a) for a in base] + [
+        "--backend", "hf", "--captioner", str(tmp_path / "missing-blip")])
+    assert r.exit_code == 1 and "missing-blip does not exist" in r.output
+    r = CliRunner().invoke(precompute_command, [str(a) for a in base] + ["--scans", "NOSUCHSCAN"])
+    assert r.exit_code == 1 and "NOSUCHSCAN" in r.output
+
+
+def test_precompute_on_real_reverie_data(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    world = real_world()
+    scan = min(world.scan_ids, key=lambda s: (world.scan(s).graph.number_of_nodes(), s))
+    r = _run(precompute_command, ["--source", "reverie", "--root", world.root, "--cache-dir",
+                                  tmp_path, "--scans", scan, "--similarity", "fallback"])
+    assert r.exit_code == 0, r.output
+    assert "3 shard(s) computed" in r.output and "2 unavailable" in r.output
+    info = _run(cache_group, ["info", "--cache-dir", tmp_path]).output
+    lines = {ln.split()[0]: ln for ln in info.splitlines() if ln.startswith("  ")
+             and not ln.startswith("   ") and
+             ln.split() and ln.split()[0] in ("masks", "free", "captions")}
+    assert "UNAVAILABLE" in lines["free"] and "no depth" in lines["free"]
+    assert "UNAVAILABLE" in lines["masks"] and "UNAVAILABLE" not in lines["captions"]
+    pc = PerceptionCache.open(tmp_path, world=world)
+    s = world.scan(scan)
+    with_objects = [v for v in sorted(s.graph.nodes) if s.sightings.get(v)]
+    assert with_objects
+    vp = with_objects[0]
+    obs = pc.observation(scan, vp)
+    assert obs.masks is None and obs.free is None and "free" in obs.unavailable
+    try:
+        obs.clearance(next(iter(s.graph.neighbors(vp))))
+    except UnavailableError as e:
+        assert "no depth" in str(e) and scan in str(e)
+    else:
+        raise AssertionError("FREE on real data must be unavailable, not invented")
+    # detections derive from the BBox visibility files: only where an object is annotated
+    for d in obs.detections:
+        if d.obj_id is not None:
+            assert d.view in s.sightings[vp][d.obj_id].views
+    names = {o.name.replace("#", " ") for o in s.sightings[vp].values()}
+    assert any(any(n in c for n in names) for c in obs.captions)
+    r = CliRunner().invoke(precompute_command, ["--source", "reverie", "--root", str(world.root),
+                                                "--cache-dir", str(tmp_path), "--backend", "hf"])
+    assert r.exit_code != 0 and "needs images" in r.output
