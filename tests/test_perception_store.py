@@ -7,7 +7,7 @@ import pyarrow as pa
 import pytest
 
 from cache.perception import noise, rle, schema
-from cache.perception.errors import CorruptShardError
+from cache.perception.errors import CatalogError, CorruptShardError
 from cache.perception.store import (
     ALL_PART,
     Catalog,
@@ -107,3 +107,10 @@ def test_catalogue_upsert_delete_roundtrip(tmp_path) -> None:  # type: ignore[no
     assert len(got) == 1 and got[0].rows == 4 and got[0].labels == ("a", "b")
     cat.apply(deletes=[("sim", DETECTIONS, "S", "p")])
     assert cat.records() == []
+
+
+def test_unreadable_catalogue_is_a_clear_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    bad = tmp_path / "catalog.duckdb"
+    bad.write_bytes(b"this is not a duckdb file" * 100)
+    with pytest.raises(CatalogError, match="unreadable catalogue"):
+        Catalog(bad).records()

@@ -315,8 +315,11 @@ class Catalog:
                 return con
             except CatalogError:
                 raise
-            except duckdb.IOException as e:  # locked by another process: wait and retry
-                last = e
+            except duckdb.IOException as e:
+                if "lock" not in str(e).lower():
+                    raise CatalogError(f"{self.path}: unreadable catalogue ({e}); clear it with "
+                                       "`harness cache clear`") from None
+                last = e  # held by another process (a precompute writing): wait and retry
                 time.sleep(min(0.05 * (attempt + 1), 0.5))
             except duckdb.Error as e:
                 raise CatalogError(f"{self.path}: unreadable catalogue ({e}); clear it with "
