@@ -183,23 +183,34 @@ def _precompute_cmd(root: Path, cache: Path, scans: list[str], workers: int) -> 
             "--similarity", "fallback", "--workers", str(workers), "--no-progress"]
 
 
-def test_sigkill_mid_run_then_rerun_equals_uninterrupted(tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):  # type: ignore[no-untyped-def]
     world = fixture_world(tmp_path_factory)
-    scans = smallest_scans(world, 2)
+    scans = smallest_scans(world, 3)  # two workers, three scans: one is always still pending
     ref = tmp_path_factory.mktemp("uninterrupted")
+    t0 = time.monotonic()
     precompute(world, ref, _cfg(scans))
-    expected = _hashes(ref)
-    assert len(expected) == 10
+    return world, scans, _hashes(ref), time.monotonic() - t0
 
-    cache = tmp_path_factory.mktemp("killed")
+
+@pytest.mark.parametrize("workers,trigger", [(2, "first-file"), (1, "timer")])
+def test_sigkill_mid_run_then_rerun_equals_uninterrupted(tmp_path_factory, uninterrupted,
+                                                         workers, trigger) -> None:  # type: ignore[no-untyped-def]
+    world, scans, expected, seconds = uninterrupted
+    assert len(expected) == 15
+    cache = tmp_path_factory.mktemp(f"killed-{trigger}")
     data = perception_dir(cache) / "data"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen(_precompute_cmd(world.root, cache, scans, 2), cwd=REPO, env=env,
-                            start_new_session=True, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(_precompute_cmd(world.root, cache, scans, workers), cwd=REPO,
+                            env=env, start_new_session=True, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 60
+    t0 = time.monotonic()
+    deadline = t0 + 60
     while time.monotonic() < deadline and proc.poll() is None:
-        if data.is_dir() and any(data.rglob("*.parquet*")):  # first shard (or its temp file)
+        if trigger == "first-file":  # the first shard (or its temporary file) appears
+            if data.is_dir() and any(data.rglob("*.parquet*")):
+                break
+        elif data.is_dir() and time.monotonic() - t0 > 0.5 * seconds:  # mid-run, anywhere
             break
         time.sleep(0.01)
     assert proc.poll() is None, "precompute finished before it could be killed"
@@ -209,8 +220,8 @@ def test_sigkill_mid_run_then_rerun_equals_uninterrupted(tmp_path_factory) -> No
     assert partial < expected  # something may be done, not everything
     rep = precompute(world, cache, _cfg(scans))
     assert _hashes(cache) == expected
-    assert rep.computed == 10 - len(partial)
+    assert rep.computed == 15 - len(partial)
     # nothing duplicated: one row per key, and no file beyond those the catalogue lists
     info = cache_info(cache)
     assert not info.orphans and not info.temporary
-    assert sum(k.parts for b in info.backends for k in b.kinds) == 10
+    assert sum(k.parts for b in info.backends for k in b.kinds) == 15
