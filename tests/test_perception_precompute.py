@@ -225,3 +225,15 @@ def test_sigkill_mid_run_then_rerun_equals_uninterrupted(tmp_path_factory, unint
     info = cache_info(cache)
     assert not info.orphans and not info.temporary
     assert sum(k.parts for b in info.backends for k in b.kinds) == 15
+
+
+def test_sql_views_over_catalogued_shards(filled) -> None:  # type: ignore[no-untyped-def]
+    from cache.perception import sql_views
+
+    world, scan, cache, _ = filled
+    con = sql_views(cache)
+    n = world.scan(scan).graph.number_of_nodes()
+    assert con.sql("SELECT count(*) FROM captions").fetchone() == (36 * n,)
+    got = con.sql("SELECT DISTINCT backend, kind, scan FROM free").fetchall()
+    assert got == [("sim", "free", scan)]
+    assert con.sql("SELECT count(*) FROM shards WHERE kind = 'detections'").fetchone()[0] >= 1

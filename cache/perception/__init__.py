@@ -30,7 +30,7 @@ from cache.perception.free import FreeConfig, free_rays
 from cache.perception.info import CacheInfo, cache_info, format_info
 from cache.perception.lookup import PerceptionCache
 from cache.perception.precompute import PrecomputeConfig, PrecomputeReport, precompute
-from cache.perception.store import Catalog, ShardRecord, perception_dir
+from cache.perception.store import Catalog, ShardRecord, perception_dir, sql_views
 from cache.perception.types import (
     CAPTIONS,
     DETECTIONS,
@@ -52,5 +52,5 @@ __all__ = [
     "PerceptionError", "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport",
     "ShardRecord", "UnavailableError", "ViewMasks", "ViewpointOutput", "ViewpointPerception",
     "backend_names", "cache_info", "canonical_label", "format_info", "free_rays", "make_backend",
-    "perception_dir", "precompute", "register_backend", "world_vocabulary",
+    "perception_dir", "precompute", "register_backend", "sql_views", "world_vocabulary",
 ]

@@ -438,3 +438,29 @@ class Catalog:
 def files_on_disk(pdir: Path) -> list[Path]:
     d = pdir / DATA_DIR
     return sorted(p for p in d.rglob("*") if p.is_file()) if d.is_dir() else []
+
+
+def sql_views(cache_dir: str | Path | None = None, backend: str | None = None):  # type: ignore[no-untyped-def]
+    """An in-memory DuckDB connection with one view per kind (``captions``, ``detections``,
+    ``masks``, ``free``, ``features``) over the catalogued shards only (hive columns
+    ``backend``, ``kind``, ``scan`` included), plus ``shards`` (the catalogue rows), for
+    analysis: ``sql_views().sql("SELECT label, count(*) FROM detections GROUP BY 1")``.
+    Files are not re-hashed here; use the lookup (or ``cache info --verify``) for that."""
+    import duckdb
+
+    pdir = perception_dir(cache_dir)
+    recs = [r for r in Catalog(pdir / CATALOG_NAME).records(backend=backend) if r.status == OK]
+    con = duckdb.connect()
+    for kind in SCHEMAS:
+        files = [str(pdir / r.path).replace("'", "''") for r in recs if r.kind == kind]
+        if files:
+            listing = ", ".join(f"'{f}'" for f in files)
+            con.execute(f"CREATE VIEW {kind} AS SELECT * FROM read_parquet([{listing}], "
+                        "hive_partitioning = true)")
+    rows = [(r.backend, r.kind, r.scan, r.part, r.rows, r.bytes, r.sha256, r.spec_hash)
+            for r in recs]
+    con.execute("CREATE TABLE shards (backend VARCHAR, kind VARCHAR, scan VARCHAR, part VARCHAR, "
+                "rows BIGINT, bytes BIGINT, sha256 VARCHAR, spec_hash VARCHAR)")
+    if rows:
+        con.executemany("INSERT INTO shards VALUES (?, ?, ?, ?, ?, ?, ?, ?)", rows)
+    return con
