@@ -233,7 +233,8 @@ def test_sql_views_over_catalogued_shards(filled) -> None:  # type: ignore[no-un
     world, scan, cache, _ = filled
     con = sql_views(cache)
     n = world.scan(scan).graph.number_of_nodes()
-    assert con.sql("SELECT count(*) FROM captions").fetchone() == (36 * n,)
-    got = con.sql("SELECT DISTINCT backend, kind, scan FROM free").fetchall()
+    assert con.execute("SELECT count(*) FROM captions").fetchone() == (36 * n,)
+    got = con.execute("SELECT DISTINCT backend, kind, scan FROM free").fetchall()
     assert got == [("sim", "free", scan)]
-    assert con.sql("SELECT count(*) FROM shards WHERE kind = 'detections'").fetchone()[0] >= 1
+    one = con.execute("SELECT count(*) FROM shards WHERE kind = 'detections'").fetchone()
+    assert one is not None and one[0] >= 1

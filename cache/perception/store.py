@@ -444,7 +444,7 @@ def sql_views(cache_dir: str | Path | None = None, backend: str | None = None): 
     """An in-memory DuckDB connection with one view per kind (``captions``, ``detections``,
     ``masks``, ``free``, ``features``) over the catalogued shards only (hive columns
     ``backend``, ``kind``, ``scan`` included), plus ``shards`` (the catalogue rows), for
-    analysis: ``sql_views().sql("SELECT label, count(*) FROM detections GROUP BY 1")``.
+    analysis: ``sql_views().execute("SELECT label, count(*) FROM detections GROUP BY 1")``.
     Files are not re-hashed here; use the lookup (or ``cache info --verify``) for that."""
     import duckdb
 
