@@ -8,55 +8,22 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import click
 
+from harness.cli_options import (
+    DEFAULT_FIXTURE_SEED,
+    DEFAULT_FIXTURE_SIZE,
+    cache_dir_option,
+    llm_options,
+    open_world,
+    world_options,
+)
+from harness.cli_options import llm_cache_mode as llm_cache_mode_of
 from harness.config import cache_root
 from harness.errors import HarnessError
-
-DEFAULT_FIXTURE_SIZE = "small"
-DEFAULT_FIXTURE_SEED = 0
-
-
-def _default_fixture_root(cache_dir: str | None) -> Path:
-    from fixtures import default_world_dir
-
-    return default_world_dir(cache_root(cache_dir), DEFAULT_FIXTURE_SIZE, DEFAULT_FIXTURE_SEED)
-
-
-def world_options(f: Callable[..., Any]) -> Callable[..., Any]:
-    """--source / --root / --dataset / --cache-dir, shared by every command that reads a world."""
-    f = click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-                     help="Root of every cache of the project (default: <repo>/.harness-cache).")(f)
-    f = click.option("--dataset", envvar="HARNESS_DATASET", default=None,
-                     type=click.Path(file_okay=False),
-                     help="Folder with VLNNF_<split>.json paired episodes "
-                          "(default: <root>/vlnnf if present).")(f)
-    f = click.option("--root", envvar="HARNESS_ROOT", default=None,
-                     type=click.Path(file_okay=False),
-                     help="World folder laid out like ../shared/data (default for fixture: the "
-                          "built small fixture world under the cache dir).")(f)
-    f = click.option("--source", envvar="HARNESS_SOURCE", default="fixture", show_default=True,
-                     type=click.Choice(["fixture", "reverie"]),
-                     help="fixture: the generated world; reverie: real MP3D/REVERIE files.")(f)
-    return f
-
-
-def open_world(source: str, root: str | None, dataset: str | None, cache_dir: str | None):
-    from harness.world import World
-
-    if root is None:
-        if source == "reverie":
-            raise click.UsageError("--source reverie needs --root (e.g. ../shared/data)")
-        path = _default_fixture_root(cache_dir)
-        if not path.exists():
-            raise click.UsageError(f"no fixture world at {path}; build it with "
-                                   "`harness fixtures build` (or `make setup`)")
-        root = str(path)
-    return World(root, source, dataset=dataset)
 
 
 class HarnessGroup(click.Group):
@@ -87,7 +54,7 @@ def fixtures() -> None:
 @click.option("--seed", type=int, default=DEFAULT_FIXTURE_SEED, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Output folder (default: <cache dir>/worlds/fixture-<size>-s<seed>).")
-@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None)
+@cache_dir_option
 def fixtures_build(size: str, seed: int, out: str | None, cache_dir: str | None) -> None:
     """Generate the fixture world in the real MP3D/REVERIE formats (deterministic per seed)."""
     from fixtures import build_fixture_world, default_world_dir
@@ -159,19 +126,11 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--all-episodes", is_flag=True,
               help="Also replay episodes that fail the 0.85 reference-coverage filter.")
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
-@click.option("--llm-backend", envvar="HARNESS_LLM_BACKEND", default="mock", show_default=True,
-              help="LLM backend of LLM agents: mock, openai, hf.")
-@click.option("--llm-model", envvar="HARNESS_LLM_MODEL", default=None,
-              help="Model id (openai/mock) or model directory (hf).")
-@click.option("--llm-cache", "llm_replay_only", is_flag=True,
-              help="Replay-only: every LLM answer must come from the cache; a miss is an error "
-                   "that names the request.")
-@click.option("--llm-cache-mode", type=click.Choice(["off", "read-write", "replay"]),
-              default="read-write", show_default=True)
+@llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str, agent_args: tuple[str, ...], split: str, max_steps: int | None,
            seed: int, limit: int | None, all_episodes: bool, runs_dir: str, llm_backend: str,
-           llm_model: str | None, llm_replay_only: bool, llm_cache_mode: str) -> None:
+           llm_model: str | None, llm_cache_mode: str, llm_replay: bool) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode)."""
     from harness.env import DEFAULT_MAX_STEPS
     from harness.replay import ReplayConfig
@@ -193,7 +152,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
                        threshold=None if all_episodes else 0.85, limit=limit,
                        llm_backend=llm_backend, llm_model=llm_model)
     path = do_replay(w, cfg, agent_name, args, Path(runs_dir), progress=sys.stderr.isatty(),
-                     llm_cache_mode="replay" if llm_replay_only else llm_cache_mode,
+                     llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
                      cache_dir=cache_dir)
     click.echo(str(path))
 
@@ -282,10 +241,13 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
 def _register_stage_commands() -> None:
     """Commands owned by later stages, each defined beside the code it drives."""
     from cache.llm.cli import llm_group
+    from cache.perception.cli import cache_group, precompute_command
     from harness.dataset.cli import build_dataset_command
 
     main.add_command(build_dataset_command)
     main.add_command(llm_group)
+    main.add_command(cache_group)
+    main.add_command(precompute_command)
 
 
 _register_stage_commands()

@@ -17,6 +17,7 @@ from typing import Any
 
 import click
 
+from harness.cli_options import open_world, world_options
 from harness.config import cache_root
 from harness.errors import HarnessError
 
@@ -32,40 +33,6 @@ def _harness_errors(f: Callable[..., Any]) -> Callable[..., Any]:
         except HarnessError as e:
             raise click.ClickException(str(e)) from None
     return wrapper
-
-
-def _world_options(f: Callable[..., Any]) -> Callable[..., Any]:
-    f = click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-                     help="Root of every cache of the project (default: <repo>/.harness-cache); "
-                          "the perception cache is <root>/perception.")(f)
-    f = click.option("--dataset", envvar="HARNESS_DATASET", default=None,
-                     type=click.Path(file_okay=False),
-                     help="Folder with VLNNF_<split>.json (default: <root>/vlnnf).")(f)
-    f = click.option("--root", envvar="HARNESS_ROOT", default=None,
-                     type=click.Path(file_okay=False),
-                     help="World folder laid out like ../shared/data (default for fixture: the "
-                          "built small fixture world under the cache dir).")(f)
-    f = click.option("--source", envvar="HARNESS_SOURCE", default="fixture", show_default=True,
-                     type=click.Choice(["fixture", "reverie"]),
-                     help="fixture: the generated world; reverie: real MP3D/REVERIE files.")(f)
-    return f
-
-
-def _open_world(source: str, root: str | None, dataset: str | None, cache_dir: str | None
-                ) -> Any:
-    from harness.world import World
-
-    if root is None:
-        if source == "reverie":
-            raise click.UsageError("--source reverie needs --root (e.g. ../shared/data)")
-        from fixtures.generate import default_world_dir
-
-        path = default_world_dir(cache_root(cache_dir), "small", 0)
-        if not path.exists():
-            raise click.UsageError(f"no fixture world at {path}; build it with "
-                                   "`harness fixtures build` (or `make setup`)")
-        root = str(path)
-    return World(root, source, dataset=dataset)
 
 
 def _split_list(values: tuple[str, ...]) -> tuple[str, ...]:
@@ -176,7 +143,7 @@ def _image_size(value: str) -> tuple[int, int]:
 
 
 @click.command("precompute")
-@_world_options
+@world_options
 @click.option("--split", envvar="HARNESS_SPLIT", default=None,
               help="Only the scans of this split's episodes (e.g. val_unseen).")
 @click.option("--scans", multiple=True, envvar="HARNESS_SCANS",
@@ -246,7 +213,7 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
                          ("segmenter", segmenter)):
             if val:
                 options[key] = val
-    world = _open_world(source, root, dataset, cache_dir)
+    world = open_world(source, root, dataset, cache_dir)
     if backend == "hf" and source == "reverie":
         from cache.perception.backends.hf import NO_IMAGES
 

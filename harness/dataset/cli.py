@@ -14,6 +14,8 @@ from typing import Any
 
 import click
 
+from harness.cli_options import llm_cache_mode as llm_cache_mode_of
+from harness.cli_options import llm_options
 from harness.dataset.build import BuildConfig
 from harness.dataset.verify import DEFAULT_THRESHOLD, AnnotationVerifier, Verifier
 
@@ -65,15 +67,7 @@ def _splits(requested: Sequence[str], available: Sequence[str]) -> list[str]:
                    "small fixture world under the cache dir).")
 @click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
               help="Root of every cache of the project (default: <repo>/.harness-cache).")
-@click.option("--llm-backend", envvar="HARNESS_LLM_BACKEND", default="mock", show_default=True,
-              help="LLM backend for the landmark classifier and the rewriter (mock, openai, hf).")
-@click.option("--llm-model", envvar="HARNESS_LLM_MODEL", default=None,
-              help="Model id (openai, mock) or model directory (hf); default: the backend's.")
-@click.option("--llm-cache-mode", envvar="HARNESS_LLM_CACHE_MODE", default="read-write",
-              show_default=True, type=click.Choice(["off", "read-write", "replay"]))
-@click.option("--llm-cache", "llm_replay", is_flag=True, envvar="HARNESS_LLM_CACHE",
-              help="Replay-only: every LLM answer must come from the cache (same as "
-                   "--llm-cache-mode replay).")
+@llm_options
 @click.option("--verifier", envvar="HARNESS_VERIFIER", default="perception", show_default=True,
               type=click.Choice(VERIFIERS),
               help="perception: the perception cache's open-vocabulary detector (labels not yet "
@@ -102,7 +96,7 @@ def build_dataset_command(splits: tuple[str, ...], out: str, source: str, root: 
     distribution_shift.md/.csv/.json, audit_sample.json/.csv and manifest.json into --out, all
     at once: a failed build leaves --out as it was.
     """
-    from harness.cli import open_world
+    from harness.cli_options import open_world
     from harness.dataset.run import build_dataset
 
     try:
@@ -112,7 +106,8 @@ def build_dataset_command(splits: tuple[str, ...], out: str, source: str, root: 
         raise click.UsageError(str(exc)) from None
     world = open_world(source, root, None, cache_dir)
     todo = _splits(splits, world.splits())
-    llm = make_llm(llm_backend, llm_model, "replay" if llm_replay else llm_cache_mode, cache_dir)
+    llm = make_llm(llm_backend, llm_model, llm_cache_mode_of(llm_replay, llm_cache_mode),
+                   cache_dir)
     ver = make_verifier(verifier, world, cache_dir, detector)
 
     progress: Callable[[str], Callable[[Sequence[Any]], Any]] | None = None

@@ -1,0 +1,84 @@
+"""Options shared by every ``harness`` command, so each is spelled (and documented) once.
+
+``world_options`` selects a world (``--source``, ``--root``, ``--dataset``, ``--cache-dir``) and
+``open_world`` opens it; ``llm_options`` selects the LLM and where its answers come from. Each
+option also reads a ``HARNESS_*`` environment variable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+from harness.config import cache_root
+
+DEFAULT_FIXTURE_SIZE = "small"
+DEFAULT_FIXTURE_SEED = 0
+
+
+def default_fixture_root(cache_dir: str | None) -> Path:
+    from fixtures import default_world_dir
+
+    return default_world_dir(cache_root(cache_dir), DEFAULT_FIXTURE_SIZE, DEFAULT_FIXTURE_SEED)
+
+
+def cache_dir_option(f: Callable[..., Any]) -> Callable[..., Any]:
+    return click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+                        help="Root of every cache of the project (default: "
+                             "<repo>/.harness-cache): perception in <root>/perception, LLM "
+                             "answers in <root>/llm, fixture worlds in <root>/worlds.")(f)
+
+
+def world_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    """--source / --root / --dataset / --cache-dir, for every command that reads a world."""
+    f = cache_dir_option(f)
+    f = click.option("--dataset", envvar="HARNESS_DATASET", default=None,
+                     type=click.Path(file_okay=False),
+                     help="Folder with VLNNF_<split>.json paired episodes "
+                          "(default: <root>/vlnnf if present).")(f)
+    f = click.option("--root", envvar="HARNESS_ROOT", default=None,
+                     type=click.Path(file_okay=False),
+                     help="World folder laid out like ../shared/data (default for fixture: the "
+                          "built small fixture world under the cache dir).")(f)
+    f = click.option("--source", envvar="HARNESS_SOURCE", default="fixture", show_default=True,
+                     type=click.Choice(["fixture", "reverie"]),
+                     help="fixture: the generated world; reverie: real MP3D/REVERIE files.")(f)
+    return f
+
+
+def open_world(source: str, root: str | None, dataset: str | None, cache_dir: str | None
+               ) -> Any:
+    """The World the options name; a missing default fixture world says how to build it."""
+    from harness.world import World
+
+    if root is None:
+        if source == "reverie":
+            raise click.UsageError("--source reverie needs --root (e.g. ../shared/data)")
+        path = default_fixture_root(cache_dir)
+        if not path.exists():
+            raise click.UsageError(f"no fixture world at {path}; build it with "
+                                   "`harness fixtures build` (or `make setup`)")
+        root = str(path)
+    return World(root, source, dataset=dataset)
+
+
+def llm_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    """--llm-backend / --llm-model / --llm-cache-mode / --llm-cache."""
+    f = click.option("--llm-cache", "llm_replay", is_flag=True, envvar="HARNESS_LLM_CACHE",
+                     help="Replay-only: every LLM answer must come from the cache; a miss is an "
+                          "error that names the request (same as --llm-cache-mode replay).")(f)
+    f = click.option("--llm-cache-mode", envvar="HARNESS_LLM_CACHE_MODE", default="read-write",
+                     show_default=True, type=click.Choice(["off", "read-write", "replay"]))(f)
+    f = click.option("--llm-model", envvar="HARNESS_LLM_MODEL", default=None,
+                     help="Model id (openai, mock) or model directory (hf); default: the "
+                          "backend's.")(f)
+    f = click.option("--llm-backend", envvar="HARNESS_LLM_BACKEND", default="mock",
+                     show_default=True, help="LLM backend: mock, openai, hf.")(f)
+    return f
+
+
+def llm_cache_mode(llm_replay: bool, mode: str) -> str:
+    return "replay" if llm_replay else mode
