@@ -126,10 +126,14 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--all-episodes", is_flag=True,
               help="Also replay episodes that fail the 0.85 reference-coverage filter.")
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
+@click.option("--perception", envvar="HARNESS_PERCEPTION", default=None, metavar="BACKEND",
+              help="Attach the perception cache of BACKEND (sim, hf) to every observation; a "
+                   "viewpoint not cached stops the run with the precompute command to run.")
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str, agent_args: tuple[str, ...], split: str, max_steps: int | None,
-           seed: int, limit: int | None, all_episodes: bool, runs_dir: str, llm_backend: str,
+           seed: int, limit: int | None, all_episodes: bool, runs_dir: str,
+           perception: str | None, llm_backend: str,
            llm_model: str | None, llm_cache_mode: str, llm_replay: bool) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode)."""
     from harness.env import DEFAULT_MAX_STEPS
@@ -150,7 +154,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
                        dataset=str(Path(dataset).resolve()) if dataset else None,
                        max_steps=max_steps or DEFAULT_MAX_STEPS, seed=seed,
                        threshold=None if all_episodes else 0.85, limit=limit,
-                       llm_backend=llm_backend, llm_model=llm_model)
+                       llm_backend=llm_backend, llm_model=llm_model, perception=perception)
     path = do_replay(w, cfg, agent_name, args, Path(runs_dir), progress=sys.stderr.isatty(),
                      llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
                      cache_dir=cache_dir)

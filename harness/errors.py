@@ -25,6 +25,14 @@ class WorldError(HarnessError):
         super().__init__(f"{self.file}: {loc + ': ' if loc else ''}{message}")
 
 
+class CacheMiss(HarnessError):
+    """A strict cache lookup found nothing: a setup problem, never an agent's failure.
+
+    Replay stops on it (it is not recorded as one episode's error), since every later episode
+    would miss the same way; the message says what is missing and how to fill it.
+    """
+
+
 class IllegalMoveError(HarnessError):
     """An agent or a prediction moved between two viewpoints that are not joined by an edge."""
 

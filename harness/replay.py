@@ -17,8 +17,8 @@ from typing import Any
 from tqdm import tqdm
 
 from agents.base import AgentContext, make_agent
-from harness.env import DEFAULT_MAX_STEPS, GraphEnv, Observation, Outcome
-from harness.errors import HarnessError
+from harness.env import DEFAULT_MAX_STEPS, GraphEnv, Observation, Observer, Outcome
+from harness.errors import CacheMiss, HarnessError
 from harness.records import (
     FORMAT_VERSION,
     EpisodeRecord,
@@ -41,6 +41,8 @@ class ReplayConfig:
     dataset: the VLN-NF dataset folder (resolved), None for ``<root>/vlnnf`` or REVERIE-only.
     max_steps: step budget per episode.
     seed: run seed. llm_backend, llm_model: the LLM agents call (unused by oracle/random).
+    perception: perception-cache backend whose lookups every observation carries (None: no
+        perception attached; oracle and random need none).
     threshold: minimum reference coverage of the replayed set (None = all
     episodes). limit: replay only the first N episodes (None = all).
     """
@@ -55,6 +57,7 @@ class ReplayConfig:
     limit: int | None = None
     llm_backend: str = "mock"
     llm_model: str | None = None
+    perception: str | None = None
 
 
 def select_episodes(world: World, config: ReplayConfig, refs: References) -> list[Episode]:
@@ -66,8 +69,10 @@ def select_episodes(world: World, config: ReplayConfig, refs: References) -> lis
     return eps
 
 
-def run_episode(world: World, agent: Any, episode: Episode, max_steps: int) -> EpisodeRecord:
-    env = GraphEnv(world.scan(episode.scan), episode, max_steps=max_steps)
+def run_episode(world: World, agent: Any, episode: Episode, max_steps: int,
+                observer: Observer | None = None) -> EpisodeRecord:
+    """One episode; an agent's error ends it with outcome ERROR, a cache miss stops the run."""
+    env = GraphEnv(world.scan(episode.scan), episode, max_steps=max_steps, observer=observer)
     events: list[dict[str, Any]] = []
     try:
         agent.reset(episode)
@@ -75,8 +80,8 @@ def run_episode(world: World, agent: Any, episode: Episode, max_steps: int) -> E
         while obs is not None:
             obs = env.step(agent.act(obs))
         error = None
-    except HarnessError as e:
-        error = f"{type(e).__name__}: {e}"
+    except CacheMiss:
+        raise
     except Exception as e:  # an agent bug must not kill the run; the record keeps it
         error = f"{type(e).__name__}: {e}"
     take = getattr(agent, "take_events", None)
@@ -118,7 +123,12 @@ def replay(world: World, config: ReplayConfig, agent_name: str, agent_args: dict
     episodes = select_episodes(world, config, refs)
     if not episodes:
         raise HarnessError(f"split {config.split}: no episodes to replay in {world.root}")
-    records = [run_episode(world, agent, ep, config.max_steps)
+    observer: Observer | None = None
+    if config.perception is not None:
+        from cache.perception import PerceptionCache
+
+        observer = PerceptionCache.open(cache_dir, backend=config.perception, world=world)
+    records = [run_episode(world, agent, ep, config.max_steps, observer)
                for ep in tqdm(episodes, desc=f"replay {agent_name}", disable=not progress)]
     cfg = asdict(config)
     chash = config_hash(agent_name, agent_args, cfg)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from harness.errors import HarnessError
+from harness.errors import CacheMiss, HarnessError
 
 if TYPE_CHECKING:
     from cache.llm.types import LLMEvent
@@ -44,7 +44,7 @@ class UnknownBackendError(LLMError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
-class CacheMissError(LLMError):
+class CacheMissError(LLMError, CacheMiss):
     """Replay-only mode found no cached answer. The message prints the key and its parts."""
 
     def __init__(self, parts: dict[str, Any]) -> None:

@@ -3,14 +3,14 @@ about and, where one exists, the command that fixes it."""
 
 from __future__ import annotations
 
-from harness.errors import HarnessError
+from harness.errors import CacheMiss, HarnessError
 
 
 class PerceptionError(HarnessError):
     """Base class of every error the perception cache raises on purpose."""
 
 
-class CacheMissError(PerceptionError):
+class CacheMissError(PerceptionError, CacheMiss):
     """A lookup asked for something the cache does not hold (scan, viewpoint, kind or label)."""
 
     def __init__(self, message: str, *, scan: str, viewpoint: str | None = None,
