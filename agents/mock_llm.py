@@ -176,6 +176,13 @@ def _rewrite_instruction(instruction: str, target: str, new_object: str, new_ver
         if m is None:
             continue
         before, after = instruction[:m.start()], instruction[m.end():]
+        if not re.match(rf"(?:{det})\s", m.group(0), flags=re.IGNORECASE):
+            # A head-word match ("ball" of "the big ball"): its modifiers go with it, or the
+            # answer would read "the big the typewriter".
+            mods = re.search(rf"\b(?:{det})\s+(?:[\w'-]+\s+){{1,3}}$", before,
+                             flags=re.IGNORECASE)
+            if mods:
+                before = before[:mods.start()]
         verb = re.search(r"\b(" + "|".join(re.escape(v) for v in _INSTRUCTION_VERBS)
                          + r")\s+$", before, flags=re.IGNORECASE)
         if verb and verb.group(1).lower() not in _GENERIC_VERBS:

@@ -180,7 +180,9 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
     """Score predictions (or a run) with the VLN-NF and REVERIE metrics."""
     from harness.records import read_records
     from harness.score import (
+        References,
         check_trajectories,
+        evaluable_ids,
         from_record,
         load_predictions,
         score_trajectories,
@@ -190,16 +192,24 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
         raise click.UsageError("give exactly one of --predictions and --run")
     w = open_world(source, root, dataset, cache_dir)
     episodes = w.episodes(split)
+    refs = References(w)
+    evaluable = evaluable_ids(refs, episodes, threshold)
     if predictions:
+        # Complete = every evaluable episode predicted; predictions of filtered-out episodes
+        # are allowed and left out of the means, like the episodes themselves.
         trajs = load_predictions(Path(predictions))
-        check_trajectories(w, episodes, trajs, predictions)
+        check_trajectories(w, episodes, trajs, predictions, required=evaluable)
     else:
         trajs = [from_record(r) for r in read_records(Path(run_dir))]  # type: ignore[arg-type]
         have = {t.instr_id for t in trajs}
+        held = sum(1 for i in evaluable if i in have)
+        if held < len(evaluable):
+            click.echo(f"warning: the run holds {held} of the {len(evaluable)} evaluable "
+                       f"episodes of {split}; scoring those only", err=True)
         episodes = [e for e in episodes if e.instr_id in have]
         check_trajectories(w, episodes, trajs, str(run_dir))
     scored = score_trajectories(w, episodes, trajs, threshold=threshold,
-                                found_rule=found_rule)  # type: ignore[arg-type]
+                                found_rule=found_rule, references=refs)  # type: ignore[arg-type]
     if as_json:
         click.echo(json.dumps(scored.summary, sort_keys=True))
         return

@@ -59,6 +59,12 @@ class References:
         return None
 
 
+def evaluable_ids(references: References, episodes: Iterable[Episode], threshold: float
+                  ) -> list[str]:
+    """Ids of the episodes whose reference exists and passes the filter at ``threshold``."""
+    return [e.instr_id for e in episodes if references.excluded_reason(e, threshold) is None]
+
+
 @dataclass(frozen=True)
 class Scored:
     """Scores of one set of trajectories.
@@ -154,14 +160,25 @@ def load_predictions(path: Path) -> list[Trajectory]:
         pred = item.get("predObjId")
         out.append(Trajectory(iid, tuple(vps), decision, None if pred is None else str(pred)))
     if problems:
-        raise PredictionError(f"{path}: {len(problems)} bad predictions:\n  " + "\n  ".join(
-            problems))
+        raise PredictionError(_problem_report(str(path), problems, "bad predictions"))
     return out
 
 
+def _problem_report(source: str, problems: list[str], what: str = "problems",
+                    shown: int = 20) -> str:
+    """One error message: the count, then the first ``shown`` problems by id."""
+    head = f"{source}: {len(problems)} {what}:\n  " + "\n  ".join(problems[:shown])
+    return head + (f"\n  ... and {len(problems) - shown} more" if len(problems) > shown else "")
+
+
 def check_trajectories(world: World, episodes: Sequence[Episode],
-                       trajectories: Sequence[Trajectory], source: str) -> None:
-    """Report, by id, unknown and missing episodes and any non-edge move or wrong start."""
+                       trajectories: Sequence[Trajectory], source: str,
+                       required: Iterable[str] | None = None) -> None:
+    """Report, by id, unknown and missing episodes and any non-edge move or wrong start.
+
+    ``required``: the episodes a complete set must predict (default: all of ``episodes``); the
+    CLI passes the evaluable ones, so a set that leaves out filtered episodes is complete.
+    """
     by_ep = {e.instr_id: e for e in episodes}
     problems: list[str] = []
     for t in trajectories:
@@ -178,7 +195,8 @@ def check_trajectories(world: World, episodes: Sequence[Episode],
             if not scan.graph.has_edge(a, b):
                 problems.append(f"{t.instr_id}: move {a} -> {b} is not an edge of scan {scan.id}")
                 break
-    missing = sorted(set(by_ep) - {t.instr_id for t in trajectories})
+    need = set(by_ep) if required is None else set(required)
+    missing = sorted(need - {t.instr_id for t in trajectories})
     problems += [f"{m}: missing episode" for m in missing]
     if problems:
-        raise PredictionError(f"{source}: {len(problems)} problems:\n  " + "\n  ".join(problems))
+        raise PredictionError(_problem_report(source, problems))

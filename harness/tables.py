@@ -73,17 +73,37 @@ def _label(m: RunManifest) -> tuple[str, str]:
     return setting, method
 
 
+def world_label(m: RunManifest) -> str:
+    """Which world a run was replayed on: source, world folder and dataset folder names."""
+    c = m.config
+    label = f"{c['source']}:{Path(c['root']).name}"
+    if c.get("dataset"):
+        label += f"+{Path(c['dataset']).name}"
+    return label
+
+
+def run_labels(runs: Sequence[LoadedRun]) -> list[str]:
+    """One unique label per run: the method, plus the world when runs come from several
+    worlds or splits, plus the run id when that still leaves two runs alike."""
+    methods = [_label(r.manifest)[1] for r in runs]
+    worlds = [f"{world_label(r.manifest)} {r.manifest.config['split']}" for r in runs]
+    labels = ([f"{m} [{w}]" for m, w in zip(methods, worlds, strict=True)]
+              if len(set(worlds)) > 1 else methods)
+    return [f"{lab} ({r.manifest.run_id})" if labels.count(lab) > 1 else lab
+            for lab, r in zip(labels, runs, strict=True)]
+
+
 def _pct(x: float) -> float:
     return round(100.0 * x, 1) if not math.isnan(x) else float("nan")
 
 
 def main_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     rows = []
-    for r in runs:
+    for r, method in zip(runs, run_labels(runs), strict=True):
         s = r.scored.summary
-        setting, method = _label(r.manifest)
-        rows.append({"Setting": setting, "Method": method, "Split": r.manifest.config["split"],
-                     "Episodes": int(s["episodes"]), "Coverage": _pct(s["coverage"]),
+        setting, _ = _label(r.manifest)
+        rows.append({"Setting": setting, "Method": method, "World": world_label(r.manifest),
+                     "Split": r.manifest.config["split"], "Episodes": int(s["episodes"]), "Coverage": _pct(s["coverage"]),
                      "Len (reach)": round(s["len_reach"], 1),
                      "Len (explore)": round(s["len_explore"], 1),
                      "Reach SR": _pct(s["reached"]), "Reach&Decision SR": _pct(s["rd_success"]),
@@ -92,28 +112,35 @@ def main_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
 
 
 def sensitivity_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
-    """R&D SR / REV-SPL on the subsets retained at stricter minimum reference coverage."""
+    """R&D SR / REV-SPL on the subsets retained at stricter minimum reference coverage.
+
+    The retained share is relative to each run's 0.85 set; one column when every run retains
+    the same share (the same episodes), else one column per run.
+    """
+    labels = run_labels(runs)
     rows = []
     for th in THRESHOLDS:
         row: dict[str, object] = {"th": f"{round(th * 100)}%"}
-        retained = None
-        for r in runs:
+        shares: list[str] = []
+        for r, label in zip(runs, labels, strict=True):
             sub = [s for s in r.scored.scores if s.ref_coverage >= th]
             base = len(r.scored.scores)
             rd = sum(s.rd_success for s in sub) / len(sub) if sub else float("nan")
             rev = sum(s.rev_spl for s in sub) / len(sub) if sub else float("nan")
-            _, method = _label(r.manifest)
-            row[f"{method} R&D / REV"] = f"{_pct(rd)} / {_pct(rev)}"
-            share = len(sub) / base if base else float("nan")
-            retained = share if retained is None else retained
-        row["Retained episodes"] = f"{_pct(retained) if retained is not None else 'n/a'}%"
+            row[f"{label} R&D / REV"] = f"{_cell(_pct(rd))} / {_cell(_pct(rev))}"
+            shares.append(f"{_cell(_pct(len(sub) / base))}%" if base else "n/a")
+        if len(set(shares)) <= 1:
+            row["Retained episodes"] = shares[0] if shares else "n/a"
+        else:
+            for label, share in zip(labels, shares, strict=True):
+                row[f"{label} retained"] = share
         rows.append(row)
     return pl.DataFrame(rows)
 
 
 def reverie_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     rows = []
-    for r in runs:
+    for r, method in zip(runs, run_labels(runs), strict=True):
         found = [s for s in r.scored.scores if s.label == str(Decision.FOUND)]
         if not found:
             continue
@@ -121,8 +148,8 @@ def reverie_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
         def mean(name: str, pool: Sequence = found) -> float:
             return _pct(sum(getattr(s, name) for s in pool) / len(pool))
 
-        _, method = _label(r.manifest)
-        rows.append({"Method": method, "Episodes": len(found), "Reach SR": mean("reached"),
+        rows.append({"Method": method, "World": world_label(r.manifest),
+                     "Episodes": len(found), "Reach SR": mean("reached"),
                      "Reach SPL": mean("reach_spl"), "SR": mean("sr"), "SPL": mean("spl"),
                      "OSR": mean("osr"), "RGS": mean("rgs"), "RGSPL": mean("rgspl"),
                      "RGS (strict)": mean("rgs_strict"), "RGSPL (strict)": mean("rgspl_strict")})

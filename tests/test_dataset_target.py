@@ -124,3 +124,13 @@ def test_check_rewrite_verb_window() -> None:
         == "rewrite_outside_target"
     assert check_rewrite(text, "Go to the kitchen and play the piano", span, "piano",
                          max_verb_words=1) == "rewrite_outside_target"
+
+
+def test_check_rewrite_rejects_a_determiner_after_kept_modifiers() -> None:
+    from harness.dataset.target import check_rewrite, find_target
+
+    span = find_target("roll the big ball", "ball")
+    assert span is not None
+    assert check_rewrite("roll the big ball", "roll the big the mirror", span,
+                         "the mirror") == "rewrite_left_old_modifiers"
+    assert check_rewrite("roll the big ball", "take the mirror", span, "the mirror") is None

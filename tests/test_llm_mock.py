@@ -190,3 +190,20 @@ def test_generic_answer_token_counts_stop_and_max_tokens() -> None:
     assert ask(build_explorer_prompt(INSTR, obs), stop=("\nAction:",)) == full.split("\nAction:")[0]
     short = ask(build_explorer_prompt(INSTR, obs), max_tokens=3)
     assert short.split() == full.split()[:3]
+
+
+@pytest.mark.parametrize(("instruction", "target", "want"), [
+    # A head-word match takes its modifiers with it (no "the big the mirror").
+    ("roll the big ball", "ball", "roll the mirror"),
+    ("bring me the hand towel", "towel", "take the mirror"),  # "bring me" is its verb
+    ("walk to the kitchen and wipe the small stainless steel sink", "sink",
+     "walk to the kitchen and take the mirror"),
+    # A whole-phrase match keeps the rest of the sentence, landmark included.
+    ("Go to the bedroom and turn on the lamp beside the bed", "lamp",
+     "Go to the bedroom and take the mirror beside the bed"),
+])
+def test_rewrite_replaces_the_whole_noun_phrase(instruction: str, target: str,
+                                                 want: str) -> None:
+    from agents.mock_llm import _rewrite_instruction
+
+    assert _rewrite_instruction(instruction, target, "mirror", "take") == want

@@ -33,7 +33,7 @@ from harness.replay import ReplayConfig, replay
 from harness.score import from_record, score_trajectories
 from harness.world import Episode, World
 
-MAIN_COLUMNS = ["Setting", "Method", "Split", "Episodes", "Coverage", "Len (reach)",
+MAIN_COLUMNS = ["Setting", "Method", "World", "Split", "Episodes", "Coverage", "Len (reach)",
                 "Len (explore)", "Reach SR", "Reach&Decision SR", "Reach SPL", "REV-SPL"]
 
 
@@ -376,3 +376,21 @@ def test_parquet_schema(root: Path, tmp_path: Path) -> None:
                               "steps", "error", "events", "prompt_tokens", "completion_tokens",
                               "cost_usd"]
     assert t.num_rows == 6
+
+
+def test_tables_keep_runs_of_different_worlds_apart(tmp_path: Path) -> None:
+    # The same agent on two worlds: two labelled rows, and two sensitivity columns (one merged
+    # column would mix one world's oracle with the other's numbers).
+    runs = tmp_path / "runs"
+    for name in ("w1", "w2"):
+        root = wk.write_house(tmp_path / name)
+        res = CliRunner().invoke(main, ["replay", "--source", "reverie", "--root", str(root),
+                                        "--agent", "oracle", "--runs-dir", str(runs)])
+        assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs)])
+    assert res.exit_code == 0, res.output
+    assert "Oracle (reference paths) [reverie:w1 val_unseen]" in res.output
+    assert "Oracle (reference paths) [reverie:w2 val_unseen]" in res.output
+    sens = res.output.split("## sensitivity")[1].split("## reverie")[0]
+    header = sens.strip().splitlines()[0]
+    assert header.count("R&D / REV") == 2

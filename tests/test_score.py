@@ -227,3 +227,23 @@ def test_cli_score_reports_bad_predictions(root: Path, tmp_path: Path) -> None:
     assert res.exit_code == 1
     assert "1_2_1: move h0 -> b0 is not an edge of scan house1" in res.output
     assert "4_11_0: missing episode" in res.output
+
+
+def test_cli_predictions_need_only_the_evaluable_episodes(root: Path, tmp_path: Path) -> None:
+    # 3_5_0 has no reference (it is excluded from every mean), so a set without it is complete
+    # and scores exactly as the set with it.
+    without = [p for p in PREDICTIONS if p["instr_id"] != "3_5_0"]
+    assert len(without) == len(PREDICTIONS) - 1
+    preds = write_preds(tmp_path / "preds.json", without)
+    res = CliRunner().invoke(main, ["score", "--predictions", str(preds), "--source", "reverie",
+                                    "--root", str(root), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output) == pytest.approx(EXPECTED)
+
+
+def test_long_problem_lists_are_cut(tmp_path: Path) -> None:
+    from harness.score import _problem_report
+
+    msg = _problem_report("f.json", [f"e{i}: missing episode" for i in range(25)])
+    assert msg.startswith("f.json: 25 problems:")
+    assert "e19: missing episode" in msg and "e20:" not in msg and "... and 5 more" in msg

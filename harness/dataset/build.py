@@ -130,6 +130,7 @@ REJECTION_CAUSES: dict[str, str] = {
     "rewrite_kept_target": "rewrite_changed_more_than_target",
     "rewrite_new_target_missing": "rewrite_changed_more_than_target",
     "rewrite_too_long": "rewrite_changed_more_than_target",
+    "rewrite_left_old_modifiers": "rewrite_changed_more_than_target",
     "verifier_detected": "verifier_detected_target",
 }
 

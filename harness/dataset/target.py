@@ -235,7 +235,8 @@ def avoid_conflict(candidate: str, avoid: Iterable[str]) -> str | None:
 
 #: Reason codes of ``check_rewrite``, each a way of changing more (or less) than the target.
 REWRITE_CHECK_REASONS = ("rewrite_unchanged", "rewrite_outside_target", "rewrite_kept_target",
-                         "rewrite_new_target_missing", "rewrite_too_long")
+                         "rewrite_new_target_missing", "rewrite_too_long",
+                         "rewrite_left_old_modifiers")
 
 
 def check_rewrite(original: str, rewritten: str, span: TargetSpan, new_target: str,
@@ -262,6 +263,8 @@ def check_rewrite(original: str, rewritten: str, span: TargetSpan, new_target: s
       occur in the rewrite overlapping ``n[a:c]``.
     * ``rewrite_too_long``: ``c - a > max_verb_words + 1 + len(new target words)``, i.e. more
       was written in than a verb, a determiner and the new object.
+    * ``rewrite_left_old_modifiers``: the rewrite kept the target's determiner and modifiers and
+      wrote a new determiner after them ("roll the big ball" -> "roll the big the mirror").
     """
     o, n = words(original), words(rewritten)
     if o == n:
@@ -291,4 +294,7 @@ def check_rewrite(original: str, rewritten: str, span: TargetSpan, new_target: s
         return "rewrite_new_target_missing"
     if c - a > max_verb_words + 1 + len(target):
         return "rewrite_too_long"
+    if span.start < a <= span.noun_start and o[span.start] in DETERMINERS \
+            and n[a] in DETERMINERS:
+        return "rewrite_left_old_modifiers"
     return None

@@ -145,7 +145,7 @@ class World:
             n_vp += s.graph.number_of_nodes()
             n_edges += s.graph.number_of_edges()
             n_rooms += len(s.rooms)
-            n_vp_obj += len(s.sightings)
+            n_vp_obj += sum(1 for v in s.sightings if v in s.graph)
             n_obj += len(s.object_names())
             unlabelled = [v for v in s.graph if v not in s.room_of]
             if unlabelled:
