@@ -94,3 +94,19 @@ def test_precompute_on_real_reverie_data(tmp_path) -> None:  # type: ignore[no-u
     r = CliRunner().invoke(precompute_command, ["--source", "reverie", "--root", str(world.root),
                                                 "--cache-dir", str(tmp_path), "--backend", "hf"])
     assert r.exit_code != 0 and "needs images" in r.output
+
+
+def test_info_marks_a_truncated_shard_without_verify(tmp_path, tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
+    world = fixture_world(tmp_path_factory)
+    scan = smallest_scans(world, 1)[0]
+    r = _run(precompute_command, ["--root", world.root, "--cache-dir", tmp_path, "--scans", scan,
+                                  "--image-size", "32x24", "--similarity", "fallback",
+                                  "--kinds", "captions"])
+    assert r.exit_code == 0, r.output
+    (shard,) = (tmp_path / "perception").rglob("*.parquet")
+    shard.write_bytes(shard.read_bytes()[:100])
+    info = _run(cache_group, ["info", "--cache-dir", tmp_path])
+    assert info.exit_code == 1
+    row = next(ln for ln in info.output.splitlines() if ln.strip().startswith("captions"))
+    assert "CORRUPT 1 of 1 part(s)" in row and " ok" not in row
+    assert "100 bytes, catalogue says" in info.output

@@ -37,6 +37,7 @@ class KindInfo:
     thresholds: tuple[str, ...]
     prompts: tuple[str, ...]
     code_versions: tuple[str, ...]
+    corrupt: int = 0
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,8 @@ class BackendInfo:
 @dataclass(frozen=True)
 class CacheInfo:
     """The whole perception cache. orphans: files no catalogue row lists (ignored);
-    temporary: leftovers of interrupted writes; corrupt: (path, why) from ``verify``."""
+    temporary: leftovers of interrupted writes; corrupt: (path, why): missing or wrong-size
+    files always, content-hash mismatches with ``verify``."""
 
     path: Path
     exists: bool
@@ -78,12 +80,12 @@ def cache_info(cache_dir: str | Path | None = None, verify: bool = False) -> Cac
     temporary = tuple(p for p in rel if TMP_MARK in Path(p).name)
     orphans = tuple(p for p in rel if p not in listed and p not in temporary)
     corrupt: list[tuple[str, str]] = []
-    if verify:
-        for r in recs:
-            if r.status == OK:
-                why = verify_file(pdir, r)
-                if why:
-                    corrupt.append((r.path, why))
+    for r in recs:
+        if r.status == OK:
+            why = verify_file(pdir, r, full=verify)
+            if why:
+                corrupt.append((r.path, why))
+    bad_paths = {p for p, _ in corrupt}
     backends = []
     for b in sorted({r.backend for r in recs}):
         brecs = [r for r in recs if r.backend == b]
@@ -105,7 +107,8 @@ def cache_info(cache_dir: str | Path | None = None, verify: bool = False) -> Cac
                 tuple(sorted({r.models for r in krecs})),
                 tuple(sorted({r.thresholds for r in krecs})),
                 tuple(sorted({r.prompts for r in krecs})),
-                tuple(sorted({r.code_version for r in krecs}))))
+                tuple(sorted({r.code_version for r in krecs})),
+                sum(1 for r in ok if r.path in bad_paths)))
         backends.append(BackendInfo(b, tuple(sorted({r.scan for r in brecs})), tuple(kinds),
                                     tput.get(b)))
     root = pdir.parent
@@ -156,7 +159,9 @@ def format_info(info: CacheInfo) -> str:
         lines.append(f"  {'kind':<11} {'scans':>5} {'parts':>5} {'rows':>9} {'size':>9}  "
                      "status")
         for k in b.kinds:
-            status = "ok" if k.scans_ok else ""
+            status = "ok" if k.scans_ok and not k.corrupt else ""
+            if k.corrupt:
+                status = f"CORRUPT {k.corrupt} of {k.parts} part(s)"
             if k.kind == DETECTIONS and k.labels:
                 status += f" ({k.labels} labels)"
             for why, scans in k.unavailable.items():

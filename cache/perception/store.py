@@ -194,8 +194,9 @@ def shard_viewpoints(table: pa.Table) -> list[str]:
     return list(meta.get("viewpoints", []))
 
 
-def verify_file(pdir: Path, rec: ShardRecord) -> str | None:
-    """None when the file matches its row, else why not (cheap checks first)."""
+def verify_file(pdir: Path, rec: ShardRecord, full: bool = True) -> str | None:
+    """None when the file matches its row, else why not (cheap checks first; ``full=False``
+    stops after existence and size, without reading the file)."""
     path = pdir / rec.path
     try:
         size = path.stat().st_size
@@ -203,6 +204,8 @@ def verify_file(pdir: Path, rec: ShardRecord) -> str | None:
         return "file missing"
     if size != rec.bytes:
         return f"{size} bytes, catalogue says {rec.bytes}"
+    if not full:
+        return None
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     if digest != rec.sha256:
         return "content hash differs from the catalogue"
