@@ -40,7 +40,8 @@ def test_precompute_info_clear_on_the_fixture_world(tmp_path, tmp_path_factory) 
         == str(tmp_path / "perception")
     r = _run(cache_group, ["clear", "--cache-dir", tmp_path, "--kind", "captions", "--yes"])
     assert "removed 1 shard(s)" in r.output
-    assert "captions" not in _run(cache_group, ["info", "--cache-dir", tmp_path]).output
+    listing = _run(cache_group, ["info", "--cache-dir", tmp_path]).output.splitlines()
+    assert not any(ln.strip().startswith("captions") for ln in listing)  # no captions row
     r = _run(cache_group, ["clear", "--cache-dir", tmp_path, "--yes"])
     assert "empty" in _run(cache_group, ["info", "--cache-dir", tmp_path]).output
 

@@ -25,6 +25,7 @@ from cache.perception import (
 from cache.perception.errors import PrecomputeLockedError
 from cache.perception.precompute import _Lock
 from cache.perception.store import CATALOG_NAME, LOCK_NAME, Catalog, perception_dir
+from cache.perception.types import KINDS
 
 SMALL = {"width": 32, "height": 24, "similarity": "fallback"}
 REPO = Path(__file__).resolve().parents[1]
@@ -171,9 +172,23 @@ def test_second_precompute_is_refused_while_one_runs(filled) -> None:  # type: i
 def test_throughput_is_recorded_and_shown(filled) -> None:  # type: ignore[no-untyped-def]
     _, _, cache, rep = filled
     info = cache_info(cache)
-    t = info.backends[0].throughput
-    assert t is not None and t.views >= rep.views and t.views_per_s > 0
+    # Other tests of this module add labels to the same cache (a detections-only kind set).
+    t = next(t for t in info.backends[0].throughput if t.kinds.count(",") == len(KINDS) - 1)
+    assert t.views >= rep.views and t.views_per_s > 0
     assert "views/s" in format_info(info)
+
+
+def test_throughput_is_kept_per_kind_set(tmp_path, tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
+    # A partial recompute (one kind) must not inflate the full pass's rate: two rate lines.
+    world = fixture_world(tmp_path_factory)
+    scan = smallest_scans(world, 1)[0]
+    precompute(world, tmp_path, _cfg([scan]))
+    full = cache_info(tmp_path).backends[0].throughput
+    (shard,) = [p for p in (tmp_path / "perception").rglob("*.parquet") if "captions" in str(p)]
+    shard.write_bytes(shard.read_bytes()[:50])
+    precompute(world, tmp_path, _cfg([scan]))
+    rates = {t.kinds: t for t in cache_info(tmp_path).backends[0].throughput}
+    assert len(rates) == 2 and rates[full[0].kinds] == full[0]
 
 
 def _precompute_cmd(root: Path, cache: Path, scans: list[str], workers: int) -> list[str]:

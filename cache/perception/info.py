@@ -45,7 +45,7 @@ class BackendInfo:
     backend: str
     scans: tuple[str, ...]
     kinds: tuple[KindInfo, ...]
-    throughput: Throughput | None
+    throughput: tuple[Throughput, ...]
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,9 @@ def cache_info(cache_dir: str | Path | None = None, verify: bool = False) -> Cac
     pdir = perception_dir(cache_dir)
     cat = Catalog(pdir / CATALOG_NAME)
     recs = cat.records()
-    tput = {t.backend: t for t in cat.throughput()}
+    tput: dict[str, list[Throughput]] = {}
+    for t in cat.throughput():
+        tput.setdefault(t.backend, []).append(t)
     files = files_on_disk(pdir)
     listed = {r.path for r in recs if r.status == OK}
     rel = [str(f.relative_to(pdir)) for f in files]
@@ -110,7 +112,7 @@ def cache_info(cache_dir: str | Path | None = None, verify: bool = False) -> Cac
                 tuple(sorted({r.code_version for r in krecs})),
                 sum(1 for r in ok if r.path in bad_paths)))
         backends.append(BackendInfo(b, tuple(sorted({r.scan for r in brecs})), tuple(kinds),
-                                    tput.get(b)))
+                                    tuple(tput.get(b, ()))))
     root = pdir.parent
     others = {p.name: _dir_size(p) for p in sorted(root.iterdir())
               if p.is_dir() and p != pdir} if root.is_dir() else {}
@@ -177,13 +179,13 @@ def format_info(info: CacheInfo) -> str:
                     lines.append(f"    {k.kind} {label}: {' | '.join(shown)}")
         codes = sorted({c for k in b.kinds for c in k.code_versions})
         lines.append(f"  code: {', '.join(codes)}")
-        t = b.throughput
-        if t is not None:
-            lines.append(f"  throughput: {t.views_per_s:.1f} views/s per worker ({t.views} views "
-                         f"in {t.compute_seconds:.1f} s compute on {t.device}); latest run "
-                         f"{t.last_run_views_per_s:.1f} views/s wall-clock with "
-                         f"{t.last_run_workers} worker(s)")
-        else:
+        for t in b.throughput:
+            last = (f"; latest run {t.last_run_views_per_s:.1f} views/s wall-clock with "
+                    f"{t.last_run_workers} worker(s)" if t.last_run_views else "")
+            lines.append(f"  throughput [{t.kinds}]: {t.views_per_s:.1f} views/s per worker "
+                         f"({t.views} views in {t.compute_seconds:.1f} s compute on "
+                         f"{t.device}){last}")
+        if not b.throughput:
             lines.append("  throughput: not measured yet")
     if info.orphans:
         lines.append(f"orphan files (not in the catalogue, ignored; the next precompute "

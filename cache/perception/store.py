@@ -277,10 +277,13 @@ CREATE TABLE IF NOT EXISTS scan_timing (
 
 @dataclass(frozen=True)
 class Throughput:
-    """Views per second of one backend: compute-time rate over every timed scan task, and
-    the wall-clock rate of its latest run (which includes worker parallelism)."""
+    """Views per second of one backend for one set of kinds computed together (a captions-only
+    recompute is far faster per view than a full pass, so rates are never mixed across kind
+    sets): the compute-time rate over the timed scan tasks of that set, and the wall-clock rate
+    of the latest run that computed exactly that set (which includes worker parallelism)."""
 
     backend: str
+    kinds: str
     views: int
     compute_seconds: float
     views_per_s: float
@@ -411,15 +414,19 @@ class Catalog:
             if "scan_timing" not in tables:
                 return []
             agg = con.execute(
-                "SELECT backend, sum(views), sum(seconds), string_agg(DISTINCT device, ',') "
-                "FROM scan_timing WHERE views > 0 GROUP BY backend ORDER BY backend").fetchall()
+                "SELECT backend, kinds, sum(views), sum(seconds), "
+                "string_agg(DISTINCT device, ',') FROM scan_timing WHERE views > 0 "
+                "GROUP BY backend, kinds ORDER BY backend, kinds").fetchall()
             out = []
-            for backend, views, secs, device in agg:
+            for backend, kinds, views, secs, device in agg:
+                # The latest run whose scan tasks all computed this kind set.
                 last = con.execute(
-                    "SELECT views, wall_seconds, workers FROM runs WHERE backend=? AND views>0 "
-                    "ORDER BY finished DESC LIMIT 1", [backend]).fetchone()
+                    "SELECT r.views, r.wall_seconds, r.workers FROM runs r WHERE r.backend=? "
+                    "AND r.views>0 AND NOT EXISTS (SELECT 1 FROM scan_timing t WHERE "
+                    "t.run_id=r.run_id AND t.kinds<>?) ORDER BY r.finished DESC LIMIT 1",
+                    [backend, kinds]).fetchone()
                 lv, lw, lk = last if last else (0, 0.0, 0)
-                out.append(Throughput(backend, int(views), float(secs),
+                out.append(Throughput(backend, str(kinds), int(views), float(secs),
                                       float(views) / float(secs) if secs else 0.0, int(lv),
                                       float(lw), float(lv) / float(lw) if lw else 0.0, int(lk),
                                       device or ""))
