@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 from harness.env import Action, Observation
+from harness.errors import HarnessError
 from harness.world.types import Episode, Scan
 
 
@@ -78,6 +79,6 @@ def make_agent(name: str, context: AgentContext, **kwargs: Any) -> Agent:
     try:
         factory = _REGISTRY[name]
     except KeyError:
-        raise KeyError(f"unknown agent {name!r}; known agents: {', '.join(sorted(_REGISTRY))}"
-                       ) from None
+        raise HarnessError(f"unknown agent {name!r}; known agents: "
+                           f"{', '.join(sorted(_REGISTRY))}") from None
     return factory(context, **kwargs)

@@ -119,8 +119,10 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--agent", "agent_name", required=True, help="Registered agent (oracle, random, ...).")
 @click.option("--arg", "agent_args", multiple=True, metavar="KEY=VALUE",
               help="Agent factory argument (JSON value), repeatable.")
-@click.option("--split", default="val_unseen", show_default=True)
-@click.option("--max-steps", type=int, default=None, help="Step budget per episode.")
+@click.option("--split", default="val_unseen", show_default=True,
+              help="Dataset split (train, val_seen, val_unseen).")
+@click.option("--max-steps", type=int, default=None,
+              help="Step budget per episode (moves; default 40).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--limit", type=int, default=None, help="Replay only the first N episodes.")
 @click.option("--all-episodes", is_flag=True,

@@ -286,8 +286,12 @@ def test_illegal_move_is_an_error_record_and_the_run_goes_on(root: Path, tmp_pat
 
 
 def test_unknown_agent(root: Path, tmp_path: Path) -> None:
-    with pytest.raises(KeyError, match="unknown agent 'nobody'"):
+    with pytest.raises(HarnessError, match="unknown agent 'nobody'; known agents: .*oracle"):
         run(root, tmp_path, "nobody")
+    # On the command line it is one line and exit status 1, not a traceback.
+    res = CliRunner().invoke(main, ["replay", "--source", "reverie", "--root", str(root),
+                                    "--agent", "nobody", "--runs-dir", str(tmp_path / "r")])
+    assert res.exit_code == 1 and "unknown agent 'nobody'" in res.output
 
 
 # ---- tables ----------------------------------------------------------------------------------
