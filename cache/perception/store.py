@@ -294,6 +294,13 @@ class Throughput:
     device: str
 
 
+def _has_table(con: Any, name: str) -> bool:
+    """Whether the catalogue already has table ``name`` (a read-only connection cannot create
+    it, and a catalogue written by nothing yet has none)."""
+    return con.execute("SELECT count(*) FROM information_schema.tables WHERE table_name = ?",
+                       [name]).fetchone()[0] > 0
+
+
 class Catalog:
     """The DuckDB catalogue. Connections are short-lived (open, one transaction, close), so a
     reader (``harness cache info``) and the precompute writer can take turns on the file."""
@@ -340,9 +347,7 @@ class Catalog:
             return []
         con = self._connect(read_only=True)
         try:
-            tables = {r[0] for r in con.execute(
-                "SELECT table_name FROM information_schema.tables").fetchall()}
-            if "shards" not in tables:
+            if not _has_table(con, "shards"):
                 return []
             q = f"SELECT {', '.join(_COLUMNS)} FROM shards WHERE 1=1"
             args: list[Any] = []
@@ -409,9 +414,7 @@ class Catalog:
             return []
         con = self._connect(read_only=True)
         try:
-            tables = {r[0] for r in con.execute(
-                "SELECT table_name FROM information_schema.tables").fetchall()}
-            if "scan_timing" not in tables:
+            if not _has_table(con, "scan_timing"):
                 return []
             agg = con.execute(
                 "SELECT backend, kinds, sum(views), sum(seconds), "
