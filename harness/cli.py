@@ -227,7 +227,7 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
 @click.option("--split", default=None, help="Only runs of this split.")
 @click.option("--table", "names", multiple=True, type=click.Choice(["main", "sensitivity",
-                                                                     "reverie"]),
+                                                                     "reverie", "stats"]),
               help="Which tables (default: all).")
 @click.option("--format", "fmt", type=click.Choice(["md", "latex", "csv"]), default="md",
               show_default=True)
@@ -241,6 +241,11 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
     runs = T.load_runs(Path(runs_dir), split)
     if not runs:
         raise click.UsageError(f"no runs under {runs_dir}; run `harness replay` first")
+    for r in runs:
+        if r.stale:
+            click.echo(f"warning: run {r.manifest.run_id} was replayed on other files of "
+                       f"{r.manifest.config['root']} (data version {r.manifest.data_version}, "
+                       f"now {r.world.version}); replay it again", err=True)
     render = {"md": T.to_markdown, "latex": T.to_latex, "csv": T.to_csv}[fmt]
     for name in names or tuple(T.TABLES):
         df = T.TABLES[name](runs)

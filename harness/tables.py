@@ -4,6 +4,7 @@
   Len (reach), Len (explore), Reach SR, Reach&Decision SR, Reach SPL, REV-SPL.
 * ``sensitivity``: Reach&Decision SR / REV-SPL per method at minimum reference coverage
   0.85 / 0.90 / 0.95, with the retained share relative to 0.85 (paper, appendix table).
+* ``stats``: the dataset statistics of the worlds the runs used (paper, Table 1).
 * ``reverie``: feasible-only transfer (paper, REVERIE table) on FOUND episodes: Reach SR, Reach
   SPL, SR, SPL, plus OSR, RGS, RGSPL and the strict RGS/RGSPL.
 
@@ -39,9 +40,13 @@ THRESHOLDS = (0.85, 0.90, 0.95)
 
 @dataclass(frozen=True)
 class LoadedRun:
+    """One run, its world and its scores at the 0.85 threshold. ``stale``: the world's files
+    changed since the replay (its content hash differs from the manifest's data version)."""
+
     manifest: RunManifest
     world: World
-    scored: Scored  # at the 0.85 threshold
+    scored: Scored
+    stale: bool = False
 
 
 def load_runs(runs_dir: Path, split: str | None = None) -> list[LoadedRun]:
@@ -61,7 +66,7 @@ def load_runs(runs_dir: Path, split: str | None = None) -> list[LoadedRun]:
         have = {r.instr_id for r in records}
         eps = [e for e in w.episodes(m.config["split"]) if e.instr_id in have]
         scored = score_trajectories(w, eps, [from_record(r) for r in records])
-        out.append(LoadedRun(m, w, scored))
+        out.append(LoadedRun(m, w, scored, stale=w.version != m.data_version))
     return out
 
 
@@ -156,7 +161,26 @@ def reverie_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     return pl.DataFrame(rows)
 
 
-TABLES = {"main": main_table, "sensitivity": sensitivity_table, "reverie": reverie_table}
+def stats_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
+    """The dataset statistics (paper, Table "dataset_stats") of every world the runs used:
+    #Scans, #Pairs, #Instr., #FOUND, #NF per split, over the world's VLN-NF episodes."""
+    from harness.dataset.output import STATS_COLUMNS, split_stats
+
+    rows = []
+    seen: set[str] = set()
+    for r in runs:
+        label = world_label(r.manifest)
+        if label in seen:
+            continue
+        seen.add(label)
+        for split in r.world.splits():
+            row = split_stats(split, r.world.episodes(split))
+            rows.append({"World": label, **dict(zip(STATS_COLUMNS, row, strict=True))})
+    return pl.DataFrame(rows)
+
+
+TABLES = {"main": main_table, "sensitivity": sensitivity_table, "reverie": reverie_table,
+          "stats": stats_table}
 
 
 def _cell(v: object) -> str:

@@ -398,3 +398,24 @@ def test_tables_keep_runs_of_different_worlds_apart(tmp_path: Path) -> None:
     sens = res.output.split("## sensitivity")[1].split("## reverie")[0]
     header = sens.strip().splitlines()[0]
     assert header.count("R&D / REV") == 2
+
+
+def test_tables_stats_and_stale_runs(tmp_path: Path) -> None:
+    root = wk.write_house(tmp_path / "world")
+    runs = tmp_path / "runs"
+    res = CliRunner().invoke(main, ["replay", "--source", "reverie", "--root", str(root),
+                                    "--agent", "oracle", "--runs-dir", str(runs)])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs), "--table", "stats"])
+    assert res.exit_code == 0 and "warning" not in res.output, res.output
+    row = next(ln for ln in res.output.splitlines() if "Val-unseen" in ln)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    labels = [e["label"] for e in wk.HOUSE_VLNNF]
+    scans = {e["scan"] for e in wk.HOUSE_VLNNF}
+    assert cells[2:] == [str(len(scans)), str(labels.count("NOT_FOUND")), str(len(labels)),
+                         str(labels.count("FOUND")), str(labels.count("NOT_FOUND"))]
+    # Changing a world file after the replay makes the run stale: tables say so.
+    p = next((root / "reverie" / "BBox").glob("*.json"))
+    p.write_text(p.read_text() + "\n")
+    res = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs), "--table", "main"])
+    assert res.exit_code == 0 and "was replayed on other files" in res.output

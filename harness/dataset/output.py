@@ -26,7 +26,7 @@ import math
 import os
 import shutil
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ __all__ = [
     "OutputError",
     "audit_sample",
     "distribution_shift",
+    "split_stats",
     "stats_rows",
     "write_build",
 ]
@@ -80,15 +81,20 @@ def _markdown(header: Sequence[str], rows: Sequence[Sequence[Any]],
 # ----------------------------------------------------------------------------- statistics
 
 
+def split_stats(split: str, episodes: Iterable[Any]) -> tuple[str, int, int, int, int, int]:
+    """The paper's statistics row of one split, over anything with ``label`` and ``scan``
+    (built entries or loaded episodes): (split name, #scans, #pairs, #instructions, #FOUND,
+    #NF). A pair is one NF episode with its FOUND twin, so #pairs = #NF."""
+    eps = list(episodes)
+    found = sum(1 for e in eps if str(e.label) == "FOUND")
+    nf = sum(1 for e in eps if str(e.label) == "NOT_FOUND")
+    return (_SPLIT_NAMES.get(split, split), len({e.scan for e in eps}), nf, found + nf, found,
+            nf)
+
+
 def stats_rows(results: Sequence[SplitResult]) -> list[tuple[str, int, int, int, int, int]]:
     """One row per split: (split name, #scans, #pairs, #instructions, #FOUND, #NF)."""
-    rows = []
-    for r in results:
-        found = sum(1 for e in r.entries if e.label == "FOUND")
-        nf = sum(1 for e in r.entries if e.label == "NOT_FOUND")
-        scans = len({e.scan for e in r.entries})
-        rows.append((_SPLIT_NAMES.get(r.split, r.split), scans, nf, found + nf, found, nf))
-    return rows
+    return [split_stats(r.split, r.entries) for r in results]
 
 
 # ----------------------------------------------------------------------------- shift
