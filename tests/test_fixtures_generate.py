@@ -30,7 +30,9 @@ from fixtures import (
     true_clearance,
 )
 
-REAL_DATA = Path("/work/shared/data")
+# ../shared/data beside the checkout (here and in CI), or HARNESS_REAL_DATA; optional here.
+REAL_DATA = Path(os.environ.get("HARNESS_REAL_DATA",
+                                Path(__file__).resolve().parents[2] / "shared" / "data"))
 SPLITS = ("train", "val_seen", "val_unseen")
 
 
