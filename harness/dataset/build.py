@@ -578,7 +578,7 @@ class _Builder:
                       + (f" ({last.detail})" if last.detail else ""), job.attempts)
             return
         assert last.candidate is not None and last.instruction is not None
-        found_prov = {**self.base_provenance, "source": "reverie",
+        found_prov = {**self.base_provenance, "source": "reverie-instruction",
                       "landmark_key": job.landmark_key}
         nf_prov = {**self.base_provenance, "source": "rewrite-and-verify",
                    "landmark_key": job.landmark_key, "rewriter_key": last.key,
