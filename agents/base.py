@@ -9,13 +9,12 @@ manifest so a run can be rebuilt exactly.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 from harness.env import Action, Observation
-from harness.errors import HarnessError
+from harness.registry import Registry
 from harness.world.types import Episode, Scan
 
 
@@ -47,38 +46,19 @@ class AgentContext:
 
 
 AgentFactory = Callable[..., Agent]
-_REGISTRY: dict[str, AgentFactory] = {}
-# Modules that register agents; imported on first lookup so the registry is complete.
-_AGENT_MODULES = ("agents.oracle", "agents.random_walk")
+# The modules that register agents are imported on first lookup, so the registry is complete.
+AGENTS: Registry[AgentFactory] = Registry("agent",
+                                          modules=("agents.oracle", "agents.random_walk"))
 
 
 def agent(name: str) -> Callable[[AgentFactory], AgentFactory]:
     """Register an agent factory under ``name``."""
-
-    def deco(factory: AgentFactory) -> AgentFactory:
-        if name in _REGISTRY and _REGISTRY[name] is not factory:
-            raise ValueError(f"agent {name!r} is registered twice")
-        _REGISTRY[name] = factory
-        return factory
-
-    return deco
-
-
-def _load_all() -> None:
-    for mod in _AGENT_MODULES:
-        importlib.import_module(mod)
+    return AGENTS.register(name)
 
 
 def agent_names() -> list[str]:
-    _load_all()
-    return sorted(_REGISTRY)
+    return AGENTS.names()
 
 
 def make_agent(name: str, context: AgentContext, **kwargs: Any) -> Agent:
-    _load_all()
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise HarnessError(f"unknown agent {name!r}; known agents: "
-                           f"{', '.join(sorted(_REGISTRY))}") from None
-    return factory(context, **kwargs)
+    return AGENTS.get(name)(context, **kwargs)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import base64
 import email.utils
 import http.client
-import importlib
 import json
 import os
 import time
@@ -30,6 +29,7 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 from cache.llm.errors import LLMBackendError, LLMRefusalError, UnknownBackendError
 from cache.llm.pricing import cost_usd
 from cache.llm.types import ImagePart, LLMRequest, LLMResponse, Message, TextPart
+from harness.registry import Registry
 
 # --------------------------------------------------------------------------- protocol/registry
 
@@ -58,39 +58,25 @@ class LLMBackend(Protocol):
 BackendFactory = Callable[..., LLMBackend]
 _F = TypeVar("_F", bound=Callable[..., Any])
 
-_FACTORIES: dict[str, BackendFactory] = {}
-
-# Backends registered by modules outside cache/; imported on first use to keep imports light.
-_LAZY_MODULES: dict[str, str] = {"mock": "agents.mock_llm", "scripted": "agents.mock_llm"}
+# Backends registered by modules outside cache/ are imported on first use (light imports).
+BACKENDS: Registry[Any] = Registry("LLM backend", UnknownBackendError,
+                                   lazy={"mock": "agents.mock_llm",
+                                         "scripted": "agents.mock_llm"})
 
 
 def backend(name: str) -> Callable[[_F], _F]:
     """Register a backend factory (a class or a function returning an ``LLMBackend``)."""
-
-    def register(factory: _F) -> _F:
-        if name in _FACTORIES and _FACTORIES[name] is not factory:
-            raise ValueError(f"LLM backend {name!r} is already registered")
-        _FACTORIES[name] = factory
-        return factory
-
-    return register
+    return BACKENDS.register(name)
 
 
 def backend_names() -> list[str]:
     """Names that ``create_backend`` accepts."""
-    return sorted(set(_FACTORIES) | set(_LAZY_MODULES))
+    return BACKENDS.names()
 
 
 def create_backend(name: str, **options: Any) -> LLMBackend:
     """Build a registered backend by name with the factory's keyword options."""
-    if name not in _FACTORIES and name in _LAZY_MODULES:
-        importlib.import_module(_LAZY_MODULES[name])
-    try:
-        factory = _FACTORIES[name]
-    except KeyError:
-        raise UnknownBackendError(
-            f"unknown LLM backend {name!r}; known: {', '.join(backend_names())}") from None
-    return factory(**options)
+    return BACKENDS.get(name)(**options)  # type: ignore[no-any-return]
 
 
 def _check_request(be: LLMBackend, request: LLMRequest) -> None:

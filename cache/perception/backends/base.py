@@ -18,6 +18,7 @@ import numpy as np
 from cache.perception.errors import BackendError
 from cache.perception.inputs import ScanContext
 from cache.perception.types import Detection, ViewMasks
+from harness.registry import Registry
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,40 +67,24 @@ class PerceptionBackend(Protocol):
     def device(self) -> str: ...
 
 
-_REGISTRY: dict[str, Callable[..., PerceptionBackend]] = {}
+BACKENDS: Registry[Callable[..., PerceptionBackend]] = Registry(
+    "perception backend", BackendError,
+    modules=("cache.perception.backends.sim", "cache.perception.backends.hf"))
 
 
 def register_backend(name: str) -> Callable[[Callable[..., PerceptionBackend]],
                                             Callable[..., PerceptionBackend]]:
-    def deco(factory: Callable[..., PerceptionBackend]) -> Callable[..., PerceptionBackend]:
-        _REGISTRY[name] = factory
-        return factory
-    return deco
+    return BACKENDS.register(name)
 
 
 def backend_names() -> list[str]:
-    _load_builtin()
-    return sorted(_REGISTRY)
+    return BACKENDS.names()
 
 
 def make_backend(name: str, **options: Any) -> PerceptionBackend:
     """Build the backend registered as ``name`` with ``options``."""
-    _load_builtin()
-    if name not in _REGISTRY:
-        raise BackendError(f"unknown perception backend {name!r}; registered: "
-                           f"{', '.join(sorted(_REGISTRY))}")
+    factory = BACKENDS.get(name)
     try:
-        return _REGISTRY[name](**options)
+        return factory(**options)
     except TypeError as e:
         raise BackendError(f"backend {name!r}: bad options {sorted(options)} ({e})") from None
-
-
-def _load_builtin() -> None:
-    import importlib
-
-    for mod in ("sim", "hf"):
-        try:
-            importlib.import_module(f"cache.perception.backends.{mod}")
-        except ModuleNotFoundError as e:
-            if e.name != f"cache.perception.backends.{mod}":
-                raise
