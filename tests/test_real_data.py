@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+import worldkit as wk
 from click.testing import CliRunner
 
 from harness.cli import main
 from harness.records import read_records
-from harness.reference import compute_reference
 from harness.replay import ReplayConfig, replay
 from harness.score import from_record, score_trajectories
 from harness.world import World
@@ -47,17 +47,7 @@ def test_oracle_val_unseen(world: World, tmp_path: Path) -> None:
     assert all(r.outcome == "FOUND" for r in records), {r.outcome for r in records}
 
     # The evaluable set and its mean reference coverage, straight from compute_reference.
-    covs: dict[str, float] = {}
-    for ep in world.episodes("val_unseen"):
-        scan = world.scan(ep.scan)
-        try:
-            ref = compute_reference(scan.graph, ep.gt_path, scan.room(ep.gt_path[-1]).viewpoints,
-                                    scan.visibility, protocol=ep.protocol.value,
-                                    target_obj_id=ep.obj_id)
-        except (ValueError, KeyError):
-            continue
-        if ref.coverage >= 0.85:
-            covs[ep.instr_id] = ref.coverage
+    covs = wk.independent_coverages(world)
     assert {r.instr_id for r in records} == set(covs)
     assert 0 < len(covs) < 3433
 

@@ -28,7 +28,6 @@ from harness.records import (
     read_records,
     write_run,
 )
-from harness.reference import compute_reference
 from harness.replay import ReplayConfig, replay
 from harness.score import from_record, score_trajectories
 from harness.world import Episode, World
@@ -55,18 +54,8 @@ def run(root: Path, runs: Path, agent_name: str, args: dict[str, Any] | None = N
 
 def independent_mean_coverage(world: World, threshold: float = 0.85) -> tuple[float, int]:
     """Mean reference coverage over the evaluable episodes, straight from compute_reference."""
-    covs = []
-    for ep in world.episodes("val_unseen"):
-        scan = world.scan(ep.scan)
-        try:
-            ref = compute_reference(scan.graph, ep.gt_path, scan.room(ep.gt_path[-1]).viewpoints,
-                                    scan.visibility, protocol=ep.protocol.value,
-                                    target_obj_id=ep.obj_id)
-        except ValueError:
-            continue
-        if ref.coverage >= threshold:
-            covs.append(ref.coverage)
-    return sum(covs) / len(covs), len(covs)
+    covs = wk.independent_coverages(world, threshold=threshold)
+    return sum(covs.values()) / len(covs), len(covs)
 
 
 def test_oracle(root: Path, tmp_path: Path) -> None:

@@ -252,3 +252,23 @@ def write_house(root: Path, *, with_vlnnf: bool = True) -> Path:
 def dist2(a: str, b: str) -> float:
     """Distance between two HOUSE viewpoints (for the few non-integer checks)."""
     return math.dist(HOUSE.positions[a], HOUSE.positions[b])
+
+
+def independent_coverages(world: Any, split: str = "val_unseen", threshold: float = 0.85
+                          ) -> dict[str, float]:
+    """instr_id -> reference coverage of every evaluable episode, straight from
+    ``compute_reference`` (not through harness.score), to check the oracle's REV-SPL against."""
+    from harness.reference import compute_reference
+
+    covs: dict[str, float] = {}
+    for ep in world.episodes(split):
+        scan = world.scan(ep.scan)
+        try:
+            ref = compute_reference(scan.graph, ep.gt_path, scan.room(ep.gt_path[-1]).viewpoints,
+                                    scan.visibility, protocol=ep.protocol.value,
+                                    target_obj_id=ep.obj_id)
+        except (ValueError, KeyError):
+            continue
+        if ref.coverage >= threshold:
+            covs[ep.instr_id] = ref.coverage
+    return covs
