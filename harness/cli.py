@@ -116,9 +116,15 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 # ---- replay ----------------------------------------------------------------------------------
 @main.command()
 @world_options
-@click.option("--agent", "agent_name", required=True, help="Registered agent (oracle, random, ...).")
-@click.option("--arg", "agent_args", multiple=True, metavar="KEY=VALUE",
-              help="Agent factory argument (JSON value), repeatable.")
+@click.option("--agent", "agent_name", default=None,
+              help="Registered agent: oracle, random, navgpt, mapgpt, som, ... (one folder "
+                   "agents/<name>/ each).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="The agent's config as a .toml or .json table (validated against the "
+                   "agent's config dataclass).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="One agent config value, repeatable; wins over --config. An unknown key or "
+                   "a wrong type is an error naming the key.")
 @click.option("--split", default="val_unseen", show_default=True,
               help="Dataset split (train, val_seen, val_unseen).")
 @click.option("--max-steps", type=int, default=None,
@@ -131,36 +137,66 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--perception", envvar="HARNESS_PERCEPTION", default=None, metavar="BACKEND",
               help="Attach the perception cache of BACKEND (sim, hf) to every observation; a "
                    "viewpoint not cached stops the run with the precompute command to run.")
+@click.option("--workers", type=int, default=1, show_default=True,
+              help="Processes running chunks of one scan's episodes each; the output does not "
+                   "depend on it.")
+@click.option("--resume", "resume_run", default=None, metavar="RUN",
+              help="Continue the killed run RUN (its id as printed, e.g. navgpt-val_unseen-"
+                   "1a2b3c4d5e) from its finished episodes; every other option comes from it.")
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
-           agent_name: str, agent_args: tuple[str, ...], split: str, max_steps: int | None,
-           seed: int, limit: int | None, all_episodes: bool, runs_dir: str,
-           perception: str | None, llm_backend: str,
-           llm_model: str | None, llm_cache_mode: str, llm_replay: bool) -> None:
-    """Run an agent over a split and write one run (manifest + one Parquet row per episode)."""
+           agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
+           max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
+           runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
+           llm_backend: str, llm_model: str | None, llm_cache_mode: str,
+           llm_replay: bool) -> None:
+    """Run an agent over a split and write one run (manifest + one Parquet row per episode,
+    each with its per-step trace). Episodes are kept as they finish, so a killed run continues
+    with --resume."""
+    from harness.agent_config import parse_sets, read_config_file, resolve_config
     from harness.env import DEFAULT_MAX_STEPS
-    from harness.replay import ReplayConfig
+    from harness.replay import ReplayConfig, resume_replay
     from harness.replay import replay as do_replay
 
+    if resume_run is not None:
+        click.echo(str(resume_replay(Path(runs_dir), resume_run, progress=sys.stderr.isatty(),
+                                     workers=workers)))
+        return
+    if agent_name is None:
+        raise click.UsageError("give --agent (or --resume RUN)")
+    from harness.agent_api import agent_entry
+    from harness.agent_config import config_dict
+
+    entry = agent_entry(agent_name)
+    values = read_config_file(config_file) if config_file else {}
+    agent_cfg = config_dict(resolve_config(entry.config, values, parse_sets(sets),
+                                           where=f"agent {agent_name}"))
     w = open_world(source, root, dataset, cache_dir)
-    args: dict[str, Any] = {}
-    for kv in agent_args:
-        key, sep, val = kv.partition("=")
-        if not sep:
-            raise click.UsageError(f"--arg {kv!r} is not KEY=VALUE")
-        try:
-            args[key] = json.loads(val)
-        except json.JSONDecodeError:
-            args[key] = val
     cfg = ReplayConfig(split=split, source=source, root=str(w.root.resolve()),
                        dataset=str(Path(dataset).resolve()) if dataset else None,
                        max_steps=max_steps or DEFAULT_MAX_STEPS, seed=seed,
                        threshold=None if all_episodes else 0.85, limit=limit,
                        llm_backend=llm_backend, llm_model=llm_model, perception=perception)
-    path = do_replay(w, cfg, agent_name, args, Path(runs_dir), progress=sys.stderr.isatty(),
+    path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),
+                     progress=sys.stderr.isatty(),
                      llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
-                     cache_dir=cache_dir)
+                     cache_dir=cache_dir, workers=workers)
     click.echo(str(path))
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--episode", "instr_id", default=None,
+              help="The episode's instr_id (default: list the run's episodes).")
+@click.option("--full", is_flag=True, help="Print every model input whole (default: the last "
+                                           "part of each, where the step's observation is).")
+def show(run_dir: str, instr_id: str | None, full: bool) -> None:
+    """Print a run's episode step by step: observation, model input and answer, parsed action,
+    event kind and the executed action (from the run folder alone)."""
+    from harness.show import list_episodes, show_episode
+
+    click.echo(show_episode(Path(run_dir), instr_id, full=full) if instr_id
+               else list_episodes(Path(run_dir)))
 
 
 # ---- score -----------------------------------------------------------------------------------
@@ -202,7 +238,16 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
         trajs = load_predictions(Path(predictions))
         check_trajectories(w, episodes, trajs, predictions, required=evaluable)
     else:
-        trajs = [from_record(r) for r in read_records(Path(run_dir))]  # type: ignore[arg-type]
+        from harness.records import read_manifest
+
+        records = read_records(Path(run_dir))  # type: ignore[arg-type]
+        errors = [r.instr_id for r in records if r.outcome == "ERROR"]
+        if errors:
+            click.echo(f"warning: {len(errors)} episode(s) ended in an agent ERROR and score as "
+                       f"failures: {', '.join(errors[:5])}{' ...' if len(errors) > 5 else ''}"
+                       f" (see `harness show {run_dir} --episode ID`)", err=True)
+        read_manifest(Path(run_dir))  # type: ignore[arg-type]
+        trajs = [from_record(r) for r in records]
         have = {t.instr_id for t in trajs}
         held = sum(1 for i in evaluable if i in have)
         if held < len(evaluable):
@@ -212,6 +257,8 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
         check_trajectories(w, episodes, trajs, str(run_dir))
     scored = score_trajectories(w, episodes, trajs, threshold=threshold,
                                 found_rule=found_rule, references=refs)  # type: ignore[arg-type]
+    if run_dir:
+        scored.summary["errors"] = float(sum(1 for r in records if r.outcome == "ERROR"))
     if as_json:
         click.echo(json.dumps(scored.summary, sort_keys=True))
         return
@@ -233,12 +280,15 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
               show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Also write every table in all three formats into this folder.")
+@click.option("--root", type=click.Path(file_okay=False), default=None,
+              help="Rescore on this world folder instead of the one the runs name (it moved, "
+                   "or the runs came from another machine).")
 def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
-           out: str | None) -> None:
+           out: str | None, root: str | None) -> None:
     """Print the paper's tables over the runs present (reads run records only)."""
     from harness import tables as T
 
-    runs = T.load_runs(Path(runs_dir), split)
+    runs = T.load_runs(Path(runs_dir), split, root)
     if not runs:
         raise click.UsageError(f"no runs under {runs_dir}; run `harness replay` first")
     for r in runs:

@@ -15,11 +15,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING
 
 from harness.errors import HarnessError, IllegalMoveError
 from harness.world.geometry import absolute_heading_elevation, relative_heading_elevation
 from harness.world.types import Decision, Episode, Scan
+
+if TYPE_CHECKING:
+    from cache.perception.types import ViewpointPerception
 
 DEFAULT_MAX_STEPS = 40
 
@@ -100,10 +103,10 @@ class Observation:
     step: int
     steps_left: int
     candidates: tuple[Candidate, ...]
-    perception: Any = None
+    perception: ViewpointPerception | None = None
 
 
-Observer = Callable[[str, str], Any]  # (scan, viewpoint) -> perception
+Observer = Callable[[str, str], "ViewpointPerception"]  # (scan, viewpoint) -> perception
 
 
 class GraphEnv:

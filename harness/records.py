@@ -1,11 +1,14 @@
 """Run records: one folder per run, a manifest plus one Parquet row per episode.
 
     <runs dir>/<run id>/manifest.json     RunManifest (format version, agent spec, config, hashes)
-    <runs dir>/<run id>/episodes.parquet  one EpisodeRecord per episode
+    <runs dir>/<run id>/episodes.parquet  one EpisodeRecord per episode, with its per-step trace
+    <runs dir>/<run id>/calls.parquet     how this run obtained each model answer (cache status)
 
 A run folder is written to a temporary sibling and renamed into place, so a crash never leaves
-a half-written run and readers never see one. Nothing in either file depends on the clock, so
-the same inputs, seed and caches give byte-identical files.
+a half-written run and readers never see one. Nothing in the manifest or the episodes depends on
+the clock, the worker count or whether answers came from the LLM cache, so the same inputs,
+seed and caches give byte-identical ``manifest.json`` and ``episodes.parquet``; only
+``calls.parquet`` (hit / miss / off per call) says how this particular run got its answers.
 """
 
 from __future__ import annotations
@@ -23,12 +26,12 @@ import pyarrow.parquet as pq
 
 from harness.errors import HarnessError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 @dataclass(frozen=True)
 class EpisodeRecord:
-    """What one episode of a run produced.
+    r"""What one episode of a run produced.
 
     instr_id: the episode.
     trajectory: viewpoints visited in order, start first (one per move).
@@ -37,7 +40,9 @@ class EpisodeRecord:
     pred_obj_id: the grounded object id given with FOUND (REVERIE's predObjId), or None.
     steps: number of moves.
     error: the exception text when outcome is ERROR, else None.
-    events: JSON list of the episode's model-call events (with cache status), "[]" if none.
+    trace: JSON list of the episode's ``harness.trace.StepRecord``\ s (viewpoint, action,
+        model calls with input and raw output, parsed action, event kind), cache status left
+        out (it lives in ``calls.parquet``); "[]" for none.
     prompt_tokens, completion_tokens, cost_usd: summed over the episode's model calls.
     """
 
@@ -48,7 +53,7 @@ class EpisodeRecord:
     pred_obj_id: str | None
     steps: int
     error: str | None = None
-    events: str = "[]"
+    trace: str = "[]"
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cost_usd: float = 0.0
@@ -60,31 +65,44 @@ class RunManifest:
 
     format_version: bumped whenever the record format changes.
     run_id: folder name; derived from agent, split and config hash.
-    agent: registered agent name; agent_args: the factory's keyword arguments.
+    agent: registered agent name; agent_config: its resolved config, defaults included.
     config: the replay configuration (split, world source and root, step budget, seed, ...).
-    config_hash: sha256 of canonical JSON of (agent, agent_args, config).
+    config_hash: sha256 of canonical JSON of (agent, agent_config, models, the config without
+        its machine-specific paths, data_version): no absolute path, so a moved world folder
+        or another machine gives the same hash.
     data_version: content hash of the world folder; code_version: hash of the harness sources.
-    episodes: number of records; cache_stats: model-call cache statistics for the run.
+    episodes: number of records. outcomes: outcome -> count (ERROR included, so an agent
+        failure is never silently scored as a plain miss).
+    models: role -> the model that answered it (backend, model, endpoint).
     """
 
     format_version: int
     run_id: str
     agent: str
-    agent_args: dict[str, Any]
+    agent_config: dict[str, Any]
     config: dict[str, Any]
     config_hash: str
     data_version: str
     code_version: str
     episodes: int
-    cache_stats: dict[str, Any]
+    outcomes: dict[str, int]
+    models: dict[str, Any]
 
 
 def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
 
 
-def config_hash(agent: str, agent_args: dict[str, Any], config: dict[str, Any]) -> str:
-    payload = canonical_json({"agent": agent, "agent_args": agent_args, "config": config})
+#: Config fields that say where files lie on this machine, not what was run.
+MACHINE_FIELDS = ("root", "dataset")
+
+
+def config_hash(agent: str, agent_config: dict[str, Any], config: dict[str, Any],
+                data_version: str, models: dict[str, Any] | None = None) -> str:
+    portable = {k: v for k, v in config.items() if k not in MACHINE_FIELDS}
+    payload = canonical_json({"agent": agent, "agent_config": agent_config,
+                              "config": portable, "data_version": data_version,
+                              "models": models or {}})
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
@@ -107,15 +125,28 @@ _SCHEMA = pa.schema([
     ("pred_obj_id", pa.string()),
     ("steps", pa.int32()),
     ("error", pa.string()),
-    ("events", pa.string()),
+    ("trace", pa.string()),
     ("prompt_tokens", pa.int64()),
     ("completion_tokens", pa.int64()),
     ("cost_usd", pa.float64()),
 ])
 
 
-def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]) -> Path:
-    """Write a run atomically (temporary folder, then rename over any previous run)."""
+_CALLS_SCHEMA = pa.schema([
+    ("instr_id", pa.string()),
+    ("step", pa.int32()),
+    ("call", pa.int32()),
+    ("key", pa.string()),
+    ("cache", pa.string()),
+])
+
+
+def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord],
+              calls: list[tuple[str, int, int, str, str]] | None = None) -> Path:
+    """Write a run atomically (temporary folder, then rename over any previous run).
+
+    calls: (instr_id, step, call index, key, cache status) per model call, for calls.parquet.
+    """
     run_dir = Path(run_dir)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = run_dir.parent / f".{run_dir.name}.tmp-{os.getpid()}"
@@ -127,6 +158,10 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
         for k, v in asdict(r).items():
             cols[k].append(list(v) if k == "trajectory" else v)
     pq.write_table(pa.table(cols, schema=_SCHEMA), tmp / "episodes.parquet")
+    rows = calls or []
+    pq.write_table(pa.table({name: [r[i] for r in rows] for i, name
+                             in enumerate(_CALLS_SCHEMA.names)}, schema=_CALLS_SCHEMA),
+                   tmp / "calls.parquet")
     (tmp / "manifest.json").write_text(json.dumps(asdict(manifest), indent=2, sort_keys=True)
                                        + "\n")
     old = None
@@ -164,6 +199,18 @@ def read_records(run_dir: Path) -> list[EpisodeRecord]:
         raise HarnessError(f"{path}: cannot read run records ({e})") from None
     rows = table.to_pylist()
     return [EpisodeRecord(**{**r, "trajectory": tuple(r["trajectory"])}) for r in rows]
+
+
+def read_calls(run_dir: Path) -> dict[tuple[str, int, int], str]:
+    """(instr_id, step, call index) -> cache status of this run's model calls ({} if absent)."""
+    path = Path(run_dir) / "calls.parquet"
+    if not path.exists():
+        return {}
+    try:
+        rows = pq.read_table(path).to_pylist()
+    except (OSError, pa.ArrowInvalid) as e:
+        raise HarnessError(f"{path}: cannot read the run's call records ({e})") from None
+    return {(r["instr_id"], int(r["step"]), int(r["call"])): str(r["cache"]) for r in rows}
 
 
 def list_runs(runs_dir: Path) -> list[Path]:

@@ -4,43 +4,79 @@ Only the *evaluable* episodes are replayed by default: those whose reference pat
 pass the minimum-coverage filter at 0.85, which is the paper's benchmark set (stricter
 thresholds select subsets of it, so the sensitivity table needs no rerun). An agent that raises
 (an illegal move included) ends its episode with outcome ERROR and the error text in the
-record; the run goes on.
+record; the run goes on, and the manifest counts the ERRORs. A cache miss (perception, or an
+LLM answer in replay-only mode) stops the run: it is a setup problem, not an agent's failure.
+
+The agent is built through the registry by name (``harness.agent_api``) and sees only an
+``EpisodeSpec`` and observations; the runtime records every step (``harness.trace``).
+
+Episodes are written as they finish to ``<runs>/.<run id>.partial/episodes.jsonl``; ``resume``
+continues a killed run from there, and the finished run is the same file an uninterrupted run
+writes. With ``workers > 1`` chunks of one scan's episodes run in separate processes; records
+are put back in episode order, so the output does not depend on the worker count.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+import multiprocessing
+import os
+import shutil
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-from agents.base import AgentContext, make_agent
-from harness.env import DEFAULT_MAX_STEPS, GraphEnv, Observation, Observer, Outcome
+from harness.agent_api import (
+    Agent,
+    AgentContext,
+    EpisodeSpec,
+    NavGraphView,
+    PrivilegedContext,
+    agent_entry,
+)
+from harness.agent_config import config_dict, resolve_config
+from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
+from harness.env import Outcome as Outcome
 from harness.errors import CacheMiss, HarnessError
 from harness.records import (
     FORMAT_VERSION,
     EpisodeRecord,
     RunManifest,
+    canonical_json,
     code_version,
     config_hash,
     write_run,
 )
 from harness.reference import DEFAULT_COVERAGE_THRESHOLD
 from harness.score import References
+from harness.trace import (
+    EpisodeTrace,
+    ModelHandle,
+    StepEvent,
+    TraceRef,
+    steps_from_json,
+    steps_to_json,
+)
 from harness.world.types import Episode
 from harness.world.world import World
+
+#: Episodes per work unit with several workers (a unit never spans two scans).
+CHUNK_EPISODES = 16
 
 
 @dataclass(frozen=True)
 class ReplayConfig:
-    """Everything that changes a replay's output (it all goes into the manifest and its hash).
+    """Everything that changes a replay's output (it all goes into the manifest; all but the
+    machine-specific paths go into its hash).
 
     split: dataset split. source, root: the world (root resolved to an absolute path).
     dataset: the VLN-NF dataset folder (resolved), None for ``<root>/vlnnf`` or REVERIE-only.
     max_steps: step budget per episode.
-    seed: run seed. llm_backend, llm_model: the LLM agents call (unused by oracle/random).
+    seed: run seed. llm_backend, llm_model: the run's default model for every model role an
+        agent declares (a role's own ``<role>_backend`` / ``<role>_model`` config wins).
     perception: perception-cache backend whose lookups every observation carries (None: no
         perception attached; oracle and random need none).
     threshold: minimum reference coverage of the replayed set (None = all
@@ -69,77 +105,333 @@ def select_episodes(world: World, config: ReplayConfig, refs: References) -> lis
     return eps
 
 
-def run_episode(world: World, agent: Any, episode: Episode, max_steps: int,
-                observer: Observer | None = None) -> EpisodeRecord:
-    """One episode; an agent's error ends it with outcome ERROR, a cache miss stops the run."""
+def _action_text(action: Action) -> str:
+    if action.kind is ActionKind.MOVE:
+        return f"move {action.viewpoint}"
+    if action.kind is ActionKind.FOUND:
+        return f"found {action.obj_id or '-'}"
+    return "not_found"
+
+
+def run_episode(world: World, agent: Agent, episode: Episode, max_steps: int,
+                observer: Observer | None = None, log: TraceRef | None = None
+                ) -> EpisodeRecord:
+    """One episode; an agent's error ends it with outcome ERROR, a cache miss stops the run.
+
+    ``log`` is the agent context's step log: the runtime points it at this episode's trace.
+    """
     env = GraphEnv(world.scan(episode.scan), episode, max_steps=max_steps, observer=observer)
-    events: list[dict[str, Any]] = []
+    trace = EpisodeTrace()
+    ref = log if log is not None else TraceRef()
+    ref.set(trace)
+    error = None
     try:
-        agent.reset(episode)
         obs: Observation | None = env.reset()
+        agent.reset(EpisodeSpec.of(episode))
         while obs is not None:
-            obs = env.step(agent.act(obs))
-        error = None
+            trace.begin(obs.step, obs.viewpoint)
+            try:
+                action = agent.act(obs)
+            except Exception:
+                trace.end("-")
+                raise
+            obs = env.step(action)
+            if env.outcome is Outcome.BUDGET:
+                trace.event("budget", f"step budget of {max_steps} moves spent")
+            trace.end(_action_text(action))
     except CacheMiss:
         raise
     except Exception as e:  # an agent bug must not kill the run; the record keeps it
         error = f"{type(e).__name__}: {e}"
-    take = getattr(agent, "take_events", None)
-    if callable(take):
-        events = list(take())
+        if trace.steps:
+            last = trace.steps[-1]
+            trace.steps[-1] = replace(last, kind="error",
+                                      events=(*last.events, StepEvent("error", error[:500])))
+    finally:
+        ref.set(None)
+    calls = trace.calls
     outcome = Outcome.ERROR if error else env.outcome
     decision = env.decision if not error else None
     return EpisodeRecord(
         instr_id=episode.instr_id, trajectory=tuple(env.trajectory), outcome=str(outcome),
         decision=str(decision) if decision else None, pred_obj_id=env.pred_obj_id,
-        steps=env.steps, error=error, events=json.dumps(events, sort_keys=True),
-        prompt_tokens=sum(int(e.get("prompt_tokens", 0)) for e in events),
-        completion_tokens=sum(int(e.get("completion_tokens", 0)) for e in events),
-        cost_usd=sum(float(e.get("cost_usd") or 0.0) for e in events))
+        steps=env.steps, error=error, trace=steps_to_json(trace.steps),
+        prompt_tokens=sum(c.prompt_tokens for c in calls),
+        completion_tokens=sum(c.completion_tokens for c in calls),
+        cost_usd=sum(c.cost_usd or 0.0 for c in calls))
 
 
-def replay(world: World, config: ReplayConfig, agent_name: str, agent_args: dict[str, Any],
-           runs_dir: Path, progress: bool = True, llm_cache_mode: str = "read-write",
-           cache_dir: str | None = None) -> Path:
-    """Run ``agent_name`` over the selected episodes; returns the run folder.
+# ---- building the agent ----------------------------------------------------------------------
 
-    ``llm_cache_mode`` (``replay`` for ``--llm-cache``) and ``cache_dir`` say where answers
-    come from, not what they are, so they stay out of the config hash.
-    """
-    refs = References(world)
-    opened: list[Any] = []
 
-    def llm() -> Any:
-        if not opened:
+@dataclass(frozen=True)
+class RunSpec:
+    """A replay as it can be rebuilt in another process (or after a kill)."""
+
+    agent: str
+    agent_config: dict[str, Any]
+    config: ReplayConfig
+    llm_cache_mode: str = "read-write"
+    cache_dir: str | None = None
+
+    def to_json(self) -> str:
+        return canonical_json({"agent": self.agent, "agent_config": self.agent_config,
+                               "config": asdict(self.config),
+                               "llm_cache_mode": self.llm_cache_mode,
+                               "cache_dir": self.cache_dir})
+
+    @staticmethod
+    def from_json(text: str) -> RunSpec:
+        d = json.loads(text)
+        return RunSpec(agent=d["agent"], agent_config=d["agent_config"],
+                       config=ReplayConfig(**d["config"]), llm_cache_mode=d["llm_cache_mode"],
+                       cache_dir=d["cache_dir"])
+
+
+def model_specs(spec: RunSpec) -> dict[str, dict[str, Any]]:
+    """role -> {backend, model} for every model role of the agent (config overrides first)."""
+    entry = agent_entry(spec.agent)
+    out: dict[str, dict[str, Any]] = {}
+    for role in entry.models:
+        backend = spec.agent_config.get(f"{role}_backend") or spec.config.llm_backend
+        model = spec.agent_config.get(f"{role}_model") or spec.config.llm_model
+        out[role] = {"backend": backend, "model": model}
+    return out
+
+
+class _Runtime:
+    """One process's agent, world, references, perception and models for a RunSpec."""
+
+    def __init__(self, spec: RunSpec, world: World | None = None) -> None:
+        cfg = spec.config
+        self.spec = spec
+        self.world = world or World(cfg.root, cfg.source, dataset=cfg.dataset)
+        self.refs = References(self.world)
+        entry = agent_entry(spec.agent)
+        agent_cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
+        self.log = TraceRef()
+        self.models: dict[str, ModelHandle] = {}
+        self.model_info: dict[str, dict[str, Any]] = {}
+        for role, ms in model_specs(spec).items():
             from cache.llm import open_llm
 
-            opened.append(open_llm(config.llm_backend, config.llm_model, llm_cache_mode,
-                                   cache_dir))
-        return opened[0]
+            llm = open_llm(ms["backend"], ms["model"], spec.llm_cache_mode, spec.cache_dir)
+            handle = ModelHandle(role, llm, self.log)
+            self.models[role] = handle
+            self.model_info[role] = {"backend": llm.name, "model": llm.model,
+                                     "endpoint": str(getattr(llm.backend, "endpoint", ""))}
+        views: dict[str, NavGraphView] = {}
 
-    context = AgentContext(scan=world.scan, reference=refs, max_steps=config.max_steps,
-                           seed=config.seed, llm=llm)
-    agent = make_agent(agent_name, context, **agent_args)
+        def graph(scan_id: str) -> NavGraphView:
+            if scan_id not in views:
+                views[scan_id] = NavGraphView(self.world.scan(scan_id))
+            return views[scan_id]
+
+        common: dict[str, Any] = dict(graph=graph, max_steps=cfg.max_steps, seed=cfg.seed,
+                                      config=agent_cfg, models=self.models, log=self.log)
+        context: AgentContext
+        if entry.privileged:
+            by_id = {e.instr_id: e for e in self.world.episodes(cfg.split)}
+            context = PrivilegedContext(**common, episode=by_id.__getitem__,
+                                        reference=self.refs)
+        else:
+            context = AgentContext(**common)
+        self.agent = entry.factory(context)
+        self.observer: Observer | None = None
+        if cfg.perception is not None:
+            from cache.perception import PerceptionCache
+
+            self.observer = PerceptionCache.open(spec.cache_dir, backend=cfg.perception,
+                                                 world=self.world)
+
+    def run(self, episodes: Sequence[Episode]) -> Iterator[EpisodeRecord]:
+        for ep in episodes:
+            yield run_episode(self.world, self.agent, ep, self.spec.config.max_steps,
+                              self.observer, self.log)
+
+
+_WORKER: _Runtime | None = None
+
+
+def _worker_init(spec_json: str) -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = _Runtime(RunSpec.from_json(spec_json))
+
+
+def _worker_run(instr_ids: list[str]) -> list[dict[str, Any]]:
+    assert _WORKER is not None
+    by_id = {e.instr_id: e for e in _WORKER.world.episodes(_WORKER.spec.config.split)}
+    return [asdict(r) for r in _WORKER.run([by_id[i] for i in instr_ids])]
+
+
+def _chunks(episodes: Sequence[Episode]) -> list[list[str]]:
+    by_scan: dict[str, list[str]] = {}
+    for e in episodes:
+        by_scan.setdefault(e.scan, []).append(e.instr_id)
+    out = []
+    for scan in sorted(by_scan):
+        ids = by_scan[scan]
+        out += [ids[i:i + CHUNK_EPISODES] for i in range(0, len(ids), CHUNK_EPISODES)]
+    return out
+
+
+# ---- the partial run -------------------------------------------------------------------------
+
+
+def partial_dir(runs_dir: Path, run_id: str) -> Path:
+    return Path(runs_dir) / f".{run_id}.partial"
+
+
+def _record_from(d: dict[str, Any]) -> EpisodeRecord:
+    return EpisodeRecord(**{**d, "trajectory": tuple(d["trajectory"])})
+
+
+def _read_partial(pdir: Path) -> dict[str, EpisodeRecord]:
+    """Episodes finished before a kill; a line cut short by the kill is dropped."""
+    out: dict[str, EpisodeRecord] = {}
+    path = pdir / "episodes.jsonl"
+    if not path.exists():
+        return out
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            rec = _record_from(json.loads(line))
+        except (ValueError, TypeError, KeyError):
+            continue
+        out[rec.instr_id] = rec
+    return out
+
+
+def run_id_of(spec: RunSpec, world: World) -> tuple[str, str, dict[str, Any]]:
+    """(run id, config hash, models) of a replay."""
+    models = {role: {"backend": m["backend"], "model": m["model"]}
+              for role, m in model_specs(spec).items()}
+    chash = config_hash(spec.agent, spec.agent_config, asdict(spec.config), world.version,
+                        models)
+    return f"{spec.agent}-{spec.config.split}-{chash[:10]}", chash, models
+
+
+def resolved_agent_config(agent_name: str, values: dict[str, Any] | None = None,
+                          sets: dict[str, str] | None = None) -> dict[str, Any]:
+    """The agent's config, defaults included, as the manifest records it."""
+    entry = agent_entry(agent_name)
+    return config_dict(resolve_config(entry.config, values, sets, where=f"agent {agent_name}"))
+
+
+def replay(world: World, config: ReplayConfig, agent_name: str,
+           agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool = True,
+           llm_cache_mode: str = "read-write", cache_dir: str | None = None,
+           workers: int = 1, resume: bool = False) -> Path:
+    """Run ``agent_name`` over the selected episodes; returns the run folder.
+
+    ``agent_config`` is the agent's config as values (validated and completed with the
+    defaults). ``llm_cache_mode`` (``replay`` for ``--llm-cache``), ``cache_dir`` and
+    ``workers`` say where answers come from and how the work is spread, not what the answers
+    are, so they stay out of the config hash. ``resume`` continues the partial run of the same
+    id (its finished episodes are kept); without it a partial run is started over.
+    """
+    if workers < 1:
+        raise HarnessError(f"--workers must be >= 1, got {workers}")
+    agent_cfg = resolved_agent_config(agent_name, agent_config)
+    spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir)
+    run_id, chash, models = run_id_of(spec, world)
+    pdir = partial_dir(runs_dir, run_id)
+    done: dict[str, EpisodeRecord] = {}
+    if resume:
+        if not pdir.is_dir():
+            raise HarnessError(f"{pdir}: no partial run {run_id} to resume")
+        done = _read_partial(pdir)
+    elif pdir.exists():
+        shutil.rmtree(pdir)
+    pdir.mkdir(parents=True, exist_ok=True)
+    (pdir / "spec.json").write_text(spec.to_json() + "\n")
+
+    runtime = _Runtime(spec, world) if workers == 1 else None
+    refs = runtime.refs if runtime else References(world)
     episodes = select_episodes(world, config, refs)
     if not episodes:
         raise HarnessError(f"split {config.split}: no episodes to replay in {world.root}")
-    observer: Observer | None = None
-    if config.perception is not None:
-        from cache.perception import PerceptionCache
+    todo = [e for e in episodes if e.instr_id not in done]
+    bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
+               desc=f"replay {agent_name}", disable=not progress)
+    with open(pdir / "episodes.jsonl", "a", encoding="utf-8") as out:
+        def keep(rec: EpisodeRecord) -> None:
+            out.write(json.dumps(asdict(rec), sort_keys=True, ensure_ascii=False) + "\n")
+            out.flush()
+            done[rec.instr_id] = rec
+            bar.update(1)
 
-        observer = PerceptionCache.open(cache_dir, backend=config.perception, world=world)
-    records = [run_episode(world, agent, ep, config.max_steps, observer)
-               for ep in tqdm(episodes, desc=f"replay {agent_name}", disable=not progress)]
-    cfg = asdict(config)
-    chash = config_hash(agent_name, agent_args, cfg)
-    run_id = f"{agent_name}-{config.split}-{chash[:10]}"
-    cache_stats: dict[str, Any] = {"llm_cache_mode": llm_cache_mode}
+        if runtime is not None:
+            for rec in runtime.run(todo):
+                keep(rec)
+        elif todo:
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(min(workers, len(_chunks(todo))), initializer=_worker_init,
+                          initargs=(spec.to_json(),)) as pool:
+                for chunk in pool.imap_unordered(_worker_run, _chunks(todo)):
+                    for d in chunk:
+                        keep(_record_from(d))
+    bar.close()
+    records = [done[e.instr_id] for e in episodes]
+    model_info = runtime.model_info if runtime else _describe_models(spec)
+    outcomes: dict[str, int] = {}
     for r in records:
-        for e in json.loads(r.events):
-            key = str(e.get("cache", "none"))
-            cache_stats[key] = cache_stats.get(key, 0) + 1
+        outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
     manifest = RunManifest(format_version=FORMAT_VERSION, run_id=run_id, agent=agent_name,
-                           agent_args=agent_args, config=cfg, config_hash=chash,
+                           agent_config=agent_cfg, config=asdict(config), config_hash=chash,
                            data_version=world.version, code_version=code_version(),
-                           episodes=len(records), cache_stats=cache_stats)
-    return write_run(Path(runs_dir) / run_id, manifest, records)
+                           episodes=len(records), outcomes=dict(sorted(outcomes.items())),
+                           models=model_info or models)
+    records, calls = _split_calls(records)
+    path = write_run(Path(runs_dir) / run_id, manifest, records, calls)
+    shutil.rmtree(pdir, ignore_errors=True)
+    return path
+
+
+def _describe_models(spec: RunSpec) -> dict[str, dict[str, Any]]:
+    from cache.llm import create_backend
+
+    out: dict[str, dict[str, Any]] = {}
+    for role, ms in model_specs(spec).items():
+        opts = {"model": ms["model"]} if ms["model"] else {}
+        if ms["backend"] == "hf":
+            opts = {"path": ms["model"]}
+        be = create_backend(ms["backend"], **opts)
+        out[role] = {"backend": be.name, "model": be.model,
+                     "endpoint": str(getattr(be, "endpoint", ""))}
+    return out
+
+
+def _split_calls(records: Sequence[EpisodeRecord]
+                 ) -> tuple[list[EpisodeRecord], list[tuple[str, int, int, str, str]]]:
+    """The records with each call's cache status taken out of the trace, and those statuses
+    as calls.parquet rows: how answers were obtained is not part of what was answered."""
+    rows: list[tuple[str, int, int, str, str]] = []
+    out = []
+    for r in records:
+        steps = steps_from_json(r.trace)
+        clean = []
+        for step in steps:
+            for k, call in enumerate(step.calls):
+                rows.append((r.instr_id, step.index, k, call.key, call.cache))
+            clean.append(replace(step, calls=tuple(replace(c, cache="") for c in step.calls)))
+        out.append(replace(r, trace=steps_to_json(clean)))
+    return out, rows
+
+
+def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int = 1) -> Path:
+    """Continue the killed run ``run`` (its id, or its partial folder) from where it stopped."""
+    p = Path(run)
+    pdir = p if p.name.endswith(".partial") else partial_dir(runs_dir, p.name)
+    try:
+        spec = RunSpec.from_json((pdir / "spec.json").read_text())
+    except FileNotFoundError:
+        raise HarnessError(f"{pdir}: no partial run to resume (nothing was killed, or it "
+                           "finished)") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise HarnessError(f"{pdir / 'spec.json'}: unreadable ({e})") from None
+    cfg = spec.config
+    world = World(cfg.root, cfg.source, dataset=cfg.dataset)
+    return replay(world, cfg, spec.agent, spec.agent_config, pdir.parent, progress=progress,
+                  llm_cache_mode=spec.llm_cache_mode, cache_dir=spec.cache_dir,
+                  workers=workers, resume=True)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import polars as pl
 
+from harness.errors import HarnessError
 from harness.records import RunManifest, list_runs, read_manifest, read_records
 from harness.score import Scored, from_record, score_trajectories
 from harness.world.types import Decision
@@ -49,18 +50,25 @@ class LoadedRun:
     stale: bool = False
 
 
-def load_runs(runs_dir: Path, split: str | None = None) -> list[LoadedRun]:
-    """Read and score every run under ``runs_dir`` (optionally of one split)."""
+def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None = None
+              ) -> list[LoadedRun]:
+    """Read and score every run under ``runs_dir`` (optionally of one split).
+
+    ``root``: the world folder to rescore on instead of the one each manifest names (the world
+    was moved, or the runs were made on another machine); its content hash must still match
+    the run's data version, else the run is marked stale.
+    """
     worlds: dict[tuple[str, str, str | None], World] = {}
     out = []
     for d in list_runs(runs_dir):
         m = read_manifest(d)
         if split is not None and m.config.get("split") != split:
             continue
-        key = (m.config["source"], m.config["root"], m.config.get("dataset"))
+        where = str(root) if root is not None else m.config["root"]
+        dataset = m.config.get("dataset") if root is None else None
+        key = (m.config["source"], where, dataset)
         if key not in worlds:
-            worlds[key] = World(m.config["root"], m.config["source"],
-                                dataset=m.config.get("dataset"))
+            worlds[key] = World(where, m.config["source"], dataset=dataset)
         w = worlds[key]
         records = read_records(d)
         have = {r.instr_id for r in records}
@@ -70,10 +78,27 @@ def load_runs(runs_dir: Path, split: str | None = None) -> list[LoadedRun]:
     return out
 
 
+def _changed_config(m: RunManifest) -> dict[str, object]:
+    """The run's config entries that differ from the agent's defaults (all when the agent is
+    not registered here)."""
+    try:
+        from harness.agent_api import agent_entry
+        from harness.agent_config import config_dict, resolve_config
+
+        defaults = config_dict(resolve_config(agent_entry(m.agent).config))
+    except HarnessError:
+        defaults = {}
+    return {k: v for k, v in m.agent_config.items() if defaults.get(k, object()) != v}
+
+
 def _label(m: RunManifest) -> tuple[str, str]:
     setting, method = SETTINGS.get(m.agent, ("other", m.agent))
-    if m.agent_args:
-        args = ", ".join(f"{k}={v}" for k, v in sorted(m.agent_args.items()))
+    models = sorted({str(v.get("model")) for v in m.models.values() if isinstance(v, dict)})
+    if models:
+        method = f"{method}-{'+'.join(models)}"
+    changed = _changed_config(m)
+    if changed:
+        args = ", ".join(f"{k}={v}" for k, v in sorted(changed.items()))
         method = f"{method} ({args})"
     return setting, method
 
@@ -108,7 +133,9 @@ def main_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
         s = r.scored.summary
         setting, _ = _label(r.manifest)
         rows.append({"Setting": setting, "Method": method, "World": world_label(r.manifest),
-                     "Split": r.manifest.config["split"], "Episodes": int(s["episodes"]), "Coverage": _pct(s["coverage"]),
+                     "Split": r.manifest.config["split"], "Episodes": int(s["episodes"]),
+                     "Errors": int(r.manifest.outcomes.get("ERROR", 0)),
+                     "Coverage": _pct(s["coverage"]),
                      "Len (reach)": round(s["len_reach"], 1),
                      "Len (explore)": round(s["len_explore"], 1),
                      "Reach SR": _pct(s["reached"]), "Reach&Decision SR": _pct(s["rd_success"]),

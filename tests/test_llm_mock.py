@@ -34,7 +34,9 @@ def ask(prompt: str, **kw: object) -> str:
 def test_registered_by_name() -> None:
     be = create_backend("mock")
     assert isinstance(be, MockLLM) and isinstance(be, LLMBackend)
-    assert create_backend("mock", model="m2").model == "m2"
+    assert create_backend("mock", model="mock-hasty").model == "mock-hasty"
+    with pytest.raises(ValueError, match="unknown mock model 'm2'; mock profiles: "):
+        create_backend("mock", model="m2")
     assert isinstance(create_backend("scripted", answers=["a"]), ScriptedLLM)
 
 

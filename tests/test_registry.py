@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from agents.base import agent_names
 from cache.llm import UnknownBackendError, create_backend
 from cache.perception.backends.base import backend_names as perception_backends
 from cache.perception.errors import BackendError
+from harness.agent_api import agent_names
 from harness.errors import HarnessError
 from harness.registry import Registry
 

@@ -15,7 +15,7 @@ import pytest
 import worldkit as wk
 from click.testing import CliRunner
 
-from agents.base import AgentContext, agent
+from harness.agent_api import AgentContext, EpisodeSpec, agent
 from harness.cli import main
 from harness.env import Action, Observation
 from harness.errors import HarnessError
@@ -30,9 +30,10 @@ from harness.records import (
 )
 from harness.replay import ReplayConfig, replay
 from harness.score import from_record, score_trajectories
-from harness.world import Episode, World
+from harness.world import World
 
-MAIN_COLUMNS = ["Setting", "Method", "World", "Split", "Episodes", "Coverage", "Len (reach)",
+MAIN_COLUMNS = ["Setting", "Method", "World", "Split", "Episodes", "Errors", "Coverage",
+                "Len (reach)",
                 "Len (explore)", "Reach SR", "Reach&Decision SR", "Reach SPL", "REV-SPL"]
 
 
@@ -68,7 +69,13 @@ def test_oracle(root: Path, tmp_path: Path) -> None:
     assert (r.outcome, r.decision, r.pred_obj_id, r.steps) == ("FOUND", "FOUND", "2", 4)
     assert recs["2_9_0_nf"].trajectory == ("h0", "k0", "k1")  # localized: k0 -> k1
     assert (recs["2_9_0_nf"].outcome, recs["2_9_0_nf"].decision) == ("NOT_FOUND", "NOT_FOUND")
-    assert recs["4_11_0"].error is None and recs["4_11_0"].events == "[]"
+    assert recs["4_11_0"].error is None
+    # One step record per decision: 4 moves then FOUND, no model calls, nothing went wrong.
+    steps = json.loads(r.trace)
+    assert [s["action"] for s in steps] == ["move h1", "move b0", "move b1", "move b2",
+                                            "found 2"]
+    assert [s["viewpoint"] for s in steps] == ["h0", "h1", "b0", "b1", "b2"]
+    assert all(s["kind"] == "ok" and s["calls"] == [] for s in steps)
 
     w = World(root)
     eps = [e for e in w.episodes("val_unseen") if e.instr_id in recs]
@@ -81,8 +88,9 @@ def test_oracle(root: Path, tmp_path: Path) -> None:
     assert s["coverage"] == pytest.approx(mean, abs=1e-12)
 
     m = read_manifest(d)
-    assert (m.format_version, m.agent, m.agent_args, m.episodes) == (FORMAT_VERSION, "oracle",
-                                                                     {}, 6)
+    assert (m.format_version, m.agent, m.agent_config, m.episodes) == (FORMAT_VERSION,
+                                                                       "oracle", {}, 6)
+    assert m.outcomes == {"FOUND": 3, "NOT_FOUND": 3}
     assert m.config["split"] == "val_unseen" and m.config["threshold"] == 0.85
     assert m.run_id == d.name and d.name.startswith("oracle-val_unseen-")
     assert m.data_version == w.version
@@ -140,7 +148,9 @@ def test_random_other_seed_differs(root: Path, tmp_path: Path) -> None:
 def test_random_agent_args_in_manifest(root: Path, tmp_path: Path) -> None:
     d = run(root, tmp_path, "random", {"stop_prob": 1.0})
     m = read_manifest(d)
-    assert m.agent_args == {"stop_prob": 1.0}
+    assert m.agent_config == {"stop_prob": 1.0}
+    # Defaults are resolved into the manifest too.
+    assert read_manifest(run(root, tmp_path / "b", "random")).agent_config == {"stop_prob": 0.1}
     # stop_prob 1: the first observation (step 0) never stops, so exactly one move each.
     assert all(r.steps == 1 for r in read_records(d))
 
@@ -149,14 +159,15 @@ def test_random_agent_args_in_manifest(root: Path, tmp_path: Path) -> None:
 
 def _manifest(run_id: str = "r1", episodes: int = 2) -> RunManifest:
     return RunManifest(format_version=FORMAT_VERSION, run_id=run_id, agent="oracle",
-                       agent_args={"k": [1, 2]}, config={"split": "val_unseen", "seed": 0},
+                       agent_config={"k": [1, 2]}, config={"split": "val_unseen", "seed": 0},
                        config_hash="ab" * 32, data_version="d" * 16, code_version="c" * 16,
-                       episodes=episodes, cache_stats={"read": 3})
+                       episodes=episodes, outcomes={"FOUND": 1, "ERROR": 1},
+                       models={"llm": {"backend": "mock", "model": "m", "endpoint": ""}})
 
 
 RECORDS = [
     EpisodeRecord(instr_id="e1", trajectory=("h0", "h1"), outcome="FOUND", decision="FOUND",
-                  pred_obj_id="2", steps=1, events='[{"cache": "read"}]', prompt_tokens=12,
+                  pred_obj_id="2", steps=1, trace='[{"index": 0}]', prompt_tokens=12,
                   completion_tokens=3, cost_usd=0.25),
     EpisodeRecord(instr_id="e2", trajectory=("h0",), outcome="ERROR", decision=None,
                   pred_obj_id=None, steps=0, error="IllegalMoveError: h0 -> b0"),
@@ -240,10 +251,10 @@ class Teleporter:
     """Jumps h0 -> b1 (no edge) on 1_2_0, raises a plain bug on 2_9_0, else NOT-FOUND."""
 
     def __init__(self) -> None:
-        self.ep: Episode | None = None
+        self.ep: EpisodeSpec | None = None
 
-    def reset(self, episode: Episode) -> None:
-        self.ep = episode
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.ep = spec
 
     def act(self, observation: Observation) -> Action:
         assert self.ep is not None
@@ -257,7 +268,7 @@ class Teleporter:
 
 
 @agent("test-teleporter")
-def make_teleporter(context: AgentContext, **_: Any) -> Teleporter:
+def make_teleporter(context: AgentContext) -> Teleporter:
     return Teleporter()
 
 
@@ -366,7 +377,7 @@ def test_tables_after_replay_with_relative_root(tmp_path: Path,
 def test_parquet_schema(root: Path, tmp_path: Path) -> None:
     t = pq.read_table(run(root, tmp_path, "oracle") / "episodes.parquet")
     assert t.column_names == ["instr_id", "trajectory", "outcome", "decision", "pred_obj_id",
-                              "steps", "error", "events", "prompt_tokens", "completion_tokens",
+                              "steps", "error", "trace", "prompt_tokens", "completion_tokens",
                               "cost_usd"]
     assert t.num_rows == 6
 
@@ -377,6 +388,9 @@ def test_tables_keep_runs_of_different_worlds_apart(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     for name in ("w1", "w2"):
         root = wk.write_house(tmp_path / name)
+        if name == "w2":  # other content (identical worlds give one run id wherever they lie)
+            p = next((root / "reverie" / "BBox").glob("*.json"))
+            p.write_text(p.read_text() + "\n")
         res = CliRunner().invoke(main, ["replay", "--source", "reverie", "--root", str(root),
                                         "--agent", "oracle", "--runs-dir", str(runs)])
         assert res.exit_code == 0, res.output

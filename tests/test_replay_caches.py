@@ -4,20 +4,21 @@ LLM cache, and a strict miss of either stops the run with what to fill."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from agents.base import AgentContext, agent
 from cache.perception import PerceptionCache, PrecomputeConfig, precompute
 from cache.perception.types import CAPTIONS, DETECTIONS
 from fixtures import build_fixture_world
+from harness.agent_api import AgentContext, EpisodeSpec, agent
 from harness.env import Action, Observation
 from harness.errors import CacheMiss
-from harness.records import read_records
+from harness.records import list_runs, read_calls, read_records
 from harness.replay import ReplayConfig, replay
-from harness.world import Episode, World
+from harness.world import World
 
 SEEN: list[Any] = []
 
@@ -25,7 +26,7 @@ SEEN: list[Any] = []
 class Probe:
     """Records the perception of every observation, then says NOT-FOUND at once."""
 
-    def reset(self, episode: Episode) -> None:
+    def reset(self, spec: EpisodeSpec) -> None:
         pass
 
     def act(self, observation: Observation) -> Action:
@@ -34,7 +35,7 @@ class Probe:
 
 
 @agent("perception-probe")
-def _probe(context: AgentContext, **_: Any) -> Probe:
+def _probe(context: AgentContext) -> Probe:
     return Probe()
 
 
@@ -75,7 +76,9 @@ def test_a_cache_miss_stops_the_run(world: World, tmp_path: Path) -> None:
     with pytest.raises(CacheMiss, match="harness precompute"):
         replay(world, _config(world), "perception-probe", {}, tmp_path / "runs",
                progress=False, cache_dir=str(cache))
-    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+    # No run is written; only the hidden partial run stays, to --resume after the fill.
+    assert list_runs(tmp_path / "runs") == []
+    assert [p.name.endswith(".partial") for p in (tmp_path / "runs").iterdir()] == [True]
 
 
 def test_perception_backend_is_part_of_the_run_config(world: World) -> None:
@@ -84,30 +87,23 @@ def test_perception_backend_is_part_of_the_run_config(world: World) -> None:
 
 
 class Asker:
-    """Asks the run's LLM one question per episode (through the cached layer), then stops."""
+    """Asks the run's LLM one question per episode (through its model handle), then stops."""
 
     def __init__(self, context: AgentContext) -> None:
         self.context = context
-        self.events: list[dict[str, Any]] = []
 
-    def reset(self, episode: Episode) -> None:
-        self.episode = episode
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.spec = spec
 
     def act(self, observation: Observation) -> Action:
         from cache.llm import Message
 
-        assert self.context.llm is not None
-        res = self.context.llm().chat([Message.user(f"Where is {self.episode.instr_id}?")])
-        self.events.append(res.event.to_dict())
+        self.context.model("llm").chat([Message.user(f"Where is {self.spec.instr_id}?")])
         return Action.not_found()
 
-    def take_events(self) -> list[dict[str, Any]]:
-        out, self.events = self.events, []
-        return out
 
-
-@agent("llm-asker")
-def _asker(context: AgentContext, **_: Any) -> Asker:
+@agent("llm-asker", models=("llm",))
+def _asker(context: AgentContext) -> Asker:
     return Asker(context)
 
 
@@ -118,11 +114,17 @@ def test_llm_replay_only_miss_stops_the_run_and_hits_are_recorded(world: World,
     with pytest.raises(CacheMiss, match="replay-only"):
         replay(world, cfg, "llm-asker", {}, tmp_path / "runs", progress=False,
                llm_cache_mode="replay", cache_dir=cache)
-    first = read_records(replay(world, cfg, "llm-asker", {}, tmp_path / "runs",
-                                progress=False, llm_cache_mode="read-write", cache_dir=cache))
-    again = read_records(replay(world, cfg, "llm-asker", {}, tmp_path / "runs2",
-                                progress=False, llm_cache_mode="replay", cache_dir=cache))
-    import json
-
-    assert [json.loads(r.events)[0]["cache"] for r in first] == ["miss"] * 3
-    assert [json.loads(r.events)[0]["cache"] for r in again] == ["hit"] * 3
+    first = replay(world, cfg, "llm-asker", {}, tmp_path / "runs", progress=False,
+                   llm_cache_mode="read-write", cache_dir=cache)
+    again = replay(world, cfg, "llm-asker", {}, tmp_path / "runs2", progress=False,
+                   llm_cache_mode="replay", cache_dir=cache)
+    assert sorted(read_calls(first).values()) == ["miss"] * 3
+    assert sorted(read_calls(again).values()) == ["hit"] * 3
+    # How the answers were obtained is the only difference: the record itself is identical.
+    for name in ("manifest.json", "episodes.parquet"):
+        assert (first / name).read_bytes() == (again / name).read_bytes(), name
+    steps = [json.loads(r.trace) for r in read_records(first)]
+    assert [len(s[0]["calls"]) for s in steps] == [1, 1, 1]
+    call = steps[0][0]["calls"][0]
+    assert call["role"] == "llm" and call["backend"] == "mock" and "Where is" in call["input"]
+    assert call["output"] and call["cache"] == ""

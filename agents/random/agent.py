@@ -8,22 +8,31 @@ from __future__ import annotations
 
 import hashlib
 import random
+from dataclasses import dataclass
 
-from agents.base import AgentContext, agent
+from harness.agent_api import AgentContext, EpisodeSpec, agent
 from harness.env import Action, Observation
-from harness.world.types import Episode
+
+
+@dataclass(frozen=True)
+class RandomConfig:
+    """stop_prob: chance of stopping at each step after the first, in (0, 1]."""
+
+    stop_prob: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.stop_prob <= 1.0:
+            raise ValueError(f"stop_prob must be in (0, 1], got {self.stop_prob}")
 
 
 class RandomAgent:
-    def __init__(self, context: AgentContext, stop_prob: float) -> None:
-        if not 0.0 < stop_prob <= 1.0:
-            raise ValueError(f"stop_prob must be in (0, 1], got {stop_prob}")
+    def __init__(self, context: AgentContext) -> None:
         self.seed = context.seed
-        self.stop_prob = stop_prob
+        self.stop_prob = context.config.stop_prob
         self.rng = random.Random(0)
 
-    def reset(self, episode: Episode) -> None:
-        digest = hashlib.sha256(f"{self.seed}:{episode.instr_id}".encode()).digest()
+    def reset(self, spec: EpisodeSpec) -> None:
+        digest = hashlib.sha256(f"{self.seed}:{spec.instr_id}".encode()).digest()
         self.rng = random.Random(int.from_bytes(digest[:8], "big"))
 
     def act(self, observation: Observation) -> Action:
@@ -33,6 +42,6 @@ class RandomAgent:
         return Action.move(self.rng.choice(observation.candidates).viewpoint)
 
 
-@agent("random")
-def make_random(context: AgentContext, stop_prob: float = 0.1) -> RandomAgent:
-    return RandomAgent(context, stop_prob=stop_prob)
+@agent("random", config=RandomConfig)
+def make_random(context: AgentContext) -> RandomAgent:
+    return RandomAgent(context)

@@ -1,0 +1,1 @@
+"""The oracle agent (privileged: it follows the reference paths)."""
