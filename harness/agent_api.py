@@ -73,6 +73,7 @@ class NavGraphView:
         self._graph = nx.freeze(g)
         self.id = scan.id
         self._pos = {vp: scan.viewpoints[vp].position for vp in g.nodes}
+        self._height = {vp: scan.viewpoints[vp].height for vp in g.nodes}
 
     @property
     def graph(self) -> nx.Graph:
@@ -87,6 +88,10 @@ class NavGraphView:
 
     def position(self, viewpoint: str) -> tuple[float, float, float]:
         return self._pos[viewpoint]
+
+    def height(self, viewpoint: str) -> float:
+        """Camera height above the floor, metres (the connectivity file's ``height``)."""
+        return self._height[viewpoint]
 
     def distance(self, a: str, b: str) -> float:
         """Length of the edge a-b (KeyError when there is none)."""

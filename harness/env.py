@@ -3,7 +3,8 @@
 An episode starts at its start viewpoint and heading. Each step the agent either moves to a
 neighbouring viewpoint (a non-edge move raises ``IllegalMoveError``, as Matterport3DSimulator's
 evaluation rejects teleports), or ends the episode with one of the task's terminal actions:
-STOP with a grounded object (FOUND) or NOT-FOUND (paper, section 3.1). Running out of the step
+STOP with a grounded object (FOUND) or NOT-FOUND (paper, section 3.1), or give up without a
+decision (``Outcome.GAVE_UP``, e.g. an LLM agent at its iteration cap). Running out of the step
 budget ends the episode with no decision (``Outcome.BUDGET``): after ``max_steps`` moves the
 agent still gets one observation to decide on, and a further move ends the episode. Observations carry the
 candidates with MP3D's relative heading/elevation/distance, plus whatever perception the
@@ -31,6 +32,7 @@ class ActionKind(StrEnum):
     MOVE = "move"
     FOUND = "found"  # STOP and ground an object: the agent says the target is here
     NOT_FOUND = "not_found"  # abstain: the instructed object is not in the room
+    GIVE_UP = "give_up"  # end without a decision (an LLM agent's iteration cap, say)
 
 
 class Outcome(StrEnum):
@@ -39,6 +41,7 @@ class Outcome(StrEnum):
     FOUND = "FOUND"
     NOT_FOUND = "NOT_FOUND"
     BUDGET = "BUDGET"  # step budget exhausted without a decision
+    GAVE_UP = "GAVE_UP"  # the agent ended the episode without a decision (its trace says why)
     ERROR = "ERROR"  # the agent raised; the record keeps the error text
 
 
@@ -66,6 +69,11 @@ class Action:
     @staticmethod
     def not_found() -> Action:
         return Action(ActionKind.NOT_FOUND)
+
+    @staticmethod
+    def give_up() -> Action:
+        """End the episode with no decision (scored as a wrong decision; never a STOP)."""
+        return Action(ActionKind.GIVE_UP)
 
 
 @dataclass(frozen=True)
@@ -176,6 +184,9 @@ class GraphEnv:
             return None
         if action.kind is ActionKind.NOT_FOUND:
             self.outcome = Outcome.NOT_FOUND
+            return None
+        if action.kind is ActionKind.GIVE_UP:
+            self.outcome = Outcome.GAVE_UP
             return None
         here = self.trajectory[-1]
         to = action.viewpoint

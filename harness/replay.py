@@ -110,7 +110,7 @@ def _action_text(action: Action) -> str:
         return f"move {action.viewpoint}"
     if action.kind is ActionKind.FOUND:
         return f"found {action.obj_id or '-'}"
-    return "not_found"
+    return str(action.kind)
 
 
 def run_episode(world: World, agent: Agent, episode: Episode, max_steps: int,
