@@ -1,0 +1,269 @@
+"""The agent seam: no ground truth reaches a non-oracle agent, configs are typed, runs resume,
+workers do not change the output, runs are portable and explain themselves."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import seam_agents
+from click.testing import CliRunner
+
+from fixtures import build_fixture_world
+from harness.agent_api import (
+    AgentContext,
+    EpisodeSpec,
+    NavGraphView,
+    PrivilegedContext,
+    agent_names,
+)
+from harness.cli import main
+from harness.env import Candidate, Observation
+from harness.errors import HarnessError
+from harness.records import list_runs, read_manifest, read_records
+from harness.replay import ReplayConfig, partial_dir, replay, resume_replay
+from harness.world import World
+
+#: Words that name ground truth: none may be a field of what a non-oracle agent gets.
+GROUND_TRUTH = {"label", "obj_id", "target", "gt_path", "path", "reference", "room", "rooms",
+                "room_of", "sightings", "visibility", "protocol", "pair_id", "goal",
+                "has_landmark", "provenance", "episode", "reverie_id"}
+
+#: Agents whose observations need no perception cache.
+NO_PERCEPTION = {"random", "test-slow-random", "test-context-probe"}
+
+
+@pytest.fixture(autouse=True)
+def fixed_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The sources' hash is in every manifest; pin it so that an edit of a source file while
+    # the suite runs cannot make two runs of one test differ.
+    monkeypatch.setattr("harness.replay.code_version", lambda: "c" * 16)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_fixture_world(tmp_path_factory.mktemp("seam") / "world", "small", 0)
+
+
+def _cfg(root: Path, **kw: object) -> ReplayConfig:
+    base = dict(split="val_unseen", source="fixture", root=str(root))
+    base.update(kw)
+    return ReplayConfig(**base)  # type: ignore[arg-type]
+
+
+# ---- what an agent can reach -----------------------------------------------------------------
+
+def test_spec_observation_and_candidate_carry_no_ground_truth() -> None:
+    assert [f.name for f in dataclasses.fields(EpisodeSpec)] == [
+        "instr_id", "scan", "start", "heading", "instruction"]
+    for cls in (EpisodeSpec, Observation, Candidate, AgentContext):
+        assert not GROUND_TRUTH & {f.name for f in dataclasses.fields(cls)}, cls
+    # Only the privileged context adds the episodes and references.
+    extra = ({f.name for f in dataclasses.fields(PrivilegedContext)}
+             - {f.name for f in dataclasses.fields(AgentContext)})
+    assert extra == {"episode", "reference"}
+
+
+def test_nav_graph_view_has_no_sightings_or_rooms(root: Path) -> None:
+    w = World(root)
+    scan = w.scan(w.episodes("val_unseen")[0].scan)
+    view = NavGraphView(scan)
+    public = {n for n in dir(view) if not n.startswith("_")}
+    assert not GROUND_TRUTH & public
+    assert public == {"graph", "id", "viewpoints", "neighbours", "position", "height",
+                      "distance"}
+    assert all(attrs == {} for _, attrs in view.graph.nodes(data=True))
+    assert all(set(attrs) == {"weight"} for _, _, attrs in view.graph.edges(data=True))
+    assert ({frozenset(e) for e in view.graph.edges()}
+            == {frozenset(e) for e in scan.graph.edges()})
+    with pytest.raises(Exception):  # frozen: an agent cannot annotate the shared graph
+        view.graph.add_node("x")
+
+
+def test_a_non_oracle_agent_gets_a_plain_context_spec_and_observations(root: Path,
+                                                                       tmp_path: Path) -> None:
+    seam_agents.CONTEXTS.clear()
+    replay(World(root), _cfg(root, limit=2), "test-context-probe", {}, tmp_path, progress=False)
+    ctx, *rest = seam_agents.CONTEXTS
+    assert type(ctx) is AgentContext
+    assert {type(x) for x in rest} == {EpisodeSpec, Observation}
+
+
+def _flip(root: Path, dest: Path) -> Path:
+    shutil.copytree(root, dest)
+    for p in (dest / "vlnnf").glob("VLNNF_*.json"):
+        eps = json.loads(p.read_text())
+        for e in eps:
+            e["label"] = "NOT_FOUND" if e["label"] == "FOUND" else "FOUND"
+        p.write_text(json.dumps(eps))
+    return dest
+
+
+def _walks(run: Path) -> list[tuple[str, tuple[str, ...], str | None, str | None, str]]:
+    return [(r.instr_id, r.trajectory, r.decision, r.pred_obj_id, r.outcome)
+            for r in read_records(run)]
+
+
+@pytest.mark.parametrize("name", sorted(set(agent_names()) - {"oracle"} - {
+    n for n in agent_names() if n.startswith("test-")}))
+def test_flipping_every_label_changes_no_non_oracle_agent(name: str, root: Path,
+                                                          tmp_path: Path) -> None:
+    flipped = _flip(root, tmp_path / "flipped")
+    perception = None if name in NO_PERCEPTION else "sim"
+    cache = tmp_path / "cache"
+    runs = []
+    for world_root in (root, flipped):
+        w = World(world_root)
+        if perception is not None:
+            from cache.perception import PrecomputeConfig, precompute
+
+            scans = tuple(sorted({e.scan for e in w.episodes("val_unseen")[:12]}))
+            precompute(w, cache, PrecomputeConfig(scans=scans, progress=False))
+        runs.append(replay(w, _cfg(world_root, limit=12, perception=perception), name, {},
+                           tmp_path / "runs", progress=False, cache_dir=str(cache)))
+    a, b = runs
+    assert a != b  # other files, so another run
+    assert _walks(a) == _walks(b)
+
+
+def test_flipping_labels_does_change_the_oracle(root: Path, tmp_path: Path) -> None:
+    # The check above can fail: the privileged oracle reads the labels and its decisions flip.
+    flipped = _flip(root, tmp_path / "flipped")
+    a = read_records(replay(World(root), _cfg(root, limit=6), "oracle", {}, tmp_path / "r",
+                            progress=False))
+    b = read_records(replay(World(flipped), _cfg(flipped, limit=6), "oracle", {},
+                            tmp_path / "r", progress=False))
+    assert [x.trajectory for x in a] == [x.trajectory for x in b]
+    assert all(x.decision != y.decision for x, y in zip(a, b, strict=True))
+
+
+# ---- typed configs ---------------------------------------------------------------------------
+
+def _cli(*args: str) -> object:
+    return CliRunner().invoke(main, list(args))
+
+
+def test_config_errors_name_the_key(root: Path, tmp_path: Path) -> None:
+    base = ["replay", "--root", str(root), "--agent", "random", "--runs-dir",
+            str(tmp_path / "r")]
+    res = _cli(*base, "--set", "stop_probability=0.5")
+    assert res.exit_code == 1  # type: ignore[attr-defined]
+    out = res.output  # type: ignore[attr-defined]
+    assert "unknown config key 'stop_probability' for RandomConfig (known: stop_prob)" in out
+    assert len(out.strip().splitlines()) == 1
+    res = _cli(*base, "--set", "stop_prob=often")
+    assert "config key 'stop_prob': expected a finite number, got 'often'" in res.output  # type: ignore[attr-defined]
+    res = _cli(*base, "--set", "stop_prob=2")
+    assert res.exit_code == 1 and "stop_prob must be in (0, 1]" in res.output  # type: ignore[attr-defined]
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"stop_prob": "0.5"}')  # a file's values are typed: a string is wrong
+    res = _cli(*base, "--config", str(bad))
+    assert res.exit_code == 1 and "expected a finite number, got '0.5'" in res.output  # type: ignore[attr-defined]
+
+
+def test_config_file_and_set_resolve_into_the_manifest(root: Path, tmp_path: Path) -> None:
+    toml = tmp_path / "random.toml"
+    toml.write_text("stop_prob = 0.5\n")
+    res = _cli("replay", "--root", str(root), "--agent", "random", "--config", str(toml),
+               "--runs-dir", str(tmp_path / "r"), "--limit", "2")
+    assert res.exit_code == 0, res.output  # type: ignore[attr-defined]
+    m = read_manifest(Path(res.output.strip().splitlines()[-1]))  # type: ignore[attr-defined]
+    assert m.agent_config == {"stop_prob": 0.5}
+    res2 = _cli("replay", "--root", str(root), "--agent", "random", "--config", str(toml),
+                "--set", "stop_prob=0.25", "--runs-dir", str(tmp_path / "r"), "--limit", "2")
+    m2 = read_manifest(Path(res2.output.strip().splitlines()[-1]))  # type: ignore[attr-defined]
+    assert m2.agent_config == {"stop_prob": 0.25} and m2.config_hash != m.config_hash
+
+
+# ---- replay at scale -------------------------------------------------------------------------
+
+def _files(run: Path) -> dict[str, bytes]:
+    return {n: (run / n).read_bytes() for n in ("manifest.json", "episodes.parquet")}
+
+
+def test_two_workers_write_the_same_run_as_one(root: Path, tmp_path: Path) -> None:
+    w = World(root)
+    one = replay(w, _cfg(root, seed=5), "random", {}, tmp_path / "one", progress=False)
+    two = replay(w, _cfg(root, seed=5), "random", {}, tmp_path / "two", progress=False,
+                 workers=2)
+    assert len({e.scan for e in w.episodes("val_unseen")}) >= 2
+    assert one.name == two.name and _files(one) == _files(two)
+
+
+def test_resume_after_sigkill_gives_the_uninterrupted_run(root: Path, tmp_path: Path) -> None:
+    w = World(root)
+    cfg = _cfg(root, seed=2)
+    whole = replay(w, cfg, "test-slow-random", {}, tmp_path / "whole", progress=False)
+    n = len(read_records(whole))
+    runs = tmp_path / "killed"
+    code = ("import seam_agents, sys; from pathlib import Path; from harness.world import World;"
+            "from harness.replay import ReplayConfig, replay;"
+            f"replay(World({str(root)!r}), ReplayConfig(split='val_unseen', source='fixture', "
+            f"root={str(root)!r}, seed=2), 'test-slow-random', {{}}, Path({str(runs)!r}), "
+            "progress=False)")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env)
+    part = partial_dir(runs, whole.name) / "episodes.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if part.exists() and len(part.read_text().splitlines()) >= n // 3:
+            break
+        if proc.poll() is not None:
+            pytest.fail(f"the replay ended (status {proc.returncode}) before it could be killed")
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    kept = len(part.read_text().splitlines())
+    assert 0 < kept < n and list_runs(runs) == []
+    with open(part, "a") as f:  # a line cut short by the kill is dropped on resume
+        f.write('{"instr_id": "half-writ')
+    done = resume_replay(runs, whole.name, progress=False)
+    assert done.name == whole.name and _files(done) == _files(whole)
+    assert not partial_dir(runs, whole.name).exists()
+    with pytest.raises(HarnessError, match="no partial run"):
+        resume_replay(runs, whole.name, progress=False)
+
+
+# ---- portable, explained runs ----------------------------------------------------------------
+
+def test_run_id_has_no_path_and_tables_rescore_a_moved_world(root: Path, tmp_path: Path) -> None:
+    here = shutil.copytree(root, tmp_path / "a" / "world")
+    run = replay(World(here), _cfg(here, limit=4), "oracle", {}, tmp_path / "runs",
+                 progress=False)
+    there = shutil.copytree(root, tmp_path / "b" / "elsewhere")
+    again = replay(World(there), _cfg(there, limit=4), "oracle", {}, tmp_path / "runs2",
+                   progress=False)
+    assert run.name == again.name and str(tmp_path) not in run.name
+    assert read_manifest(run).config_hash == read_manifest(again).config_hash
+    shutil.rmtree(here)
+    res = _cli("tables", "--runs-dir", str(tmp_path / "runs"), "--table", "main")
+    assert res.exit_code != 0  # type: ignore[attr-defined]
+    res = _cli("tables", "--runs-dir", str(tmp_path / "runs"), "--table", "main", "--root",
+               str(there))
+    assert res.exit_code == 0, res.output  # type: ignore[attr-defined]
+    assert "Oracle" in res.output and "warning" not in res.output  # type: ignore[attr-defined]
+
+
+def test_show_prints_every_step(root: Path, tmp_path: Path) -> None:
+    run = replay(World(root), _cfg(root, limit=2), "oracle", {}, tmp_path, progress=False)
+    rec = read_records(run)[0]
+    res = _cli("show", str(run), "--episode", rec.instr_id)
+    assert res.exit_code == 0, res.output  # type: ignore[attr-defined]
+    out = res.output  # type: ignore[attr-defined]
+    assert out.count("-- step ") == rec.steps + 1
+    for a, b in zip(rec.trajectory, rec.trajectory[1:], strict=False):
+        assert f"at {a}  [ok]" in out and f"action: move {b}" in out
+    assert f"action: found {rec.pred_obj_id}" in out or "action: not_found" in out
+    res = _cli("show", str(run), "--episode", "nope")
+    assert res.exit_code == 1 and "has no episode 'nope'" in res.output  # type: ignore[attr-defined]
+    listing = _cli("show", str(run)).output  # type: ignore[attr-defined]
+    assert rec.instr_id in listing
