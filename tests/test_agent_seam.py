@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import networkx as nx
 import pytest
 import seam_agents
 from click.testing import CliRunner
@@ -84,7 +85,7 @@ def test_nav_graph_view_has_no_sightings_or_rooms(root: Path) -> None:
     assert all(set(attrs) == {"weight"} for _, _, attrs in view.graph.edges(data=True))
     assert ({frozenset(e) for e in view.graph.edges()}
             == {frozenset(e) for e in scan.graph.edges()})
-    with pytest.raises(Exception):  # frozen: an agent cannot annotate the shared graph
+    with pytest.raises(nx.NetworkXError, match="Frozen"):  # an agent cannot annotate it
         view.graph.add_node("x")
 
 
