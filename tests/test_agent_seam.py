@@ -113,31 +113,47 @@ def _walks(run: Path) -> list[tuple[str, tuple[str, ...], str | None, str | None
             for r in read_records(run)]
 
 
+FLIP_EPISODES = 12
+
+
+@pytest.fixture(scope="module")
+def flipped(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _flip(root, tmp_path_factory.mktemp("flipped") / "world")
+
+
+@pytest.fixture(scope="module")
+def perception_cache(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Sim perception of the scans of the first episodes (it does not depend on labels)."""
+    from cache.perception import PrecomputeConfig, precompute
+
+    cache = tmp_path_factory.mktemp("perception")
+    w = World(root)
+    scans = tuple(sorted({e.scan for e in w.episodes("val_unseen")[:FLIP_EPISODES]}))
+    precompute(w, cache, PrecomputeConfig(scans=scans, progress=False))
+    return cache
+
+
 @pytest.mark.parametrize("name", sorted(set(agent_names()) - {"oracle"} - {
     n for n in agent_names() if n.startswith("test-")}))
 def test_flipping_every_label_changes_no_non_oracle_agent(name: str, root: Path,
+                                                          flipped: Path,
+                                                          perception_cache: Path,
                                                           tmp_path: Path) -> None:
-    flipped = _flip(root, tmp_path / "flipped")
     perception = None if name in NO_PERCEPTION else "sim"
-    cache = tmp_path / "cache"
     runs = []
     for world_root in (root, flipped):
         w = World(world_root)
-        if perception is not None:
-            from cache.perception import PrecomputeConfig, precompute
-
-            scans = tuple(sorted({e.scan for e in w.episodes("val_unseen")[:12]}))
-            precompute(w, cache, PrecomputeConfig(scans=scans, progress=False))
-        runs.append(replay(w, _cfg(world_root, limit=12, perception=perception), name, {},
-                           tmp_path / "runs", progress=False, cache_dir=str(cache)))
+        runs.append(replay(w, _cfg(world_root, limit=FLIP_EPISODES, perception=perception),
+                           name, {}, tmp_path / "runs", progress=False,
+                           cache_dir=str(perception_cache)))
     a, b = runs
     assert a != b  # other files, so another run
     assert _walks(a) == _walks(b)
 
 
-def test_flipping_labels_does_change_the_oracle(root: Path, tmp_path: Path) -> None:
+def test_flipping_labels_does_change_the_oracle(root: Path, flipped: Path,
+                                               tmp_path: Path) -> None:
     # The check above can fail: the privileged oracle reads the labels and its decisions flip.
-    flipped = _flip(root, tmp_path / "flipped")
     a = read_records(replay(World(root), _cfg(root, limit=6), "oracle", {}, tmp_path / "r",
                             progress=False))
     b = read_records(replay(World(flipped), _cfg(flipped, limit=6), "oracle", {},

@@ -1,4 +1,7 @@
-"""Regression over golden trajectories (fixtures/golden/<agent>-v<N>/; `make golden` rewrites)."""
+"""Regression over golden trajectories (fixtures/golden/<name>-v<N>/; `make golden` rewrites).
+
+Every agent the registry knows is covered: the sanity agents once, each LLM agent under every
+mock profile, on the sim perception of the small fixture world."""
 
 from __future__ import annotations
 
@@ -9,7 +12,15 @@ from pathlib import Path
 import pytest
 
 from fixtures import build_fixture_world
-from fixtures.golden import GOLDEN_AGENTS, GOLDEN_SEED, GOLDEN_SIZE, golden_path, replay_golden
+from fixtures.golden import (
+    GOLDEN,
+    GOLDEN_SEED,
+    GOLDEN_SIZE,
+    ensure_perception,
+    golden_path,
+    replay_golden,
+)
+from harness.agent_api import agent_names
 
 
 @pytest.fixture(scope="module")
@@ -18,12 +29,27 @@ def world_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
                                GOLDEN_SEED)
 
 
-@pytest.mark.parametrize("agent", sorted(GOLDEN_AGENTS))
-def test_replay_matches_golden(agent: str, world_root: Path, tmp_path: Path) -> None:
-    path = golden_path(agent)
+@pytest.fixture(scope="module")
+def cache_dir(world_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    cache = tmp_path_factory.mktemp("golden-cache")
+    if any(e.perception for e in GOLDEN.values()):
+        ensure_perception(world_root, cache)
+    return cache
+
+
+def test_every_registered_agent_has_a_golden_entry() -> None:
+    agents = {n for n in agent_names() if not n.startswith("test-")}
+    assert agents - {"duet", "roam"} <= {e.agent for e in GOLDEN.values()}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_replay_matches_golden(name: str, world_root: Path, cache_dir: Path,
+                               tmp_path: Path) -> None:
+    path = golden_path(name)
     assert path.exists(), f"{path} missing: run `make golden`"
     want = json.loads(path.read_text())
-    got = replay_golden(world_root, agent, tmp_path)
+    got = replay_golden(world_root, name, tmp_path, cache_dir)
     assert got["inputs"] == want["inputs"], "inputs changed (world or config): `make golden`"
     assert len(got["episodes"]) == len(want["episodes"])
     for g, w in zip(got["episodes"], want["episodes"], strict=True):
