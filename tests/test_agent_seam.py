@@ -284,3 +284,19 @@ def test_show_prints_every_step(root: Path, tmp_path: Path) -> None:
     assert res.exit_code == 1 and "has no episode 'nope'" in res.output  # type: ignore[attr-defined]
     listing = _cli("show", str(run)).output  # type: ignore[attr-defined]
     assert rec.instr_id in listing
+
+
+def test_imports_go_one_way() -> None:
+    # harness/ and cache/ reach agents only through the registry, by name (no import).
+    import ast
+
+    top = Path(__file__).resolve().parent.parent
+    offenders = []
+    for pkg in ("harness", "cache"):
+        for p in sorted((top / pkg).rglob("*.py")):
+            for node in ast.walk(ast.parse(p.read_text())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                         else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+                offenders += [f"{p.relative_to(top)}: {n}" for n in names
+                              if n == "agents" or n.startswith("agents.")]
+    assert offenders == []
