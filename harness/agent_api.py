@@ -147,13 +147,16 @@ AgentFactory = Callable[[AgentContext], Agent]
 
 @dataclass(frozen=True)
 class AgentEntry:
-    """A registered agent: its factory, config dataclass, model roles and privilege."""
+    """A registered agent: its factory, config dataclass, model roles, privilege, and whether
+    its observations must carry the view images (``images(config) -> bool``)."""
 
     name: str
     factory: AgentFactory
     config: type = EmptyConfig
     models: tuple[str, ...] = ()
     privileged: bool = False
+    images: Callable[[Any], bool] = lambda config: False
+    perception: bool = False
 
 
 def _discover() -> dict[str, str]:
@@ -173,17 +176,25 @@ AGENTS: Registry[Any] = Registry("agent", lazy=_discover())
 
 
 def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = (),
-          privileged: bool = False) -> Callable[[AgentFactory], AgentFactory]:
+          privileged: bool = False, images: bool | Callable[[Any], bool] = False,
+          perception: bool = False) -> Callable[[AgentFactory], AgentFactory]:
     """Register an agent factory: ``factory(context) -> Agent``.
 
     config: its frozen config dataclass (``context.config`` is an instance). models: the
     model roles it calls (each gets a handle in ``context.models``; the config may name a
     role's backend/model as ``<role>_backend`` / ``<role>_model``). privileged: give it a
-    ``PrivilegedContext`` (only the oracle).
+    ``PrivilegedContext`` (only the oracle). images: whether observations must carry the
+    view images (the perception cache's ``images`` kind), or a function of the config that
+    says so (e.g. only in an image mode). perception: whether it reads the perception cache
+    at all (a replay without ``--perception`` is then refused at once).
     """
 
+    def needs(cfg: Any, flag: bool | Callable[[Any], bool] = images) -> bool:
+        return flag(cfg) if callable(flag) else bool(flag)
+
     def deco(factory: AgentFactory) -> AgentFactory:
-        AGENTS.register(name)(AgentEntry(name, factory, config, tuple(models), privileged))
+        AGENTS.register(name)(AgentEntry(name, factory, config, tuple(models), privileged,
+                                         needs, perception or bool(images)))
         return factory
 
     return deco

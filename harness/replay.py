@@ -240,9 +240,15 @@ class _Runtime:
         self.observer: Observer | None = None
         if cfg.perception is not None:
             from cache.perception import PerceptionCache
+            from cache.perception.types import ALL_KINDS, KINDS
 
+            kinds = ALL_KINDS if entry.images(agent_cfg) else KINDS
             self.observer = PerceptionCache.open(spec.cache_dir, backend=cfg.perception,
-                                                 world=self.world)
+                                                 kinds=kinds, world=self.world)
+        elif entry.perception:
+            raise HarnessError(f"agent {spec.agent} reads the perception cache: replay it "
+                               "with --perception BACKEND (sim or hf, after `harness "
+                               "precompute`)")
 
     def run(self, episodes: Sequence[Episode]) -> Iterator[EpisodeRecord]:
         for ep in episodes:
