@@ -377,7 +377,15 @@ class MockLLM:
                              f"backend is {self.name}/{self.model}")
         prompt = request.prompt_text
         text = self.answer(prompt, request.seed, request.sample_index)
-        text = _truncate_words(_truncate_at_stop(text, request.stop), request.max_tokens)
+        if request.choices:
+            # Choice mode (stop and max_tokens play no part, as for a scoring model): the
+            # normal answer if it is a choice, else the first choice that starts it, else the
+            # first choice.
+            if text not in request.choices:
+                text = next((c for c in request.choices if text.startswith(c)),
+                            request.choices[0])
+        else:
+            text = _truncate_words(_truncate_at_stop(text, request.stop), request.max_tokens)
         return LLMResponse(text=text, prompt_tokens=len(prompt.split()),
                            completion_tokens=len(text.split()), latency_s=0.0,
                            created=time.time(), cost_usd=0.0, cache="off")
@@ -405,6 +413,9 @@ class ScriptedLLM:
         if len(self.calls) >= len(self.answers):
             raise IndexError(f"scripted LLM has only {len(self.answers)} answers")
         text = self.answers[len(self.calls)]
+        if request.choices and text not in request.choices:
+            raise ValueError(f"scripted answer {text!r} is not one of the request's choices "
+                             f"{list(request.choices)}")
         self.calls.append(request)
         return LLMResponse(text=text, prompt_tokens=len(request.prompt_text.split()),
                            completion_tokens=len(text.split()), latency_s=0.0,

@@ -1,11 +1,14 @@
-"""The ``openai`` backend against a local fake OpenAI-compatible server (loopback only)."""
+"""The ``openai`` backend (the official ``openai`` client) against a local fake
+OpenAI-compatible server on 127.0.0.1: nothing here reaches any other host."""
 
 from __future__ import annotations
 
 import base64
+import email.utils
 import json
 import socket
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -20,10 +23,12 @@ from cache.llm import (
     LLMBackendError,
     LLMCallError,
     LLMRefusalError,
+    LLMRequest,
     Message,
     OpenAIBackend,
     create_backend,
     export_cache,
+    request_key,
 )
 
 SECRET = "sk-test-7c1d9e0f-never-store-me"
@@ -31,12 +36,17 @@ SECRET = "sk-test-7c1d9e0f-never-store-me"
 
 @dataclass
 class Script:
-    """What the fake server answers, in order, and what it received."""
+    """What the fake server answers, in order, and what it received.
 
-    replies: list[tuple[int, dict[str, str], Any]] = field(default_factory=list)
+    A reply is ``(status, headers, body)`` or ``(status, headers, body, delay_s)``: the server
+    waits ``delay_s`` before answering (to make the client time out).
+    """
+
+    replies: list[tuple[Any, ...]] = field(default_factory=list)
     received: list[dict[str, Any]] = field(default_factory=list)
     auth: list[str | None] = field(default_factory=list)
     paths: list[str] = field(default_factory=list)
+    headers: list[dict[str, str]] = field(default_factory=list)  # names lower-cased
 
 
 def ok_body(text: str = "Final Answer: Found", prompt: int = 100, completion: int = 20) -> Any:
@@ -56,21 +66,28 @@ def server() -> Iterator[tuple[str, Script]]:
             script.received.append(json.loads(self.rfile.read(length)))
             script.auth.append(self.headers.get("Authorization"))
             script.paths.append(self.path)
-            status, headers, body = script.replies.pop(0)
+            script.headers.append({k.lower(): v for k, v in self.headers.items()})
+            status, headers, body, *delay = script.replies.pop(0)
+            if delay:
+                time.sleep(delay[0])
             data = body.encode() if isinstance(body, str) else json.dumps(body).encode()
-            self.send_response(status)
-            for k, v in headers.items():
-                self.send_header(k, v)
-            self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(data)))
-            self.end_headers()
-            self.wfile.write(data)
+            try:
+                self.send_response(status)
+                for k, v in headers.items():
+                    self.send_header(k, v)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+            except OSError:  # the client gave up waiting (the timeout tests)
+                pass
 
         def log_message(self, *args: Any) -> None:
             pass
 
     httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.02},
+                              daemon=True)
     thread.start()
     try:
         yield f"http://127.0.0.1:{httpd.server_address[1]}/v1", script
@@ -82,7 +99,11 @@ def server() -> Iterator[tuple[str, Script]]:
 @pytest.fixture()
 def env(monkeypatch: pytest.MonkeyPatch) -> pytest.MonkeyPatch:
     for name in ("HARNESS_LLM_API_KEY", "OPENAI_API_KEY", "HARNESS_LLM_BASE_URL",
-                 "HARNESS_LLM_MODEL"):
+                 "HARNESS_LLM_MODEL", "OPENAI_BASE_URL", "OPENAI_ADMIN_KEY",
+                 "OPENAI_CUSTOM_HEADERS", "OPENAI_ORG_ID", "OPENAI_PROJECT_ID",
+                 # A proxy would take loopback requests elsewhere.
+                 "HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy",
+                 "all_proxy"):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("HARNESS_LLM_API_KEY", SECRET)
     return monkeypatch
@@ -109,6 +130,8 @@ def test_retries_429_twice_then_200_and_key_never_stored(
     assert len(script.received) == 3 and again.event.cache == "hit"
     assert script.auth == [f"Bearer {SECRET}"] * 3
     assert script.paths == ["/v1/chat/completions"] * 3
+    # The official client sent it.
+    assert all(h.get("user-agent", "").startswith("OpenAI/Python") for h in script.headers)
     assert script.received[0] == {
         "model": "gpt-4o", "temperature": 0.0, "max_tokens": 50, "stop": ["\nObservation:"],
         "seed": 3, "messages": [{"role": "system", "content": "sys"},
@@ -216,3 +239,190 @@ def test_server_errors_back_off_exponentially(server: tuple[str, Script],
                        sleep=sleeps.append)
     assert CachedLLM(be, mode="off").chat(Message.user("x")).response.text == "ok"
     assert sleeps == [1.0, 2.0, 3.0]  # doubling, capped at max_backoff_s
+
+
+def test_text_only_request_body_and_endpoint_in_the_request(server: tuple[str, Script],
+                                                           env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    script.replies = [(200, {}, ok_body("ok", 11, 2))]
+    be = OpenAIBackend(model="gpt-4o", base_url=url + "/")
+    llm = CachedLLM(be, mode="off")
+    req = llm.request([Message.user("a", "b")], seed=None)
+    assert req.endpoint == url == be.endpoint
+    resp = llm.complete(req).response
+    assert (resp.text, resp.prompt_tokens, resp.completion_tokens) == ("ok", 11, 2)
+    # Several text parts still go as one plain string; no seed/stop keys when unset.
+    assert script.received[0] == {"model": "gpt-4o", "temperature": 0.0, "max_tokens": 256,
+                                  "messages": [{"role": "user", "content": "ab"}]}
+
+
+def test_no_authorization_header_without_a_key(server: tuple[str, Script],
+                                               env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    env.delenv("HARNESS_LLM_API_KEY")
+    # Credentials the openai client would otherwise pick up by itself are never sent.
+    env.setenv("OPENAI_ADMIN_KEY", "admin-secret")
+    env.setenv("OPENAI_CUSTOM_HEADERS", "Authorization: Bearer ambient-secret\nX-Extra: 1")
+    script.replies = [(200, {}, ok_body("ok"))]
+    be = OpenAIBackend(model="local-model", base_url=url)
+    assert "api_key=unset" in repr(be)
+    assert CachedLLM(be, mode="off").chat(Message.user("x")).response.text == "ok"
+    assert script.auth == [None]
+    assert "authorization" not in script.headers[0]
+    assert script.headers[0].get("x-extra") == "1"  # the env's other headers still apply
+
+
+def test_url_credentials_are_never_sent_or_shown(server: tuple[str, Script],
+                                                 env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    with_creds = url.replace("http://", "http://user:hunter2@")
+    script.replies = [(401, {}, "bad"), (200, {}, ok_body("ok"))]
+    be = OpenAIBackend(model="gpt-4o", base_url=with_creds)
+    llm = CachedLLM(be, mode="off")
+    with pytest.raises(LLMCallError) as info:
+        llm.chat(Message.user("x"))
+    assert llm.chat(Message.user("x")).response.text == "ok"
+    # The key goes as the bearer token, not replaced by Basic auth from the URL.
+    assert script.auth == [f"Bearer {SECRET}"] * 2
+    shown = [str(info.value), str(info.value.__cause__), repr(be), json.dumps(be.describe()),
+             be.endpoint, be.url]
+    assert not any("hunter2" in t or "user:" in t for t in shown)
+
+
+def test_retry_after_forms_and_cap(server: tuple[str, Script],
+                                   env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    soon = email.utils.formatdate(time.time() + 120, usegmt=True)
+    script.replies = [(503, {"Retry-After": "9999"}, "busy"),        # capped at 30
+                      (429, {"Retry-After": soon}, "later"),          # HTTP date: ~120 s
+                      (429, {"retry-after-ms": "250", "Retry-After": "7"}, "ms wins"),
+                      (408, {"Retry-After": "soon-ish"}, "unparseable: plain backoff"),
+                      (200, {}, ok_body("ok"))]
+    sleeps: list[float] = []
+    be = OpenAIBackend(model="gpt-4o", base_url=url, backoff_s=0.5, max_retry_after_s=30,
+                       sleep=sleeps.append)
+    assert CachedLLM(be, mode="off").chat(Message.user("x")).response.text == "ok"
+    assert len(sleeps) == 4 and len(script.received) == 5
+    assert sleeps[0] == 30.0
+    assert 25.0 <= sleeps[1] <= 30.0  # 120 s asked, capped at 30
+    assert sleeps[2] == 0.25
+    assert sleeps[3] == 0.5 * 2 ** 3
+
+
+def test_timeout_is_per_attempt_and_retried(server: tuple[str, Script],
+                                            env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    script.replies = [(200, {}, ok_body("too late"), 1.5), (200, {}, ok_body("on time"))]
+    sleeps: list[float] = []
+    be = OpenAIBackend(model="gpt-4o", base_url=url, timeout_s=0.3, backoff_s=0.1,
+                       sleep=sleeps.append)
+    start = time.monotonic()
+    assert CachedLLM(be, mode="off").chat(Message.user("x")).response.text == "on time"
+    assert time.monotonic() - start < 1.4  # the first attempt was cut at its timeout
+    assert sleeps == [0.1] and len(script.received) == 2
+
+
+def test_a_timeout_that_persists_is_reported(server: tuple[str, Script],
+                                             env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    script.replies = [(200, {}, ok_body("late"), 1.0)] * 2
+    sleeps: list[float] = []
+    be = OpenAIBackend(model="gpt-4o", base_url=url, timeout_s=0.2, max_retries=1,
+                       backoff_s=0.1, sleep=sleeps.append)
+    with pytest.raises(LLMBackendError, match=r"timeout.*gave up after 2 attempts") as info:
+        be.complete(CachedLLM(be, mode="off").request(Message.user("x")))
+    assert info.value.retryable and info.value.status is None and sleeps == [0.1]
+
+
+def test_a_persistent_500_gives_up_and_is_not_cached(server: tuple[str, Script],
+                                                     env: pytest.MonkeyPatch,
+                                                     tmp_path: Path) -> None:
+    url, script = server
+    script.replies = [(500, {}, f"internal error, your key was {SECRET}")] * 3
+    sleeps: list[float] = []
+    be = OpenAIBackend(model="gpt-4o", base_url=url, max_retries=2, backoff_s=0.5,
+                       sleep=sleeps.append)
+    with CachedLLM(be, tmp_path) as llm:
+        with pytest.raises(LLMCallError) as info:
+            llm.chat(Message.user("x"))
+        assert len(llm) == 0
+    cause = info.value.__cause__
+    assert isinstance(cause, LLMBackendError) and cause.retryable and cause.status == 500
+    assert sleeps == [0.5, 1.0] and len(script.received) == 3
+    text = str(info.value) + str(cause) + str(info.value.event.error)
+    assert "HTTP 500" in text and "gave up after 3 attempts" in text
+    assert "your key was ***" in text and SECRET not in text
+
+
+@pytest.mark.parametrize("body,message", [
+    ({"id": "x", "object": "chat.completion"}, "reply without choices"),
+    ({"choices": []}, "reply without choices"),
+    ([1, 2, 3], "not a JSON object"),
+    ({"choices": [{"message": {"role": "assistant"}, "finish_reason": "stop"}]},
+     "no text content"),
+    ({"choices": [{"message": {"content": "x"}}], "usage": {"prompt_tokens": "many"}},
+     "malformed usage"),
+    ("{truncated", "non-JSON"),
+])
+def test_malformed_bodies_are_clear_backend_errors(server: tuple[str, Script],
+                                                   env: pytest.MonkeyPatch, body: Any,
+                                                   message: str) -> None:
+    url, script = server
+    script.replies = [(200, {}, body)]
+    sleeps: list[float] = []
+    be = OpenAIBackend(model="gpt-4o", base_url=url, sleep=sleeps.append)
+    with pytest.raises(LLMBackendError, match=message) as info:
+        be.complete(CachedLLM(be, mode="off").request(Message.user("x")))
+    assert not isinstance(info.value, LLMRefusalError) and not info.value.retryable
+    assert sleeps == []  # a malformed body is not retried
+
+
+def test_refusal_field(server: tuple[str, Script], env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    refused = ok_body("")
+    refused["choices"][0]["message"] = {"role": "assistant", "content": None,
+                                        "refusal": "I can't help with that."}
+    script.replies = [(200, {}, refused)]
+    be = OpenAIBackend(model="gpt-4o", base_url=url)
+    with pytest.raises(LLMRefusalError, match="can't help"):
+        be.complete(CachedLLM(be, mode="off").request(Message.user("x")))
+
+
+def test_choice_mode_is_refused_before_any_request(server: tuple[str, Script],
+                                                   env: pytest.MonkeyPatch) -> None:
+    url, script = server
+    be = OpenAIBackend(model="gpt-4o", base_url=url)
+    llm = CachedLLM(be, mode="off")
+    with pytest.raises(LLMCallError, match="needs a local model") as info:
+        llm.chat(Message.user("Found or not?"), choices=["Found", "Not found"])
+    assert isinstance(info.value.__cause__, LLMBackendError)
+    assert script.received == []
+
+
+def test_endpoint_is_in_the_key(env: pytest.MonkeyPatch) -> None:
+    def key(base_url: str) -> str:
+        return request_key(CachedLLM(OpenAIBackend(model="qwen2.5-7b", base_url=base_url),
+                                     mode="off").request(Message.user("hello")))
+
+    a, b = "http://127.0.0.1:8000/v1", "http://127.0.0.1:8001/v1"
+    assert key(a) != key(b)  # same model id, two servers: two keys
+    # One server, however its URL is written: one key (credentials never part of it).
+    assert key(a) == key(a + "/") == key(a + "/chat/completions") \
+        == key("http://someone:pw@127.0.0.1:8000/v1") == key("HTTP://127.0.0.1:8000/v1")
+    # Transport settings and the key stay out of it.
+    env.setenv("HARNESS_LLM_API_KEY", "another-key")
+    fast = OpenAIBackend(model="qwen2.5-7b", base_url=a, timeout_s=1, max_retries=0)
+    assert request_key(CachedLLM(fast, mode="off").request(Message.user("hello"))) == key(a)
+
+
+def test_a_request_for_another_endpoint_is_refused(env: pytest.MonkeyPatch,
+                                                   tmp_path: Path) -> None:
+    be = OpenAIBackend(model="gpt-4o", base_url="http://127.0.0.1:9/v1")
+    other = LLMRequest(backend="openai", model="gpt-4o", messages=(Message.user("x"),),
+                       endpoint="http://127.0.0.1:10/v1")
+    with CachedLLM(be, tmp_path) as llm:
+        with pytest.raises(ValueError, match="127.0.0.1:10.*wraps openai/gpt-4o@"):
+            llm.complete(other)
+        with pytest.raises(ValueError, match="127.0.0.1:10"):
+            be.complete(other)
+        assert len(llm) == 0

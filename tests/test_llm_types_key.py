@@ -62,11 +62,20 @@ def test_key_is_sha256_of_canonical_json_worked_out_by_hand() -> None:
     req = LLMRequest(backend="mock", model="m", messages=(Message.user("hi"),))
     # Written out independently of request_payload: sorted keys, no spaces.
     expected_json = (
-        '{"backend":"mock","key_format":1,"max_tokens":256,'
+        '{"backend":"mock","choices":[],"endpoint":"","key_format":2,"max_tokens":256,'
         '"messages":[{"content":[{"text":"hi","type":"text"}],"role":"user"}],'
         '"model":"m","prompt_version":"","sample_index":0,"seed":0,"stop":[],'
         '"temperature":0.0}')
     assert request_key(req) == hashlib.sha256(expected_json.encode()).hexdigest()
+    with_both = LLMRequest(backend="hf", model="m", messages=(Message.user("hi"),),
+                           endpoint="tiny/model.gguf", choices=("yes", "no"))
+    expected_json = (
+        '{"backend":"hf","choices":["yes","no"],"endpoint":"tiny/model.gguf","key_format":2,'
+        '"max_tokens":256,'
+        '"messages":[{"content":[{"text":"hi","type":"text"}],"role":"user"}],'
+        '"model":"m","prompt_version":"","sample_index":0,"seed":0,"stop":[],'
+        '"temperature":0.0}')
+    assert request_key(with_both) == hashlib.sha256(expected_json.encode()).hexdigest()
 
 
 def test_key_is_stable_across_dict_ordering() -> None:
@@ -81,7 +90,9 @@ def test_key_is_stable_across_dict_ordering() -> None:
 @pytest.mark.parametrize("field,value", [
     ("temperature", 0.7), ("model", "gpt-4o-mini"), ("backend", "mock"), ("max_tokens", 65),
     ("stop", ()), ("seed", 8), ("seed", None), ("prompt_version", "explorer-v2"),
-    ("sample_index", 1),
+    ("sample_index", 1), ("endpoint", "http://127.0.0.1:8000/v1"),
+    ("choices", ("with landmark", "without landmark")),
+    ("choices", ("without landmark", "with landmark")),  # order matters: ties go to the first
     ("messages", (Message.system("You are terse."), Message.user("Describe:"))),
     ("messages", (Message.system("You are terse."),
                   Message.user("Describe:", ImagePart(PNG_BYTES + b"!")))),
@@ -102,6 +113,7 @@ def test_key_parts_for_messages() -> None:
     assert parts["backend"] == "openai" and parts["model"] == "gpt-4o"
     assert parts["prompt_version"] == "explorer-v1"
     assert parts["last_message"] == "x" * 200
+    assert parts["endpoint"] == "" and parts["choices"] == []
     assert parts["key"] == request_key(make_request(messages=(Message.user(long),)))
 
 
@@ -145,3 +157,33 @@ def test_response_and_event_round_trip() -> None:
     assert LLMEvent.from_dict(json.loads(json.dumps(ev.to_dict()))) == ev
     with pytest.raises(ValueError):
         LLMResponse.from_json_dict({"text": 3})
+
+
+def test_choices_are_validated() -> None:
+    assert make_request(choices=["a", "b"]).choices == ("a", "b")
+    with pytest.raises(TypeError, match="not one string"):
+        make_request(choices="ab")
+    with pytest.raises(ValueError, match="duplicates"):
+        make_request(choices=("a", "a"))
+    with pytest.raises(ValueError, match="non-empty"):
+        make_request(choices=("a", ""))
+    with pytest.raises(TypeError):
+        make_request(endpoint=None)
+
+
+def test_choice_scores_round_trip_and_old_entries_still_read() -> None:
+    resp = LLMResponse("yes", 3, 1, 0.5, 1700000000.0, 0.0, "miss", choice_scores=(-1.5, -2))
+    assert resp.choice_scores == (-1.5, -2.0)
+    stored = json.loads(json.dumps(resp.to_json_dict()))
+    assert stored["choice_scores"] == [-1.5, -2.0]
+    assert LLMResponse.from_json_dict(stored, cache="miss") == resp
+    # A free-text answer is stored exactly as before the field existed, and such an entry
+    # (no "choice_scores" key) reads back with None.
+    plain = LLMResponse("hi", 3, 1, 0.5, 1700000000.0, None)
+    assert set(plain.to_json_dict()) == {"text", "prompt_tokens", "completion_tokens",
+                                         "latency_s", "created", "cost_usd"}
+    assert LLMResponse.from_json_dict(plain.to_json_dict()).choice_scores is None
+    with pytest.raises(ValueError):
+        LLMResponse.from_json_dict({**stored, "choice_scores": "high"})
+    with pytest.raises(ValueError, match="finite"):
+        LLMResponse("yes", 1, 1, 0.0, 0.0, None, choice_scores=(float("-inf"),))

@@ -4,8 +4,9 @@ Owns the ``LLMBackend`` protocol, the ``@backend(name)`` factory registry (``cre
 and two backends:
 
 - ``openai``: any OpenAI-compatible ``/v1/chat/completions`` endpoint (OpenAI, vLLM, Ollama,
-  llama.cpp server) over the standard library's ``urllib``, with retries and backoff;
-- ``hf``: a local ``transformers`` causal LM loaded from a directory (optionally a GGUF file).
+  llama.cpp server) through the official ``openai`` client, with our own retries and backoff;
+- ``hf``: a local ``transformers`` causal LM loaded from a directory (optionally a GGUF file),
+  which also answers choice-constrained requests by log-likelihood.
 
 The deterministic ``mock`` backend lives in ``agents/mock_llm.py`` and is imported the first
 time it is asked for. Backends never cache; ``cache.llm.cache.CachedLLM`` does.
@@ -15,14 +16,11 @@ from __future__ import annotations
 
 import base64
 import email.utils
-import http.client
 import json
 import os
 import time
-import urllib.error
 import urllib.parse
-import urllib.request
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
@@ -41,13 +39,20 @@ class LLMBackend(Protocol):
     Attributes:
         name: the registered backend name; goes into every request (and so the cache key).
         model: the model id this backend answers with.
+
+    A backend may also have an ``endpoint`` attribute (a string): which server or model file
+    answers, beside the model id; it goes into every request too (see
+    ``LLMRequest.endpoint``). Without one the endpoint is ``""`` (``backend_endpoint``).
     """
 
     name: str
     model: str
 
     def complete(self, request: LLMRequest) -> LLMResponse:
-        """Answer one request (``response.cache`` is ``"off"``: backends do not cache)."""
+        """Answer one request (``response.cache`` is ``"off"``: backends do not cache).
+
+        A request with ``choices`` must be answered with exactly one of them, or refused.
+        """
         ...
 
     def describe(self) -> dict[str, Any]:
@@ -79,12 +84,25 @@ def create_backend(name: str, **options: Any) -> LLMBackend:
     return BACKENDS.get(name)(**options)  # type: ignore[no-any-return]
 
 
+def backend_endpoint(be: Any) -> str:
+    """A backend's ``endpoint`` (``""`` for one that has none, like the mock)."""
+    endpoint = getattr(be, "endpoint", "")
+    return endpoint if isinstance(endpoint, str) else ""
+
+
+def request_target(backend_name: str, model: str, endpoint: str) -> str:
+    """``backend/model``, plus ``@endpoint`` when there is one (for error messages)."""
+    return f"{backend_name}/{model}" + (f"@{endpoint}" if endpoint else "")
+
+
 def _check_request(be: LLMBackend, request: LLMRequest) -> None:
-    # The request's backend/model are in the cache key; answering another model's request
-    # would store an answer under a key that lies about who produced it.
-    if request.backend != be.name or request.model != be.model:
-        raise ValueError(f"request is for {request.backend}/{request.model}, "
-                         f"backend is {be.name}/{be.model}")
+    # The request's backend/model/endpoint are in the cache key; answering another model's
+    # request would store an answer under a key that lies about who produced it.
+    mine = (be.name, be.model, backend_endpoint(be))
+    if (request.backend, request.model, request.endpoint) != mine:
+        raise ValueError(f"request is for "
+                         f"{request_target(request.backend, request.model, request.endpoint)}, "
+                         f"backend is {request_target(*mine)}")
 
 
 # --------------------------------------------------------------------------------- openai
@@ -97,6 +115,10 @@ API_KEY_FALLBACK_ENV = "OPENAI_API_KEY"
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
 
 _RETRY_STATUSES = frozenset({408, 409, 429}) | frozenset(range(500, 600))
+_CHAT_PATH = "/chat/completions"
+# The openai client refuses to start without some credential; this placeholder is never sent
+# (every request carries its own Authorization header, or explicitly none).
+_NO_KEY = "harness-no-api-key"
 
 
 class _Retryable(Exception):
@@ -126,6 +148,18 @@ def _parse_retry_after(value: str | None) -> float | None:
     return max(0.0, when.timestamp() - time.time())
 
 
+def _retry_after_of(headers: Mapping[str, str]) -> float | None:
+    """Seconds a reply asks us to wait: ``retry-after-ms`` (OpenAI's, more precise) when
+    present and valid, else ``Retry-After``."""
+    ms = headers.get("retry-after-ms")
+    if ms:
+        try:
+            return max(0.0, float(ms) / 1000.0)
+        except ValueError:
+            pass
+    return _parse_retry_after(headers.get("retry-after"))
+
+
 def _strip_userinfo(url: str) -> str:
     """The URL without ``user:password@`` (manifests and messages must not carry credentials)."""
     parts = urllib.parse.urlsplit(url)
@@ -133,6 +167,21 @@ def _strip_userinfo(url: str) -> str:
         return url
     netloc = parts.netloc.rsplit("@", 1)[1]
     return urllib.parse.urlunsplit(parts._replace(netloc=netloc))
+
+
+def openai_endpoint(base_url: str) -> str:
+    """The identity of an OpenAI-compatible server, as it goes into the cache key.
+
+    The base URL without ``user:password@``, trailing slashes or a trailing
+    ``/chat/completions``, with scheme and host lower-cased: ``http://u:p@Host:8000/v1/`` and
+    ``http://host:8000/v1/chat/completions`` are both ``http://host:8000/v1``.
+    """
+    url = _strip_userinfo(base_url.strip()).rstrip("/")
+    if url.endswith(_CHAT_PATH):
+        url = url[:-len(_CHAT_PATH)].rstrip("/")
+    parts = urllib.parse.urlsplit(url)
+    return urllib.parse.urlunsplit(parts._replace(scheme=parts.scheme.lower(),
+                                                  netloc=parts.netloc.lower()))
 
 
 def _message_json(message: Message) -> dict[str, Any]:
@@ -154,22 +203,39 @@ def _message_json(message: Message) -> dict[str, Any]:
 
 @backend("openai")
 class OpenAIBackend:
-    """An OpenAI-compatible chat-completions endpoint, standard library only.
+    """An OpenAI-compatible chat-completions endpoint, through the official ``openai`` client.
 
-    The API key is read only from ``$HARNESS_LLM_API_KEY`` (else ``$OPENAI_API_KEY``); with
-    neither set no Authorization header is sent (local servers need none). The key is never
-    logged, stored, put in ``describe()`` or left in an exception message.
+    Retries are ours, not the client's: the client is built with ``max_retries=0`` and
+    ``_post`` retries 408/409/429/5xx replies, timeouts and connection errors with doubling
+    backoff, sleeping through the injected ``sleep``. The client's own retry loop sleeps with
+    ``time.sleep`` plus random jitter and takes no sleeping function, so tests of it would
+    really wait and could not check the delays; ours is exact (a ``Retry-After`` or
+    ``retry-after-ms`` header replaces the computed backoff, capped at ``max_retry_after_s``)
+    and costs no time in tests.
+
+    The API key is read only from ``$HARNESS_LLM_API_KEY`` (else ``$OPENAI_API_KEY``) and sent
+    as an explicit ``Authorization`` header on each request; with neither set the header is
+    explicitly left out (local servers need none), so no other credential the client might
+    find (``$OPENAI_ADMIN_KEY``, an Authorization line in ``$OPENAI_CUSTOM_HEADERS``) is ever
+    sent. The key is never logged, stored, put in ``describe()``/``repr`` or left in an
+    exception message. Credentials written into the URL (``user:password@``) are dropped
+    before the client sees it (httpx would send them as Basic auth in place of the key) and
+    never printed.
 
     Args:
         model: model id; default ``$HARNESS_LLM_MODEL``.
-        base_url: endpoint root such as ``http://127.0.0.1:8000/v1``; default
-            ``$HARNESS_LLM_BASE_URL``, else the OpenAI API.
-        timeout_s: per-attempt socket timeout.
-        max_retries: retries after the first attempt on 408/409/429/5xx and connection errors.
-        backoff_s: first backoff; doubles each retry, capped at ``max_backoff_s``. A
-            ``Retry-After`` header replaces the computed backoff (capped at
-            ``max_retry_after_s``).
+        base_url: endpoint root such as ``http://127.0.0.1:8000/v1`` (a trailing
+            ``/chat/completions`` is accepted); default ``$HARNESS_LLM_BASE_URL``, else the
+            OpenAI API.
+        timeout_s: per-attempt timeout (connect, read, write and pool, each).
+        max_retries: retries after the first attempt on 408/409/429/5xx, timeouts and
+            connection errors.
+        backoff_s: first backoff; doubles each retry, capped at ``max_backoff_s``.
+        max_retry_after_s: cap on a server-requested wait.
         sleep: the sleeping function (tests pass a recorder).
+
+    Attributes:
+        endpoint: ``openai_endpoint(base_url)``, the server's identity in the cache key.
     """
 
     name = "openai"
@@ -178,12 +244,15 @@ class OpenAIBackend:
                  timeout_s: float = 60.0, max_retries: int = 5, backoff_s: float = 1.0,
                  max_backoff_s: float = 60.0, max_retry_after_s: float = 300.0,
                  sleep: Callable[[float], None] = time.sleep) -> None:
+        import openai  # here, not at module level: importing it takes about half a second
+
         model = model or os.environ.get(MODEL_ENV, "")
         if not model:
             raise ValueError(f"openai backend needs a model: pass model= or set ${MODEL_ENV}")
         self.model: str = model
         self.base_url: str = (base_url or os.environ.get(BASE_URL_ENV, "")
                               or DEFAULT_BASE_URL).rstrip("/")
+        self.endpoint: str = openai_endpoint(self.base_url)
         self.timeout_s = float(timeout_s)
         self.max_retries = int(max_retries)
         self.backoff_s = float(backoff_s)
@@ -192,16 +261,22 @@ class OpenAIBackend:
         self._sleep = sleep
         self._api_key: str = (os.environ.get(API_KEY_ENV, "")
                               or os.environ.get(API_KEY_FALLBACK_ENV, ""))
+        self._url_password: str = urllib.parse.urlsplit(self.base_url).password or ""
+        # Any: the client's typed signatures differ across the supported major versions.
+        self._auth: dict[str, Any] = {"Authorization": (f"Bearer {self._api_key}"
+                                                        if self._api_key else openai.Omit())}
+        self._client: Any = openai.OpenAI(api_key=self._api_key or _NO_KEY,
+                                          base_url=self.endpoint, timeout=self.timeout_s,
+                                          max_retries=0, default_headers=self._auth)
 
     def __repr__(self) -> str:
-        return (f"OpenAIBackend(model={self.model!r}, base_url={_strip_userinfo(self.base_url)!r},"
+        return (f"OpenAIBackend(model={self.model!r}, base_url={self.endpoint!r},"
                 f" api_key={'set' if self._api_key else 'unset'})")
 
     @property
     def url(self) -> str:
-        if self.base_url.endswith("/chat/completions"):
-            return self.base_url
-        return self.base_url + "/chat/completions"
+        """The chat-completions URL requests go to (no credentials)."""
+        return self.endpoint + _CHAT_PATH
 
     def describe(self) -> dict[str, Any]:
         return {"backend": self.name, "model": self.model,
@@ -209,12 +284,13 @@ class OpenAIBackend:
                 "max_retries": self.max_retries, "backoff_s": self.backoff_s}
 
     def _scrub(self, text: str) -> str:
-        if self._api_key:
-            text = text.replace(self._api_key, "***")
+        for secret in (self._api_key, self._url_password):
+            if secret:
+                text = text.replace(secret, "***")
         return text
 
     def body(self, request: LLMRequest) -> dict[str, Any]:
-        """The JSON body sent for a request."""
+        """The JSON body sent for a request (the keyword arguments of ``create``)."""
         body: dict[str, Any] = {
             "model": request.model,
             "messages": [_message_json(m) for m in request.messages],
@@ -227,40 +303,48 @@ class OpenAIBackend:
             body["seed"] = request.seed
         return body
 
-    def _post_once(self, data: bytes) -> dict[str, Any]:
-        headers = {"Content-Type": "application/json", "Accept": "application/json"}
-        if self._api_key:
-            headers["Authorization"] = f"Bearer {self._api_key}"
-        req = urllib.request.Request(self.url, data=data, headers=headers, method="POST")
+    def _post_once(self, body: dict[str, Any]) -> dict[str, Any]:
+        import openai
+
         try:
-            with urllib.request.urlopen(req, timeout=self.timeout_s) as resp:
-                raw = resp.read()
-        except urllib.error.HTTPError as exc:
-            detail = exc.read(2000).decode("utf-8", "replace") if exc.fp else ""
-            msg = f"HTTP {exc.code} from {_strip_userinfo(self.url)}: {detail.strip()[:500]}"
-            if exc.code in _RETRY_STATUSES:
-                raise _Retryable(msg, _parse_retry_after(exc.headers.get("Retry-After")),
-                                 exc.code) from None
-            raise LLMBackendError(self._scrub(msg), status=exc.code) from None
-        except (urllib.error.URLError, ConnectionError, TimeoutError,
-                http.client.HTTPException) as exc:
-            reason = getattr(exc, "reason", exc)
-            raise _Retryable(f"connection error to {_strip_userinfo(self.url)}: "
-                             f"{type(exc).__name__}: {reason}") from None
+            # The raw response: we read the body ourselves, so a server that is only roughly
+            # OpenAI-compatible still gets a precise error instead of a half-filled model.
+            raw = self._client.chat.completions.with_raw_response.create(
+                **body, extra_headers=self._auth)
+            content: bytes = raw.http_response.content
+        except openai.APIStatusError as exc:
+            try:
+                detail = exc.response.text
+            except Exception:  # an unreadable error body still leaves the status
+                detail = ""
+            msg = f"HTTP {exc.status_code} from {self.url}: {detail.strip()[:500]}"
+            if exc.status_code in _RETRY_STATUSES:
+                raise _Retryable(msg, _retry_after_of(exc.response.headers),
+                                 exc.status_code) from None
+            raise LLMBackendError(self._scrub(msg), status=exc.status_code) from None
+        except openai.APITimeoutError:
+            raise _Retryable(f"no reply from {self.url} within {self.timeout_s:g} s "
+                             f"(timeout)") from None
+        except openai.APIConnectionError as exc:
+            cause = exc.__cause__ or exc
+            raise _Retryable(f"connection error to {self.url}: "
+                             f"{type(cause).__name__}: {cause}") from None
+        except openai.OpenAIError as exc:
+            raise LLMBackendError(self._scrub(
+                f"openai client error for {self.url}: {type(exc).__name__}: {exc}")) from None
         try:
-            parsed = json.loads(raw)
+            parsed = json.loads(content)
         except ValueError:
             raise LLMBackendError(self._scrub(
-                f"non-JSON reply from {_strip_userinfo(self.url)}: {raw[:200]!r}")) from None
+                f"non-JSON reply from {self.url}: {content[:200]!r}")) from None
         if not isinstance(parsed, dict):
-            raise LLMBackendError(f"unexpected reply from {_strip_userinfo(self.url)}")
+            raise LLMBackendError(f"unexpected reply from {self.url}: not a JSON object")
         return parsed
 
     def _post(self, body: dict[str, Any]) -> dict[str, Any]:
-        data = json.dumps(body).encode("utf-8")
         for attempt in range(self.max_retries + 1):
             try:
-                return self._post_once(data)
+                return self._post_once(body)
             except _Retryable as exc:
                 if attempt >= self.max_retries:
                     raise LLMBackendError(
@@ -275,6 +359,11 @@ class OpenAIBackend:
 
     def complete(self, request: LLMRequest) -> LLMResponse:
         _check_request(self, request)
+        if request.choices:
+            raise LLMBackendError(
+                "choice-constrained mode (LLMRequest.choices) needs a local model that scores "
+                "each choice's log-likelihood, such as the hf backend; the openai backend "
+                "cannot score a given text")
         start = time.perf_counter()
         reply = self._post(self.body(request))
         latency = time.perf_counter() - start
@@ -285,23 +374,26 @@ class OpenAIBackend:
             finish = choice.get("finish_reason")
         except (KeyError, IndexError, TypeError, AttributeError):
             raise LLMBackendError(self._scrub(
-                f"reply without choices from {_strip_userinfo(self.url)}: "
-                f"{json.dumps(reply)[:300]}")) from None
+                f"reply without choices from {self.url}: {json.dumps(reply)[:300]}")) from None
         if finish == "content_filter" or message.get("refusal"):
             raise LLMRefusalError(self._scrub(
                 f"model refused (finish_reason={finish!r}): {message.get('refusal') or ''}"))
         if not isinstance(text, str):
             raise LLMBackendError(f"reply has no text content (finish_reason={finish!r})")
         usage = reply.get("usage") or {}
-        prompt_tokens = int(usage.get("prompt_tokens") or 0)
-        completion_tokens = int(usage.get("completion_tokens") or 0)
+        try:
+            prompt_tokens = int(usage.get("prompt_tokens") or 0)
+            completion_tokens = int(usage.get("completion_tokens") or 0)
+        except (AttributeError, TypeError, ValueError):
+            raise LLMBackendError(self._scrub(
+                f"reply with malformed usage from {self.url}: {json.dumps(usage)[:200]}")) \
+                from None
         return LLMResponse(text=text, prompt_tokens=prompt_tokens,
                            completion_tokens=completion_tokens, latency_s=latency,
                            created=time.time(),
                            cost_usd=cost_usd(self.name, self.model, prompt_tokens,
                                              completion_tokens),
                            cache="off")
-
 
 # ------------------------------------------------------------------------------------- hf
 
@@ -327,6 +419,13 @@ class HFBackend:
     Temperature 0 decodes greedily; otherwise samples with the request's seed, without
     disturbing the global torch RNG. Text only: a request with images is refused.
 
+    A request with ``choices`` is answered as lm-evaluation-harness scores multiple choice:
+    each choice's score is the summed log-likelihood of its tokens (tokenised on their own,
+    without special tokens) right after the rendered prompt's tokens, and the answer is the
+    best-scoring choice (ties: the first). The scores are in ``response.choice_scores``.
+    Nothing is sampled, so temperature, seed, stop and max_tokens play no part. Write a
+    choice as it would follow the prompt (with its leading space, if the prompt expects one).
+
     Args:
         path: directory with the model (``config.json`` + weights, or a GGUF file).
         gguf_file: GGUF file name inside ``path``.
@@ -334,6 +433,10 @@ class HFBackend:
             ``/<gguf_file>`` when given.
         dtype: torch dtype name for the weights.
         device: torch device.
+
+    Attributes:
+        endpoint: the model file's identity in the cache key: the directory's name, plus
+            ``/<gguf_file>`` when given (never an absolute path, so caches are portable).
     """
 
     name = "hf"
@@ -349,7 +452,12 @@ class HFBackend:
         self.gguf_file = gguf_file
         self.dtype = dtype
         self.device = device
-        self.model = model or (f"{self.path.name}/{gguf_file}" if gguf_file else self.path.name)
+        # resolve(): "." or "model/.." still name the directory they point at.
+        dir_name = self.path.resolve().name
+        gguf_name = (Path(gguf_file).name if gguf_file and Path(gguf_file).is_absolute()
+                     else gguf_file)
+        self.endpoint: str = f"{dir_name}/{gguf_name}" if gguf_name else dir_name
+        self.model = model or self.endpoint
         kwargs: dict[str, Any] = {"gguf_file": gguf_file} if gguf_file else {}
         torch_dtype = getattr(torch, dtype, None)
         if not isinstance(torch_dtype, torch.dtype):
@@ -383,11 +491,92 @@ class HFBackend:
             return messages[0].text
         return "".join(f"{m.role}: {m.text}\n" for m in messages) + "assistant:"
 
+    def prompt_ids(self, messages: tuple[Message, ...]) -> list[int]:
+        """The token ids fed to the model for a chat (the rendered prompt, encoded)."""
+        prompt = self.render_prompt(messages)
+        # A chat template already inserts BOS and friends; adding them again shifts the prompt.
+        enc = self._tokenizer(prompt, add_special_tokens=not self.has_chat_template)
+        return [int(i) for i in enc["input_ids"]]
+
+    def _choice_ids(self, choice: str) -> list[int]:
+        ids = [int(i) for i in self._tokenizer(choice, add_special_tokens=False)["input_ids"]]
+        if not ids:
+            raise LLMBackendError(f"hf backend: choice {choice!r} encodes to no tokens")
+        return ids
+
+    def score_choices(self, messages: tuple[Message, ...], choices: Sequence[str]
+                      ) -> tuple[float, ...]:
+        """Summed log-likelihood of each choice's tokens after the prompt (see the class)."""
+        return self._score(self._context_ids(messages), [self._choice_ids(c) for c in choices])
+
+    def _context_ids(self, messages: tuple[Message, ...]) -> list[int]:
+        ctx = self.prompt_ids(messages)
+        if not ctx:  # the first choice token needs something to be predicted from
+            bos = self._tokenizer.bos_token_id
+            if bos is None:
+                raise LLMBackendError("hf backend: the prompt encodes to no tokens and the "
+                                      "tokenizer has no BOS token to score choices after")
+            ctx = [int(bos)]
+        return ctx
+
+    def _score(self, ctx: list[int], conts: list[list[int]]) -> tuple[float, ...]:
+        import copy
+        import inspect
+
+        import torch
+
+        limit = getattr(self._lm.config, "max_position_embeddings", None)
+        longest = len(ctx) + max(len(c) for c in conts)
+        if isinstance(limit, int) and longest > limit:
+            raise LLMBackendError(f"hf backend: prompt plus choice is {longest} tokens, over "
+                                  f"the model's {limit}")
+        # transformers 5 renamed ``past_key_values`` to ``cache`` (argument and output).
+        cache_arg = ("cache" if "cache" in inspect.signature(self._lm.forward).parameters
+                     else "past_key_values")
+        scores: list[float] = []
+        with torch.inference_mode():
+            # The prompt runs once; each choice continues from a copy of its KV cache (a
+            # forward pass extends the cache in place). Unpadded, so no mask can change a
+            # score. A model that returns no cache gets one full pass per choice.
+            out = self._lm(input_ids=torch.tensor([ctx], device=self.device), use_cache=True)
+            past = out.get("cache")
+            if past is None:
+                past = out.get("past_key_values")
+            first = torch.log_softmax(out.logits[0, -1].float(), dim=-1)
+            for cont in conts:
+                if past is None:
+                    full = self._lm(input_ids=torch.tensor([ctx + cont], device=self.device))
+                    rows = list(torch.log_softmax(full.logits[0, len(ctx) - 1:-1].float(),
+                                                  dim=-1))
+                else:
+                    rows = [first]
+                    if len(cont) > 1:
+                        rest = self._lm(input_ids=torch.tensor([cont[:-1]], device=self.device),
+                                        use_cache=True, **{cache_arg: copy.deepcopy(past)})
+                        rows.extend(torch.log_softmax(rest.logits[0].float(), dim=-1))
+                scores.append(sum(float(row[t].double()) for row, t in zip(rows, cont,
+                                                                           strict=True)))
+        return tuple(scores)
+
+    def _complete_choice(self, request: LLMRequest) -> LLMResponse:
+        ctx = self._context_ids(request.messages)
+        conts = [self._choice_ids(c) for c in request.choices]
+        start = time.perf_counter()
+        scores = self._score(ctx, conts)
+        latency = time.perf_counter() - start
+        best = max(range(len(scores)), key=scores.__getitem__)  # max keeps the first of ties
+        return LLMResponse(text=request.choices[best], prompt_tokens=len(ctx),
+                           completion_tokens=len(conts[best]), latency_s=latency,
+                           created=time.time(), cost_usd=0.0, cache="off",
+                           choice_scores=scores)
+
     def complete(self, request: LLMRequest) -> LLMResponse:
         import torch
         from transformers import GenerationConfig
 
         _check_request(self, request)
+        if request.choices:
+            return self._complete_choice(request)
         tok = self._tokenizer
         prompt = self.render_prompt(request.messages)
         # A chat template already inserts BOS and friends; adding them again shifts the prompt.

@@ -13,6 +13,7 @@ return it, so every process sees the answer the cache will replay.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -23,8 +24,14 @@ from typing import Any, Literal, NamedTuple, TypeAlias
 
 import diskcache
 
-from cache.llm.backends import LLMBackend
-from cache.llm.errors import CacheImportError, CacheMissError, LLMCallError, LLMError
+from cache.llm.backends import LLMBackend, backend_endpoint, request_target
+from cache.llm.errors import (
+    CacheImportError,
+    CacheMissError,
+    LLMBackendError,
+    LLMCallError,
+    LLMError,
+)
 from cache.llm.key import canonical_json, key_parts, payload_key, request_key, request_payload
 from cache.llm.types import CacheStatus, LLMEvent, LLMRequest, LLMResponse, Message
 from harness.config import cache_root
@@ -32,7 +39,9 @@ from harness.config import cache_root
 CacheMode: TypeAlias = Literal["off", "read-write", "replay"]
 CACHE_MODES: tuple[str, ...] = ("off", "read-write", "replay")
 
-#: Version of the stored value's JSON layout; bump if it changes.
+#: Version of the stored value's JSON layout; bump if it changes. (The response's optional
+#: ``choice_scores`` key did not bump it: readers ignore keys they do not know, and
+#: ``LLMResponse.from_json_dict`` reads entries without it.)
 VALUE_FORMAT = 1
 
 #: Column names of a cache export.
@@ -114,6 +123,11 @@ class CachedLLM:
     def model(self) -> str:
         return self.backend.model
 
+    @property
+    def endpoint(self) -> str:
+        """The backend's endpoint, as every request of this CachedLLM carries it."""
+        return backend_endpoint(self.backend)
+
     def describe(self) -> dict[str, Any]:
         """Backend spec plus cache settings, for a run manifest."""
         return {**self.backend.describe(), "cache_mode": self.mode,
@@ -121,12 +135,17 @@ class CachedLLM:
 
     def request(self, messages: Sequence[Message] | Message, *, temperature: float = 0.0,
                 max_tokens: int = 256, stop: Sequence[str] = (), seed: int | None = 0,
-                prompt_version: str = "", sample_index: int = 0) -> LLMRequest:
-        """A request for this backend's name and model."""
+                prompt_version: str = "", sample_index: int = 0,
+                choices: Sequence[str] = ()) -> LLMRequest:
+        """A request for this backend's name, model and endpoint (``choices``: see
+        ``LLMRequest.choices``)."""
         msgs = (messages,) if isinstance(messages, Message) else tuple(messages)
+        if isinstance(choices, str):
+            raise TypeError("choices must be a sequence of strings, not one string")
         return LLMRequest(backend=self.backend.name, model=self.backend.model, messages=msgs,
                           temperature=temperature, max_tokens=max_tokens, stop=tuple(stop),
-                          seed=seed, prompt_version=prompt_version, sample_index=sample_index)
+                          seed=seed, prompt_version=prompt_version, sample_index=sample_index,
+                          endpoint=self.endpoint, choices=tuple(choices))
 
     def chat(self, messages: Sequence[Message] | Message, **options: Any) -> LLMResult:
         """``complete(self.request(messages, **options))``."""
@@ -134,7 +153,12 @@ class CachedLLM:
 
     def _call_backend(self, request: LLMRequest, key: str, status: CacheStatus) -> LLMResponse:
         try:
-            return self.backend.complete(request)
+            response = self.backend.complete(request)
+            if request.choices and response.text not in request.choices:
+                # Checked here, at the one door, so no backend can store an off-list answer.
+                raise LLMBackendError(f"answer {response.text[:100]!r} is not one of the "
+                                      f"request's choices {list(request.choices)}")
+            return response
         except Exception as exc:
             event = _event(request, key, status, error=f"{type(exc).__name__}: {exc}")
             raise LLMCallError(f"{request.backend}/{request.model} call failed for key {key}: "
@@ -142,10 +166,16 @@ class CachedLLM:
 
     def complete(self, request: LLMRequest) -> LLMResult:
         """Answer a request through the cache; raises ``CacheMissError`` in replay on a miss,
-        ``LLMCallError`` (with ``.event``) when the backend fails."""
-        if request.backend != self.backend.name or request.model != self.backend.model:
-            raise ValueError(f"request is for {request.backend}/{request.model}, "
-                             f"this CachedLLM wraps {self.backend.name}/{self.backend.model}")
+        ``LLMCallError`` (with ``.event``) when the backend fails.
+
+        A request for another backend, model or endpoint is refused (``ValueError``): its
+        answer would be stored under a key that names a server that did not give it.
+        """
+        mine = (self.backend.name, self.backend.model, self.endpoint)
+        if (request.backend, request.model, request.endpoint) != mine:
+            raise ValueError(f"request is for "
+                             f"{request_target(request.backend, request.model, request.endpoint)}"
+                             f", this CachedLLM wraps {request_target(*mine)}")
         payload = request_payload(request)
         key = payload_key(payload)
         if self._store is None:
@@ -207,10 +237,7 @@ def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "re
 
 
 def _with_status(response: LLMResponse, status: CacheStatus) -> LLMResponse:
-    return LLMResponse(text=response.text, prompt_tokens=response.prompt_tokens,
-                       completion_tokens=response.completion_tokens,
-                       latency_s=response.latency_s, created=response.created,
-                       cost_usd=response.cost_usd, cache=status)
+    return dataclasses.replace(response, cache=status)
 
 
 # ----------------------------------------------------------------------- maintenance, export

@@ -50,7 +50,8 @@ class CacheMissError(LLMError, CacheMiss):
     def __init__(self, parts: dict[str, Any]) -> None:
         self.parts = parts
         lines = [f"LLM cache miss in replay-only mode: key {parts.get('key')}"]
-        for name in ("backend", "model", "prompt_version", "sample_index"):
+        for name in ("backend", "model", "endpoint", "prompt_version", "sample_index",
+                     "choices"):
             lines.append(f"  {name}: {parts.get(name)!r}")
         lines.append(f"  last message (first 200 chars): {parts.get('last_message')!r}")
         lines.append("Run once with --llm-cache read-write (or import a cache export) to fill it.")

@@ -1,9 +1,10 @@
 """The LLM cache key: sha256 of the canonical JSON of everything that changes a model's answer.
 
 Owns the canonical form of a request (``request_payload``), its key (``request_key``) and the
-human-readable parts of a key for error messages (``key_parts``). In: backend, model, messages
-(images by their sha256, never raw bytes), temperature, max_tokens, stop, seed, prompt_version,
-sample_index. Out: timeouts, retries, concurrency, base URLs, credentials -- none of them is a
+human-readable parts of a key for error messages (``key_parts``). In: backend, model, endpoint
+(the server's base URL without credentials, or the local model file's name), messages (images
+by their sha256, never raw bytes), temperature, max_tokens, stop, seed, prompt_version,
+sample_index, choices. Out: timeouts, retries, concurrency, credentials -- none of them is a
 field of ``LLMRequest``, so none can leak in.
 """
 
@@ -16,7 +17,8 @@ from typing import Any
 from cache.llm.types import ImagePart, LLMRequest, Message, TextPart
 
 #: Bumped only if the canonical form itself changes (that invalidates every cached answer).
-KEY_FORMAT = 1
+#: 2: ``endpoint`` and ``choices`` joined the payload.
+KEY_FORMAT = 2
 
 
 def canonical_json(obj: Any) -> str:
@@ -41,6 +43,7 @@ def request_payload(request: LLMRequest) -> dict[str, Any]:
         "key_format": KEY_FORMAT,
         "backend": request.backend,
         "model": request.model,
+        "endpoint": request.endpoint,
         "messages": [_message_payload(m) for m in request.messages],
         "temperature": request.temperature,
         "max_tokens": request.max_tokens,
@@ -48,6 +51,7 @@ def request_payload(request: LLMRequest) -> dict[str, Any]:
         "seed": request.seed,
         "prompt_version": request.prompt_version,
         "sample_index": request.sample_index,
+        "choices": list(request.choices),
     }
 
 
@@ -67,7 +71,9 @@ def key_parts(request: LLMRequest, *, max_chars: int = 200) -> dict[str, Any]:
         "key": request_key(request),
         "backend": request.backend,
         "model": request.model,
+        "endpoint": request.endpoint,
         "prompt_version": request.prompt_version,
         "sample_index": request.sample_index,
+        "choices": list(request.choices),
         "last_message": request.last_text[:max_chars],
     }

@@ -9,6 +9,7 @@ summed per episode and per run). All but ``Usage`` are frozen.
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -132,8 +133,9 @@ class Message:
 class LLMRequest:
     """Everything that determines a model's answer; all of it goes into the cache key.
 
-    Transport settings (timeouts, retries, base URL, API key) are deliberately not here: they
-    belong to the backend and do not change the answer.
+    Transport settings (timeouts, retries, concurrency, API key) are deliberately not here:
+    they belong to the backend and do not change the answer. Which server answers does change
+    it, so the backend's ``endpoint`` is a field (filled by ``CachedLLM.request``).
 
     Attributes:
         backend: registered backend name (``"openai"``, ``"hf"``, ``"mock"``).
@@ -147,6 +149,16 @@ class LLMRequest:
             invalidates cached answers of an edited template.
         sample_index: which of several independent samples of the same request this is
             (resampling after a rejected answer uses 1, 2, ...).
+        endpoint: where the answer comes from, beside the model id, so two servers serving the
+            same model id never share cached answers: for ``openai`` the base URL without
+            credentials (``http://127.0.0.1:8000/v1``), for ``hf`` the model file's identity
+            (directory name, plus ``/<gguf file>``; never an absolute path), ``""`` for the
+            mock and scripted backends. ``CachedLLM`` refuses a request whose endpoint is not
+            its backend's.
+        choices: when non-empty, choice-constrained mode: the answer is exactly one of these
+            strings (a local model picks the one with the highest summed log-likelihood after
+            the prompt, as lm-evaluation-harness scores multiple choice); ``max_tokens``,
+            ``stop`` and ``temperature`` then do not matter. Empty (the default): free text.
     """
 
     backend: str
@@ -158,6 +170,8 @@ class LLMRequest:
     seed: int | None = 0
     prompt_version: str = ""
     sample_index: int = 0
+    endpoint: str = ""
+    choices: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         msgs: Any = self.messages
@@ -183,6 +197,18 @@ class LLMRequest:
             raise ValueError(f"sample_index must be an int >= 0, got {self.sample_index!r}")
         if not self.backend or not self.model:
             raise ValueError("LLMRequest.backend and LLMRequest.model must be non-empty")
+        if not isinstance(self.endpoint, str):
+            raise TypeError(f"endpoint must be str, got {type(self.endpoint).__name__}")
+        choices: Any = self.choices
+        if isinstance(choices, str):
+            raise TypeError("LLMRequest.choices must be a sequence of strings, not one string")
+        choices = tuple(choices)
+        for c in choices:
+            if not isinstance(c, str) or not c:
+                raise ValueError(f"every choice must be a non-empty string, got {c!r}")
+        if len(set(choices)) != len(choices):
+            raise ValueError(f"LLMRequest.choices has duplicates: {list(choices)}")
+        object.__setattr__(self, "choices", choices)
 
     @property
     def last_text(self) -> str:
@@ -208,6 +234,10 @@ class LLMResponse:
         created: Unix time at which the answer was computed.
         cost_usd: list-price cost of this answer; ``None`` when the model has no known price.
         cache: how this response was obtained by the caller: ``"hit"``, ``"miss"`` or ``"off"``.
+        choice_scores: in choice-constrained mode, the score of each of the request's
+            ``choices`` in their order (the ``hf`` backend: summed log-likelihood of the
+            choice's tokens after the prompt); ``None`` for free text or a backend without
+            scores.
     """
 
     text: str
@@ -217,16 +247,30 @@ class LLMResponse:
     created: float
     cost_usd: float | None
     cache: CacheStatus = "off"
+    choice_scores: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.cache not in CACHE_STATUSES:
             raise ValueError(f"cache must be one of {CACHE_STATUSES}, got {self.cache!r}")
+        if self.choice_scores is not None:
+            scores = tuple(float(x) for x in self.choice_scores)
+            if not all(math.isfinite(x) for x in scores):
+                raise ValueError(f"choice_scores must be finite, got {scores}")
+            object.__setattr__(self, "choice_scores", scores)
 
     def to_json_dict(self) -> dict[str, Any]:
-        """The stored form (no cache status: that belongs to the call, not the answer)."""
-        return {"text": self.text, "prompt_tokens": self.prompt_tokens,
-                "completion_tokens": self.completion_tokens, "latency_s": self.latency_s,
-                "created": self.created, "cost_usd": self.cost_usd}
+        """The stored form (no cache status: that belongs to the call, not the answer).
+
+        ``choice_scores`` is written only when present, so a free-text answer is stored
+        exactly as before the field existed.
+        """
+        out: dict[str, Any] = {"text": self.text, "prompt_tokens": self.prompt_tokens,
+                               "completion_tokens": self.completion_tokens,
+                               "latency_s": self.latency_s, "created": self.created,
+                               "cost_usd": self.cost_usd}
+        if self.choice_scores is not None:
+            out["choice_scores"] = list(self.choice_scores)
+        return out
 
     @classmethod
     def from_json_dict(cls, d: Mapping[str, Any], cache: CacheStatus = "hit") -> LLMResponse:
@@ -236,10 +280,14 @@ class LLMResponse:
             if not isinstance(text, str):
                 raise TypeError("text is not a string")
             cost = d.get("cost_usd")
+            scores = d.get("choice_scores")  # absent in entries written before the field
+            if scores is not None and not isinstance(scores, list | tuple):
+                raise TypeError("choice_scores is not a list")
             return cls(text=text, prompt_tokens=int(d["prompt_tokens"]),
                        completion_tokens=int(d["completion_tokens"]),
                        latency_s=float(d["latency_s"]), created=float(d["created"]),
-                       cost_usd=None if cost is None else float(cost), cache=cache)
+                       cost_usd=None if cost is None else float(cost), cache=cache,
+                       choice_scores=None if scores is None else tuple(scores))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"malformed stored response: {exc}") from None
 
