@@ -11,6 +11,9 @@ expected formats by reading the prompt as a model would, without any network or 
 - In-Room Explorer prompt (NavGPT format) -> ``Final Answer: Found`` when the latest
   observation lists the target, else a move to the unvisited navigable viewpoint with the most
   free space, else ``Final Answer: Not found!``.
+- An agent's prompt (NavGPT, MapGPT, Set-of-Marks, ...) -> that agent's reader in
+  ``agents/<name>/mock.py`` (``agents.mock_kit``), under the model id's profile
+  (``mock-llm-v1``, ``mock-careful``, ``mock-hasty``, ``mock-noisy``).
 - Anything else -> a clearly marked, deterministic generic answer.
 
 Token counts are word counts, cost 0, latency 0. ``ScriptedLLM`` returns given answers in order,
@@ -27,6 +30,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from agents.mock_kit import DEFAULT_PROFILE, MockDraw, reader_for
+from agents.mock_kit import profile as mock_profile
 from cache.llm.backends import backend
 from cache.llm.types import LLMRequest, LLMResponse
 from harness.prompts import (
@@ -355,7 +360,8 @@ class MockLLM:
 
     name = "mock"
 
-    def __init__(self, model: str = "mock-llm-v1") -> None:
+    def __init__(self, model: str = DEFAULT_PROFILE) -> None:
+        self.profile = mock_profile(model)  # an unknown model id is an error, not a default
         self.model = model
 
     def describe(self) -> dict[str, Any]:
@@ -363,6 +369,9 @@ class MockLLM:
 
     def answer(self, prompt: str, seed: int | None = 0, sample_index: int = 0) -> str:
         """The raw answer to a prompt text (before stop sequences and max_tokens)."""
+        entry = reader_for(prompt)
+        if entry is not None:
+            return entry.reader(prompt, self.profile, MockDraw(prompt, seed, sample_index))
         if EXPLORER_MARKER in prompt and EXPLORER_BEGIN in prompt:
             return answer_explorer(prompt)
         if REWRITER_MARKER in prompt:
