@@ -18,7 +18,6 @@ import pytest
 import seam_agents
 from click.testing import CliRunner
 
-from fixtures import build_fixture_world
 from harness.agent_api import (
     AgentContext,
     EpisodeSpec,
@@ -50,8 +49,8 @@ def fixed_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_fixture_world(tmp_path_factory.mktemp("seam") / "world", "small", 0)
+def root(small_world: Path) -> Path:
+    return small_world
 
 
 def _cfg(root: Path, **kw: object) -> ReplayConfig:
@@ -122,14 +121,11 @@ def flipped(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def perception_cache(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Sim perception of the scans of the first episodes (it does not depend on labels)."""
-    from cache.perception import PrecomputeConfig, precompute
-
-    cache = tmp_path_factory.mktemp("perception")
-    w = World(root)
-    scans = tuple(sorted({e.scan for e in w.episodes("val_unseen")[:FLIP_EPISODES]}))
-    precompute(w, cache, PrecomputeConfig(scans=scans, progress=False))
+def perception_cache(small_perception: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A copy of the session's sim perception (it does not depend on labels); a copy, since
+    the LLM agents' answers are cached beside it."""
+    cache = tmp_path_factory.mktemp("perception") / "cache"
+    shutil.copytree(small_perception, cache)
     return cache
 
 

@@ -11,30 +11,18 @@ from pathlib import Path
 
 import pytest
 
-from fixtures import build_fixture_world
-from fixtures.golden import (
-    GOLDEN,
-    GOLDEN_SEED,
-    GOLDEN_SIZE,
-    ensure_perception,
-    golden_path,
-    replay_golden,
-)
+from fixtures.golden import GOLDEN, golden_path, replay_golden
 from harness.agent_api import agent_names
 
 
 @pytest.fixture(scope="module")
-def world_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_fixture_world(tmp_path_factory.mktemp("golden") / "world", GOLDEN_SIZE,
-                               GOLDEN_SEED)
+def world_root(small_world: Path) -> Path:
+    return small_world
 
 
 @pytest.fixture(scope="module")
-def cache_dir(world_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    cache = tmp_path_factory.mktemp("golden-cache")
-    if any(e.perception for e in GOLDEN.values()):
-        ensure_perception(world_root, cache)
-    return cache
+def cache_dir(small_perception: Path) -> Path:
+    return small_perception
 
 
 def test_every_registered_agent_has_a_golden_entry() -> None:

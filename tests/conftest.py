@@ -1,0 +1,33 @@
+"""Session fixtures shared by the agent tests: the small fixture world and its perception.
+
+Computing the sim perception of a scan takes seconds, so the suite does it once: every test
+that replays a perception-reading agent on the small fixture world uses ``small_perception``
+(the scan of the first evaluable val_unseen episodes, every kind, images included)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fixtures import build_fixture_world
+from fixtures.golden import GOLDEN_SEED, GOLDEN_SIZE, golden_scans
+
+
+@pytest.fixture(scope="session")
+def small_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The small fixture world of seed 0 (the golden world)."""
+    return build_fixture_world(tmp_path_factory.mktemp("small") / "world", GOLDEN_SIZE,
+                               GOLDEN_SEED)
+
+
+@pytest.fixture(scope="session")
+def small_perception(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A cache root holding the sim perception of the golden episodes' scans."""
+    from cache.perception import PrecomputeConfig, precompute
+    from harness.world import World
+
+    cache = tmp_path_factory.mktemp("small-cache")
+    precompute(World(small_world, "fixture"), cache,
+               PrecomputeConfig(scans=golden_scans(small_world), progress=False))
+    return cache
