@@ -185,3 +185,29 @@ def test_replay_som_with_mock_profiles(small_world: Path, small_perception: Path
     m = json.loads((run / "manifest.json").read_text())
     assert m["models"] == {"vlm": {"backend": "mock", "model": "mock-noisy", "endpoint": ""}}
     assert m["agent_config"]["context_views"] == 4
+
+
+def test_llm_cache_replay_and_two_workers_write_the_same_run(small_world: Path,
+                                                             small_perception: Path,
+                                                             tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch
+                                                             ) -> None:
+    import shutil
+
+    from harness.records import read_calls
+
+    monkeypatch.setattr("harness.replay.code_version", lambda: "c" * 16)
+    cache = tmp_path / "cache"
+    shutil.copytree(small_perception, cache)
+    shutil.rmtree(cache / "llm", ignore_errors=True)
+    world = World(small_world, "fixture")
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world), limit=20,
+                       perception="sim", llm_model="mock-hasty")
+    first = replay(world, cfg, "som", {}, tmp_path / "a", progress=False, cache_dir=str(cache))
+    again = replay(world, cfg, "som", {}, tmp_path / "b", progress=False, cache_dir=str(cache),
+                   llm_cache_mode="replay", workers=2)
+    assert set(read_calls(first).values()) == {"miss"}
+    # Replay-only: every answer from the cache (a miss would have stopped the run), no call.
+    assert set(read_calls(again).values()) == {"hit"}
+    for name in ("manifest.json", "episodes.parquet"):
+        assert (first / name).read_bytes() == (again / name).read_bytes(), name
