@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from click.testing import CliRunner
 from test_perception_support import fixture_world, real_world, smallest_scans
 
-from cache.perception import PerceptionCache, UnavailableError
+from cache.perception import ALL_KINDS, PerceptionCache, UnavailableError
 from cache.perception.cli import cache_group, precompute_command
+from cache.perception.images import NO_SKYBOX
 
 
 def _run(cmd, args):  # type: ignore[no-untyped-def]
@@ -66,13 +68,14 @@ def test_precompute_on_real_reverie_data(tmp_path) -> None:  # type: ignore[no-u
     r = _run(precompute_command, ["--source", "reverie", "--root", world.root, "--cache-dir",
                                   tmp_path, "--scans", scan, "--similarity", "fallback"])
     assert r.exit_code == 0, r.output
-    assert "3 shard(s) computed" in r.output and "2 unavailable" in r.output
+    assert "3 shard(s) computed" in r.output and "3 unavailable" in r.output
     info = _run(cache_group, ["info", "--cache-dir", tmp_path]).output
     lines = {ln.split()[0]: ln for ln in info.splitlines() if ln.startswith("  ")
              and not ln.startswith("   ") and
-             ln.split() and ln.split()[0] in ("masks", "free", "captions")}
+             ln.split() and ln.split()[0] in ("masks", "free", "captions", "images")}
     assert "UNAVAILABLE" in lines["free"] and "no depth" in lines["free"]
     assert "UNAVAILABLE" in lines["masks"] and "UNAVAILABLE" not in lines["captions"]
+    assert "UNAVAILABLE" in lines["images"] and NO_SKYBOX in lines["images"]
     pc = PerceptionCache.open(tmp_path, world=world)
     s = world.scan(scan)
     with_objects = [v for v in sorted(s.graph.nodes) if s.sightings.get(v)]
@@ -80,6 +83,12 @@ def test_precompute_on_real_reverie_data(tmp_path) -> None:  # type: ignore[no-u
     vp = with_objects[0]
     obs = pc.observation(scan, vp)
     assert obs.masks is None and obs.free is None and "free" in obs.unavailable
+    assert "images" not in obs.unavailable  # the default kinds leave images alone
+    with_images = PerceptionCache.open(tmp_path, world=world, kinds=ALL_KINDS)
+    obs_i = with_images.observation(scan, vp)
+    assert obs_i.images is None and obs_i.unavailable["images"] == NO_SKYBOX
+    with pytest.raises(UnavailableError, match="pass --images DIR"):
+        obs_i.image(12)
     try:
         obs.clearance(next(iter(s.graph.neighbors(vp))))
     except UnavailableError as e:

@@ -38,7 +38,7 @@ def test_hf_precompute_end_to_end(tmp_path_factory) -> None:  # type: ignore[no-
                            vocabulary=("chair", "bed", "table lamp"), progress=False)
     rep = precompute(world, cache, cfg)
     n = world.scan(scan).graph.number_of_nodes()
-    assert rep.computed == 5 and rep.views == 36 * n
+    assert rep.computed == 6 and rep.views == 36 * n
     pc = PerceptionCache.open(cache, backend="hf")
     for vp in sorted(world.scan(scan).graph.nodes):
         obs = pc.observation(scan, vp)

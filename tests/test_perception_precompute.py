@@ -25,7 +25,7 @@ from cache.perception import (
 from cache.perception.errors import PrecomputeLockedError
 from cache.perception.precompute import _Lock
 from cache.perception.store import CATALOG_NAME, LOCK_NAME, Catalog, perception_dir
-from cache.perception.types import KINDS
+from cache.perception.types import ALL_KINDS
 
 SMALL = {"width": 32, "height": 24, "similarity": "fallback"}
 REPO = Path(__file__).resolve().parents[1]
@@ -54,7 +54,7 @@ def test_fills_every_kind_and_serves_observations(filled) -> None:  # type: igno
     world, scan, cache, rep = filled
     s = world.scan(scan)
     n = s.graph.number_of_nodes()
-    assert rep.computed == 5 and rep.views == n * 36
+    assert rep.computed == 6 and rep.views == n * 36
     pc = PerceptionCache.open(cache, world=world)
     for vp in sorted(s.graph.nodes):
         obs = pc(scan, vp)  # the environment's observer signature
@@ -74,7 +74,7 @@ def test_rerun_computes_nothing(filled) -> None:  # type: ignore[no-untyped-def]
     world, scan, cache, _ = filled
     before = _hashes(cache)
     rep = precompute(world, cache, _cfg([scan]))
-    assert rep.computed == 0 and rep.skipped == 5 and rep.views == 0
+    assert rep.computed == 0 and rep.skipped == 6 and rep.views == 0
     assert _hashes(cache) == before
 
 
@@ -173,7 +173,7 @@ def test_throughput_is_recorded_and_shown(filled) -> None:  # type: ignore[no-un
     _, _, cache, rep = filled
     info = cache_info(cache)
     # Other tests of this module add labels to the same cache (a detections-only kind set).
-    t = next(t for t in info.backends[0].throughput if t.kinds.count(",") == len(KINDS) - 1)
+    t = next(t for t in info.backends[0].throughput if t.kinds.count(",") == len(ALL_KINDS) - 1)
     assert t.views >= rep.views and t.views_per_s > 0
     assert "views/s" in format_info(info)
 
@@ -212,7 +212,7 @@ def uninterrupted(tmp_path_factory):  # type: ignore[no-untyped-def]
 def test_sigkill_mid_run_then_rerun_equals_uninterrupted(tmp_path_factory, uninterrupted,
                                                          workers, trigger) -> None:  # type: ignore[no-untyped-def]
     world, scans, expected, seconds = uninterrupted
-    assert len(expected) == 15
+    assert len(expected) == 18
     cache = tmp_path_factory.mktemp(f"killed-{trigger}")
     data = perception_dir(cache) / "data"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -235,11 +235,11 @@ def test_sigkill_mid_run_then_rerun_equals_uninterrupted(tmp_path_factory, unint
     assert partial < expected  # something may be done, not everything
     rep = precompute(world, cache, _cfg(scans))
     assert _hashes(cache) == expected
-    assert rep.computed == 15 - len(partial)
+    assert rep.computed == 18 - len(partial)
     # nothing duplicated: one row per key, and no file beyond those the catalogue lists
     info = cache_info(cache)
     assert not info.orphans and not info.temporary
-    assert sum(k.parts for b in info.backends for k in b.kinds) == 15
+    assert sum(k.parts for b in info.backends for k in b.kinds) == 18
 
 
 def test_sql_views_over_catalogued_shards(filled) -> None:  # type: ignore[no-untyped-def]

@@ -1,11 +1,12 @@
 """The perception cache: every perception output of every viewpoint, computed once.
 
 For each viewpoint and its 36 views: captions, open-vocabulary detections over a growing
-vocabulary, floor and door-frame masks (RLE), FREE clearance per (viewpoint, neighbour) and
-per-view feature vectors, in Parquet shards hive-partitioned by backend, kind and scan, with a
-DuckDB catalogue of their provenance (``store``). ``precompute`` fills it resumably from a
-backend (``sim`` or ``hf``, ``backends``); ``PerceptionCache`` serves one viewpoint's
-observation to the replay loop (``lookup``); ``free`` is the paper's FREE raycasting.
+vocabulary, floor and door-frame masks (RLE), FREE clearance per (viewpoint, neighbour),
+per-view feature vectors and view images (encoded PNG/JPEG, ``images``; opt-in at lookup), in
+Parquet shards hive-partitioned by backend, kind and scan, with a DuckDB catalogue of their
+provenance (``store``). ``precompute`` fills it resumably from a backend (``sim`` or ``hf``,
+``backends``); ``PerceptionCache`` serves one viewpoint's observation to the replay loop
+(``lookup``); ``free`` is the paper's FREE raycasting; ``images`` renders or projects the views.
 """
 
 from cache.perception.backends import (
@@ -32,25 +33,31 @@ from cache.perception.lookup import PerceptionCache
 from cache.perception.precompute import PrecomputeConfig, PrecomputeReport, precompute
 from cache.perception.store import Catalog, ShardRecord, perception_dir, sql_views
 from cache.perception.types import (
+    ALL_KINDS,
     CAPTIONS,
     DETECTIONS,
     FEATURES,
     FREE,
+    IMAGES,
     KINDS,
     MASKS,
     Detection,
     FreeRay,
+    ViewImage,
+    ViewImages,
     ViewMasks,
     ViewpointPerception,
 )
 from cache.perception.vocab import canonical_label, world_vocabulary
 
 __all__ = [
-    "CAPTIONS", "DETECTIONS", "FEATURES", "FREE", "KINDS", "MASKS", "BackendError", "CacheInfo",
-    "CacheMissError", "Catalog", "CatalogError", "CorruptShardError", "Detection", "FreeConfig",
-    "FreeRay", "ImageSizeError", "ModelLoadError", "PerceptionBackend", "PerceptionCache",
-    "PerceptionError", "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport",
-    "ShardRecord", "UnavailableError", "ViewMasks", "ViewpointOutput", "ViewpointPerception",
-    "backend_names", "cache_info", "canonical_label", "format_info", "free_rays", "make_backend",
-    "perception_dir", "precompute", "register_backend", "sql_views", "world_vocabulary",
+    "ALL_KINDS", "CAPTIONS", "DETECTIONS", "FEATURES", "FREE", "IMAGES", "KINDS", "MASKS",
+    "BackendError", "CacheInfo", "CacheMissError", "Catalog", "CatalogError",
+    "CorruptShardError", "Detection", "FreeConfig", "FreeRay", "ImageSizeError",
+    "ModelLoadError", "PerceptionBackend", "PerceptionCache", "PerceptionError",
+    "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport", "ShardRecord",
+    "UnavailableError", "ViewImage", "ViewImages", "ViewMasks", "ViewpointOutput",
+    "ViewpointPerception", "backend_names", "cache_info", "canonical_label", "format_info",
+    "free_rays", "make_backend", "perception_dir", "precompute", "register_backend",
+    "sql_views", "world_vocabulary",
 ]

@@ -152,13 +152,26 @@ def _image_size(value: str) -> tuple[int, int]:
               show_default=True, type=click.Choice(["sim", "hf"]),
               help="sim: ground truth with seeded realistic error; hf: BLIP + Grounding-DINO + SAM.")
 @click.option("--kinds", multiple=True, envvar="HARNESS_PERCEPTION_KINDS",
-              help="Kinds to fill (default all: captions, detections, masks, free, features).")
+              help="Kinds to fill (default all: captions, detections, masks, free, features, "
+                   "images).")
 @click.option("--labels", multiple=True, envvar="HARNESS_PERCEPTION_LABELS",
               help="Labels to add to the detection vocabulary (repeat or comma-list).")
 @click.option("--workers", type=int, default=1, show_default=True,
               envvar="HARNESS_PRECOMPUTE_WORKERS", help="Local processes (one scan each).")
 @click.option("--image-size", default="64x48", show_default=True, envvar="HARNESS_IMAGE_SIZE",
               help="Render size of the views (masks and the hf models' input).")
+@click.option("--images", "images_dir", envvar="HARNESS_IMAGES_DIR", default=None,
+              metavar="DIR", type=click.Path(file_okay=False),
+              help="Real data: your Matterport3D skybox images, laid out as MP3D ships them "
+                   "(DIR/<scan>/matterport_skybox_images/<viewpoint>_skybox<k>_sami.jpg, "
+                   "k=0..5), projected into the 36 views of the images kind. Without it real "
+                   "scans record images as unavailable; fixture scans are always rendered.")
+@click.option("--images-size", envvar="HARNESS_IMAGES_SIZE", default=None, metavar="WxH",
+              help="Resolution of the stored view images (default: --image-size, so the images "
+                   "are the very renders the masks come from; e.g. 640x480, REVERIE's frame, "
+                   "for real photographs).")
+@click.option("--jpeg-quality", type=int, default=90, show_default=True,
+              envvar="HARNESS_JPEG_QUALITY", help="JPEG quality of projected real views.")
 @click.option("--seed", type=int, default=0, show_default=True, envvar="HARNESS_PERCEPTION_SEED",
               help="sim: seed of the simulated error.")
 @click.option("--similarity", type=click.Choice(["minilm", "fallback"]), default="minilm",
@@ -183,7 +196,8 @@ def _image_size(value: str) -> tuple[int, int]:
 def precompute_command(source: str, root: str | None, dataset: str | None,
                        cache_dir: str | None, split: str | None, scans: tuple[str, ...],
                        backend: str, kinds: tuple[str, ...], labels: tuple[str, ...],
-                       workers: int, image_size: str, seed: int, similarity: str,
+                       workers: int, image_size: str, images_dir: str | None,
+                       images_size: str | None, jpeg_quality: int, seed: int, similarity: str,
                        captioner: str | None,
                        detector: str | None, segmenter: str | None, device: str,
                        batch_size: int, max_distance: float, no_progress: bool) -> None:
@@ -191,15 +205,19 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
     Resumable: stop it at any moment and run it again to finish."""
     from cache.perception.free import FreeConfig
     from cache.perception.precompute import PrecomputeConfig, precompute
-    from cache.perception.types import KINDS
+    from cache.perception.types import ALL_KINDS
 
     w, h = _image_size(image_size)
-    kinds_t = _split_list(kinds) or KINDS
-    bad = sorted(set(kinds_t) - set(KINDS))
+    kinds_t = _split_list(kinds) or ALL_KINDS
+    bad = sorted(set(kinds_t) - set(ALL_KINDS))
     if bad:
-        raise click.BadParameter(f"unknown kind(s) {bad}; kinds: {', '.join(KINDS)}",
+        raise click.BadParameter(f"unknown kind(s) {bad}; kinds: {', '.join(ALL_KINDS)}",
                                  param_hint="--kinds")
-    options: dict[str, Any] = {"width": w, "height": h}
+    options: dict[str, Any] = {"width": w, "height": h, "jpeg_quality": jpeg_quality}
+    if images_dir is not None:
+        options["images"] = images_dir
+    if images_size is not None:
+        options["images_width"], options["images_height"] = _image_size(images_size)
     if backend == "sim":
         options["seed"] = seed
         options["similarity"] = similarity

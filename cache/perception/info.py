@@ -13,18 +13,20 @@ from cache.perception.store import (
     TMP_MARK,
     UNAVAILABLE,
     Catalog,
+    ShardRecord,
     Throughput,
     files_on_disk,
     perception_dir,
     verify_file,
 )
-from cache.perception.types import DETECTIONS, KINDS
+from cache.perception.types import ALL_KINDS, DETECTIONS, IMAGES
 
 
 @dataclass(frozen=True)
 class KindInfo:
     """One (backend, kind): scans with a shard, scans where it is unavailable (reason -> scans),
-    parts, rows, bytes, labels covered (detections), distinct models/thresholds/prompts."""
+    parts, rows, bytes, labels covered (detections), distinct models/thresholds/prompts,
+    image sizes (``WxH``, images)."""
 
     kind: str
     scans_ok: tuple[str, ...]
@@ -38,6 +40,7 @@ class KindInfo:
     prompts: tuple[str, ...]
     code_versions: tuple[str, ...]
     corrupt: int = 0
+    image_sizes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -92,7 +95,7 @@ def cache_info(cache_dir: str | Path | None = None, verify: bool = False) -> Cac
     for b in sorted({r.backend for r in recs}):
         brecs = [r for r in recs if r.backend == b]
         kinds = []
-        for k in KINDS:
+        for k in ALL_KINDS:
             krecs = [r for r in brecs if r.kind == k]
             if not krecs:
                 continue
@@ -110,7 +113,8 @@ def cache_info(cache_dir: str | Path | None = None, verify: bool = False) -> Cac
                 tuple(sorted({r.thresholds for r in krecs})),
                 tuple(sorted({r.prompts for r in krecs})),
                 tuple(sorted({r.code_version for r in krecs})),
-                sum(1 for r in ok if r.path in bad_paths)))
+                sum(1 for r in ok if r.path in bad_paths),
+                _image_sizes(ok) if k == IMAGES else ()))
         backends.append(BackendInfo(b, tuple(sorted({r.scan for r in brecs})), tuple(kinds),
                                     tuple(tput.get(b, ()))))
     root = pdir.parent
@@ -121,6 +125,15 @@ def cache_info(cache_dir: str | Path | None = None, verify: bool = False) -> Cac
         total += cat.path.stat().st_size
     return CacheInfo(pdir, pdir.is_dir(), total, len(files), tuple(backends), orphans,
                      temporary, tuple(corrupt), others)
+
+
+def _image_sizes(recs: list[ShardRecord]) -> tuple[str, ...]:
+    sizes = set()
+    for r in recs:
+        size = json.loads(r.spec or "{}").get("params", {}).get("image_size")
+        if size:
+            sizes.add(f"{size[0]}x{size[1]}")
+    return tuple(sorted(sizes))
 
 
 def human_bytes(n: int) -> str:
@@ -166,6 +179,8 @@ def format_info(info: CacheInfo) -> str:
                 status = f"CORRUPT {k.corrupt} of {k.parts} part(s)"
             if k.kind == DETECTIONS and k.labels:
                 status += f" ({k.labels} labels)"
+            if k.image_sizes:
+                status += f" ({', '.join(k.image_sizes)})"
             for why, scans in k.unavailable.items():
                 status += f"{'; ' if status else ''}UNAVAILABLE for {len(scans)} scan(s): {why}"
             lines.append(f"  {k.kind:<11} {len(k.scans_ok):>5} {k.parts:>5} {k.rows:>9} "

@@ -7,6 +7,11 @@ anything not cached raises ``CacheMissError`` naming the scan, viewpoint, what i
 the command that fills it; a damaged shard raises ``CorruptShardError``; a kind that cannot exist
 for the scan (FREE on real REVERIE data) is None in the observation with the reason in
 ``unavailable``, and asking for it raises ``UnavailableError``.
+
+Images are opt-in (``kinds=ALL_KINDS``, or any kinds naming ``images``): a lookup opened with
+the default kinds never touches them. With them, loading a scan checks its images shard whole
+(streamed, not held) and keeps it open; an observation's ``images`` (``ViewImages``) reads that
+viewpoint's 36 images from it on first use, and the last few viewpoints read stay in memory.
 """
 
 from __future__ import annotations
@@ -27,24 +32,31 @@ from cache.perception.store import (
     OK,
     UNAVAILABLE,
     Catalog,
+    LazyShard,
     ShardRecord,
     perception_dir,
     read_shard,
     shard_viewpoints,
 )
 from cache.perception.types import (
+    ALL_KINDS,
     CAPTIONS,
     DETECTIONS,
     FEATURES,
     FREE,
+    IMAGES,
     KINDS,
     MASKS,
     N_VIEWS,
     Detection,
     FreeRay,
+    ViewImage,
+    ViewImages,
     ViewMasks,
     ViewpointPerception,
 )
+
+IMAGE_MEMORY = 4  # viewpoints whose images a lookup keeps decoded from Parquet
 
 
 @dataclass
@@ -58,13 +70,19 @@ class _ScanData:
     unavailable: dict[str, str]
     missing: dict[str, str]
     viewpoints: set[str]
+    images: list[LazyShard] | None = None
+
+    def close(self) -> None:
+        for sh in self.images or ():
+            sh.close()
 
 
 class PerceptionCache:
     """Read-only access to a perception cache (see the module docstring).
 
     backend: which backend's shards to serve (default: the only one present).
-    kinds: the kinds a lookup needs (default: all five); a missing one is a CacheMissError.
+    kinds: the kinds a lookup needs (default ``KINDS``: every kind but images; pass
+        ``ALL_KINDS`` for images too); a missing one is a CacheMissError.
     world: if given, each shard's input hash is checked against the world's files, so a cache
         computed from other world files is reported stale instead of being used.
     max_scans: loaded scans kept in memory (least recently used are dropped).
@@ -75,8 +93,8 @@ class PerceptionCache:
         self.dir = pdir
         self.kinds = tuple(kinds)
         for k in self.kinds:
-            if k not in KINDS:
-                raise ValueError(f"unknown perception kind {k!r}; kinds: {', '.join(KINDS)}")
+            if k not in ALL_KINDS:
+                raise ValueError(f"unknown perception kind {k!r}; kinds: {', '.join(ALL_KINDS)}")
         present = sorted({r.backend for r in records})
         if backend is None:
             if len(present) > 1:
@@ -92,6 +110,7 @@ class PerceptionCache:
         self.max_scans = max_scans
         self._loaded: OrderedDict[str, _ScanData] = OrderedDict()
         self._obs: dict[tuple[str, str], ViewpointPerception] = {}
+        self._images: OrderedDict[tuple[str, str], tuple[ViewImage, ...]] = OrderedDict()
 
     @classmethod
     def open(cls, cache_dir: str | Path | None = None, backend: str | None = None,
@@ -145,7 +164,9 @@ class PerceptionCache:
             free=MappingProxyType(dict(data.free.get(viewpoint, {})))
             if data.free is not None else None,
             features=data.features.get(viewpoint) if data.features is not None else None,
-            unavailable=MappingProxyType(dict(data.unavailable)))
+            unavailable=MappingProxyType(dict(data.unavailable)),
+            images=ViewImages(scan, viewpoint, self.images)
+            if data.images is not None else None)
         if len(self._obs) > 50_000:
             self._obs.clear()
         self._obs[key] = obs
@@ -169,6 +190,40 @@ class PerceptionCache:
                                  missing=MASKS, command=self.fill_command(scan))
         return tuple(m[i] for i in range(N_VIEWS))
 
+    def images(self, scan: str, viewpoint: str) -> tuple[ViewImage, ...]:
+        """The 36 view images of a viewpoint (what an observation's ``images`` reads)."""
+        key = (scan, viewpoint)
+        hit = self._images.get(key)
+        if hit is not None:
+            self._images.move_to_end(key)
+            return hit
+        if IMAGES not in self.kinds:
+            raise ValueError("this lookup was opened without the images kind")
+        data = self._scan(scan)
+        if IMAGES in data.missing or IMAGES in data.unavailable or data.images is None:
+            why = data.unavailable.get(IMAGES) or data.missing.get(IMAGES, "no images cached")
+            raise CacheMissError(why, scan=scan, viewpoint=viewpoint, missing=IMAGES,
+                                 command=self.fill_command(scan))
+        got: dict[int, ViewImage] = {}
+        for sh in data.images:
+            for im in schema.images_by_viewpoint(sh.read(viewpoint)).get(viewpoint, []):
+                got[im.view] = im
+        if len(got) != N_VIEWS:
+            raise CacheMissError(f"images cover {len(got)} of 36 views", scan=scan,
+                                 viewpoint=viewpoint, missing=IMAGES,
+                                 command=self.fill_command(scan))
+        out = tuple(got[i] for i in range(N_VIEWS))
+        self._images[key] = out
+        while len(self._images) > IMAGE_MEMORY:
+            self._images.popitem(last=False)
+        return out
+
+    def close(self) -> None:
+        """Close the images shards held open (a later lookup opens them again)."""
+        while self._loaded:
+            self._loaded.popitem(last=False)[1].close()
+        self._images.clear()
+
     def _scan(self, scan: str) -> _ScanData:
         if scan in self._loaded:
             self._loaded.move_to_end(scan)
@@ -176,7 +231,7 @@ class PerceptionCache:
         data = self._load(scan)
         self._loaded[scan] = data
         while len(self._loaded) > self.max_scans:
-            self._loaded.popitem(last=False)
+            self._loaded.popitem(last=False)[1].close()
         return data
 
     def _load(self, scan: str) -> _ScanData:
@@ -188,7 +243,8 @@ class PerceptionCache:
             expected = input_hash(self.world, scan)
         data = _ScanData(None, None, frozenset(), None, None, None, {}, {}, set())
         labels: set[str] = set()
-        for kind in self.kinds:
+        # images last: the only kind that holds files open, so nothing after it can fail
+        for kind in sorted(self.kinds, key=lambda k: k == IMAGES):
             rows = [r for r in recs if r.kind == kind]
             unavailable = [r for r in rows if r.status == UNAVAILABLE]
             ok = [r for r in rows if r.status == OK]
@@ -205,6 +261,17 @@ class PerceptionCache:
                                           f"hash {stale[0].input_hash}, the world has "
                                           f"{expected}): stale")
                     continue
+            if kind == IMAGES:
+                data.images = []
+                try:
+                    for r in ok:
+                        data.images.append(LazyShard(self.dir, r))
+                except BaseException:
+                    data.close()
+                    raise
+                for sh in data.images:
+                    data.viewpoints |= set(sh.viewpoints)
+                continue
             tables = [read_shard(self.dir, r) for r in ok]
             for t in tables:
                 data.viewpoints |= set(shard_viewpoints(t))

@@ -5,6 +5,8 @@ the files, what is already there and valid (same spec hash, same world input has
 and sha256 as catalogued); only the rest is computed. Detections are kept per label set: a
 grown vocabulary computes a new part for the new labels only. FREE is computed from the masks
 (fresh, or read back from a valid masks shard); asking for FREE computes missing masks too.
+Images whose source is not given this time (real scans without ``--images``) are recorded
+unavailable only where no valid images shard exists: one computed earlier is kept.
 
 A task renders/perceives each included viewpoint of its scan, then writes its shards (temporary
 file, fsync, rename) and hands their hashes to the parent, which alone writes the catalogue,
@@ -62,21 +64,23 @@ from cache.perception.store import (
     write_shard,
 )
 from cache.perception.types import (
+    ALL_KINDS,
     CAPTIONS,
     DETECTIONS,
     FEATURES,
     FREE,
-    KINDS,
+    IMAGES,
     MASKS,
     N_VIEWS,
     Detection,
     FreeRay,
+    ViewImage,
     ViewMasks,
 )
 from cache.perception.vocab import canonical_labels, world_vocabulary
 from harness.world import World
 
-MODEL_KINDS = (CAPTIONS, DETECTIONS, MASKS, FEATURES)
+MODEL_KINDS = (CAPTIONS, DETECTIONS, MASKS, FEATURES, IMAGES)  # what backend.perceive makes
 
 
 @dataclass(frozen=True)
@@ -84,15 +88,16 @@ class PrecomputeConfig:
     """What ``harness precompute`` does.
 
     backend/options: registry name and factory options of the backend.
-    kinds: kinds to fill (FREE pulls in MASKS). scans/split: which scans (default: all scans
-    of the world; ``split``: the scans of that split's episodes; both: their intersection).
+    kinds: kinds to fill (default: all six; FREE pulls in MASKS). scans/split: which scans
+    (default: all scans of the world; ``split``: the scans of that split's episodes; both: their
+    intersection).
     labels: labels added to the world vocabulary. vocabulary: replaces the world vocabulary.
     workers: local processes (1: in this process). free: FREE settings. progress: tqdm bar.
     """
 
     backend: str = "sim"
     options: Mapping[str, Any] = field(default_factory=dict)
-    kinds: tuple[str, ...] = KINDS
+    kinds: tuple[str, ...] = ALL_KINDS
     scans: tuple[str, ...] | None = None
     split: str | None = None
     labels: tuple[str, ...] = ()
@@ -210,6 +215,7 @@ def run_scan_task(backend: PerceptionBackend, world: World, pdir: Path, free: Fr
     masks: list[tuple[str, ViewMasks]] = []
     frees: list[tuple[str, str, FreeRay]] = []
     feats: list[tuple[str, int, np.ndarray]] = []
+    imgs: list[tuple[str, ViewImage]] = []
     for vp in ctx.viewpoints:
         out = backend.perceive(ctx, vp, model_kinds, task.labels) if model_kinds else None
         if out is not None:
@@ -225,6 +231,13 @@ def run_scan_task(backend: PerceptionBackend, world: World, pdir: Path, free: Fr
                 _check_len(out.features, task.scan, vp, FEATURES)
                 assert out.features is not None
                 feats += [(vp, v, out.features[v]) for v in range(N_VIEWS)]
+            if IMAGES in kinds:
+                _check_len(out.images, task.scan, vp, IMAGES)
+                assert out.images is not None
+                if [im.view for im in out.images] != list(range(N_VIEWS)):
+                    raise BackendError(f"scan {task.scan}, viewpoint {vp}: the backend's images "
+                                       "are not views 0..35 in order")
+                imgs += [(vp, im) for im in out.images]
         if FREE in kinds:
             if MASKS in kinds:
                 assert out is not None and out.masks is not None
@@ -258,6 +271,10 @@ def run_scan_task(backend: PerceptionBackend, world: World, pdir: Path, free: Fr
     if FEATURES in kinds:
         written.append(write_shard(pdir, b, FEATURES, task.scan, ALL_PART,
                                    schema.features_table(feats), task.specs[FEATURES],
+                                   viewpoints=vps))
+    if IMAGES in kinds:
+        written.append(write_shard(pdir, b, IMAGES, task.scan, ALL_PART,
+                                   schema.images_table(imgs), task.specs[IMAGES],
                                    viewpoints=vps))
     views = len(vps) * N_VIEWS if model_kinds else 0
     return ScanResult(task.scan, tuple(written), len(vps), views,
@@ -358,12 +375,21 @@ def plan_scan(backend: PerceptionBackend, world: World, pdir: Path, scan: str,
     labels: tuple[str, ...] = ()
     masks_record: ShardRecord | None = None
     kept = 0
-    for kind in KINDS:
+    for kind in ALL_KINDS:
         if kind not in want:
             continue
         sh = spec_hash(specs[kind])
         rows = [r for r in records if r.kind == kind]
         why = backend.unavailable(ctx, kind)
+        if why is not None and kind == IMAGES:
+            # no image source this time: images computed from one earlier stay (they cannot be
+            # recomputed now, and nothing says they are wrong); else record the reason
+            made = [r for r in rows if r.status == OK and r.input_hash == in_hash
+                    and verify_file(pdir, r) is None]
+            if made:
+                stale += [r for r in rows if r not in made]
+                kept += len(made)
+                continue
         if why is not None:
             cur = [r for r in rows if r.status == UNAVAILABLE and r.spec_hash == sh
                    and r.input_hash == in_hash and r.reason == why]
@@ -397,9 +423,9 @@ def plan_scan(backend: PerceptionBackend, world: World, pdir: Path, scan: str,
         todo.append(MASKS)
     task = None
     if todo:
-        task = ScanTask(scan, tuple(k for k in KINDS if k in todo), labels,
+        task = ScanTask(scan, tuple(k for k in ALL_KINDS if k in todo), labels,
                         masks_record if MASKS not in todo else None,
-                        {k: spec_hash(specs[k]) for k in KINDS},
+                        {k: spec_hash(specs[k]) for k in ALL_KINDS},
                         len(ctx.viewpoints))
     return task, unavailable, stale, kept
 
@@ -409,8 +435,8 @@ def precompute(world: World, cache_dir: str | Path | None = None,
                backend: PerceptionBackend | None = None) -> PrecomputeReport:
     """Fill the perception cache under cache root ``cache_dir`` (see the module docstring)."""
     for k in config.kinds:
-        if k not in KINDS:
-            raise PerceptionError(f"unknown kind {k!r}; kinds: {', '.join(KINDS)}")
+        if k not in ALL_KINDS:
+            raise PerceptionError(f"unknown kind {k!r}; kinds: {', '.join(ALL_KINDS)}")
     if config.workers < 1:
         raise PerceptionError("workers must be >= 1")
     backend = backend or make_backend(config.backend, **dict(config.options))
@@ -479,7 +505,9 @@ def precompute(world: World, cache_dir: str | Path | None = None,
                            config.workers, backend.device, started.strftime("%Y-%m-%d %H:%M:%S"),
                            _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S"),
                            {"kinds": list(config.kinds), "scans": scans,
-                            "split": config.split, "vocabulary": len(vocab)})
+                            "split": config.split, "vocabulary": len(vocab),
+                            **({"images": str(config.options["images"])}
+                               if config.options.get("images") else {})})
     return PrecomputeReport(run_id, backend.name, len(scans), computed, skipped, unavailable_n,
                             stale_n, views, wall, compute_s)
 

@@ -1,4 +1,4 @@
-"""Arrow schemas of the five shard kinds, and conversions between rows and data types.
+"""Arrow schemas of the six shard kinds, and conversions between rows and data types.
 
 One Parquet file holds one (backend, kind, scan[, label set]) shard; rows are sorted so the bytes
 are a pure function of the content (resume and fresh runs give identical files).
@@ -8,6 +8,8 @@ are a pure function of the content (resume and fresh runs give identical files).
     masks       viewpoint, view, height, width, floor (RLE), door (RLE), door_boxes, door_scores
     free        viewpoint, neighbour, clearance, steps, stop, view
     features    viewpoint, view, vector (list<float32>, one length per shard)
+    images      viewpoint, view, format, width, height, data (the encoded file), one Parquet row
+                group per viewpoint so a lookup reads one viewpoint's images alone
 """
 
 from __future__ import annotations
@@ -22,9 +24,11 @@ from cache.perception.types import (
     DETECTIONS,
     FEATURES,
     FREE,
+    IMAGES,
     MASKS,
     Detection,
     FreeRay,
+    ViewImage,
     ViewMasks,
 )
 
@@ -45,6 +49,8 @@ SCHEMAS: dict[str, pa.Schema] = {
                      ("view", pa.int8())]),
     FEATURES: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()),
                          ("vector", pa.list_(pa.float32()))]),
+    IMAGES: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()), ("format", pa.string()),
+                       ("width", pa.int16()), ("height", pa.int16()), ("data", pa.binary())]),
 }
 
 
@@ -89,6 +95,15 @@ def features_table(rows: Sequence[tuple[str, int, np.ndarray]]) -> pa.Table:
     return pa.table({"viewpoint": [r[0] for r in rows], "view": [r[1] for r in rows],
                      "vector": [np.asarray(r[2], dtype=np.float32).tolist() for r in rows]},
                     schema=SCHEMAS[FEATURES])
+
+
+def images_table(rows: Sequence[tuple[str, ViewImage]]) -> pa.Table:
+    rows = sorted(rows, key=lambda r: (r[0], r[1].view))
+    m = [r[1] for r in rows]
+    return pa.table({"viewpoint": [r[0] for r in rows], "view": [x.view for x in m],
+                     "format": [x.format for x in m], "width": [x.width for x in m],
+                     "height": [x.height for x in m], "data": [x.data for x in m]},
+                    schema=SCHEMAS[IMAGES])
 
 
 # ---- back to data types (used by the lookup) ---------------------------------------------------
@@ -150,4 +165,13 @@ def features_by_viewpoint(t: pa.Table) -> dict[str, np.ndarray]:
         arr = flat[[i for _, i in pairs]].copy()
         arr.setflags(write=False)
         out[vp] = arr
+    return out
+
+
+def images_by_viewpoint(t: pa.Table) -> dict[str, list[ViewImage]]:
+    out: dict[str, list[ViewImage]] = {}
+    cols = [t.column(c).to_pylist() for c in ("viewpoint", "view", "format", "width", "height",
+                                               "data")]
+    for vp, view, fmt, w, h, data in zip(*cols, strict=True):
+        out.setdefault(vp, []).append(ViewImage(view, fmt, w, h, data))
     return out

@@ -10,6 +10,9 @@ its catalogue row written. Readers use only files the catalogue lists, and check
 size, sha256 and row count against its row before use, so a half-written, truncated or swapped
 file is never read. Files without a catalogue row (a run killed between rename and catalogue
 write) are ignored and overwritten by the next precompute with identical bytes.
+
+An images shard is laid out one Parquet row group per viewpoint and read through
+``LazyShard``: checked whole once (streamed, not held), then one viewpoint at a time.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import pyarrow.parquet as pq
 
 from cache.perception.errors import CatalogError, CorruptShardError
 from cache.perception.schema import SCHEMAS
+from cache.perception.types import IMAGES, N_VIEWS
 from harness.config import cache_root
 
 FORMAT_VERSION = 1
@@ -104,14 +108,23 @@ class WrittenShard:
     labels: tuple[str, ...] = ()
 
 
-def table_bytes(table: pa.Table, meta: dict[str, Any]) -> bytes:
+#: Parquet layout of the kinds that differ from the default (one row group, dictionaries on):
+#: an images shard has one row group per viewpoint (36 rows, sorted), so a lookup can read one
+#: viewpoint's images alone, and its image bytes (already compressed) get no dictionary.
+LAYOUTS: dict[str, dict[str, Any]] = {
+    IMAGES: {"row_group_size": N_VIEWS, "use_dictionary": ["viewpoint", "format"]},
+}
+
+
+def table_bytes(table: pa.Table, meta: dict[str, Any], row_group_size: int = 1 << 20,
+                use_dictionary: bool | list[str] = True) -> bytes:
     """Deterministic Parquet bytes of ``table`` with ``meta`` in the file's key-value metadata."""
     md = dict(table.schema.metadata or {})
     md[b"vln_nf_perception"] = canonical_json(meta).encode()
     table = table.replace_schema_metadata(md)
     buf = io.BytesIO()
-    pq.write_table(table, buf, compression="zstd", use_dictionary=True, write_statistics=False,
-                   row_group_size=1 << 20)
+    pq.write_table(table, buf, compression="zstd", use_dictionary=use_dictionary,
+                   write_statistics=False, row_group_size=row_group_size)
     return buf.getvalue()
 
 
@@ -148,44 +161,130 @@ def write_shard(pdir: Path, backend: str, kind: str, scan: str, part: str, table
     data = table_bytes(table, {"format_version": FORMAT_VERSION, "backend": backend,
                                "kind": kind, "scan": scan, "part": part,
                                "spec_hash": spec_digest, "labels": sorted(labels),
-                               "viewpoints": sorted(viewpoints)})
+                               "viewpoints": sorted(viewpoints)}, **LAYOUTS.get(kind, {}))
     atomic_write(pdir / rel, data)
     return WrittenShard(backend, kind, scan, part, rel, table.num_rows, len(data),
                         hashlib.sha256(data).hexdigest(), tuple(sorted(labels)))
 
 
-def read_shard(pdir: Path, rec: ShardRecord) -> pa.Table:
-    """Read and check one catalogued shard; CorruptShardError on any disagreement."""
+def _where(pdir: Path, rec: ShardRecord) -> tuple[Path, str, str]:
     path = pdir / rec.path
     fix = f"rerun: harness precompute --scans {rec.scan} --backend {rec.backend}"
-    where = f"{path} (scan {rec.scan}, {rec.kind}, backend {rec.backend})"
+    return path, f"{path} (scan {rec.scan}, {rec.kind}, backend {rec.backend})", fix
+
+
+def _check_digest(where: str, fix: str, size: int, digest: str, rec: ShardRecord) -> None:
+    if size != rec.bytes:
+        raise CorruptShardError(f"{where}: {size} bytes, the catalogue says {rec.bytes} "
+                                f"(truncated or replaced); {fix}")
+    if digest != rec.sha256:
+        raise CorruptShardError(f"{where}: content hash {digest[:12]} differs from the "
+                                f"catalogue's {rec.sha256[:12]}; {fix}")
+
+
+def _check_table(where: str, fix: str, schema: pa.Schema, rows: int, rec: ShardRecord) -> None:
+    if rows != rec.rows:
+        raise CorruptShardError(f"{where}: {rows} rows, the catalogue says {rec.rows}; {fix}")
+    if schema.remove_metadata() != SCHEMAS[rec.kind]:
+        raise CorruptShardError(f"{where}: schema differs from the {rec.kind} schema; {fix}")
+    meta = json.loads((schema.metadata or {}).get(b"vln_nf_perception", b"{}"))
+    if (meta.get("kind"), meta.get("scan"), meta.get("backend")) != (rec.kind, rec.scan,
+                                                                      rec.backend):
+        raise CorruptShardError(f"{where}: the file says it holds {meta.get('kind')} of scan "
+                                f"{meta.get('scan')} from {meta.get('backend')}; {fix}")
+
+
+def read_shard(pdir: Path, rec: ShardRecord) -> pa.Table:
+    """Read and check one catalogued shard; CorruptShardError on any disagreement."""
+    path, where, fix = _where(pdir, rec)
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         raise CorruptShardError(f"{where}: listed in the catalogue but the file is missing; "
                                 f"{fix}") from None
-    if len(data) != rec.bytes:
-        raise CorruptShardError(f"{where}: {len(data)} bytes, the catalogue says {rec.bytes} "
-                                f"(truncated or replaced); {fix}")
-    digest = hashlib.sha256(data).hexdigest()
-    if digest != rec.sha256:
-        raise CorruptShardError(f"{where}: content hash {digest[:12]} differs from the "
-                                f"catalogue's {rec.sha256[:12]}; {fix}")
+    _check_digest(where, fix, len(data), hashlib.sha256(data).hexdigest(), rec)
     try:
         table = pq.read_table(io.BytesIO(data))
     except (pa.ArrowException, OSError, ValueError) as e:
         raise CorruptShardError(f"{where}: not a readable Parquet file ({e}); {fix}") from None
-    if table.num_rows != rec.rows:
-        raise CorruptShardError(f"{where}: {table.num_rows} rows, the catalogue says {rec.rows}; "
-                                f"{fix}")
-    if table.schema.remove_metadata() != SCHEMAS[rec.kind]:
-        raise CorruptShardError(f"{where}: schema differs from the {rec.kind} schema; {fix}")
-    meta = json.loads((table.schema.metadata or {}).get(b"vln_nf_perception", b"{}"))
-    if (meta.get("kind"), meta.get("scan"), meta.get("backend")) != (rec.kind, rec.scan,
-                                                                      rec.backend):
-        raise CorruptShardError(f"{where}: the file says it holds {meta.get('kind')} of scan "
-                                f"{meta.get('scan')} from {meta.get('backend')}; {fix}")
+    _check_table(where, fix, table.schema, table.num_rows, rec)
     return table
+
+
+class LazyShard:
+    """One catalogued shard read a viewpoint at a time (the images kind).
+
+    Opening checks the whole file against its catalogue row (size, sha256, row count, schema,
+    file metadata) by streaming it, without holding it, and keeps that very file open, so what
+    is read later is what was checked even if a precompute renames a new file over it.
+    ``read(viewpoint)`` reads only the row groups holding that viewpoint.
+    """
+
+    def __init__(self, pdir: Path, rec: ShardRecord) -> None:
+        self.record = rec
+        path, where, fix = _where(pdir, rec)
+        self._where = where
+        self._fix = fix
+        try:
+            f = path.open("rb")
+        except FileNotFoundError:
+            raise CorruptShardError(f"{where}: listed in the catalogue but the file is "
+                                    f"missing; {fix}") from None
+        try:
+            h = hashlib.sha256()
+            size = 0
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+                size += len(chunk)
+            _check_digest(where, fix, size, h.hexdigest(), rec)
+            f.seek(0)
+            try:
+                pf = pq.ParquetFile(f)
+                schema = pf.schema_arrow
+                vps = pf.read(columns=["viewpoint"]).column(0).to_pylist()
+            except (pa.ArrowException, OSError, ValueError) as e:
+                raise CorruptShardError(f"{where}: not a readable Parquet file ({e}); "
+                                        f"{fix}") from None
+            _check_table(where, fix, schema, pf.metadata.num_rows, rec)
+        except BaseException:
+            f.close()
+            raise
+        self._file = f
+        self._pf = pf
+        self.schema = schema
+        groups: dict[str, list[int]] = {}
+        start = 0
+        for g in range(pf.metadata.num_row_groups):
+            n = pf.metadata.row_group(g).num_rows
+            for vp in dict.fromkeys(vps[start:start + n]):
+                groups.setdefault(vp, []).append(g)
+            start += n
+        self._groups = groups
+
+    @property
+    def viewpoints(self) -> list[str]:
+        """The viewpoints the shard was computed over (its file metadata)."""
+        meta = json.loads((self.schema.metadata or {}).get(b"vln_nf_perception", b"{}"))
+        return list(meta.get("viewpoints", []))
+
+    def read(self, viewpoint: str) -> pa.Table:
+        """The rows of ``viewpoint`` (an empty table when it has none)."""
+        groups = self._groups.get(viewpoint)
+        if not groups:
+            return SCHEMAS[self.record.kind].empty_table()
+        try:
+            t = self._pf.read_row_groups(groups)
+        except (pa.ArrowException, OSError, ValueError) as e:
+            raise CorruptShardError(f"{self._where}: not a readable Parquet file ({e}); "
+                                    f"{self._fix}") from None
+        if len(groups) > 1 or set(t.column("viewpoint").to_pylist()) != {viewpoint}:
+            import pyarrow.compute as pc
+
+            t = t.filter(pc.equal(t.column("viewpoint"), viewpoint))
+        return t
+
+    def close(self) -> None:
+        self._file.close()
 
 
 def shard_viewpoints(table: pa.Table) -> list[str]:
@@ -455,7 +554,7 @@ def files_on_disk(pdir: Path) -> list[Path]:
 
 def sql_views(cache_dir: str | Path | None = None, backend: str | None = None):  # type: ignore[no-untyped-def]
     """An in-memory DuckDB connection with one view per kind (``captions``, ``detections``,
-    ``masks``, ``free``, ``features``) over the catalogued shards only (hive columns
+    ``masks``, ``free``, ``features``, ``images``) over the catalogued shards only (hive columns
     ``backend``, ``kind``, ``scan`` included), plus ``shards`` (the catalogue rows), for
     analysis: ``sql_views().execute("SELECT label, count(*) FROM detections GROUP BY 1")``.
     Files are not re-hashed here; use the lookup (or ``cache info --verify``) for that."""

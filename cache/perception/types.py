@@ -2,12 +2,13 @@
 
 Everything here is frozen. Boxes are ``(x, y, w, h)`` in 640x480 view pixels, REVERIE's
 ``bbox2d`` convention, whatever resolution a backend looked at; masks keep their own resolution
-(``height`` x ``width``) and are run-length encoded (see ``rle``).
+(``height`` x ``width``) and are run-length encoded (see ``rle``); view images are encoded files
+(PNG or JPEG bytes) at their own resolution, read from the cache only when asked for.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -15,13 +16,18 @@ import numpy as np
 
 from cache.perception import rle
 
-#: The five kinds of perception output, one shard family each.
+#: The kinds of perception output, one shard family each.
 CAPTIONS = "captions"
 DETECTIONS = "detections"
 MASKS = "masks"
 FREE = "free"
 FEATURES = "features"
+IMAGES = "images"
+#: What a lookup loads unless told otherwise: every kind but images, which only the agents
+#: that look at pixels ask for (``PerceptionCache.open(..., kinds=ALL_KINDS)``).
 KINDS: tuple[str, ...] = (CAPTIONS, DETECTIONS, MASKS, FREE, FEATURES)
+#: Every kind; what ``harness precompute`` fills by default.
+ALL_KINDS: tuple[str, ...] = (*KINDS, IMAGES)
 
 #: REVERIE's view size: the frame every stored box is expressed in.
 VIEW_WIDTH, VIEW_HEIGHT = 640, 480
@@ -94,6 +100,54 @@ class FreeRay:
     view: int
 
 
+@dataclass(frozen=True)
+class ViewImage:
+    """One view's image as stored: an encoded file.
+
+    view: view index 0..35. format: ``png`` (rendered views) or ``jpeg`` (real photographs
+    projected from Matterport3D skyboxes). width/height: its resolution in pixels (VFOV 60
+    degrees, square pixels, like every view of the cache). data: the file's bytes.
+    """
+
+    view: int
+    format: str
+    width: int
+    height: int
+    data: bytes = field(repr=False)
+
+
+class ViewImages:
+    """The 36 view images of one viewpoint, read from the cache on first use (so observations
+    of agents that never look at them cost nothing, and a scan's images are never all held in
+    memory at once). ``images[view]`` is one ``ViewImage``; ``data(view)`` its bytes.
+    """
+
+    def __init__(self, scan: str, viewpoint: str,
+                 read: Callable[[str, str], tuple[ViewImage, ...]]) -> None:
+        self.scan = scan
+        self.viewpoint = viewpoint
+        self._read = read
+
+    def all(self) -> tuple[ViewImage, ...]:
+        """All 36, by view index (one read from the shard)."""
+        return self._read(self.scan, self.viewpoint)
+
+    def __len__(self) -> int:
+        return N_VIEWS
+
+    def __getitem__(self, view: int) -> ViewImage:
+        if not 0 <= view < N_VIEWS:
+            raise IndexError(f"view index {view} outside 0..{N_VIEWS - 1}")
+        return self.all()[view]
+
+    def data(self, view: int) -> bytes:
+        """The encoded bytes (PNG or JPEG) of ``view``."""
+        return self[view].data
+
+    def __repr__(self) -> str:
+        return f"ViewImages(scan={self.scan!r}, viewpoint={self.viewpoint!r})"
+
+
 def _frozen(m: Mapping[str, str] | None) -> Mapping[str, str]:
     return MappingProxyType(dict(m or {}))
 
@@ -111,6 +165,8 @@ class ViewpointPerception:
     free: neighbour id -> ``FreeRay``, None if unavailable.
     features: (36, D) float32 per-view feature vectors (read-only), None if unavailable.
     unavailable: kind -> why it cannot exist here (e.g. real data has no depth/masks).
+    images: the 36 view images (``ViewImages``, read on first use); None unless the lookup was
+        opened with the ``images`` kind, or when they are unavailable (see ``unavailable``).
     """
 
     scan: str
@@ -123,6 +179,7 @@ class ViewpointPerception:
     free: Mapping[str, FreeRay] | None
     features: np.ndarray | None = field(default=None, compare=False, repr=False)
     unavailable: Mapping[str, str] = field(default_factory=lambda: _frozen(None))
+    images: ViewImages | None = field(default=None, compare=False, repr=False)
 
     def _fill(self) -> str:
         return f"harness precompute --scans {self.scan} --backend {self.backend}"
@@ -147,6 +204,22 @@ class ViewpointPerception:
                                  "cached graph)", scan=self.scan, viewpoint=self.viewpoint,
                                  missing=f"free:{neighbour}", command=self._fill())
         return ray.clearance
+
+    def image(self, view: int) -> bytes:
+        """The encoded image (PNG or JPEG bytes) of view ``view`` (0..35); ``image_info`` says
+        which format and size."""
+        return self.image_info(view).data
+
+    def image_info(self, view: int) -> ViewImage:
+        """View ``view``'s ``ViewImage`` (format, width, height, bytes)."""
+        from cache.perception.errors import PerceptionError
+
+        self._need(IMAGES)
+        if self.images is None:
+            raise PerceptionError(f"scan {self.scan}, viewpoint {self.viewpoint}: images were "
+                                  "not asked for; open the lookup with the images kind "
+                                  "(PerceptionCache.open(..., kinds=ALL_KINDS))")
+        return self.images[view]
 
     def detections_of(self, label: str) -> tuple[Detection, ...]:
         """Detections of ``label`` (any form; canonicalised), every view."""

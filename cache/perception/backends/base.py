@@ -1,7 +1,8 @@
 """One interface for every perception backend, and the registry that names them.
 
-A backend turns one viewpoint of a scan into captions, detections, masks and features (FREE is
-computed from the masks by ``cache.perception.free``, the same for every backend). Factories are
+A backend turns one viewpoint of a scan into captions, detections, masks, features and view
+images (FREE is computed from the masks by ``cache.perception.free``, the same for every
+backend; the images come from ``cache.perception.images``, also shared). Factories are
 registered by name (``@register_backend("sim")``); ``make_backend(name, **options)`` builds one.
 A backend instance is pickled to worker processes, so it loads heavy models lazily.
 """
@@ -17,7 +18,7 @@ import numpy as np
 
 from cache.perception.errors import BackendError
 from cache.perception.inputs import ScanContext
-from cache.perception.types import Detection, ViewMasks
+from cache.perception.types import Detection, ViewImage, ViewMasks
 from harness.registry import Registry
 
 
@@ -26,13 +27,14 @@ class ViewpointOutput:
     """A backend's answer for one viewpoint; a field is None when its kind was not asked for.
 
     captions: 36 strings (by view). detections: over the asked labels. masks: 36 ViewMasks.
-    features: (36, D) float32.
+    features: (36, D) float32. images: 36 ViewImage (encoded files, by view).
     """
 
     captions: list[str] | None = None
     detections: list[Detection] | None = None
     masks: list[ViewMasks] | None = None
     features: np.ndarray | None = None
+    images: list[ViewImage] | None = None
 
 
 @runtime_checkable

@@ -12,7 +12,8 @@
   the carpet" (box/text thresholds 0.25/0.3) and "the door frame" (box threshold 0.3), then SAM
   (``AutoModelForMaskGeneration``, e.g. ``facebook/sam-vit-huge``) turns each box into a mask;
   the floor mask is the union of the floor boxes' masks, the door mask likewise, and the door
-  boxes themselves are stored for FREE.
+  boxes themselves are stored for FREE;
+* images: the views the models looked at (``cache.perception.images``, the same as ``sim``'s).
 
 Models are named by hub id or local folder and loaded lazily, once per process, on ``device``
 (``auto``: CUDA when available). A local folder that does not exist, or an id that cannot be
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -33,12 +35,14 @@ import numpy as np
 from cache.perception import rle
 from cache.perception.backends.base import ViewpointOutput, register_backend
 from cache.perception.errors import BackendError, ImageSizeError, ModelLoadError
+from cache.perception.images import ImageSource
 from cache.perception.inputs import ScanContext
 from cache.perception.types import (
+    ALL_KINDS,
     CAPTIONS,
     DETECTIONS,
     FEATURES,
-    KINDS,
+    IMAGES,
     MASKS,
     VIEW_HEIGHT,
     VIEW_WIDTH,
@@ -94,7 +98,9 @@ class HfBackend:
                  floor_box_threshold: float = 0.25, floor_text_threshold: float = 0.3,
                  door_prompt: str = DOOR_PROMPT, door_box_threshold: float = 0.3,
                  door_text_threshold: float = 0.3, max_per_label: int = 5,
-                 caption_max_tokens: int = 30) -> None:
+                 caption_max_tokens: int = 30, images: str | None = None,
+                 images_width: int | None = None, images_height: int | None = None,
+                 jpeg_quality: int = 90) -> None:
         self.roles = {"captioner": captioner, "detector": detector, "segmenter": segmenter}
         self.resolved = {r: resolve_model(s, r) for r, s in self.roles.items()}
         self._device = device
@@ -102,6 +108,8 @@ class HfBackend:
         if self.batch_size < 1:
             raise BackendError("hf: batch_size must be >= 1")
         self.width, self.height = int(width), int(height)
+        self.image_source = ImageSource.make((self.width, self.height), images, images_width,
+                                             images_height, jpeg_quality)
         self.th = {"det_box": det_box_threshold, "det_text": det_text_threshold,
                    "floor_box": floor_box_threshold, "floor_text": floor_text_threshold,
                    "door_box": door_box_threshold, "door_text": door_text_threshold}
@@ -130,8 +138,10 @@ class HfBackend:
         return {"id": self.roles[role], "revision": rev}
 
     def kind_spec(self, kind: str) -> dict[str, Any]:
-        if kind not in KINDS:
+        if kind not in ALL_KINDS:
             raise BackendError(f"unknown kind {kind!r}")
+        if kind == IMAGES:
+            return self.image_source.spec(self.name)
         spec: dict[str, Any] = {"backend": self.name, "kind": kind, "version": HF_VERSION,
                                 "models": {}, "thresholds": {}, "prompts": {},
                                 "params": {"image_size": [self.width, self.height]}}
@@ -156,6 +166,8 @@ class HfBackend:
         return spec
 
     def unavailable(self, ctx: ScanContext, kind: str) -> str | None:
+        if kind == IMAGES:
+            return self.image_source.unavailable(ctx)
         return None if ctx.has_images else NO_IMAGES
 
     def prepare(self, labels: Sequence[str], names: Sequence[str],
@@ -194,10 +206,14 @@ class HfBackend:
     # ---- one viewpoint ---------------------------------------------------------------------
     def perceive(self, ctx: ScanContext, viewpoint: str, kinds: frozenset[str],
                  labels: Sequence[str]) -> ViewpointOutput:
+        views = self.image_source.views(ctx, viewpoint) if IMAGES in kinds else None
+        model_kinds = kinds - {IMAGES}
+        if not model_kinds:
+            return ViewpointOutput(images=views)
         if not ctx.has_images:
             raise BackendError(NO_IMAGES)
         images = [r.rgb for r in ctx.renders(viewpoint)]
-        return self.perceive_images(images, kinds, labels)
+        return replace(self.perceive_images(images, model_kinds, labels), images=views)
 
     def perceive_images(self, images: Sequence[np.ndarray], kinds: frozenset[str],
                         labels: Sequence[str]) -> ViewpointOutput:
