@@ -1,0 +1,297 @@
+"""The MapGPT (+NOT-FOUND) baseline (paper, Sec. 5 "Baseline Methods"; Chen et al. 2024).
+
+Each step the agent adds the current viewpoint and its neighbours to its online topological
+map (``topomap``), writes MapGPT's prompt (``prompts``: instruction, history, trajectory, map,
+supplementary info, the objects detected here, the previous plan, lettered options with STOP =
+FOUND and NOT-FOUND added) and asks its ``llm`` for a JSON answer, whose ``New Planning`` is
+carried to the next step. ``text`` mode describes places by captions; ``image`` mode sends the
+views themselves (MapGPT's GPT-4V mode). As in MapGPT, the decision options are offered only
+from step ``stop_after`` on (and always when no move is left).
+
+Failure paths, all inside one ``act`` and all recorded as step events: an unreadable answer
+(``parse_error``) or one naming a place / viewpoint that is not an option (``invalid_viewpoint``:
+refused, the agent stays) is re-asked with the reason shown (``retry``), at most
+``max_retries`` times per step; when those run out the agent gives up (no decision, never a
+silent STOP). The model calls of an episode are capped at ``max_iterations``
+(``iteration_cap``, then give up).
+
+FOUND grounds the object of the detection with the highest score among the labels the
+instruction names (``agents.grounding``: REVERIE gives agents the annotated boxes as grounding
+candidates, and ``Detection.obj_id`` is the one a detection matches).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+from agents.grounding import ground
+from agents.mapgpt.parser import AnswerError, InvalidOption, parse_answer
+from agents.mapgpt.prompts import (
+    INIT_HISTORY,
+    INIT_PLANNING,
+    PROMPT_VERSION,
+    Option,
+    PlaceView,
+    StepPrompt,
+    build_options,
+    canonical_answer,
+    direction,
+    render_user,
+    retry_text,
+    system_prompt,
+)
+from agents.mapgpt.topomap import TopoMap
+from cache.llm.types import ImagePart, Message, Part, TextPart
+from harness.agent_api import AgentContext, EpisodeSpec, agent
+from harness.env import Action, Observation
+from harness.world.geometry import view_index
+
+if TYPE_CHECKING:
+    from cache.perception.types import ViewpointPerception
+
+
+@dataclass(frozen=True)
+class MapGPTConfig:
+    """mode: ``text`` (places described by captions, for a text LLM) or ``image`` (the views
+        sent as images, for a VLM).
+    constrained: choice-constrained calls: the allowed answers are one canonical JSON answer
+        per option letter (``prompts.canonical_answer``).
+    max_retries: re-asks per step after a refused answer.
+    max_iterations: model calls per episode (the iteration cap).
+    temperature, max_tokens: decoding (free-text mode).
+    stop_after: the first step at which STOP / NOT-FOUND are offered (MapGPT's 3).
+    object_threshold: minimum detection score of an object listed under Current Place.
+    max_images: images per prompt in image mode (MapGPT's GPT-4o limit of 20).
+    llm_backend, llm_model: override the run's LLM for role ``llm``.
+    """
+
+    mode: Literal["text", "image"] = "text"
+    constrained: bool = False
+    max_retries: int = 2
+    max_iterations: int = 80
+    temperature: float = 0.0
+    max_tokens: int = 1000
+    stop_after: int = 3
+    object_threshold: float = 0.5
+    max_images: int = 20
+    llm_backend: str | None = None
+    llm_model: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+        if self.max_tokens < 1:
+            raise ValueError(f"max_tokens must be >= 1, got {self.max_tokens}")
+        if self.stop_after < 0:
+            raise ValueError(f"stop_after must be >= 0, got {self.stop_after}")
+        if not 0.0 <= self.object_threshold <= 1.0:
+            raise ValueError(f"object_threshold must be in [0, 1], got {self.object_threshold}")
+        if self.max_images < 1:
+            raise ValueError(f"max_images must be >= 1, got {self.max_images}")
+        if self.temperature < 0.0:
+            raise ValueError(f"temperature must be >= 0, got {self.temperature}")
+
+
+# ---- what the perception cache gives ---------------------------------------------------------
+
+def _unavailable(p: ViewpointPerception | None, kind: str) -> str | None:
+    """Why ``kind`` is missing here, or None when it is there."""
+    if p is None:
+        return "no perception is attached to the observation"
+    why = p.unavailable.get(kind)
+    if why:
+        return str(why)
+    present = {"captions": p.captions, "detections": p.detections,
+               "images": getattr(p, "images", None)}.get(kind)
+    if present is None:
+        return (f"the {kind} were not loaded (open the perception lookup with the images kind)"
+                if kind == "images" else f"no {kind} in this observation")
+    return None
+
+
+#: How the prompt names each perception kind when it says one is unavailable.
+KIND_NAMES = {"captions": "captions", "detections": "object detections",
+              "masks": "floor and door-frame masks", "free": "free-space clearance (FREE)",
+              "features": "view features", "images": "view images"}
+
+
+def perception_notes(p: ViewpointPerception | None) -> list[str]:
+    """One note per reason the cache gives for unavailable kinds (the prompt says what is
+    missing and why, rather than leaving it out silently)."""
+    if p is None:
+        return ["no perception is attached to this observation: no captions, detections or "
+                "images"]
+    by_reason: dict[str, list[str]] = {}
+    for kind in sorted(p.unavailable):
+        by_reason.setdefault(str(p.unavailable[kind]), []).append(KIND_NAMES.get(kind, kind))
+    return [f"not available here: {', '.join(kinds)} ({reason})"
+            for reason, kinds in by_reason.items()]
+
+
+def view_image(p: ViewpointPerception | None, view: int) -> ImagePart | None:
+    """View ``view``'s image at this viewpoint as an image part, or None when the cache has
+    none here (``_unavailable(p, "images")`` says why)."""
+    if _unavailable(p, "images") is not None:
+        return None
+    assert p is not None
+    info = p.image_info(view)
+    fmt = info.format.lower()
+    return ImagePart(info.data, "image/jpeg" if fmt in ("jpg", "jpeg") else f"image/{fmt}")
+
+
+def objects_here(p: ViewpointPerception | None, threshold: float) -> list[str] | None:
+    """Labels detected around the viewpoint at ``threshold`` or more, best first (None when
+    detections are unavailable)."""
+    if p is None or p.detections is None:
+        return None
+    best: dict[str, float] = {}
+    for d in p.detections:
+        if d.score >= threshold:
+            best[d.label] = max(best.get(d.label, 0.0), d.score)
+    return sorted(best, key=lambda lab: (-best[lab], lab))
+
+
+# ---- the agent -------------------------------------------------------------------------------
+
+class MapGPTAgent:
+    def __init__(self, context: AgentContext) -> None:
+        self.context = context
+        self.config: MapGPTConfig = context.config
+        self.spec: EpisodeSpec | None = None
+        self.map = TopoMap()
+        self.history: list[str] = []
+        self.planning = INIT_PLANNING
+        self.calls = 0
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.spec = spec
+        self.map = TopoMap()
+        self.history = []
+        self.planning = INIT_PLANNING
+        self.calls = 0
+
+    # ---- the prompt ------------------------------------------------------------------------
+    def _observe(self, obs: Observation) -> tuple[list[Option], list[Message], str]:
+        """Update the map, then the step's options, messages and observation text."""
+        cfg, p = self.config, obs.perception
+        self.map.visit(obs.viewpoint, [c.viewpoint for c in obs.candidates])
+        cap_missing = _unavailable(p, "captions")
+        img_missing = _unavailable(p, "images") if cfg.mode == "image" else None
+        for c in obs.candidates:
+            view = view_index(obs.heading + c.heading, c.elevation)
+            caption = p.captions[view] if cap_missing is None and p and p.captions else None
+            image = view_image(p, view) if cfg.mode == "image" else None
+            self.map.saw(c.viewpoint, obs.step, caption, image)
+        notes = perception_notes(p)
+        if img_missing is not None:
+            notes.append("places are described by their captions instead of images"
+                         + ("" if p is not None and "images" in p.unavailable
+                            else f" ({img_missing})"))
+        sent = (self.map.images(cfg.max_images, keep=[c.viewpoint for c in obs.candidates])
+                if cfg.mode == "image" else [])
+        moves = [] if obs.steps_left <= 0 else [
+            PlaceView(self.map.place(c.viewpoint), c.viewpoint,
+                      direction(c.heading, c.elevation),
+                      self.map.info[c.viewpoint].caption, c.viewpoint in sent)
+            for c in obs.candidates]
+        if obs.steps_left <= 0:
+            notes.append("no moves are left in the step budget: decide now")
+        decide = obs.step >= cfg.stop_after or not moves
+        options = build_options(moves, decide=decide, mode=cfg.mode)
+
+        here = self.map.place(obs.viewpoint)
+        objs = objects_here(p, cfg.object_threshold)
+        current = f"Place {here}. Objects detected around you: " + (
+            ", ".join(objs) if objs else "none" if objs is not None
+            else f"unavailable ({_unavailable(p, 'detections')})") + "."
+        text = render_user(StepPrompt(
+            instruction=obs.instruction, history=", ".join(self.history) or INIT_HISTORY,
+            trajectory=self.map.trajectory_text(), map_lines=tuple(self.map.map_lines()),
+            supplementary=tuple(self.map.supplementary_lines(cfg.mode, set(sent))),
+            current=current, planning=self.planning, step=obs.step, options=tuple(options),
+            notes=tuple(notes), constrained=cfg.constrained))
+        parts: list[Part] = []
+        logged: list[str] = []
+        for v in sent:  # MapGPT sends the images first, each after its label
+            image = self.map.info[v].image
+            assert image is not None
+            parts += [TextPart(f"Image {self.map.place(v)}:"), image]
+            logged.append(f"Image {self.map.place(v)}: <image sha256={image.sha256}>")
+        parts.append(TextPart(text))
+        messages = [Message.system(system_prompt(cfg.mode)), Message.user(*parts)]
+        return options, messages, "\n".join([*logged, text])
+
+    # ---- one step --------------------------------------------------------------------------
+    def act(self, obs: Observation) -> Action:
+        cfg, log = self.config, self.context.log
+        options, messages, text = self._observe(obs)
+        log.observation(text)
+        here = self.map.place(obs.viewpoint)
+        choices = tuple(canonical_answer(o.letter) for o in options) if cfg.constrained else ()
+        retries = 0
+        if self.calls >= cfg.max_iterations:
+            return self._capped()
+        while True:
+            self.calls += 1
+            options_kw = {"choices": choices} if choices else {}
+            response = self.context.model("llm").chat(
+                messages, prompt_version=PROMPT_VERSION, max_tokens=cfg.max_tokens,
+                temperature=cfg.temperature, **options_kw)
+            try:
+                answer = parse_answer(response.text, options)
+            except InvalidOption as e:
+                log.event("invalid_viewpoint", e.reason)
+                reason = e.reason
+            except AnswerError as e:
+                log.event("parse_error", e.reason)
+                reason = e.reason
+            else:
+                return self._accept(obs, answer.option, answer.planning)
+            if retries >= cfg.max_retries:
+                log.parsed(f"give_up: no usable answer after {retries} re-asks")
+                return Action.give_up()
+            if self.calls >= cfg.max_iterations:
+                return self._capped()
+            retries += 1
+            log.event("retry", f"re-ask {retries}/{cfg.max_retries}: {reason}")
+            messages = [*messages, Message.assistant(response.text),
+                        Message.user(retry_text(reason, options, here))]
+
+    def _capped(self) -> Action:
+        self.context.log.event("iteration_cap", f"{self.calls} model calls this episode "
+                                                f"(max_iterations={self.config.max_iterations})")
+        self.context.log.parsed("give_up: iteration cap")
+        return Action.give_up()
+
+    def _accept(self, obs: Observation, option: Option, planning: str) -> Action:
+        log = self.context.log
+        self.planning = planning
+        if option.kind == "move":
+            assert option.viewpoint is not None
+            self.history.append(f"step {obs.step}: {option.text}{option.description}")
+            log.event("ok", f"{option.letter}: {option.text}")
+            log.parsed(f'move "{option.viewpoint}" (option {option.letter}, Place '
+                       f"{option.place})")
+            return Action.move(option.viewpoint)
+        if option.kind == "found":
+            det = ground(obs.perception, obs.instruction)
+            obj = det.obj_id if det is not None else None
+            log.event("ok", f"{option.letter}: FOUND, object {obj or 'none'}")
+            log.parsed(f'found "{obj}" (option {option.letter})' if obj
+                       else f"found (option {option.letter}, no object grounded)")
+            return Action.found(obj)
+        log.event("ok", f"{option.letter}: NOT-FOUND")
+        log.parsed(f"not_found (option {option.letter})")
+        return Action.not_found()
+
+
+def _needs_images(config: MapGPTConfig) -> bool:
+    return config.mode == "image"
+
+
+@agent("mapgpt", config=MapGPTConfig, models=("llm",), images=_needs_images, perception=True)
+def make_mapgpt(context: AgentContext) -> MapGPTAgent:
+    return MapGPTAgent(context)

@@ -1,0 +1,148 @@
+"""Reading MapGPT's JSON answer: ``{"Thought": ..., "New Planning": ..., "Action": "C"}``.
+
+``parse_answer(text, options)`` returns the chosen option and the new plan, or raises:
+
+- ``AnswerError`` (a ``harness.prompts.ParseError``) when the answer cannot be read: no JSON
+  object, no ``Action`` field, or an option letter that this step does not have (the agent
+  re-asks with the error shown);
+- ``InvalidOption`` (an ``AnswerError``) when ``Action`` names a place or a viewpoint id that is
+  not one of this step's options: a made-up move, refused (the agent stays where it is).
+
+JSON is found as MapGPT's parser finds it, leniently: code fences and text around the object
+are ignored, a Python-dict literal with single quotes is accepted, field names match case- and
+space-insensitively. ``Action`` may be a letter (``"C"``, ``"C."``, ``"C. turn left ..."``,
+``"Option C"``), ``"Place 3"`` when Place 3 is an option, or an option's viewpoint id.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from agents.mapgpt.prompts import NO_PLANNING, Option
+from harness.prompts import ParseError
+
+
+class AnswerError(ParseError):
+    """An answer the agent cannot use; ``reason`` is what the re-ask shows the model."""
+
+    def __init__(self, text: str, reason: str) -> None:
+        super().__init__("mapgpt", text, reason)
+        self.reason = reason
+
+
+class InvalidOption(AnswerError):
+    """The answer names a place or viewpoint that is not one of this step's options."""
+
+    def __init__(self, text: str, named: str, reason: str) -> None:
+        super().__init__(text, reason)
+        self.named = named
+
+
+@dataclass(frozen=True)
+class Answer:
+    """A usable answer: the chosen ``option``, the ``thought`` and the ``planning`` to carry
+    to the next step (MapGPT's default when the answer has none)."""
+
+    option: Option
+    thought: str
+    planning: str
+
+
+def _json_objects(text: str) -> list[dict[object, object]]:
+    """Every top-level ``{...}`` block that loads as a dict (JSON first, then Python)."""
+    cleaned = re.sub(r"```[a-zA-Z]*", "", text)
+    out: list[dict[object, object]] = []
+    depth, start, quote, escape = 0, -1, "", False
+    for i, ch in enumerate(cleaned):
+        if quote:  # braces inside strings do not count
+            if escape:
+                escape = False
+            elif ch == "\\":
+                escape = True
+            elif ch == quote:
+                quote = ""
+            continue
+        if ch == '"' and depth > 0:
+            quote = ch
+        elif ch == "{":
+            if depth == 0:
+                start = i
+            depth += 1
+        elif ch == "}" and depth > 0:
+            depth -= 1
+            if depth == 0:
+                block = cleaned[start:i + 1]
+                for loader in (json.loads, ast.literal_eval):
+                    try:
+                        obj = loader(block)
+                    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+                        continue
+                    if isinstance(obj, dict):
+                        out.append(obj)
+                        break
+    return out
+
+
+def _field(obj: dict[object, object], name: str) -> object | None:
+    want = re.sub(r"[\s_-]", "", name.lower())
+    for k, v in obj.items():
+        if isinstance(k, str) and re.sub(r"[\s_-]", "", k.lower()) == want:
+            return v
+    return None
+
+
+_LETTER = re.compile(r"^(?i:option\s+)?\(?([A-Z]{1,2})\)?(?:$|[\s.:,)\-])")
+_PLACE = re.compile(r"^(?:go\s+to\s+)?place\s*(\d+)\b", re.IGNORECASE)
+
+
+def parse_answer(text: str, options: Sequence[Option]) -> Answer:
+    """The option an answer chooses (see the module docstring for what raises)."""
+    objs = [o for o in _json_objects(text) if _field(o, "Action") is not None]
+    if not objs:
+        if _json_objects(text):
+            raise AnswerError(text, "the JSON answer has no 'Action' field")
+        raise AnswerError(text, "no JSON object in the answer")
+    obj = objs[-1]  # a model that restates its answer means the last one
+    raw = _field(obj, "Action")
+    action = " ".join(str(raw).split()) if not isinstance(raw, dict | list) else ""
+    if not action:
+        raise AnswerError(text, "'Action' is empty")
+    by_letter = {o.letter: o for o in options}
+    letters = ", ".join(by_letter)
+    chosen = next((o for o in options if o.viewpoint is not None and o.viewpoint == action),
+                  None)
+    m = _LETTER.match(action)
+    place = _PLACE.match(action)
+    if chosen is not None:
+        pass
+    elif m is not None:
+        letter = m.group(1)
+        if letter not in by_letter:
+            raise AnswerError(text, f"option {letter!r} does not exist at this step (options: "
+                               f"{letters})")
+        chosen = by_letter[letter]
+    elif place is not None:
+        n = int(place.group(1))
+        chosen = next((o for o in options if o.place == n), None)
+        if chosen is None:
+            raise InvalidOption(text, f"Place {n}",
+                                f"Place {n} is not one of this step's options (options: "
+                                f"{letters})")
+    elif re.fullmatch(r"[0-9a-fA-F]{6,}", action):
+        chosen = next((o for o in options if o.viewpoint == action), None)
+        if chosen is None:
+            raise InvalidOption(text, action,
+                                f"viewpoint {action!r} is not one of this step's options "
+                                f"(options: {letters})")
+    else:
+        raise AnswerError(text, f"'Action' must be one option letter ({letters}), got "
+                           f"{action[:40]!r}")
+    thought = _field(obj, "Thought")
+    planning = _field(obj, "New Planning")
+    plan = " ".join(str(planning).split()) if planning not in (None, "") else ""
+    return Answer(option=chosen, thought=" ".join(str(thought or "").split()),
+                  planning=plan or NO_PLANNING)
