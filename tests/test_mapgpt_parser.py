@@ -1,0 +1,73 @@
+"""MapGPT's answer parser: what it accepts, what is a parse error (re-asked) and what is a
+made-up move (refused as invalid_viewpoint)."""
+
+from __future__ import annotations
+
+import pytest
+
+from agents.mapgpt.parser import AnswerError, InvalidOption, parse_answer
+from agents.mapgpt.prompts import NO_PLANNING, PlaceView, build_options
+from harness.prompts import ParseError
+
+VP3 = "0123456789abcdef0123456789abcdef"
+OPTIONS = build_options([PlaceView(3, VP3, "turn left", "a bed"),
+                         PlaceView(5, "h1", "go forward", "a sofa")], decide=True, mode="text")
+# A: found, B: not found, C: Place 3 (VP3), D: Place 5 (h1)
+
+
+@pytest.mark.parametrize("text, letter", [
+    ('{"Thought": "t", "New Planning": "p", "Action": "C"}', "C"),
+    ('```json\n{"Thought": "t", "New Planning": "p", "Action": "D"}\n```', "D"),
+    ("Sure. {'Thought': 'a {brace} inside', 'New Planning': 'p', 'Action': 'A',}", "A"),
+    ('{"thought": "t", "new_planning": "p", "action": "B. not found"}', "B"),
+    ('{"Action": "C. turn left to Place 3"}', "C"),
+    ('{"Action": "Option D"}', "D"),
+    ('{"Action": "(C)"}', "C"),
+    ('{"Action": "Place 5"}', "D"),  # a place that is an option
+    (f'{{"Action": "{VP3}"}}', "C"),  # an option's viewpoint id
+    ('{"Action": "h1"}', "D"),
+    # A model that restates its answer means the last one.
+    ('{"Thought": "x", "Action": "C"} On second thought: {"Thought": "y", "Action": "D"}', "D"),
+    ('{"Thought": "brace } in a string", "Action": "A"}', "A"),
+])
+def test_accepted(text: str, letter: str) -> None:
+    assert parse_answer(text, OPTIONS).option.letter == letter
+
+
+def test_fields_carried() -> None:
+    a = parse_answer('{"Thought": " I see\\n a bed ", "New Planning": "Go to Place 3,\\nthen '
+                     'Place 5.", "Action": "C"}', OPTIONS)
+    assert (a.thought, a.planning) == ("I see a bed", "Go to Place 3, then Place 5.")
+    assert (a.option.kind, a.option.place, a.option.viewpoint) == ("move", 3, VP3)
+    # No plan: MapGPT's default text.
+    assert parse_answer('{"Action": "A"}', OPTIONS).planning == NO_PLANNING
+    assert parse_answer('{"Action": "A", "New Planning": ""}', OPTIONS).planning == NO_PLANNING
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("I will go to Place 3. Action: C", "no JSON object in the answer"),
+    ("", "no JSON object in the answer"),
+    ('{"Thought": "t", "New Planning": "p"}', "the JSON answer has no 'Action' field"),
+    ('{"Action": ""}', "'Action' is empty"),
+    ('{"Action": "E"}', "option 'E' does not exist at this step (options: A, B, C, D)"),
+    ('{"Action": "stop"}', "'Action' must be one option letter (A, B, C, D), got 'stop'"),
+    ('{"Action": ["C"]}', "'Action' is empty"),
+])
+def test_parse_errors(text: str, reason: str) -> None:
+    with pytest.raises(AnswerError) as err:
+        parse_answer(text, OPTIONS)
+    assert not isinstance(err.value, InvalidOption)
+    assert isinstance(err.value, ParseError)  # the harness's parser error type
+    assert err.value.reason == reason
+
+
+@pytest.mark.parametrize("text, named", [
+    ('{"Action": "Place 4"}', "Place 4"),  # a place that is not an option here
+    ('{"Action": "go to Place 12"}', "Place 12"),
+    ('{"Action": "ffffffffffffffffffffffffffffffff"}', "ffffffffffffffffffffffffffffffff"),
+])
+def test_made_up_moves(text: str, named: str) -> None:
+    with pytest.raises(InvalidOption) as err:
+        parse_answer(text, OPTIONS)
+    assert err.value.named == named
+    assert "is not one of this step's options (options: A, B, C, D)" in err.value.reason
