@@ -1,0 +1,301 @@
+"""The MapGPT agent driven by a scripted LLM on the hand-built HOUSE (tests/worldkit.py) with a
+hand-made perception observer: the prompt of a step worked out by hand (map, history,
+planning carried over), FOUND grounding, every failure path (parse_error + retry,
+invalid_viewpoint, retries exhausted, iteration_cap), choice-constrained calls, and image mode
+with view images carrying PNG bytes."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import struct
+import zlib
+from collections.abc import Sequence
+from types import MappingProxyType
+from typing import Any
+
+import pytest
+import worldkit as wk
+
+from agents.mapgpt.agent import MapGPTConfig, make_mapgpt
+from agents.mapgpt.prompts import (
+    CANONICAL_MARKER,
+    FOUND_TEXT,
+    NOT_FOUND_TEXT,
+    RETRY_MARKER,
+    canonical_answer,
+)
+from agents.mock_llm import ScriptedLLM
+from cache.llm import CachedLLM
+from cache.llm.types import ImagePart, TextPart
+from cache.perception.types import Detection, ViewImage, ViewImages, ViewpointPerception
+from harness.agent_api import AgentContext, NavGraphView
+from harness.records import EpisodeRecord
+from harness.replay import run_episode
+from harness.trace import ModelHandle, StepRecord, TraceRef, steps_from_json
+from harness.world import World
+from harness.world.types import Episode
+
+INSTRUCTION = "go to the bedroom and find the lamp"
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> World:
+    return World(wk.write_house(tmp_path_factory.mktemp("house") / "world"))
+
+
+@pytest.fixture(scope="module")
+def episode(world: World) -> Episode:
+    ep = next(e for e in world.episodes("val_unseen") if e.instr_id == "1_2_0")
+    assert (ep.start, ep.heading) == ("h0", 0.0)
+    return dataclasses.replace(ep, instruction=INSTRUCTION)
+
+
+def png(tag: str) -> bytes:
+    """A valid 1x1 PNG whose pixel depends on ``tag`` (so every view has its own bytes)."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+    rgb = hashlib.sha256(tag.encode()).digest()[:3]
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 1, 1, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"\x00" + rgb)) + chunk(b"IEND", b""))
+
+
+# b0 sees the lamp twice and a bed (which the instruction names as a room, not an object).
+DETECTIONS = {
+    "b0": (Detection(4, "bed", 0.99, (0, 0, 9, 9), "1"),
+           Detection(5, "lamp", 0.40, (0, 0, 9, 9), "5"),
+           Detection(6, "lamp", 0.70, (0, 0, 9, 9), "2")),
+    "h1": (Detection(0, "chair", 0.60, (0, 0, 9, 9), "3"),),
+}
+
+
+def observer(images: str = "none", unavailable: dict[str, str] | None = None
+             ) -> Any:
+    """(scan, viewpoint) -> perception: caption ``"<vp> view <i>"`` per view; images
+    ``"png"`` (PNG bytes per view), ``"none"`` (not loaded) or unavailable by ``unavailable``."""
+    def read(scan: str, vp: str) -> tuple[ViewImage, ...]:
+        return tuple(ViewImage(i, "png", 1, 1, png(f"{vp}/{i}")) for i in range(36))
+
+    def observe(scan: str, vp: str) -> ViewpointPerception:
+        return ViewpointPerception(
+            scan=scan, viewpoint=vp, backend="test",
+            captions=tuple(f"{vp} view {i}" for i in range(36)),
+            detections=DETECTIONS.get(vp, ()), labels=frozenset({"bed", "lamp", "chair"}),
+            masks=None, free=None, unavailable=MappingProxyType(dict(unavailable or {})),
+            images=ViewImages(scan, vp, read) if images == "png" else None)
+    return observe
+
+
+def run(world: World, episode: Episode, answers: Sequence[str], obs: Any = None,
+        max_steps: int = 10, **cfg: Any) -> tuple[EpisodeRecord, tuple[StepRecord, ...],
+                                                  ScriptedLLM]:
+    scripted = ScriptedLLM(answers)
+    log = TraceRef()
+    handle = ModelHandle("llm", CachedLLM(scripted, mode="off"), log)
+    ctx = AgentContext(graph=lambda s: NavGraphView(world.scan(s)), max_steps=max_steps,
+                       seed=0, config=MapGPTConfig(**cfg), models={"llm": handle}, log=log)
+    record = run_episode(world, make_mapgpt(ctx), episode, max_steps,
+                         obs if obs is not None else observer(), log)
+    assert record.error is None, record.error
+    return record, steps_from_json(record.trace), scripted
+
+
+def answer(letter: str, plan: str = "p") -> str:
+    return f'{{"Thought": "t", "New Planning": "{plan}", "Action": "{letter}"}}'
+
+
+def events(step: StepRecord) -> list[str]:
+    return [e.kind for e in step.events]
+
+
+# HOUSE from h0 facing +y (heading 0): neighbours b4 (west, -90 deg, view 21), h1 (east,
+# +90 deg, view 15), k0 (north, ahead, view 12) -> Places 1, 2, 3 in candidate (id) order.
+STEP0_OPTIONS = ["A. turn left to Place 1, which shows: h0 view 21",
+                 "B. turn right to Place 2, which shows: h0 view 15",
+                 "C. go forward to Place 3, which shows: h0 view 12"]
+
+
+def test_a_walk_with_map_history_planning_and_grounding(world: World,
+                                                        episode: Episode) -> None:
+    record, steps, scripted = run(
+        world, episode, [answer("B", "Go right to the hallway, then the bedroom."),
+                         answer("D", "Enter the bedroom at Place 5."), answer("A")],
+        stop_after=1)
+    assert record.trajectory == ("h0", "h1", "b0")
+    # FOUND grounds the best-scoring lamp ("bedroom" does not name the bed).
+    assert (record.outcome, record.pred_obj_id) == ("FOUND", "2")
+    assert [s.action for s in steps] == ["move h1", "move b0", "found 2"]
+    assert [events(s) for s in steps] == [["ok"], ["ok"], ["ok"]]
+    assert steps[0].parsed == 'move "h1" (option B, Place 2)'
+    assert steps[2].parsed == 'found "2" (option A)'
+    first = steps[0].observation.split("\n")
+    assert first[first.index("Action options (step 0):") + 1:-1] == STEP0_OPTIONS
+    assert "Note:" not in steps[0].observation
+    # Step 1 at h1, arrived heading east (90 deg): L0 ahead (view 15), b0 to the left (north,
+    # view 12), h0 behind (west, view 21) -> Places 4, 5, 0. b4 and k0 are seen, not visited,
+    # not neighbours of h1: Supplementary Info. The plan of step 0 is carried.
+    assert steps[1].observation == "\n".join([
+        f"Instruction: {INSTRUCTION}",
+        "History: step 0: turn right to Place 2, which shows: h0 view 15",
+        "Trajectory: Place 0 2",
+        "Map:",
+        "Place 0 is connected with Places 1, 2, 3",
+        "Place 2 is connected with Places 4, 5, 0",
+        "Supplementary Info:",
+        "Place 1, which shows: h0 view 21",
+        "Place 3, which shows: h0 view 12",
+        "Current Place: Place 2. Objects detected around you: chair.",
+        "Previous Planning:",
+        "Go right to the hallway, then the bedroom.",
+        "Action options (step 1):",
+        f"A. {FOUND_TEXT}",
+        f"B. {NOT_FOUND_TEXT}",
+        "C. go forward to Place 4, which shows: h1 view 15",
+        "D. turn left to Place 5, which shows: h1 view 12",
+        "E. turn around to Place 0, which shows: h1 view 21",
+        "Answer with one JSON object; 'Action' is one of: A, B, C, D, E."])
+    third = steps[2].observation
+    assert "Trajectory: Place 0 2 5" in third and "Enter the bedroom at Place 5." in third
+    assert "Objects detected around you: bed, lamp." in third  # best first, >= 0.5 only
+    # The model saw exactly the observation (system message, then it).
+    req = scripted.calls[1]
+    assert [m.role for m in req.messages] == ["system", "user"]
+    assert req.messages[1].text == steps[1].observation
+    assert req.prompt_version == "mapgpt-nf-v1" and req.max_tokens == 1000
+    assert req.temperature == 0.0 and req.choices == ()
+
+
+def test_decisions_only_from_stop_after(world: World, episode: Episode) -> None:
+    # stop_after=3 (MapGPT's default): steps 0-2 offer moves only.
+    record, steps, _ = run(world, episode, [answer("B"), answer("A"), answer("B"),
+                                            answer("B")])
+    assert [s.observation.count(FOUND_TEXT) for s in steps] == [0, 0, 0, 1]
+    assert record.outcome == "NOT_FOUND" and record.steps == 3
+
+
+def test_parse_error_is_re_asked_with_the_reason(world: World, episode: Episode) -> None:
+    record, steps, scripted = run(world, episode, ["I would go right.", answer("B")],
+                                  stop_after=0)
+    assert record.outcome == "NOT_FOUND"
+    assert events(steps[0]) == ["parse_error", "retry", "ok"]
+    assert steps[0].kind == "parse_error"
+    assert steps[0].events[0].detail == "no JSON object in the answer"
+    assert len(steps[0].calls) == 2
+    retry = scripted.calls[1].messages
+    assert [m.role for m in retry] == ["system", "user", "assistant", "user"]
+    assert retry[2].text == "I would go right."
+    assert retry[3].text.startswith(f"{RETRY_MARKER} no JSON object in the answer. You are "
+                                    "still at Place 0.")
+    assert "option letters A, B, C, D, E" in retry[3].text
+
+
+def test_made_up_move_is_refused_and_the_agent_stays(world: World, episode: Episode) -> None:
+    record, steps, _ = run(world, episode, ['{"Action": "Place 9"}', answer("C"), answer("B")],
+                           stop_after=0)
+    assert events(steps[0]) == ["invalid_viewpoint", "retry", "ok"]
+    assert "Place 9 is not one of this step's options" in steps[0].events[0].detail
+    # Nothing moved on the refused answer: the step's one action is the re-asked one.
+    assert steps[0].action == "move b4" and steps[0].viewpoint == "h0"
+    assert record.trajectory == ("h0", "b4") and record.outcome == "NOT_FOUND"
+
+
+def test_retries_run_out_then_give_up(world: World, episode: Episode) -> None:
+    record, steps, scripted = run(world, episode, ["x", '{"Action": "Z"}'], max_retries=1)
+    assert events(steps[0]) == ["parse_error", "retry", "parse_error"]
+    assert "option 'Z' does not exist at this step" in steps[0].events[2].detail
+    assert record.outcome == "GAVE_UP" and record.decision is None
+    assert steps[0].action == "give_up" and "no usable answer" in steps[0].parsed
+    assert len(scripted.calls) == 2
+
+
+def test_iteration_cap(world: World, episode: Episode) -> None:
+    # Two calls per episode: two moves (h0 -> b4 -> h0), then the cap.
+    record, steps, _ = run(world, episode, [answer("A"), answer("A")], max_iterations=2)
+    assert record.trajectory == ("h0", "b4", "h0")
+    assert events(steps[2]) == ["iteration_cap"] and steps[2].calls == ()
+    assert record.outcome == "GAVE_UP"
+    # Re-asks count too: the cap ends a step's retries.
+    record, steps, _ = run(world, episode, ["x", "y"], max_iterations=2, max_retries=5)
+    assert events(steps[0]) == ["parse_error", "retry", "parse_error", "iteration_cap"]
+    assert record.outcome == "GAVE_UP"
+
+
+def test_no_moves_left_offers_only_decisions(world: World, episode: Episode) -> None:
+    record, steps, _ = run(world, episode, [answer("B"), answer("A")], max_steps=1)
+    last = steps[1].observation
+    assert "Note: no moves are left in the step budget: decide now" in last
+    assert "to Place" not in last.split("Action options")[1]
+    assert record.outcome == "FOUND" and record.pred_obj_id is None  # h1 sees no lamp
+
+
+def test_constrained_mode(world: World, episode: Episode) -> None:
+    record, steps, scripted = run(world, episode, [canonical_answer("B")], stop_after=0,
+                                  constrained=True)
+    assert record.outcome == "NOT_FOUND"
+    want = tuple(canonical_answer(letter) for letter in "ABCDE")
+    assert scripted.calls[0].choices == want
+    assert steps[0].calls[0].choices == want  # recorded with the call
+    assert f"{CANONICAL_MARKER} {canonical_answer('X')}" in steps[0].observation
+
+
+def test_image_mode_sends_the_views(world: World, episode: Episode) -> None:
+    record, steps, scripted = run(world, episode, [answer("B"), answer("B")], mode="image",
+                                  stop_after=1, obs=observer("png"))
+    content = scripted.calls[0].messages[1].content
+    # MapGPT's layout: "Image k:" then the image, for each place with one, then the text.
+    assert [p.text if isinstance(p, TextPart) else p.sha256 for p in content[:-1]] == [
+        "Image 1:", hashlib.sha256(png("h0/21")).hexdigest(),
+        "Image 2:", hashlib.sha256(png("h0/15")).hexdigest(),
+        "Image 3:", hashlib.sha256(png("h0/12")).hexdigest()]
+    assert all(p.mime_type == "image/png" for p in content if isinstance(p, ImagePart))
+    text = scripted.calls[0].messages[1].text  # the text parts: "Image k:" labels, then the prompt
+    assert "A. turn left to Place 1 which is corresponding to Image 1" in text
+    assert "which shows" not in text.split("Action options")[1]
+    assert steps[0].observation.startswith(
+        f"Image 1: <image sha256={hashlib.sha256(png('h0/21')).hexdigest()}>")
+    assert "<image sha256=" in steps[0].calls[0].input  # the runtime's record
+    # Step 1 (at h1): every place seen so far has an image (MapGPT keeps the current place's
+    # too); the ghosts keep the view they were seen in, the options get this step's views.
+    later = scripted.calls[1].messages[1].content
+    labels = [p.text for p in later if isinstance(p, TextPart)][:-1]
+    assert labels == [f"Image {k}:" for k in range(6)]
+    shas = [p.sha256 for p in later if isinstance(p, ImagePart)]
+    assert shas[1] == hashlib.sha256(png("h0/21")).hexdigest()  # Place 1 = b4, seen from h0
+    assert shas[0] == hashlib.sha256(png("h1/21")).hexdigest()  # Place 0 = h0, seen from h1
+    assert "Place 1 which is corresponding to Image 1" in scripted.calls[1].messages[1].text
+    assert record.outcome == "NOT_FOUND"
+
+
+@pytest.mark.parametrize("obs, note", [
+    (observer("none"), "(the images were not loaded (open the perception lookup with the "
+                       "images kind))"),
+    (observer("none", {"images": "no skyboxes"}), "Note: not available here: view images "
+                                                  "(no skyboxes)"),
+])
+def test_image_mode_without_images_says_so(world: World, episode: Episode, obs: Any,
+                                           note: str) -> None:
+    _, steps, scripted = run(world, episode, [answer("B"), answer("B")], mode="image",
+                             stop_after=1, obs=obs)
+    text = steps[0].observation
+    assert note in text
+    assert "places are described by their captions instead of images" in text
+    assert "A. turn left to Place 1, which shows: h0 view 21" in text
+    assert scripted.calls[0].messages[1].images == ()
+
+
+def test_agent_is_registered_with_its_config() -> None:
+    from harness.agent_api import agent_entry
+    from harness.agent_config import ConfigError, resolve_config
+
+    entry = agent_entry("mapgpt")
+    assert entry.models == ("llm",) and entry.config is MapGPTConfig and entry.perception
+    # Only image mode asks the replay to load the view images.
+    assert entry.images(MapGPTConfig(mode="image")) and not entry.images(MapGPTConfig())
+    cfg = resolve_config(MapGPTConfig, sets={"mode": "image", "constrained": "true"})
+    assert (cfg.mode, cfg.constrained) == ("image", True)
+    with pytest.raises(ConfigError):
+        resolve_config(MapGPTConfig, {"mode": "video"})
+    with pytest.raises(ValueError):
+        MapGPTConfig(max_iterations=0)
+
