@@ -25,9 +25,7 @@ from agents.navgpt.prompts import (
     format_observation,
     move_answer,
 )
-from cache.perception import PrecomputeConfig, precompute
-from cache.perception.types import KINDS, Detection, FreeRay, ViewpointPerception
-from fixtures import build_fixture_world
+from cache.perception.types import Detection, FreeRay, ViewpointPerception
 from harness.env import Candidate, Observation
 from harness.records import read_records
 from harness.replay import ReplayConfig, replay
@@ -135,15 +133,9 @@ LIMIT = 10
 
 
 @pytest.fixture(scope="module")
-def fixture_world(tmp_path_factory: pytest.TempPathFactory) -> tuple[World, Path]:
-    base = tmp_path_factory.mktemp("navgpt")
-    world = World(build_fixture_world(base / "world", "small", 0), "fixture")
-    eps = world.episodes("val_unseen")
-    scans = tuple(sorted({e.scan for e in eps[:LIMIT]}))
-    assert len(scans) == 1  # the first episodes share one scan: one scan to precompute
-    precompute(world, base / "cache", PrecomputeConfig(
-        scans=scans, kinds=KINDS, progress=False, options={"similarity": "fallback"}))
-    return world, base / "cache"
+def fixture_world(small_world: Path, small_perception: Path) -> tuple[World, Path]:
+    """The suite's shared small fixture world and its sim perception (tests/conftest.py)."""
+    return World(small_world, "fixture"), small_perception
 
 
 def _replay(fixture_world: tuple[World, Path], runs: Path, model: str,

@@ -8,14 +8,13 @@ import math
 
 import pytest
 
+from agents.grounding import ground, named_labels
 from agents.navgpt.agent import NavGPTConfig
 from agents.navgpt.observation import (
     DIRECTIONS,
     direction_index,
     direction_range,
     floor_point,
-    ground,
-    named_labels,
     nearby_objects,
     nearest_level_views,
     summarise,

@@ -15,9 +15,10 @@ VLN-NF:
   after them (one call after each move; ``use_history=False`` writes it from a template, as
   NavGPT's ``get_history``);
 * it ends with ``Final Answer: Not found`` (NOT-FOUND) or ``Final Answer: Found`` (FOUND; the
-  prompt allows it only when the target is visible). The agent grounds the object itself: the
-  detection of this viewpoint (all 36 views) with the highest score among the labels the
-  instruction names; its ``obj_id`` (REVERIE's candidate box) is the grounded id.
+  prompt allows it only when the target is visible). The agent grounds the object itself
+  (``agents.grounding.ground``): the detection of this viewpoint (all 36 views) with the
+  highest score among the labels the instruction names; its ``obj_id`` (REVERIE's candidate
+  box) is the grounded id.
 
 Failure paths, each an event of its own kind in the step record, never a silent STOP:
 
@@ -42,7 +43,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from agents.navgpt.observation import ViewpointSummary, ground, summarise
+from agents.grounding import ground
+from agents.navgpt.observation import ViewpointSummary, summarise
 from agents.navgpt.parser import AnswerError, Decision, parse_answer
 from agents.navgpt.prompts import (
     EXPLORER_VERSION,

@@ -262,30 +262,3 @@ def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
         caption_note=_unavailable(p, "captions", captions is not None),
         object_note=_unavailable(p, "detections", detections is not None),
         free_note=free_note)
-
-
-def named_labels(instruction: str, labels: Sequence[str] | frozenset[str]) -> list[str]:
-    """The detection labels an instruction names (whole words, plural allowed), sorted."""
-    import re
-
-    text = " ".join(instruction.lower().split())
-    out = []
-    for lab in sorted(labels):
-        words = [re.escape(w) for w in lab.lower().split()]
-        if words and re.search(r"\b" + r"\s+".join(words) + r"(?:e?s)?\b", text):
-            out.append(lab)
-    return out
-
-
-def ground(perception: ViewpointPerception | None, instruction: str) -> Detection | None:
-    """The agent's grounding for FOUND: among this viewpoint's detections (all 36 views) of
-    the labels the instruction names, the one with the highest score (ties: the first in the
-    cache's (view, label) order); None when there is none."""
-    if perception is None or perception.detections is None:
-        return None
-    wanted = set(named_labels(instruction, perception.labels))
-    best: Detection | None = None
-    for d in perception.detections:
-        if d.label in wanted and (best is None or d.score > best.score):
-            best = d
-    return best
