@@ -154,6 +154,22 @@ def _discover() -> Iterable[str]:
             if p.is_dir() and (p / "mock.py").is_file() and not p.name.startswith("_")]
 
 
+_SOURCES_HASH: str | None = None
+
+
+def mock_sources_hash() -> str:
+    """sha256 (12 hex digits) of the mock's own sources and every agent's ``mock.py``."""
+    global _SOURCES_HASH
+    if _SOURCES_HASH is None:
+        here = Path(__file__).resolve().parent
+        h = hashlib.sha256()
+        files = [here / "mock_kit.py", here / "mock_llm.py", *sorted(here.glob("*/mock.py"))]
+        for p in files:
+            h.update(p.relative_to(here).as_posix().encode() + b"\0" + p.read_bytes())
+        _SOURCES_HASH = h.hexdigest()[:12]
+    return _SOURCES_HASH
+
+
 def reader_for(prompt: str) -> _Entry | None:
     """The registered reader whose marker the prompt contains (the longest marker wins)."""
     global _loaded

@@ -30,7 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from agents.mock_kit import DEFAULT_PROFILE, MockDraw, reader_for
+from agents.mock_kit import DEFAULT_PROFILE, MockDraw, mock_sources_hash, reader_for
 from agents.mock_kit import profile as mock_profile
 from cache.llm.backends import backend
 from cache.llm.types import LLMRequest, LLMResponse
@@ -363,6 +363,10 @@ class MockLLM:
     def __init__(self, model: str = DEFAULT_PROFILE) -> None:
         self.profile = mock_profile(model)  # an unknown model id is an error, not a default
         self.model = model
+        # The mock's "weights" are its sources: editing a prompt reader changes its answers,
+        # so the endpoint (part of every cache key) names their hash and old answers no
+        # longer replay as if they were the new mock's.
+        self.endpoint = f"mock-sources-{mock_sources_hash()}"
 
     def describe(self) -> dict[str, Any]:
         return {"backend": self.name, "model": self.model}

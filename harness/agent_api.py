@@ -207,3 +207,9 @@ def agent_entry(name: str) -> AgentEntry:
 
 def agent_names() -> list[str]:
     return AGENTS.names()
+
+
+def agent_folders() -> list[str]:
+    """The agents shipped as folders ``agents/<name>/`` (not ones registered elsewhere, such
+    as a test's)."""
+    return sorted(_discover())

@@ -395,14 +395,18 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
 
 
 def _describe_models(spec: RunSpec) -> dict[str, dict[str, Any]]:
+    """What the runtime records of each model, without loading any (the workers did)."""
     from cache.llm import create_backend
+    from cache.llm.backends import hf_endpoint, hf_model_spec
 
     out: dict[str, dict[str, Any]] = {}
     for role, ms in model_specs(spec).items():
-        opts = {"model": ms["model"]} if ms["model"] else {}
         if ms["backend"] == "hf":
-            opts = {"path": ms["model"]}
-        be = create_backend(ms["backend"], **opts)
+            path, gguf = hf_model_spec(ms["model"] or "")
+            endpoint = hf_endpoint(path, gguf)
+            out[role] = {"backend": "hf", "model": endpoint, "endpoint": endpoint}
+            continue
+        be = create_backend(ms["backend"], **({"model": ms["model"]} if ms["model"] else {}))
         out[role] = {"backend": be.name, "model": be.model,
                      "endpoint": str(getattr(be, "endpoint", ""))}
     return out

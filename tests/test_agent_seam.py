@@ -23,7 +23,7 @@ from harness.agent_api import (
     EpisodeSpec,
     NavGraphView,
     PrivilegedContext,
-    agent_names,
+    agent_folders,
 )
 from harness.cli import main
 from harness.env import Candidate, Observation
@@ -129,8 +129,7 @@ def perception_cache(small_perception: Path, tmp_path_factory: pytest.TempPathFa
     return cache
 
 
-@pytest.mark.parametrize("name", sorted(set(agent_names()) - {"oracle"} - {
-    n for n in agent_names() if n.startswith("test-")}))
+@pytest.mark.parametrize("name", sorted(set(agent_folders()) - {"oracle"}))
 def test_flipping_every_label_changes_no_non_oracle_agent(name: str, root: Path,
                                                           flipped: Path,
                                                           perception_cache: Path,

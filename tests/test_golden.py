@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from fixtures.golden import GOLDEN, golden_path, replay_golden
-from harness.agent_api import agent_names
+from harness.agent_api import agent_folders
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def cache_dir(small_perception: Path) -> Path:
 
 
 def test_every_registered_agent_has_a_golden_entry() -> None:
-    agents = {n for n in agent_names() if not n.startswith("test-")}
+    agents = set(agent_folders())
     assert agents - {"duet", "roam"} <= {e.agent for e in GOLDEN.values()}
 
 

@@ -97,8 +97,14 @@ def test_requests_carry_the_backend_endpoint_and_mismatches_are_refused(tmp_path
                                          r"wraps fixed/m@http://127.0.0.1:8000/v1"):
         a.complete(rb)
     assert a.backend.calls == 0 and len(a) == 0  # type: ignore[attr-defined]
-    # Backends without an endpoint (mock, scripted) give "".
-    assert CachedLLM(MockLLM(), mode="off").request(Message.user("q")).endpoint == ""
+    # The mock names the hash of its own sources (an edited prompt reader is another model);
+    # backends without an endpoint (scripted) give "".
+    from agents.mock_kit import mock_sources_hash
+    from agents.mock_llm import ScriptedLLM
+
+    assert CachedLLM(MockLLM(), mode="off").request(Message.user("q")).endpoint == \
+        f"mock-sources-{mock_sources_hash()}"
+    assert CachedLLM(ScriptedLLM([]), mode="off").request(Message.user("q")).endpoint == ""
     a.close()
     b.close()
 

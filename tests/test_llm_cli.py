@@ -12,7 +12,7 @@ from harness.cli import main
 
 def _fill(root: Path, n: int) -> list[LLMRequest]:
     llm = CachedLLM(create_backend("mock"), default_cache_dir(root), mode="read-write")
-    reqs = [LLMRequest(backend="mock", model=llm.backend.model,
+    reqs = [LLMRequest(backend="mock", model=llm.backend.model, endpoint=llm.endpoint,
                        messages=(Message.user(f"question number {i}"),)) for i in range(n)]
     for r in reqs:
         llm.complete(r)

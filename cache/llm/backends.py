@@ -84,6 +84,25 @@ def create_backend(name: str, **options: Any) -> LLMBackend:
     return BACKENDS.get(name)(**options)  # type: ignore[no-any-return]
 
 
+def hf_model_spec(model: str | Path) -> tuple[Path, str | None]:
+    """``--llm-model`` of the hf backend as (directory, GGUF file name or None): a model
+    directory, or the path of a ``.gguf`` file inside one."""
+    p = Path(model)
+    if p.suffix.lower() == ".gguf" and p.is_file():
+        return p.parent, p.name
+    return p, None
+
+
+def hf_endpoint(path: str | Path, gguf_file: str | None = None) -> str:
+    """The hf backend's endpoint: the model directory's name (never an absolute path), plus
+    ``/<gguf file>`` when one is given."""
+    # resolve(): "." or "model/.." still name the directory they point at.
+    dir_name = Path(path).resolve().name
+    gguf_name = (Path(gguf_file).name if gguf_file and Path(gguf_file).is_absolute()
+                 else gguf_file)
+    return f"{dir_name}/{gguf_name}" if gguf_name else dir_name
+
+
 def backend_endpoint(be: Any) -> str:
     """A backend's ``endpoint`` (``""`` for one that has none, like the mock)."""
     endpoint = getattr(be, "endpoint", "")
@@ -452,11 +471,7 @@ class HFBackend:
         self.gguf_file = gguf_file
         self.dtype = dtype
         self.device = device
-        # resolve(): "." or "model/.." still name the directory they point at.
-        dir_name = self.path.resolve().name
-        gguf_name = (Path(gguf_file).name if gguf_file and Path(gguf_file).is_absolute()
-                     else gguf_file)
-        self.endpoint: str = f"{dir_name}/{gguf_name}" if gguf_name else dir_name
+        self.endpoint: str = hf_endpoint(self.path, gguf_file)
         self.model = model or self.endpoint
         kwargs: dict[str, Any] = {"gguf_file": gguf_file} if gguf_file else {}
         torch_dtype = getattr(torch, dtype, None)

@@ -222,15 +222,20 @@ def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "re
              cache_root_dir: str | Path | None = None) -> CachedLLM:
     """The cached LLM every command opens from its options (``--llm-backend``, ``--llm-model``,
     ``--llm-cache-mode`` / ``--llm-cache``, ``--cache-dir``). For ``hf`` the model is the model
-    directory; for the others it is the model id (default: the backend's own)."""
+    directory or a ``.gguf`` file in one; for the others it is the model id (default: the
+    backend's own)."""
     from cache.llm.backends import create_backend
 
     if mode not in CACHE_MODES:
         raise ValueError(f"unknown LLM cache mode {mode!r}; expected one of {CACHE_MODES}")
     if backend == "hf":
         if not model:
-            raise ValueError("the hf backend needs a model directory (--llm-model)")
-        be = create_backend("hf", path=model)
+            raise ValueError("the hf backend needs a model directory or .gguf file "
+                             "(--llm-model)")
+        from cache.llm.backends import hf_model_spec
+
+        path, gguf = hf_model_spec(model)
+        be = create_backend("hf", path=path, **({"gguf_file": gguf} if gguf else {}))
     else:
         be = create_backend(backend, **({"model": model} if model else {}))
     return CachedLLM(be, default_cache_dir(cache_root_dir), mode=mode)  # type: ignore[arg-type]
