@@ -183,7 +183,10 @@ def test_replay_som_with_mock_profiles(small_world: Path, small_perception: Path
     recs = read_records(run)
     assert len(recs) == 8 and not any(r.outcome == "ERROR" for r in recs)
     m = json.loads((run / "manifest.json").read_text())
-    assert m["models"] == {"vlm": {"backend": "mock", "model": "mock-noisy", "endpoint": ""}}
+    from agents.mock_kit import mock_sources_hash
+
+    assert m["models"] == {"vlm": {"backend": "mock", "model": "mock-noisy",
+                                   "endpoint": f"mock-sources-{mock_sources_hash()}"}}
     assert m["agent_config"]["context_views"] == 4
 
 

@@ -297,6 +297,6 @@ class NavGPTAgent:
         return Action.found(obj)
 
 
-@agent("navgpt", config=NavGPTConfig, models=("llm",))
+@agent("navgpt", config=NavGPTConfig, models=("llm",), perception=True)
 def make_navgpt(context: AgentContext) -> NavGPTAgent:
     return NavGPTAgent(context)
