@@ -77,6 +77,12 @@ class _ScanData:
             sh.close()
 
 
+def shlex_quote(text: str) -> str:
+    import shlex
+
+    return shlex.quote(text)
+
+
 class PerceptionCache:
     """Read-only access to a perception cache (see the module docstring).
 
@@ -131,7 +137,12 @@ class PerceptionCache:
         return [r for r in self._records if scan is None or r.scan == scan]
 
     def fill_command(self, scan: str) -> str:
-        return f"harness precompute --scans {scan} --backend {self.backend}"
+        """The command that fills ``scan``, naming the world when the lookup knows it (so it
+        is not run on the default fixture world by mistake) and the cache root."""
+        cmd = f"harness precompute --scans {scan} --backend {self.backend}"
+        if self.world is not None:
+            cmd += f" --source {self.world.source} --root {shlex_quote(str(self.world.root))}"
+        return cmd + f" --cache-dir {shlex_quote(str(self.dir.parent))}"
 
     # ---- lookup ----------------------------------------------------------------------------
     def __call__(self, scan: str, viewpoint: str) -> ViewpointPerception:
