@@ -26,8 +26,39 @@ from harness.config import cache_root
 from harness.errors import HarnessError
 
 
+def _agent_cli_modules() -> list[str]:
+    """``agents.<name>.cli`` for every agent folder that ships one (found without importing
+    any agent: harness reaches agents by name only)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("agents")
+    if spec is None or not spec.submodule_search_locations:
+        return []
+    return [f"agents.{p.name}.cli" for loc in spec.submodule_search_locations
+            for p in sorted(Path(loc).iterdir())
+            if p.is_dir() and (p / "cli.py").is_file() and not p.name.startswith("_")]
+
+
+def _agent_commands(attr: str) -> dict[str, click.Command]:
+    """The commands agents contribute under ``attr`` (``COMMANDS``: top level, ``TRAIN``:
+    ``harness train ...``): each agent's ``cli.py`` maps names to click commands and keeps
+    its heavy imports (torch) inside them, so ``harness --help`` stays light."""
+    import importlib
+
+    out: dict[str, click.Command] = {}
+    for mod in _agent_cli_modules():
+        for name, cmd in getattr(importlib.import_module(mod), attr, {}).items():
+            if name in out:
+                raise HarnessError(f"command {name!r} is defined by two agents ({mod})")
+            out[name] = cmd
+    return out
+
+
 class HarnessGroup(click.Group):
-    """Turns the harness's own errors into one clear line and exit status 1."""
+    """Turns the harness's own errors into one clear line and exit status 1, and adds the
+    commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
+
+    plugin_attr = "COMMANDS"
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
@@ -36,10 +67,26 @@ class HarnessGroup(click.Group):
             click.echo(f"error: {e}", err=True)
             sys.exit(1)
 
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr)))
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        return super().get_command(ctx, name) or _agent_commands(self.plugin_attr).get(name)
+
+
+class TrainGroup(HarnessGroup):
+    plugin_attr = "TRAIN"
+
 
 @click.group(cls=HarnessGroup)
 def main() -> None:
     """VLN-NF replay harness: worlds, reference paths, replays, scores and the paper's tables."""
+
+
+@main.group(cls=TrainGroup)
+def train() -> None:
+    """Train the supervised agents (DUET, ROAM's room navigator) on the fixture world or real
+    data; each subcommand is shipped by its agent's folder."""
 
 
 # ---- fixtures --------------------------------------------------------------------------------
