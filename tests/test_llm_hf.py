@@ -218,6 +218,22 @@ def test_choice_is_the_brute_force_argmax(which: str, request: pytest.FixtureReq
         assert reordered.text == resp.text
 
 
+def test_per_char_norm_picks_the_best_score_per_character(chat_model: HFBackend) -> None:
+    llm = CachedLLM(chat_model, mode="off")
+    differs = 0
+    for messages, choices in CHOICE_CASES:
+        resp = llm.chat(messages, choices=choices, choice_norm="per_char").response
+        expected = brute_force_scores(chat_model, messages, choices)
+        # Recorded scores stay the raw sums; the pick divides each by its length.
+        assert resp.choice_scores == pytest.approx(expected, abs=1e-4)
+        per_char = [x / len(c) for x, c in zip(expected, choices, strict=True)]
+        assert resp.text == choices[max(range(len(per_char)), key=per_char.__getitem__)]
+        differs += resp.text != choices[max(range(len(expected)), key=expected.__getitem__)]
+    assert differs  # the cases include one where the two rules disagree
+    with pytest.raises(ValueError, match="choice_norm must be one of"):
+        llm.request(Message.user("q"), choices=("a",), choice_norm="mean")
+
+
 def test_choice_scores_without_a_kv_cache_are_the_same(plain_model: HFBackend,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     from transformers.modeling_outputs import CausalLMOutput

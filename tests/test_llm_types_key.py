@@ -62,15 +62,18 @@ def test_key_is_sha256_of_canonical_json_worked_out_by_hand() -> None:
     req = LLMRequest(backend="mock", model="m", messages=(Message.user("hi"),))
     # Written out independently of request_payload: sorted keys, no spaces.
     expected_json = (
-        '{"backend":"mock","choices":[],"endpoint":"","key_format":2,"max_tokens":256,'
+        '{"backend":"mock","choice_norm":"sum","choices":[],"endpoint":"","key_format":3,'
+        '"max_tokens":256,'
         '"messages":[{"content":[{"text":"hi","type":"text"}],"role":"user"}],'
         '"model":"m","prompt_version":"","sample_index":0,"seed":0,"stop":[],'
         '"temperature":0.0}')
     assert request_key(req) == hashlib.sha256(expected_json.encode()).hexdigest()
     with_both = LLMRequest(backend="hf", model="m", messages=(Message.user("hi"),),
-                           endpoint="tiny/model.gguf", choices=("yes", "no"))
+                           endpoint="tiny/model.gguf", choices=("yes", "no"),
+                           choice_norm="per_char")
     expected_json = (
-        '{"backend":"hf","choices":["yes","no"],"endpoint":"tiny/model.gguf","key_format":2,'
+        '{"backend":"hf","choice_norm":"per_char","choices":["yes","no"],'
+        '"endpoint":"tiny/model.gguf","key_format":3,'
         '"max_tokens":256,'
         '"messages":[{"content":[{"text":"hi","type":"text"}],"role":"user"}],'
         '"model":"m","prompt_version":"","sample_index":0,"seed":0,"stop":[],'

@@ -56,7 +56,8 @@ class MapGPTConfig:
     """mode: ``text`` (places described by captions, for a text LLM) or ``image`` (the views
         sent as images, for a VLM).
     constrained: choice-constrained calls: the allowed answers are one canonical JSON answer
-        per option letter (``prompts.canonical_answer``).
+        per option letter (``prompts.canonical_answer``), compared by ``choice_norm``
+        (``per_char`` or ``sum`` of log-likelihood; see ``LLMRequest.choice_norm``).
     max_retries: re-asks per step after a refused answer.
     max_iterations: model calls per episode (the iteration cap).
     temperature, max_tokens: decoding (free-text mode).
@@ -68,6 +69,7 @@ class MapGPTConfig:
 
     mode: Literal["text", "image"] = "text"
     constrained: bool = False
+    choice_norm: Literal["sum", "per_char"] = "per_char"
     max_retries: int = 2
     max_iterations: int = 80
     temperature: float = 0.0
@@ -236,7 +238,9 @@ class MapGPTAgent:
             return self._capped()
         while True:
             self.calls += 1
-            options_kw = {"choices": choices} if choices else {}
+            options_kw: dict[str, object] = ({"choices": choices,
+                                              "choice_norm": cfg.choice_norm}
+                                             if choices else {})
             response = self.context.model("llm").chat(
                 messages, prompt_version=PROMPT_VERSION, max_tokens=cfg.max_tokens,
                 temperature=cfg.temperature, **options_kw)

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 from agents.grounding import ground
 from agents.navgpt.observation import ViewpointSummary, summarise
@@ -76,7 +77,9 @@ class NavGPTConfig:
     max_iterations: navigator calls per episode, re-asks included (NavGPT's default 10).
     max_retries: re-asks per step after an unreadable answer or an invented viewpoint id.
     temperature: sampling temperature of every call (NavGPT: 0).
-    constrained: choice-constrained navigator calls (see the module docstring).
+    constrained: choice-constrained navigator calls (see the module docstring), compared by
+        choice_norm (per_char: log-likelihood per character, so short answers are not
+        favoured; sum: lm-evaluation-harness acc).
     max_tokens / plan_max_tokens / history_max_tokens: answer lengths of the navigator, the
         planner and the history summariser.
     use_plan: ask the planner for an action plan (False: the instruction is the plan).
@@ -91,6 +94,7 @@ class NavGPTConfig:
     max_retries: int = 3
     temperature: float = 0.0
     constrained: bool = False
+    choice_norm: Literal["sum", "per_char"] = "per_char"
     max_tokens: int = 256
     plan_max_tokens: int = 256
     history_max_tokens: int = 256
@@ -215,6 +219,7 @@ class NavGPTAgent:
         options = self._options(self.config.max_tokens, EXPLORER_VERSION)
         if self.config.constrained:
             options["choices"] = choices
+            options["choice_norm"] = self.config.choice_norm
         else:
             options["stop"] = STOP
         answer = self.llm.chat([Message.system(explorer_system()), Message.user(user)],

@@ -45,7 +45,9 @@ class SoMConfig:
     """context_views: level views added around the agent (0, 4 or 12) besides those showing
     a mark. max_iterations: VLM calls per episode, re-asks included. max_retries: re-asks of
     one step. temperature, max_tokens: decoding. constrained: choice-constrained answers (one
-    ``Action: ...`` line per allowed action; local models). vlm_backend, vlm_model: the VLM
+    ``Action: ...`` line per allowed action; local models), compared by ``choice_norm``
+    (``per_char``: log-likelihood per character, so short answers are not favoured).
+    vlm_backend, vlm_model: the VLM
     (default: the run's --llm-backend / --llm-model)."""
 
     context_views: Literal[0, 4, 12] = 4
@@ -54,6 +56,7 @@ class SoMConfig:
     temperature: float = 0.0
     max_tokens: int = 200
     constrained: bool = False
+    choice_norm: Literal["sum", "per_char"] = "per_char"
     vlm_backend: str | None = None
     vlm_model: str | None = None
 
@@ -143,7 +146,9 @@ class SoMAgent:
             if attempt:
                 log.event("retry", f"re-ask {attempt} of {self.cfg.max_retries}")
             self.calls += 1
-            options = {"choices": choices(numbers)} if self.cfg.constrained else {}
+            options: dict[str, object] = ({"choices": choices(numbers),
+                                           "choice_norm": self.cfg.choice_norm}
+                                          if self.cfg.constrained else {})
             answer = self.vlm.chat(messages, prompt_version=PROMPT_VERSION,
                                    temperature=self.cfg.temperature,
                                    max_tokens=self.cfg.max_tokens, **options).text

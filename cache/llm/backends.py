@@ -579,7 +579,11 @@ class HFBackend:
         start = time.perf_counter()
         scores = self._score(ctx, conts)
         latency = time.perf_counter() - start
-        best = max(range(len(scores)), key=scores.__getitem__)  # max keeps the first of ties
+        if request.choice_norm == "per_char":
+            ranked = [sc / max(1, len(c)) for sc, c in zip(scores, request.choices, strict=True)]
+        else:
+            ranked = list(scores)
+        best = max(range(len(ranked)), key=ranked.__getitem__)  # max keeps the first of ties
         return LLMResponse(text=request.choices[best], prompt_tokens=len(ctx),
                            completion_tokens=len(conts[best]), latency_s=latency,
                            created=time.time(), cost_usd=0.0, cache="off",

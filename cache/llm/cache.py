@@ -136,16 +136,17 @@ class CachedLLM:
     def request(self, messages: Sequence[Message] | Message, *, temperature: float = 0.0,
                 max_tokens: int = 256, stop: Sequence[str] = (), seed: int | None = 0,
                 prompt_version: str = "", sample_index: int = 0,
-                choices: Sequence[str] = ()) -> LLMRequest:
-        """A request for this backend's name, model and endpoint (``choices``: see
-        ``LLMRequest.choices``)."""
+                choices: Sequence[str] = (), choice_norm: str = "sum") -> LLMRequest:
+        """A request for this backend's name, model and endpoint (``choices``,
+        ``choice_norm``: see ``LLMRequest``)."""
         msgs = (messages,) if isinstance(messages, Message) else tuple(messages)
         if isinstance(choices, str):
             raise TypeError("choices must be a sequence of strings, not one string")
         return LLMRequest(backend=self.backend.name, model=self.backend.model, messages=msgs,
                           temperature=temperature, max_tokens=max_tokens, stop=tuple(stop),
                           seed=seed, prompt_version=prompt_version, sample_index=sample_index,
-                          endpoint=self.endpoint, choices=tuple(choices))
+                          endpoint=self.endpoint, choices=tuple(choices),
+                          choice_norm=choice_norm)
 
     def chat(self, messages: Sequence[Message] | Message, **options: Any) -> LLMResult:
         """``complete(self.request(messages, **options))``."""

@@ -18,7 +18,7 @@ from cache.llm.types import ImagePart, LLMRequest, Message, TextPart
 
 #: Bumped only if the canonical form itself changes (that invalidates every cached answer).
 #: 2: ``endpoint`` and ``choices`` joined the payload.
-KEY_FORMAT = 2
+KEY_FORMAT = 3
 
 
 def canonical_json(obj: Any) -> str:
@@ -52,6 +52,7 @@ def request_payload(request: LLMRequest) -> dict[str, Any]:
         "prompt_version": request.prompt_version,
         "sample_index": request.sample_index,
         "choices": list(request.choices),
+        "choice_norm": request.choice_norm,
     }
 
 

@@ -19,6 +19,9 @@ from typing import Any, Literal, TypeAlias
 CacheStatus: TypeAlias = Literal["hit", "miss", "off"]
 CACHE_STATUSES: tuple[str, ...] = ("hit", "miss", "off")
 
+#: How choice-constrained answers are compared (see ``LLMRequest.choice_norm``).
+CHOICE_NORMS: tuple[str, ...] = ("sum", "per_char")
+
 #: Roles accepted in a chat; the three every OpenAI-compatible server and chat template knows.
 Role: TypeAlias = Literal["system", "user", "assistant"]
 ROLES: tuple[str, ...] = ("system", "user", "assistant")
@@ -159,6 +162,10 @@ class LLMRequest:
             strings (a local model picks the one with the highest summed log-likelihood after
             the prompt, as lm-evaluation-harness scores multiple choice); ``max_tokens``,
             ``stop`` and ``temperature`` then do not matter. Empty (the default): free text.
+        choice_norm: how choices are compared: ``sum`` (summed log-likelihood, lm-evaluation-
+            harness's ``acc``) or ``per_char`` (divided by the choice's length in characters,
+            its ``acc_norm``), which stops a weak model from always picking the shortest
+            choice. Only meaningful with ``choices``.
     """
 
     backend: str
@@ -172,8 +179,12 @@ class LLMRequest:
     sample_index: int = 0
     endpoint: str = ""
     choices: tuple[str, ...] = ()
+    choice_norm: str = "sum"
 
     def __post_init__(self) -> None:
+        if self.choice_norm not in CHOICE_NORMS:
+            raise ValueError(f"choice_norm must be one of {CHOICE_NORMS}, got "
+                             f"{self.choice_norm!r}")
         msgs: Any = self.messages
         if isinstance(msgs, Message):
             msgs = (msgs,)
