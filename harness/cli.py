@@ -174,17 +174,19 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
                    "a wrong type is an error naming the key.")
 @click.option("--split", default="val_unseen", show_default=True,
               help="Dataset split (train, val_seen, val_unseen).")
-@click.option("--max-steps", type=int, default=None,
-              help="Step budget per episode (moves; default 40).")
+@click.option("--max-steps", type=click.IntRange(min=0), default=None,
+              help="Step budget per episode (moves; default 40; 0: decide at the start).")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--limit", type=int, default=None, help="Replay only the first N episodes.")
+@click.option("--limit", type=click.IntRange(min=1), default=None,
+              help="Replay only the first N episodes.")
 @click.option("--all-episodes", is_flag=True,
               help="Also replay episodes that fail the 0.85 reference-coverage filter.")
-@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
+              type=click.Path(file_okay=False))
 @click.option("--perception", envvar="HARNESS_PERCEPTION", default=None, metavar="BACKEND",
               help="Attach the perception cache of BACKEND (sim, hf) to every observation; a "
                    "viewpoint not cached stops the run with the precompute command to run.")
-@click.option("--workers", type=int, default=1, show_default=True,
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="Processes running chunks of one scan's episodes each; the output does not "
                    "depend on it.")
 @click.option("--resume", "resume_run", default=None, metavar="RUN",
@@ -221,7 +223,8 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     w = open_world(source, root, dataset, cache_dir)
     cfg = ReplayConfig(split=split, source=source, root=str(w.root.resolve()),
                        dataset=str(Path(dataset).resolve()) if dataset else None,
-                       max_steps=max_steps or DEFAULT_MAX_STEPS, seed=seed,
+                       max_steps=DEFAULT_MAX_STEPS if max_steps is None else max_steps,
+                       seed=seed,
                        threshold=None if all_episodes else 0.85, limit=limit,
                        llm_backend=llm_backend, llm_model=llm_model, perception=perception)
     path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),

@@ -295,3 +295,19 @@ def test_imports_go_one_way() -> None:
                 offenders += [f"{p.relative_to(top)}: {n}" for n in names
                               if n == "agents" or n.startswith("agents.")]
     assert offenders == []
+
+
+def test_replay_options_out_of_range_are_refused_up_front(root: Path, tmp_path: Path) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    base = ["replay", "--root", str(root), "--agent", "random"]
+    for extra, why in ((["--limit", "-1"], "--limit"), (["--max-steps", "-3"], "--max-steps"),
+                       (["--workers", "0"], "--workers"),
+                       (["--runs-dir", str(afile)], "is a file")):
+        res = _cli(*base, *extra)
+        assert res.exit_code == 2 and why in res.output, (extra, res.output)  # type: ignore[attr-defined]
+    # A budget of 0 is a budget (decide at the start), not the default 40.
+    res = _cli(*base, "--max-steps", "0", "--runs-dir", str(tmp_path / "r"), "--limit", "3")
+    run = Path(res.output.strip().splitlines()[-1])  # type: ignore[attr-defined]
+    assert read_manifest(run).config["max_steps"] == 0
+    assert all(r.steps == 0 for r in read_records(run))
