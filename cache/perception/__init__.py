@@ -2,10 +2,11 @@
 
 For each viewpoint and its 36 views: captions, open-vocabulary detections over a growing
 vocabulary, floor and door-frame masks (RLE), FREE clearance per (viewpoint, neighbour),
-per-view feature vectors and view images (encoded PNG/JPEG, ``images``; opt-in at lookup), in
-Parquet shards hive-partitioned by backend, kind and scan, with a DuckDB catalogue of their
-provenance (``store``). ``precompute`` fills it resumably from a backend (``sim`` or ``hf``,
-``backends``); ``PerceptionCache`` serves one viewpoint's observation to the replay loop
+per-view feature vectors, view images (encoded PNG/JPEG, ``images``; opt-in at lookup) and,
+when asked for, per-object features (``objects``), in Parquet shards hive-partitioned by
+backend, kind and scan, with a DuckDB catalogue of their provenance (``store``). ``precompute``
+fills it resumably from a backend (``sim``, ``hf``, or ``duet-hdf5``: VLN-DUET's released
+feature files imported, ``backends``); ``PerceptionCache`` serves one viewpoint's observation to the replay loop
 (``lookup``); ``free`` is the paper's FREE raycasting; ``images`` renders or projects the views.
 """
 
@@ -36,13 +37,16 @@ from cache.perception.types import (
     ALL_KINDS,
     CAPTIONS,
     DETECTIONS,
+    EVERY_KIND,
     FEATURES,
     FREE,
     IMAGES,
     KINDS,
     MASKS,
+    OBJECTS,
     Detection,
     FreeRay,
+    ObjectFeatures,
     ViewImage,
     ViewImages,
     ViewMasks,
@@ -51,10 +55,10 @@ from cache.perception.types import (
 from cache.perception.vocab import canonical_label, world_vocabulary
 
 __all__ = [
-    "ALL_KINDS", "CAPTIONS", "DETECTIONS", "FEATURES", "FREE", "IMAGES", "KINDS", "MASKS",
-    "BackendError", "CacheInfo", "CacheMissError", "Catalog", "CatalogError",
+    "ALL_KINDS", "CAPTIONS", "DETECTIONS", "EVERY_KIND", "FEATURES", "FREE", "IMAGES", "KINDS",
+    "MASKS", "OBJECTS", "BackendError", "CacheInfo", "CacheMissError", "Catalog", "CatalogError",
     "CorruptShardError", "Detection", "FreeConfig", "FreeRay", "ImageSizeError",
-    "ModelLoadError", "PerceptionBackend", "PerceptionCache", "PerceptionError",
+    "ModelLoadError", "ObjectFeatures", "PerceptionBackend", "PerceptionCache", "PerceptionError",
     "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport", "ShardRecord",
     "UnavailableError", "ViewImage", "ViewImages", "ViewMasks", "ViewpointOutput",
     "ViewpointPerception", "backend_names", "cache_info", "canonical_label", "format_info",

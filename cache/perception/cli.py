@@ -142,6 +142,14 @@ def _image_size(value: str) -> tuple[int, int]:
     return w, h
 
 
+def _only(backend: str, owner: str, *opts: tuple[str, str | None]) -> None:
+    """A UsageError for an option of another backend."""
+    for name, val in opts:
+        if val and backend != owner:
+            raise click.UsageError(f"{name} is an option of the {owner} backend; add "
+                                   f"--backend {owner}")
+
+
 @click.command("precompute")
 @world_options
 @click.option("--split", envvar="HARNESS_SPLIT", default=None,
@@ -149,11 +157,14 @@ def _image_size(value: str) -> tuple[int, int]:
 @click.option("--scans", multiple=True, envvar="HARNESS_SCANS",
               help="Only these scans (repeat or comma-list).")
 @click.option("--backend", envvar="HARNESS_PERCEPTION_BACKEND", default="sim",
-              show_default=True, type=click.Choice(["sim", "hf"]),
-              help="sim: ground truth with seeded realistic error; hf: BLIP + Grounding-DINO + SAM.")
+              show_default=True, type=click.Choice(["sim", "hf", "duet-hdf5"]),
+              help="sim: ground truth with seeded realistic error; hf: BLIP + Grounding-DINO + "
+                   "SAM (+ a ViT/CLIP feature model); duet-hdf5: import VLN-DUET's released "
+                   "feature files (--features, --obj-features).")
 @click.option("--kinds", multiple=True, envvar="HARNESS_PERCEPTION_KINDS",
-              help="Kinds to fill (default all: captions, detections, masks, free, features, "
-                   "images).")
+              help="Kinds to fill (default: captions, detections, masks, free, features, "
+                   "images; with --obj-features also objects). objects (per-object features) "
+                   "is filled only when named here or by --obj-features.")
 @click.option("--labels", multiple=True, envvar="HARNESS_PERCEPTION_LABELS",
               help="Labels to add to the detection vocabulary (repeat or comma-list).")
 @click.option("--workers", type=int, default=1, show_default=True,
@@ -172,6 +183,26 @@ def _image_size(value: str) -> tuple[int, int]:
                    "for real photographs).")
 @click.option("--jpeg-quality", type=int, default=90, show_default=True,
               envvar="HARNESS_JPEG_QUALITY", help="JPEG quality of projected real views.")
+@click.option("--feature-dim", type=click.IntRange(min=1), default=None,
+              envvar="HARNESS_FEATURE_DIM",
+              help="Width of the view features. sim: the simulated vectors' dimension (default "
+                   "128; 768 for DUET's reverie-base); duet-hdf5: the columns kept of each "
+                   "dataset (default 768, DUET's image_feat_size). hf: the model's width.")
+@click.option("--obj-feature-dim", type=click.IntRange(min=1), default=None,
+              envvar="HARNESS_OBJ_FEATURE_DIM",
+              help="Width of the object features (kind objects; default: --feature-dim).")
+@click.option("--features", "features_file", envvar="HARNESS_DUET_FEATURES", default=None,
+              metavar="FILE.hdf5", type=click.Path(dir_okay=False),
+              help="duet-hdf5: VLN-DUET's view-feature file (one (36, W) dataset per "
+                   "<scan>_<viewpoint>, e.g. pth_vit_base_patch16_224_imagenet.hdf5).")
+@click.option("--obj-features", "obj_features_file", envvar="HARNESS_DUET_OBJ_FEATURES",
+              default=None, metavar="FILE.hdf5", type=click.Path(dir_okay=False),
+              help="duet-hdf5: VLN-DUET's object-feature file (one (N, W) dataset per "
+                   "<scan>_<viewpoint> with obj_ids, directions, sizes; e.g. "
+                   "obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5); adds kind objects.")
+@click.option("--feature-model", envvar="HARNESS_FEATURE_MODEL", default=None,
+              help="hf: ViT or CLIP vision model (hub id or local folder) for the view features "
+                   "(default: the captioner's vision encoder).")
 @click.option("--seed", type=int, default=0, show_default=True, envvar="HARNESS_PERCEPTION_SEED",
               help="sim: seed of the simulated error.")
 @click.option("--similarity", type=click.Choice(["minilm", "fallback"]), default="minilm",
@@ -197,22 +228,30 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
                        cache_dir: str | None, split: str | None, scans: tuple[str, ...],
                        backend: str, kinds: tuple[str, ...], labels: tuple[str, ...],
                        workers: int, image_size: str, images_dir: str | None,
-                       images_size: str | None, jpeg_quality: int, seed: int, similarity: str,
-                       captioner: str | None,
+                       images_size: str | None, jpeg_quality: int, feature_dim: int | None,
+                       obj_feature_dim: int | None, features_file: str | None,
+                       obj_features_file: str | None, feature_model: str | None, seed: int,
+                       similarity: str, captioner: str | None,
                        detector: str | None, segmenter: str | None, device: str,
                        batch_size: int, max_distance: float, no_progress: bool) -> None:
     """Fill the perception cache for every viewpoint (36 views each) of the chosen scans.
     Resumable: stop it at any moment and run it again to finish."""
     from cache.perception.free import FreeConfig
     from cache.perception.precompute import PrecomputeConfig, precompute
-    from cache.perception.types import ALL_KINDS
+    from cache.perception.types import ALL_KINDS, EVERY_KIND, OBJECTS
 
     w, h = _image_size(image_size)
-    kinds_t = _split_list(kinds) or ALL_KINDS
-    bad = sorted(set(kinds_t) - set(ALL_KINDS))
+    default_kinds = ALL_KINDS + ((OBJECTS,) if backend == "duet-hdf5" and obj_features_file
+                                 else ())
+    kinds_t = _split_list(kinds) or default_kinds
+    bad = sorted(set(kinds_t) - set(EVERY_KIND))
     if bad:
-        raise click.BadParameter(f"unknown kind(s) {bad}; kinds: {', '.join(ALL_KINDS)}",
+        raise click.BadParameter(f"unknown kind(s) {bad}; kinds: {', '.join(EVERY_KIND)}",
                                  param_hint="--kinds")
+    _only(backend, "hf", ("--captioner", captioner), ("--detector", detector),
+          ("--segmenter", segmenter), ("--feature-model", feature_model))
+    _only(backend, "duet-hdf5", ("--features", features_file),
+          ("--obj-features", obj_features_file))
     options: dict[str, Any] = {"width": w, "height": h, "jpeg_quality": jpeg_quality}
     if images_dir is not None:
         options["images"] = images_dir
@@ -221,16 +260,32 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
     if backend == "sim":
         options["seed"] = seed
         options["similarity"] = similarity
-        for name, val in (("--captioner", captioner), ("--detector", detector),
-                          ("--segmenter", segmenter)):
-            if val:
-                raise click.UsageError(f"{name} is an hf option; add --backend hf")
-    else:
+        errors = {k: v for k, v in (("feature_dim", feature_dim),
+                                    ("obj_feature_dim", obj_feature_dim)) if v is not None}
+        if errors:
+            options["errors"] = errors
+    elif backend == "hf":
+        if feature_dim is not None or obj_feature_dim is not None:
+            raise click.UsageError("--feature-dim/--obj-feature-dim apply to sim and duet-hdf5; "
+                                   "hf features have the width of the model (--feature-model)")
         options.update(device=device, batch_size=batch_size)
         for key, val in (("captioner", captioner), ("detector", detector),
-                         ("segmenter", segmenter)):
+                         ("segmenter", segmenter), ("feature_model", feature_model)):
             if val:
                 options[key] = val
+    else:
+        if not features_file:
+            raise click.UsageError("--backend duet-hdf5 needs --features FILE.hdf5 (VLN-DUET's "
+                                   "view-feature file)")
+        if images_dir is not None:
+            raise click.UsageError("--images is a sim/hf option; duet-hdf5 imports features only")
+        options = {"features": features_file}
+        if obj_features_file:
+            options["obj_features"] = obj_features_file
+        if feature_dim is not None:
+            options["feature_dim"] = feature_dim
+        if obj_feature_dim is not None:
+            options["obj_feature_dim"] = obj_feature_dim
     world = open_world(source, root, dataset, cache_dir)
     if backend == "hf" and source == "reverie":
         from cache.perception.backends.hf import NO_IMAGES

@@ -1,4 +1,4 @@
-"""Tiny randomly initialised BLIP / Grounding-DINO / SAM models saved to a folder.
+"""Tiny randomly initialised BLIP / Grounding-DINO / SAM / ViT / CLIP models saved to a folder.
 
 Weights cannot be downloaded here, so the ``hf`` backend is tested end to end on these: real
 configs, real processors, saved with ``save_pretrained`` and loaded back through the same
@@ -91,4 +91,36 @@ def build_tiny_models(out: Path | str, seed: int = 0, extra_words: tuple[str, ..
     SamProcessor(image_processor=SamImageProcessorPil(
         size={"longest_edge": 64}, pad_size={"height": 64, "width": 64})).save_pretrained(
         paths["segmenter"])
+    return paths
+
+
+def build_tiny_feature_models(out: Path | str, seed: int = 0, hidden: int = 48,
+                              projection: int = 24) -> dict[str, Path]:
+    """Write a tiny ViT (``vit``: ``ViTModel``, [CLS] width ``hidden``) and a tiny CLIP vision
+    tower with its projection (``clip``: ``CLIPVisionModelWithProjection``, width
+    ``projection``), each with its PIL image processor, under ``out``: the ``--feature-model``
+    of the hf backend. Returns their paths by family."""
+    import torch
+    from transformers import (
+        CLIPImageProcessorPil,
+        CLIPVisionConfig,
+        CLIPVisionModelWithProjection,
+        ViTConfig,
+        ViTImageProcessorPil,
+        ViTModel,
+    )
+
+    out = Path(out)
+    paths = {"vit": out / "vit", "clip": out / "clip"}
+    torch.manual_seed(seed)
+    vit = ViTConfig(image_size=32, patch_size=8, hidden_size=hidden, num_hidden_layers=2,
+                    num_attention_heads=2, intermediate_size=2 * hidden)
+    ViTModel(vit, add_pooling_layer=False).save_pretrained(paths["vit"])
+    ViTImageProcessorPil(size={"height": 32, "width": 32}).save_pretrained(paths["vit"])
+    clip = CLIPVisionConfig(image_size=32, patch_size=8, hidden_size=hidden,
+                            num_hidden_layers=2, num_attention_heads=2,
+                            intermediate_size=2 * hidden, projection_dim=projection)
+    CLIPVisionModelWithProjection(clip).save_pretrained(paths["clip"])
+    CLIPImageProcessorPil(size={"shortest_edge": 32},
+                          crop_size={"height": 32, "width": 32}).save_pretrained(paths["clip"])
     return paths

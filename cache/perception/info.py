@@ -19,7 +19,7 @@ from cache.perception.store import (
     perception_dir,
     verify_file,
 )
-from cache.perception.types import ALL_KINDS, DETECTIONS, IMAGES
+from cache.perception.types import DETECTIONS, EVERY_KIND, IMAGES
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,7 @@ def cache_info(cache_dir: str | Path | None = None, verify: bool = False) -> Cac
     for b in sorted({r.backend for r in recs}):
         brecs = [r for r in recs if r.backend == b]
         kinds = []
-        for k in ALL_KINDS:
+        for k in EVERY_KIND:
             krecs = [r for r in brecs if r.kind == k]
             if not krecs:
                 continue

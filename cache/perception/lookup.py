@@ -8,6 +8,10 @@ the command that fills it; a damaged shard raises ``CorruptShardError``; a kind 
 for the scan (FREE on real REVERIE data) is None in the observation with the reason in
 ``unavailable``, and asking for it raises ``UnavailableError``.
 
+Object features (kind ``objects``) are served whenever the cache holds them for the scan
+(``object_features``; None where it does not, never a miss), so every lookup gets them without
+asking; a lookup opened with kinds naming ``objects`` requires them (a miss otherwise).
+
 Images are opt-in (``kinds=ALL_KINDS``, or any kinds naming ``images``): a lookup opened with
 the default kinds never touches them. With them, loading a scan checks its images shard whole
 (streamed, not held) and keeps it open; an observation's ``images`` (``ViewImages``) reads that
@@ -16,6 +20,7 @@ viewpoint's 36 images from it on first use, and the last few viewpoints read sta
 
 from __future__ import annotations
 
+import json
 from collections import OrderedDict
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -39,17 +44,19 @@ from cache.perception.store import (
     shard_viewpoints,
 )
 from cache.perception.types import (
-    ALL_KINDS,
     CAPTIONS,
     DETECTIONS,
+    EVERY_KIND,
     FEATURES,
     FREE,
     IMAGES,
     KINDS,
     MASKS,
     N_VIEWS,
+    OBJECTS,
     Detection,
     FreeRay,
+    ObjectFeatures,
     ViewImage,
     ViewImages,
     ViewMasks,
@@ -71,6 +78,7 @@ class _ScanData:
     missing: dict[str, str]
     viewpoints: set[str]
     images: list[LazyShard] | None = None
+    objects: dict[str, ObjectFeatures] | None = None
 
     def close(self) -> None:
         for sh in self.images or ():
@@ -88,7 +96,8 @@ class PerceptionCache:
 
     backend: which backend's shards to serve (default: the only one present).
     kinds: the kinds a lookup needs (default ``KINDS``: every kind but images; pass
-        ``ALL_KINDS`` for images too); a missing one is a CacheMissError.
+        ``ALL_KINDS`` for images too); a missing one is a CacheMissError. Object features are
+        served when cached whatever the kinds; naming ``objects`` makes them required.
     world: if given, each shard's input hash is checked against the world's files, so a cache
         computed from other world files is reported stale instead of being used.
     max_scans: loaded scans kept in memory (least recently used are dropped).
@@ -99,8 +108,9 @@ class PerceptionCache:
         self.dir = pdir
         self.kinds = tuple(kinds)
         for k in self.kinds:
-            if k not in ALL_KINDS:
-                raise ValueError(f"unknown perception kind {k!r}; kinds: {', '.join(ALL_KINDS)}")
+            if k not in EVERY_KIND:
+                raise ValueError(f"unknown perception kind {k!r}; kinds: "
+                                 f"{', '.join(EVERY_KIND)}")
         present = sorted({r.backend for r in records})
         if backend is None:
             if len(present) > 1:
@@ -140,6 +150,8 @@ class PerceptionCache:
         """The command that fills ``scan``, naming the world when the lookup knows it (so it
         is not run on the default fixture world by mistake) and the cache root."""
         cmd = f"harness precompute --scans {scan} --backend {self.backend}"
+        if self.backend == "duet-hdf5":
+            cmd += " --features FILE.hdf5 [--obj-features FILE.hdf5]"
         if self.world is not None:
             cmd += f" --source {self.world.source} --root {shlex_quote(str(self.world.root))}"
         return cmd + f" --cache-dir {shlex_quote(str(self.dir.parent))}"
@@ -177,7 +189,8 @@ class PerceptionCache:
             features=data.features.get(viewpoint) if data.features is not None else None,
             unavailable=MappingProxyType(dict(data.unavailable)),
             images=ViewImages(scan, viewpoint, self.images)
-            if data.images is not None else None)
+            if data.images is not None else None,
+            object_features=data.objects.get(viewpoint) if data.objects is not None else None)
         if len(self._obs) > 50_000:
             self._obs.clear()
         self._obs[key] = obs
@@ -254,8 +267,12 @@ class PerceptionCache:
             expected = input_hash(self.world, scan)
         data = _ScanData(None, None, frozenset(), None, None, None, {}, {}, set())
         labels: set[str] = set()
+        kinds = list(self.kinds)
+        optional = OBJECTS not in kinds  # served when cached, never a miss
+        if optional:
+            kinds.append(OBJECTS)
         # images last: the only kind that holds files open, so nothing after it can fail
-        for kind in sorted(self.kinds, key=lambda k: k == IMAGES):
+        for kind in sorted(kinds, key=lambda k: k == IMAGES):
             rows = [r for r in recs if r.kind == kind]
             unavailable = [r for r in rows if r.status == UNAVAILABLE]
             ok = [r for r in rows if r.status == OK]
@@ -263,14 +280,16 @@ class PerceptionCache:
                 data.unavailable[kind] = unavailable[0].reason
                 continue
             if not ok:
-                data.missing[kind] = f"no {kind} cached for backend {self.backend}"
+                if not (kind == OBJECTS and optional):
+                    data.missing[kind] = f"no {kind} cached for backend {self.backend}"
                 continue
             if expected is not None:
                 stale = [r for r in ok if r.input_hash != expected]
                 if stale:
-                    data.missing[kind] = (f"{kind} was computed from other world files (input "
-                                          f"hash {stale[0].input_hash}, the world has "
-                                          f"{expected}): stale")
+                    if not (kind == OBJECTS and optional):
+                        data.missing[kind] = (f"{kind} was computed from other world files "
+                                              f"(input hash {stale[0].input_hash}, the world "
+                                              f"has {expected}): stale")
                     continue
             if kind == IMAGES:
                 data.images = []
@@ -310,6 +329,11 @@ class PerceptionCache:
                 data.features = {}
                 for t in tables:
                     data.features.update(schema.features_by_viewpoint(t))
+            elif kind == OBJECTS:
+                data.objects = {}
+                for r, t in zip(ok, tables, strict=True):
+                    dim = int(json.loads(r.spec or "{}").get("params", {}).get("feature_dim", 0))
+                    data.objects.update(schema.objects_by_viewpoint(t, shard_viewpoints(t), dim))
         data.labels = frozenset(labels)
         if not recs:
             data.missing = {k: f"nothing is cached for this scan from backend {self.backend}"

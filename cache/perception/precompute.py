@@ -67,20 +67,23 @@ from cache.perception.types import (
     ALL_KINDS,
     CAPTIONS,
     DETECTIONS,
+    EVERY_KIND,
     FEATURES,
     FREE,
     IMAGES,
     MASKS,
     N_VIEWS,
+    OBJECTS,
     Detection,
     FreeRay,
+    ObjectFeatures,
     ViewImage,
     ViewMasks,
 )
 from cache.perception.vocab import canonical_labels, world_vocabulary
 from harness.world import World
 
-MODEL_KINDS = (CAPTIONS, DETECTIONS, MASKS, FEATURES, IMAGES)  # what backend.perceive makes
+MODEL_KINDS = (CAPTIONS, DETECTIONS, MASKS, FEATURES, IMAGES, OBJECTS)  # what perceive makes
 
 
 @dataclass(frozen=True)
@@ -88,7 +91,8 @@ class PrecomputeConfig:
     """What ``harness precompute`` does.
 
     backend/options: registry name and factory options of the backend.
-    kinds: kinds to fill (default: all six; FREE pulls in MASKS). scans/split: which scans
+    kinds: kinds to fill (default: the six of ``ALL_KINDS``; FREE pulls in MASKS; ``objects``
+    only when named). scans/split: which scans
     (default: all scans of the world; ``split``: the scans of that split's episodes; both: their
     intersection).
     labels: labels added to the world vocabulary. vocabulary: replaces the world vocabulary.
@@ -216,6 +220,7 @@ def run_scan_task(backend: PerceptionBackend, world: World, pdir: Path, free: Fr
     frees: list[tuple[str, str, FreeRay]] = []
     feats: list[tuple[str, int, np.ndarray]] = []
     imgs: list[tuple[str, ViewImage]] = []
+    objs: list[tuple[str, ObjectFeatures]] = []
     for vp in ctx.viewpoints:
         out = backend.perceive(ctx, vp, model_kinds, task.labels) if model_kinds else None
         if out is not None:
@@ -238,6 +243,15 @@ def run_scan_task(backend: PerceptionBackend, world: World, pdir: Path, free: Fr
                     raise BackendError(f"scan {task.scan}, viewpoint {vp}: the backend's images "
                                        "are not views 0..35 in order")
                 imgs += [(vp, im) for im in out.images]
+            if OBJECTS in kinds:
+                if out.objects is None:
+                    raise BackendError(f"scan {task.scan}, viewpoint {vp}: the backend returned "
+                                       "no object features")
+                if len(out.objects) and not (out.objects.views.min() >= 0
+                                             and out.objects.views.max() < N_VIEWS):
+                    raise BackendError(f"scan {task.scan}, viewpoint {vp}: object view indices "
+                                       "outside 0..35")
+                objs.append((vp, out.objects))
         if FREE in kinds:
             if MASKS in kinds:
                 assert out is not None and out.masks is not None
@@ -275,6 +289,10 @@ def run_scan_task(backend: PerceptionBackend, world: World, pdir: Path, free: Fr
     if IMAGES in kinds:
         written.append(write_shard(pdir, b, IMAGES, task.scan, ALL_PART,
                                    schema.images_table(imgs), task.specs[IMAGES],
+                                   viewpoints=vps))
+    if OBJECTS in kinds:
+        written.append(write_shard(pdir, b, OBJECTS, task.scan, ALL_PART,
+                                   schema.objects_table(objs), task.specs[OBJECTS],
                                    viewpoints=vps))
     views = len(vps) * N_VIEWS if model_kinds else 0
     return ScanResult(task.scan, tuple(written), len(vps), views,
@@ -375,7 +393,7 @@ def plan_scan(backend: PerceptionBackend, world: World, pdir: Path, scan: str,
     labels: tuple[str, ...] = ()
     masks_record: ShardRecord | None = None
     kept = 0
-    for kind in ALL_KINDS:
+    for kind in EVERY_KIND:
         if kind not in want:
             continue
         sh = spec_hash(specs[kind])
@@ -423,9 +441,9 @@ def plan_scan(backend: PerceptionBackend, world: World, pdir: Path, scan: str,
         todo.append(MASKS)
     task = None
     if todo:
-        task = ScanTask(scan, tuple(k for k in ALL_KINDS if k in todo), labels,
+        task = ScanTask(scan, tuple(k for k in EVERY_KIND if k in todo), labels,
                         masks_record if MASKS not in todo else None,
-                        {k: spec_hash(specs[k]) for k in ALL_KINDS},
+                        {k: spec_hash(specs[k]) for k in EVERY_KIND},
                         len(ctx.viewpoints))
     return task, unavailable, stale, kept
 
@@ -435,8 +453,8 @@ def precompute(world: World, cache_dir: str | Path | None = None,
                backend: PerceptionBackend | None = None) -> PrecomputeReport:
     """Fill the perception cache under cache root ``cache_dir`` (see the module docstring)."""
     for k in config.kinds:
-        if k not in ALL_KINDS:
-            raise PerceptionError(f"unknown kind {k!r}; kinds: {', '.join(ALL_KINDS)}")
+        if k not in EVERY_KIND:
+            raise PerceptionError(f"unknown kind {k!r}; kinds: {', '.join(EVERY_KIND)}")
     if config.workers < 1:
         raise PerceptionError("workers must be >= 1")
     backend = backend or make_backend(config.backend, **dict(config.options))
@@ -473,7 +491,7 @@ def precompute(world: World, cache_dir: str | Path | None = None,
                 tasks.append(task)
         if any(DETECTIONS in t.kinds for t in tasks):
             backend.prepare(vocab, names, pdir)
-        elif any(k in t.kinds for t in tasks for k in (CAPTIONS, FEATURES)):
+        elif any(k in t.kinds for t in tasks for k in (CAPTIONS, FEATURES, OBJECTS)):
             backend.prepare([], names, pdir)
         total = sum(t.n_viewpoints * N_VIEWS for t in tasks)
         bar = tqdm(total=total, unit="view", desc=f"precompute {backend.name}",

@@ -1,4 +1,4 @@
-"""Arrow schemas of the six shard kinds, and conversions between rows and data types.
+"""Arrow schemas of the seven shard kinds, and conversions between rows and data types.
 
 One Parquet file holds one (backend, kind, scan[, label set]) shard; rows are sorted so the bytes
 are a pure function of the content (resume and fresh runs give identical files).
@@ -10,6 +10,8 @@ are a pure function of the content (resume and fresh runs give identical files).
     features    viewpoint, view, vector (list<float32>, one length per shard)
     images      viewpoint, view, format, width, height, data (the encoded file), one Parquet row
                 group per viewpoint so a lookup reads one viewpoint's images alone
+    objects     viewpoint, index (the object's place in the viewpoint's list), obj_id, view,
+                x, y, w, h, heading, elevation, vector (list<float32>, one length per shard)
 """
 
 from __future__ import annotations
@@ -26,8 +28,10 @@ from cache.perception.types import (
     FREE,
     IMAGES,
     MASKS,
+    OBJECTS,
     Detection,
     FreeRay,
+    ObjectFeatures,
     ViewImage,
     ViewMasks,
 )
@@ -51,6 +55,11 @@ SCHEMAS: dict[str, pa.Schema] = {
                          ("vector", pa.list_(pa.float32()))]),
     IMAGES: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()), ("format", pa.string()),
                        ("width", pa.int16()), ("height", pa.int16()), ("data", pa.binary())]),
+    OBJECTS: pa.schema([("viewpoint", pa.string()), ("index", pa.int16()),
+                        ("obj_id", pa.string()), ("view", pa.int8()), ("x", pa.float32()),
+                        ("y", pa.float32()), ("w", pa.float32()), ("h", pa.float32()),
+                        ("heading", pa.float32()), ("elevation", pa.float32()),
+                        ("vector", pa.list_(pa.float32()))]),
 }
 
 
@@ -104,6 +113,32 @@ def images_table(rows: Sequence[tuple[str, ViewImage]]) -> pa.Table:
                      "format": [x.format for x in m], "width": [x.width for x in m],
                      "height": [x.height for x in m], "data": [x.data for x in m]},
                     schema=SCHEMAS[IMAGES])
+
+
+def objects_table(rows: Sequence[tuple[str, ObjectFeatures]]) -> pa.Table:
+    """One row per object of each viewpoint, in the viewpoint's order."""
+    vps: list[str] = []
+    index: list[int] = []
+    ids: list[str] = []
+    views: list[int] = []
+    boxes: list[np.ndarray] = []
+    dirs: list[np.ndarray] = []
+    vecs: list[list[float]] = []
+    for vp, objs in sorted(rows, key=lambda r: r[0]):
+        for i in range(len(objs)):
+            vps.append(vp)
+            index.append(i)
+            ids.append(objs.ids[i])
+            views.append(int(objs.views[i]))
+            boxes.append(objs.boxes[i])
+            dirs.append(objs.directions[i])
+            vecs.append(objs.features[i].tolist())
+    b = np.asarray(boxes, dtype=np.float32).reshape(-1, 4)
+    d = np.asarray(dirs, dtype=np.float32).reshape(-1, 2)
+    return pa.table({"viewpoint": vps, "index": index, "obj_id": ids, "view": views,
+                     "x": b[:, 0], "y": b[:, 1], "w": b[:, 2], "h": b[:, 3],
+                     "heading": d[:, 0], "elevation": d[:, 1], "vector": vecs},
+                    schema=SCHEMAS[OBJECTS])
 
 
 # ---- back to data types (used by the lookup) ---------------------------------------------------
@@ -174,4 +209,32 @@ def images_by_viewpoint(t: pa.Table) -> dict[str, list[ViewImage]]:
                                                "data")]
     for vp, view, fmt, w, h, data in zip(*cols, strict=True):
         out.setdefault(vp, []).append(ViewImage(view, fmt, w, h, data))
+    return out
+
+
+def objects_by_viewpoint(t: pa.Table, viewpoints: Sequence[str], dim: int
+                         ) -> dict[str, ObjectFeatures]:
+    """Every viewpoint of ``viewpoints`` -> its objects (empty, width ``dim``, when it has
+    none)."""
+    vps = t.column("viewpoint").to_pylist()
+    vec = t.column("vector").combine_chunks()
+    if len(vec):
+        lengths = np.diff(vec.offsets.to_numpy())
+        if lengths.min() != lengths.max():
+            raise ValueError("object feature vectors of one shard differ in length")
+        dim = int(lengths[0])
+    flat = vec.values.to_numpy(zero_copy_only=False).astype(np.float32).reshape(-1, dim)
+    cols = {c: t.column(c).to_numpy(zero_copy_only=False) for c in
+            ("index", "view", "x", "y", "w", "h", "heading", "elevation")}
+    ids = t.column("obj_id").to_pylist()
+    rows: dict[str, list[int]] = {}
+    for i, vp in enumerate(vps):
+        rows.setdefault(vp, []).append(i)
+    out: dict[str, ObjectFeatures] = {}
+    for vp in sorted(set(viewpoints) | set(rows)):
+        r = sorted(rows.get(vp, []), key=lambda i: int(cols["index"][i]))
+        out[vp] = ObjectFeatures.make(
+            [ids[i] for i in r], flat[r], cols["view"][r],
+            np.stack([cols[c][r] for c in ("x", "y", "w", "h")], axis=1),
+            np.stack([cols["heading"][r], cols["elevation"][r]], axis=1), dim=dim)
     return out

@@ -554,7 +554,7 @@ def files_on_disk(pdir: Path) -> list[Path]:
 
 def sql_views(cache_dir: str | Path | None = None, backend: str | None = None):  # type: ignore[no-untyped-def]
     """An in-memory DuckDB connection with one view per kind (``captions``, ``detections``,
-    ``masks``, ``free``, ``features``, ``images``) over the catalogued shards only (hive columns
+    ``masks``, ``free``, ``features``, ``images``, ``objects``) over the catalogued shards only (hive columns
     ``backend``, ``kind``, ``scan`` included), plus ``shards`` (the catalogue rows), for
     analysis: ``sql_views().execute("SELECT label, count(*) FROM detections GROUP BY 1")``.
     Files are not re-hashed here; use the lookup (or ``cache info --verify``) for that."""

@@ -3,12 +3,14 @@
 Everything here is frozen. Boxes are ``(x, y, w, h)`` in 640x480 view pixels, REVERIE's
 ``bbox2d`` convention, whatever resolution a backend looked at; masks keep their own resolution
 (``height`` x ``width``) and are run-length encoded (see ``rle``); view images are encoded files
-(PNG or JPEG bytes) at their own resolution, read from the cache only when asked for.
+(PNG or JPEG bytes) at their own resolution, read from the cache only when asked for. Headings
+and elevations are radians in MatterSim's frame (heading 0 is view 0's heading, growing to the
+right; elevation 0 is the horizon, positive up), as VLN-DUET's feature files store them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -28,6 +30,13 @@ IMAGES = "images"
 KINDS: tuple[str, ...] = (CAPTIONS, DETECTIONS, MASKS, FREE, FEATURES)
 #: Every kind; what ``harness precompute`` fills by default.
 ALL_KINDS: tuple[str, ...] = (*KINDS, IMAGES)
+#: Per-object features (VLN-DUET's object features): filled only when asked for (``--kinds
+#: objects``, or ``--obj-features FILE`` with the duet-hdf5 backend), so caches made before it
+#: are unchanged; a lookup serves them whenever they are cached (``object_features``).
+OBJECTS = "objects"
+OPTIONAL_KINDS: tuple[str, ...] = (OBJECTS,)
+#: Every kind a precompute can fill.
+EVERY_KIND: tuple[str, ...] = (*ALL_KINDS, *OPTIONAL_KINDS)
 
 #: REVERIE's view size: the frame every stored box is expressed in.
 VIEW_WIDTH, VIEW_HEIGHT = 640, 480
@@ -148,6 +157,84 @@ class ViewImages:
         return f"ViewImages(scan={self.scan!r}, viewpoint={self.viewpoint!r})"
 
 
+def view_index(heading: np.ndarray, elevation: np.ndarray) -> np.ndarray:
+    """The view (0..35) whose centre is nearest each (heading, elevation), radians: heading
+    index round(heading / 30 deg) mod 12, elevation index round(elevation / 30 deg) + 1 clipped
+    to 0..2 (views look down, level and up)."""
+    step = np.pi / 6
+    h = np.mod(np.rint(np.asarray(heading, dtype=np.float64) / step), 12).astype(np.int64)
+    e = np.clip(np.rint(np.asarray(elevation, dtype=np.float64) / step) + 1, 0, 2)
+    return (e.astype(np.int64) * 12 + h).astype(np.int64)
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectFeatures:
+    """The objects seen from one viewpoint with one feature vector each: one entry of
+    VLN-DUET's object-feature file (``ObjectFeatureDB``), in the file's order (DUET keeps the
+    first ``max_objects``). Arrays are read-only; N may be 0.
+
+    ids: (N,) object ids as strings (REVERIE's ``objId``; DUET compares them as strings).
+    features: (N, D) float32 feature vectors.
+    views: (N,) int64 view index 0..35 the object is seen in (the file's view ids when it has
+        them, else the view nearest its direction).
+    boxes: (N, 4) float32 (x, y, w, h) in 640x480 pixels of view ``views[i]``.
+    directions: (N, 2) float32 (heading, elevation) of the object's centre, radians (DUET's
+        ``directions`` attribute; its angle features are taken relative to the agent's heading).
+    """
+
+    ids: tuple[str, ...]
+    features: np.ndarray
+    views: np.ndarray
+    boxes: np.ndarray
+    directions: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.ids)
+        shapes = {"features": (self.features.ndim == 2 and len(self.features) == n),
+                  "views": self.views.shape == (n,), "boxes": self.boxes.shape == (n, 4),
+                  "directions": self.directions.shape == (n, 2)}
+        bad = [k for k, ok in shapes.items() if not ok]
+        if bad:
+            raise ValueError(f"object features: {', '.join(bad)} do not match {n} ids")
+
+    @classmethod
+    def make(cls, ids: Sequence[str], features: np.ndarray, views: np.ndarray,
+             boxes: np.ndarray, directions: np.ndarray, dim: int | None = None
+             ) -> ObjectFeatures:
+        """Build with the dtypes above (copies, read-only); ``dim`` shapes an empty one."""
+        n = len(ids)
+        f = np.asarray(features, dtype=np.float32)
+        if n == 0:
+            width = dim if dim is not None else (f.shape[1] if f.ndim == 2 else 0)
+            f = np.zeros((0, width), dtype=np.float32)
+        f = f.reshape(n, -1).copy() if n else f
+        return cls(tuple(str(i) for i in ids), _readonly(f),
+                   _readonly(np.asarray(views, dtype=np.int64).reshape(n).copy()),
+                   _readonly(np.asarray(boxes, dtype=np.float32).reshape(n, 4).copy()),
+                   _readonly(np.asarray(directions, dtype=np.float32).reshape(n, 2).copy()))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def dim(self) -> int:
+        """D, the feature width."""
+        return int(self.features.shape[1])
+
+    def sizes(self) -> np.ndarray:
+        """(N, 2) float32 (w, h): DUET's ``sizes`` attribute (its box features are
+        [h / 480, w / 640, h * w / (480 * 640)])."""
+        return self.boxes[:, 2:4].copy()
+
+    def __repr__(self) -> str:
+        return f"ObjectFeatures(n={len(self)}, dim={self.dim})"
+
+
 def _frozen(m: Mapping[str, str] | None) -> Mapping[str, str]:
     return MappingProxyType(dict(m or {}))
 
@@ -163,10 +250,14 @@ class ViewpointPerception:
         queried and not found; a label outside it was never queried (``score`` raises).
     masks: one ``ViewMasks`` per view (36), None if unavailable.
     free: neighbour id -> ``FreeRay``, None if unavailable.
-    features: (36, D) float32 per-view feature vectors (read-only), None if unavailable.
+    features: (36, D) float32 per-view feature vectors (read-only; row = view index), None if
+        unavailable. D is what the precompute asked for (sim ``--feature-dim``, 128 by default;
+        DUET's files 768; hf the model's width).
     unavailable: kind -> why it cannot exist here (e.g. real data has no depth/masks).
     images: the 36 view images (``ViewImages``, read on first use); None unless the lookup was
         opened with the ``images`` kind, or when they are unavailable (see ``unavailable``).
+    object_features: the viewpoint's objects with their features (``ObjectFeatures``), None
+        when the cache holds none for this backend and scan (they are filled only on request).
     """
 
     scan: str
@@ -180,6 +271,7 @@ class ViewpointPerception:
     features: np.ndarray | None = field(default=None, compare=False, repr=False)
     unavailable: Mapping[str, str] = field(default_factory=lambda: _frozen(None))
     images: ViewImages | None = field(default=None, compare=False, repr=False)
+    object_features: ObjectFeatures | None = field(default=None, compare=False, repr=False)
 
     def _fill(self) -> str:
         return f"harness precompute --scans {self.scan} --backend {self.backend}"

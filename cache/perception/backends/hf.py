@@ -1,8 +1,14 @@
 """The ``hf`` backend: real models through ``transformers``.
 
-* captions and view features: a BLIP-family captioner (``AutoModelForImageTextToText``,
-  e.g. ``Salesforce/blip-image-captioning-base``); features are its vision encoder's pooled
-  output;
+* captions: a BLIP-family captioner (``AutoModelForImageTextToText``, e.g.
+  ``Salesforce/blip-image-captioning-base``);
+* view features: by default the captioner's vision encoder's pooled output; with
+  ``feature_model`` (``--feature-model``) a ViT or CLIP vision model instead, by hub id or local
+  folder: a ViT (``model_type`` ``vit``, e.g. ``google/vit-base-patch16-224``, the ViT-B/16 of
+  VLN-DUET's features) gives the [CLS] token after the final layer norm (``last_hidden_state[:,
+  0]``, timm's pre-logits feature, what DUET's files hold), a CLIP (``clip`` or
+  ``clip_vision_model``) its projected image embedding (``image_embeds``); images go through the
+  model's own (PIL-based) image processor;
 * detections: Grounding-DINO (``AutoModelForZeroShotObjectDetection``, e.g.
   ``IDEA-Research/grounding-dino-tiny``) over the vocabulary, packed into prompts of at most
   ``max_text_len`` tokens (``"chair . stool . ... ."``); a box is kept when its best token
@@ -13,7 +19,8 @@
   (``AutoModelForMaskGeneration``, e.g. ``facebook/sam-vit-huge``) turns each box into a mask;
   the floor mask is the union of the floor boxes' masks, the door mask likewise, and the door
   boxes themselves are stored for FREE;
-* images: the views the models looked at (``cache.perception.images``, the same as ``sim``'s).
+* images: the views the models looked at (``cache.perception.images``, the same as ``sim``'s);
+* objects: unavailable (no object proposals with features; use ``sim`` or ``duet-hdf5``).
 
 Models are named by hub id or local folder and loaded lazily, once per process, on ``device``
 (``auto``: CUDA when available). A local folder that does not exist, or an id that cannot be
@@ -44,6 +51,7 @@ from cache.perception.types import (
     FEATURES,
     IMAGES,
     MASKS,
+    OBJECTS,
     VIEW_HEIGHT,
     VIEW_WIDTH,
     Detection,
@@ -58,6 +66,11 @@ FLOOR_PROMPT = "the floor, the ground, the carpet"
 DOOR_PROMPT = "the door frame"
 NO_IMAGES = ("the hf backend needs images; this world has none (real REVERIE data ships no "
              "views): use --backend sim")
+NO_OBJECTS = ("the hf backend makes no per-object features (no object proposals); use --backend "
+              "sim, or --backend duet-hdf5 --obj-features FILE for VLN-DUET's")
+#: What the feature model's vector is, by model family.
+FEATURE_OUTPUT = {"vit": "last_hidden_state[:, 0] (CLS after the final layer norm)",
+                  "clip": "image_embeds (CLS after post_layernorm, visual projection)"}
 
 
 def _folder_revision(path: Path) -> str:
@@ -85,6 +98,31 @@ def resolve_model(spec: str, role: str) -> tuple[str, str]:
     return spec, "hub:unpinned"
 
 
+def _feature_family(src: str, rev: str) -> str:
+    """``vit`` or ``clip``, from the feature model's config (a local folder's config.json, or the
+    hub's); anything else is a ModelLoadError."""
+    model_type = None
+    if not rev.startswith("hub:"):
+        import json
+
+        model_type = json.loads((Path(src) / "config.json").read_text()).get("model_type")
+    else:
+        try:
+            from transformers import AutoConfig
+
+            model_type = AutoConfig.from_pretrained(src).model_type
+        except (OSError, ValueError, KeyError) as e:
+            raise ModelLoadError(f"feature model {src!r} could not be loaded ({type(e).__name__}: "
+                                 f"{str(e).splitlines()[0][:200]}); pass a local folder with "
+                                 "--feature-model (weights cannot be downloaded offline)") from None
+    if model_type == "vit":
+        return "vit"
+    if model_type in ("clip", "clip_vision_model"):
+        return "clip"
+    raise ModelLoadError(f"feature model {src!r} is a {model_type!r} model; --feature-model takes "
+                         "a ViT (model_type vit) or CLIP (clip, clip_vision_model) vision model")
+
+
 @register_backend("hf")
 class HfBackend:
     """Real perception models (see the module docstring)."""
@@ -100,9 +138,13 @@ class HfBackend:
                  door_text_threshold: float = 0.3, max_per_label: int = 5,
                  caption_max_tokens: int = 30, images: str | None = None,
                  images_width: int | None = None, images_height: int | None = None,
-                 jpeg_quality: int = 90) -> None:
+                 jpeg_quality: int = 90, feature_model: str | None = None) -> None:
         self.roles = {"captioner": captioner, "detector": detector, "segmenter": segmenter}
+        if feature_model:
+            self.roles["features"] = feature_model
         self.resolved = {r: resolve_model(s, r) for r, s in self.roles.items()}
+        self.feature_family = _feature_family(*self.resolved["features"]) if feature_model \
+            else None
         self._device = device
         self.batch_size = int(batch_size)
         if self.batch_size < 1:
@@ -138,6 +180,9 @@ class HfBackend:
         return {"id": self.roles[role], "revision": rev}
 
     def kind_spec(self, kind: str) -> dict[str, Any]:
+        if kind == OBJECTS:
+            return {"backend": self.name, "kind": kind, "version": HF_VERSION, "models": {},
+                    "thresholds": {}, "prompts": {}, "params": {}}
         if kind not in ALL_KINDS:
             raise BackendError(f"unknown kind {kind!r}")
         if kind == IMAGES:
@@ -145,7 +190,10 @@ class HfBackend:
         spec: dict[str, Any] = {"backend": self.name, "kind": kind, "version": HF_VERSION,
                                 "models": {}, "thresholds": {}, "prompts": {},
                                 "params": {"image_size": [self.width, self.height]}}
-        if kind in (CAPTIONS, FEATURES):
+        if kind == FEATURES and self.feature_family is not None:
+            spec["models"]["features"] = self._model_spec("features")
+            spec["params"]["feature"] = FEATURE_OUTPUT[self.feature_family]
+        elif kind in (CAPTIONS, FEATURES):
             spec["models"]["captioner"] = self._model_spec("captioner")
             if kind == CAPTIONS:
                 spec["params"]["max_new_tokens"] = self.caption_max_tokens
@@ -168,6 +216,8 @@ class HfBackend:
     def unavailable(self, ctx: ScanContext, kind: str) -> str | None:
         if kind == IMAGES:
             return self.image_source.unavailable(ctx)
+        if kind == OBJECTS:
+            return NO_OBJECTS
         return None if ctx.has_images else NO_IMAGES
 
     def prepare(self, labels: Sequence[str], names: Sequence[str],
@@ -180,20 +230,29 @@ class HfBackend:
             return self._models[role]
         import torch
         from transformers import (
+            AutoImageProcessor,
             AutoModelForImageTextToText,
             AutoModelForMaskGeneration,
             AutoModelForZeroShotObjectDetection,
             AutoProcessor,
+            CLIPVisionModelWithProjection,
+            ViTModel,
         )
 
-        cls = {"captioner": AutoModelForImageTextToText,
-               "detector": AutoModelForZeroShotObjectDetection,
-               "segmenter": AutoModelForMaskGeneration}[role]
+        cls: Any = {"captioner": AutoModelForImageTextToText,
+                    "detector": AutoModelForZeroShotObjectDetection,
+                    "segmenter": AutoModelForMaskGeneration}.get(role)
+        if role == "features":
+            cls = ViTModel if self.feature_family == "vit" else CLIPVisionModelWithProjection
         src, rev = self.resolved[role]
         local = not rev.startswith("hub:")  # a local folder: never ask the Hub about it
+        kw: dict[str, Any] = {"add_pooling_layer": False} if cls is ViTModel else {}
         try:
-            proc = AutoProcessor.from_pretrained(src, local_files_only=local)
-            model = cls.from_pretrained(src, dtype=torch.float32, local_files_only=local)
+            if role == "features":
+                proc = AutoImageProcessor.from_pretrained(src, local_files_only=local)
+            else:
+                proc = AutoProcessor.from_pretrained(src, local_files_only=local)
+            model = cls.from_pretrained(src, dtype=torch.float32, local_files_only=local, **kw)
             model = model.eval().to(self.device)
         except (OSError, ValueError, KeyError) as e:
             raise ModelLoadError(f"{role} model {self.roles[role]!r} could not be loaded "
@@ -228,8 +287,11 @@ class HfBackend:
 
         pil = [Image.fromarray(np.asarray(im, dtype=np.uint8)) for im in images]
         caps = feats = dets = masks = None
-        if CAPTIONS in kinds or FEATURES in kinds:
-            caps, feats = self._caption(pil, CAPTIONS in kinds, FEATURES in kinds)
+        blip_feats = FEATURES in kinds and self.feature_family is None
+        if CAPTIONS in kinds or blip_feats:
+            caps, feats = self._caption(pil, CAPTIONS in kinds, blip_feats)
+        if FEATURES in kinds and self.feature_family is not None:
+            feats = self._features(pil)
         if DETECTIONS in kinds:
             dets = self._detect_vocab(pil, sorted(set(labels)))
         if MASKS in kinds:
@@ -260,6 +322,20 @@ class HfBackend:
                     feats.append(f.float().cpu().numpy())
         f_arr = np.round(np.concatenate(feats), 4).astype(np.float32) if want_feats else None
         return (caps if want_caps else None), f_arr
+
+    def _features(self, pil: list[Any]) -> np.ndarray:
+        """(36, D) float32 from the ViT/CLIP feature model, rounded to 4 decimals."""
+        import torch
+
+        proc, model = self._load("features")
+        feats: list[np.ndarray] = []
+        for b in self._batches(len(pil)):
+            pv = proc(images=[pil[i] for i in b], return_tensors="pt")["pixel_values"]
+            with torch.no_grad():
+                out = model(pixel_values=pv.to(self.device))
+            f = out.last_hidden_state[:, 0] if self.feature_family == "vit" else out.image_embeds
+            feats.append(f.float().cpu().numpy())
+        return np.round(np.concatenate(feats), 4).astype(np.float32)
 
     # Grounding-DINO ---------------------------------------------------------------------------
     def _prompt_chunks(self, labels: Sequence[str]) -> list[tuple[list[int], list[tuple[str, int,

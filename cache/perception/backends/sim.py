@@ -23,7 +23,15 @@ Error model (every draw is keyed by what it is about, see ``noise``; parameters 
   erosion or dilation and an occasional hole; door boxes jittered and sometimes missed;
 * features: the area-weighted mean label embedding of the detected objects of the view
   (a background phrase for an empty view), through a fixed random projection to
-  ``feature_dim``, plus noise, unit norm;
+  ``feature_dim`` (128 by default; ``--feature-dim``, e.g. 768 for DUET's ``reverie-base``),
+  plus noise, unit norm, rounded to 4 decimals. The arithmetic is plain numpy in a fixed order
+  (no BLAS call, whose threads could reorder sums), so the values do not depend on the thread
+  count or the number of workers;
+* objects (only when asked for): one entry per annotated object detected (not missed) in at
+  least one view, in object-id order, as in VLN-DUET's object-feature files: its view is the one
+  where its box is largest, its box that view's jittered detection box, its direction the box
+  centre's, its feature its label embedding through another fixed projection to
+  ``obj_feature_dim`` (default: ``feature_dim``) plus noise, unit norm;
 * images: no error model: the rendered views of a fixture scan, or the user's Matterport3D
   skybox images projected into the 36 views (``cache.perception.images``).
 """
@@ -43,6 +51,7 @@ from cache.perception.errors import BackendError
 from cache.perception.images import ImageSource
 from cache.perception.inputs import ScanContext
 from cache.perception.masks import boundary, dilate, door_boxes, erode, walkable_mask
+from cache.perception.objects import box_direction
 from cache.perception.similarity import LabelEmbedder, similarity_matrix
 from cache.perception.types import (
     ALL_KINDS,
@@ -53,9 +62,11 @@ from cache.perception.types import (
     IMAGES,
     MASKS,
     N_VIEWS,
+    OBJECTS,
     VIEW_HEIGHT,
     VIEW_WIDTH,
     Detection,
+    ObjectFeatures,
     ViewMasks,
 )
 from cache.perception.vocab import canonical_label
@@ -94,6 +105,17 @@ class SimErrorModel:
     door_jitter: float = 0.04
     feature_dim: int = 128
     feature_noise: float = 0.05
+    obj_feature_dim: int | None = None  # None: feature_dim
+
+    def __post_init__(self) -> None:
+        for name in ("feature_dim", "obj_feature_dim"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, int) or v < 1):
+                raise BackendError(f"sim: {name} must be a positive integer, not {v!r}")
+
+    @property
+    def object_dim(self) -> int:
+        return self.obj_feature_dim or self.feature_dim
 
     def subset(self, prefixes: tuple[str, ...]) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if k.startswith(prefixes)}
@@ -104,6 +126,7 @@ _KIND_PARAMS: dict[str, tuple[str, ...]] = {
     CAPTIONS: ("miss_", "score_", "caption_"),
     MASKS: ("mask_", "door_"),
     FEATURES: ("miss_", "score_", "feature_"),
+    OBJECTS: ("miss_", "box_", "feature_noise"),
 }
 
 
@@ -195,7 +218,7 @@ class SimBackend:
         self._embedder: LabelEmbedder | None = LabelEmbedder(similarity == "minilm")
         self._embedder_spec = self._embedder.spec()
         self._vectors: dict[str, np.ndarray] = {}
-        self._proj: np.ndarray | None = None
+        self._proj: dict[tuple[str, int, int], np.ndarray] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -208,7 +231,7 @@ class SimBackend:
 
     # ---- provenance ------------------------------------------------------------------------
     def kind_spec(self, kind: str) -> dict[str, Any]:
-        if kind not in ALL_KINDS:
+        if kind not in ALL_KINDS and kind != OBJECTS:
             raise BackendError(f"unknown kind {kind!r}")
         if kind == IMAGES:
             return self.image_source.spec(self.name)
@@ -217,7 +240,9 @@ class SimBackend:
                                 "params": {"seed": self.seed}}
         if kind in _KIND_PARAMS:
             spec["params"].update(self.errors.subset(_KIND_PARAMS[kind]))
-        if kind in (DETECTIONS, FEATURES):
+        if kind == OBJECTS:
+            spec["params"]["feature_dim"] = self.errors.object_dim
+        if kind in (DETECTIONS, FEATURES, OBJECTS):
             spec["models"]["label_similarity"] = dict(self._embedder_spec)
         if kind == DETECTIONS:
             spec["thresholds"] = {"min_score": self.errors.min_score}
@@ -265,7 +290,8 @@ class SimBackend:
             detections=self._detections(inst, labels) if DETECTIONS in kinds else None,
             masks=self._masks(ctx, viewpoint) if MASKS in kinds else None,
             features=self._features(inst) if FEATURES in kinds else None,
-            images=self.image_source.views(ctx, viewpoint) if IMAGES in kinds else None)
+            images=self.image_source.views(ctx, viewpoint) if IMAGES in kinds else None,
+            objects=self._objects(inst) if OBJECTS in kinds else None)
 
     def _detections(self, inst: _Instances, labels: Sequence[str]) -> list[Detection]:
         em = self.errors
@@ -337,19 +363,21 @@ class SimBackend:
             caps.append(options[int(u * len(options))].format(*[_article(n) for n in names]))
         return caps
 
-    def _projection(self, dim_in: int) -> np.ndarray:
-        d = self.errors.feature_dim
-        if self._proj is None or self._proj.shape != (dim_in, d):
-            k = noise.mix(noise.key("sim-feature-projection", dim_in, d),
-                          np.arange(dim_in * d, dtype=np.uint64))
-            self._proj = (noise.normal(k).reshape(dim_in, d) / np.sqrt(d))
-        return self._proj
+    def _projection(self, dim_in: int, d: int, purpose: str = "sim-feature-projection"
+                    ) -> np.ndarray:
+        key = (purpose, dim_in, d)
+        proj = self._proj.get(key)
+        if proj is None:
+            k = noise.mix(noise.key(purpose, dim_in, d), np.arange(dim_in * d, dtype=np.uint64))
+            proj = noise.normal(k).reshape(dim_in, d) / np.sqrt(d)
+            self._proj[key] = proj
+        return proj
 
     def _features(self, inst: _Instances) -> np.ndarray:
         em = self.errors
         vec = self._vec(sorted(set(inst.name)) + list(BACKGROUND.values()))
         dim_in = len(next(iter(vec.values())))
-        proj = self._projection(dim_in)
+        proj = self._projection(dim_in, em.feature_dim)
         out = np.zeros((N_VIEWS, em.feature_dim), dtype=np.float32)
         for v in range(N_VIEWS):
             idx = [i for i in np.flatnonzero(inst.view == v) if not inst.missed[i]]
@@ -360,11 +388,39 @@ class SimBackend:
                 e = e / float(w.sum())
             else:
                 e = vec[BACKGROUND[v // 12]].astype(np.float64)
-            f = e @ proj
+            f = _matvec(e, proj)
             k = noise.mix(inst.vp_key, v, np.arange(em.feature_dim, dtype=np.uint64), 21)
-            f = f / max(float(np.linalg.norm(f)), 1e-12) + em.feature_noise * noise.normal(k)
-            out[v] = np.round(f / max(float(np.linalg.norm(f)), 1e-12), 4)
+            f = f / max(_norm(f), 1e-12) + em.feature_noise * noise.normal(k)
+            out[v] = np.round(f / max(_norm(f), 1e-12), 4)
         return out
+
+    def _objects(self, inst: _Instances) -> ObjectFeatures:
+        em = self.errors
+        d = em.object_dim
+        ids: list[str] = []
+        best: list[int] = []
+        for oid in sorted(set(inst.obj)):
+            seen = [i for i in range(len(inst.obj)) if inst.obj[i] == oid and not inst.missed[i]
+                    and inst.det_box[i, 2] >= 1 and inst.det_box[i, 3] >= 1]
+            if seen:
+                ids.append(oid)
+                best.append(min(seen, key=lambda i: (-inst.area[i], int(inst.view[i]))))
+        if not best:
+            return ObjectFeatures.make([], np.zeros((0, d)), np.zeros(0), np.zeros((0, 4)),
+                                       np.zeros((0, 2)), dim=d)
+        vec = self._vec(sorted({inst.name[i] for i in best}))
+        dim_in = len(next(iter(vec.values())))
+        proj = self._projection(dim_in, d, "sim-object-projection")
+        feats = np.zeros((len(best), d), dtype=np.float32)
+        dirs = np.zeros((len(best), 2), dtype=np.float32)
+        for j, i in enumerate(best):
+            f = _matvec(vec[inst.name[i]].astype(np.float64), proj)
+            k = noise.mix(inst.obj_key[i], np.arange(d, dtype=np.uint64), 22)
+            f = f / max(_norm(f), 1e-12) + em.feature_noise * noise.normal(k)
+            feats[j] = np.round(f / max(_norm(f), 1e-12), 4)
+            h, e = box_direction(int(inst.view[i]), inst.det_box[i])
+            dirs[j] = (round(h, 4), round(e, 4))
+        return ObjectFeatures.make(ids, feats, inst.view[best], inst.det_box[best], dirs)
 
     def _masks(self, ctx: ScanContext, viewpoint: str) -> list[ViewMasks]:
         if ctx.width != self.width or ctx.height != self.height:
@@ -407,6 +463,15 @@ class SimBackend:
                                  tuple(rle.encode(floor)), tuple(rle.encode(door)),
                                  tuple(box_list), tuple(scores)))
         return out
+
+
+def _matvec(e: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """e @ m summed row by row in a fixed order (numpy, never BLAS: thread-count free)."""
+    return (e[:, None] * m).sum(axis=0)
+
+
+def _norm(f: np.ndarray) -> float:
+    return float(np.sqrt((f * f).sum()))
 
 
 def _noisy(mask: np.ndarray, k: np.ndarray, em: SimErrorModel, holes: bool = True
