@@ -1,7 +1,7 @@
 """One interface for every perception backend, and the registry that names them.
 
-A backend turns one viewpoint of a scan into captions, detections, masks, features and view
-images (FREE is computed from the masks by ``cache.perception.free``, the same for every
+A backend turns one viewpoint of a scan into captions, detections, masks, features, object
+features and view images (FREE is computed from the masks by ``cache.perception.free``, the same for every
 backend; the images come from ``cache.perception.images``, also shared). Factories are
 registered by name (``@register_backend("sim")``); ``make_backend(name, **options)`` builds one.
 A backend instance is pickled to worker processes, so it loads heavy models lazily.
@@ -18,7 +18,7 @@ import numpy as np
 
 from cache.perception.errors import BackendError
 from cache.perception.inputs import ScanContext
-from cache.perception.types import Detection, ViewImage, ViewMasks
+from cache.perception.types import Detection, ObjectFeatures, ViewImage, ViewMasks
 from harness.registry import Registry
 
 
@@ -28,6 +28,7 @@ class ViewpointOutput:
 
     captions: 36 strings (by view). detections: over the asked labels. masks: 36 ViewMasks.
     features: (36, D) float32. images: 36 ViewImage (encoded files, by view).
+    objects: the viewpoint's ObjectFeatures (the optional ``objects`` kind).
     """
 
     captions: list[str] | None = None
@@ -35,6 +36,7 @@ class ViewpointOutput:
     masks: list[ViewMasks] | None = None
     features: np.ndarray | None = None
     images: list[ViewImage] | None = None
+    objects: ObjectFeatures | None = None
 
 
 @runtime_checkable
@@ -46,7 +48,9 @@ class PerceptionBackend(Protocol):
         thresholds, prompts, error-model parameters, image size, algorithm version), as JSON-able
         dicts under ``models``, ``thresholds``, ``prompts`` and ``params``; hashed into the
         shard's spec hash.
-    unavailable(ctx, kind): None when the kind can be computed for this scan, else why not.
+    unavailable(ctx, kind): None when the kind can be computed for this scan, else why not
+        (it may raise BackendError when the scan cannot be served at all, e.g. an imported
+        feature file that lacks some of its viewpoints).
     prepare(labels, names, workdir): parent-side set-up before work is sent to workers (e.g.
         embedding the vocabulary once; ``workdir`` is the perception folder, for such state).
     perceive(ctx, viewpoint, kinds, labels): one viewpoint's output.
@@ -71,7 +75,8 @@ class PerceptionBackend(Protocol):
 
 BACKENDS: Registry[Callable[..., PerceptionBackend]] = Registry(
     "perception backend", BackendError,
-    modules=("cache.perception.backends.sim", "cache.perception.backends.hf"))
+    modules=("cache.perception.backends.sim", "cache.perception.backends.hf",
+             "cache.perception.backends.duet_hdf5"))
 
 
 def register_backend(name: str) -> Callable[[Callable[..., PerceptionBackend]],
