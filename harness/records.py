@@ -157,7 +157,9 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
     for r in records:
         for k, v in asdict(r).items():
             cols[k].append(list(v) if k == "trajectory" else v)
-    pq.write_table(pa.table(cols, schema=_SCHEMA), tmp / "episodes.parquet")
+    # zstd: the traces hold every prompt, and repeat much of it (6x smaller than snappy).
+    pq.write_table(pa.table(cols, schema=_SCHEMA), tmp / "episodes.parquet",
+                   compression="zstd")
     rows = calls or []
     pq.write_table(pa.table({name: [r[i] for r in rows] for i, name
                              in enumerate(_CALLS_SCHEMA.names)}, schema=_CALLS_SCHEMA),
