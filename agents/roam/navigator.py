@@ -1,0 +1,129 @@
+"""Stage 1, the room navigator (paper, Sec. 4.1 and appendix "ROAM Framework").
+
+``RoomNavigator`` is the small protocol the agent drives: ``reset(spec)`` per episode, then
+``act(observation)`` -> ``NavigatorStep``: a move to a candidate, or ``stop`` (the navigator
+thinks it has entered the target room). Any VLN policy able to reach rooms fits ("we adopt DUET
+as the backbone, though any VLN policy capable of room-level navigation can be used").
+
+``DuetRoomNavigator`` is the paper's: the DUET agent (``agents.duet.agent.DuetAgent``, batched
+inference, its own topological map and path walking) on a checkpoint trained on **reach paths only** -- the reach prefix ending
+at room entry, with a STOP target there -- and selected on val_seen by Reach SR
+(``harness train roam-navigator``, ``agents.roam.cli``). DUET's decision space is STOP
+(FOUND), a map node, or NOT-FOUND; trained on reach paths it learns to STOP at the room entry.
+Every non-move decision of DUET ends stage 1 (its kind is recorded in the hand-off's detail).
+
+The checkpoint is ``navigator_checkpoint`` when given, else the one the train command
+selected under the cache root (``find_selected``); a missing one is an error naming the
+train command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Protocol
+
+from agents.roam.config import ROAMConfig
+from harness.agent_api import Agent, AgentContext, EpisodeSpec
+from harness.config import cache_root
+from harness.env import ActionKind, Observation
+from harness.errors import HarnessError
+
+#: Where ``harness train roam-navigator`` writes, below the cache root:
+#: ``<cache root>/checkpoints/roam-navigator/<train config>-<hash>/selected.pt``.
+CHECKPOINT_SUBDIR = Path("checkpoints") / "roam-navigator"
+TRAIN_COMMAND = "harness train roam-navigator"
+
+
+@dataclass(frozen=True)
+class NavigatorStep:
+    """One stage-1 decision: ``move`` to ``viewpoint``, or ``stop``; ``detail`` says why (for
+    the step log)."""
+
+    kind: Literal["move", "stop"]
+    viewpoint: str | None = None
+    detail: str = ""
+
+
+class RoomNavigator(Protocol):
+    def reset(self, spec: EpisodeSpec) -> None: ...
+
+    def act(self, observation: Observation) -> NavigatorStep: ...
+
+
+def checkpoints_root(cache_dir: Path | str | None = None) -> Path:
+    """``<cache root>/checkpoints/roam-navigator``."""
+    return cache_root(cache_dir) / CHECKPOINT_SUBDIR
+
+
+def find_selected(train_config: str, cache_dir: Path | str | None = None) -> Path:
+    """The ``selected.pt`` that ``harness train roam-navigator --config NAME`` left under the
+    cache root (the newest when several trainings of that config exist); a clear error naming
+    the train command when there is none."""
+    root = checkpoints_root(cache_dir)
+    found = sorted(root.glob(f"{train_config}-*/selected.pt"),
+                   key=lambda p: (p.stat().st_mtime_ns, str(p)))
+    if not found:
+        raise HarnessError(
+            f"ROAM's room navigator has no checkpoint: none for train config {train_config!r} "
+            f"under {root}. Train it with `{TRAIN_COMMAND} --config {train_config}` (same "
+            "--cache-dir / HARNESS_CACHE_DIR), pass --set navigator_checkpoint=FILE, or run "
+            "the single-stage ablation (--config agents/roam/configs/ablation-single.toml)")
+    return found[-1]
+
+
+class DuetRoomNavigator:
+    """The DUET agent (``agents.duet.agent.DuetAgent``) on a reach-path checkpoint, as a
+    ``RoomNavigator``. Its own step-log lines (the checkpoint it runs, each decision's stop and
+    NOT-FOUND probabilities, its observation summary) go into ROAM's steps.
+
+    A checkpoint whose provenance says it was trained on other targets than ``reach`` is
+    refused: that is the DUET baseline, not ROAM's navigator. One without training provenance
+    (imported from VLN-DUET) is accepted and said so in the log.
+    """
+
+    def __init__(self, context: AgentContext, checkpoint: Path) -> None:
+        from agents.duet.agent import DuetAgent
+        from agents.duet.checkpoint import load_checkpoint
+        from agents.duet.config import DuetConfig
+
+        loaded = load_checkpoint(checkpoint)
+        prov = loaded.provenance
+        train = prov.get("train_config")
+        targets = prov.get("targets", train.get("targets") if isinstance(train, dict) else None)
+        if targets is not None and targets != "reach":
+            raise HarnessError(
+                f"{checkpoint}: a DUET checkpoint trained on {targets!r} targets; ROAM's room "
+                f"navigator is DUET trained on reach paths only (`{TRAIN_COMMAND}`)")
+        self.targets = targets
+        self.checkpoint = loaded
+        duet_cfg = DuetConfig(checkpoint=str(checkpoint))
+        self.agent: Agent = DuetAgent(dataclasses.replace(context, config=duet_cfg, models={}),
+                                      checkpoint=loaded)
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.agent.reset(spec)
+
+    def act(self, observation: Observation) -> NavigatorStep:
+        action = self.agent.act(observation)
+        if action.kind is ActionKind.MOVE:
+            assert action.viewpoint is not None
+            return NavigatorStep("move", action.viewpoint)
+        what = {ActionKind.FOUND: "STOP", ActionKind.NOT_FOUND: "NOT-FOUND",
+                ActionKind.GIVE_UP: "no decision"}[action.kind]
+        return NavigatorStep("stop", detail=f"DUET's decision: {what}")
+
+
+def load_navigator(context: AgentContext) -> RoomNavigator:
+    """ROAM's stage-1 navigator for a run: DUET on ``navigator_checkpoint``, else on the
+    checkpoint ``harness train roam-navigator`` selected under the cache root."""
+    cfg: ROAMConfig = context.config
+    if cfg.navigator_checkpoint:
+        path = Path(cfg.navigator_checkpoint).expanduser()
+        if not path.is_file():
+            raise HarnessError(f"navigator_checkpoint {path}: no such file (train one with "
+                               f"`{TRAIN_COMMAND}`)")
+    else:
+        path = find_selected(cfg.navigator_train_config)
+    return DuetRoomNavigator(context, path)
