@@ -118,6 +118,7 @@ class TrainConfig:
     epochs, batch_size, lr, weight_decay, grad_clip: the optimiser (AdamW, DUET's adamW).
     max_action_len: decisions per episode (DUET: 15). max_instr_len: instruction tokens.
     seed: every random draw. threads: torch CPU threads (fixed for determinism).
+    limit: train on the split's first N episodes (0 = all).
     val_split: the split models are selected on; val_limit: its first N episodes (0 = all).
     select: the metric (``harness.metrics`` field name) the selected checkpoint maximises.
     max_steps: the replay step budget used for validation (moves).
@@ -139,7 +140,8 @@ class TrainConfig:
     max_action_len: int = 15
     max_instr_len: int = 200
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
+    limit: int = 0
     val_split: str = "val_seen"
     val_limit: int = 0
     select: str = "rd_success"
@@ -161,7 +163,7 @@ TRAIN_CONFIGS: dict[str, TrainConfig] = {
     "small": TrainConfig(),
     # DUET's REVERIE fine-tuning: DAgger with ml_weight 0.2, lr 1e-5, batch 8.
     "reverie-base": TrainConfig(model="reverie-base", train_alg="dagger", lr=1e-5,
-                                epochs=50, threads=2),
+                                epochs=50),
 }
 
 

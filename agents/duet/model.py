@@ -402,10 +402,6 @@ class DuetModel(nn.Module):
             m.weight.data.fill_(1.0)
             m.bias.data.zero_()
 
-    @property
-    def not_found_index(self) -> bool:
-        return self.not_found_head is not None
-
     # ---- the three passes ------------------------------------------------------------------
     def forward_text(self, txt_ids: Tensor, txt_masks: Tensor) -> Tensor:
         return self.lang_encoder(self.embeddings(txt_ids), txt_masks)

@@ -1,0 +1,207 @@
+"""The DUET (+NOT-FOUND) agent: replays a trained checkpoint on the harness's graph env.
+
+Per episode it encodes the instruction once, then at each decision runs the panorama and
+navigation passes on the current viewpoint (all its view and object tokens in one batch) and
+updates its topological map from the observation (``agents.duet.policy``). The decision is
+DUET's global one plus NOT-FOUND:
+
+* a map node: walk the shortest path over known edges to it, one move per step (the moves in
+  between are steps of the same decision, logged as such);
+* STOP: FOUND, grounded by the object head (the ``obj_id`` of the chosen object token); with
+  ``return_to_best`` the agent first walks back to the visited node whose stop probability was
+  highest, as DUET's rollout does, when the step budget allows;
+* NOT-FOUND: when that class is the argmax.
+
+DUET ends after ``max_action_len`` decisions or when no ghost node is left; there, without a
+STOP or NOT-FOUND argmax, it decides by the larger of the two probabilities. Moves that do not
+fit the env's step budget end the episode the same way. The agent sees only the seam's context
+(episode spec, observations, navigation-graph positions); the checkpoint is found under the
+cache root unless ``--set checkpoint=PATH`` names one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from agents.duet.checkpoint import LoadedCheckpoint, find_selected, load_checkpoint
+from agents.duet.config import DuetConfig
+from agents.duet.features import encode_instruction
+from agents.duet.model import DuetModel
+from agents.duet.policy import (
+    Decision,
+    EpisodeState,
+    Navigator,
+    NodeScore,
+    StepResult,
+    TopoMap,
+    argmax_index,
+    read_decision,
+)
+from harness.agent_api import AgentContext, EpisodeSpec, NavGraphView, agent
+from harness.env import Action, Observation
+from harness.errors import HarnessError
+
+
+@dataclass
+class _Episode:
+    state: EpisodeState
+    graph: NavGraphView
+    txt: torch.Tensor
+    txt_mask: torch.Tensor
+    pending: list[str] = field(default_factory=list)
+    final: Action | None = None  # the decision to give once ``pending`` is walked
+
+
+class DuetAgent:
+    """See the module docstring. ``model`` may be given directly (training's validation)."""
+
+    def __init__(self, context: AgentContext, model: DuetModel | None = None,
+                 checkpoint: LoadedCheckpoint | None = None) -> None:
+        cfg: DuetConfig = context.config
+        self.context = context
+        self.cfg = cfg
+        torch.set_num_threads(max(1, cfg.threads))
+        self.checkpoint = checkpoint
+        if model is None:
+            if checkpoint is None:
+                path = (Path(cfg.checkpoint) if cfg.checkpoint
+                        else find_selected(cfg.train_config))
+                checkpoint = load_checkpoint(path)
+                self.checkpoint = checkpoint
+            model = checkpoint.model
+        self.model = model
+        mc = model.config
+        if cfg.feature_dim and cfg.feature_dim != mc.image_feat_size:
+            raise HarnessError(f"duet: feature_dim={cfg.feature_dim} but the checkpoint's model "
+                               f"reads {mc.image_feat_size}-d view features")
+        self.nav = Navigator(model, max_objects=cfg.max_objects, backend=cfg.features or None)
+        self.ep: _Episode | None = None
+
+    def describe(self) -> str:
+        if self.checkpoint is None:
+            return "duet model in memory"
+        prov = self.checkpoint.provenance
+        what = prov.get("train_config", {}).get("model") or prov.get("model", "?")
+        return (f"duet checkpoint {self.checkpoint.path} sha256 {self.checkpoint.sha256[:12]} "
+                f"(model {what}, epoch {prov.get('epoch', prov.get('duet_epoch', '?'))})")
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.model.eval()
+        graph = self.context.graph(spec.scan)
+        state = EpisodeState(instr_id=spec.instr_id,
+                             txt_ids=encode_instruction(spec.instruction),
+                             tmap=TopoMap(spec.start), obs=None)  # type: ignore[arg-type]
+        with torch.no_grad():
+            txt, mask = self.nav.encode_text([state])
+        self.ep = _Episode(state=state, graph=graph, txt=txt, txt_mask=mask)
+        self.context.log.event("ok", self.describe())
+
+    def _positions(self, obs: Observation, graph: NavGraphView) -> dict[str, Any]:
+        vps = [obs.viewpoint, *(c.viewpoint for c in obs.candidates)]
+        return {v: graph.position(v) for v in vps}
+
+    def act(self, obs: Observation) -> Action:
+        ep = self.ep
+        if ep is None:
+            raise HarnessError("duet: act() before reset()")
+        log = self.context.log
+        if ep.pending:
+            nxt = ep.pending.pop(0)
+            log.observation(f"at {obs.viewpoint}: walking the known path, {len(ep.pending)} "
+                            "more move(s) after this one")
+            log.parsed(f'move "{nxt}" (walking)')
+            log.event("ok", "walk step")
+            return Action.move(nxt)
+        if ep.final is not None:
+            final, ep.final = ep.final, None
+            log.observation(f"at {obs.viewpoint}: back at the best stop node")
+            log.parsed(_action_text(final))
+            log.event("ok", "decision after walking back")
+            return final
+
+        st = ep.state
+        st.obs = obs
+        with torch.no_grad():
+            res = self.nav.step([st], ep.txt, ep.txt_mask, [self._positions(obs, ep.graph)])
+        best = argmax_index(res, 0)
+        dec = read_decision(res, 0, best)
+        st.tmap.scores[obs.viewpoint] = NodeScore(stop=dec.stop_prob,
+                                                  not_found=dec.not_found_prob,
+                                                  obj_id=dec.obj_id)
+        st.t += 1
+        log.observation(_summary(obs, res, dec))
+        action = self._decide(dec, obs, st)
+        text = _action_text(action)
+        if ep.pending:
+            goal = ep.pending[-1]
+            text += f' (toward "{goal}", {len(ep.pending) + 1} moves)'
+        log.parsed(text)
+        log.event("ok", f"decision {st.t}: {dec.kind} p_stop={dec.stop_prob:.3f} "
+                        f"p_nf={dec.not_found_prob:.3f}")
+        return action
+
+    def _decide(self, dec: Decision, obs: Observation, st: EpisodeState) -> Action:
+        ep = self.ep
+        assert ep is not None
+        forced = st.t >= self.cfg.max_action_len or not st.tmap.ghosts()
+        if dec.kind == "move" and dec.target is not None and not forced:
+            path = st.tmap.path(obs.viewpoint, dec.target)
+            if path and len(path) <= obs.steps_left:
+                ep.pending = path[1:]
+                return Action.move(path[0])
+        if dec.kind == "not_found" or (dec.kind == "move" and dec.not_found_prob > dec.stop_prob):
+            return Action.not_found()
+        return self._found(obs, st)
+
+    def _found(self, obs: Observation, st: EpisodeState) -> Action:
+        ep = self.ep
+        assert ep is not None
+        here = obs.viewpoint
+        node, score = max(st.tmap.scores.items(), key=lambda kv: (kv[1].stop, kv[0] == here))
+        if self.cfg.return_to_best and node != here:
+            path = st.tmap.path(here, node)
+            if path and len(path) <= obs.steps_left:
+                ep.pending = path[1:]
+                ep.final = Action.found(score.obj_id)
+                return Action.move(path[0])
+        return Action.found(st.tmap.scores[here].obj_id)
+
+
+def _action_text(a: Action) -> str:
+    if a.viewpoint is not None:
+        return f'move "{a.viewpoint}"'
+    if a.kind.value == "found":
+        return f'found "{a.obj_id}"' if a.obj_id else "found (no object)"
+    return str(a.kind.value)
+
+
+def _summary(obs: Observation, res: StepResult, dec: Decision) -> str:
+    """One line per decision: where, what the model saw, what it scored highest."""
+    toks = res.tokens[0]
+    probs = res.probs()[0]
+    vpids = res.gmap_vpids[0]
+    ranked = sorted(((float(probs[j]), vp) for j, vp in enumerate(vpids) if j > 0
+                     and vp is not None), reverse=True)[:3]
+    tops = ", ".join(f"{vp} {p:.3f}" for p, vp in ranked)
+    pairs = list(zip(toks.obj_labels, toks.obj_ids, strict=True))[:8]
+    objs = ", ".join(f"{lab}#{oid}" for lab, oid in pairs)
+    n_ghost = sum(1 for v in vpids[1:] if v is not None and v not in res_visited(res))
+    return (f"at {obs.viewpoint} (step {obs.step}, {obs.steps_left} moves left): "
+            f"{len(obs.candidates)} candidates, {toks.n_views} view tokens, {toks.n_objs} "
+            f"objects [{objs}]; map {len(vpids) - 1 - n_ghost} visited + {n_ghost} ghost "
+            f"nodes; p(STOP)={dec.stop_prob:.3f} p(NOT-FOUND)={dec.not_found_prob:.3f}; "
+            f"best nodes: {tops or 'none'}; grounding: {dec.obj_id or 'none'}")
+
+
+def res_visited(res: StepResult) -> set[str]:
+    vis = res.inputs.gmap_visited_masks[0]
+    return {vp for j, vp in enumerate(res.gmap_vpids[0]) if vp is not None and bool(vis[j])}
+
+
+@agent("duet", config=DuetConfig, perception=True)
+def make_duet(context: AgentContext) -> DuetAgent:
+    return DuetAgent(context)
