@@ -1,0 +1,169 @@
+"""The DUET agent replaying a tiny trained checkpoint on the small fixture world: no ERROR
+outcomes, a step log per decision, walking to far map nodes one move per step, NOT-FOUND as the
+argmax, the default checkpoint found under the cache root (or a clear error naming the train
+command), setup errors that stop the run, and labels that change nothing it does."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from agents.duet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from agents.duet.config import train_config
+from agents.duet.train import train
+from harness.errors import HarnessError
+from harness.records import read_manifest, read_records
+from harness.replay import ReplayConfig, replay
+from harness.trace import steps_from_json
+from harness.world import World
+
+SPLIT = "val_unseen"
+
+
+@pytest.fixture(autouse=True)
+def fixed_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("harness.replay.code_version", lambda: "c" * 16)
+
+
+@pytest.fixture(scope="module")
+def ckpt(small_world: Path, small_perception: Path,
+         tmp_path_factory: pytest.TempPathFactory) -> Path:
+    cfg = train_config("small", epochs=1, limit=8, batch_size=4, val_split=SPLIT, val_limit=2,
+                       threads=1)
+    out = tmp_path_factory.mktemp("duet-agent")
+    return train(cfg, World(small_world, "fixture"), SPLIT, cache_dir=small_perception,
+                 out_dir=out, progress=False).selected
+
+
+def _replay(root: Path, cache: Path, runs: Path, agent_cfg: dict[str, object],
+            limit: int = 8) -> Path:
+    cfg = ReplayConfig(split=SPLIT, source="fixture", root=str(root), limit=limit,
+                       perception="sim")
+    return replay(World(root, "fixture"), cfg, "duet", agent_cfg, runs, progress=False,
+                  cache_dir=str(cache))
+
+
+def test_replay_has_no_errors_and_logs_each_step(ckpt: Path, small_world: Path,
+                                                 small_perception: Path, tmp_path: Path) -> None:
+    run = _replay(small_world, small_perception, tmp_path, {"checkpoint": str(ckpt)})
+    records = read_records(run)
+    assert len(records) == 8
+    assert {r.outcome for r in records} <= {"FOUND", "NOT_FOUND", "BUDGET"}
+    assert "ERROR" not in read_manifest(run).outcomes
+    for r in records:
+        steps = steps_from_json(r.trace)
+        assert steps and all(s.kind == "ok" for s in steps)
+        assert steps[0].events[0].detail.startswith("duet checkpoint ")
+        decisions = [s for s in steps if s.observation.startswith(f"at {s.viewpoint} (step")]
+        assert decisions and "p(NOT-FOUND)=" in decisions[0].observation
+        assert all(s.parsed for s in steps)
+        if r.outcome == "FOUND":
+            assert steps[-1].action.startswith("found")
+    # the same inputs give the same run
+    again = _replay(small_world, small_perception, tmp_path / "b", {"checkpoint": str(ckpt)})
+    assert (run / "episodes.parquet").read_bytes() == (again / "episodes.parquet").read_bytes()
+
+
+def test_default_checkpoint_is_found_under_the_cache_root(ckpt: Path, small_world: Path,
+                                                          small_perception: Path,
+                                                          tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    root = tmp_path / "cache"
+    dest = root / "checkpoints" / "duet" / "small-0123456789" / "selected.pt"
+    dest.parent.mkdir(parents=True)
+    shutil.copy(ckpt, dest)
+    monkeypatch.setenv("HARNESS_CACHE_DIR", str(root))
+    run = _replay(small_world, small_perception, tmp_path / "runs", {}, limit=2)
+    steps = steps_from_json(read_records(run)[0].trace)
+    assert str(dest) in steps[0].events[0].detail
+
+
+def test_missing_checkpoint_names_the_train_command(small_world: Path, small_perception: Path,
+                                                    tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HARNESS_CACHE_DIR", str(tmp_path / "empty"))
+    with pytest.raises(CheckpointError, match=r"harness train duet --config small --split "
+                                              r"train"):
+        _replay(small_world, small_perception, tmp_path / "runs", {}, limit=1)
+    with pytest.raises(CheckpointError, match="no such checkpoint file"):
+        _replay(small_world, small_perception, tmp_path / "runs",
+                {"checkpoint": str(tmp_path / "nope.pt")}, limit=1)
+
+
+def test_feature_setup_errors_stop_the_run(ckpt: Path, small_world: Path,
+                                           small_perception: Path, tmp_path: Path) -> None:
+    with pytest.raises(HarnessError, match="feature_dim=768"):
+        _replay(small_world, small_perception, tmp_path, {"checkpoint": str(ckpt),
+                                                          "feature_dim": 768}, limit=1)
+    with pytest.raises(HarnessError, match="backend 'sim', the model was trained on 'hf'"):
+        _replay(small_world, small_perception, tmp_path, {"checkpoint": str(ckpt),
+                                                          "features": "hf"}, limit=1)
+
+
+def test_not_found_argmax_ends_the_episode(ckpt: Path, small_world: Path,
+                                           small_perception: Path, tmp_path: Path) -> None:
+    import torch
+
+    ck = load_checkpoint(ckpt)
+    head = ck.model.not_found_head
+    assert head is not None
+    with torch.no_grad():
+        head.net[3].bias.fill_(1e4)
+    biased = save_checkpoint(tmp_path / "nf.pt", ck.model, ck.provenance)
+    run = _replay(small_world, small_perception, tmp_path / "runs",
+                  {"checkpoint": str(biased)}, limit=3)
+    for r in read_records(run):
+        assert r.outcome == "NOT_FOUND" and r.steps == 0
+        assert steps_from_json(r.trace)[0].parsed == "not_found"
+
+
+def test_a_far_map_node_is_walked_one_move_per_step(ckpt: Path, small_world: Path,
+                                                    small_perception: Path,
+                                                    tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Script the decision: always the ghost node farthest along the known graph."""
+    import agents.duet.agent as duet_agent
+
+    def farthest(res, i):  # type: ignore[no-untyped-def]
+        vis = res.inputs.gmap_visited_masks[i]
+        ghosts = [j for j, vp in enumerate(res.gmap_vpids[i]) if j and vp and not bool(vis[j])]
+        if not ghosts:
+            return 0
+        d = res.inputs.gmap_pos_fts[i, :, -1]  # known-path moves / 10
+        return max(ghosts, key=lambda j: (float(d[j]), -j))
+
+    monkeypatch.setattr(duet_agent, "argmax_index", farthest)
+    run = _replay(small_world, small_perception, tmp_path, {"checkpoint": str(ckpt),
+                                                            "max_action_len": 6}, limit=4)
+    walked = 0
+    for r in read_records(run):
+        assert r.outcome != "ERROR", r.error
+        steps = steps_from_json(r.trace)
+        walked += sum(1 for s in steps if s.parsed.endswith("(walking)"))
+        decisions = [s for s in steps if "moves)" in s.parsed]
+        for s in decisions:
+            assert s.action.startswith("move ")
+    assert walked > 0
+
+
+def test_flipping_labels_changes_nothing_duet_does(ckpt: Path, small_world: Path,
+                                                   small_perception: Path,
+                                                   tmp_path: Path) -> None:
+    flipped = tmp_path / "flipped"
+    shutil.copytree(small_world, flipped)
+    for p in (flipped / "vlnnf").glob("VLNNF_*.json"):
+        eps = json.loads(p.read_text())
+        for e in eps:
+            e["label"] = "NOT_FOUND" if e["label"] == "FOUND" else "FOUND"
+        p.write_text(json.dumps(eps))
+    walks = []
+    for root in (small_world, flipped):
+        run = _replay(root, small_perception, tmp_path / "runs", {"checkpoint": str(ckpt)},
+                      limit=6)
+        walks.append([(r.instr_id, r.trajectory, r.decision, r.pred_obj_id)
+                      for r in read_records(run)])
+    assert walks[0] == walks[1]
