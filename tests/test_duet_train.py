@@ -105,7 +105,8 @@ def test_a_last_checkpoint_of_another_training_is_refused(run_a, world: World,  
 
 def test_dagger_and_reach_targets_train(world: World, small_perception: Path,
                                         tmp_path: Path) -> None:
-    r = train(tiny(epochs=1, train_alg="dagger", limit=4, val_limit=2, select="reached"),
+    r = train(tiny(epochs=1, train_alg="dagger", limit=4, val_limit=2, select="reached",
+                   targets="reach"),
               world, SPLIT, targets="reach", cache_dir=small_perception, out_dir=tmp_path,
               progress=False)
     assert r.history[0]["loss"] > 0
@@ -117,3 +118,21 @@ def test_unknown_select_metric_is_an_error(world: World, small_perception: Path)
 
     with pytest.raises(HarnessError, match="is not a metric"):
         train(tiny(select="nope"), world, SPLIT, cache_dir=small_perception, progress=False)
+
+
+def test_train_command(small_world: Path, small_perception: Path, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from harness.cli import main
+
+    args = ["train", "duet", "--root", str(small_world), "--cache-dir", str(small_perception),
+            "--split", SPLIT, "--val-split", SPLIT, "--epochs", "1", "--select", "reached",
+            "--set", "limit=4", "--set", "val_limit=2", "--set", "batch_size=4",
+            "--out", str(tmp_path / "run")]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    assert f"selected: {tmp_path / 'run' / 'selected.pt'} (epoch 1, reached" in r.output
+    again = CliRunner().invoke(main, args)  # finished: nothing left to train, same result
+    assert again.exit_code == 0 and "resumed after epoch 1" in again.output
+    bad = CliRunner().invoke(main, [*args, "--set", "nope=1"])
+    assert bad.exit_code != 0 and "unknown train setting(s) nope" in bad.output

@@ -56,6 +56,9 @@ def atomic_save(obj: Any, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make a shared cache unreadable
     try:
         torch.save(obj, tmp)
         os.replace(tmp, path)
@@ -216,12 +219,14 @@ def import_duet(src: str | Path, out: str | Path, model: str = "reverie-base",
     except CheckpointError as e:
         raise CheckpointError(f"{src}: {e}") from None
     cfg = model_config(model)
-    torch.manual_seed(seed)  # the new NOT-FOUND head's initial weights
-    net = DuetModel(cfg)
-    report = map_duet_keys(theirs, net.state_dict(), epoch)
+    with torch.device("meta"):  # shapes only: a mismatch is reported without building weights
+        probe = DuetModel(cfg)
+    report = map_duet_keys(theirs, probe.state_dict(), epoch)
     if not report.ok:
         raise CheckpointError(f"{src} does not fit DUET config {model!r}: {report.summary()}\n"
                               f"  {report.errors()}")
+    torch.manual_seed(seed)  # the new NOT-FOUND head's initial weights
+    net = DuetModel(cfg)
     net.load_state_dict(theirs, strict=False)
     provenance = {"imported_from": str(Path(src).resolve()), "sha256": file_sha256(src),
                   "duet_epoch": epoch, "model": model, "new_parameters": list(report.new),

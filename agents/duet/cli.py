@@ -43,8 +43,8 @@ def _sets(pairs: tuple[str, ...]) -> dict[str, Any]:
               help="Metric the selected checkpoint maximises (harness.metrics names: "
                    "rd_success, reached (Reach SR), reach_spl, rev_spl, ...; default "
                    "rd_success).")
-@click.option("--targets", type=click.Choice(["full", "reach"]), default="full",
-              show_default=True, help="full: reference reach + exploration with the "
+@click.option("--targets", type=click.Choice(["full", "reach"]), default=None,
+              help="(default full) ""full: reference reach + exploration with the "
                                       "FOUND/NOT-FOUND label; reach: reach prefix with STOP.")
 @click.option("--epochs", type=int, default=None)
 @click.option("--seed", type=int, default=None)
@@ -57,7 +57,7 @@ def _sets(pairs: tuple[str, ...]) -> dict[str, Any]:
               help="Run folder (default <cache root>/checkpoints/duet/<model>-<hash>).")
 def train_command(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
                   config_name: str, split: str, val_split: str | None,
-                  select_metric: str | None, targets: str, epochs: int | None,
+                  select_metric: str | None, targets: str | None, epochs: int | None,
                   seed: int | None, sets: tuple[str, ...], init_ckpt: str | None,
                   out_dir: str | None) -> None:
     """Train DUET (+NOT-FOUND) by imitation of the reference paths (DAgger per config),
@@ -67,12 +67,12 @@ def train_command(source: str, root: str | None, dataset: str | None, cache_dir:
 
     over = _sets(sets)
     for k, v in (("val_split", val_split), ("select", select_metric), ("epochs", epochs),
-                 ("seed", seed)):
+                 ("seed", seed), ("targets", targets)):
         if v is not None:
             over[k] = v
     cfg = train_config(config_name, **over)
     w = open_world(source, root, dataset, cache_dir)
-    result = train(cfg, w, split, targets=targets, cache_dir=cache_dir, out_dir=out_dir,
+    result = train(cfg, w, split, cache_dir=cache_dir, out_dir=out_dir,
                    progress=sys.stderr.isatty(), init=init_ckpt)
     if result.resumed_from:
         click.echo(f"resumed after epoch {result.resumed_from}")

@@ -315,13 +315,14 @@ def _better(new: float, old: float | None) -> bool:
 
 
 def train(cfg: TrainConfig, world: World, split: str = "train", *,
-          targets: str | TargetFn = "full", cache_dir: str | Path | None = None,
+          targets: str | TargetFn | None = None, cache_dir: str | Path | None = None,
           observer: Observer | None = None, out_dir: str | Path | None = None,
           progress: bool = True, stop_after: int | None = None,
           init: str | Path | None = None) -> TrainResult:
     """Train (or resume) DUET; returns where ``selected.pt`` and ``last.pt`` are.
 
-    targets: ``"full"``, ``"reach"`` or a ``TargetFn``. observer: the perception lookup
+    targets: None (``cfg.targets``), ``"full"``, ``"reach"`` (must then agree with
+    ``cfg.targets``) or a ``TargetFn`` (recorded by its name). observer: the perception lookup
     (default: the cache's ``cfg.backend``). out_dir: the run folder (default
     ``<cache root>/checkpoints/duet/<model>-<hash>``). stop_after: stop after that many epochs
     of this call (a kill, for tests). init: start from this checkpoint's weights.
@@ -329,10 +330,19 @@ def train(cfg: TrainConfig, world: World, split: str = "train", *,
     if cfg.select not in RATE_FIELDS:
         raise HarnessError(f"--select {cfg.select!r} is not a metric (one of "
                            f"{', '.join(sorted(RATE_FIELDS))})")
-    target_fn = TARGETS[targets] if isinstance(targets, str) else targets
-    target_name = targets if isinstance(targets, str) else getattr(targets, "__name__", "custom")
-    if isinstance(targets, str) and targets not in TARGETS:
-        raise HarnessError(f"unknown targets {targets!r} (full, reach)")
+    target_name: str
+    if targets is None:
+        targets = cfg.targets
+    if isinstance(targets, str):
+        if targets not in TARGETS:
+            raise HarnessError(f"unknown targets {targets!r} (full, reach)")
+        if targets != cfg.targets:
+            raise HarnessError(f"targets={targets!r} but the train config says "
+                               f"targets={cfg.targets!r}; set one")
+        target_fn, target_name = TARGETS[targets], targets
+    else:
+        target_fn = targets
+        target_name = str(getattr(targets, "__name__", "custom"))
     torch.use_deterministic_algorithms(True)
     torch.set_num_threads(cfg.threads)
     if observer is None:
