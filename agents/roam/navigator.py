@@ -67,9 +67,11 @@ def find_selected(train_config: str, cache_dir: Path | str | None = None) -> Pat
     if not found:
         raise HarnessError(
             f"ROAM's room navigator has no checkpoint: none for train config {train_config!r} "
-            f"under {root}. Train it with `{TRAIN_COMMAND} --config {train_config}` (same "
-            "--cache-dir / HARNESS_CACHE_DIR), pass --set navigator_checkpoint=FILE, or run "
-            "the single-stage ablation (--config agents/roam/configs/ablation-single.toml)")
+            f"under {root}. Train it with `{TRAIN_COMMAND} --config {train_config}`; the agent "
+            "looks under $HARNESS_CACHE_DIR (or the default cache root: replay's --cache-dir "
+            "does not reach agents, so set HARNESS_CACHE_DIR to the training's cache root), or "
+            "pass --set navigator_checkpoint=FILE, or run the single-stage ablation (--config "
+            "agents/roam/configs/ablation-single.toml)")
     return found[-1]
 
 
