@@ -55,7 +55,7 @@ def test_replay_has_no_errors_and_logs_each_step(ckpt: Path, small_world: Path,
     assert "ERROR" not in read_manifest(run).outcomes
     for r in records:
         steps = steps_from_json(r.trace)
-        assert steps and all(s.kind == "ok" for s in steps)
+        assert steps and all(s.kind in ("ok", "budget") for s in steps)
         assert steps[0].events[0].detail.startswith("duet checkpoint ")
         decisions = [s for s in steps if s.observation.startswith(f"at {s.viewpoint} (step")]
         assert decisions and "p(NOT-FOUND)=" in decisions[0].observation

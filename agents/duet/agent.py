@@ -184,12 +184,13 @@ def _summary(obs: Observation, res: StepResult, dec: Decision) -> str:
     toks = res.tokens[0]
     probs = res.probs()[0]
     vpids = res.gmap_vpids[0]
+    visited = res_visited(res)
     ranked = sorted(((float(probs[j]), vp) for j, vp in enumerate(vpids) if j > 0
-                     and vp is not None), reverse=True)[:3]
+                     and vp is not None and vp not in visited), reverse=True)[:3]
     tops = ", ".join(f"{vp} {p:.3f}" for p, vp in ranked)
     pairs = list(zip(toks.obj_labels, toks.obj_ids, strict=True))[:8]
     objs = ", ".join(f"{lab}#{oid}" for lab, oid in pairs)
-    n_ghost = sum(1 for v in vpids[1:] if v is not None and v not in res_visited(res))
+    n_ghost = sum(1 for v in vpids[1:] if v is not None and v not in visited)
     return (f"at {obs.viewpoint} (step {obs.step}, {obs.steps_left} moves left): "
             f"{len(obs.candidates)} candidates, {toks.n_views} view tokens, {toks.n_objs} "
             f"objects [{objs}]; map {len(vpids) - 1 - n_ghost} visited + {n_ghost} ghost "

@@ -208,7 +208,7 @@ def object_tokens(obs: Observation, *, obj_feat_size: int, angle_feat_size: int,
         for i, (w, h) in enumerate(np.asarray(cached.boxes[:n, 2:4], dtype=np.float64)):
             loc[i, k:] = _box_fts(float(w), float(h))
         ids = tuple(str(x) for x in cached.ids[:n])
-        return (np.asarray(cached.features[:n], np.float32), loc, ids, ("object",) * n)
+        return (np.array(cached.features[:n], dtype=np.float32), loc, ids, ("object",) * n)
     best: dict[str, tuple[float, int, str, tuple[float, float, float, float]]] = {}
     for d in p.detections or ():
         if d.obj_id is None:
