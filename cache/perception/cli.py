@@ -163,8 +163,8 @@ def _only(backend: str, owner: str, *opts: tuple[str, str | None]) -> None:
                    "feature files (--features, --obj-features).")
 @click.option("--kinds", multiple=True, envvar="HARNESS_PERCEPTION_KINDS",
               help="Kinds to fill (default: captions, detections, masks, free, features, "
-                   "images; with --obj-features also objects). objects (per-object features) "
-                   "is filled only when named here or by --obj-features.")
+                   "images). objects (per-object features) is filled only when named here, "
+                   "or with --obj-features.")
 @click.option("--labels", multiple=True, envvar="HARNESS_PERCEPTION_LABELS",
               help="Labels to add to the detection vocabulary (repeat or comma-list).")
 @click.option("--workers", type=int, default=1, show_default=True,
@@ -241,9 +241,9 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
     from cache.perception.types import ALL_KINDS, EVERY_KIND, OBJECTS
 
     w, h = _image_size(image_size)
-    default_kinds = ALL_KINDS + ((OBJECTS,) if backend == "duet-hdf5" and obj_features_file
-                                 else ())
-    kinds_t = _split_list(kinds) or default_kinds
+    kinds_t = _split_list(kinds) or ALL_KINDS
+    if backend == "duet-hdf5" and obj_features_file and OBJECTS not in kinds_t:
+        kinds_t = (*kinds_t, OBJECTS)
     bad = sorted(set(kinds_t) - set(EVERY_KIND))
     if bad:
         raise click.BadParameter(f"unknown kind(s) {bad}; kinds: {', '.join(EVERY_KIND)}",

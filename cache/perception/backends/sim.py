@@ -378,21 +378,21 @@ class SimBackend:
         vec = self._vec(sorted(set(inst.name)) + list(BACKGROUND.values()))
         dim_in = len(next(iter(vec.values())))
         proj = self._projection(dim_in, em.feature_dim)
-        out = np.zeros((N_VIEWS, em.feature_dim), dtype=np.float32)
+        emb = np.zeros((N_VIEWS, dim_in), dtype=np.float64)
         for v in range(N_VIEWS):
             idx = [i for i in np.flatnonzero(inst.view == v) if not inst.missed[i]]
             if idx:
                 w = np.sqrt(inst.area[idx])
                 e = sum(wi * vec[inst.name[i]].astype(np.float64) for wi, i in zip(w, idx,
                                                                                     strict=True))
-                e = e / float(w.sum())
+                emb[v] = e / float(w.sum())
             else:
-                e = vec[BACKGROUND[v // 12]].astype(np.float64)
-            f = _matvec(e, proj)
-            k = noise.mix(inst.vp_key, v, np.arange(em.feature_dim, dtype=np.uint64), 21)
-            f = f / max(_norm(f), 1e-12) + em.feature_noise * noise.normal(k)
-            out[v] = np.round(f / max(_norm(f), 1e-12), 4)
-        return out
+                emb[v] = vec[BACKGROUND[v // 12]].astype(np.float64)
+        f = _matmul(emb, proj)
+        k = noise.mix(inst.vp_key, np.arange(N_VIEWS, dtype=np.uint64)[:, None],
+                      np.arange(em.feature_dim, dtype=np.uint64)[None, :], 21)
+        f = f / np.maximum(_norms(f), 1e-12) + em.feature_noise * noise.normal(k)
+        return np.round(f / np.maximum(_norms(f), 1e-12), 4).astype(np.float32)
 
     def _objects(self, inst: _Instances) -> ObjectFeatures:
         em = self.errors
@@ -465,9 +465,22 @@ class SimBackend:
         return out
 
 
+def _matmul(e: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """e @ m for e (n, k), m (k, d), summed over k in a fixed order (numpy, never BLAS, whose
+    threads may reorder the sums): the same bits whatever the thread count."""
+    out = e[:, :1] * m[0]
+    for i in range(1, m.shape[0]):
+        out += e[:, i:i + 1] * m[i]
+    return out
+
+
 def _matvec(e: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """e @ m summed row by row in a fixed order (numpy, never BLAS: thread-count free)."""
-    return (e[:, None] * m).sum(axis=0)
+    return _matmul(e[None, :], m)[0]
+
+
+def _norms(f: np.ndarray) -> np.ndarray:
+    """Row norms (n, 1), in a fixed order."""
+    return np.sqrt((f * f).sum(axis=1, keepdims=True))
 
 
 def _norm(f: np.ndarray) -> float:
