@@ -136,3 +136,16 @@ def test_train_command(small_world: Path, small_perception: Path, tmp_path: Path
     assert again.exit_code == 0 and "resumed after epoch 1" in again.output
     bad = CliRunner().invoke(main, [*args, "--set", "nope=1"])
     assert bad.exit_code != 0 and "unknown train setting(s) nope" in bad.output
+
+
+def test_two_trainings_cannot_share_a_run_folder(world: World, small_perception: Path,
+                                                 tmp_path: Path) -> None:
+    import fcntl
+
+    from harness.errors import HarnessError
+
+    with open(tmp_path / ".lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        with pytest.raises(HarnessError, match="another training is running there"):
+            train(tiny(epochs=1), world, SPLIT, cache_dir=small_perception, out_dir=tmp_path,
+                  progress=False)

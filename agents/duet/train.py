@@ -28,7 +28,8 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -361,6 +362,28 @@ def train(cfg: TrainConfig, world: World, split: str = "train", *,
     key = run_key(cfg, split, target_name, world, {**features, "init": str(init or "")})
     run_dir = Path(out_dir) if out_dir else checkpoints_root(cache_dir) / f"{cfg.model}-{key}"
     run_dir.mkdir(parents=True, exist_ok=True)
+    with _locked(run_dir):
+        return _train(cfg, world, split, run_dir, key, data, val_eps, refs, observer, features,
+                      target_name, progress, stop_after, init, mcfg)
+
+
+@contextmanager
+def _locked(run_dir: Path) -> Iterator[None]:
+    """One training per run folder at a time (a second one would interleave its epochs)."""
+    import fcntl
+
+    with open(run_dir / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise HarnessError(f"{run_dir}: another training is running there") from None
+        yield
+
+
+def _train(cfg: TrainConfig, world: World, split: str, run_dir: Path, key: str,
+           data: list[tuple[Episode, Target]], val_eps: list[Episode], refs: References,
+           observer: Observer, features: dict[str, Any], target_name: str, progress: bool,
+           stop_after: int | None, init: str | Path | None, mcfg: Any) -> TrainResult:
     last_path, sel_path = run_dir / "last.pt", run_dir / "selected.pt"
 
     from harness.records import code_version
