@@ -79,7 +79,7 @@ def test_default_checkpoint_is_found_under_the_cache_root(ckpt: Path, small_worl
     monkeypatch.setenv("HARNESS_CACHE_DIR", str(root))
     run = _replay(small_world, small_perception, tmp_path / "runs", {}, limit=2)
     steps = steps_from_json(read_records(run)[0].trace)
-    assert str(dest) in steps[0].events[0].detail
+    assert "small-0123456789/selected.pt sha256 " in steps[0].events[0].detail
 
 
 def test_missing_checkpoint_names_the_train_command(small_world: Path, small_perception: Path,

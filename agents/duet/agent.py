@@ -86,7 +86,9 @@ class DuetAgent:
             return "duet model in memory"
         prov = self.checkpoint.provenance
         what = prov.get("train_config", {}).get("model") or prov.get("model", "?")
-        return (f"duet checkpoint {self.checkpoint.path} sha256 {self.checkpoint.sha256[:12]} "
+        # No absolute path: the same checkpoint elsewhere must give the same run bytes.
+        name = f"{self.checkpoint.path.parent.name}/{self.checkpoint.path.name}"
+        return (f"duet checkpoint {name} sha256 {self.checkpoint.sha256[:12]} "
                 f"(model {what}, epoch {prov.get('epoch', prov.get('duet_epoch', '?'))})")
 
     def reset(self, spec: EpisodeSpec) -> None:
