@@ -10,13 +10,16 @@
   ``[sin h, cos h, sin e, cos e]`` repeated to ``angle_feat_size``, followed by DUET's box
   features ``[1, 1, 1]`` for views. View features come from the perception cache
   (``obs.perception.features``, (36, D)); a missing kind or another dimension is a setup error.
-* Objects: the cache's detections with an annotated REVERIE box (``obj_id``) are the grounding
-  candidates, one token per object (its best-scoring detection), the top ``max_objects`` by
-  score. Location as DUET's ``obj_loc``: the direction of the box centre relative to the agent
-  (angle features) and ``[h/480, w/640, h*w/(480*640)]``. DUET's object features are ViT
-  features of the box crops; the cache holds none, so an object's feature is a fixed
-  embedding of its detected label (a unit vector drawn from a seed that is the label's sha256),
-  in ``obj_feat_size`` dimensions.
+* Objects: when the cache holds per-object features (``obs.perception.object_features``, the
+  ``objects`` kind: VLN-DUET's object file through the duet-hdf5 importer, or sim's), DUET's
+  own tokens: the file's first ``max_objects`` objects, their feature, the direction of the
+  object relative to the agent (angle features) and ``[h/480, w/640, h*w/(480*640)]``
+  (DUET's ``obj_loc``). Otherwise they are built from the detections: the detections with an
+  annotated REVERIE box (``obj_id``) are the grounding candidates, one token per object (its
+  best-scoring detection), the top ``max_objects`` by score, located by the box centre's
+  direction and the same box features; the feature is a fixed embedding of the detected label
+  (a unit vector drawn from a seed that is the label's sha256) in ``obj_feat_size``
+  dimensions, since there is no crop feature to use.
 """
 
 from __future__ import annotations
