@@ -167,3 +167,20 @@ def test_flipping_labels_changes_nothing_duet_does(ckpt: Path, small_world: Path
         walks.append([(r.instr_id, r.trajectory, r.decision, r.pred_obj_id)
                       for r in read_records(run)])
     assert walks[0] == walks[1]
+
+
+def test_tiny_checkpoint_is_found_by_default(small_world: Path, small_perception: Path,
+                                             tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    from agents.duet.train import tiny_checkpoint
+
+    cache = tmp_path / "cache"
+    shutil.copytree(small_perception, cache)
+    path = tiny_checkpoint(World(small_world, "fixture"), cache)
+    assert path == cache / "checkpoints" / "duet" / "small-tiny" / "selected.pt"
+    assert tiny_checkpoint(World(small_world, "fixture"), cache).read_bytes() == \
+        path.read_bytes()
+    monkeypatch.setenv("HARNESS_CACHE_DIR", str(cache))
+    run = _replay(small_world, cache, tmp_path / "runs", {}, limit=2)
+    assert "small-tiny/selected.pt" in steps_from_json(read_records(run)[0].trace)[0] \
+        .events[0].detail

@@ -477,3 +477,20 @@ def _train(cfg: TrainConfig, world: World, split: str, run_dir: Path, key: str,
                        history=tuple(history), resumed_from=resumed,
                        selected_epoch=best_epoch,
                        selected_metric=float("nan") if best is None else float(best))
+
+
+#: The fixed recipe of ``tiny_checkpoint``: seconds on the small fixture world's golden scans.
+TINY_RECIPE: dict[str, Any] = dict(epochs=2, limit=16, batch_size=4, val_split="val_unseen",
+                                   val_limit=8, threads=1)
+
+
+def tiny_checkpoint(world: World, cache_dir: str | Path, split: str = "val_unseen") -> Path:
+    """A small DUET checkpoint trained by a fixed recipe on ``split`` (for golden replays and
+    tests that need *a* trained model), left where the agent's default lookup finds it:
+    ``<cache_dir>/checkpoints/duet/small-tiny/selected.pt``. Training is deterministic, so
+    calling it again finds the finished run and returns the same file."""
+    from agents.duet.config import train_config
+
+    out = checkpoints_root(cache_dir) / "small-tiny"
+    return train(train_config("small", **TINY_RECIPE), world, split, cache_dir=cache_dir,
+                 out_dir=out, progress=False).selected
