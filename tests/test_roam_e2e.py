@@ -151,10 +151,14 @@ def test_each_ablation_and_profile_finishes_without_errors(
 def test_the_selected_navigator_is_found_under_the_cache_root(
         world: World, small_perception: Path, nav_cache: Path, tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
+    from agents.duet.checkpoint import file_sha256
+    from agents.roam.navigator import find_selected
+
     monkeypatch.setenv("HARNESS_CACHE_DIR", str(nav_cache))
     run = _replay(world, small_perception, tmp_path / "runs", "mock-llm-v1", {})
     first = steps_from_json(read_records(run)[0].trace)[0]
-    assert any(e.detail.startswith("duet checkpoint ") and "roam-navigator" in e.detail
+    sha = file_sha256(find_selected("small", nav_cache))[:12]
+    assert any(e.detail.startswith("duet checkpoint ") and f"sha256 {sha}" in e.detail
                for e in first.events)
     monkeypatch.setenv("HARNESS_CACHE_DIR", str(tmp_path / "empty"))
     with pytest.raises(HarnessError, match="harness train roam-navigator --config small"):
@@ -212,3 +216,22 @@ def test_flipping_every_label_changes_nothing(small_world: Path, small_perceptio
         walks.append([(r.instr_id, r.trajectory, r.decision, r.pred_obj_id, r.outcome)
                       for r in read_records(run)])
     assert walks[0] == walks[1]
+
+
+def test_tiny_navigator_is_deterministic_and_found_by_the_default_lookup(
+        world: World, small_perception: Path, tmp_path: Path) -> None:
+    from agents.duet.checkpoint import file_sha256, load_checkpoint
+    from agents.roam.navigator import find_selected, tiny_navigator
+
+    caches = []
+    for name in ("a", "b"):
+        cache = tmp_path / name
+        shutil.copytree(small_perception / "perception", cache / "perception")
+        caches.append(cache)
+    one, two = (tiny_navigator(world, c) for c in caches)
+    assert one == caches[0] / "checkpoints" / "roam-navigator" / "small-tiny" / "selected.pt"
+    assert find_selected("small", caches[0]) == one
+    a, b = load_checkpoint(one), load_checkpoint(two)
+    assert a.provenance["targets"] == "reach" and a.provenance["select"] == "reached"
+    assert all((a.model.state_dict()[k] == v).all() for k, v in b.model.state_dict().items())
+    assert tiny_navigator(world, caches[0]) == one and file_sha256(one) == a.sha256

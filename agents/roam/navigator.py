@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 from agents.roam.config import ROAMConfig
 from harness.agent_api import Agent, AgentContext, EpisodeSpec
@@ -129,3 +129,17 @@ def load_navigator(context: AgentContext) -> RoomNavigator:
     else:
         path = find_selected(cfg.navigator_train_config)
     return DuetRoomNavigator(context, path)
+
+
+def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen") -> Path:
+    """A small room navigator trained by DUET's fixed tiny recipe (``agents.duet.train.
+    TINY_RECIPE``) on reach paths, selected by Reach SR, for golden replays and tests that need
+    *a* trained navigator: ``<cache_dir>/checkpoints/roam-navigator/small-tiny/selected.pt``,
+    where the default lookup finds it with ``HARNESS_CACHE_DIR=<cache_dir>``. Training is
+    deterministic, so calling it again finds the finished run and returns the same file."""
+    from agents.duet.config import train_config
+    from agents.duet.train import TINY_RECIPE, train
+
+    cfg = train_config("small", **{**TINY_RECIPE, "targets": "reach", "select": "reached"})
+    return train(cfg, world, split, cache_dir=cache_dir,
+                 out_dir=checkpoints_root(cache_dir) / "small-tiny", progress=False).selected
