@@ -116,6 +116,8 @@ class AgentContext:
     models: role -> ``ModelHandle`` for each model role the agent declared (``llm``, ``vlm``).
     log: the step log: ``log.event(kind, detail)``, ``log.parsed(text)``,
         ``log.observation(text)`` write into the current step's record.
+    cache_dir: the run's cache root (``--cache-dir``), where an agent finds what it trained
+        (``<cache_dir>/checkpoints/...``); None for the default root.
     """
 
     graph: Callable[[str], NavGraphView]
@@ -124,6 +126,7 @@ class AgentContext:
     config: Any = field(default_factory=EmptyConfig)
     models: Mapping[str, ModelHandle] = field(default_factory=dict)
     log: TraceRef = field(default_factory=TraceRef)
+    cache_dir: str | None = None
 
     def model(self, role: str = "llm") -> ModelHandle:
         try:
@@ -157,6 +160,7 @@ class AgentEntry:
     privileged: bool = False
     images: Callable[[Any], bool] = lambda config: False
     perception: bool = False
+    artifacts: Callable[[Any, str | None], dict[str, str]] = lambda config, cache_dir: {}
 
 
 def _discover() -> dict[str, str]:
@@ -177,7 +181,9 @@ AGENTS: Registry[Any] = Registry("agent", lazy=_discover())
 
 def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = (),
           privileged: bool = False, images: bool | Callable[[Any], bool] = False,
-          perception: bool = False) -> Callable[[AgentFactory], AgentFactory]:
+          perception: bool = False,
+          artifacts: Callable[[Any, str | None], dict[str, str]] | None = None
+          ) -> Callable[[AgentFactory], AgentFactory]:
     """Register an agent factory: ``factory(context) -> Agent``.
 
     config: its frozen config dataclass (``context.config`` is an instance). models: the
@@ -186,7 +192,10 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
     ``PrivilegedContext`` (only the oracle). images: whether observations must carry the
     view images (the perception cache's ``images`` kind), or a function of the config that
     says so (e.g. only in an image mode). perception: whether it reads the perception cache
-    at all (a replay without ``--perception`` is then refused at once).
+    at all (a replay without ``--perception`` is then refused at once). artifacts:
+    ``(config, cache_dir) -> {name: content hash}`` of the files the agent loads (a trained
+    checkpoint), so that a retrained model is another run: they go into the run id and the
+    manifest.
     """
 
     def needs(cfg: Any, flag: bool | Callable[[Any], bool] = images) -> bool:
@@ -194,7 +203,8 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
 
     def deco(factory: AgentFactory) -> AgentFactory:
         AGENTS.register(name)(AgentEntry(name, factory, config, tuple(models), privileged,
-                                         needs, perception or bool(images)))
+                                         needs, perception or bool(images),
+                                         artifacts or (lambda cfg, cache: {})))
         return factory
 
     return deco

@@ -73,7 +73,8 @@ class RunManifest:
     data_version: content hash of the world folder; code_version: hash of the harness sources.
     episodes: number of records. outcomes: outcome -> count (ERROR included, so an agent
         failure is never silently scored as a plain miss).
-    models: role -> the model that answered it (backend, model, endpoint).
+    models: role -> the model that answered it (backend, model, endpoint), and under
+        ``artifacts`` the content hashes of the files the agent loaded (a trained checkpoint).
     """
 
     format_version: int

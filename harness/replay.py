@@ -228,7 +228,8 @@ class _Runtime:
             return views[scan_id]
 
         common: dict[str, Any] = dict(graph=graph, max_steps=cfg.max_steps, seed=cfg.seed,
-                                      config=agent_cfg, models=self.models, log=self.log)
+                                      config=agent_cfg, models=self.models, log=self.log,
+                                      cache_dir=spec.cache_dir)
         context: AgentContext
         if entry.privileged:
             by_id = {e.instr_id: e for e in self.world.episodes(cfg.split)}
@@ -308,10 +309,21 @@ def _read_partial(pdir: Path) -> dict[str, EpisodeRecord]:
     return out
 
 
+def artifacts_of(spec: RunSpec) -> dict[str, str]:
+    """Content hashes of the files the agent loads (its trained checkpoint, say)."""
+    entry = agent_entry(spec.agent)
+    cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
+    return dict(sorted(entry.artifacts(cfg, spec.cache_dir).items()))
+
+
 def run_id_of(spec: RunSpec, world: World) -> tuple[str, str, dict[str, Any]]:
-    """(run id, config hash, models) of a replay."""
-    models = {role: {"backend": m["backend"], "model": m["model"]}
-              for role, m in model_specs(spec).items()}
+    """(run id, config hash, models) of a replay; ``models`` includes the agent's artifacts
+    (``artifacts`` key) when it has any."""
+    models: dict[str, Any] = {role: {"backend": m["backend"], "model": m["model"]}
+                              for role, m in model_specs(spec).items()}
+    artifacts = artifacts_of(spec)
+    if artifacts:
+        models["artifacts"] = artifacts
     chash = config_hash(spec.agent, spec.agent_config, asdict(spec.config), world.version,
                         models)
     return f"{spec.agent}-{spec.config.split}-{chash[:10]}", chash, models
@@ -379,7 +391,9 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
                         keep(_record_from(d))
     bar.close()
     records = [done[e.instr_id] for e in episodes]
-    model_info = runtime.model_info if runtime else _describe_models(spec)
+    model_info = dict(runtime.model_info if runtime else _describe_models(spec))
+    if "artifacts" in models:
+        model_info["artifacts"] = models["artifacts"]
     outcomes: dict[str, int] = {}
     for r in records:
         outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1

@@ -93,7 +93,8 @@ def _changed_config(m: RunManifest) -> dict[str, object]:
 
 def _label(m: RunManifest) -> tuple[str, str]:
     setting, method = SETTINGS.get(m.agent, ("other", m.agent))
-    models = sorted({str(v.get("model")) for v in m.models.values() if isinstance(v, dict)})
+    models = sorted({str(v.get("model")) for role, v in m.models.items()
+                     if role != "artifacts" and isinstance(v, dict)})
     if models:
         method = f"{method}-{'+'.join(models)}"
     changed = _changed_config(m)

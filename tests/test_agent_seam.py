@@ -121,11 +121,18 @@ def flipped(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def perception_cache(small_perception: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def perception_cache(small_world: Path, small_perception: Path,
+                     tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A copy of the session's sim perception (it does not depend on labels); a copy, since
     the LLM agents' answers are cached beside it."""
     cache = tmp_path_factory.mktemp("perception") / "cache"
     shutil.copytree(small_perception, cache)
+    # The trained agents need a checkpoint: trained on the true labels (training may see them),
+    # then replayed on both worlds from the same file.
+    from fixtures.golden import GOLDEN, run_setup
+
+    for entry in GOLDEN.values():
+        run_setup(entry, small_world, cache)
     return cache
 
 

@@ -69,28 +69,51 @@ def test_replay_has_no_errors_and_logs_each_step(ckpt: Path, small_world: Path,
 
 def test_default_checkpoint_is_found_under_the_cache_root(ckpt: Path, small_world: Path,
                                                           small_perception: Path,
-                                                          tmp_path: Path,
-                                                          monkeypatch: pytest.MonkeyPatch
-                                                          ) -> None:
+                                                          tmp_path: Path) -> None:
+    # The replay's --cache-dir is where the agent looks (no environment variable needed).
     root = tmp_path / "cache"
+    shutil.copytree(small_perception, root)
     dest = root / "checkpoints" / "duet" / "small-0123456789" / "selected.pt"
     dest.parent.mkdir(parents=True)
     shutil.copy(ckpt, dest)
-    monkeypatch.setenv("HARNESS_CACHE_DIR", str(root))
-    run = _replay(small_world, small_perception, tmp_path / "runs", {}, limit=2)
+    run = _replay(small_world, root, tmp_path / "runs", {}, limit=2)
     steps = steps_from_json(read_records(run)[0].trace)
     assert "small-0123456789/selected.pt sha256 " in steps[0].events[0].detail
+    # The model is part of the run's identity: another model is another run, the same model
+    # in another file (other provenance, another machine) the same one.
+    import torch
+
+    from agents.duet.checkpoint import weights_sha256
+
+    m = read_manifest(run)
+    assert m.models["artifacts"] == {"checkpoint": weights_sha256(dest)}
+    raw = torch.load(dest, weights_only=False)
+    raw["provenance"] = {**raw["provenance"], "world": "/elsewhere"}
+    same = tmp_path / "same.pt"
+    torch.save(raw, same)
+    assert weights_sha256(same) == weights_sha256(dest)
+    name = sorted(raw["state_dict"])[0]
+    raw["state_dict"][name] = raw["state_dict"][name] + 1.0
+    other = tmp_path / "other.pt"
+    torch.save(raw, other)
+    assert weights_sha256(other) != weights_sha256(dest)
+    # Given as --set checkpoint=FILE the path is in the config too, so compare the hashes.
+    a = read_manifest(_replay(small_world, root, tmp_path / "r1", {"checkpoint": str(same)},
+                              limit=2))
+    b = read_manifest(_replay(small_world, root, tmp_path / "r2", {"checkpoint": str(other)},
+                              limit=2))
+    assert a.models["artifacts"] != b.models["artifacts"]
 
 
 def test_missing_checkpoint_names_the_train_command(small_world: Path, small_perception: Path,
-                                                    tmp_path: Path,
-                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("HARNESS_CACHE_DIR", str(tmp_path / "empty"))
+                                                    tmp_path: Path) -> None:
+    empty = tmp_path / "empty"
+    shutil.copytree(small_perception, empty)
     with pytest.raises(CheckpointError, match=r"harness train duet --config small --split "
                                               r"train"):
-        _replay(small_world, small_perception, tmp_path / "runs", {}, limit=1)
+        _replay(small_world, empty, tmp_path / "runs", {}, limit=1)
     with pytest.raises(CheckpointError, match="no such checkpoint file"):
-        _replay(small_world, small_perception, tmp_path / "runs",
+        _replay(small_world, empty, tmp_path / "runs",
                 {"checkpoint": str(tmp_path / "nope.pt")}, limit=1)
 
 

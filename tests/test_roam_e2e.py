@@ -149,18 +149,27 @@ def test_each_ablation_and_profile_finishes_without_errors(
 
 
 def test_the_selected_navigator_is_found_under_the_cache_root(
-        world: World, small_perception: Path, nav_cache: Path, tmp_path: Path,
-        monkeypatch: pytest.MonkeyPatch) -> None:
+        world: World, small_perception: Path, nav_cache: Path, tmp_path: Path) -> None:
+    import shutil
+
     from agents.duet.checkpoint import file_sha256
     from agents.roam.navigator import find_selected
 
-    monkeypatch.setenv("HARNESS_CACHE_DIR", str(nav_cache))
-    run = _replay(world, small_perception, tmp_path / "runs", "mock-llm-v1", {})
+    # The replay's --cache-dir is where the agent looks: perception and the trained navigator.
+    cache = tmp_path / "cache"
+    shutil.copytree(small_perception, cache)
+    shutil.copytree(nav_cache / "checkpoints", cache / "checkpoints")
+    run = _replay(world, cache, tmp_path / "runs", "mock-llm-v1", {})
     first = steps_from_json(read_records(run)[0].trace)[0]
-    sha = file_sha256(find_selected("small", nav_cache))[:12]
+    selected = find_selected("small", cache)
+    sha = file_sha256(selected)[:12]
     assert any(e.detail.startswith("duet checkpoint ") and f"sha256 {sha}" in e.detail
                for e in first.events)
-    monkeypatch.setenv("HARNESS_CACHE_DIR", str(tmp_path / "empty"))
+    # The navigator's content is part of the run's identity (a retrained one is another run).
+    from agents.duet.checkpoint import weights_sha256
+
+    assert read_manifest(run).models["artifacts"] == {
+        "navigator_checkpoint": weights_sha256(selected)}
     with pytest.raises(HarnessError, match="harness train roam-navigator --config small"):
         _replay(world, small_perception, tmp_path / "runs2", "mock-llm-v1", {})
 

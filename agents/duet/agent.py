@@ -27,7 +27,13 @@ from typing import Any
 
 import torch
 
-from agents.duet.checkpoint import LoadedCheckpoint, find_selected, load_checkpoint
+from agents.duet.checkpoint import (
+    CheckpointError,
+    LoadedCheckpoint,
+    find_selected,
+    load_checkpoint,
+    weights_sha256,
+)
 from agents.duet.config import DuetConfig
 from agents.duet.features import encode_instruction
 from agents.duet.model import DuetModel
@@ -68,8 +74,7 @@ class DuetAgent:
         self.checkpoint = checkpoint
         if model is None:
             if checkpoint is None:
-                path = (Path(cfg.checkpoint) if cfg.checkpoint
-                        else find_selected(cfg.train_config))
+                path = checkpoint_path(cfg, context.cache_dir)
                 checkpoint = load_checkpoint(path)
                 self.checkpoint = checkpoint
             model = checkpoint.model
@@ -205,6 +210,22 @@ def res_visited(res: StepResult) -> set[str]:
     return {vp for j, vp in enumerate(res.gmap_vpids[0]) if vp is not None and bool(vis[j])}
 
 
-@agent("duet", config=DuetConfig, perception=True)
+def checkpoint_path(cfg: DuetConfig, cache_dir: str | None) -> Path:
+    """The checkpoint a replay loads: ``checkpoint`` when set, else the selected one that
+    ``harness train duet --config <train_config>`` left under the cache root."""
+    return Path(cfg.checkpoint) if cfg.checkpoint else find_selected(cfg.train_config,
+                                                                     cache_dir)
+
+
+def checkpoint_artifacts(cfg: DuetConfig, cache_dir: str | None) -> dict[str, str]:
+    """The checkpoint's model hash (``weights_sha256``) for the run id: a retrained model is
+    another run, the same model copied elsewhere is the same one."""
+    path = checkpoint_path(cfg, cache_dir)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    return {"checkpoint": weights_sha256(path)}
+
+
+@agent("duet", config=DuetConfig, perception=True, artifacts=checkpoint_artifacts)
 def make_duet(context: AgentContext) -> DuetAgent:
     return DuetAgent(context)

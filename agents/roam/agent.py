@@ -27,7 +27,7 @@ from typing import Literal
 from agents.roam.config import ROAMConfig
 from agents.roam.explorer import Explorer
 from agents.roam.extractor import Extraction, extract
-from agents.roam.navigator import RoomNavigator, load_navigator
+from agents.roam.navigator import RoomNavigator, load_navigator, navigator_artifacts
 from harness.agent_api import AgentContext, EpisodeSpec, agent
 from harness.env import Action, Observation
 
@@ -116,6 +116,7 @@ class ROAMAgent:
         return None
 
 
-@agent("roam", config=ROAMConfig, models=("llm",), perception=True)
+@agent("roam", config=ROAMConfig, models=("llm",), perception=True,
+       artifacts=navigator_artifacts)
 def make_roam(context: AgentContext) -> ROAMAgent:
     return ROAMAgent(context)

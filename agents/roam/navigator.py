@@ -67,11 +67,9 @@ def find_selected(train_config: str, cache_dir: Path | str | None = None) -> Pat
     if not found:
         raise HarnessError(
             f"ROAM's room navigator has no checkpoint: none for train config {train_config!r} "
-            f"under {root}. Train it with `{TRAIN_COMMAND} --config {train_config}`; the agent "
-            "looks under $HARNESS_CACHE_DIR (or the default cache root: replay's --cache-dir "
-            "does not reach agents, so set HARNESS_CACHE_DIR to the training's cache root), or "
-            "pass --set navigator_checkpoint=FILE, or run the single-stage ablation (--config "
-            "agents/roam/configs/ablation-single.toml)")
+            f"under {root}. Train it with `{TRAIN_COMMAND} --config {train_config}` (same "
+            "--cache-dir as the replay), or pass --set navigator_checkpoint=FILE, or run the "
+            "single-stage ablation (--config agents/roam/configs/ablation-single.toml)")
     return found[-1]
 
 
@@ -117,25 +115,38 @@ class DuetRoomNavigator:
         return NavigatorStep("stop", detail=f"DUET's decision: {what}")
 
 
-def load_navigator(context: AgentContext) -> RoomNavigator:
-    """ROAM's stage-1 navigator for a run: DUET on ``navigator_checkpoint``, else on the
-    checkpoint ``harness train roam-navigator`` selected under the cache root."""
-    cfg: ROAMConfig = context.config
+def navigator_path(cfg: ROAMConfig, cache_dir: str | None) -> Path:
+    """The stage-1 checkpoint of a run: ``navigator_checkpoint``, else the one
+    ``harness train roam-navigator`` selected under the run's cache root."""
     if cfg.navigator_checkpoint:
         path = Path(cfg.navigator_checkpoint).expanduser()
         if not path.is_file():
             raise HarnessError(f"navigator_checkpoint {path}: no such file (train one with "
                                f"`{TRAIN_COMMAND}`)")
-    else:
-        path = find_selected(cfg.navigator_train_config)
-    return DuetRoomNavigator(context, path)
+        return path
+    return find_selected(cfg.navigator_train_config, cache_dir)
+
+
+def navigator_artifacts(cfg: ROAMConfig, cache_dir: str | None) -> dict[str, str]:
+    """The navigator's model hash (two stages only), for the run id: a retrained navigator is
+    another run."""
+    if cfg.stages == "single":
+        return {}
+    from agents.duet.checkpoint import weights_sha256
+
+    return {"navigator_checkpoint": weights_sha256(navigator_path(cfg, cache_dir))}
+
+
+def load_navigator(context: AgentContext) -> RoomNavigator:
+    """ROAM's stage-1 navigator for a run: DUET on ``navigator_path``."""
+    return DuetRoomNavigator(context, navigator_path(context.config, context.cache_dir))
 
 
 def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen") -> Path:
     """A small room navigator trained by DUET's fixed tiny recipe (``agents.duet.train.
     TINY_RECIPE``) on reach paths, selected by Reach SR, for golden replays and tests that need
     *a* trained navigator: ``<cache_dir>/checkpoints/roam-navigator/small-tiny/selected.pt``,
-    where the default lookup finds it with ``HARNESS_CACHE_DIR=<cache_dir>``. Training is
+    where the default lookup of a replay with ``--cache-dir <cache_dir>`` finds it. Training is
     deterministic, so calling it again finds the finished run and returns the same file."""
     from agents.duet.config import train_config
     from agents.duet.train import TINY_RECIPE, train

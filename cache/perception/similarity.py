@@ -125,16 +125,24 @@ class LabelEmbedder:
         for lab in labels:
             by_len.setdefault(len(ids[lab]), []).append(lab)
         out: dict[str, np.ndarray] = {}
-        for _, group in sorted(by_len.items()):
-            for s in range(0, len(group), 64):
-                batch = group[s:s + 64]
-                x = torch.tensor([ids[b] for b in batch], dtype=torch.long)
-                with torch.no_grad():
-                    hidden = self._model(input_ids=x, attention_mask=torch.ones_like(x))
-                v = hidden.last_hidden_state.mean(dim=1).double().numpy()
-                v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
-                for lab, row in zip(batch, np.round(v, 4).astype(np.float32), strict=True):
-                    out[lab] = row
+        # One thread: torch's kernels split their sums by the thread count, so the same label
+        # embedded under another torch.set_num_threads (a DUET training in the same process,
+        # OMP_NUM_THREADS) would differ in the last bits, and every feature built from it too.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            for _, group in sorted(by_len.items()):
+                for s in range(0, len(group), 64):
+                    batch = group[s:s + 64]
+                    x = torch.tensor([ids[b] for b in batch], dtype=torch.long)
+                    with torch.no_grad():
+                        hidden = self._model(input_ids=x, attention_mask=torch.ones_like(x))
+                    v = hidden.last_hidden_state.mean(dim=1).double().numpy()
+                    v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+                    for lab, row in zip(batch, np.round(v, 4).astype(np.float32), strict=True):
+                        out[lab] = row
+        finally:
+            torch.set_num_threads(threads)
         return out
 
 
