@@ -10,15 +10,7 @@ import pytest
 
 from agents.grounding import ground, named_labels
 from agents.navgpt.agent import NavGPTConfig
-from agents.navgpt.observation import (
-    DIRECTIONS,
-    direction_index,
-    direction_range,
-    floor_point,
-    nearby_objects,
-    nearest_level_views,
-    summarise,
-)
+from agents.navgpt.observation import summarise
 from agents.navgpt.parser import AnswerError, Decision, parse_answer
 from agents.navgpt.prompts import (
     CONSTRAINED_MARKER,
@@ -29,6 +21,14 @@ from agents.navgpt.prompts import (
     format_observation,
     format_scratchpad,
     turn_description,
+)
+from agents.surroundings import (
+    DIRECTIONS,
+    direction_index,
+    direction_range,
+    floor_point,
+    nearby_objects,
+    nearest_level_views,
 )
 from cache.perception.types import Detection, FreeRay, ViewpointPerception
 from harness.agent_config import ConfigError, resolve_config

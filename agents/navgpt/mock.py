@@ -30,7 +30,6 @@ import re
 from dataclasses import dataclass
 
 from agents.mock_kit import MockDraw, MockProfile, invented_id, prompt_reader, relevance
-from agents.navgpt.observation import DIRECTIONS
 from agents.navgpt.prompts import (
     CONSTRAINED_MARKER,
     EXPLORER_MARKER,
@@ -41,6 +40,7 @@ from agents.navgpt.prompts import (
     PLAN_MARKER,
     move_answer,
 )
+from agents.surroundings import DIRECTIONS
 
 # ------------------------------------------------------------------------------ planner
 

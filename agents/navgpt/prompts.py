@@ -24,13 +24,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from agents.navgpt.observation import (
-    Direction,
-    NavigableViewpoint,
-    SeenObject,
-    ViewpointSummary,
-    left_right,
-)
+from agents.navgpt.observation import Direction, NavigableViewpoint, ViewpointSummary
+from agents.surroundings import SeenObject, left_right
 from harness.prompts import PromptTemplate
 
 #: The navigator's one tool, as NavGPT names it.
@@ -257,7 +252,7 @@ def template_history(previous: str, previous_action: str, summary: ViewpointSumm
 
 def turn_description(old_heading_deg: float, new_heading_deg: float, viewpoint: str) -> str:
     """NavGPT's description of a move: the turn, then where it led."""
-    from agents.navgpt.observation import wrap_deg
+    from agents.surroundings import wrap_deg
 
     turned = wrap_deg(new_heading_deg - old_heading_deg)
     return (f"Turned heading direction {turned:.2f} degrees from "

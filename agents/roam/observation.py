@@ -23,14 +23,14 @@ import math
 import re
 from collections.abc import Iterable
 
-from agents.navgpt.observation import (
+from agents.roam.prompts import ListedObject, ListedViewpoint, ObservationText
+from agents.surroundings import (
     DIRECTIONS,
     SECTOR_DEG,
     direction_index,
     nearby_objects,
     nearest_level_views,
 )
-from agents.roam.prompts import ListedObject, ListedViewpoint, ObservationText
 from cache.perception.types import DETECTIONS, FREE, Detection, ViewpointPerception
 from cache.perception.vocab import canonical_label
 from harness.env import Observation
