@@ -11,36 +11,21 @@ id is a candidate: an invented id is the agent's ``invalid_viewpoint``, not a fo
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
-from typing import Literal
 
+from agents import react
 from agents.navgpt.prompts import ACTION_MAKER
-from harness.prompts import ParseError
+from agents.react import Decision
 
 
-class AnswerError(ParseError):
+class AnswerError(react.AnswerError):
     """An answer the navigator's format cannot be read from; ``reason`` is shown to the model."""
 
     def __init__(self, text: str, reason: str) -> None:
-        self.reason = reason
-        super().__init__("navgpt", text, reason)
+        super().__init__(text, reason, "navgpt")
 
 
-@dataclass(frozen=True)
-class Decision:
-    """A parsed answer: ``move`` (with ``viewpoint``), ``found`` or ``not_found``."""
-
-    kind: Literal["move", "found", "not_found"]
-    viewpoint: str | None = None
-
-    def describe(self) -> str:
-        return f'move "{self.viewpoint}"' if self.kind == "move" else self.kind
-
-
-_FINAL = re.compile(r"Final\s*Answer\s*:\s*(?P<v>[^\n]*)", re.IGNORECASE)
 _ACTION = re.compile(r"Action\s*\d*\s*:[ \t]*(?P<tool>[^\n]*)", re.IGNORECASE)
 _INPUT = re.compile(r"Action\s*\d*\s*Input\s*\d*\s*:[ \t]*(?P<v>[^\n]*)", re.IGNORECASE)
-_QUOTED = re.compile(r"""^["'`](?P<id>[^"'`\n]+)["'`]""")
 
 MISSING_ACTION = "Invalid Format: Missing 'Action:' after 'Thought:'"
 MISSING_INPUT = "Invalid Format: Missing 'Action Input:' after 'Action:'"
@@ -50,18 +35,16 @@ BOTH = ("Invalid Format: the answer has both a Final Answer and an action; give 
 
 def parse_answer(text: str) -> Decision:
     """The decision in a navigator answer, or ``AnswerError`` (see the module docstring)."""
-    final = _FINAL.search(text)
+    final = react.FINAL.search(text)
     action = _ACTION.search(text)
     if final and action:
         raise AnswerError(text, BOTH)
     if final:
-        verdict = final.group("v").strip().strip("'\"`*.!").lower()
-        if re.match(r"not[\s_-]*found\b", verdict):
-            return Decision("not_found")
-        if re.match(r"found\b", verdict):
-            return Decision("found")
-        raise AnswerError(text, f"Invalid Format: the Final Answer must be 'Found' or "
-                                f"'Not found', not {verdict[:60]!r}")
+        decision = react.read_verdict(final.group("v"))
+        if decision is None:
+            raise AnswerError(text, f"Invalid Format: the Final Answer must be 'Found' or "
+                                    f"'Not found', not {react.verdict_text(final.group('v'))}")
+        return decision
     if not action:
         raise AnswerError(text, MISSING_ACTION)
     tool = action.group("tool").strip().strip("'\"`*").strip()
@@ -70,11 +53,7 @@ def parse_answer(text: str) -> Decision:
     given = _INPUT.search(text, action.end())
     if not given:
         raise AnswerError(text, MISSING_INPUT)
-    raw = given.group("v").strip()
-    quoted = _QUOTED.match(raw)
-    viewpoint = (quoted.group("id") if quoted else (raw.split()[0] if raw else "")).strip()
-    viewpoint = viewpoint.strip("\"'`")
-    if not viewpoint:
-        raise AnswerError(text, "Invalid Format: empty 'Action Input:'; give a viewpoint ID "
-                                "in double quotes")
-    return Decision("move", viewpoint)
+    try:
+        return react.read_viewpoint(text, given.group("v"), "navgpt")
+    except react.AnswerError as e:
+        raise AnswerError(text, e.reason) from None

@@ -13,57 +13,36 @@ asked again.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
-from typing import Literal
 
-from harness.prompts import ParseError
+from agents import react
+from agents.react import Decision
 
 
-class AnswerError(ParseError):
+class AnswerError(react.AnswerError):
     """An answer the explorer's format cannot be read from; ``reason`` is shown to the model."""
 
     def __init__(self, text: str, reason: str) -> None:
-        self.reason = reason
-        super().__init__("roam explorer", text, reason)
+        super().__init__(text, reason, "roam explorer")
 
 
-@dataclass(frozen=True)
-class Decision:
-    """A parsed answer: ``move`` (with ``viewpoint``), ``found`` or ``not_found``."""
-
-    kind: Literal["move", "found", "not_found"]
-    viewpoint: str | None = None
-
-    def describe(self) -> str:
-        return f'move "{self.viewpoint}"' if self.kind == "move" else self.kind
-
-
-_FINAL = re.compile(r"Final\s*Answer\s*:\s*(?P<v>[^\n]*)", re.IGNORECASE)
 _INPUT = re.compile(r"Action\s*Input\s*:[ \t]*(?P<v>[^\n]*)", re.IGNORECASE)
-_QUOTED = re.compile(r"""^["'`](?P<id>[^"'`\n]+)["'`]""")
 
 MISSING = ("Invalid Format: give either 'Action: action_maker' with 'Action Input: "
            "\"<viewpoint id>\"', or 'Final Answer: Not found!'")
-EMPTY_INPUT = "Invalid Format: empty 'Action Input:'; give a viewpoint ID in double quotes"
 
 
 def parse_answer(text: str) -> Decision:
     """The first decision in an explorer answer, or ``AnswerError``."""
-    final, given = _FINAL.search(text), _INPUT.search(text)
+    final, given = react.FINAL.search(text), _INPUT.search(text)
     if final and (given is None or final.start() < given.start()):
-        verdict = final.group("v").strip().strip("'\"`*.!").lower()
-        if re.match(r"not[\s_-]*found\b", verdict):
-            return Decision("not_found")
-        if re.match(r"found\b", verdict):
-            return Decision("found")
-        raise AnswerError(text, f"Invalid Format: the Final Answer must be 'Not found!', not "
-                                f"{verdict[:60]!r}")
+        decision = react.read_verdict(final.group("v"))
+        if decision is None:
+            raise AnswerError(text, f"Invalid Format: the Final Answer must be 'Not found!', "
+                                    f"not {react.verdict_text(final.group('v'))}")
+        return decision
     if given is None:
         raise AnswerError(text, MISSING)
-    raw = given.group("v").strip()
-    quoted = _QUOTED.match(raw)
-    viewpoint = (quoted.group("id") if quoted else (raw.split()[0] if raw else "")).strip()
-    viewpoint = viewpoint.strip("\"'`")
-    if not viewpoint:
-        raise AnswerError(text, EMPTY_INPUT)
-    return Decision("move", viewpoint)
+    try:
+        return react.read_viewpoint(text, given.group("v"), "roam explorer")
+    except react.AnswerError as e:
+        raise AnswerError(text, e.reason) from None
