@@ -258,18 +258,40 @@ class _Runtime:
 
 
 _WORKER: _Runtime | None = None
+_WORKER_ERROR: HarnessError | None = None
+
+
+def _portable(e: BaseException) -> HarnessError:
+    """An error a worker can hand to the parent: the harness's own errors keep their message
+    and whether they are a cache miss (their own constructors may not unpickle); anything else
+    names its type."""
+    if isinstance(e, CacheMiss):
+        return CacheMiss(str(e))
+    if isinstance(e, HarnessError):
+        return HarnessError(str(e))
+    return HarnessError(f"{type(e).__name__}: {e}")
 
 
 def _worker_init(spec_json: str) -> None:
-    global _WORKER
+    # Never raise here: a pool whose initializer fails respawns workers forever. The error
+    # is kept and raised by the first chunk, which reaches the parent.
+    global _WORKER, _WORKER_ERROR
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _WORKER = _Runtime(RunSpec.from_json(spec_json))
+    try:
+        _WORKER = _Runtime(RunSpec.from_json(spec_json))
+    except BaseException as e:  # noqa: BLE001 - handed to the parent as it is
+        _WORKER_ERROR = _portable(e)
 
 
 def _worker_run(instr_ids: list[str]) -> list[dict[str, Any]]:
+    if _WORKER_ERROR is not None:
+        raise _WORKER_ERROR
     assert _WORKER is not None
-    by_id = {e.instr_id: e for e in _WORKER.world.episodes(_WORKER.spec.config.split)}
-    return [asdict(r) for r in _WORKER.run([by_id[i] for i in instr_ids])]
+    try:
+        by_id = {e.instr_id: e for e in _WORKER.world.episodes(_WORKER.spec.config.split)}
+        return [asdict(r) for r in _WORKER.run([by_id[i] for i in instr_ids])]
+    except HarnessError as e:  # a cache miss stops the run; so does a setup error
+        raise _portable(e) from None
 
 
 def _chunks(episodes: Sequence[Episode]) -> list[list[str]]:

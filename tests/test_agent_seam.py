@@ -318,3 +318,19 @@ def test_replay_options_out_of_range_are_refused_up_front(root: Path, tmp_path: 
     run = Path(res.output.strip().splitlines()[-1])  # type: ignore[attr-defined]
     assert read_manifest(run).config["max_steps"] == 0
     assert all(r.steps == 0 for r in read_records(run))
+
+
+def test_setup_errors_and_cache_misses_in_workers_stop_the_run(root: Path, tmp_path: Path
+                                                               ) -> None:
+    # A worker that cannot build its agent, or misses the cache, must stop the run with the
+    # harness's message, not hang a pool that respawns failing workers.
+    w = World(root)
+    with pytest.raises(HarnessError, match="reads the perception cache"):
+        replay(w, _cfg(root), "navgpt", {}, tmp_path / "a", progress=False, workers=2)
+    from harness.errors import CacheMiss
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(CacheMiss, match="fill it with: harness precompute"):
+        replay(w, _cfg(root, perception="sim"), "random", {}, tmp_path / "b", progress=False,
+               cache_dir=str(empty), workers=2)
