@@ -294,6 +294,32 @@ def _worker_run(instr_ids: list[str]) -> list[dict[str, Any]]:
         raise _portable(e) from None
 
 
+def _run_in_workers(spec: RunSpec, chunks: list[list[str]], workers: int, run_id: str
+                    ) -> Iterator[list[dict[str, Any]]]:
+    """Each chunk's records, as chunks finish, from ``workers`` spawned processes. A worker's
+    error stops the run (the rest is cancelled); a worker that dies (killed, out of memory)
+    is an error naming the run, never a hang."""
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(min(workers, len(chunks)), mp_context=ctx,
+                             initializer=_worker_init, initargs=(spec.to_json(),)) as pool:
+        pending = {pool.submit(_worker_run, c) for c in chunks}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                for f in sorted(finished, key=id):
+                    yield f.result()
+        except BrokenProcessPool:
+            raise HarnessError(f"replay {run_id}: a worker process died (killed, or out of "
+                               "memory); the finished episodes are kept: continue with "
+                               f"`harness replay --resume {run_id}`") from None
+        finally:
+            for f in pending:
+                f.cancel()
+
+
 def _chunks(episodes: Sequence[Episode]) -> list[list[str]]:
     by_scan: dict[str, list[str]] = {}
     for e in episodes:
@@ -405,12 +431,9 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
             for rec in runtime.run(todo):
                 keep(rec)
         elif todo:
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(min(workers, len(_chunks(todo))), initializer=_worker_init,
-                          initargs=(spec.to_json(),)) as pool:
-                for chunk in pool.imap_unordered(_worker_run, _chunks(todo)):
-                    for d in chunk:
-                        keep(_record_from(d))
+            for chunk in _run_in_workers(spec, _chunks(todo), workers, run_id):
+                for d in chunk:
+                    keep(_record_from(d))
     bar.close()
     records = [done[e.instr_id] for e in episodes]
     model_info = dict(runtime.model_info if runtime else _describe_models(spec))

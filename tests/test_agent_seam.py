@@ -334,3 +334,4 @@ def test_setup_errors_and_cache_misses_in_workers_stop_the_run(root: Path, tmp_p
     with pytest.raises(CacheMiss, match="fill it with: harness precompute"):
         replay(w, _cfg(root, perception="sim"), "random", {}, tmp_path / "b", progress=False,
                cache_dir=str(empty), workers=2)
+
