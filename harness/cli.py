@@ -164,7 +164,7 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @main.command()
 @world_options
 @click.option("--agent", "agent_name", default=None,
-              help="Registered agent: oracle, random, navgpt, mapgpt, som, ... (one folder "
+              help="Registered agent: oracle, random, navgpt, mapgpt, som, duet, roam (one folder "
                    "agents/<name>/ each).")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="The agent's config as a .toml or .json table (validated against the "
