@@ -14,6 +14,18 @@ from collections.abc import Iterable
 from cache.perception.types import Detection, ViewpointPerception
 
 
+def singular(word: str) -> str:
+    """An English plural's singular, by the common suffix rules (``lamps`` -> ``lamp``,
+    ``shelves`` stays): enough to match instruction words to detection labels."""
+    if len(word) > 3 and word.endswith("ies"):
+        return word[:-3] + "y"
+    if len(word) > 3 and word.endswith(("ses", "xes", "ches", "shes")):
+        return word[:-2]
+    if len(word) > 2 and word.endswith("s") and not word.endswith("ss"):
+        return word[:-1]
+    return word
+
+
 def named_labels(instruction: str, labels: Iterable[str]) -> list[str]:
     """The detection labels an instruction names (whole words, plural allowed), sorted."""
     text = " ".join(re.findall(r"[a-z0-9]+", instruction.lower()))

@@ -93,6 +93,15 @@ class MockDraw:
         return "malformed" if u < p.error_rate / 2 else "invented"
 
 
+def listed_choices(prompt: str, marker: str) -> list[str]:
+    """The allowed answers a choice-constrained prompt lists after its last ``marker``, one
+    per blank-line-separated block ([] when the prompt has no such list)."""
+    at = prompt.rfind(marker)
+    if at == -1:
+        return []
+    return [c.strip() for c in prompt[at + len(marker):].split("\n\n") if c.strip()]
+
+
 def invented_id(draw: MockDraw) -> str:
     """A viewpoint id that looks real and is not in any prompt (32 hex digits)."""
     return hashlib.sha256(draw._base + b"invented").hexdigest()[:32]

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from agents.grounding import singular
 from agents.mock_kit import DEFAULT_PROFILE, MockDraw, mock_sources_hash, reader_for
 from agents.mock_kit import profile as mock_profile
 from cache.llm.backends import backend
@@ -93,25 +94,15 @@ _DETERMINERS = ("the", "a", "an", "that", "this", "these", "those", "its", "his"
 _STOPWORDS = frozenset({"the", "a", "an", "of", "for", "and", "on", "in", "to", "with", "at"})
 
 
-def _singular(word: str) -> str:
-    if len(word) > 3 and word.endswith("ies"):
-        return word[:-3] + "y"
-    if len(word) > 3 and word.endswith(("ses", "xes", "ches", "shes")):
-        return word[:-2]
-    if len(word) > 2 and word.endswith("s") and not word.endswith("ss"):
-        return word[:-1]
-    return word
-
-
 def _words(phrase: str) -> set[str]:
-    return {_singular(w) for w in re.findall(r"[a-z]+", phrase.lower()) if w not in _STOPWORDS}
+    return {singular(w) for w in re.findall(r"[a-z]+", phrase.lower()) if w not in _STOPWORDS}
 
 
 def _norm_phrase(phrase: str) -> str:
     words = re.findall(r"[a-z]+", phrase.lower())
     while words and words[0] in _DETERMINERS:
         words = words[1:]
-    return " ".join(_singular(w) for w in words)
+    return " ".join(singular(w) for w in words)
 
 
 def _hash_int(*parts: object) -> int:

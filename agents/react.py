@@ -10,6 +10,7 @@ decision), not in how a piece is read, which lives here.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -54,6 +55,22 @@ def read_verdict(value: str) -> Decision | None:
 def verdict_text(value: str) -> str:
     """The final answer's value as an error message quotes it."""
     return repr(value.strip().strip("'\"`*.!").lower()[:60])
+
+
+def format_scratchpad(entries: Sequence[tuple[str, str]], max_chars: int) -> str:
+    """Past steps as the ReAct format writes them -- answer, ``Observation: ...``, a fresh
+    ``Thought: `` -- within ``max_chars`` characters (NavGPT's scratchpad cap): the oldest
+    steps are dropped whole, the latest is always kept."""
+    parts = [f"{answer.strip()}\nObservation: {observation}\nThought: "
+             for answer, observation in entries]
+    kept: list[str] = []
+    size = 0
+    for part in reversed(parts):
+        if kept and size + len(part) > max_chars:
+            break
+        kept.append(part)
+        size += len(part)
+    return "".join(reversed(kept))
 
 
 def read_viewpoint(text: str, raw: str, who: str) -> Decision:

@@ -150,7 +150,9 @@ def _brace_blocks(text: str) -> list[str]:
     return blocks
 
 
-def _load_dict(block: str) -> dict[object, object] | None:
+def load_dict(block: str) -> dict[object, object] | None:
+    """A ``{...}`` block read as JSON, else as a Python literal (weak models write single
+    quotes and trailing commas); None when neither gives a dict."""
     for loader in (json.loads, ast.literal_eval):
         try:
             obj = loader(block)
@@ -173,7 +175,7 @@ def parse_rewriter_answer(text: str) -> tuple[str, str]:
     """
     cleaned = _strip_fences(text)
     for block in _brace_blocks(cleaned):
-        obj = _load_dict(block)
+        obj = load_dict(block)
         if obj is None:
             continue
         target, instruction = obj.get("new_target_object"), obj.get("new_instruction")

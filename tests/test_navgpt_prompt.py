@@ -19,9 +19,9 @@ from agents.navgpt.prompts import (
     allowed_answers,
     explorer_user,
     format_observation,
-    format_scratchpad,
     turn_description,
 )
+from agents.react import format_scratchpad
 from agents.surroundings import (
     DIRECTIONS,
     direction_index,

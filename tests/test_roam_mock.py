@@ -10,6 +10,7 @@ import pytest
 
 from agents.mock_kit import PROFILES, MockDraw
 from agents.mock_llm import MockLLM
+from agents.react import format_scratchpad
 from agents.roam.mock import answer_extractor, read_target
 from agents.roam.parser import parse_answer
 from agents.roam.prompts import (
@@ -20,7 +21,6 @@ from agents.roam.prompts import (
     build_explorer_prompt,
     build_extractor_prompt,
     format_observation,
-    format_scratchpad,
     move_answer,
 )
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from agents.react import format_scratchpad
 from agents.roam.config import ROAMConfig
 from agents.roam.extractor import (
     ExtractionError,
@@ -29,7 +30,6 @@ from agents.roam.prompts import (
     build_extractor_prompt,
     explorer_version,
     format_observation,
-    format_scratchpad,
 )
 from harness.agent_config import read_config_file, resolve_config
 from harness.prompts import EXPLORER, EXPLORER_TEXT

@@ -16,14 +16,12 @@ space-insensitively. ``Action`` may be a letter (``"C"``, ``"C."``, ``"C. turn l
 
 from __future__ import annotations
 
-import ast
-import json
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from agents.mapgpt.prompts import NO_PLANNING, Option
-from harness.prompts import ParseError
+from harness.prompts import ParseError, load_dict
 
 
 class AnswerError(ParseError):
@@ -75,15 +73,9 @@ def _json_objects(text: str) -> list[dict[object, object]]:
         elif ch == "}" and depth > 0:
             depth -= 1
             if depth == 0:
-                block = cleaned[start:i + 1]
-                for loader in (json.loads, ast.literal_eval):
-                    try:
-                        obj = loader(block)
-                    except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
-                        continue
-                    if isinstance(obj, dict):
-                        out.append(obj)
-                        break
+                obj = load_dict(cleaned[start:i + 1])
+                if obj is not None:
+                    out.append(obj)
     return out
 
 

@@ -60,11 +60,11 @@ from agents.navgpt.prompts import (
     explorer_user,
     format_observation,
     format_scene,
-    format_scratchpad,
     initial_history,
     template_history,
     turn_description,
 )
+from agents.react import format_scratchpad
 from cache.llm import Message
 from harness.agent_api import AgentContext, EpisodeSpec, agent
 from harness.env import Action, Observation

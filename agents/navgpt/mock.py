@@ -29,7 +29,14 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from agents.mock_kit import MockDraw, MockProfile, invented_id, prompt_reader, relevance
+from agents.mock_kit import (
+    MockDraw,
+    MockProfile,
+    invented_id,
+    listed_choices,
+    prompt_reader,
+    relevance,
+)
 from agents.navgpt.prompts import (
     CONSTRAINED_MARKER,
     EXPLORER_MARKER,
@@ -123,13 +130,6 @@ def _latest(episode: str) -> _Latest:
     return _Latest(vp.group(1) if vp else None, tuple(objects), tuple(cands))
 
 
-def _choices(episode: str) -> list[str]:
-    at = episode.rfind(CONSTRAINED_MARKER)
-    if at == -1:
-        return []
-    return [c.strip() for c in episode[at + len(CONSTRAINED_MARKER):].split("\n\n") if c.strip()]
-
-
 def _say(thought: str, answer: str, constrained: bool, episode: str) -> str:
     if constrained:
         return answer
@@ -151,7 +151,7 @@ def answer_navigator(prompt: str, profile: MockProfile, draw: MockDraw) -> str:
     failure = draw.failure(profile)
     if failure is not None:
         if constrained:
-            choices = _choices(episode)
+            choices = listed_choices(episode, CONSTRAINED_MARKER)
             if choices:
                 return draw.pick("noisy-choice", choices)
         elif failure == "malformed":

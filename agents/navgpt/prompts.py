@@ -260,17 +260,3 @@ def turn_description(old_heading_deg: float, new_heading_deg: float, viewpoint: 
             f'and moved to viewpoint "{viewpoint}".')
 
 
-def format_scratchpad(entries: Sequence[tuple[str, str]], max_chars: int) -> str:
-    """Past steps as NavGPT writes them -- answer, ``Observation: ...``, a fresh ``Thought: ``
-    -- within ``max_chars`` characters (NavGPT's scratchpad cap): the oldest steps are dropped
-    whole, the latest is always kept."""
-    parts = [f"{answer.strip()}\nObservation: {observation}\nThought: "
-             for answer, observation in entries]
-    kept: list[str] = []
-    size = 0
-    for part in reversed(parts):
-        if kept and size + len(part) > max_chars:
-            break
-        kept.append(part)
-        size += len(part)
-    return "".join(reversed(kept))

@@ -35,6 +35,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from agents.react import format_scratchpad
 from agents.roam.config import ROAMConfig
 from agents.roam.extractor import Extraction, fallback_label
 from agents.roam.observation import (
@@ -52,7 +53,6 @@ from agents.roam.prompts import (
     build_explorer_prompt,
     explorer_version,
     format_observation,
-    format_scratchpad,
     visited_summary,
 )
 from cache.llm import Message

@@ -15,15 +15,13 @@ detection vocabulary, see ``agent``).
 
 from __future__ import annotations
 
-import ast
-import json
 import re
 from dataclasses import dataclass
 from typing import Literal
 
 from agents.roam.prompts import EXTRACTOR, EXTRACTOR_RETRY, build_extractor_prompt
 from cache.llm import Message
-from harness.prompts import ParseError
+from harness.prompts import ParseError, load_dict
 from harness.trace import ModelHandle, TraceRef
 
 #: Room names the heuristic fallback looks for, longest first (MP3D region types as
@@ -77,14 +75,9 @@ def _clean(value: object) -> str | None:
 def _dicts(text: str) -> list[dict[object, object]]:
     out = []
     for block in re.findall(r"\{[^{}]*\}", text):
-        for loader in (json.loads, ast.literal_eval):
-            try:
-                obj = loader(block)
-            except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
-                continue
-            if isinstance(obj, dict):
-                out.append(obj)
-                break
+        obj = load_dict(block)
+        if obj is not None:
+            out.append(obj)
     return out
 
 

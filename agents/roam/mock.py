@@ -31,7 +31,14 @@ import json
 import re
 from dataclasses import dataclass
 
-from agents.mock_kit import MockDraw, MockProfile, invented_id, prompt_reader, relevance
+from agents.mock_kit import (
+    MockDraw,
+    MockProfile,
+    invented_id,
+    listed_choices,
+    prompt_reader,
+    relevance,
+)
 from agents.roam.extractor import ROOM_NAMES
 from agents.roam.prompts import (
     CONSTRAINED_MARKER,
@@ -146,13 +153,6 @@ def _latest(episode: str) -> tuple[str | None, list[_Candidate]]:
     return (vp.group(1) if vp else None), cands
 
 
-def _choices(episode: str) -> list[str]:
-    at = episode.rfind(CONSTRAINED_MARKER)
-    if at == -1:
-        return []
-    return [c.strip() for c in episode[at + len(CONSTRAINED_MARKER):].split("\n\n") if c.strip()]
-
-
 def _say(thought: str, answer: str, constrained: bool, episode: str) -> str:
     if constrained:
         return answer
@@ -171,7 +171,7 @@ def answer_explorer(prompt: str, profile: MockProfile, draw: MockDraw) -> str:
     wanted = (instr.group(1) if instr else "") + " " + (target.group(1) if target else "")
     failure = draw.failure(profile)
     if failure is not None:
-        choices = _choices(episode)
+        choices = listed_choices(episode, CONSTRAINED_MARKER)
         if constrained and choices:
             return draw.pick("noisy-choice", choices)
         if failure == "malformed":

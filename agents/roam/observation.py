@@ -23,6 +23,7 @@ import math
 import re
 from collections.abc import Iterable
 
+from agents.grounding import singular
 from agents.roam.prompts import ListedObject, ListedViewpoint, ObservationText
 from agents.surroundings import (
     DIRECTIONS,
@@ -39,21 +40,11 @@ _DETERMINERS = frozenset("the a an this that these those some any its his her th
                          "one".split())
 
 
-def _singular(word: str) -> str:
-    if len(word) > 3 and word.endswith("ies"):
-        return word[:-3] + "y"
-    if len(word) > 3 and word.endswith(("ses", "xes", "ches", "shes")):
-        return word[:-2]
-    if len(word) > 2 and word.endswith("s") and not word.endswith("ss"):
-        return word[:-1]
-    return word
-
-
 def _norm(phrase: str) -> list[str]:
     words = re.findall(r"[a-z0-9]+", canonical_label(phrase))
     while words and words[0] in _DETERMINERS:
         words = words[1:]
-    return [_singular(w) for w in words]
+    return [singular(w) for w in words]
 
 
 def target_label(target: str, labels: Iterable[str]) -> str | None:

@@ -234,17 +234,3 @@ def visited_summary(viewpoint: str, objects: Sequence[str] | None) -> str:
     return f'Current Viewpoint "{viewpoint}" (visited; objects: {seen})'
 
 
-def format_scratchpad(entries: Sequence[tuple[str, str]], max_chars: int) -> str:
-    """Past steps as the explorer's format writes them -- answer, ``Observation: ...``, a
-    fresh ``Thought:`` -- within ``max_chars`` characters: the oldest steps are dropped whole,
-    the latest is always kept."""
-    parts = [f"{answer.strip()}\nObservation: {observation}\nThought: "
-             for answer, observation in entries]
-    kept: list[str] = []
-    size = 0
-    for part in reversed(parts):
-        if kept and size + len(part) > max_chars:
-            break
-        kept.append(part)
-        size += len(part)
-    return "".join(reversed(kept))
