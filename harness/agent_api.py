@@ -116,8 +116,9 @@ class AgentContext:
     models: role -> ``ModelHandle`` for each model role the agent declared (``llm``, ``vlm``).
     log: the step log: ``log.event(kind, detail)``, ``log.parsed(text)``,
         ``log.observation(text)`` write into the current step's record.
-    cache_dir: the run's cache root (``--cache-dir``), where an agent finds what it trained
-        (``<cache_dir>/checkpoints/...``); None for the default root.
+    checkpoints: where trained models live (``<cache root>/checkpoints`` of the run's
+        ``--cache-dir``; ``harness.config.checkpoints_dir``). Agents get this folder, not the
+        cache root, whose fixture worlds hold the labels.
     """
 
     graph: Callable[[str], NavGraphView]
@@ -126,7 +127,7 @@ class AgentContext:
     config: Any = field(default_factory=EmptyConfig)
     models: Mapping[str, ModelHandle] = field(default_factory=dict)
     log: TraceRef = field(default_factory=TraceRef)
-    cache_dir: str | None = None
+    checkpoints: Path | None = None
 
     def model(self, role: str = "llm") -> ModelHandle:
         try:
@@ -160,7 +161,7 @@ class AgentEntry:
     privileged: bool = False
     images: Callable[[Any], bool] = lambda config: False
     perception: bool = False
-    artifacts: Callable[[Any, str | None], dict[str, str]] = lambda config, cache_dir: {}
+    artifacts: Callable[[Any, Path], dict[str, str]] = lambda config, checkpoints: {}
 
 
 def _discover() -> dict[str, str]:
@@ -182,7 +183,7 @@ AGENTS: Registry[Any] = Registry("agent", lazy=_discover())
 def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = (),
           privileged: bool = False, images: bool | Callable[[Any], bool] = False,
           perception: bool = False,
-          artifacts: Callable[[Any, str | None], dict[str, str]] | None = None
+          artifacts: Callable[[Any, Path], dict[str, str]] | None = None
           ) -> Callable[[AgentFactory], AgentFactory]:
     """Register an agent factory: ``factory(context) -> Agent``.
 
@@ -193,7 +194,7 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
     view images (the perception cache's ``images`` kind), or a function of the config that
     says so (e.g. only in an image mode). perception: whether it reads the perception cache
     at all (a replay without ``--perception`` is then refused at once). artifacts:
-    ``(config, cache_dir) -> {name: content hash}`` of the files the agent loads (a trained
+    ``(config, checkpoints dir) -> {name: content hash}`` of the files the agent loads (a trained
     checkpoint), so that a retrained model is another run: they go into the run id and the
     manifest.
     """
@@ -204,7 +205,7 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
     def deco(factory: AgentFactory) -> AgentFactory:
         AGENTS.register(name)(AgentEntry(name, factory, config, tuple(models), privileged,
                                          needs, perception or bool(images),
-                                         artifacts or (lambda cfg, cache: {})))
+                                         artifacts or (lambda cfg, checkpoints: {})))
         return factory
 
     return deco

@@ -29,3 +29,10 @@ def cache_root(override: str | Path | None = None) -> Path:
     if env:
         return Path(env).expanduser()
     return _REPO_ROOT / ".harness-cache"
+
+
+def checkpoints_dir(override: str | Path | None = None) -> Path:
+    """``<cache root>/checkpoints``: where training leaves models (one folder per agent). It
+    is the one part of the cache root an agent is given (the fixture worlds, with their
+    labels, live in the root too)."""
+    return cache_root(override) / "checkpoints"

@@ -38,6 +38,7 @@ from harness.agent_api import (
     agent_entry,
 )
 from harness.agent_config import config_dict, resolve_config
+from harness.config import checkpoints_dir
 from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
 from harness.env import Outcome as Outcome
 from harness.errors import CacheMiss, HarnessError
@@ -229,7 +230,7 @@ class _Runtime:
 
         common: dict[str, Any] = dict(graph=graph, max_steps=cfg.max_steps, seed=cfg.seed,
                                       config=agent_cfg, models=self.models, log=self.log,
-                                      cache_dir=spec.cache_dir)
+                                      checkpoints=checkpoints_dir(spec.cache_dir))
         context: AgentContext
         if entry.privileged:
             by_id = {e.instr_id: e for e in self.world.episodes(cfg.split)}
@@ -361,7 +362,7 @@ def artifacts_of(spec: RunSpec) -> dict[str, str]:
     """Content hashes of the files the agent loads (its trained checkpoint, say)."""
     entry = agent_entry(spec.agent)
     cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
-    return dict(sorted(entry.artifacts(cfg, spec.cache_dir).items()))
+    return dict(sorted(entry.artifacts(cfg, checkpoints_dir(spec.cache_dir)).items()))
 
 
 def run_id_of(spec: RunSpec, world: World) -> tuple[str, str, dict[str, Any]]:

@@ -48,6 +48,7 @@ from agents.duet.policy import (
     read_decision,
 )
 from harness.agent_api import AgentContext, EpisodeSpec, NavGraphView, agent
+from harness.config import checkpoints_dir
 from harness.env import Action, Observation
 from harness.errors import HarnessError
 
@@ -74,7 +75,7 @@ class DuetAgent:
         self.checkpoint = checkpoint
         if model is None:
             if checkpoint is None:
-                path = checkpoint_path(cfg, context.cache_dir)
+                path = checkpoint_path(cfg, context.checkpoints)
                 checkpoint = load_checkpoint(path)
                 self.checkpoint = checkpoint
             model = checkpoint.model
@@ -210,17 +211,18 @@ def res_visited(res: StepResult) -> set[str]:
     return {vp for j, vp in enumerate(res.gmap_vpids[0]) if vp is not None and bool(vis[j])}
 
 
-def checkpoint_path(cfg: DuetConfig, cache_dir: str | None) -> Path:
+def checkpoint_path(cfg: DuetConfig, checkpoints: Path | None) -> Path:
     """The checkpoint a replay loads: ``checkpoint`` when set, else the selected one that
-    ``harness train duet --config <train_config>`` left under the cache root."""
-    return Path(cfg.checkpoint) if cfg.checkpoint else find_selected(cfg.train_config,
-                                                                     cache_dir)
+    ``harness train duet --config <train_config>`` left in the run's checkpoints folder."""
+    if cfg.checkpoint:
+        return Path(cfg.checkpoint)
+    return find_selected(cfg.train_config, root=(checkpoints or checkpoints_dir()) / "duet")
 
 
-def checkpoint_artifacts(cfg: DuetConfig, cache_dir: str | None) -> dict[str, str]:
+def checkpoint_artifacts(cfg: DuetConfig, checkpoints: Path) -> dict[str, str]:
     """The checkpoint's model hash (``weights_sha256``) for the run id: a retrained model is
     another run, the same model copied elsewhere is the same one."""
-    path = checkpoint_path(cfg, cache_dir)
+    path = checkpoint_path(cfg, checkpoints)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     return {"checkpoint": weights_sha256(path)}

@@ -29,7 +29,7 @@ import torch
 
 from agents.duet.config import ModelConfig, model_config
 from agents.duet.model import DuetModel
-from harness.config import cache_root
+from harness.config import checkpoints_dir
 from harness.errors import HarnessError
 
 FORMAT = "vln-nf-duet/1"
@@ -135,14 +135,16 @@ def load_checkpoint(path: str | Path) -> LoadedCheckpoint:
 
 
 def checkpoints_root(cache_dir: str | Path | None = None) -> Path:
-    return cache_root(cache_dir) / "checkpoints" / "duet"
+    return checkpoints_dir(cache_dir) / "duet"
 
 
 def find_selected(train_config: str, cache_dir: str | Path | None = None,
-                  train_command: str = "harness train duet") -> Path:
+                  train_command: str = "harness train duet", *,
+                  root: Path | None = None) -> Path:
     """The ``selected.pt`` that ``harness train duet --config NAME`` left under the cache root
-    (the newest when several trainings of that config exist); a clear error when none."""
-    root = checkpoints_root(cache_dir)
+    (or under ``root``, the agent's ``<checkpoints>/duet``; the newest when several trainings
+    of that config exist); a clear error when none."""
+    root = root if root is not None else checkpoints_root(cache_dir)
     found = sorted(root.glob(f"{train_config}-*/selected.pt"),
                    key=lambda p: (p.stat().st_mtime_ns, str(p)))
     if not found:

@@ -26,13 +26,13 @@ from typing import Any, Literal, Protocol
 
 from agents.roam.config import ROAMConfig
 from harness.agent_api import Agent, AgentContext, EpisodeSpec
-from harness.config import cache_root
+from harness.config import checkpoints_dir
 from harness.env import ActionKind, Observation
 from harness.errors import HarnessError
 
-#: Where ``harness train roam-navigator`` writes, below the cache root:
-#: ``<cache root>/checkpoints/roam-navigator/<train config>-<hash>/selected.pt``.
-CHECKPOINT_SUBDIR = Path("checkpoints") / "roam-navigator"
+#: Where ``harness train roam-navigator`` writes, inside the checkpoints folder (apart from
+#: the DUET baseline's): ``<cache root>/checkpoints/roam-navigator/<config>-<hash>/``.
+CHECKPOINT_SUBDIR = "roam-navigator"
 TRAIN_COMMAND = "harness train roam-navigator"
 
 
@@ -54,14 +54,16 @@ class RoomNavigator(Protocol):
 
 def checkpoints_root(cache_dir: Path | str | None = None) -> Path:
     """``<cache root>/checkpoints/roam-navigator``."""
-    return cache_root(cache_dir) / CHECKPOINT_SUBDIR
+    return checkpoints_dir(cache_dir) / CHECKPOINT_SUBDIR
 
 
-def find_selected(train_config: str, cache_dir: Path | str | None = None) -> Path:
+def find_selected(train_config: str, cache_dir: Path | str | None = None, *,
+                  root: Path | None = None) -> Path:
     """The ``selected.pt`` that ``harness train roam-navigator --config NAME`` left under the
-    cache root (the newest when several trainings of that config exist); a clear error naming
-    the train command when there is none."""
-    root = checkpoints_root(cache_dir)
+    cache root (or under ``root``, the agent's ``<checkpoints>/roam-navigator``; the newest
+    when several trainings of that config exist); a clear error naming the train command
+    when there is none."""
+    root = root if root is not None else checkpoints_root(cache_dir)
     found = sorted(root.glob(f"{train_config}-*/selected.pt"),
                    key=lambda p: (p.stat().st_mtime_ns, str(p)))
     if not found:
@@ -115,7 +117,7 @@ class DuetRoomNavigator:
         return NavigatorStep("stop", detail=f"DUET's decision: {what}")
 
 
-def navigator_path(cfg: ROAMConfig, cache_dir: str | None) -> Path:
+def navigator_path(cfg: ROAMConfig, checkpoints: Path | None) -> Path:
     """The stage-1 checkpoint of a run: ``navigator_checkpoint``, else the one
     ``harness train roam-navigator`` selected under the run's cache root."""
     if cfg.navigator_checkpoint:
@@ -124,22 +126,23 @@ def navigator_path(cfg: ROAMConfig, cache_dir: str | None) -> Path:
             raise HarnessError(f"navigator_checkpoint {path}: no such file (train one with "
                                f"`{TRAIN_COMMAND}`)")
         return path
-    return find_selected(cfg.navigator_train_config, cache_dir)
+    return find_selected(cfg.navigator_train_config,
+                         root=(checkpoints or checkpoints_dir()) / CHECKPOINT_SUBDIR)
 
 
-def navigator_artifacts(cfg: ROAMConfig, cache_dir: str | None) -> dict[str, str]:
+def navigator_artifacts(cfg: ROAMConfig, checkpoints: Path) -> dict[str, str]:
     """The navigator's model hash (two stages only), for the run id: a retrained navigator is
     another run."""
     if cfg.stages == "single":
         return {}
     from agents.duet.checkpoint import weights_sha256
 
-    return {"navigator_checkpoint": weights_sha256(navigator_path(cfg, cache_dir))}
+    return {"navigator_checkpoint": weights_sha256(navigator_path(cfg, checkpoints))}
 
 
 def load_navigator(context: AgentContext) -> RoomNavigator:
     """ROAM's stage-1 navigator for a run: DUET on ``navigator_path``."""
-    return DuetRoomNavigator(context, navigator_path(context.config, context.cache_dir))
+    return DuetRoomNavigator(context, navigator_path(context.config, context.checkpoints))
 
 
 def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen") -> Path:
