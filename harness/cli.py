@@ -323,13 +323,14 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 @main.command()
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
 @click.option("--split", default=None, help="Only runs of this split.")
-@click.option("--table", "names", multiple=True, type=click.Choice(["main", "sensitivity",
-                                                                     "reverie", "stats"]),
-              help="Which tables (default: all).")
+@click.option("--table", "names", multiple=True, metavar="NAME",
+              help="Which tables or plots (default: all; see harness.tables for the "
+                   "registered names).")
 @click.option("--format", "fmt", type=click.Choice(["md", "latex", "csv"]), default="md",
               show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), default=None,
-              help="Also write every table in all three formats into this folder.")
+              help="Also write every table in all three formats (and every plot) into this "
+                   "folder.")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Rescore on this world folder instead of the one the runs name (it moved, "
                    "or the runs came from another machine).")
@@ -338,6 +339,12 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
     """Print the paper's tables over the runs present (reads run records only)."""
     from harness import tables as T
 
+    specs = {s.name: s for s in T.table_specs()}
+    plots = {s.name for s in T.plot_specs()}
+    for n in names:
+        if n not in specs and n not in plots:
+            raise click.UsageError(f"unknown table {n!r}; known: "
+                                   f"{', '.join([*specs, *sorted(plots)])}")
     runs = T.load_runs(Path(runs_dir), split, root)
     if not runs:
         raise click.UsageError(f"no runs under {runs_dir}; run `harness replay` first")
@@ -346,17 +353,22 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
             click.echo(f"warning: run {r.manifest.run_id} was replayed on other files of "
                        f"{r.manifest.config['root']} (data version {r.manifest.data_version}, "
                        f"now {r.world.version}); replay it again", err=True)
-    render = {"md": T.to_markdown, "latex": T.to_latex, "csv": T.to_csv}[fmt]
-    for name in names or tuple(T.TABLES):
-        df = T.TABLES[name](runs)
+    chosen = [n for n in (names or tuple(specs)) if n in specs]
+    for name in chosen:
+        t = T.build_table(specs[name], runs)
         click.echo(f"## {name}\n")
-        click.echo(render(df))
+        if fmt == "md":
+            click.echo(T.render_markdown(t))
+        elif fmt == "latex":
+            click.echo(T.to_latex(t.frame, caption=" ".join([specs[name].caption, *t.notes])))
+        else:
+            click.echo(T.to_csv(t.frame))
         if out:
-            d = Path(out)
-            d.mkdir(parents=True, exist_ok=True)
-            (d / f"{name}.md").write_text(T.to_markdown(df))
-            (d / f"{name}.tex").write_text(T.to_latex(df, caption=name))
-            (d / f"{name}.csv").write_text(T.to_csv(df))
+            T.write_table(specs[name], t, Path(out))
+    if out:
+        wanted = [n for n in (names or tuple(plots)) if n in plots]
+        if wanted:
+            T.write_outputs(runs, Path(out), wanted)
 
 
 def _register_stage_commands() -> None:

@@ -1,4 +1,21 @@
-"""The paper's tables, computed from run records only (never by running an agent).
+"""The paper's tables (and plots), computed from run records only (never by running an agent).
+
+Every output is registered here as a spec, and ``write_outputs`` writes them all into one
+folder: each table as ``<name>.md``, ``<name>.tex`` (booktabs) and ``<name>.csv``, each plot as
+the files its builder writes (PNG).
+
+How to add a table (one line, in any module listed in ``EXTENSION_MODULES``, or here)::
+
+    register_table("ci", "95% bootstrap intervals of every metric", ci_table)
+
+where ``ci_table(runs: Sequence[LoadedRun]) -> pl.DataFrame | Table``; return ``Table(frame,
+notes)`` to print notes under the table (which episode set a number covers, what was
+simulated). A plot is the same: ``register_plot("tau-sweep", plot_tau)`` with
+``plot_tau(runs, out_dir) -> list[Path]`` (the files it wrote). A module that registers
+outputs adds its dotted name to ``EXTENSION_MODULES``; it is imported the first time the
+registry is read, so ``harness tables --table NAME`` finds its names.
+
+Built-in tables:
 
 * ``main``: the main comparison (paper, Table "baseline"): Setting, Method, Coverage,
   Len (reach), Len (explore), Reach SR, Reach&Decision SR, Reach SPL, REV-SPL.
@@ -13,9 +30,11 @@ Each table is a polars DataFrame, rendered as Markdown, LaTeX (booktabs) or CSV.
 
 from __future__ import annotations
 
+import importlib
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import polars as pl
@@ -207,8 +226,142 @@ def stats_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     return pl.DataFrame(rows)
 
 
-TABLES = {"main": main_table, "sensitivity": sensitivity_table, "reverie": reverie_table,
-          "stats": stats_table}
+# ---- the registry of outputs -----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Table:
+    """A built table: its frame and the notes printed under it (episode sets, simulated
+    inputs); the CSV holds the frame only."""
+
+    frame: pl.DataFrame
+    notes: tuple[str, ...] = ()
+
+
+TableBuilder = Callable[[Sequence[LoadedRun]], "pl.DataFrame | Table"]
+PlotBuilder = Callable[[Sequence[LoadedRun], Path], list[Path]]
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """One registered table: file stem, LaTeX caption, and the builder over loaded runs."""
+
+    name: str
+    caption: str
+    builder: TableBuilder
+
+
+@dataclass(frozen=True)
+class PlotSpec:
+    """One registered plot: its name and the builder that writes its files into a folder."""
+
+    name: str
+    builder: PlotBuilder
+
+
+@dataclass
+class _Registry:
+    tables: dict[str, TableSpec] = field(default_factory=dict)
+    plots: dict[str, PlotSpec] = field(default_factory=dict)
+    extensions_loaded: bool = False
+
+
+_REGISTRY = _Registry()
+
+#: Modules that register further tables or plots when imported (helpers' reports, ...).
+EXTENSION_MODULES: tuple[str, ...] = ()
+
+
+def register_table(name: str, caption: str, builder: TableBuilder) -> TableSpec:
+    """Add a table to every ``harness tables`` output; a name registered twice is an error
+    (two builders would silently overwrite each other's files)."""
+    if name in _REGISTRY.tables:
+        raise HarnessError(f"table {name!r} is registered twice")
+    spec = TableSpec(name, caption, builder)
+    _REGISTRY.tables[name] = spec
+    return spec
+
+
+def register_plot(name: str, builder: PlotBuilder) -> PlotSpec:
+    """Add a plot (``builder(runs, out_dir) -> files written``) to every output folder."""
+    if name in _REGISTRY.plots:
+        raise HarnessError(f"plot {name!r} is registered twice")
+    spec = PlotSpec(name, builder)
+    _REGISTRY.plots[name] = spec
+    return spec
+
+
+def _load_extensions() -> None:
+    if not _REGISTRY.extensions_loaded:
+        _REGISTRY.extensions_loaded = True
+        for mod in EXTENSION_MODULES:
+            importlib.import_module(mod)
+
+
+def table_specs() -> list[TableSpec]:
+    """Every registered table, in registration order (the built-in ones first)."""
+    _load_extensions()
+    return list(_REGISTRY.tables.values())
+
+
+def plot_specs() -> list[PlotSpec]:
+    _load_extensions()
+    return list(_REGISTRY.plots.values())
+
+
+def build_table(spec: TableSpec, runs: Sequence[LoadedRun]) -> Table:
+    out = spec.builder(runs)
+    return out if isinstance(out, Table) else Table(out)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def render_markdown(t: Table) -> str:
+    notes = "".join(f"\n{n}\n" for n in t.notes)
+    return to_markdown(t.frame) + notes
+
+
+def write_table(spec: TableSpec, t: Table, out_dir: Path) -> list[Path]:
+    """``<name>.md`` (notes under the table), ``<name>.tex`` (notes in the caption) and
+    ``<name>.csv`` (the frame), each written atomically."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    caption = " ".join([spec.caption, *t.notes]).strip()
+    files = {out_dir / f"{spec.name}.md": render_markdown(t),
+             out_dir / f"{spec.name}.tex": to_latex(t.frame, caption=caption),
+             out_dir / f"{spec.name}.csv": to_csv(t.frame)}
+    for path, text in files.items():
+        _write_atomic(path, text)
+    return list(files)
+
+
+def write_outputs(runs: Sequence[LoadedRun], out_dir: Path,
+                  names: Sequence[str] | None = None) -> dict[str, list[Path]]:
+    """Build and write the named tables (default: every registered table and plot) into
+    ``out_dir``; returns name -> the files written."""
+    tables = {s.name: s for s in table_specs()}
+    plots = {s.name: s for s in plot_specs()}
+    wanted = list(names) if names else [*tables, *plots]
+    unknown = [n for n in wanted if n not in tables and n not in plots]
+    if unknown:
+        raise HarnessError(f"unknown table or plot {unknown[0]!r}; known: "
+                           f"{', '.join([*tables, *plots])}")
+    written: dict[str, list[Path]] = {}
+    for n in wanted:
+        if n in tables:
+            written[n] = write_table(tables[n], build_table(tables[n], runs), out_dir)
+        else:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            written[n] = plots[n].builder(runs, out_dir)
+    return written
+
+
+register_table("main", "Main comparison on VLN-NF.", main_table)
+register_table("sensitivity", "Minimum reference-coverage sensitivity.", sensitivity_table)
+register_table("reverie", "Transfer to feasible-only REVERIE.", reverie_table)
+register_table("stats", "Dataset statistics.", stats_table)
 
 
 def _cell(v: object) -> str:
