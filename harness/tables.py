@@ -21,7 +21,13 @@ from pathlib import Path
 import polars as pl
 
 from harness.errors import HarnessError
-from harness.records import RunManifest, list_runs, read_manifest, read_records
+from harness.records import (
+    EpisodeRecord,
+    RunManifest,
+    list_runs,
+    read_manifest,
+    read_records,
+)
 from harness.score import Scored, from_record, score_trajectories
 from harness.world.types import Decision
 from harness.world.world import World
@@ -42,12 +48,15 @@ THRESHOLDS = (0.85, 0.90, 0.95)
 @dataclass(frozen=True)
 class LoadedRun:
     """One run, its world and its scores at the 0.85 threshold. ``stale``: the world's files
-    changed since the replay (its content hash differs from the manifest's data version)."""
+    changed since the replay (its content hash differs from the manifest's data version).
+    ``records``: the run's episode records, per-step traces included (for tables counted from
+    the steps: error taxonomy, false NOT-FOUND decomposition)."""
 
     manifest: RunManifest
     world: World
     scored: Scored
     stale: bool = False
+    records: tuple[EpisodeRecord, ...] = ()
 
 
 def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None = None
@@ -74,7 +83,8 @@ def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None 
         have = {r.instr_id for r in records}
         eps = [e for e in w.episodes(m.config["split"]) if e.instr_id in have]
         scored = score_trajectories(w, eps, [from_record(r) for r in records])
-        out.append(LoadedRun(m, w, scored, stale=w.version != m.data_version))
+        out.append(LoadedRun(m, w, scored, stale=w.version != m.data_version,
+                             records=tuple(records)))
     return out
 
 
