@@ -257,19 +257,28 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
               help="A run folder written by `harness replay`.")
 @click.option("--split", default="val_unseen", show_default=True)
-@click.option("--threshold", type=float, default=0.85, show_default=True)
+@click.option("--threshold", type=float, default=None,
+              help="Minimum reference coverage of the scored set (default: 0.85 on a VLN-NF "
+                   "dataset; none, i.e. every episode, on REVERIE's own episodes, as "
+                   "REVERIE's official evaluation).")
+@click.option("--no-filter", is_flag=True, help="Score every episode (no coverage filter).")
+@click.option("--filter-scope", type=click.Choice(["both", "coverage"]), default="both",
+              show_default=True, help="Protocols the coverage filter applies to: both, or "
+                                      "the coverage protocol alone (as Alg. 3 states it).")
 @click.option("--found-rule", type=click.Choice(["decision", "visible", "grounded"]),
               default="decision", show_default=True,
               help="What a correct FOUND needs beyond the decision (see harness.metrics).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object of the metrics.")
 def score(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
-          predictions: str | None, run_dir: str | None, split: str, threshold: float,
-          found_rule: str, as_json: bool) -> None:
+          predictions: str | None, run_dir: str | None, split: str, threshold: float | None,
+          no_filter: bool, filter_scope: str, found_rule: str, as_json: bool) -> None:
     """Score predictions (or a run) with the VLN-NF and REVERIE metrics."""
     from harness.records import read_records
     from harness.score import (
         References,
         check_trajectories,
+        default_threshold,
+        episode_set,
         evaluable_ids,
         from_record,
         load_predictions,
@@ -281,7 +290,12 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
     w = open_world(source, root, dataset, cache_dir)
     episodes = w.episodes(split)
     refs = References(w)
-    evaluable = evaluable_ids(refs, episodes, threshold)
+    if no_filter and threshold is not None:
+        raise click.UsageError("give at most one of --threshold and --no-filter")
+    if threshold is None and not no_filter:
+        threshold = default_threshold(w, split)
+    scope: Any = filter_scope
+    evaluable = evaluable_ids(refs, episodes, threshold, scope)
     if predictions:
         # Complete = every evaluable episode predicted; predictions of filtered-out episodes
         # are allowed and left out of the means, like the episodes themselves.
@@ -306,12 +320,16 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
         episodes = [e for e in episodes if e.instr_id in have]
         check_trajectories(w, episodes, trajs, str(run_dir))
     scored = score_trajectories(w, episodes, trajs, threshold=threshold,
-                                found_rule=found_rule, references=refs)  # type: ignore[arg-type]
+                                found_rule=found_rule, references=refs,  # type: ignore[arg-type]
+                                scope=scope)
     if run_dir:
         scored.summary["errors"] = float(sum(1 for r in records if r.outcome == "ERROR"))
+    covered = episode_set(threshold, scope)
     if as_json:
-        click.echo(json.dumps(scored.summary, sort_keys=True))
+        click.echo(json.dumps({**scored.summary, "episode_set": covered, "threshold": threshold,
+                               "filter_scope": filter_scope}, sort_keys=True))
         return
+    click.echo(f"{'scored':>22}: {covered}")
     from harness.metrics import RATE_FIELDS
 
     for k, v in scored.summary.items():

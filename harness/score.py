@@ -4,6 +4,16 @@ Scoring only reads: it never runs an agent or a model (STYLE 4). An episode is *
 its reference paths can be built and pass the minimum-coverage filter at the chosen threshold
 (0.85 by default, the paper's; 0.90 / 0.95 for the sensitivity table); the others are listed
 with their reason and left out of every mean, as the paper's dataset leaves them out.
+
+Episode sets, explicitly:
+
+* ``threshold=None`` applies no coverage filter: every episode with a reference is scored.
+  This is the default on a world without a VLN-NF dataset (REVERIE's own FOUND-only
+  episodes), as REVERIE's official evaluation scores every episode (``default_threshold``).
+* ``scope`` says which protocols the filter applies to: ``both`` (the default: landmark-cued
+  and coverage episodes alike, as the harness has always done) or ``coverage`` (only the
+  coverage / no-landmark protocol, as Alg. 3 states the filter; landmark-cued episodes are
+  then kept whatever their coverage).
 """
 
 from __future__ import annotations
@@ -12,6 +22,7 @@ import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from harness.errors import PredictionError
 from harness.metrics import EpisodeScore, FoundRule, aggregate, score_episode
@@ -26,6 +37,24 @@ def episode_reference(scan: Scan, episode: Episode) -> Reference:
     room = scan.room(episode.goal).viewpoints
     return compute_reference(scan.graph, episode.gt_path, room, scan.visibility,
                              protocol=str(episode.protocol), target_obj_id=episode.obj_id)
+
+
+FilterScope = Literal["both", "coverage"]
+FILTER_SCOPES: tuple[FilterScope, ...] = ("both", "coverage")
+
+
+def default_threshold(world: World, split: str) -> float | None:
+    """The paper's 0.85 on a VLN-NF dataset; None (every episode) on REVERIE's own
+    episodes, as REVERIE's official evaluation does."""
+    return DEFAULT_COVERAGE_THRESHOLD if world.has_dataset(split) else None
+
+
+def episode_set(threshold: float | None, scope: FilterScope = "both") -> str:
+    """One phrase naming the episodes a number covers, for table notes and ``score``."""
+    if threshold is None:
+        return "every episode (no reference-coverage filter)"
+    where = "both protocols" if scope == "both" else "the coverage protocol only"
+    return f"episodes with reference coverage >= {threshold:.2f} (filter on {where})"
 
 
 class References:
@@ -50,19 +79,29 @@ class References:
             raise ValueError(f"episode {episode.instr_id}: {ref}")
         return ref
 
-    def excluded_reason(self, episode: Episode, threshold: float) -> str | None:
+    def excluded_reason(self, episode: Episode, threshold: float | None,
+                        scope: FilterScope = "both") -> str | None:
+        """Why ``episode`` is left out at ``threshold`` (None: no filter) under ``scope``,
+        or None when it is evaluable."""
+        if scope not in FILTER_SCOPES:
+            raise PredictionError(f"unknown filter scope {scope!r}; expected one of "
+                                  f"{', '.join(FILTER_SCOPES)}")
         ref = self.get(episode)
         if isinstance(ref, str):
             return ref
+        if threshold is None or (scope == "coverage" and ref.protocol != "coverage"):
+            return None
         if not ref.passes(threshold):
             return f"reference coverage {ref.coverage:.3f} < {threshold}"
         return None
 
 
-def evaluable_ids(references: References, episodes: Iterable[Episode], threshold: float
-                  ) -> list[str]:
-    """Ids of the episodes whose reference exists and passes the filter at ``threshold``."""
-    return [e.instr_id for e in episodes if references.excluded_reason(e, threshold) is None]
+def evaluable_ids(references: References, episodes: Iterable[Episode],
+                  threshold: float | None, scope: FilterScope = "both") -> list[str]:
+    """Ids of the episodes whose reference exists and passes the filter at ``threshold``
+    (None: every episode with a reference) under ``scope``."""
+    return [e.instr_id for e in episodes
+            if references.excluded_reason(e, threshold, scope) is None]
 
 
 @dataclass(frozen=True)
@@ -95,16 +134,18 @@ def from_record(r: EpisodeRecord) -> Trajectory:
 
 def score_trajectories(world: World, episodes: Sequence[Episode],
                        trajectories: Iterable[Trajectory], *,
-                       threshold: float = DEFAULT_COVERAGE_THRESHOLD,
+                       threshold: float | None = DEFAULT_COVERAGE_THRESHOLD,
                        found_rule: FoundRule = "decision",
-                       references: References | None = None) -> Scored:
-    """Score trajectories against episodes; every trajectory must be a valid walk."""
+                       references: References | None = None,
+                       scope: FilterScope = "both") -> Scored:
+    """Score trajectories against episodes; every trajectory must be a valid walk.
+    ``threshold`` / ``scope``: the coverage filter (see the module docstring)."""
     refs = references or References(world)
     by_id = {t.instr_id: t for t in trajectories}
     scores: list[EpisodeScore] = []
     excluded: dict[str, str] = {}
     for ep in episodes:
-        reason = refs.excluded_reason(ep, threshold)
+        reason = refs.excluded_reason(ep, threshold, scope)
         if reason is not None:
             excluded[ep.instr_id] = reason
             continue

@@ -33,7 +33,7 @@ from __future__ import annotations
 import importlib
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,8 +47,15 @@ from harness.records import (
     read_manifest,
     read_records,
 )
-from harness.score import Scored, from_record, score_trajectories
-from harness.world.types import Decision
+from harness.score import (
+    FILTER_SCOPES,
+    Scored,
+    default_threshold,
+    episode_set,
+    from_record,
+    score_trajectories,
+)
+from harness.world.types import Decision, Episode, Scan
 from harness.world.world import World
 
 # Agent name -> (setting, method label) as the paper's first two columns name them.
@@ -78,17 +85,22 @@ class LoadedRun:
     records: tuple[EpisodeRecord, ...] = ()
 
 
-def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None = None
-              ) -> list[LoadedRun]:
-    """Read and score every run under ``runs_dir`` (optionally of one split).
+def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None = None,
+              only: Collection[str] | None = None) -> list[LoadedRun]:
+    """Read and score every run under ``runs_dir`` (optionally of one split; ``only``: just
+    the run ids named).
 
     ``root``: the world folder to rescore on instead of the one each manifest names (the world
     was moved, or the runs were made on another machine); its content hash must still match
-    the run's data version, else the run is marked stale.
+    the run's data version, else the run is marked stale. Runs on a VLN-NF dataset are scored
+    on the 0.85 set; runs on REVERIE's own episodes on every episode
+    (``harness.score.default_threshold``).
     """
     worlds: dict[tuple[str, str, str | None], World] = {}
     out = []
     for d in list_runs(runs_dir):
+        if only is not None and d.name not in only:
+            continue
         m = read_manifest(d)
         if split is not None and m.config.get("split") != split:
             continue
@@ -101,7 +113,8 @@ def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None 
         records = read_records(d)
         have = {r.instr_id for r in records}
         eps = [e for e in w.episodes(m.config["split"]) if e.instr_id in have]
-        scored = score_trajectories(w, eps, [from_record(r) for r in records])
+        scored = score_trajectories(w, eps, [from_record(r) for r in records],
+                                    threshold=default_threshold(w, m.config["split"]))
         out.append(LoadedRun(m, w, scored, stale=w.version != m.data_version,
                              records=tuple(records)))
     return out
@@ -157,9 +170,60 @@ def _pct(x: float) -> float:
     return round(100.0 * x, 1) if not math.isnan(x) else float("nan")
 
 
-def main_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
+# ---- which runs each table reads, and what their numbers cover -----------------------------
+
+def on_vlnnf(r: LoadedRun) -> bool:
+    """The run replayed VLN-NF episodes (a paired dataset), not REVERIE's own."""
+    return r.world.has_dataset(r.manifest.config["split"])
+
+
+def is_roam_variant(r: LoadedRun) -> bool:
+    """A ROAM run with a config other than the full method's defaults (an ablation row or a
+    tau-sweep point): it belongs to those tables, not to the main comparison."""
+    return r.manifest.agent == "roam" and bool(_changed_config(r.manifest))
+
+
+def main_runs(runs: Sequence[LoadedRun]) -> list[LoadedRun]:
+    return [r for r in runs if on_vlnnf(r) and not is_roam_variant(r)]
+
+
+def inputs_note(runs: Sequence[LoadedRun]) -> str:
+    """Which inputs of these runs were simulated: the world, the perception, the LLM."""
+    if not runs:
+        return ""
+    sources = sorted({r.manifest.config["source"] for r in runs})
+    world = {"fixture": "the generated fixture world (simulated scans and episodes)",
+             "reverie": "real Matterport3D graphs and REVERIE annotations"}
+    parts = [f"World: {' and '.join(world.get(s, s) for s in sources)}."]
+    perc = sorted({str(r.manifest.config.get("perception")) for r in runs
+                   if r.manifest.config.get("perception")})
+    if perc:
+        sim = " (simulated: detections and captions from the world's ground truth with seeded "\
+              "errors)" if perc == ["sim"] else ""
+        parts.append(f"Perception: {', '.join(perc)}{sim}.")
+    llms = sorted({f"{v.get('backend')}:{v.get('model')}" for r in runs
+                   for role, v in r.manifest.models.items()
+                   if role != "artifacts" and isinstance(v, dict)})
+    if llms:
+        mock = all(m.startswith("mock:") for m in llms)
+        parts.append(f"LLM: {', '.join(m.split(':', 1)[1] if mock else m for m in llms)}"
+                     + (" (mock LLMs: deterministic stand-ins, not real models)." if mock
+                        else "."))
+    return " ".join(parts)
+
+
+def _notes(runs: Sequence[LoadedRun], *lines: str) -> tuple[str, ...]:
+    return tuple(x for x in (*lines, inputs_note(runs)) if x)
+
+
+# ---- the paper's tables ----------------------------------------------------------------------
+
+def main_table(runs: Sequence[LoadedRun]) -> Table:
+    """The main comparison (paper, Table "baseline") over the VLN-NF runs (ROAM's ablation
+    and tau-sweep variants are left to their own tables)."""
+    chosen = main_runs(runs)
     rows = []
-    for r, method in zip(runs, run_labels(runs), strict=True):
+    for r, method in zip(chosen, run_labels(chosen), strict=True):
         s = r.scored.summary
         setting, _ = _label(r.manifest)
         rows.append({"Setting": setting, "Method": method, "World": world_label(r.manifest),
@@ -170,39 +234,107 @@ def main_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
                      "Len (explore)": round(s["len_explore"], 1),
                      "Reach SR": _pct(s["reached"]), "Reach&Decision SR": _pct(s["rd_success"]),
                      "Reach SPL": _pct(s["reach_spl"]), "REV-SPL": _pct(s["rev_spl"])})
-    return pl.DataFrame(rows)
+    return Table(pl.DataFrame(rows), _notes(
+        chosen, f"Episodes: {episode_set(0.85)} of each run's split."))
 
 
-def sensitivity_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
-    """R&D SR / REV-SPL on the subsets retained at stricter minimum reference coverage.
+#: ROAM's ablation rows (paper, Table "ablation"): (row, 2 stage, FREE) by (stages, use_free).
+ABLATION_ROWS = {("single", False): ("(1)", "no", "no"), ("two", False): ("(2)", "yes", "no"),
+                 ("two", True): ("(3)", "yes", "yes")}
 
-    The retained share is relative to each run's 0.85 set; one column when every run retains
-    the same share (the same episodes), else one column per run.
+
+def _ablation_key(r: LoadedRun) -> tuple[str, bool] | None:
+    """(stages, use_free) of a ROAM ablation run; None for a tau-sweep point or another
+    variant (anything changed besides the ablation's own settings)."""
+    if r.manifest.agent != "roam":
+        return None
+    cfg = r.manifest.agent_config
+    other = set(_changed_config(r.manifest)) - {"stages", "use_free", "explore_budget",
+                                                 "max_iterations"}
+    key = (str(cfg.get("stages")), bool(cfg.get("use_free")))
+    return key if key in ABLATION_ROWS and not other else None
+
+
+def _llm_of(m: RunManifest) -> str:
+    models = sorted({str(v.get("model")) for role, v in m.models.items()
+                     if role != "artifacts" and isinstance(v, dict)})
+    return "+".join(models) or "-"
+
+
+def ablation_table(runs: Sequence[LoadedRun]) -> Table:
+    """ROAM's ablation (paper, Table "ablation"): single stage / two stages without FREE /
+    full, per LLM, on VLN-NF: Coverage, Reach SR, R&D SR, Reach SPL, REV-SPL."""
+    chosen = sorted(((k, r) for r in runs if on_vlnnf(r) and (k := _ablation_key(r))),
+                    key=lambda kr: (_llm_of(kr[1].manifest), ABLATION_ROWS[kr[0]][0]))
+    rows = []
+    for key, r in chosen:
+        s = r.scored.summary
+        n, two, free = ABLATION_ROWS[key]
+        rows.append({"#": n, "2 Stage": two, "FREE": free, "LLM": _llm_of(r.manifest),
+                     "Episodes": int(s["episodes"]), "Coverage": _pct(s["coverage"]),
+                     "Reach SR": _pct(s["reached"]), "R&D SR": _pct(s["rd_success"]),
+                     "Reach SPL": _pct(s["reach_spl"]), "REV-SPL": _pct(s["rev_spl"])})
+    return Table(pl.DataFrame(rows), _notes(
+        [r for _, r in chosen], f"Episodes: {episode_set(0.85)}."))
+
+
+def sensitivity_table(runs: Sequence[LoadedRun]) -> Table:
+    """R&D SR / REV-SPL on the subsets retained at stricter minimum reference coverage
+    (paper, appendix table), from the same trajectories, for ROAM and MapGPT (every method
+    when neither is there), under both scopes of the filter (``harness.score``).
+
+    The retained share is relative to each run's 0.85 set of the same scope; one column when
+    every run retains the same share (the same episodes), else one column per run.
     """
-    labels = run_labels(runs)
+    pool = main_runs(runs)
+    chosen = [r for r in pool if r.manifest.agent in ("roam", "mapgpt")] or pool
+    labels = run_labels(chosen)
     rows = []
-    for th in THRESHOLDS:
-        row: dict[str, object] = {"th": f"{round(th * 100)}%"}
-        shares: list[str] = []
-        for r, label in zip(runs, labels, strict=True):
-            sub = [s for s in r.scored.scores if s.ref_coverage >= th]
-            base = len(r.scored.scores)
-            rd = sum(s.rd_success for s in sub) / len(sub) if sub else float("nan")
-            rev = sum(s.rev_spl for s in sub) / len(sub) if sub else float("nan")
-            row[f"{label} R&D / REV"] = f"{_cell(_pct(rd))} / {_cell(_pct(rev))}"
-            shares.append(f"{_cell(_pct(len(sub) / base))}%" if base else "n/a")
-        if len(set(shares)) <= 1:
-            row["Retained episodes"] = shares[0] if shares else "n/a"
-        else:
-            for label, share in zip(labels, shares, strict=True):
-                row[f"{label} retained"] = share
-        rows.append(row)
-    return pl.DataFrame(rows)
+    filtered_at_replay = [r.manifest.run_id for r in chosen
+                          if r.manifest.config.get("threshold") is not None]
+    for scope in FILTER_SCOPES:
+        scored = {}
+        for r in chosen:
+            have = {x.instr_id for x in r.records}
+            eps = [e for e in r.world.episodes(r.manifest.config["split"]) if e.instr_id in have]
+            trajs = [from_record(x) for x in r.records]
+            scored[r.manifest.run_id] = {
+                th: score_trajectories(r.world, eps, trajs, threshold=th, scope=scope).scores
+                for th in THRESHOLDS}
+        for th in THRESHOLDS:
+            row: dict[str, object] = {"Filter on": "both protocols" if scope == "both"
+                                      else "coverage protocol", "th": f"{round(th * 100)}%"}
+            shares: list[str] = []
+            for r, label in zip(chosen, labels, strict=True):
+                sub = scored[r.manifest.run_id][th]
+                base = len(scored[r.manifest.run_id][THRESHOLDS[0]])
+                rd = sum(x.rd_success for x in sub) / len(sub) if sub else float("nan")
+                rev = sum(x.rev_spl for x in sub) / len(sub) if sub else float("nan")
+                row[f"{label} R&D / REV"] = f"{_cell(_pct(rd))} / {_cell(_pct(rev))}"
+                shares.append(f"{_cell(_pct(len(sub) / base))}%" if base else "n/a")
+            if len(set(shares)) <= 1:
+                row["Retained episodes"] = shares[0] if shares else "n/a"
+            else:
+                for label, share in zip(labels, shares, strict=True):
+                    row[f"{label} retained"] = share
+            rows.append(row)
+    notes = ["Filter on both protocols: the harness's default (and the 0.85 set of every "
+             "other table); coverage protocol: Alg. 3's statement, landmark-cued episodes kept "
+             "whatever their coverage. Retained share relative to the 0.85 set of the same "
+             "scope."]
+    if filtered_at_replay:
+        notes.append(f"Runs replayed on the 0.85 set only ({', '.join(filtered_at_replay)}): "
+                     "their coverage-protocol rows miss the landmark-cued episodes below 0.85.")
+    return Table(pl.DataFrame(rows), _notes(chosen, *notes))
 
 
-def reverie_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
+def reverie_table(runs: Sequence[LoadedRun]) -> Table:
+    """Transfer to feasible-only REVERIE (paper, Table "ablationREVERIE"): runs on REVERIE's
+    own FOUND-only episodes, every episode scored (no coverage filter, as REVERIE's official
+    evaluation): Reach SR, Reach SPL, SR, SPL, plus OSR, RGS, RGSPL and the strict RGS/RGSPL."""
+    chosen = [r for r in runs if not on_vlnnf(r)]
     rows = []
-    for r, method in zip(runs, run_labels(runs), strict=True):
+    for r, method in zip(chosen, run_labels(chosen), strict=True):
         found = [s for s in r.scored.scores if s.label == str(Decision.FOUND)]
         if not found:
             continue
@@ -211,11 +343,88 @@ def reverie_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
             return _pct(sum(getattr(s, name) for s in pool) / len(pool))
 
         rows.append({"Method": method, "World": world_label(r.manifest),
-                     "Episodes": len(found), "Reach SR": mean("reached"),
+                     "Episodes": len(found), "Without reference": len(r.scored.excluded),
+                     "Reach SR": mean("reached"),
                      "Reach SPL": mean("reach_spl"), "SR": mean("sr"), "SPL": mean("spl"),
                      "OSR": mean("osr"), "RGS": mean("rgs"), "RGSPL": mean("rgspl"),
                      "RGS (strict)": mean("rgs_strict"), "RGSPL (strict)": mean("rgspl_strict")})
-    return pl.DataFrame(rows)
+    return Table(pl.DataFrame(rows), _notes(
+        chosen, f"Episodes: {episode_set(None)} of REVERIE's split, as REVERIE's official "
+                "evaluation (an episode whose target room has no reference path, column "
+                "'Without reference', cannot be scored and is left out)."))
+
+
+# ---- false NOT-FOUND decomposition -----------------------------------------------------------
+
+FALSE_NF_SOURCES = ("Room-reaching failure", "Perception/grounding uncertainty",
+                    "Exploration-control failure")
+
+
+def false_nf_source(episode: Episode, record: EpisodeRecord, scan: Scan) -> str | None:
+    """The error source of a false NOT-FOUND (a FOUND episode the agent called NOT-FOUND);
+    None for any other episode. The rule (the paper names the three sources, not the rule):
+
+    * the viewpoints the agent observed are those of its per-step records
+      (``StepRecord.viewpoint``: where it stood when it decided; the trajectory when a record
+      has no steps);
+    * **room-reaching failure**: its trajectory never entered the target room;
+    * **perception/grounding uncertainty**: it entered the room, and the target object was
+      visible (the world's visibility) from a viewpoint it observed: the evidence was in view
+      and the detector / model did not ground it;
+    * **exploration-control failure**: it entered the room but never observed a viewpoint
+      from which the target is visible: it stopped exploring before the evidence.
+    """
+    if episode.label != Decision.FOUND or record.decision != str(Decision.NOT_FOUND):
+        return None
+    from harness.metrics import reach_success
+    from harness.trace import steps_from_json
+
+    room = scan.room(episode.goal).viewpoints
+    if not reach_success(record.trajectory, room):
+        return FALSE_NF_SOURCES[0]
+    observed = [s.viewpoint for s in steps_from_json(record.trace)] or list(record.trajectory)
+    seen = scan.visibility
+    if any(episode.obj_id in seen.get(v, frozenset()) for v in observed):
+        return FALSE_NF_SOURCES[1]
+    return FALSE_NF_SOURCES[2]
+
+
+def false_nf_counts(r: LoadedRun) -> dict[str, int]:
+    """Source -> count over the run's scored (0.85-set) FOUND episodes."""
+    scored = {s.instr_id for s in r.scored.scores}
+    by_id = {e.instr_id: e for e in r.world.episodes(r.manifest.config["split"])}
+    counts = dict.fromkeys(FALSE_NF_SOURCES, 0)
+    for rec in r.records:
+        ep = by_id.get(rec.instr_id)
+        if ep is None or rec.instr_id not in scored:
+            continue
+        src = false_nf_source(ep, rec, r.world.scan(ep.scan))
+        if src is not None:
+            counts[src] += 1
+    return counts
+
+
+def false_nf_table(runs: Sequence[LoadedRun]) -> Table:
+    """Error sources of false NOT-FOUND on FOUND episodes (paper, Table "false_nf_found"):
+    one row per source, one share column per method (rule: ``false_nf_source``)."""
+    chosen = [r for r in main_runs(runs) if r.manifest.agent != "oracle"]
+    labels = run_labels(chosen)
+    counts = [false_nf_counts(r) for r in chosen]
+    rows: list[dict[str, object]] = []
+    for src in FALSE_NF_SOURCES:
+        row: dict[str, object] = {"Error source": src}
+        for label, c in zip(labels, counts, strict=True):
+            total = sum(c.values())
+            row[label] = _pct(c[src] / total) if total else float("nan")
+        rows.append(row)
+    rows.append({"Error source": "False NOT-FOUND episodes",
+                 **{label: str(sum(c.values())) for label, c in zip(labels, counts,
+                                                                    strict=True)}})
+    return Table(pl.DataFrame(rows) if chosen else pl.DataFrame(), _notes(
+        chosen, "Shares (%) of each method's decision-level false NOT-FOUND on FOUND "
+                f"episodes ({episode_set(0.85)}). Rule: never entered the target room -> "
+                "room reaching; entered and observed a viewpoint that sees the target -> "
+                "perception/grounding; entered, never saw it -> exploration control."))
 
 
 def stats_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
@@ -368,9 +577,13 @@ def write_outputs(runs: Sequence[LoadedRun], out_dir: Path,
     return written
 
 
-register_table("main", "Main comparison on VLN-NF.", main_table)
-register_table("sensitivity", "Minimum reference-coverage sensitivity.", sensitivity_table)
+register_table("main", "Comparison with baselines on VLN-NF.", main_table)
+register_table("ablation", "Ablation study of ROAM.", ablation_table)
 register_table("reverie", "Transfer to feasible-only REVERIE.", reverie_table)
+register_table("sensitivity", "Sensitivity to the minimum reference-coverage threshold; each "
+               "cell is Reach&Decision SR / REV-SPL (%).", sensitivity_table)
+register_table("false-nf", "Error-source decomposition of false NOT-FOUND on FOUND episodes.",
+               false_nf_table)
 register_table("stats", "Dataset statistics.", stats_table)
 
 

@@ -182,7 +182,55 @@ def test_cli_score_predictions_json(root: Path, tmp_path: Path) -> None:
     res = CliRunner().invoke(main, ["score", "--predictions", str(preds), "--source", "reverie",
                                     "--root", str(root), "--json"])
     assert res.exit_code == 0, res.output
-    assert json.loads(res.output) == pytest.approx(EXPECTED)
+    got = json.loads(res.output)
+    # A world without a VLN-NF dataset: every REVERIE episode, as REVERIE's own evaluation.
+    assert got.pop("episode_set") == "every episode (no reference-coverage filter)"
+    assert (got.pop("threshold"), got.pop("filter_scope")) == (None, "both")
+    assert got == pytest.approx(EXPECTED)
+
+
+def test_cli_score_reverie_world_is_not_coverage_filtered(root: Path, tmp_path: Path) -> None:
+    # 4_11_0's reference coverage is 6/7 = 0.857: kept by default (no filter on REVERIE's own
+    # episodes) and by --no-filter, dropped by an explicit --threshold 0.86.
+    preds = write_preds(tmp_path / "preds.json", PREDICTIONS)
+    base = ["score", "--predictions", str(preds), "--source", "reverie", "--root", str(root),
+            "--json"]
+    counts = {}
+    for extra in ([], ["--no-filter"], ["--threshold", "0.86"]):
+        res = CliRunner().invoke(main, base + extra)
+        assert res.exit_code == 0, res.output
+        got = json.loads(res.output)
+        counts[" ".join(extra)] = (got["episodes"], got["excluded"])
+    assert counts == {"": (4, 1), "--no-filter": (4, 1), "--threshold 0.86": (3, 2)}
+    res = CliRunner().invoke(main, base[:-1])
+    assert "every episode (no reference-coverage filter)" in res.output
+
+
+def test_cli_score_vlnnf_world_filters_at_085(tmp_path: Path) -> None:
+    # On a VLN-NF dataset the default is the paper's 0.85 filter, and the output says so.
+    root = wk.write_house(tmp_path / "world")
+    res = CliRunner().invoke(main, ["score", "--predictions",
+                                    str(write_preds(tmp_path / "p.json", [])),
+                                    "--source", "reverie", "--root", str(root)])
+    # No predictions: every evaluable episode is missing (3_5_0 has no reference).
+    assert res.exit_code == 1 and "6 problems" in res.output
+
+
+def test_filter_scope_coverage_keeps_landmark_cued_episodes(tmp_path: Path) -> None:
+    from harness.reference import Reference
+    from harness.score import References, evaluable_ids
+
+    w = World(wk.write_house(tmp_path / "world"), "reverie")
+    eps = [e for e in w.episodes("val_unseen") if e.instr_id in ("2_9_0", "1_2_0")]
+    refs = References(w)
+    # Hand-made references: the landmark-cued one covers 0.5, the coverage one 0.8.
+    refs._memo["2_9_0"] = Reference("localized", ("h0", "k0"), 4.0, ("k0",), 0.0, 0.5,
+                                    ("k0",))
+    refs._memo["1_2_0"] = Reference("coverage", ("h0", "b0"), 4.0, ("b0",), 0.0, 0.8, ())
+    assert evaluable_ids(refs, eps, 0.85) == []
+    assert evaluable_ids(refs, eps, 0.85, "coverage") == ["2_9_0"]
+    assert evaluable_ids(refs, eps, 0.5, "coverage") == ["1_2_0", "2_9_0"]
+    assert evaluable_ids(refs, eps, None) == ["1_2_0", "2_9_0"]
 
 
 def test_cli_score_threshold_excludes_partial_references(root: Path, tmp_path: Path) -> None:
@@ -238,7 +286,11 @@ def test_cli_predictions_need_only_the_evaluable_episodes(root: Path, tmp_path: 
     res = CliRunner().invoke(main, ["score", "--predictions", str(preds), "--source", "reverie",
                                     "--root", str(root), "--json"])
     assert res.exit_code == 0, res.output
-    assert json.loads(res.output) == pytest.approx(EXPECTED)
+    got = json.loads(res.output)
+    # A world without a VLN-NF dataset: every REVERIE episode, as REVERIE's own evaluation.
+    assert got.pop("episode_set") == "every episode (no reference-coverage filter)"
+    assert (got.pop("threshold"), got.pop("filter_scope")) == (None, "both")
+    assert got == pytest.approx(EXPECTED)
 
 
 def test_long_problem_lists_are_cut(tmp_path: Path) -> None:

@@ -26,7 +26,7 @@ def registry() -> Iterator[None]:
 
 def test_builtin_tables_are_registered_in_order() -> None:
     names = [s.name for s in T.table_specs()]
-    assert names[:4] == ["main", "sensitivity", "reverie", "stats"]
+    assert names[:6] == ["main", "ablation", "reverie", "sensitivity", "false-nf", "stats"]
 
 
 def test_a_registered_table_and_plot_are_written(registry: None, tmp_path: Path) -> None:

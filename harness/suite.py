@@ -1,0 +1,365 @@
+"""The suite: every input and every run the paper's tables need, built once and then reused.
+
+``build_suite`` walks a fixed list of steps and, for each, either reuses what is valid-cached
+or builds it, in this order (each step reads only what the ones before it wrote):
+
+1. **world**: the fixture world (``harness fixtures build --size SIZE``), reused when its
+   ``fixture.json`` names the same size, seed and generator version; on real data
+   (``source="reverie"``) the user's folder, never written.
+2. **perception**: the sim perception cache of every scan (``harness precompute``); it is
+   resumable and a no-op when valid, so "reused" means it computed nothing.
+3. **dataset**: VLN-NF built by rewrite-and-verify (``harness build-dataset``, mock LLM,
+   perception verifier) into ``<cache>/datasets/<world>``, reused when its stamp (world
+   content hash, build settings, LLM) matches. Beside it an empty ``reverie-only`` dataset
+   folder makes the world's own FOUND-only REVERIE episodes the episodes of the transfer runs.
+4. **duet**, **roam-navigator**: the trained checkpoints (``harness train duet`` /
+   ``harness train roam-navigator`` with the size's recipe), reused when their stamp matches
+   and ``selected.pt`` exists; the agents find them by the default lookup under the cache.
+5. **runs**: every ``SuiteRun`` of ``suite_runs()``, replayed through ``harness.replay`` over
+   every episode of the split (no coverage filter at replay time: scoring applies it, so the
+   sensitivity table can widen or narrow it over the same trajectories); a run whose id (a
+   hash of agent, config, models, artifacts and data) already has a folder is reused.
+
+The runs the tables read, and why each is there, are ``suite_runs()``: the main comparison
+(every agent, the LLM agents under two mock LLM profiles), ROAM's ablation configs
+(``agents/roam/configs``), the tau sweep (ROAM full with ``tau`` 0.5 ... 0.9; the report
+finds them by ``manifest.agent_config["tau"]``) and the REVERIE transfer runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from harness.errors import HarnessError
+
+#: The mock LLM profiles of the main table's LLM rows (stand-ins for the paper's two LLMs).
+PROFILES = ("mock-llm-v1", "mock-noisy")
+#: ROAM's detector thresholds of the tau sweep (ROAM's default tau is 0.75).
+TAU_SWEEP = (0.5, 0.6, 0.7, 0.8, 0.9)
+#: DUET train-config overrides per fixture size: the small world trains a few epochs (CI
+#: minutes on 2 cores); the paper-scale world and real data use the config's own schedule.
+TRAIN_RECIPES: dict[str, dict[str, Any]] = {"small": {"epochs": 3, "threads": 1},
+                                            "paper": {}, "real": {}}
+REVERIE_ONLY = "reverie-only"
+ROAM_CONFIGS = Path(__file__).resolve().parent.parent / "agents" / "roam" / "configs"
+
+
+@dataclass(frozen=True)
+class SuiteRun:
+    """One replay the tables need.
+
+    name: stable label (``<table>/<agent>-<config>-<model>``), for the summary.
+    table: the table it is made for: ``main``, ``ablation``, ``tau`` or ``reverie``.
+    agent: registered agent. config_file: a config file under ``agents/roam/configs`` (or
+    None). sets: config values on top of it (``tau``). model: mock LLM profile, None for agents
+    without an LLM. perception: whether the agent reads the sim perception cache.
+    episodes: ``vlnnf`` (the built VLN-NF dataset) or ``reverie`` (REVERIE's own episodes).
+    """
+
+    name: str
+    table: str
+    agent: str
+    config_file: str | None = None
+    sets: tuple[tuple[str, Any], ...] = ()
+    model: str | None = None
+    perception: bool = True
+    episodes: str = "vlnnf"
+
+    def agent_config(self) -> dict[str, Any]:
+        from harness.agent_config import read_config_file
+
+        values = read_config_file(ROAM_CONFIGS / self.config_file) if self.config_file else {}
+        return {**values, **dict(self.sets)}
+
+
+def suite_runs(profiles: Sequence[str] = PROFILES) -> list[SuiteRun]:
+    """Every run of the tables, in table order (duplicates across tables appear once: the
+    main table's ROAM row is the ablation's full row and the tau sweep's default point)."""
+    runs = [SuiteRun("main/oracle", "main", "oracle", perception=False),
+            SuiteRun("main/random", "main", "random", perception=False),
+            SuiteRun("main/duet", "main", "duet")]
+    for agent in ("navgpt", "mapgpt", "som"):
+        runs += [SuiteRun(f"main/{agent}-{p}", "main", agent, model=p) for p in profiles]
+    runs += [SuiteRun(f"main/roam-full-{p}", "main", "roam", "full.toml", model=p)
+             for p in profiles]
+    for cfg in ("ablation-single", "ablation-no-free"):
+        runs += [SuiteRun(f"ablation/roam-{cfg}-{p}", "ablation", "roam", f"{cfg}.toml", model=p)
+                 for p in profiles]
+    runs += [SuiteRun(f"tau/roam-full-tau{t}-{profiles[0]}", "tau", "roam", "full.toml",
+                      sets=(("tau", t),), model=profiles[0]) for t in TAU_SWEEP]
+    runs += [SuiteRun("reverie/oracle", "reverie", "oracle", perception=False,
+                      episodes="reverie"),
+             SuiteRun("reverie/duet", "reverie", "duet", episodes="reverie")]
+    runs += [SuiteRun(f"reverie/{a}-{profiles[0]}", "reverie", a, model=profiles[0],
+                      episodes="reverie") for a in ("navgpt", "mapgpt", "som")]
+    runs += [SuiteRun(f"reverie/roam-{c}-{profiles[0]}", "reverie", "roam", f"{c}.toml",
+                      model=profiles[0], episodes="reverie")
+             for c in ("ablation-single", "ablation-no-free", "full")]
+    return runs
+
+
+@dataclass(frozen=True)
+class SuiteConfig:
+    """What ``harness suite`` builds.
+
+    source: ``fixture`` (generated world of ``size`` / ``seed``) or ``reverie`` (``root``).
+    cache_dir: the cache root (world, perception, datasets, checkpoints, LLM answers).
+    runs_dir: where runs go. split: the evaluation split. limit: replay only the first N
+    episodes of each run (a quick look at real data). workers: precompute processes.
+    profiles: the two mock LLM profiles.
+    """
+
+    source: str = "fixture"
+    size: str = "small"
+    seed: int = 0
+    root: str | None = None
+    cache_dir: str | None = None
+    runs_dir: str = "runs"
+    split: str = "val_unseen"
+    limit: int | None = None
+    workers: int = 1
+    profiles: tuple[str, ...] = PROFILES
+
+
+@dataclass
+class SuiteResult:
+    """What a suite build did: ``built`` / ``reused`` step names, each with its seconds, and
+    the run folders the tables read."""
+
+    built: list[tuple[str, float]] = field(default_factory=list)
+    reused: list[str] = field(default_factory=list)
+    run_dirs: list[Path] = field(default_factory=list)
+    world_root: Path | None = None
+    dataset_dir: Path | None = None
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        built = ", ".join(f"{n} ({s:.0f} s)" for n, s in self.built) or "nothing"
+        reused = ", ".join(self.reused) or "nothing"
+        return (f"built: {built}\nreused: {reused}\n"
+                f"suite: {len(self.built)} built, {len(self.reused)} reused in "
+                f"{self.seconds:.0f} s")
+
+
+def _stamp_path(cache: Path, step: str) -> Path:
+    return cache / "suite" / f"{step}.json"
+
+
+def _stamp_ok(cache: Path, step: str, key: dict[str, Any]) -> bool:
+    p = _stamp_path(cache, step)
+    try:
+        return bool(json.loads(p.read_text()) == key)
+    except (FileNotFoundError, json.JSONDecodeError):
+        return False
+
+
+def _write_stamp(cache: Path, step: str, key: dict[str, Any]) -> None:
+    p = _stamp_path(cache, step)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(key, sort_keys=True, indent=1) + "\n")
+    os.replace(tmp, p)
+
+
+def _world_step(cfg: SuiteConfig, cache: Path) -> tuple[Path, bool]:
+    """(world root, built?)"""
+    if cfg.source == "reverie":
+        if cfg.root is None:
+            raise HarnessError("suite --source reverie needs --root (e.g. ../shared/data)")
+        return Path(cfg.root).resolve(), False
+    from fixtures import GENERATOR_VERSION, build_fixture_world, default_world_dir
+
+    root = default_world_dir(cache, cfg.size, cfg.seed)
+    try:
+        meta = json.loads((root / "fixture.json").read_text())
+        valid = (meta.get("size"), meta.get("seed"), meta.get("generator_version")) == (
+            cfg.size, cfg.seed, GENERATOR_VERSION)
+    except (FileNotFoundError, json.JSONDecodeError):
+        valid = False
+    if valid:
+        return root.resolve(), False
+    return build_fixture_world(root, cfg.size, cfg.seed).resolve(), True
+
+
+def _perception_step(cfg: SuiteConfig, root: Path, cache: Path) -> bool:
+    from cache.perception import PrecomputeConfig, precompute
+    from harness.world import World
+
+    report = precompute(World(root, cfg.source), cache,
+                        PrecomputeConfig(workers=cfg.workers, progress=False))
+    return report.computed > 0
+
+
+def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool]:
+    from harness.dataset.build import BuildConfig
+    from harness.dataset.cli import make_llm, make_verifier
+    from harness.dataset.run import build_dataset
+    from harness.world import World
+
+    world = World(root, cfg.source)
+    out = cache / "datasets" / root.name
+    build = BuildConfig()
+    key = {"world": world.version, "build": build.to_dict(), "llm": "mock",
+           "verifier": "perception/sim", "splits": world.splits()}
+    if _stamp_ok(cache, f"dataset-{root.name}", key) and (out / "manifest.json").is_file():
+        return out, False
+    llm = make_llm("mock", None, "read-write", str(cache))
+    verifier = make_verifier("perception", world, str(cache), "sim")
+    with llm:
+        build_dataset(world, world.splits(), llm, verifier, out, build)
+    _write_stamp(cache, f"dataset-{root.name}", key)
+    return out, True
+
+
+def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: Path
+                ) -> bool:
+    """Train DUET (``duet``) or ROAM's navigator (``roam-navigator``) with the size's recipe,
+    where the agents' default lookup under ``cache`` finds it."""
+    from agents.duet.config import train_config
+    from agents.duet.train import train
+    from harness.world import World
+
+    world = World(root, cfg.source, dataset=dataset)
+    recipe = TRAIN_RECIPES["real" if cfg.source == "reverie" else cfg.size]
+    key = {"world": world.version, "recipe": recipe, "step": step}
+    if step == "duet":
+        from agents.duet.checkpoint import checkpoints_root
+
+        out = checkpoints_root(cache) / "small-suite"
+        tc = train_config("small", **recipe)
+    else:
+        from agents.roam.navigator import checkpoints_root as nav_root
+
+        out = nav_root(cache) / "small-suite"
+        tc = train_config("small", **{**recipe, "targets": "reach", "select": "reached"})
+    if _stamp_ok(cache, step, key) and (out / "selected.pt").is_file():
+        return False
+    train(tc, world, "train", targets="reach" if step != "duet" else None, cache_dir=cache,
+          out_dir=out, progress=False)
+    _write_stamp(cache, step, key)
+    return True
+
+
+def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path) -> Any:
+    from harness.replay import ReplayConfig
+
+    ds = dataset if run.episodes == "vlnnf" else dataset.parent / REVERIE_ONLY
+    return ReplayConfig(split=cfg.split, source=cfg.source, root=str(root), dataset=str(ds),
+                        threshold=None, limit=cfg.limit, llm_model=run.model,
+                        perception="sim" if run.perception else None)
+
+
+def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: Path
+             ) -> tuple[Path, bool]:
+    """(run folder, built?) of one suite run: reused when a finished run of the same id is
+    there (the id hashes everything that changes the output)."""
+    from harness.agent_api import agent_names
+    from harness.records import read_manifest
+    from harness.replay import RunSpec, replay, resolved_agent_config, run_id_of
+    from harness.world import World
+
+    if run.agent not in agent_names():
+        raise HarnessError(f"suite run {run.name}: agent {run.agent!r} is not registered")
+    rcfg = _replay_config(cfg, run, root, dataset)
+    world = World(root, cfg.source, dataset=rcfg.dataset)
+    agent_cfg = resolved_agent_config(run.agent, run.agent_config())
+    run_id, _, _ = run_id_of(RunSpec(run.agent, agent_cfg, rcfg, "read-write", str(cache)),
+                             world)
+    path = Path(cfg.runs_dir) / run_id
+    if (path / "manifest.json").is_file():
+        try:
+            read_manifest(path)
+            return path, False
+        except HarnessError:
+            pass  # unreadable: replay it again (write_run replaces the folder atomically)
+    return replay(world, rcfg, run.agent, agent_cfg, Path(cfg.runs_dir), progress=False,
+                  cache_dir=str(cache)), True
+
+
+def build_suite(cfg: SuiteConfig, progress: bool = True,
+                runs: Sequence[SuiteRun] | None = None,
+                log: Callable[[str], None] | None = None) -> SuiteResult:
+    """Build what is missing for the tables and reuse the rest (see the module docstring)."""
+    from tqdm import tqdm
+
+    from harness.config import cache_root
+
+    t_all = time.perf_counter()
+    cache = cache_root(cfg.cache_dir).resolve()
+    todo = list(runs) if runs is not None else suite_runs(cfg.profiles)
+    res = SuiteResult()
+    bar = tqdm(total=5 + len(todo), desc="suite", unit="step", disable=not progress,
+               file=sys.stderr)
+
+    def done(name: str, built: bool, t0: float) -> None:
+        if built:
+            res.built.append((name, time.perf_counter() - t0))
+        else:
+            res.reused.append(name)
+        bar.set_postfix_str(f"{name}: {'built' if built else 'reused'}")
+        bar.update(1)
+        if log is not None:
+            log(f"{name}: {'built' if built else 'reused'}")
+
+    t0 = time.perf_counter()
+    bar.set_description("suite: world")
+    root, built = _world_step(cfg, cache)
+    res.world_root = root
+    done("world", built, t0)
+    t0 = time.perf_counter()
+    bar.set_description("suite: perception")
+    done("perception", _perception_step(cfg, root, cache), t0)
+    t0 = time.perf_counter()
+    bar.set_description("suite: dataset")
+    dataset, built = _dataset_step(cfg, root, cache)
+    (dataset.parent / REVERIE_ONLY).mkdir(parents=True, exist_ok=True)
+    res.dataset_dir = dataset
+    done("dataset", built, t0)
+    for step in ("duet", "roam-navigator"):
+        t0 = time.perf_counter()
+        bar.set_description(f"suite: {step}")
+        needed = any(r.agent == "duet" if step == "duet" else
+                     (r.agent == "roam" and "single" not in (r.config_file or ""))
+                     for r in todo)
+        done(step, needed and _train_step(step, cfg, root, dataset, cache), t0)
+    seen: set[Path] = set()
+    for run in todo:
+        t0 = time.perf_counter()
+        bar.set_description(f"suite: {run.name}")
+        path, built = run_step(cfg, run, root, dataset, cache)
+        if path not in seen:
+            seen.add(path)
+            res.run_dirs.append(path)
+        done(run.name, built, t0)
+    bar.close()
+    res.seconds = time.perf_counter() - t_all
+    return res
+
+
+def copy_dataset_tables(dataset: Path, out_dir: Path) -> list[Path]:
+    """The dataset build's own statistics and distribution-shift tables, copied into the
+    tables folder (``dataset-stats.*``, ``distribution-shift.*``)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for src, stem in (("stats", "dataset-stats"), ("distribution_shift", "distribution-shift")):
+        for ext in (".md", ".csv", ".json", ".tex"):
+            p = dataset / f"{src}{ext}"
+            if p.is_file():
+                dest = out_dir / f"{stem}{ext}"
+                tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+                shutil.copyfile(p, tmp)
+                os.replace(tmp, dest)
+                written.append(dest)
+    return written
+
+
+def config_json(cfg: SuiteConfig) -> str:
+    return json.dumps(asdict(cfg), sort_keys=True)
