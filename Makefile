@@ -1,40 +1,50 @@
-# vln-nf-harness: every command a user runs. `make setup && make tables` on a fresh machine.
+# vln-nf-harness: every command a user runs. `make tables` and `make test` work on a fresh clone:
+# both install what they need once (behind $(STAMP), redone when pyproject.toml changes).
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 HARNESS := $(VENV)/bin/harness
+STAMP := $(VENV)/.installed
 SIZE ?= small
 SEED ?= 0
 SPLIT ?= val_unseen
 RUNS ?= runs
+REAL_ROOT ?= ../shared/data
+LIMIT ?= 50
 
-.PHONY: setup fixtures tables test check golden clean
+.PHONY: setup fixtures tables tables-real test check golden clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 
-setup: $(PY)  ## install the package with its test tools, then build the fixture world
+$(STAMP): pyproject.toml | $(PY)  ## install the package with its test tools (once)
 	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP)  ## install, then build the fixture world
 	$(MAKE) fixtures
 
-fixtures: $(PY)  ## build the embedded fixture world (deterministic for SIZE/SEED)
+fixtures: $(STAMP)  ## build the embedded fixture world (deterministic for SIZE/SEED)
 	$(HARNESS) fixtures build --size $(SIZE) --seed $(SEED)
 
-tables: $(PY)  ## replay the sanity agents on the fixture world and print the paper's tables
-	$(HARNESS) replay --agent oracle --split $(SPLIT) --runs-dir $(RUNS)
-	$(HARNESS) replay --agent random --split $(SPLIT) --runs-dir $(RUNS)
-	$(HARNESS) tables --runs-dir $(RUNS) --split $(SPLIT) --out $(RUNS)/tables
+tables: $(STAMP)  ## build what is missing (world, perception, dataset, checkpoints, runs), write every table
+	$(HARNESS) suite --size $(SIZE) --seed $(SEED) --split $(SPLIT) --runs-dir $(RUNS)/$(SIZE) \
+		--out $(RUNS)/$(SIZE)/tables
 
-test: $(PY)  ## the test suite CI runs
+tables-real: $(STAMP)  ## the same tables on real REVERIE (REAL_ROOT) with sim perception, LIMIT episodes a run
+	$(HARNESS) suite --source reverie --root $(REAL_ROOT) --split $(SPLIT) \
+		$(if $(LIMIT),--limit $(LIMIT)) --runs-dir $(RUNS)/real --out $(RUNS)/real/tables
+
+test: $(STAMP)  ## the test suite CI runs
 	$(PY) -m pytest -q
 
-check: $(PY)  ## lint and type-check
+check: $(STAMP)  ## lint and type-check
 	$(VENV)/bin/ruff check harness cache agents fixtures tests
 	$(VENV)/bin/mypy harness cache agents fixtures
 
 clean:
 	rm -rf $(RUNS) .pytest_cache
 
-golden: $(PY)  ## regenerate fixtures/golden/ (after an intended change of behaviour)
+golden: $(STAMP)  ## regenerate fixtures/golden/ (after an intended change of behaviour)
 	$(PY) -m fixtures.golden

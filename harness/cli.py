@@ -389,6 +389,47 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
             T.write_outputs(runs, Path(out), wanted)
 
 
+@main.command()
+@click.option("--source", envvar="HARNESS_SOURCE", default="fixture", show_default=True,
+              type=click.Choice(["fixture", "reverie"]),
+              help="fixture: the generated world of --size; reverie: real data at --root.")
+@click.option("--size", type=click.Choice(["small", "paper"]), default=DEFAULT_FIXTURE_SIZE,
+              show_default=True, help="Fixture world size (small: CI minutes).")
+@click.option("--seed", type=int, default=DEFAULT_FIXTURE_SEED, show_default=True)
+@click.option("--root", envvar="HARNESS_ROOT", default=None, type=click.Path(file_okay=False),
+              help="World folder (needed with --source reverie, e.g. ../shared/data).")
+@cache_dir_option
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
+              type=click.Path(file_okay=False))
+@click.option("--split", default="val_unseen", show_default=True)
+@click.option("--limit", type=click.IntRange(min=1), default=None,
+              help="Replay only the first N episodes of each run (a quick look at real data).")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Perception precompute processes.")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Tables folder (default: <runs dir>/tables).")
+def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | None,
+          runs_dir: str, split: str, limit: int | None, workers: int, out: str | None) -> None:
+    """Build what the paper's tables need (world, perception, VLN-NF dataset, DUET and ROAM
+    navigator checkpoints, every run), reusing what is valid-cached, then write every table
+    into --out and print the main one and what was built / reused."""
+    from harness import suite as S
+    from harness import tables as T
+
+    cfg = S.SuiteConfig(source=source, size=size, seed=seed, root=root, cache_dir=cache_dir,
+                        runs_dir=runs_dir, split=split, limit=limit, workers=workers)
+    res = S.build_suite(cfg, progress=sys.stderr.isatty())
+    dest = Path(out) if out else Path(runs_dir) / "tables"
+    runs = T.load_runs(Path(runs_dir), split, only={p.name for p in res.run_dirs})
+    T.write_outputs(runs, dest)
+    if res.dataset_dir is not None:
+        S.copy_dataset_tables(res.dataset_dir, dest)
+    main_spec = next(s for s in T.table_specs() if s.name == "main")
+    click.echo(T.render_markdown(T.build_table(main_spec, runs)))
+    click.echo(f"tables: {dest}")
+    click.echo(res.summary())
+
+
 def _register_stage_commands() -> None:
     """Commands owned by later stages, each defined beside the code it drives."""
     from cache.llm.cli import llm_group

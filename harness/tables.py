@@ -415,7 +415,7 @@ def false_nf_table(runs: Sequence[LoadedRun]) -> Table:
         row: dict[str, object] = {"Error source": src}
         for label, c in zip(labels, counts, strict=True):
             total = sum(c.values())
-            row[label] = _pct(c[src] / total) if total else float("nan")
+            row[label] = _cell(_pct(c[src] / total) if total else float("nan"))
         rows.append(row)
     rows.append({"Error source": "False NOT-FOUND episodes",
                  **{label: str(sum(c.values())) for label, c in zip(labels, counts,

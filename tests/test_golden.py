@@ -54,3 +54,22 @@ def test_replay_matches_golden(name: str, world_root: Path, cache_dir: Path,
     for key, w in want["summary"].items():
         g = got["summary"][key]
         assert (math.isnan(g) and math.isnan(w)) or g == pytest.approx(w, rel=0, abs=1e-9), key
+
+
+def test_golden_names_and_provenance() -> None:
+    # <agent>-<config>[-<model>]-v<N>: config "default" or a config file's stem; each stored
+    # entry records the command that regenerates it and the config file it read.
+    import re
+
+    from fixtures.golden import GOLDEN_DIR, GOLDEN_VERSION
+
+    for name, entry in GOLDEN.items():
+        config = "default" if entry.config_file is None else Path(entry.config_file).stem
+        assert name == "-".join(x for x in (entry.agent, config, entry.model) if x), name
+        doc = json.loads(golden_path(name).read_text())
+        assert doc["inputs"]["command"] == f"python -m fixtures.golden {name}"
+        assert doc["inputs"]["config_file"] == entry.config_file
+        assert doc["inputs"]["setup"] == entry.setup
+    stored = {p.name for p in GOLDEN_DIR.iterdir() if p.is_dir()}
+    assert stored == {f"{n}-v{GOLDEN_VERSION}" for n in GOLDEN}
+    assert all(re.fullmatch(r"[a-z]+-[a-z0-9-]+-v\d+", s) for s in stored)

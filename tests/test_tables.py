@@ -63,3 +63,91 @@ def test_a_name_registered_twice_or_unknown_is_an_error(registry: None, tmp_path
         T.register_table("twice", "y", lambda runs: pl.DataFrame({"a": [2]}))
     with pytest.raises(HarnessError, match="unknown table or plot 'nope'"):
         T.write_outputs([], tmp_path, ["nope"])
+
+
+# ---- tables over hand-made runs on the HOUSE world (tests/worldkit.py) -----------------------
+
+import dataclasses  # noqa: E402
+
+import worldkit as wk  # noqa: E402
+
+from harness.records import EpisodeRecord, read_manifest, read_records, write_run  # noqa: E402
+from harness.replay import ReplayConfig, replay  # noqa: E402
+from harness.trace import StepRecord, steps_to_json  # noqa: E402
+from harness.world import World  # noqa: E402
+
+
+def _trace(*vps: str, last: str) -> str:
+    """A per-step record: one step per viewpoint, moves between them, ``last`` at the end."""
+    steps = [StepRecord(i, v, f"move {vps[i + 1]}" if i + 1 < len(vps) else last)
+             for i, v in enumerate(vps)]
+    return steps_to_json(steps)
+
+
+def _rec(iid: str, vps: tuple[str, ...], decision: str | None, trace: bool = True
+         ) -> EpisodeRecord:
+    last = {"FOUND": "found -", "NOT_FOUND": "not_found", None: "-"}[decision]
+    return EpisodeRecord(iid, vps, decision or "BUDGET", decision, None, len(vps) - 1,
+                         trace=_trace(*vps, last=last) if trace else "[]")
+
+
+@pytest.fixture
+def house(tmp_path: Path) -> tuple[Path, Path]:
+    root = wk.write_house(tmp_path / "world")
+    runs = tmp_path / "runs"
+    replay(World(root, "reverie"), ReplayConfig(split="val_unseen", source="reverie",
+                                                root=str(root)), "oracle", {}, runs,
+           progress=False)
+    return root, runs
+
+
+def _retag(runs: Path, run_id: str, records: list[EpisodeRecord], **manifest: object) -> None:
+    """A copy of the oracle's run under ``run_id`` with other records / manifest fields."""
+    src = next(p for p in runs.iterdir() if p.name.startswith("oracle-"))
+    m = dataclasses.replace(read_manifest(src), run_id=run_id, **manifest)  # type: ignore
+    write_run(runs / run_id, m, records)
+
+
+def test_false_nf_attribution_by_hand(house: tuple[Path, Path]) -> None:
+    root, _ = house
+    w = World(root, "reverie")
+    eps = {e.instr_id: e for e in w.episodes("val_unseen")}
+    scan = w.scan("house1")
+    # 1_2_0: FOUND, target 2 (lamp) in the bedroom {b0, b1, b2, b3}, visible only from b1.
+    ep = eps["1_2_0"]
+    src = T.false_nf_source
+    assert src(ep, _rec("1_2_0", ("h0", "h1"), "NOT_FOUND"), scan) == "Room-reaching failure"
+    assert src(ep, _rec("1_2_0", ("h0", "h1", "b0", "b1"), "NOT_FOUND"), scan) == \
+        "Perception/grounding uncertainty"
+    assert src(ep, _rec("1_2_0", ("h0", "h1", "b0", "b3"), "NOT_FOUND"), scan) == \
+        "Exploration-control failure"
+    # Without per-step records the trajectory is what the agent observed.
+    assert src(ep, _rec("1_2_0", ("h0", "h1", "b0", "b1"), "NOT_FOUND", trace=False),
+               scan) == "Perception/grounding uncertainty"
+    # Not a false NOT-FOUND: a FOUND decision, no decision, or the NF twin's correct NOT-FOUND.
+    assert src(ep, _rec("1_2_0", ("h0", "h1", "b0", "b1"), "FOUND"), scan) is None
+    assert src(ep, _rec("1_2_0", ("h0", "h1"), None), scan) is None
+    assert src(eps["1_2_0_nf"], _rec("1_2_0_nf", ("h0", "h1"), "NOT_FOUND"), scan) is None
+
+
+def test_false_nf_table_counts_from_the_records(house: tuple[Path, Path]) -> None:
+    _, runs = house
+    oracle = {r.instr_id: r for r in read_records(next(runs.iterdir()))}
+    mine = dict(oracle)
+    # Three false NOT-FOUNDs, one per source: 1_2_0 stops in the hallway; 2_9_0 stands at k0,
+    # which sees the fridge (9); 4_11_0 enters the lounge at L0 and goes to L2, never L1 (11).
+    mine["1_2_0"] = _rec("1_2_0", ("h0", "h1"), "NOT_FOUND")
+    mine["2_9_0"] = _rec("2_9_0", ("h0", "k0"), "NOT_FOUND")
+    mine["4_11_0"] = _rec("4_11_0", ("h0", "h1", "L0", "L2"), "NOT_FOUND")
+    _retag(runs, "random-val_unseen-0000000000", list(mine.values()), agent="random",
+           agent_config={})
+    runs_loaded = T.load_runs(runs)
+    t = T.false_nf_table(runs_loaded)
+    # The oracle is left out (it never errs); one column for the edited run.
+    assert t.frame.columns == ["Error source", "Random walk"]
+    assert t.frame.rows() == [("Room-reaching failure", "33.3"),
+                              ("Perception/grounding uncertainty", "33.3"),
+                              ("Exploration-control failure", "33.3"),
+                              ("False NOT-FOUND episodes", "3")]
+    md = T.render_markdown(t)
+    assert "| Exploration-control failure | 33.3 |" in md and "| False NOT-FOUND episodes | 3 |" in md
