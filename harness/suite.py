@@ -9,7 +9,7 @@ or builds it, in this order (each step reads only what the ones before it wrote)
 2. **perception**: the sim perception cache of every scan (``harness precompute``); it is
    resumable and a no-op when valid, so "reused" means it computed nothing.
 3. **dataset**: VLN-NF built by rewrite-and-verify (``harness build-dataset``, mock LLM,
-   perception verifier) into ``<cache>/datasets/<world>``, reused when its stamp (world
+   perception verifier) into ``<cache>/datasets/vlnnf-<world>``, reused when its stamp (world
    content hash, build settings, LLM) matches. Beside it an empty ``reverie-only`` dataset
    folder makes the world's own FOUND-only REVERIE episodes the episodes of the transfer runs.
 4. **duet**, **roam-navigator**: the trained checkpoints (``harness train duet`` /
@@ -205,7 +205,7 @@ def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool
     from harness.world import World
 
     world = World(root, cfg.source)
-    out = cache / "datasets" / root.name
+    out = cache / "datasets" / f"vlnnf-{root.name}"
     build = BuildConfig()
     key = {"world": world.version, "build": build.to_dict(), "llm": "mock",
            "verifier": "perception/sim", "splits": world.splits()}

@@ -183,8 +183,21 @@ def is_roam_variant(r: LoadedRun) -> bool:
     return r.manifest.agent == "roam" and bool(_changed_config(r.manifest))
 
 
+def ordered(runs: Sequence[LoadedRun]) -> list[LoadedRun]:
+    """Runs in the paper's row order: by setting (reference, sanity, supervised, unsupervised,
+    hybrid), then method label, then run id."""
+    order = list(dict.fromkeys(s for s, _ in SETTINGS.values()))
+
+    def key(r: LoadedRun) -> tuple[int, str, str]:
+        setting, method = _label(r.manifest)
+        return (order.index(setting) if setting in order else len(order), method,
+                r.manifest.run_id)
+
+    return sorted(runs, key=key)
+
+
 def main_runs(runs: Sequence[LoadedRun]) -> list[LoadedRun]:
-    return [r for r in runs if on_vlnnf(r) and not is_roam_variant(r)]
+    return ordered([r for r in runs if on_vlnnf(r) and not is_roam_variant(r)])
 
 
 def inputs_note(runs: Sequence[LoadedRun]) -> str:
@@ -332,7 +345,7 @@ def reverie_table(runs: Sequence[LoadedRun]) -> Table:
     """Transfer to feasible-only REVERIE (paper, Table "ablationREVERIE"): runs on REVERIE's
     own FOUND-only episodes, every episode scored (no coverage filter, as REVERIE's official
     evaluation): Reach SR, Reach SPL, SR, SPL, plus OSR, RGS, RGSPL and the strict RGS/RGSPL."""
-    chosen = [r for r in runs if not on_vlnnf(r)]
+    chosen = ordered([r for r in runs if not on_vlnnf(r)])
     rows = []
     for r, method in zip(chosen, run_labels(chosen), strict=True):
         found = [s for s in r.scored.scores if s.label == str(Decision.FOUND)]

@@ -1,0 +1,68 @@
+"""The suite (``harness.suite``): which runs the tables need, and build-or-reuse of each step."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import worldkit as wk
+
+from harness import suite as S
+
+
+def test_suite_runs_cover_every_table() -> None:
+    runs = S.suite_runs()
+    names = [r.name for r in runs]
+    assert len(names) == len(set(names))
+    by_table: dict[str, list[S.SuiteRun]] = {}
+    for r in runs:
+        by_table.setdefault(r.table, []).append(r)
+    # Main: oracle, random, DUET, and NavGPT / MapGPT / SoM / ROAM under both mock profiles.
+    main = {(r.agent, r.model) for r in by_table["main"]}
+    assert main == {("oracle", None), ("random", None), ("duet", None)} | {
+        (a, p) for a in ("navgpt", "mapgpt", "som", "roam") for p in S.PROFILES}
+    assert {r.config_file for r in by_table["ablation"]} == {"ablation-single.toml",
+                                                            "ablation-no-free.toml"}
+    # The tau sweep: ROAM's full config with tau set, found by agent_config["tau"].
+    assert sorted(r.agent_config()["tau"] for r in by_table["tau"]) == [0.5, 0.6, 0.7, 0.8, 0.9]
+    assert all(r.agent_config()["stages"] == "two" and r.agent_config()["use_free"]
+               for r in by_table["tau"])
+    assert {r.episodes for r in by_table["reverie"]} == {"reverie"}
+    assert {r.episodes for t in ("main", "ablation", "tau") for r in by_table[t]} == {"vlnnf"}
+
+
+def test_a_run_is_replayed_once_then_reused(tmp_path: Path) -> None:
+    root = wk.write_house(tmp_path / "world")
+    ds = tmp_path / "cache" / "datasets" / "house"
+    (ds.parent / S.REVERIE_ONLY).mkdir(parents=True)
+    wk.write_json(ds / "VLNNF_val_unseen.json", wk.HOUSE_VLNNF)
+    cfg = S.SuiteConfig(source="reverie", root=str(root), cache_dir=str(tmp_path / "cache"),
+                        runs_dir=str(tmp_path / "runs"))
+    oracle = S.SuiteRun("main/oracle", "main", "oracle", perception=False)
+    path, built = S.run_step(cfg, oracle, root, ds, tmp_path / "cache")
+    assert built and (path / "manifest.json").is_file()
+    before = (path / "episodes.parquet").stat().st_mtime_ns
+    again, built = S.run_step(cfg, oracle, root, ds, tmp_path / "cache")
+    assert (again, built) == (path, False)
+    assert (path / "episodes.parquet").stat().st_mtime_ns == before
+    # Every episode is replayed (scoring applies the filter): the seven VLN-NF episodes,
+    # 3_5_0 (no reference) included.
+    assert json.loads((path / "manifest.json").read_text())["episodes"] == 7
+    # REVERIE's own episodes are another run: one FOUND episode per instruction.
+    rev = S.SuiteRun("reverie/oracle", "reverie", "oracle", perception=False,
+                     episodes="reverie")
+    rpath, built = S.run_step(cfg, rev, root, ds, tmp_path / "cache")
+    assert built and rpath != path
+    assert json.loads((rpath / "manifest.json").read_text())["episodes"] == 5
+
+
+def test_stamps_and_summary(tmp_path: Path) -> None:
+    key = {"world": "abc", "recipe": {"epochs": 3}}
+    assert not S._stamp_ok(tmp_path, "duet", key)
+    S._write_stamp(tmp_path, "duet", key)
+    assert S._stamp_ok(tmp_path, "duet", key)
+    assert not S._stamp_ok(tmp_path, "duet", {**key, "world": "other"})
+    res = S.SuiteResult(built=[("world", 1.6), ("main/duet", 12.2)], reused=["perception"],
+                        seconds=20.4)
+    assert res.summary() == ("built: world (2 s), main/duet (12 s)\nreused: perception\n"
+                             "suite: 2 built, 1 reused in 20 s")
