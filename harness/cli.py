@@ -24,6 +24,7 @@ from harness.cli_options import (
 from harness.cli_options import llm_cache_mode as llm_cache_mode_of
 from harness.config import cache_root
 from harness.errors import HarnessError
+from harness.reference import DEFAULT_COVERAGE_THRESHOLD
 
 
 def _agent_cli_modules() -> list[str]:
@@ -144,7 +145,7 @@ def world_check(source: str, root: str | None, dataset: str | None, cache_dir: s
 @click.option("--protocol", type=click.Choice(["auto", "localized", "coverage"]), default="auto",
               show_default=True, help="auto: each episode's own protocol (landmark cue -> "
                                       "localized).")
-@click.option("--threshold", type=float, default=0.85, show_default=True,
+@click.option("--threshold", type=float, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
               help="Minimum reference coverage of the filter.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Parquet file to write (atomically).")
@@ -180,7 +181,8 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--limit", type=click.IntRange(min=1), default=None,
               help="Replay only the first N episodes.")
 @click.option("--all-episodes", is_flag=True,
-              help="Also replay episodes that fail the 0.85 reference-coverage filter.")
+              help=f"Also replay episodes that fail the {DEFAULT_COVERAGE_THRESHOLD} "
+                   "reference-coverage filter.")
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
               type=click.Path(file_okay=False))
 @click.option("--perception", envvar="HARNESS_PERCEPTION", default=None, metavar="BACKEND",
@@ -192,12 +194,15 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--resume", "resume_run", default=None, metavar="RUN",
               help="Continue the killed run RUN (its id as printed, e.g. navgpt-val_unseen-"
                    "1a2b3c4d5e) from its finished episodes; every other option comes from it.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing different run of the same id (by default it is kept "
+                   "and the replay stops; an identical rerun needs no flag).")
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
            max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
            runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
-           llm_backend: str, llm_model: str | None, llm_cache_mode: str,
+           overwrite: bool, llm_backend: str, llm_model: str | None, llm_cache_mode: str,
            llm_replay: bool) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode,
     each with its per-step trace). Episodes are kept as they finish, so a killed run continues
@@ -209,7 +214,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
 
     if resume_run is not None:
         click.echo(str(resume_replay(Path(runs_dir), resume_run, progress=sys.stderr.isatty(),
-                                     workers=workers)))
+                                     workers=workers, overwrite=overwrite)))
         return
     if agent_name is None:
         raise click.UsageError("give --agent (or --resume RUN)")
@@ -225,12 +230,13 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
                        dataset=str(Path(dataset).resolve()) if dataset else None,
                        max_steps=DEFAULT_MAX_STEPS if max_steps is None else max_steps,
                        seed=seed,
-                       threshold=None if all_episodes else 0.85, limit=limit,
+                       threshold=None if all_episodes else DEFAULT_COVERAGE_THRESHOLD,
+                       limit=limit,
                        llm_backend=llm_backend, llm_model=llm_model, perception=perception)
     path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),
                      progress=sys.stderr.isatty(),
                      llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
-                     cache_dir=cache_dir, workers=workers)
+                     cache_dir=cache_dir, workers=workers, overwrite=overwrite)
     click.echo(str(path))
 
 
@@ -257,7 +263,7 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
               help="A run folder written by `harness replay`.")
 @click.option("--split", default="val_unseen", show_default=True)
-@click.option("--threshold", type=float, default=0.85, show_default=True)
+@click.option("--threshold", type=float, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True)
 @click.option("--found-rule", type=click.Choice(["decision", "visible", "grounded"]),
               default="decision", show_default=True,
               help="What a correct FOUND needs beyond the decision (see harness.metrics).")

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -24,9 +22,12 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from harness.canonical import canonical_json
 from harness.errors import HarnessError
+from harness.tempfiles import clean_stale, remove, temp_path
 
-FORMAT_VERSION = 2
+#: 3: ``inputs`` (the perception shards and LLM answers a run read) joined the manifest.
+FORMAT_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,9 @@ class RunManifest:
         failure is never silently scored as a plain miss).
     models: role -> the model that answered it (backend, model, endpoint), and under
         ``artifacts`` the content hashes of the files the agent loaded (a trained checkpoint).
+    inputs: content hashes of the caches the run read: ``perception`` (backend and the hash of
+        its catalogued shards for the run's scans, also in config_hash) and ``llm_answers``
+        (the hash of every model call's key and answer, in order); None where none was read.
     """
 
     format_version: int
@@ -88,10 +92,7 @@ class RunManifest:
     episodes: int
     outcomes: dict[str, int]
     models: dict[str, Any]
-
-
-def canonical_json(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    inputs: dict[str, Any]
 
 
 #: Config fields that say where files lie on this machine, not what was run.
@@ -99,11 +100,14 @@ MACHINE_FIELDS = ("root", "dataset")
 
 
 def config_hash(agent: str, agent_config: dict[str, Any], config: dict[str, Any],
-                data_version: str, models: dict[str, Any] | None = None) -> str:
+                data_version: str, models: dict[str, Any] | None = None,
+                perception: dict[str, Any] | None = None) -> str:
+    """``perception``: the backend and shard hash of the perception cache the run reads (a
+    recomputed or other cache is another run, never a replacement of this one)."""
     portable = {k: v for k, v in config.items() if k not in MACHINE_FIELDS}
     payload = canonical_json({"agent": agent, "agent_config": agent_config,
                               "config": portable, "data_version": data_version,
-                              "models": models or {}})
+                              "models": models or {}, "perception": perception})
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
@@ -142,38 +146,82 @@ _CALLS_SCHEMA = pa.schema([
 ])
 
 
+class RunExistsError(HarnessError):
+    """A different run of the same id is already there (and ``overwrite`` was not given)."""
+
+
+def _difference(run_dir: Path, manifest: bytes, episodes: bytes) -> str | None:
+    """None when ``run_dir`` holds this very run (same episodes bytes, same manifest bytes or
+    only another code version), else a few words on what differs."""
+    try:
+        old_manifest = (run_dir / "manifest.json").read_bytes()
+        old_episodes = (run_dir / "episodes.parquet").read_bytes()
+    except OSError:
+        return "the folder there is not a readable run"
+    if old_manifest == manifest and old_episodes == episodes:
+        return None
+    try:
+        a, b = json.loads(old_manifest), json.loads(manifest)
+        keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    except (ValueError, AttributeError):
+        keys = ["manifest"]
+    if old_episodes == episodes and keys == ["code_version"]:
+        return None  # the same result, written by edited code: nothing is lost
+    if keys:
+        return "its manifest differs in " + ", ".join(keys)
+    return "its episode records differ"
+
+
 def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord],
-              calls: list[tuple[str, int, int, str, str]] | None = None) -> Path:
-    """Write a run atomically (temporary folder, then rename over any previous run).
+              calls: list[tuple[str, int, int, str, str]] | None = None,
+              overwrite: bool = False) -> Path:
+    """Write a run atomically (temporary folder, then rename into place).
+
+    An existing run folder is replaced only by the same run (byte-identical episodes and
+    manifest but for the code version; calls.parquet may differ: hits instead of misses) or
+    with ``overwrite``; a different one raises RunExistsError and the folder is left as it
+    was. Temporaries of writers that were killed are removed first (a previous run moved aside
+    by a writer killed mid-swap is put back).
 
     calls: (instr_id, step, call index, key, cache status) per model call, for calls.parquet.
     """
     run_dir = Path(run_dir)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = run_dir.parent / f".{run_dir.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    clean_stale(run_dir.parent, run_dir.name, kinds=("tmp", "old"), restore_old=True)
+    tmp = temp_path(run_dir)
+    remove(tmp)
     tmp.mkdir()
-    cols: dict[str, list[Any]] = {f.name: [] for f in fields(EpisodeRecord)}
-    for r in records:
-        for k, v in asdict(r).items():
-            cols[k].append(list(v) if k == "trajectory" else v)
-    # zstd: the traces hold every prompt, and repeat much of it (6x smaller than snappy).
-    pq.write_table(pa.table(cols, schema=_SCHEMA), tmp / "episodes.parquet",
-                   compression="zstd")
-    rows = calls or []
-    pq.write_table(pa.table({name: [r[i] for r in rows] for i, name
-                             in enumerate(_CALLS_SCHEMA.names)}, schema=_CALLS_SCHEMA),
-                   tmp / "calls.parquet")
-    (tmp / "manifest.json").write_text(json.dumps(asdict(manifest), indent=2, sort_keys=True)
-                                       + "\n")
     old = None
-    if run_dir.exists():
-        old = run_dir.parent / f".{run_dir.name}.old-{os.getpid()}"
-        run_dir.rename(old)
-    tmp.rename(run_dir)
+    try:
+        cols: dict[str, list[Any]] = {f.name: [] for f in fields(EpisodeRecord)}
+        for r in records:
+            for k, v in asdict(r).items():
+                cols[k].append(list(v) if k == "trajectory" else v)
+        # zstd: the traces hold every prompt, and repeat much of it (6x smaller than snappy).
+        pq.write_table(pa.table(cols, schema=_SCHEMA), tmp / "episodes.parquet",
+                       compression="zstd")
+        rows = calls or []
+        pq.write_table(pa.table({name: [r[i] for r in rows] for i, name
+                                 in enumerate(_CALLS_SCHEMA.names)}, schema=_CALLS_SCHEMA),
+                       tmp / "calls.parquet")
+        manifest_bytes = (canonical_json(asdict(manifest), indent=2) + "\n").encode()
+        (tmp / "manifest.json").write_bytes(manifest_bytes)
+        if run_dir.exists():
+            why = _difference(run_dir, manifest_bytes, (tmp / "episodes.parquet").read_bytes())
+            if why is not None and not overwrite:
+                raise RunExistsError(
+                    f"{run_dir}: a different run of id {run_dir.name} is already there ({why}); "
+                    "it is kept: move it away, or pass --overwrite to replace it")
+            old = temp_path(run_dir, "old")
+            run_dir.rename(old)
+        tmp.rename(run_dir)
+    except BaseException:
+        remove(tmp)
+        if old is not None and not run_dir.exists():
+            old.rename(run_dir)  # the previous run goes back: a failed write loses nothing
+        raise
     if old is not None:
-        shutil.rmtree(old)
+        remove(old)
     return run_dir
 
 

@@ -21,8 +21,8 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
-import shutil
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,7 @@ from harness.agent_api import (
     agent_entry,
 )
 from harness.agent_config import config_dict, resolve_config
+from harness.canonical import canonical_hash, canonical_json
 from harness.config import checkpoints_dir
 from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
 from harness.env import Outcome as Outcome
@@ -45,14 +46,15 @@ from harness.errors import CacheMiss, HarnessError
 from harness.records import (
     FORMAT_VERSION,
     EpisodeRecord,
+    RunExistsError,
     RunManifest,
-    canonical_json,
     code_version,
     config_hash,
     write_run,
 )
 from harness.reference import DEFAULT_COVERAGE_THRESHOLD
 from harness.score import References
+from harness.tempfiles import clean_stale, remove
 from harness.trace import (
     EpisodeTrace,
     ModelHandle,
@@ -365,16 +367,46 @@ def artifacts_of(spec: RunSpec) -> dict[str, str]:
     return dict(sorted(entry.artifacts(cfg, checkpoints_dir(spec.cache_dir)).items()))
 
 
-def run_id_of(spec: RunSpec, world: World) -> tuple[str, str, dict[str, Any]]:
+def perception_kinds(spec: RunSpec) -> tuple[str, ...]:
+    """The perception kinds a replay's lookup loads (objects too: served whenever cached)."""
+    from cache.perception.types import ALL_KINDS, KINDS, OBJECTS
+
+    entry = agent_entry(spec.agent)
+    cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
+    kinds = ALL_KINDS if entry.images(cfg) else KINDS
+    return tuple(sorted({*kinds, OBJECTS}))
+
+
+def perception_snapshot(spec: RunSpec, scans: Sequence[str]) -> dict[str, Any] | None:
+    """The perception cache a replay reads, by content: its backend and the hash of the
+    catalogue rows (kind, scan, part, status, file sha256) of the kinds it loads for
+    ``scans``. None when the replay attaches no perception. A recomputed, changed or other
+    cache gives another hash, so another run id: a good run is never replaced by one made on
+    different perception."""
+    backend = spec.config.perception
+    if backend is None:
+        return None
+    from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
+
+    kinds = set(perception_kinds(spec))
+    wanted = set(scans)
+    rows = sorted([r.kind, r.scan, r.part, r.status, r.sha256]
+                  for r in Catalog(perception_dir(spec.cache_dir) / CATALOG_NAME).records(
+                      backend=backend) if r.scan in wanted and r.kind in kinds)
+    return {"backend": backend, "shards": canonical_hash(rows)}
+
+
+def run_id_of(spec: RunSpec, world: World, perception: dict[str, Any] | None = None
+              ) -> tuple[str, str, dict[str, Any]]:
     """(run id, config hash, models) of a replay; ``models`` includes the agent's artifacts
-    (``artifacts`` key) when it has any."""
+    (``artifacts`` key) when it has any; ``perception`` is ``perception_snapshot``'s."""
     models: dict[str, Any] = {role: {"backend": m["backend"], "model": m["model"]}
                               for role, m in model_specs(spec).items()}
     artifacts = artifacts_of(spec)
     if artifacts:
         models["artifacts"] = artifacts
     chash = config_hash(spec.agent, spec.agent_config, asdict(spec.config), world.version,
-                        models)
+                        models, perception)
     return f"{spec.agent}-{spec.config.split}-{chash[:10]}", chash, models
 
 
@@ -385,72 +417,113 @@ def resolved_agent_config(agent_name: str, values: dict[str, Any] | None = None,
     return config_dict(resolve_config(entry.config, values, sets, where=f"agent {agent_name}"))
 
 
+@contextmanager
+def _claim(pdir: Path, run_id: str) -> Iterator[None]:
+    """Hold the partial folder of ``run_id`` for this process (an flock on the folder): a
+    second replay of the same run at the same time stops at once instead of wiping the
+    first one's episodes; a killed holder's lock goes with it."""
+    import fcntl
+
+    while True:
+        pdir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(pdir, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise HarnessError(f"{pdir}: run {run_id} is being replayed by another process "
+                               "right now; wait for it to finish (it writes this very run)"
+                               ) from None
+        try:
+            same = os.stat(pdir).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # its owner finished and removed it meanwhile: take a fresh one
+    try:
+        yield
+    finally:
+        os.close(fd)
+
+
 def replay(world: World, config: ReplayConfig, agent_name: str,
            agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool = True,
            llm_cache_mode: str = "read-write", cache_dir: str | None = None,
-           workers: int = 1, resume: bool = False) -> Path:
+           workers: int = 1, resume: bool = False, overwrite: bool = False) -> Path:
     """Run ``agent_name`` over the selected episodes; returns the run folder.
 
     ``agent_config`` is the agent's config as values (validated and completed with the
     defaults). ``llm_cache_mode`` (``replay`` for ``--llm-cache``), ``cache_dir`` and
     ``workers`` say where answers come from and how the work is spread, not what the answers
     are, so they stay out of the config hash. ``resume`` continues the partial run of the same
-    id (its finished episodes are kept); without it a partial run is started over.
+    id (its finished episodes are kept); without it a partial run is started over. An existing
+    different run of the same id is replaced only with ``overwrite`` (else RunExistsError,
+    and the new episodes stay in the partial folder for ``--resume RUN --overwrite``).
     """
     if workers < 1:
         raise HarnessError(f"--workers must be >= 1, got {workers}")
+    runs_dir = Path(runs_dir)
     agent_cfg = resolved_agent_config(agent_name, agent_config)
     spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir)
-    run_id, chash, models = run_id_of(spec, world)
-    pdir = partial_dir(runs_dir, run_id)
-    done: dict[str, EpisodeRecord] = {}
-    if resume:
-        if not pdir.is_dir():
-            raise HarnessError(f"{pdir}: no partial run {run_id} to resume")
-        done = _read_partial(pdir)
-    elif pdir.exists():
-        shutil.rmtree(pdir)
-    pdir.mkdir(parents=True, exist_ok=True)
-    (pdir / "spec.json").write_text(spec.to_json() + "\n")
-
     runtime = _Runtime(spec, world) if workers == 1 else None
     refs = runtime.refs if runtime else References(world)
     episodes = select_episodes(world, config, refs)
     if not episodes:
         raise HarnessError(f"split {config.split}: no episodes to replay in {world.root}")
-    todo = [e for e in episodes if e.instr_id not in done]
-    bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
-               desc=f"replay {agent_name}", disable=not progress)
-    with open(pdir / "episodes.jsonl", "a", encoding="utf-8") as out:
-        def keep(rec: EpisodeRecord) -> None:
-            out.write(json.dumps(asdict(rec), sort_keys=True, ensure_ascii=False) + "\n")
-            out.flush()
-            done[rec.instr_id] = rec
-            bar.update(1)
+    perception = perception_snapshot(spec, sorted({e.scan for e in episodes}))
+    run_id, chash, models = run_id_of(spec, world, perception)
+    pdir = partial_dir(runs_dir, run_id)
+    if resume and not pdir.is_dir():
+        raise HarnessError(f"{pdir}: no partial run {run_id} to resume")
+    # Writes of replays killed before their rename (dead pids only) go first.
+    clean_stale(runs_dir, None, kinds=("tmp", "old"), restore_old=True)
+    with _claim(pdir, run_id):
+        done: dict[str, EpisodeRecord] = {}
+        if resume:
+            done = _read_partial(pdir)
+        else:
+            for p in pdir.iterdir():  # a killed run's episodes: started over
+                remove(p)
+        (pdir / "spec.json").write_text(spec.to_json() + "\n")
+        todo = [e for e in episodes if e.instr_id not in done]
+        bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
+                   desc=f"replay {agent_name}", disable=not progress)
+        with open(pdir / "episodes.jsonl", "a", encoding="utf-8") as out:
+            def keep(rec: EpisodeRecord) -> None:
+                out.write(canonical_json(asdict(rec)) + "\n")
+                out.flush()
+                done[rec.instr_id] = rec
+                bar.update(1)
 
-        if runtime is not None:
-            for rec in runtime.run(todo):
-                keep(rec)
-        elif todo:
-            for chunk in _run_in_workers(spec, _chunks(todo), workers, run_id):
-                for d in chunk:
-                    keep(_record_from(d))
-    bar.close()
-    records = [done[e.instr_id] for e in episodes]
-    model_info = dict(runtime.model_info if runtime else _describe_models(spec))
-    if "artifacts" in models:
-        model_info["artifacts"] = models["artifacts"]
-    outcomes: dict[str, int] = {}
-    for r in records:
-        outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
-    manifest = RunManifest(format_version=FORMAT_VERSION, run_id=run_id, agent=agent_name,
-                           agent_config=agent_cfg, config=asdict(config), config_hash=chash,
-                           data_version=world.version, code_version=code_version(),
-                           episodes=len(records), outcomes=dict(sorted(outcomes.items())),
-                           models=model_info or models)
-    records, calls = _split_calls(records)
-    path = write_run(Path(runs_dir) / run_id, manifest, records, calls)
-    shutil.rmtree(pdir, ignore_errors=True)
+            if runtime is not None:
+                for rec in runtime.run(todo):
+                    keep(rec)
+            elif todo:
+                for chunk in _run_in_workers(spec, _chunks(todo), workers, run_id):
+                    for d in chunk:
+                        keep(_record_from(d))
+        bar.close()
+        records = [done[e.instr_id] for e in episodes]
+        model_info = dict(runtime.model_info if runtime else _describe_models(spec))
+        if "artifacts" in models:
+            model_info["artifacts"] = models["artifacts"]
+        outcomes: dict[str, int] = {}
+        for r in records:
+            outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+        records, calls, answers = _split_calls(records)
+        manifest = RunManifest(format_version=FORMAT_VERSION, run_id=run_id, agent=agent_name,
+                               agent_config=agent_cfg, config=asdict(config), config_hash=chash,
+                               data_version=world.version, code_version=code_version(),
+                               episodes=len(records), outcomes=dict(sorted(outcomes.items())),
+                               models=model_info or models,
+                               inputs={"perception": perception, "llm_answers": answers})
+        try:
+            path = write_run(runs_dir / run_id, manifest, records, calls, overwrite=overwrite)
+        except RunExistsError as e:
+            raise RunExistsError(f"{e}; this replay's episodes are kept: `harness replay "
+                                 f"--resume {run_id} --overwrite` writes them") from None
+        remove(pdir)
     return path
 
 
@@ -473,10 +546,13 @@ def _describe_models(spec: RunSpec) -> dict[str, dict[str, Any]]:
 
 
 def _split_calls(records: Sequence[EpisodeRecord]
-                 ) -> tuple[list[EpisodeRecord], list[tuple[str, int, int, str, str]]]:
-    """The records with each call's cache status taken out of the trace, and those statuses
-    as calls.parquet rows: how answers were obtained is not part of what was answered."""
+                 ) -> tuple[list[EpisodeRecord], list[tuple[str, int, int, str, str]],
+                            str | None]:
+    """The records with each call's cache status taken out of the trace, those statuses as
+    calls.parquet rows (how answers were obtained is not part of what was answered), and the
+    hash of every call's (key, answer, error) in order (None when there was no call)."""
     rows: list[tuple[str, int, int, str, str]] = []
+    answers: list[list[str | None]] = []
     out = []
     for r in records:
         steps = steps_from_json(r.trace)
@@ -484,12 +560,14 @@ def _split_calls(records: Sequence[EpisodeRecord]
         for step in steps:
             for k, call in enumerate(step.calls):
                 rows.append((r.instr_id, step.index, k, call.key, call.cache))
+                answers.append([call.key, call.output, call.error])
             clean.append(replace(step, calls=tuple(replace(c, cache="") for c in step.calls)))
         out.append(replace(r, trace=steps_to_json(clean)))
-    return out, rows
+    return out, rows, canonical_hash(answers) if answers else None
 
 
-def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int = 1) -> Path:
+def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int = 1,
+                  overwrite: bool = False) -> Path:
     """Continue the killed run ``run`` (its id, or its partial folder) from where it stopped."""
     p = Path(run)
     pdir = p if p.name.endswith(".partial") else partial_dir(runs_dir, p.name)
@@ -504,4 +582,4 @@ def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int 
     world = World(cfg.root, cfg.source, dataset=cfg.dataset)
     return replay(world, cfg, spec.agent, spec.agent_config, pdir.parent, progress=progress,
                   llm_cache_mode=spec.llm_cache_mode, cache_dir=spec.cache_dir,
-                  workers=workers, resume=True)
+                  workers=workers, resume=True, overwrite=overwrite)

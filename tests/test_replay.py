@@ -162,7 +162,8 @@ def _manifest(run_id: str = "r1", episodes: int = 2) -> RunManifest:
                        agent_config={"k": [1, 2]}, config={"split": "val_unseen", "seed": 0},
                        config_hash="ab" * 32, data_version="d" * 16, code_version="c" * 16,
                        episodes=episodes, outcomes={"FOUND": 1, "ERROR": 1},
-                       models={"llm": {"backend": "mock", "model": "m", "endpoint": ""}})
+                       models={"llm": {"backend": "mock", "model": "m", "endpoint": ""}},
+                       inputs={"perception": None, "llm_answers": None})
 
 
 RECORDS = [
@@ -179,8 +180,8 @@ def test_records_round_trip(tmp_path: Path) -> None:
     assert read_records(d) == RECORDS
     assert read_manifest(d) == _manifest()
     assert list_runs(tmp_path / "runs") == [d]
-    # Overwriting replaces the run and leaves no temporary folder behind.
-    write_run(d, _manifest(episodes=1), RECORDS[:1])
+    # Overwriting (asked for) replaces the run and leaves no temporary folder behind.
+    write_run(d, _manifest(episodes=1), RECORDS[:1], overwrite=True)
     assert read_records(d) == RECORDS[:1]
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["r1"]
 
@@ -237,12 +238,23 @@ def test_interrupted_write_leaves_no_visible_run(root: Path, tmp_path: Path,
 def test_interrupted_overwrite_shows_no_half_written_run(tmp_path: Path,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     d = write_run(tmp_path / "r1", _manifest(), RECORDS)
-    _fail_rename_into(monkeypatch, "r1")
+    real = pathlib.Path.rename
+    failed: list[Path] = []
+
+    def rename(self: Path, target: Any) -> Any:
+        if Path(target).name == "r1" and ".tmp-" in self.name and not failed:
+            failed.append(self)
+            raise OSError("simulated crash while renaming into place")
+        return real(self, target)
+
+    monkeypatch.setattr(pathlib.Path, "rename", rename)
     with pytest.raises(OSError):
-        write_run(d, _manifest(episodes=1), RECORDS[:1])
-    # Whatever is visible is a complete run: the old one, or (as now) none.
-    for p in list_runs(tmp_path):
-        assert read_records(p) == RECORDS
+        write_run(d, _manifest(episodes=1), RECORDS[:1], overwrite=True)
+    assert failed
+    # The previous run is put back: a failed write loses nothing, and leaves nothing.
+    assert list_runs(tmp_path) == [d]
+    assert read_records(d) == RECORDS
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r1"]
 
 
 # ---- agents that fail ------------------------------------------------------------------------
@@ -330,7 +342,7 @@ def test_cli_score_run(root: Path, tmp_path: Path) -> None:
     recs = read_records(d)
     broken = [dataclasses.replace(r, outcome="BUDGET", decision=None, pred_obj_id=None)
               if r.instr_id == "1_2_0" else r for r in recs]
-    write_run(d, read_manifest(d), broken)
+    write_run(d, read_manifest(d), broken, overwrite=True)
     s = json.loads(CliRunner().invoke(main, ["score", "--run", str(d), "--source", "reverie",
                                              "--root", str(root), "--json"]).output)
     assert s["rd_success"] == pytest.approx(5 / 6)
