@@ -1,0 +1,298 @@
+"""Uncertainty of the main table: bootstrap confidence intervals and paired tests between runs.
+
+Both resample *episodes*, the unit the benchmark samples (Efron & Tibshirani's nonparametric
+bootstrap; the paired permutation test of Fisher / Pitman):
+
+* **Confidence interval** of a metric: draw ``n_resamples`` sets of N episodes with replacement
+  (numpy ``Generator``, seeded), recompute the metric on each exactly as
+  ``harness.metrics.aggregate`` does, take the 2.5% and 97.5% percentiles. A metric averaged
+  over a subset (Coverage and Len (explore): the room-reaching episodes) resamples all episodes
+  and recomputes the subset mean of each resample, so the interval also carries the randomness
+  of how many episodes reached the room; a resample whose subset is empty is dropped (its mean
+  is undefined) and the count of kept resamples is reported.
+* **Paired test** of run A against run B over their shared episodes (same instr_id): the
+  difference is metric(A) - metric(B). Its interval is a paired bootstrap (the same resampled
+  episodes for both runs). Its two-sided p-value is a permutation test: under "A and B are
+  exchangeable" each episode's two results may be swapped; the p-value is the share of swaps
+  whose |difference| is at least the observed one. For a mean over all episodes a swap is a
+  sign flip of that episode's difference. With 2^N <= ``n_permutations`` every swap pattern
+  is enumerated (the exact p-value); otherwise ``n_permutations`` random patterns, with the
+  (1 + hits) / (1 + draws) estimate that is never 0.
+
+Everything is deterministic per seed: the same runs and seed give the same numbers.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import polars as pl
+
+from harness.metrics import REACHED_ONLY, REVERIE_FIELDS, EpisodeScore
+from harness.world.types import Decision
+
+if TYPE_CHECKING:
+    from harness.tables import LoadedRun
+
+#: The main table's metrics: EpisodeScore field -> column name (harness.tables.main_table).
+MAIN_METRICS: tuple[tuple[str, str], ...] = (
+    ("coverage", "Coverage"), ("len_reach", "Len (reach)"), ("len_explore", "Len (explore)"),
+    ("reached", "Reach SR"), ("rd_success", "Reach&Decision SR"), ("reach_spl", "Reach SPL"),
+    ("rev_spl", "REV-SPL"))
+#: The main table's length columns (metres); the others are rates shown as percentages.
+LENGTH_METRICS = frozenset({"len_reach", "len_explore"})
+
+DEFAULT_RESAMPLES = 1000
+DEFAULT_PERMUTATIONS = 10000
+DEFAULT_SEED = 0
+LEVEL = 0.95
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A metric's point estimate and its bootstrap confidence interval.
+
+    estimate: the metric on the episodes themselves. low, high: the interval's bounds (NaN
+    when no resample had a defined value). episodes: the episodes in the metric's pool (all,
+    or the room-reaching ones for a subset metric). resamples: resamples with a defined value.
+    """
+
+    estimate: float
+    low: float
+    high: float
+    episodes: int
+    resamples: int
+
+
+@dataclass(frozen=True)
+class PairedTest:
+    """Run A minus run B on one metric over their shared episodes.
+
+    difference: metric(A) - metric(B). low, high: its paired-bootstrap interval. p_value:
+    two-sided permutation p-value. exact: whether every swap pattern was enumerated.
+    shared: the number of shared episodes.
+    """
+
+    difference: float
+    low: float
+    high: float
+    p_value: float
+    exact: bool
+    shared: int
+
+
+def metric_arrays(scores: Sequence[EpisodeScore], name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(values, pool) of one metric: per-episode values and whether each episode is in the
+    metric's pool, the same pools as ``harness.metrics.aggregate`` uses."""
+    values = np.array([float(getattr(s, name)) for s in scores], dtype=np.float64)
+    if name in REACHED_ONLY:
+        pool = np.array([bool(s.reached) for s in scores])
+    elif name in REVERIE_FIELDS:
+        pool = np.array([s.label == str(Decision.FOUND) for s in scores])
+    else:
+        pool = np.ones(len(scores), dtype=bool)
+    return values, pool
+
+
+def _pool_means(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """Row-wise mean of ``values`` over ``pool`` (both (B, N)); NaN where a row's pool is empty."""
+    num = np.where(pool, values, 0.0).sum(axis=1)
+    den = pool.sum(axis=1)
+    out = np.full(num.shape, np.nan)
+    np.divide(num, den, out=out, where=den > 0)
+    return out
+
+
+def _mean(values: np.ndarray, pool: np.ndarray) -> float:
+    return float(_pool_means(values[None, :], pool[None, :])[0])
+
+
+def _bounds(stats: np.ndarray, level: float) -> tuple[float, float, int]:
+    kept = stats[~np.isnan(stats)]
+    if kept.size == 0:
+        return float("nan"), float("nan"), 0
+    a = (1.0 - level) / 2.0
+    lo, hi = np.quantile(kept, [a, 1.0 - a])
+    return float(lo), float(hi), int(kept.size)
+
+
+def resample_indices(n: int, n_resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED
+                     ) -> np.ndarray:
+    """``n_resamples`` x ``n`` episode indices drawn with replacement (seeded)."""
+    rng = np.random.Generator(np.random.PCG64(seed))
+    return rng.integers(0, n, size=(n_resamples, n)) if n else np.zeros((n_resamples, 0), int)
+
+
+def bootstrap_ci(values: Sequence[float] | np.ndarray, pool: Sequence[bool] | np.ndarray | None
+                 = None, *, n_resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED,
+                 level: float = LEVEL, indices: np.ndarray | None = None) -> Interval:
+    """Percentile bootstrap interval of the mean of ``values`` over ``pool`` (default: all).
+
+    ``indices``: a (B, N) resample to use instead of drawing one (so that every metric of a
+    run is computed on the same resampled episode sets).
+    """
+    v = np.asarray(values, dtype=np.float64)
+    p = np.ones(v.shape, dtype=bool) if pool is None else np.asarray(pool, dtype=bool)
+    idx = resample_indices(len(v), n_resamples, seed) if indices is None else indices
+    lo, hi, kept = _bounds(_pool_means(v[idx], p[idx]), level) if len(v) else (
+        float("nan"), float("nan"), 0)
+    return Interval(_mean(v, p) if len(v) else float("nan"), lo, hi, int(p.sum()), kept)
+
+
+def metric_intervals(scores: Sequence[EpisodeScore], metrics: Sequence[str] | None = None, *,
+                     n_resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED,
+                     level: float = LEVEL) -> dict[str, Interval]:
+    """The interval of every main metric (or of ``metrics``) of one run's episode scores, all
+    on the same resampled episode sets."""
+    names = [m for m, _ in MAIN_METRICS] if metrics is None else list(metrics)
+    idx = resample_indices(len(scores), n_resamples, seed)
+    out = {}
+    for name in names:
+        v, p = metric_arrays(scores, name)
+        out[name] = bootstrap_ci(v, p, level=level, indices=idx)
+    return out
+
+
+#: Rows of swap patterns evaluated at once (bounds memory at paper scale: 1,400 episodes).
+_CHUNK = 1000
+
+
+def _swap_patterns(n: int, n_permutations: int, seed: int) -> tuple[list[np.ndarray], bool]:
+    """(pattern chunks, exact): every one of the 2^n swap patterns when that is at most
+    ``n_permutations``, else ``n_permutations`` random ones (seeded), in chunks of rows."""
+    if n < 63 and 2 ** n <= n_permutations:
+        every = np.array(list(itertools.product((False, True), repeat=n)), dtype=bool)
+        return [every.reshape(2 ** n, n)], True
+    rng = np.random.Generator(np.random.PCG64(seed))
+    sizes = [min(_CHUNK, n_permutations - k) for k in range(0, n_permutations, _CHUNK)]
+    return [rng.random((m, n)) < 0.5 for m in sizes], False
+
+
+def paired_test(a_values: Sequence[float] | np.ndarray, b_values: Sequence[float] | np.ndarray,
+                a_pool: Sequence[bool] | np.ndarray | None = None,
+                b_pool: Sequence[bool] | np.ndarray | None = None, *,
+                n_resamples: int = DEFAULT_RESAMPLES, n_permutations: int = DEFAULT_PERMUTATIONS,
+                seed: int = DEFAULT_SEED, level: float = LEVEL) -> PairedTest:
+    """Paired bootstrap interval and permutation p-value of mean(A) - mean(B); element i of
+    each array is the same episode. Pools as in ``bootstrap_ci`` (default: all episodes)."""
+    av, bv = np.asarray(a_values, dtype=np.float64), np.asarray(b_values, dtype=np.float64)
+    if av.shape != bv.shape:
+        raise ValueError(f"paired_test: {av.size} values of A against {bv.size} of B")
+    ap = np.ones(av.shape, bool) if a_pool is None else np.asarray(a_pool, dtype=bool)
+    bp = np.ones(bv.shape, bool) if b_pool is None else np.asarray(b_pool, dtype=bool)
+    n = av.size
+    observed = _mean(av, ap) - _mean(bv, bp) if n else float("nan")
+    idx = resample_indices(n, n_resamples, seed)
+    lo, hi, _ = _bounds(_pool_means(av[idx], ap[idx]) - _pool_means(bv[idx], bp[idx]), level)
+    chunks, exact = _swap_patterns(n, n_permutations, seed + 1)
+    perms = [_pool_means(np.where(sw, bv, av), np.where(sw, bp, ap))
+             - _pool_means(np.where(sw, av, bv), np.where(sw, ap, bp)) for sw in chunks]
+    perm = np.concatenate(perms)
+    perm = perm[~np.isnan(perm)]
+    if n == 0 or np.isnan(observed) or perm.size == 0:
+        p = float("nan")
+    else:
+        # A tolerance, so a pattern equal to the observed one in exact arithmetic counts
+        # although float sums in another order differ in the last bits.
+        hits = int(np.count_nonzero(np.abs(perm) >= abs(observed) - 1e-12))
+        p = hits / perm.size if exact else (1 + hits) / (1 + perm.size)
+    return PairedTest(observed, lo, hi, p, exact, n)
+
+
+def paired_scores(a: Sequence[EpisodeScore], b: Sequence[EpisodeScore]
+                  ) -> tuple[list[EpisodeScore], list[EpisodeScore]]:
+    """The episodes two runs share, in instr_id order, as two aligned lists."""
+    by_b = {s.instr_id: s for s in b}
+    shared = sorted({s.instr_id for s in a} & set(by_b))
+    by_a = {s.instr_id: s for s in a}
+    return [by_a[i] for i in shared], [by_b[i] for i in shared]
+
+
+def paired_metric_tests(a: Sequence[EpisodeScore], b: Sequence[EpisodeScore],
+                        metrics: Sequence[str] | None = None, *,
+                        n_resamples: int = DEFAULT_RESAMPLES,
+                        n_permutations: int = DEFAULT_PERMUTATIONS, seed: int = DEFAULT_SEED
+                        ) -> dict[str, PairedTest]:
+    """``paired_test`` of every main metric (or of ``metrics``) over the shared episodes."""
+    sa, sb = paired_scores(a, b)
+    names = [m for m, _ in MAIN_METRICS] if metrics is None else list(metrics)
+    out = {}
+    for name in names:
+        av, ap = metric_arrays(sa, name)
+        bv, bp = metric_arrays(sb, name)
+        out[name] = paired_test(av, bv, ap, bp, n_resamples=n_resamples,
+                                n_permutations=n_permutations, seed=seed)
+    return out
+
+
+# ---- tables over loaded runs ------------------------------------------------------------------
+
+def _fmt(name: str, x: float) -> str:
+    if np.isnan(x):
+        return "n/a"
+    return f"{x:.1f}" if name in LENGTH_METRICS else f"{100.0 * x:.1f}"
+
+
+def _fmt_signed(name: str, x: float) -> str:
+    s = _fmt(name, x)
+    return s if s == "n/a" or s.startswith("-") else f"+{s}"
+
+
+def ci_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
+    """The main table's metrics per run as ``estimate [low, high]`` (95% bootstrap interval;
+    rates in %, lengths in metres). Coverage and Len (explore) are over room-reaching
+    episodes, each resample recomputing that subset's mean."""
+    from harness.tables import run_labels
+
+    rows = []
+    for r, label in zip(runs, run_labels(runs), strict=True):
+        cis = metric_intervals(r.scored.scores)
+        row: dict[str, object] = {"Method": label, "Episodes": len(r.scored.scores)}
+        for name, col in MAIN_METRICS:
+            ci = cis[name]
+            row[col] = f"{_fmt(name, ci.estimate)} [{_fmt(name, ci.low)}, {_fmt(name, ci.high)}]"
+        rows.append(row)
+    return pl.DataFrame(rows)
+
+
+def _same_world(a: LoadedRun, b: LoadedRun) -> bool:
+    from harness.tables import world_label
+
+    return (world_label(a.manifest) == world_label(b.manifest)
+            and a.manifest.config["split"] == b.manifest.config["split"])
+
+
+def compared_pairs(runs: Sequence[LoadedRun]) -> list[tuple[int, int]]:
+    """(ROAM run, baseline run) index pairs: every ROAM run at its default grounding threshold
+    (the tau sweep has its own table) against every other agent's run but the oracle's, on the
+    same world and split."""
+    from harness.tables import _changed_config
+
+    roam = [i for i, r in enumerate(runs)
+            if r.manifest.agent == "roam" and "tau" not in _changed_config(r.manifest)]
+    base = [i for i, r in enumerate(runs) if r.manifest.agent not in ("roam", "oracle")]
+    return [(i, j) for i in roam for j in base if _same_world(runs[i], runs[j])]
+
+
+def paired_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
+    """ROAM minus each baseline on every main metric over their shared episodes:
+    ``difference [paired-bootstrap 95% interval] p=<permutation p-value>``."""
+    from harness.tables import run_labels
+
+    labels = run_labels(runs)
+    rows = []
+    for i, j in compared_pairs(runs):
+        tests = paired_metric_tests(runs[i].scored.scores, runs[j].scored.scores)
+        row: dict[str, object] = {"ROAM": labels[i], "Baseline": labels[j],
+                                  "Shared episodes": next(iter(tests.values())).shared}
+        for name, col in MAIN_METRICS:
+            t = tests[name]
+            p = "n/a" if np.isnan(t.p_value) else f"{t.p_value:.3g}"
+            row[col] = (f"{_fmt_signed(name, t.difference)} [{_fmt_signed(name, t.low)}, "
+                        f"{_fmt_signed(name, t.high)}] p={p}")
+        rows.append(row)
+    return pl.DataFrame(rows)
