@@ -24,10 +24,10 @@ from typing import TYPE_CHECKING
 import polars as pl
 
 from harness.metrics import EpisodeScore, aggregate
+from harness.tables import LoadedRun, Table, _pct, register_table, run_labels
 from harness.world.types import Episode, Protocol
 
 if TYPE_CHECKING:
-    from harness.tables import LoadedRun
     from harness.world.world import World
 
 #: Bucket edges of the reference length (metres): [0, 10), [10, 20), [20, inf).
@@ -95,7 +95,6 @@ def breakdown_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     """Method, Split by, Group, Episodes and the main table's metrics (rates in %, lengths in
     metres) for every run and group."""
     from harness.stats import LENGTH_METRICS, MAIN_METRICS
-    from harness.tables import _pct, run_labels
 
     rows = []
     for r, label in zip(runs, run_labels(runs), strict=True):
@@ -106,3 +105,15 @@ def breakdown_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
                 row[col] = round(agg[name], 1) if name in LENGTH_METRICS else _pct(agg[name])
             rows.append(row)
     return pl.DataFrame(rows)
+
+
+def _breakdown_report(runs: Sequence[LoadedRun]) -> Table:
+    return Table(breakdown_table(runs), (
+        "Split by protocol (landmark-cued: Alg. 2's TSP reference; coverage: Alg. 3), target "
+        "room type, and reference length l_reach + l_explore in the buckets "
+        f"{', '.join(length_buckets())}. Coverage and Len (explore) are over each group's "
+        "room-reaching episodes. Rates in %, lengths in metres.",))
+
+
+register_table("breakdown", "Every main metric by protocol, target room type and reference "
+               "length.", _breakdown_report)

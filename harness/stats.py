@@ -27,16 +27,20 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import polars as pl
 
 from harness.metrics import REACHED_ONLY, REVERIE_FIELDS, EpisodeScore
+from harness.tables import (
+    LoadedRun,
+    Table,
+    _changed_config,
+    register_table,
+    run_labels,
+    world_label,
+)
 from harness.world.types import Decision
-
-if TYPE_CHECKING:
-    from harness.tables import LoadedRun
 
 #: The main table's metrics: EpisodeScore field -> column name (harness.tables.main_table).
 MAIN_METRICS: tuple[tuple[str, str], ...] = (
@@ -246,8 +250,6 @@ def ci_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     """The main table's metrics per run as ``estimate [low, high]`` (95% bootstrap interval;
     rates in %, lengths in metres). Coverage and Len (explore) are over room-reaching
     episodes, each resample recomputing that subset's mean."""
-    from harness.tables import run_labels
-
     rows = []
     for r, label in zip(runs, run_labels(runs), strict=True):
         cis = metric_intervals(r.scored.scores)
@@ -260,8 +262,6 @@ def ci_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
 
 
 def _same_world(a: LoadedRun, b: LoadedRun) -> bool:
-    from harness.tables import world_label
-
     return (world_label(a.manifest) == world_label(b.manifest)
             and a.manifest.config["split"] == b.manifest.config["split"])
 
@@ -270,8 +270,6 @@ def compared_pairs(runs: Sequence[LoadedRun]) -> list[tuple[int, int]]:
     """(ROAM run, baseline run) index pairs: every ROAM run at its default grounding threshold
     (the tau sweep has its own table) against every other agent's run but the oracle's, on the
     same world and split."""
-    from harness.tables import _changed_config
-
     roam = [i for i, r in enumerate(runs)
             if r.manifest.agent == "roam" and "tau" not in _changed_config(r.manifest)]
     base = [i for i, r in enumerate(runs) if r.manifest.agent not in ("roam", "oracle")]
@@ -281,8 +279,6 @@ def compared_pairs(runs: Sequence[LoadedRun]) -> list[tuple[int, int]]:
 def paired_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     """ROAM minus each baseline on every main metric over their shared episodes:
     ``difference [paired-bootstrap 95% interval] p=<permutation p-value>``."""
-    from harness.tables import run_labels
-
     labels = run_labels(runs)
     rows = []
     for i, j in compared_pairs(runs):
@@ -296,3 +292,29 @@ def paired_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
                         f"{_fmt_signed(name, t.high)}] p={p}")
         rows.append(row)
     return pl.DataFrame(rows)
+
+
+def _ci_report(runs: Sequence[LoadedRun]) -> Table:
+    return Table(ci_table(runs), (
+        f"Estimate [95% interval]: percentile bootstrap over episodes ({DEFAULT_RESAMPLES} "
+        f"resamples, seed {DEFAULT_SEED}); Coverage and Len (explore) are means over the "
+        "room-reaching episodes, recomputed in every resample. Rates in %, lengths in metres.",))
+
+
+def _paired_report(runs: Sequence[LoadedRun]) -> Table:
+    notes: tuple[str, ...] = (
+        "ROAM minus the baseline over the episodes both runs hold: difference [paired-bootstrap "
+        f"95% interval] and the two-sided permutation p-value (episode-wise swaps: exact when "
+        f"2^N <= {DEFAULT_PERMUTATIONS}, else {DEFAULT_PERMUTATIONS} random swaps, seed "
+        f"{DEFAULT_SEED}). Rates in points, lengths in metres. ROAM runs at another tau than "
+        "the default are in the tau table.",)
+    df = paired_table(runs)
+    if df.is_empty():
+        notes += ("No pair: the runs hold no ROAM run at the default tau and a baseline on the "
+                  "same world and split.",)
+    return Table(df, notes)
+
+
+register_table("ci", "95% bootstrap confidence intervals of the main table's metrics.",
+               _ci_report)
+register_table("paired", "Paired tests: ROAM against each baseline.", _paired_report)

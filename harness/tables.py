@@ -278,7 +278,8 @@ class _Registry:
 _REGISTRY = _Registry()
 
 #: Modules that register further tables or plots when imported (helpers' reports, ...).
-EXTENSION_MODULES: tuple[str, ...] = ()
+EXTENSION_MODULES: tuple[str, ...] = ("harness.stats", "harness.breakdown", "harness.taxonomy",
+                                     "harness.sweep", "harness.plots")
 
 
 def register_table(name: str, caption: str, builder: TableBuilder) -> TableSpec:

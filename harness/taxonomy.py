@@ -40,17 +40,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING
 
 import polars as pl
 
 from harness.metrics import EpisodeScore
 from harness.records import EpisodeRecord
+from harness.tables import LoadedRun, Table, register_table, run_labels
 from harness.trace import steps_from_json
 from harness.world.types import Decision, Episode, Scan
-
-if TYPE_CHECKING:
-    from harness.tables import LoadedRun
 
 #: Coverage below the reference's by less than this is "reached" (float sums of equal sets).
 _COVERAGE_TOL = 1e-9
@@ -152,11 +149,24 @@ def counts(errors: Sequence[EpisodeErrors]) -> dict[str, int]:
 def taxonomy_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     """Per run: Episodes, then every class of the taxonomy (Unparseable answers and Invented
     viewpoints count events; the other columns count episodes)."""
-    from harness.tables import run_labels
-
     rows = []
     for r, label in zip(runs, run_labels(runs), strict=True):
         c = counts(run_taxonomy(r))
         rows.append({"Method": label, "Episodes": len(r.scored.scores),
                      **{col: c[name] for name, col in COLUMNS}})
     return pl.DataFrame(rows)
+
+
+def _taxonomy_report(runs: Sequence[LoadedRun]) -> Table:
+    return Table(taxonomy_table(runs), (
+        "Unparseable answers and Invented viewpoints count step events; the other columns "
+        "count episodes. Iteration cap, Gave up (other) and Step budget end an episode without "
+        "a decision. Each decided episode takes at most one decision error, the first that "
+        "holds: Wrong room (never entered the target room), Hallucinated FOUND (FOUND on a "
+        "NOT-FOUND episode, or with the target never in view), Missed detection (NOT-FOUND "
+        "with the target in view), Premature NOT-FOUND (in-room coverage below the "
+        "reference's). Rules: harness/taxonomy.py.",))
+
+
+register_table("taxonomy", "Error taxonomy per run, counted from the per-step records.",
+               _taxonomy_report)
