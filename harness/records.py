@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -92,7 +92,7 @@ class RunManifest:
     episodes: int
     outcomes: dict[str, int]
     models: dict[str, Any]
-    inputs: dict[str, Any]
+    inputs: dict[str, Any] = field(default_factory=dict)
 
 
 #: Config fields that say where files lie on this machine, not what was run.
