@@ -263,7 +263,15 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: 
     there (the id hashes everything that changes the output)."""
     from harness.agent_api import agent_names
     from harness.records import read_manifest
-    from harness.replay import RunSpec, replay, resolved_agent_config, run_id_of
+    from harness.replay import (
+        RunSpec,
+        perception_snapshot,
+        replay,
+        resolved_agent_config,
+        run_id_of,
+        select_episodes,
+    )
+    from harness.score import References
     from harness.world import World
 
     if run.agent not in agent_names():
@@ -271,8 +279,10 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: 
     rcfg = _replay_config(cfg, run, root, dataset)
     world = World(root, cfg.source, dataset=rcfg.dataset)
     agent_cfg = resolved_agent_config(run.agent, run.agent_config())
-    run_id, _, _ = run_id_of(RunSpec(run.agent, agent_cfg, rcfg, "read-write", str(cache)),
-                             world)
+    spec = RunSpec(run.agent, agent_cfg, rcfg, "read-write", str(cache))
+    # The id replay gives this run: it hashes the perception shards of the scans it reads.
+    scans = sorted({e.scan for e in select_episodes(world, rcfg, References(world))})
+    run_id, _, _ = run_id_of(spec, world, perception_snapshot(spec, scans))
     path = Path(cfg.runs_dir) / run_id
     if (path / "manifest.json").is_file():
         try:
