@@ -11,7 +11,7 @@ import textwrap
 from pathlib import Path
 
 from harness.errors import HarnessError
-from harness.records import read_calls, read_manifest, read_records
+from harness.records import EpisodeRecord, RunManifest, read_calls, read_manifest, read_records
 from harness.trace import steps_from_json
 
 #: Characters of a model input shown without --full (its end: the current observation).
@@ -32,7 +32,10 @@ def _indent(text: str, prefix: str = "      ") -> str:
     return textwrap.indent(text.rstrip("\n") or "(empty)", prefix)
 
 
-def show_episode(run_dir: Path, instr_id: str, full: bool = False) -> str:
+def load_episode(run_dir: Path, instr_id: str
+                 ) -> tuple[RunManifest, EpisodeRecord, dict[tuple[str, int, int], str]]:
+    """A run's manifest, one episode's record and the run's cache status per model call
+    (``harness view`` shows the same); an unknown episode names similar ids."""
     m = read_manifest(run_dir)
     recs = {r.instr_id: r for r in read_records(run_dir)}
     r = recs.get(instr_id)
@@ -40,7 +43,11 @@ def show_episode(run_dir: Path, instr_id: str, full: bool = False) -> str:
         near = sorted(i for i in recs if i.startswith(instr_id.split("_")[0]))[:5]
         raise HarnessError(f"{run_dir}: run {m.run_id} has no episode {instr_id!r}"
                            + (f" (similar: {', '.join(near)})" if near else ""))
-    cache = read_calls(run_dir)
+    return m, r, read_calls(run_dir)
+
+
+def show_episode(run_dir: Path, instr_id: str, full: bool = False) -> str:
+    m, r, cache = load_episode(run_dir, instr_id)
     out = [f"run {m.run_id}  agent {m.agent}  episode {r.instr_id}",
            f"outcome {r.outcome}  decision {r.decision or '-'}  grounded "
            f"{r.pred_obj_id or '-'}  moves {r.steps}  tokens "
