@@ -443,14 +443,17 @@ def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | 
                         runs_dir=runs_dir, split=split, limit=limit, workers=workers)
     res = S.build_suite(cfg, progress=sys.stderr.isatty())
     dest = Path(out) if out else Path(runs_dir) / "tables"
+    import time
+
+    t0 = time.perf_counter()
     runs = T.load_runs(Path(runs_dir), split, only={p.name for p in res.run_dirs})
     T.write_outputs(runs, dest)
     if res.dataset_dir is not None:
         S.copy_dataset_tables(res.dataset_dir, dest)
     main_spec = next(s for s in T.table_specs() if s.name == "main")
     click.echo(T.render_markdown(T.build_table(main_spec, runs)))
-    click.echo(f"tables: {dest}")
     click.echo(res.summary())
+    click.echo(f"tables: {dest} (scored and written in {time.perf_counter() - t0:.0f} s)")
 
 
 def _register_stage_commands() -> None:

@@ -228,7 +228,7 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
     from harness.world import World
 
     world = World(root, cfg.source, dataset=dataset)
-    recipe = TRAIN_RECIPES["real" if cfg.source == "reverie" else cfg.size]
+    recipe = train_recipe(cfg)
     key = {"world": world.version, "recipe": recipe, "step": step}
     if step == "duet":
         from agents.duet.checkpoint import checkpoints_root
@@ -242,10 +242,26 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
         tc = train_config("small", **{**recipe, "targets": "reach", "select": "reached"})
     if _stamp_ok(cache, step, key) and (out / "selected.pt").is_file():
         return False
-    train(tc, world, "train", targets="reach" if step != "duet" else None, cache_dir=cache,
-          out_dir=out, progress=False)
+    import contextlib
+
+    # The trainer prints one line per epoch; they go to a log beside the stamp, not the table.
+    logf = _stamp_path(cache, step).with_suffix(".log")
+    logf.parent.mkdir(parents=True, exist_ok=True)
+    with open(logf, "w") as fh, contextlib.redirect_stdout(fh):
+        train(tc, world, "train", targets="reach" if step != "duet" else None, cache_dir=cache,
+              out_dir=out, progress=False)
     _write_stamp(cache, step, key)
     return True
+
+
+def train_recipe(cfg: SuiteConfig) -> dict[str, Any]:
+    """The DUET train-config overrides of this suite: the size's recipe; with ``limit`` (a
+    quick look) two epochs on 4 x limit train episodes, selected on ``limit`` val_seen ones."""
+    recipe = dict(TRAIN_RECIPES["real" if cfg.source == "reverie" else cfg.size])
+    if cfg.limit is not None:
+        recipe.update(epochs=min(int(recipe.get("epochs", 2)), 2), limit=4 * cfg.limit,
+                      val_limit=cfg.limit)
+    return recipe
 
 
 def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path) -> Any:
