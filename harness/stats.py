@@ -193,8 +193,13 @@ def paired_test(a_values: Sequence[float] | np.ndarray, b_values: Sequence[float
     idx = resample_indices(n, n_resamples, seed)
     lo, hi, _ = _bounds(_pool_means(av[idx], ap[idx]) - _pool_means(bv[idx], bp[idx]), level)
     chunks, exact = _swap_patterns(n, n_permutations, seed + 1)
-    perms = [_pool_means(np.where(sw, bv, av), np.where(sw, bp, ap))
-             - _pool_means(np.where(sw, av, bv), np.where(sw, ap, bp)) for sw in chunks]
+    if ap.all() and bp.all():
+        # A mean over all episodes: a swap flips the sign of that episode's difference.
+        d = av - bv
+        perms = [np.where(sw, -1.0, 1.0) @ d / n for sw in chunks]
+    else:
+        perms = [_pool_means(np.where(sw, bv, av), np.where(sw, bp, ap))
+                 - _pool_means(np.where(sw, av, bv), np.where(sw, ap, bp)) for sw in chunks]
     perm = np.concatenate(perms)
     perm = perm[~np.isnan(perm)]
     if n == 0 or np.isnan(observed) or perm.size == 0:
