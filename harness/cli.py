@@ -280,19 +280,28 @@ def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
               help="A run folder written by `harness replay`.")
 @click.option("--split", default="val_unseen", show_default=True)
-@click.option("--threshold", type=float, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True)
+@click.option("--threshold", type=float, default=None,
+              help="Minimum reference coverage of the scored set (default: 0.85 on a VLN-NF "
+                   "dataset; none, i.e. every episode, on REVERIE's own episodes, as "
+                   "REVERIE's official evaluation).")
+@click.option("--no-filter", is_flag=True, help="Score every episode (no coverage filter).")
+@click.option("--filter-scope", type=click.Choice(["both", "coverage"]), default="both",
+              show_default=True, help="Protocols the coverage filter applies to: both, or "
+                                      "the coverage protocol alone (as Alg. 3 states it).")
 @click.option("--found-rule", type=click.Choice(["decision", "visible", "grounded"]),
               default="decision", show_default=True,
               help="What a correct FOUND needs beyond the decision (see harness.metrics).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object of the metrics.")
 def score(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
-          predictions: str | None, run_dir: str | None, split: str, threshold: float,
-          found_rule: str, as_json: bool) -> None:
+          predictions: str | None, run_dir: str | None, split: str, threshold: float | None,
+          no_filter: bool, filter_scope: str, found_rule: str, as_json: bool) -> None:
     """Score predictions (or a run) with the VLN-NF and REVERIE metrics."""
     from harness.records import read_records
     from harness.score import (
         References,
         check_trajectories,
+        default_threshold,
+        episode_set,
         evaluable_ids,
         from_record,
         load_predictions,
@@ -304,7 +313,12 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
     w = open_world(source, root, dataset, cache_dir)
     episodes = w.episodes(split)
     refs = References(w)
-    evaluable = evaluable_ids(refs, episodes, threshold)
+    if no_filter and threshold is not None:
+        raise click.UsageError("give at most one of --threshold and --no-filter")
+    if threshold is None and not no_filter:
+        threshold = default_threshold(w, split)
+    scope: Any = filter_scope
+    evaluable = evaluable_ids(refs, episodes, threshold, scope)
     if predictions:
         # Complete = every evaluable episode predicted; predictions of filtered-out episodes
         # are allowed and left out of the means, like the episodes themselves.
@@ -329,12 +343,16 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
         episodes = [e for e in episodes if e.instr_id in have]
         check_trajectories(w, episodes, trajs, str(run_dir))
     scored = score_trajectories(w, episodes, trajs, threshold=threshold,
-                                found_rule=found_rule, references=refs)  # type: ignore[arg-type]
+                                found_rule=found_rule, references=refs,  # type: ignore[arg-type]
+                                scope=scope)
     if run_dir:
         scored.summary["errors"] = float(sum(1 for r in records if r.outcome == "ERROR"))
+    covered = episode_set(threshold, scope)
     if as_json:
-        click.echo(json.dumps(scored.summary, sort_keys=True))
+        click.echo(json.dumps({**scored.summary, "episode_set": covered, "threshold": threshold,
+                               "filter_scope": filter_scope}, sort_keys=True))
         return
+    click.echo(f"{'scored':>22}: {covered}")
     from harness.metrics import RATE_FIELDS
 
     for k, v in scored.summary.items():
@@ -392,6 +410,47 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
         wanted = [n for n in (names or tuple(plots)) if n in plots]
         if wanted:
             T.write_outputs(runs, Path(out), wanted)
+
+
+@main.command()
+@click.option("--source", envvar="HARNESS_SOURCE", default="fixture", show_default=True,
+              type=click.Choice(["fixture", "reverie"]),
+              help="fixture: the generated world of --size; reverie: real data at --root.")
+@click.option("--size", type=click.Choice(["small", "paper"]), default=DEFAULT_FIXTURE_SIZE,
+              show_default=True, help="Fixture world size (small: CI minutes).")
+@click.option("--seed", type=int, default=DEFAULT_FIXTURE_SEED, show_default=True)
+@click.option("--root", envvar="HARNESS_ROOT", default=None, type=click.Path(file_okay=False),
+              help="World folder (needed with --source reverie, e.g. ../shared/data).")
+@cache_dir_option
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
+              type=click.Path(file_okay=False))
+@click.option("--split", default="val_unseen", show_default=True)
+@click.option("--limit", type=click.IntRange(min=1), default=None,
+              help="Replay only the first N episodes of each run (a quick look at real data).")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Perception precompute processes.")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Tables folder (default: <runs dir>/tables).")
+def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | None,
+          runs_dir: str, split: str, limit: int | None, workers: int, out: str | None) -> None:
+    """Build what the paper's tables need (world, perception, VLN-NF dataset, DUET and ROAM
+    navigator checkpoints, every run), reusing what is valid-cached, then write every table
+    into --out and print the main one and what was built / reused."""
+    from harness import suite as S
+    from harness import tables as T
+
+    cfg = S.SuiteConfig(source=source, size=size, seed=seed, root=root, cache_dir=cache_dir,
+                        runs_dir=runs_dir, split=split, limit=limit, workers=workers)
+    res = S.build_suite(cfg, progress=sys.stderr.isatty())
+    dest = Path(out) if out else Path(runs_dir) / "tables"
+    runs = T.load_runs(Path(runs_dir), split, only={p.name for p in res.run_dirs})
+    T.write_outputs(runs, dest)
+    if res.dataset_dir is not None:
+        S.copy_dataset_tables(res.dataset_dir, dest)
+    main_spec = next(s for s in T.table_specs() if s.name == "main")
+    click.echo(T.render_markdown(T.build_table(main_spec, runs)))
+    click.echo(f"tables: {dest}")
+    click.echo(res.summary())
 
 
 def _register_stage_commands() -> None:
