@@ -127,7 +127,7 @@ def tau_sweep(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
     from harness.stats import metric_intervals
     from harness.sweep import sweeps
 
-    found = sweeps(runs)
+    found = sweeps(runs, min_points=2)
     series: list[tuple[str, list[float], list[float], list[Any]]] = []
     for sw in found:
         taus = [t for t, _ in sw.points]
@@ -138,7 +138,7 @@ def tau_sweep(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
     def draw() -> Figure:
         fig, ax = _figure(4.2)
         if not series:
-            _empty(ax, "no ROAM runs")
+            _empty(ax, "no ROAM runs at two tau values or more")
         for k, (name, taus, rd, rev) in enumerate(series):
             c = f"C{k % 10}"
             ax.plot(taus, rd, marker="s", linestyle="--", color=c,

@@ -36,8 +36,10 @@ def run_tau(run: LoadedRun) -> float:
     return float(run.manifest.agent_config.get("tau", DEFAULT_TAU))
 
 
-def sweeps(runs: Sequence[LoadedRun]) -> list[Sweep]:
-    """The ROAM runs grouped into sweeps (module docstring), in order of first appearance."""
+def sweeps(runs: Sequence[LoadedRun], min_points: int = 1) -> list[Sweep]:
+    """The ROAM runs grouped into sweeps (module docstring), in order of first appearance;
+    only those of at least ``min_points`` tau values (the table and the plot take 2: one ROAM
+    run alone, an ablation say, is no sweep)."""
     groups: dict[str, list[tuple[float, LoadedRun]]] = {}
     names: dict[str, str] = {}
     for r in runs:
@@ -57,7 +59,8 @@ def sweeps(runs: Sequence[LoadedRun]) -> list[Sweep]:
             dup = sorted({t for t in taus if taus.count(t) > 1})
             raise HarnessError(f"two ROAM runs of sweep {names[key]} have tau={dup[0]}: "
                              + ", ".join(r.manifest.run_id for t, r in pts if t == dup[0]))
-        out.append(Sweep(names[key], tuple(sorted(pts, key=lambda p: p[0]))))
+        if len(pts) >= min_points:
+            out.append(Sweep(names[key], tuple(sorted(pts, key=lambda p: p[0]))))
     return out
 
 
@@ -66,7 +69,7 @@ def tau_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
     metres), REV-SPL also with its 95% bootstrap interval."""
     from harness.stats import LENGTH_METRICS, MAIN_METRICS, metric_intervals
     rows = []
-    for sw in sweeps(runs):
+    for sw in sweeps(runs, min_points=2):
         for tau, r in sw.points:
             s = r.scored.summary
             row: dict[str, object] = {"Sweep": sw.name, "tau": f"{tau:g}",
@@ -81,11 +84,12 @@ def tau_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
 
 def _tau_report(runs: Sequence[LoadedRun]) -> Table:
     df = tau_table(runs)
-    notes: tuple[str, ...] = ("ROAM runs that differ only in the detector threshold tau (FOUND once "
+    notes: tuple[str, ...] = ("ROAM runs that differ only in the detector threshold tau, two "
+                              "values or more (FOUND once "
              "D(v_t, o') >= tau; the paper uses 0.75). Rates in %, lengths in metres; REV-SPL's "
              "interval is the 95% episode bootstrap.",)
     if df.is_empty():
-        notes += ("No ROAM run: replay it with `harness replay --agent roam --set tau=T` for "
+        notes += ("No sweep: replay ROAM with `harness replay --agent roam --set tau=T` for "
                   f"T in {', '.join(f'{t:g}' for t in SWEEP_TAUS)}.",)
     return Table(df, notes)
 

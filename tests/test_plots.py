@@ -40,7 +40,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> list[LoadedRun]:
     write_hand_run(d, root, "roam", _run({"1_2_0": "FOUND", "2_9_0": "FOUND"}),
                    agent_config={"tau": 0.75}, run_id="r075")
     write_hand_run(d, root, "roam", _run({}), agent_config={"tau": 0.9}, run_id="r09")
-    # Another model is another sweep.
+    # Another model is another sweep (of one point: not in the table or the plot).
     write_hand_run(d, root, "roam", _run({}), agent_config={"tau": 0.6}, run_id="s06",
                    models={"llm": {"backend": "mock", "model": "mock-hasty"}})
     write_hand_run(d, root, "random", _run(all_found), run_id="random")
@@ -51,16 +51,17 @@ def test_sweeps_group_roam_runs_by_everything_but_tau(runs: list[LoadedRun]) -> 
     found = sweeps(runs)
     assert [[t for t, _ in s.points] for s in found] == [[0.5, 0.75, 0.9], [0.6]]
     assert "mock-hasty" in found[1].name and "mock-hasty" not in found[0].name
+    assert [len(s.points) for s in sweeps(runs, min_points=2)] == [3]
 
 
 def test_tau_table_values(runs: list[LoadedRun]) -> None:
     df = tau_table(runs)
-    assert df["tau"].to_list() == ["0.5", "0.75", "0.9", "0.6"]
+    assert df["tau"].to_list() == ["0.5", "0.75", "0.9"]
     # Every walk reaches its room: Reach SR 100. R&D SR: 3/6, 5/6 (2 FOUND + 3 NF right),
-    # 3/6 (the NF ones), 3/6.
-    assert df["Reach SR"].to_list() == [100.0] * 4
-    assert df["Reach&Decision SR"].to_list() == [50.0, 83.3, 50.0, 50.0]
-    assert df["Episodes"].to_list() == [6] * 4
+    # 3/6 (the NF ones).
+    assert df["Reach SR"].to_list() == [100.0] * 3
+    assert df["Reach&Decision SR"].to_list() == [50.0, 83.3, 50.0]
+    assert df["Episodes"].to_list() == [6] * 3
 
 
 def test_two_runs_at_one_tau_of_a_sweep_are_an_error(runs: list[LoadedRun]) -> None:
@@ -116,5 +117,4 @@ def test_the_report_is_registered_with_harness_tables(runs: list[LoadedRun],
     written = write_outputs(runs, tmp_path, ["tau", "tau-sweep"])
     assert [p.name for p in written["tau-sweep"]] == ["tau-sweep.png"]
     md = (tmp_path / "tau.md").read_text()
-    assert [line.split(" | ")[1] for line in md.splitlines()[2:6]] == ["0.5", "0.75", "0.9",
-                                                                       "0.6"]
+    assert [line.split(" | ")[1] for line in md.splitlines()[2:5]] == ["0.5", "0.75", "0.9"]
