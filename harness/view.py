@@ -210,10 +210,17 @@ def render(manifest: RunManifest, record: EpisodeRecord, cache: dict[tuple[str, 
     from harness.score import episode_reference
     from harness.world.types import Decision
 
-    room = scan.room(episode.goal)
+    try:
+        room = scan.room(episode.goal)
+    except KeyError as e:
+        raise HarnessError(f"episode {episode.instr_id}: {e.args[0]}") from None
     sees = scan.viewpoints_seeing(episode.obj_id)
     try:
         ref = episode_reference(scan, episode)
+    except (ValueError, KeyError) as e:  # no reference: the episode is not evaluable
+        ref = None
+        ref_path, scores = [], f"not scored: no reference ({e})"
+    if ref is not None:
         ref_path = list(ref.reach_path) + list(ref.explore_path[1:])
         decision = Decision(record.decision) if record.decision else None
         s = score_episode(episode, record.trajectory, decision, record.pred_obj_id, scan, ref)
@@ -223,8 +230,6 @@ def render(manifest: RunManifest, record: EpisodeRecord, cache: dict[tuple[str, 
                   f"Len reach / explore {s.len_reach:.1f} / {s.len_explore:.1f} m (reference "
                   f"{ref.reach_length:.1f} / {ref.explore_length:.1f} m), REV-SPL "
                   f"{100 * s.rev_spl:.1f}%")
-    except (ValueError, KeyError) as e:  # no reference: the episode is not evaluable
-        ref_path, scores = [], f"not scored: no reference ({e})"
     lv = levels(scan)
     title = f"{manifest.run_id} / {record.instr_id}"
     meta = [("run", manifest.run_id), ("agent", manifest.agent),

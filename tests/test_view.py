@@ -61,9 +61,12 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
                     config={"split": "val_unseen", "source": "reverie", "root": str(root),
                             "dataset": None},
                     config_hash="hand", data_version=World(root).version, code_version="hand",
-                    episodes=1, outcomes={"NOT_FOUND": 1},
+                    episodes=2, outcomes={"NOT_FOUND": 2},
                     models={"llm": {"backend": "mock", "model": "mock-careful"}})
-    return write_run(tmp_path_factory.mktemp("runs") / m.run_id, m, [rec])
+    # 3_5_0 has no reference (its room {b4} holds no object): shown, not scored.
+    unref = EpisodeRecord(instr_id="3_5_0", trajectory=("h0", "b4"), outcome="NOT_FOUND",
+                          decision="NOT_FOUND", pred_obj_id=None, steps=1)
+    return write_run(tmp_path_factory.mktemp("runs") / m.run_id, m, [rec, unref])
 
 
 @pytest.fixture(scope="module")
@@ -98,6 +101,19 @@ def test_page_shows_plan_paths_and_steps(page: Path) -> None:
     # Coverage 4/4 of the bedroom's objects, like the reference: REV-SPL 100% for the right
     # NOT-FOUND with the reference's own exploration length (6 m).
     assert "coverage 100.0% (reference 100.0%)" in text and "REV-SPL 100.0%" in text
+
+
+def test_an_episode_without_reference_is_shown_unscored(run_dir: Path, tmp_path: Path
+                                                        ) -> None:
+    text = view_episode(run_dir, "3_5_0", tmp_path / "u.html").read_text()
+    assert "not scored: no reference" in text
+    assert text.count('<line class="agent"') == 1 and '<line class="ref"' not in text
+    assert "(this agent records no steps)" in text
+
+
+def test_page_is_deterministic(page: Path, run_dir: Path, tmp_path: Path) -> None:
+    again = view_episode(run_dir, "1_2_0_nf", tmp_path / "again.html")
+    assert again.read_bytes() == page.read_bytes()
 
 
 def test_page_is_self_contained(page: Path) -> None:
