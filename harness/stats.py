@@ -48,7 +48,11 @@ MAIN_METRICS: tuple[tuple[str, str], ...] = (
     ("reached", "Reach SR"), ("rd_success", "Reach&Decision SR"), ("reach_spl", "Reach SPL"),
     ("rev_spl", "REV-SPL"))
 #: The main table's length columns (metres); the others are rates shown as percentages.
-LENGTH_METRICS = frozenset({"len_reach", "len_explore"})
+LENGTH_METRICS = frozenset({"len_reach", "len_explore", "trajectory_length"})
+#: REVERIE's metrics (harness.tables.reverie_table), means over the FOUND episodes.
+REVERIE_METRICS: tuple[tuple[str, str], ...] = (
+    ("sr", "SR"), ("osr", "OSR"), ("spl", "SPL"), ("rgs", "RGS"), ("rgspl", "RGSPL"),
+    ("trajectory_length", "Length"))
 
 DEFAULT_RESAMPLES = 1000
 DEFAULT_PERMUTATIONS = 10000
@@ -251,15 +255,19 @@ def _fmt_signed(name: str, x: float) -> str:
     return s if s == "n/a" or s.startswith("-") else f"+{s}"
 
 
-def ci_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
-    """The main table's metrics per run as ``estimate [low, high]`` (95% bootstrap interval;
-    rates in %, lengths in metres). Coverage and Len (explore) are over room-reaching
-    episodes, each resample recomputing that subset's mean."""
+def ci_table(runs: Sequence[LoadedRun],
+             metrics: Sequence[tuple[str, str]] = MAIN_METRICS) -> pl.DataFrame:
+    """The metrics (default: the main table's) per run as ``estimate [low, high]`` (95%
+    bootstrap interval; rates in %, lengths in metres). Coverage and Len (explore) are over
+    room-reaching episodes and REVERIE's metrics over FOUND ones, each resample recomputing
+    that subset's mean; ``Episodes`` counts the metric's largest pool."""
     rows = []
+    names = [m for m, _ in metrics]
     for r, label in zip(runs, run_labels(runs), strict=True):
-        cis = metric_intervals(r.scored.scores)
-        row: dict[str, object] = {"Method": label, "Episodes": len(r.scored.scores)}
-        for name, col in MAIN_METRICS:
+        cis = metric_intervals(r.scored.scores, names)
+        row: dict[str, object] = {"Method": label,
+                                  "Episodes": max(ci.episodes for ci in cis.values())}
+        for name, col in metrics:
             ci = cis[name]
             row[col] = f"{_fmt(name, ci.estimate)} [{_fmt(name, ci.low)}, {_fmt(name, ci.high)}]"
         rows.append(row)
@@ -306,6 +314,14 @@ def _ci_report(runs: Sequence[LoadedRun]) -> Table:
         "room-reaching episodes, recomputed in every resample. Rates in %, lengths in metres.",))
 
 
+def _ci_reverie_report(runs: Sequence[LoadedRun]) -> Table:
+    return Table(ci_table(runs, REVERIE_METRICS), (
+        f"REVERIE's metrics over the FOUND episodes (Episodes: their count), estimate [95% "
+        f"interval]: percentile bootstrap over all episodes ({DEFAULT_RESAMPLES} resamples, "
+        f"seed {DEFAULT_SEED}), the FOUND subset recomputed in every resample. Rates in %, "
+        "Length in metres.",))
+
+
 def _paired_report(runs: Sequence[LoadedRun]) -> Table:
     notes: tuple[str, ...] = (
         "ROAM minus the baseline over the episodes both runs hold: difference [paired-bootstrap "
@@ -322,4 +338,6 @@ def _paired_report(runs: Sequence[LoadedRun]) -> Table:
 
 register_table("ci", "95% bootstrap confidence intervals of the main table's metrics.",
                _ci_report)
+register_table("ci-reverie", "95% bootstrap confidence intervals of REVERIE's metrics.",
+               _ci_reverie_report)
 register_table("paired", "Paired tests: ROAM against each baseline.", _paired_report)

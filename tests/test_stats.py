@@ -190,3 +190,15 @@ def test_paired_table_pairs_roam_at_default_tau_with_each_baseline(tmp_path: Pat
     # exact sign-flip p-value over 2^6 patterns: |sum| >= 1 always: p = 1.
     assert row["Reach&Decision SR"] == "+16.7 [+0.0, +50.0] p=1"
     assert row["Reach SR"] == "+0.0 [+0.0, +0.0] p=1"
+
+
+def test_ci_of_reverie_metrics_is_over_found_episodes(tmp_path: Path) -> None:
+    from harness.stats import REVERIE_METRICS, ci_table
+
+    df = ci_table(_hand_runs(tmp_path), REVERIE_METRICS)
+    roam = df.row(0, named=True)
+    # The 3 FOUND episodes end at b1 (sees 2), k0 (sees 9), L1 (sees 11): SR 100% on each,
+    # whatever the resample; their walks are 9, 4 and 9 m: mean Length 7.3 m.
+    assert roam["Episodes"] == 3
+    assert roam["SR"] == "100.0 [100.0, 100.0]"
+    assert roam["Length"].startswith("7.3 [")
