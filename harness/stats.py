@@ -1,4 +1,5 @@
-"""Uncertainty of the main table: bootstrap confidence intervals and paired tests between runs.
+"""Uncertainty of the tables' metrics: bootstrap confidence intervals and paired tests between
+runs (the ``ci``, ``ci-reverie`` and ``paired`` tables of ``harness tables``).
 
 Both resample *episodes*, the unit the benchmark samples (Efron & Tibshirani's nonparametric
 bootstrap; the paired permutation test of Fisher / Pitman):
