@@ -280,14 +280,28 @@ def _same_world(a: LoadedRun, b: LoadedRun) -> bool:
             and a.manifest.config["split"] == b.manifest.config["split"])
 
 
+#: Config keys that choose ROAM's model, not its method: a ROAM run that changes only these
+#: is the full method.
+_MODEL_KEYS = frozenset({"llm_backend", "llm_model"})
+
+
+def _model_names(r: LoadedRun) -> frozenset[str]:
+    """The models a run's agent called (every role but the trained artifacts)."""
+    return frozenset(str(v.get("model")) for role, v in r.manifest.models.items()
+                     if role != "artifacts" and isinstance(v, dict))
+
+
 def compared_pairs(runs: Sequence[LoadedRun]) -> list[tuple[int, int]]:
-    """(ROAM run, baseline run) index pairs: every ROAM run at its default grounding threshold
-    (the tau sweep has its own table) against every other agent's run but the oracle's, on the
-    same world and split."""
+    """(ROAM run, baseline run) index pairs: every ROAM run of the full method at its default
+    configuration (ablations and the tau sweep have their own tables) against every other
+    agent's run but the oracle's on the same world and split that called the same models
+    (the paper's rows compare under one LLM) or none (random, DUET)."""
     roam = [i for i, r in enumerate(runs)
-            if r.manifest.agent == "roam" and "tau" not in _changed_config(r.manifest)]
+            if r.manifest.agent == "roam" and set(_changed_config(r.manifest)) <= _MODEL_KEYS]
     base = [i for i, r in enumerate(runs) if r.manifest.agent not in ("roam", "oracle")]
-    return [(i, j) for i in roam for j in base if _same_world(runs[i], runs[j])]
+    return [(i, j) for i in roam for j in base
+            if _same_world(runs[i], runs[j])
+            and (not _model_names(runs[j]) or _model_names(runs[j]) == _model_names(runs[i]))]
 
 
 def paired_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
@@ -328,12 +342,13 @@ def _paired_report(runs: Sequence[LoadedRun]) -> Table:
         "ROAM minus the baseline over the episodes both runs hold: difference [paired-bootstrap "
         f"95% interval] and the two-sided permutation p-value (episode-wise swaps: exact when "
         f"2^N <= {DEFAULT_PERMUTATIONS}, else {DEFAULT_PERMUTATIONS} random swaps, seed "
-        f"{DEFAULT_SEED}). Rates in points, lengths in metres. ROAM runs at another tau than "
-        "the default are in the tau table.",)
+        f"{DEFAULT_SEED}). Rates in points, lengths in metres. ROAM: the full method at its "
+        "default config (ablations and the tau sweep have their own tables); baselines: runs "
+        "under the same models, or none (random, DUET), on the same world and split.",)
     df = paired_table(runs)
     if df.is_empty():
-        notes += ("No pair: the runs hold no ROAM run at the default tau and a baseline on the "
-                  "same world and split.",)
+        notes += ("No pair: the runs hold no ROAM run of the full method with a baseline "
+                  "under its models (or none) on the same world and split.",)
     return Table(df, notes)
 
 

@@ -8,6 +8,8 @@ coverage protocol, living room, 6 + 3 = 9 m.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import worldkit as wk
 from reportkit import Ep, write_hand_run
@@ -78,3 +80,33 @@ def test_subset_metrics_are_over_the_groups_reaching_episodes(
     assert bedroom["Coverage"] == 50.0 and bedroom["Len (explore)"] == 2.0
     # Reach lengths: 1_2_0's h0 h1 b0 = 7 m; 1_2_0_nf's h0 k0 never enters: its whole 4 m.
     assert bedroom["Len (reach)"] == 5.5
+
+
+def test_real_replays_through_harness_tables(small_world: Path, tmp_path: Path) -> None:
+    """Oracle and random replays on the small fixture world, then ``harness tables --out``:
+    every report table and plot is written; the oracle reaches every room in every group."""
+    from click.testing import CliRunner
+
+    from harness.cli import main
+
+    runs = tmp_path / "runs"
+    for agent in ("oracle", "random"):
+        r = CliRunner().invoke(main, ["replay", "--agent", agent, "--root", str(small_world),
+                                      "--runs-dir", str(runs)])
+        assert r.exit_code == 0, r.output
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    for name in ("ci", "ci-reverie", "paired", "breakdown", "taxonomy", "tau"):
+        assert (out / f"{name}.md").exists() and (out / f"{name}.csv").exists()
+    for png in ("coverage-vs-length.png", "rev-spl.png", "tau-sweep.png"):
+        assert (out / png).read_bytes()[:4] == b"\x89PNG"
+    df = breakdown_table(load_runs(runs))
+    oracle = df.filter(df["Method"] == "Oracle (reference paths)")
+    assert oracle["Reach SR"].to_list() == [100.0] * oracle.height
+    assert oracle["Reach&Decision SR"].to_list() == [100.0] * oracle.height
+    # Each split partitions the same evaluable episodes.
+    per_split = {d: sum(oracle.filter(oracle["Split by"] == d)["Episodes"].to_list())
+                 for d in ("protocol", "room type", "reference length")}
+    total = load_runs(runs)[0].scored.summary["episodes"]
+    assert set(per_split.values()) == {total}

@@ -157,10 +157,17 @@ def _hand_runs(tmp_path: Path) -> list[LoadedRun]:
     runs = tmp_path / "runs"
     right = {k: Ep(v, "NOT_FOUND" if k.endswith("_nf") else "FOUND") for k, v in HAND.items()}
     wrong = {k: Ep(v, "FOUND") for k, v in HAND.items()}
-    write_hand_run(runs, root, "roam", right, run_id="roam-a")
-    write_hand_run(runs, root, "roam", right, agent_config={"tau": 0.6}, run_id="roam-tau")
+    m1 = {"llm": {"backend": "mock", "model": "m1"}}
+    m2 = {"llm": {"backend": "mock", "model": "m2"}}
+    write_hand_run(runs, root, "roam", right, models=m1, run_id="roam-a")
+    write_hand_run(runs, root, "roam", right, agent_config={"tau": 0.6}, models=m1,
+                   run_id="roam-tau")
+    write_hand_run(runs, root, "roam", right, agent_config={"stages": "single"}, models=m1,
+                   run_id="roam-single")
     write_hand_run(runs, root, "random", wrong, run_id="random-b")
     write_hand_run(runs, root, "oracle", right, run_id="oracle-c")
+    write_hand_run(runs, root, "navgpt", wrong, models=m1, run_id="navgpt-m1")
+    write_hand_run(runs, root, "navgpt", wrong, models=m2, run_id="navgpt-m2")
     return load_runs(runs)
 
 
@@ -169,7 +176,7 @@ def test_ci_table_shows_every_main_metric_with_its_interval(tmp_path: Path) -> N
 
     df = ci_table(_hand_runs(tmp_path))
     assert df.columns == ["Method", "Episodes", *[c for _, c in MAIN_METRICS]]
-    roam = df.row(0, named=True)
+    roam = next(r for r in df.iter_rows(named=True) if r["Method"] == "ROAM-m1")
     assert roam["Episodes"] == 6
     # ROAM reached 4 of 6 rooms; Reach SR 66.7% with a bootstrap interval inside [0, 100].
     est, rest = roam["Reach SR"].split(" [")
@@ -177,13 +184,16 @@ def test_ci_table_shows_every_main_metric_with_its_interval(tmp_path: Path) -> N
     assert est == "66.7" and 0.0 <= lo < 66.7 < hi <= 100.0
 
 
-def test_paired_table_pairs_roam_at_default_tau_with_each_baseline(tmp_path: Path) -> None:
+def test_paired_table_pairs_full_roam_with_each_baseline_under_its_model(tmp_path: Path
+                                                                        ) -> None:
     from harness.stats import paired_table
 
     df = paired_table(_hand_runs(tmp_path))
-    # The tau=0.6 run belongs to the sweep, the oracle is no baseline: one pair.
-    assert df.height == 1
-    row = df.row(0, named=True)
+    # The tau=0.6 run belongs to the sweep, the single-stage one to the ablation, the oracle
+    # is no baseline, NavGPT under m2 ran another model: ROAM-m1 against NavGPT-m1 and random.
+    assert [(r["ROAM"], r["Baseline"]) for r in df.iter_rows(named=True)] == [
+        ("ROAM-m1", "NavGPT-m1"), ("ROAM-m1", "Random walk")]
+    row = df.row(1, named=True)
     assert row["Shared episodes"] == 6
     # R&D SR: ROAM right on the 4 reached episodes, the baseline's all-FOUND right on the 3
     # reached FOUND ones: differences 0,0,0,+1 (2_9_0_nf) and 0,0 -> +1/6 = +16.7 points;
@@ -196,7 +206,7 @@ def test_ci_of_reverie_metrics_is_over_found_episodes(tmp_path: Path) -> None:
     from harness.stats import REVERIE_METRICS, ci_table
 
     df = ci_table(_hand_runs(tmp_path), REVERIE_METRICS)
-    roam = df.row(0, named=True)
+    roam = next(r for r in df.iter_rows(named=True) if r["Method"] == "ROAM-m1")
     # The 3 FOUND episodes end at b1 (sees 2), k0 (sees 9), L1 (sees 11): SR 100% on each,
     # whatever the resample; their walks are 9, 4 and 9 m: mean Length 7.3 m.
     assert roam["Episodes"] == 3
