@@ -54,7 +54,7 @@ from harness.records import (
 )
 from harness.reference import DEFAULT_COVERAGE_THRESHOLD
 from harness.score import References
-from harness.tempfiles import clean_stale, remove
+from harness.tempfiles import clean_stale, remove, write_atomic
 from harness.trace import (
     EpisodeTrace,
     ModelHandle,
@@ -485,7 +485,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
         else:
             for p in pdir.iterdir():  # a killed run's episodes: started over
                 remove(p)
-        (pdir / "spec.json").write_text(spec.to_json() + "\n")
+        write_atomic(pdir / "spec.json", (spec.to_json() + "\n").encode())
         todo = [e for e in episodes if e.instr_id not in done]
         bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
                    desc=f"replay {agent_name}", disable=not progress)

@@ -89,3 +89,22 @@ def clean_stale(folder: Path, name: str | None = None, kinds: tuple[str, ...] = 
         remove(p)
         gone.append(p)
     return gone
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through ``.<name>.tmp-<pid>`` beside it (fsynced, then
+    renamed): a kill leaves the old file or the new one, never half of one. Dead writers'
+    temporaries of the same file go first."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(path.parent, path.name)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        remove(tmp)
+        raise

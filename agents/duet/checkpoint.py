@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,19 +68,18 @@ def weights_sha256(path: str | Path) -> str:
 
 def atomic_save(obj: Any, path: Path) -> None:
     """torch.save to a temporary file beside ``path``, then rename (a kill leaves the old
-    file or the new one, never half of one)."""
+    file or the new one, never half of one). The temporary is ``.<name>.tmp-<pid>``, so the
+    next save removes one a killed process left (``harness.tempfiles``)."""
+    from harness.tempfiles import clean_stale, remove, temp_path
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make a shared cache unreadable
+    clean_stale(path.parent, path.name)
+    tmp = temp_path(path)
     try:
         torch.save(obj, tmp)
         os.replace(tmp, path)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        remove(tmp)
 
 
 def save_checkpoint(path: str | Path, model: DuetModel, provenance: Mapping[str, Any],

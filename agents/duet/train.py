@@ -51,8 +51,9 @@ from agents.duet.policy import EpisodeState, Navigator, StepResult, TopoMap
 from harness.env import Action, GraphEnv, Observer
 from harness.errors import HarnessError
 from harness.metrics import RATE_FIELDS
-from harness.reference import Reference
+from harness.reference import DEFAULT_COVERAGE_THRESHOLD, Reference
 from harness.score import References
+from harness.tempfiles import write_atomic
 from harness.world.types import Decision, Episode
 from harness.world.world import World
 
@@ -355,7 +356,8 @@ def train(cfg: TrainConfig, world: World, split: str = "train", *,
     if not data:
         raise HarnessError(f"split {split}: no episodes with a reference in {world.root}")
     val_eps = [e for e, _ in episodes_with_targets(world, cfg.val_split, refs, target_fn,
-                                                   cfg.val_limit, threshold=0.85)]
+                                                   cfg.val_limit,
+                                                   threshold=DEFAULT_COVERAGE_THRESHOLD)]
     scans = sorted({e.scan for e, _ in data} | {e.scan for e in val_eps})
     features = _features_provenance(observer, scans, cfg.backend)
     mcfg = model_config(cfg.model, cfg.feature_dim)
@@ -464,7 +466,8 @@ def _train(cfg: TrainConfig, world: World, split: str, run_dir: Path, key: str,
                      "optimizer": opt.state_dict(), "history": json.dumps(history),
                      "best": best, "best_epoch": best_epoch, "provenance": provenance},
                     last_path)
-        (run_dir / "history.json").write_text(json.dumps(history, indent=1, sort_keys=True))
+        write_atomic(run_dir / "history.json",
+                     json.dumps(history, indent=1, sort_keys=True).encode())
         shown = ", ".join(f"{k} {metrics[k]:.3f}" for k in
                           ("reached", "rd_success", "reach_spl", "rev_spl") if k in metrics)
         bar.write(f"epoch {epoch + 1}/{cfg.epochs}: loss {row['loss']:.3f} ({train_s:.1f} s); "

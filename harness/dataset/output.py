@@ -33,6 +33,7 @@ from typing import Any
 from harness.dataset.build import DATASET_FORMAT, DatasetEntry, SplitResult, entry_json
 from harness.dataset.shift import SHIFT_MEASURES, ShiftRow, instruction_words, shift_row
 from harness.errors import HarnessError
+from harness.tempfiles import clean_stale, temp_path
 
 __all__ = [
     "MANIFEST_NAME",
@@ -297,8 +298,10 @@ def write_build(out: Path | str, results: Sequence[SplitResult], manifest: Mappi
                           "from harness.dataset); refusing to replace it")
     files = _files(results, manifest, audit_fraction, seed)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.parent / f".{dest.name}.tmp-{os.getpid()}"
-    old = dest.parent / f".{dest.name}.old-{os.getpid()}"
+    # A build killed mid-write left its temporary (and maybe the previous build moved aside).
+    clean_stale(dest.parent, dest.name, kinds=("tmp", "old"), restore_old=True)
+    tmp = temp_path(dest)
+    old = temp_path(dest, "old")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         tmp.mkdir()
