@@ -208,6 +208,9 @@ def inputs_note(runs: Sequence[LoadedRun]) -> str:
     world = {"fixture": "the generated fixture world (simulated scans and episodes)",
              "reverie": "real Matterport3D graphs and REVERIE annotations"}
     parts = [f"World: {' and '.join(world.get(s, s) for s in sources)}."]
+    built = sorted({d for r in runs if (d := _dataset_note(r))})
+    if built:
+        parts.append(f"VLN-NF dataset: {'; '.join(built)}.")
     perc = sorted({str(r.manifest.config.get("perception")) for r in runs
                    if r.manifest.config.get("perception")})
     if perc:
@@ -223,6 +226,25 @@ def inputs_note(runs: Sequence[LoadedRun]) -> str:
                      + (" (mock LLMs: deterministic stand-ins, not real models)." if mock
                         else "."))
     return " ".join(parts)
+
+
+def _dataset_note(r: LoadedRun) -> str:
+    """How the run's VLN-NF episodes were made: by ``harness build-dataset`` (its manifest
+    names the rewriter LLM and the verifier) or the fixture generator's own pairs."""
+    split = r.manifest.config["split"]
+    if not r.world.has_dataset(split):
+        return ""
+    import json
+
+    try:
+        m = json.loads((r.world.dataset_dir / "manifest.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return ("the fixture generator's own pairs" if r.manifest.config["source"] == "fixture"
+                else f"pairs from {r.world.dataset_dir.name} (no build manifest)")
+    llm, ver = m.get("llm", {}), m.get("verifier", {})
+    mock = " (a mock LLM)" if llm.get("backend") == "mock" else ""
+    return (f"rewritten by {llm.get('backend')}:{llm.get('model')}{mock}, verified by the "
+            f"{ver.get('backend')} verifier ({ver.get('detector', '-')} detector)")
 
 
 def _notes(runs: Sequence[LoadedRun], *lines: str) -> tuple[str, ...]:

@@ -151,3 +151,51 @@ def test_false_nf_table_counts_from_the_records(house: tuple[Path, Path]) -> Non
                               ("False NOT-FOUND episodes", "3")]
     md = T.render_markdown(t)
     assert "| Exploration-control failure | 33.3 |" in md and "| False NOT-FOUND episodes | 3 |" in md
+
+
+def test_roam_variants_go_to_the_ablation_table_not_main(house: tuple[Path, Path]) -> None:
+    from harness.replay import resolved_agent_config
+
+    _, runs = house
+    recs = read_records(next(runs.iterdir()))
+    models = {"llm": {"backend": "mock", "model": "mock-llm-v1"}}
+    for i, (values, tag) in enumerate([({}, "full"), ({"stages": "single", "use_free": False,
+                                                      "explore_budget": 30,
+                                                      "max_iterations": 60}, "single"),
+                                       ({"use_free": False}, "no-free"),
+                                       ({"tau": 0.5}, "tau")]):
+        _retag(runs, f"roam-val_unseen-{i:010d}", recs, agent="roam", models=models,
+               agent_config=resolved_agent_config("roam", values))
+    loaded = T.load_runs(runs)
+    main = T.main_table(loaded)
+    # Main: the oracle and ROAM's full method only (the variants have their own tables).
+    assert main.frame["Method"].to_list() == ["Oracle (reference paths)", "ROAM-mock-llm-v1"]
+    assert main.notes[0] == ("Episodes: episodes with reference coverage >= 0.85 (filter on "
+                             "both protocols) of each run's split.")
+    abl = T.ablation_table(loaded)
+    # Paper order (1) single, (2) no FREE, (3) full; the tau point is in none of them.
+    assert abl.frame.select("#", "2 Stage", "FREE", "LLM").rows() == [
+        ("(1)", "no", "no", "mock-llm-v1"), ("(2)", "yes", "no", "mock-llm-v1"),
+        ("(3)", "yes", "yes", "mock-llm-v1")]
+    # The same (oracle) trajectories under each config: the oracle's REV-SPL 20/21 = 95.2.
+    assert abl.frame["REV-SPL"].to_list() == [95.2, 95.2, 95.2]
+    note = T.inputs_note(loaded)
+    assert "LLM: mock-llm-v1 (mock LLMs: deterministic stand-ins, not real models)." in note
+    assert "VLN-NF dataset: pairs from vlnnf (no build manifest)." in note
+
+
+def test_reverie_table_scores_every_reverie_episode(tmp_path: Path) -> None:
+    # A world without a VLN-NF dataset: the transfer table covers REVERIE's own episodes, and
+    # says it applies no coverage filter (every HOUSE episode with a reference passes 0.85
+    # anyway; that the default applies none is tested in test_score).
+    root = wk.write_house(tmp_path / "world", with_vlnnf=False)
+    runs = tmp_path / "runs"
+    replay(World(root, "reverie"), ReplayConfig(split="val_unseen", source="reverie",
+                                                root=str(root), threshold=None), "oracle", {},
+           runs, progress=False)
+    loaded = T.load_runs(runs)
+    assert T.main_table(loaded).frame.is_empty()
+    t = T.reverie_table(loaded)
+    # Five instructions; 3_5_0 has no reference (its room has no objects).
+    assert t.frame.select("Episodes", "Without reference", "Reach SR").rows() == [(4, 1, 100.0)]
+    assert t.notes[0].startswith("Episodes: every episode (no reference-coverage filter)")
