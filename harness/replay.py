@@ -396,17 +396,38 @@ def perception_snapshot(spec: RunSpec, scans: Sequence[str]) -> dict[str, Any] |
     return {"backend": backend, "shards": canonical_hash(rows)}
 
 
+def _portable_model(backend: str, model: str | None) -> str | None:
+    """A model as run ids and manifests record it: an hf model by its portable name (the
+    model directory and GGUF file names, never the machine's path to them), so the same run
+    made from the same files elsewhere, or replayed from the cache without them, has the
+    same id."""
+    if backend == "hf" and model:
+        from cache.llm.backends import hf_model_name
+
+        return hf_model_name(model)
+    return model
+
+
+def portable_config(config: ReplayConfig) -> dict[str, Any]:
+    """The replay config as the manifest records it (``llm_model`` portable, see
+    ``_portable_model``)."""
+    d = asdict(config)
+    d["llm_model"] = _portable_model(config.llm_backend, config.llm_model)
+    return d
+
+
 def run_id_of(spec: RunSpec, world: World, perception: dict[str, Any] | None = None
               ) -> tuple[str, str, dict[str, Any]]:
     """(run id, config hash, models) of a replay; ``models`` includes the agent's artifacts
     (``artifacts`` key) when it has any; ``perception`` is ``perception_snapshot``'s."""
-    models: dict[str, Any] = {role: {"backend": m["backend"], "model": m["model"]}
+    models: dict[str, Any] = {role: {"backend": m["backend"],
+                                     "model": _portable_model(m["backend"], m["model"])}
                               for role, m in model_specs(spec).items()}
     artifacts = artifacts_of(spec)
     if artifacts:
         models["artifacts"] = artifacts
-    chash = config_hash(spec.agent, spec.agent_config, asdict(spec.config), world.version,
-                        models, perception)
+    chash = config_hash(spec.agent, spec.agent_config, portable_config(spec.config),
+                        world.version, models, perception)
     return f"{spec.agent}-{spec.config.split}-{chash[:10]}", chash, models
 
 
@@ -513,7 +534,8 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
             outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
         records, calls, answers = _split_calls(records)
         manifest = RunManifest(format_version=FORMAT_VERSION, run_id=run_id, agent=agent_name,
-                               agent_config=agent_cfg, config=asdict(config), config_hash=chash,
+                               agent_config=agent_cfg, config=portable_config(config),
+                               config_hash=chash,
                                data_version=world.version, code_version=code_version(),
                                episodes=len(records), outcomes=dict(sorted(outcomes.items())),
                                models=model_info or models,

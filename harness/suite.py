@@ -15,7 +15,9 @@ or builds it, in this order (each step reads only what the ones before it wrote)
 4. **duet**, **roam-navigator**: the trained checkpoints (``harness train duet`` /
    ``harness train roam-navigator`` with the size's recipe), reused when their stamp matches
    and ``selected.pt`` exists; the agents find them by the default lookup under the cache.
-5. **runs**: every ``SuiteRun`` of ``suite_runs()``, replayed through ``harness.replay`` over
+5. **llm-answers**: the shipped LLM answers (``fixtures/llm/*.parquet``) imported into the LLM
+   cache, when a run is replayed from them (the real model's rows, ``fixtures.real_llm``).
+6. **runs**: every ``SuiteRun`` of ``suite_runs()``, replayed through ``harness.replay`` over
    every episode of the split (no coverage filter at replay time: scoring applies it, so the
    sensitivity table can widen or narrow it over the same trajectories); a run whose id (a
    hash of agent, config, models, artifacts and data) already has a folder is reused.
@@ -23,7 +25,9 @@ or builds it, in this order (each step reads only what the ones before it wrote)
 The runs the tables read, and why each is there, are ``suite_runs()``: the main comparison
 (every agent, the LLM agents under two mock LLM profiles), ROAM's ablation configs
 (``agents/roam/configs``), the tau sweep (ROAM full with ``tau`` 0.5 ... 0.9; the report
-finds them by ``manifest.agent_config["tau"]``) and the REVERIE transfer runs.
+finds them by ``manifest.agent_config["tau"]``), the REVERIE transfer runs, and on the small
+fixture world of seed 0 the real model's NavGPT and ROAM rows (SmolLM2-135M, replayed from
+``fixtures/llm`` with ``--llm-cache``: no model package needed).
 """
 
 from __future__ import annotations
@@ -62,6 +66,9 @@ class SuiteRun:
     None). sets: config values on top of it (``tau``). model: mock LLM profile, None for agents
     without an LLM. perception: whether the agent reads the sim perception cache.
     episodes: ``vlnnf`` (the built VLN-NF dataset) or ``reverie`` (REVERIE's own episodes).
+    backend: the LLM backend (``hf`` for the real model's row). limit: replay only the first N
+    episodes (None: the suite's own limit). llm_cache: the LLM cache mode (``replay``: every
+    answer from the cache, as the real model's row is replayed from ``fixtures/llm``).
     """
 
     name: str
@@ -72,6 +79,9 @@ class SuiteRun:
     model: str | None = None
     perception: bool = True
     episodes: str = "vlnnf"
+    backend: str = "mock"
+    limit: int | None = None
+    llm_cache: str = "read-write"
 
     def agent_config(self) -> dict[str, Any]:
         from harness.agent_config import read_config_file
@@ -80,9 +90,11 @@ class SuiteRun:
         return {**values, **dict(self.sets)}
 
 
-def suite_runs(profiles: Sequence[str] = PROFILES) -> list[SuiteRun]:
+def suite_runs(profiles: Sequence[str] = PROFILES, real_llm: bool = False) -> list[SuiteRun]:
     """Every run of the tables, in table order (duplicates across tables appear once: the
-    main table's ROAM row is the ablation's full row and the tau sweep's default point)."""
+    main table's ROAM row is the ablation's full row and the tau sweep's default point).
+    ``real_llm``: also the main table's real-model rows (``fixtures.real_llm``: NavGPT and
+    ROAM with SmolLM2-135M, replayed from the answers shipped in ``fixtures/llm``)."""
     runs = [SuiteRun("main/oracle", "main", "oracle", perception=False),
             SuiteRun("main/random", "main", "random", perception=False),
             SuiteRun("main/duet", "main", "duet")]
@@ -103,7 +115,20 @@ def suite_runs(profiles: Sequence[str] = PROFILES) -> list[SuiteRun]:
     runs += [SuiteRun(f"reverie/roam-{c}-{profiles[0]}", "reverie", "roam", f"{c}.toml",
                       model=profiles[0], episodes="reverie")
              for c in ("ablation-single", "ablation-no-free", "full")]
+    if real_llm:
+        from fixtures.real_llm import real_runs
+
+        runs += real_runs()
     return runs
+
+
+def real_llm_applies(cfg: SuiteConfig) -> bool:
+    """The shipped real-model answers were made on one world (``fixtures.real_llm``): its
+    rows join the suite only there, and only while the file is shipped."""
+    from fixtures import real_llm as R
+
+    return (cfg.source, cfg.size, cfg.seed, cfg.split) == ("fixture", R.SIZE, R.SEED, R.SPLIT) \
+        and R.PARQUET.is_file()
 
 
 @dataclass(frozen=True)
@@ -252,9 +277,10 @@ def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path) -
     from harness.replay import ReplayConfig
 
     ds = dataset if run.episodes == "vlnnf" else dataset.parent / REVERIE_ONLY
+    limit = run.limit if cfg.limit is None else min(cfg.limit, run.limit or cfg.limit)
     return ReplayConfig(split=cfg.split, source=cfg.source, root=str(root), dataset=str(ds),
-                        threshold=None, limit=cfg.limit, llm_model=run.model,
-                        perception="sim" if run.perception else None)
+                        threshold=None, limit=limit, llm_model=run.model,
+                        llm_backend=run.backend, perception="sim" if run.perception else None)
 
 
 def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: Path
@@ -279,7 +305,7 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: 
     rcfg = _replay_config(cfg, run, root, dataset)
     world = World(root, cfg.source, dataset=rcfg.dataset)
     agent_cfg = resolved_agent_config(run.agent, run.agent_config())
-    spec = RunSpec(run.agent, agent_cfg, rcfg, "read-write", str(cache))
+    spec = RunSpec(run.agent, agent_cfg, rcfg, run.llm_cache, str(cache))
     # The id replay gives this run: it hashes the perception shards of the scans it reads.
     scans = sorted({e.scan for e in select_episodes(world, rcfg, References(world))})
     run_id, _, _ = run_id_of(spec, world, perception_snapshot(spec, scans))
@@ -291,7 +317,7 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: 
         except HarnessError:
             pass  # unreadable: replay it again (write_run replaces the folder atomically)
     return replay(world, rcfg, run.agent, agent_cfg, Path(cfg.runs_dir), progress=False,
-                  cache_dir=str(cache)), True
+                  llm_cache_mode=run.llm_cache, cache_dir=str(cache)), True
 
 
 def build_suite(cfg: SuiteConfig, progress: bool = True,
@@ -304,10 +330,12 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
 
     t_all = time.perf_counter()
     cache = cache_root(cfg.cache_dir).resolve()
-    todo = list(runs) if runs is not None else suite_runs(cfg.profiles)
+    todo = list(runs) if runs is not None else suite_runs(cfg.profiles,
+                                                           real_llm=real_llm_applies(cfg))
     res = SuiteResult()
-    bar = tqdm(total=5 + len(todo), desc="suite", unit="step", disable=not progress,
-               file=sys.stderr)
+    replayed = any(r.llm_cache == "replay" for r in todo)
+    bar = tqdm(total=5 + replayed + len(todo), desc="suite", unit="step",
+               disable=not progress, file=sys.stderr)
 
     def done(name: str, built: bool, t0: float) -> None:
         if built:
@@ -340,6 +368,13 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
                      (r.agent == "roam" and "single" not in (r.config_file or ""))
                      for r in todo)
         done(step, needed and _train_step(step, cfg, root, dataset, cache), t0)
+    if replayed:  # the answers of runs replayed from the cache: the shipped Parquet file
+        from fixtures.real_llm import import_shipped
+
+        t0 = time.perf_counter()
+        bar.set_description("suite: llm-answers")
+        added, _ = import_shipped(cache)
+        done("llm-answers", added > 0, t0)
     seen: set[Path] = set()
     for run in todo:
         t0 = time.perf_counter()

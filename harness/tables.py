@@ -133,11 +133,23 @@ def _changed_config(m: RunManifest) -> dict[str, object]:
     return {k: v for k, v in m.agent_config.items() if defaults.get(k, object()) != v}
 
 
+#: Config keys that only fit the LLM calls to a model (a weak local one answers choice-
+#: constrained, with short free-text answers): a ROAM run that changes only these is still the
+#: full method, in the main table.
+LLM_MODE_KEYS = frozenset({"constrained", "choice_norm", "max_tokens", "extractor_max_tokens",
+                           "plan_max_tokens", "history_max_tokens"})
+
+
 def _label(m: RunManifest) -> tuple[str, str]:
+    from fixtures.real_llm import shipped_label
+
     setting, method = SETTINGS.get(m.agent, ("other", m.agent))
     models = sorted({str(v.get("model")) for role, v in m.models.items()
                      if role != "artifacts" and isinstance(v, dict)})
-    if models:
+    shipped = shipped_label(m)
+    if shipped:
+        method = f"{method}-{shipped}"
+    elif models:
         method = f"{method}-{'+'.join(models)}"
     changed = _changed_config(m)
     if changed:
@@ -180,7 +192,7 @@ def on_vlnnf(r: LoadedRun) -> bool:
 def is_roam_variant(r: LoadedRun) -> bool:
     """A ROAM run with a config other than the full method's defaults (an ablation row or a
     tau-sweep point): it belongs to those tables, not to the main comparison."""
-    return r.manifest.agent == "roam" and bool(_changed_config(r.manifest))
+    return r.manifest.agent == "roam" and bool(set(_changed_config(r.manifest)) - LLM_MODE_KEYS)
 
 
 def ordered(runs: Sequence[LoadedRun]) -> list[LoadedRun]:
@@ -219,14 +231,19 @@ def inputs_note(runs: Sequence[LoadedRun]) -> str:
                    if role != "artifacts" and isinstance(v, dict)})
     if llms:
         mock = all(m.startswith("mock:") for m in llms)
+        some = any(m.startswith("mock:") for m in llms)
         parts.append(f"LLM: {', '.join(m.split(':', 1)[1] if mock else m for m in llms)}"
                      + (" (mock LLMs: deterministic stand-ins, not real models)." if mock
-                        else "."))
+                        else " (mock:*: deterministic stand-ins; the others real models)."
+                        if some else "."))
     return " ".join(parts)
 
 
 def _notes(runs: Sequence[LoadedRun], *lines: str) -> tuple[str, ...]:
-    return tuple(x for x in (*lines, inputs_note(runs)) if x)
+    from fixtures.real_llm import shipped_note
+
+    return tuple(x for x in (*lines, inputs_note(runs),
+                             shipped_note([r.manifest for r in runs])) if x)
 
 
 # ---- the paper's tables ----------------------------------------------------------------------

@@ -31,3 +31,35 @@ def test_export_import_then_replay_only(tmp_path: Path) -> None:
     # The second user's replay-only cache now answers every request from disk.
     replay = CachedLLM(create_backend("mock"), default_cache_dir(tmp_path / "b"), mode="replay")
     assert [replay.complete(q).event.cache for q in reqs] == ["hit"] * 3
+
+
+def test_export_only_the_answers_a_run_used(tmp_path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from cache.llm import export_cache, request_key
+    from harness.errors import HarnessError
+
+    reqs = _fill(tmp_path / "a", 4)
+    used = sorted(request_key(q) for q in reqs[1:3])
+    run = tmp_path / "run"
+    run.mkdir()
+    pq.write_table(pa.table({"instr_id": ["e1", "e1", "e2"], "step": [0, 1, 0],
+                             "call": [0, 0, 0], "key": [used[0], used[1], used[0]],
+                             "cache": ["miss", "miss", "hit"]}), run / "calls.parquet")
+    out = tmp_path / "used.parquet"
+    r = CliRunner().invoke(main, ["llm", "export", str(out), "--run", str(run),
+                                  "--cache-dir", str(tmp_path / "a")])
+    assert r.exit_code == 0 and "2 answers" in r.output, r.output
+    table = pq.read_table(out)
+    assert table.column("key").to_pylist() == used
+    assert pq.ParquetFile(out).metadata.row_group(0).column(0).compression == "ZSTD"
+    # A run's answer missing from the cache is an error naming it, not a shorter file.
+    try:
+        export_cache(tmp_path / "x.parquet", default_cache_dir(tmp_path / "a"),
+                     keys=[used[0], "f" * 64])
+    except HarnessError as e:
+        assert "f" * 64 in str(e)
+    else:
+        raise AssertionError("a missing key was exported silently")
+    assert not (tmp_path / "x.parquet").exists()

@@ -158,8 +158,10 @@ def test_images_refused_and_gguf_option_passed(plain_model: HFBackend,
         raise RuntimeError("stop here")
 
     monkeypatch.setattr(transformers.AutoTokenizer, "from_pretrained", classmethod(fake))
+    lazy = HFBackend(tmp_path, gguf_file="model.Q4_1.gguf")  # loads on first use, not here
+    assert seen == []
     with pytest.raises(RuntimeError, match="stop here"):
-        HFBackend(tmp_path, gguf_file="model.Q4_1.gguf")
+        lazy.render_prompt((Message.user("x"),))
     assert seen == [{"path": str(tmp_path), "gguf_file": "model.Q4_1.gguf"}]
     with pytest.raises(FileNotFoundError):
         HFBackend(tmp_path / "absent")
@@ -319,6 +321,7 @@ def test_hf_endpoint_is_the_model_file_not_its_path(tmp_path: Path,
                         classmethod(lambda cls, path, **kw: loaded_lm))
     gguf = HFBackend(one, gguf_file="model.Q4_1.gguf")
     assert gguf.endpoint == gguf.model == "tiny/model.Q4_1.gguf"
+    assert gguf._lm is loaded_lm
 
 
 def json_of(request: object) -> str:

@@ -86,11 +86,22 @@ def create_backend(name: str, **options: Any) -> LLMBackend:
 
 def hf_model_spec(model: str | Path) -> tuple[Path, str | None]:
     """``--llm-model`` of the hf backend as (directory, GGUF file name or None): a model
-    directory, or the path of a ``.gguf`` file inside one."""
+    directory, or the path of a ``.gguf`` file inside one.
+
+    Read from the name alone (a ``.gguf`` path that is not a directory is a GGUF file), never
+    from what is on disk: a replay from the cache on a machine without the model files must
+    compute the same endpoint, so the same cache keys, as the machine that ran the model.
+    """
     p = Path(model)
-    if p.suffix.lower() == ".gguf" and p.is_file():
+    if p.suffix.lower() == ".gguf" and not p.is_dir():
         return p.parent, p.name
     return p, None
+
+
+def hf_model_name(model: str | Path) -> str:
+    """The hf backend's portable name for a ``--llm-model`` path (its endpoint, which is also
+    its model id): what run ids and manifests record instead of a machine's path."""
+    return hf_endpoint(*hf_model_spec(model))
 
 
 def hf_endpoint(path: str | Path, gguf_file: str | None = None) -> str:
@@ -452,6 +463,8 @@ class HFBackend:
             ``/<gguf_file>`` when given.
         dtype: torch dtype name for the weights.
         device: torch device.
+        require_files: refuse a ``path`` that is not a directory at once (False: only when a
+            request must really be answered, as a replay from the cache never does).
 
     Attributes:
         endpoint: the model file's identity in the cache key: the directory's name, plus
@@ -461,28 +474,66 @@ class HFBackend:
     name = "hf"
 
     def __init__(self, path: str | Path, *, gguf_file: str | None = None,
-                 model: str | None = None, dtype: str = "float32", device: str = "cpu") -> None:
+                 model: str | None = None, dtype: str = "float32", device: str = "cpu",
+                 require_files: bool = True) -> None:
         import torch
-        from transformers import AutoModelForCausalLM, AutoTokenizer
 
         self.path = Path(path)
-        if not self.path.is_dir():
+        if require_files and not self.path.is_dir():
             raise FileNotFoundError(f"hf backend: model directory {self.path} does not exist")
         self.gguf_file = gguf_file
         self.dtype = dtype
         self.device = device
         self.endpoint: str = hf_endpoint(self.path, gguf_file)
         self.model = model or self.endpoint
-        kwargs: dict[str, Any] = {"gguf_file": gguf_file} if gguf_file else {}
         torch_dtype = getattr(torch, dtype, None)
         if not isinstance(torch_dtype, torch.dtype):
             raise ValueError(f"hf backend: unknown dtype {dtype!r}")
+        self._torch_dtype = torch_dtype
+        # Loaded on first use, not here: a replay whose answers all come from the cache never
+        # touches the model, so it needs neither the files nor the seconds loading takes.
+        self._tok: Any = None
+        self._model: Any = None
+
+    def _load(self) -> None:
+        from transformers import AutoModelForCausalLM, AutoTokenizer
+
+        if not self.path.is_dir():
+            raise LLMBackendError(f"hf backend: model directory {self.path} does not exist "
+                                  f"(needed to answer a request for {self.model})")
+        kwargs: dict[str, Any] = {"gguf_file": self.gguf_file} if self.gguf_file else {}
         # Any: transformers' own annotations do not describe these objects usefully.
-        self._tokenizer: Any = AutoTokenizer.from_pretrained(str(self.path), **kwargs)
+        tok: Any = AutoTokenizer.from_pretrained(str(self.path), **kwargs)
         loader: Any = AutoModelForCausalLM
-        self._lm: Any = loader.from_pretrained(str(self.path), dtype=torch_dtype, **kwargs)
-        self._lm.to(device)
-        self._lm.eval()
+        lm: Any = loader.from_pretrained(str(self.path), dtype=self._torch_dtype, **kwargs)
+        lm.to(self.device)
+        lm.eval()
+        self._tok, self._model = tok, lm
+
+    @property
+    def loaded(self) -> bool:
+        """Whether the tokenizer and weights are in memory (they load on first use)."""
+        return self._model is not None
+
+    @property
+    def _tokenizer(self) -> Any:
+        if self._tok is None:
+            self._load()
+        return self._tok
+
+    @_tokenizer.setter
+    def _tokenizer(self, value: Any) -> None:
+        self._tok = value
+
+    @property
+    def _lm(self) -> Any:
+        if self._model is None:
+            self._load()
+        return self._model
+
+    @_lm.setter
+    def _lm(self, value: Any) -> None:
+        self._model = value
 
     def describe(self) -> dict[str, Any]:
         return {"backend": self.name, "path": str(self.path), "gguf_file": self.gguf_file,

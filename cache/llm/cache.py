@@ -17,7 +17,7 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple, TypeAlias
@@ -223,8 +223,8 @@ def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "re
              cache_root_dir: str | Path | None = None) -> CachedLLM:
     """The cached LLM every command opens from its options (``--llm-backend``, ``--llm-model``,
     ``--llm-cache-mode`` / ``--llm-cache``, ``--cache-dir``). For ``hf`` the model is the model
-    directory or a ``.gguf`` file in one; for the others it is the model id (default: the
-    backend's own)."""
+    directory or a ``.gguf`` file in one (in ``replay`` mode it need not exist); for the others
+    it is the model id (default: the backend's own)."""
     from cache.llm.backends import create_backend
 
     if mode not in CACHE_MODES:
@@ -236,7 +236,10 @@ def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "re
         from cache.llm.backends import hf_model_spec
 
         path, gguf = hf_model_spec(model)
-        be = create_backend("hf", path=path, **({"gguf_file": gguf} if gguf else {}))
+        # A replay answers from the cache alone: the model files need not be there (a miss
+        # is a CacheMissError before the backend is asked).
+        be = create_backend("hf", path=path, require_files=mode != "replay",
+                            **({"gguf_file": gguf} if gguf else {}))
     else:
         be = create_backend(backend, **({"model": model} if model else {}))
     return CachedLLM(be, default_cache_dir(cache_root_dir), mode=mode)  # type: ignore[arg-type]
@@ -282,8 +285,12 @@ def clear_cache(cache_dir: str | Path | None = None) -> int:
         return int(store.clear(retry=True))
 
 
-def _iter_entries(store: diskcache.Cache, where: Path) -> Iterator[tuple[str, str, str]]:
+def _iter_entries(store: diskcache.Cache, where: Path, only: Collection[str] | None = None
+                  ) -> Iterator[tuple[str, str, str]]:
+    wanted = set(only) if only is not None else None
     for key in sorted(store.iterkeys()):
+        if wanted is not None and key not in wanted:
+            continue
         raw = store.get(key, default=None, retry=True)
         if raw is None:  # removed while iterating
             continue
@@ -291,8 +298,11 @@ def _iter_entries(store: diskcache.Cache, where: Path) -> Iterator[tuple[str, st
         yield (str(key), canonical_json(request_obj), canonical_json(response.to_json_dict()))
 
 
-def export_cache(out_path: str | Path, cache_dir: str | Path | None = None) -> int:
-    """Write every entry to one Parquet file (sorted by key); returns the row count.
+def export_cache(out_path: str | Path, cache_dir: str | Path | None = None,
+                 keys: Collection[str] | None = None) -> int:
+    """Write every entry (or only those under ``keys``) to one zstd-compressed Parquet file,
+    sorted by key; returns the row count. A key in ``keys`` that the cache lacks is an
+    ``LLMError`` naming it (an export for someone's replay must not silently miss answers).
 
     Written to a temporary name and renamed, so a failed export leaves no half-written file.
     """
@@ -304,13 +314,19 @@ def export_cache(out_path: str | Path, cache_dir: str | Path | None = None) -> i
     rows: list[tuple[str, str, str]] = []
     if directory.exists():
         with _open_store(directory) as store:
-            rows = list(_iter_entries(store, directory))
+            rows = list(_iter_entries(store, directory, keys))
+    if keys is not None:
+        missing = sorted(set(keys) - {r[0] for r in rows})
+        if missing:
+            raise LLMError(f"{directory}: {len(missing)} requested answer(s) not in the "
+                           f"cache, first key {missing[0]}")
     table = pa.table({name: pa.array([r[i] for r in rows], type=pa.string())
                       for i, name in enumerate(EXPORT_COLUMNS)})
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
     try:
-        pq.write_table(table, str(tmp))
+        # zstd: prompts repeat a lot, so a shipped export stays small.
+        pq.write_table(table, str(tmp), compression="zstd")
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)

@@ -31,11 +31,31 @@ def llm_info(cache_dir: str | None) -> None:
 
 @llm_group.command("export")
 @click.argument("out", type=click.Path(dir_okay=False))
+@click.option("--run", "runs", multiple=True, type=click.Path(file_okay=False, exists=True),
+              help="Only the answers this run folder's calls used (repeatable).")
 @_cache_dir
-def llm_export(out: str, cache_dir: str | None) -> None:
-    """Write every cached answer to one Parquet file OUT."""
-    n = export_cache(Path(out), default_cache_dir(cache_dir))
+def llm_export(out: str, runs: tuple[str, ...], cache_dir: str | None) -> None:
+    """Write every cached answer (or only those of --run RUN) to one Parquet file OUT."""
+    keys = run_call_keys([Path(r) for r in runs]) if runs else None
+    n = export_cache(Path(out), default_cache_dir(cache_dir), keys=keys)
     click.echo(f"{out}: {n} answers")
+
+
+def run_call_keys(run_dirs: list[Path]) -> set[str]:
+    """The cache keys of every model call of these run folders (their calls.parquet)."""
+    import pyarrow.parquet as pq
+
+    from harness.errors import HarnessError
+
+    keys: set[str] = set()
+    for d in run_dirs:
+        path = d / "calls.parquet"
+        try:
+            keys.update(str(k) for k in pq.read_table(path, columns=["key"]).column("key")
+                        .to_pylist())
+        except (OSError, ValueError, KeyError) as e:
+            raise HarnessError(f"{path}: cannot read the run's call keys ({e})") from None
+    return keys
 
 
 @llm_group.command("import")
