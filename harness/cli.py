@@ -54,18 +54,44 @@ def _agent_commands(attr: str) -> dict[str, click.Command]:
     return out
 
 
+def _debug(ctx: click.Context) -> bool:
+    return bool(ctx.find_root().params.get("debug"))
+
+
 class HarnessGroup(click.Group):
-    """Turns the harness's own errors into one clear line and exit status 1, and adds the
-    commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
+    """The one error path of every command: at the top-level group, a ``HarnessError`` (and an
+    OS error on a named file that no loader caught) becomes one line ``error: ...`` on stderr
+    and exit status 1; ``--debug`` / ``HARNESS_DEBUG=1`` prints the traceback first. Also adds
+    the commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
 
     plugin_attr = "COMMANDS"
+    #: Subcommand modules that wrap HarnessError themselves re-raise it under this group.
+    handles_harness_errors = True
 
     def invoke(self, ctx: click.Context) -> Any:
+        if ctx.parent is not None:  # a nested group: the root reports
+            return super().invoke(ctx)
         try:
             return super().invoke(ctx)
         except HarnessError as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(1)
+            self._report(ctx, str(e))
+        except OSError as e:
+            # Outside the loaders' checks (an output folder, a cache file): still one line
+            # naming the file, never a traceback. OS errors without a file are bugs: re-raised.
+            if e.filename is None:
+                raise
+            from harness.inputs import os_reason
+
+            self._report(ctx, f"{e.filename}: {os_reason(e)}")
+
+    @staticmethod
+    def _report(ctx: click.Context, message: str) -> None:
+        if _debug(ctx):
+            import traceback
+
+            traceback.print_exc()
+        click.echo(f"error: {message}", err=True)
+        sys.exit(1)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr)))
@@ -79,7 +105,9 @@ class TrainGroup(HarnessGroup):
 
 
 @click.group(cls=HarnessGroup)
-def main() -> None:
+@click.option("--debug", is_flag=True, envvar="HARNESS_DEBUG",
+              help="On an error, print the traceback too (also HARNESS_DEBUG=1).")
+def main(debug: bool) -> None:
     """VLN-NF replay harness: worlds, reference paths, replays, scores and the paper's tables."""
 
 

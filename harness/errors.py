@@ -7,7 +7,30 @@ class HarnessError(Exception):
     """Base class of every error the harness raises on purpose."""
 
 
-class WorldError(HarnessError):
+class InputError(HarnessError):
+    """An input file cannot be read or parsed (missing, a folder, a FIFO, not UTF-8, bad
+    JSON, ...); the message starts with the file."""
+
+    def __init__(self, file: object, message: str) -> None:
+        self.file = str(file)
+        self.reason = message
+        super().__init__(f"{self.file}: {message}")
+
+    def __reduce__(self) -> tuple[object, ...]:
+        # Rebuilt from its message and fields (the default would call __init__ with the
+        # message only), so it crosses a process boundary (replay --workers) intact.
+        return (_restore, (type(self), self.args, dict(self.__dict__)))
+
+
+def _restore(cls: type[Exception], args: tuple[object, ...], state: dict[str, object]
+             ) -> Exception:
+    e = cls.__new__(cls)
+    Exception.__init__(e, *args)
+    e.__dict__.update(state)
+    return e
+
+
+class WorldError(InputError):
     """A world file is malformed or inconsistent.
 
     The message always starts with the offending file, then the scan / viewpoint / episode.
@@ -22,7 +45,8 @@ class WorldError(HarnessError):
         where = [f"scan {scan}" if scan else "", f"viewpoint {viewpoint}" if viewpoint else "",
                  f"episode {episode}" if episode else ""]
         loc = ", ".join(w for w in where if w)
-        super().__init__(f"{self.file}: {loc + ': ' if loc else ''}{message}")
+        super().__init__(file, f"{loc + ': ' if loc else ''}{message}")
+        self.reason = message
 
 
 class CacheMiss(HarnessError):
@@ -39,3 +63,11 @@ class IllegalMoveError(HarnessError):
 
 class PredictionError(HarnessError):
     """A predictions file (REVERIE submission format) cannot be scored; names the instr_id."""
+
+
+class RunRecordError(HarnessError):
+    """A run folder read by ``score`` / ``tables`` / ``show`` is malformed; names the file."""
+
+
+class OptionError(HarnessError):
+    """A command-line option or agent argument is out of range or unknown; names it."""

@@ -17,14 +17,15 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from harness.errors import HarnessError
+from harness import inputs
+from harness.errors import HarnessError, InputError, RunRecordError
 
 FORMAT_VERSION = 2
 
@@ -177,31 +178,99 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
     return run_dir
 
 
+#: Manifest field -> the JSON type it must have (what every reader relies on); fields added
+#: later are checked for presence only.
+_MANIFEST_TYPES: dict[str, type | tuple[type, ...]] = {
+    "format_version": int, "run_id": str, "agent": str, "agent_config": dict, "config": dict,
+    "config_hash": str, "data_version": str, "code_version": str, "episodes": int,
+    "outcomes": dict, "models": dict}
+#: Config keys ``score`` and ``tables`` read to find the run's world and episodes.
+_CONFIG_KEYS: dict[str, type | tuple[type, ...]] = {"split": str, "source": str, "root": str,
+                                                    "dataset": (str, type(None))}
+_OUTCOMES = ("FOUND", "NOT_FOUND", "BUDGET", "GAVE_UP", "ERROR")
+_DECISIONS = ("FOUND", "NOT_FOUND", None)
+
+
 def read_manifest(run_dir: Path) -> RunManifest:
+    """The run's manifest, every field type-checked; errors name the file and the key."""
     path = Path(run_dir) / "manifest.json"
+    if not inputs.exists(path):
+        raise RunRecordError(f"{path}: not a run folder (no manifest.json)")
     try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise HarnessError(f"{path}: not a run folder (no manifest.json)") from None
-    except json.JSONDecodeError as e:
-        raise HarnessError(f"{path}: bad JSON ({e.msg})") from None
+        data = inputs.read_json(path)
+    except InputError as e:
+        raise RunRecordError(str(e)) from None
+    if not isinstance(data, dict):
+        raise RunRecordError(f"{path}: a manifest is a JSON object, got {type(data).__name__}")
     if data.get("format_version") != FORMAT_VERSION:
-        raise HarnessError(f"{path}: run format {data.get('format_version')} is not the "
-                           f"supported {FORMAT_VERSION}; re-run the replay")
-    try:
-        return RunManifest(**data)
-    except TypeError as e:
-        raise HarnessError(f"{path}: malformed manifest ({e})") from None
+        raise RunRecordError(f"{path}: run format {str(data.get('format_version'))[:20]} is not"
+                             f" the supported {FORMAT_VERSION}; re-run the replay")
+    known = {f.name: f for f in fields(RunManifest)}
+    missing = [k for k, f in known.items() if k not in data and f.default is MISSING
+               and f.default_factory is MISSING]
+    if missing:
+        raise RunRecordError(f"{path}: malformed manifest: missing {', '.join(missing)}")
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise RunRecordError(f"{path}: malformed manifest: unknown key {unknown[0][:40]!r}")
+    for key, typ in _MANIFEST_TYPES.items():
+        if not isinstance(data[key], typ) or isinstance(data[key], bool):
+            raise RunRecordError(f"{path}: malformed manifest: {key} is a "
+                                 f"{type(data[key]).__name__}")
+    for key, typ in _CONFIG_KEYS.items():
+        if not isinstance(data["config"].get(key), typ):
+            raise RunRecordError(f"{path}: malformed manifest: config.{key} is missing or not "
+                                 "a string")
+    return RunManifest(**data)
 
 
 def read_records(run_dir: Path) -> list[EpisodeRecord]:
+    """The run's episode records, checked against the record schema: a renamed or retyped
+    column, an unknown outcome or decision, an empty trajectory or an episode recorded twice
+    is an error naming the file and the episode."""
     path = Path(run_dir) / "episodes.parquet"
     try:
+        inputs.check_file(path)
         table = pq.read_table(path)
-    except (OSError, pa.ArrowInvalid) as e:
-        raise HarnessError(f"{path}: cannot read run records ({e})") from None
-    rows = table.to_pylist()
-    return [EpisodeRecord(**{**r, "trajectory": tuple(r["trajectory"])}) for r in rows]
+    except InputError as e:
+        raise RunRecordError(str(e)) from None
+    except (OSError, pa.ArrowException) as e:
+        raise RunRecordError(f"{path}: cannot read run records ({str(e)[:200]})") from None
+    names = set(table.schema.names)
+    missing = [n for n in _SCHEMA.names if n not in names]
+    if missing:
+        raise RunRecordError(f"{path}: not a run's records: no column {missing[0]!r}"
+                             + (f" (it has {', '.join(sorted(names - set(_SCHEMA.names)))})"
+                                if names - set(_SCHEMA.names) else ""))
+    for f in _SCHEMA:
+        if not table.schema.field(f.name).type.equals(f.type):
+            raise RunRecordError(f"{path}: column {f.name!r} is {table.schema.field(f.name).type}"
+                                 f", expected {f.type}")
+    out: list[EpisodeRecord] = []
+    seen: set[str] = set()
+    for r in table.select(_SCHEMA.names).to_pylist():
+        iid = r["instr_id"]
+        if not iid:
+            raise RunRecordError(f"{path}: a record without an instr_id")
+        if iid in seen:
+            raise RunRecordError(f"{path}: episode {iid}: recorded twice")
+        seen.add(iid)
+        if r["outcome"] not in _OUTCOMES:
+            raise RunRecordError(f"{path}: episode {iid}: unknown outcome "
+                                 f"{str(r['outcome'])[:30]!r}")
+        if r["decision"] not in _DECISIONS:
+            raise RunRecordError(f"{path}: episode {iid}: unknown decision "
+                                 f"{str(r['decision'])[:30]!r} (FOUND, NOT_FOUND or none)")
+        if not r["trajectory"] or any(v is None for v in r["trajectory"]):
+            raise RunRecordError(f"{path}: episode {iid}: empty trajectory or a null viewpoint")
+        if r["steps"] is None or r["steps"] < 0:
+            raise RunRecordError(f"{path}: episode {iid}: steps must be a count")
+        ints = {k: (r[k] if r[k] is not None else 0) for k in ("prompt_tokens",
+                                                               "completion_tokens")}
+        out.append(EpisodeRecord(**{**r, **ints, "trajectory": tuple(r["trajectory"]),
+                                    "cost_usd": r["cost_usd"] or 0.0,
+                                    "trace": r["trace"] or "[]"}))
+    return out
 
 
 def read_calls(run_dir: Path) -> dict[tuple[str, int, int], str]:

@@ -8,12 +8,12 @@ with their reason and left out of every mean, as the paper's dataset leaves them
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from harness.errors import PredictionError
+from harness import inputs
+from harness.errors import InputError, PredictionError
 from harness.metrics import EpisodeScore, FoundRule, aggregate, score_episode
 from harness.records import EpisodeRecord
 from harness.reference import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
@@ -37,6 +37,9 @@ class References:
 
     def get(self, episode: Episode) -> Reference | str:
         if episode.instr_id not in self._memo:
+            # A broken episode (unknown scan or viewpoint, goal without a room label) is the
+            # data's error, not a reference that fails the filter: never drop it silently.
+            self.world.validate_episode(episode)
             try:
                 self._memo[episode.instr_id] = episode_reference(self.world.scan(episode.scan),
                                                                  episode)
@@ -122,11 +125,9 @@ def load_predictions(path: Path) -> list[Trajectory]:
     """Read ``[{"instr_id", "trajectory": [[vp, heading, elevation], ...], "predObjId",
     "decision"}]``; consecutive repeats of a viewpoint (turning in place) collapse to one."""
     try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise PredictionError(f"{path}: file not found") from None
-    except json.JSONDecodeError as e:
-        raise PredictionError(f"{path}: bad JSON ({e.msg} at line {e.lineno})") from None
+        data = inputs.read_json(path)
+    except InputError as e:
+        raise PredictionError(str(e)) from None
     if not isinstance(data, list):
         raise PredictionError(f"{path}: expected a JSON list of predictions")
     out: list[Trajectory] = []
@@ -158,10 +159,24 @@ def load_predictions(path: Path) -> list[Trajectory]:
         decision = None if dec is None else (Decision.FOUND if dec == "FOUND"
                                              else Decision.NOT_FOUND)
         pred = item.get("predObjId")
+        # REVERIE's predObjId is an object id: an int, or a string of one. Anything else
+        # (a dict, a bool, a list, a float) would become a str() that never matches.
+        if pred is not None and not _is_obj_id(pred):
+            problems.append(f"{iid}: predObjId must be an integer object id, got "
+                            f"{type(pred).__name__} {str(pred)[:30]}")
+            continue
         out.append(Trajectory(iid, tuple(vps), decision, None if pred is None else str(pred)))
     if problems:
         raise PredictionError(_problem_report(str(path), problems, "bad predictions"))
     return out
+
+
+def _is_obj_id(x: object) -> bool:
+    if isinstance(x, bool):
+        return False
+    if isinstance(x, int):
+        return x >= 0
+    return isinstance(x, str) and x.isascii() and x.isdigit()
 
 
 def _problem_report(source: str, problems: list[str], what: str = "problems",

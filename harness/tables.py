@@ -22,7 +22,7 @@ import polars as pl
 
 from harness.errors import HarnessError
 from harness.records import RunManifest, list_runs, read_manifest, read_records
-from harness.score import Scored, from_record, score_trajectories
+from harness.score import Scored, check_trajectories, from_record, score_trajectories
 from harness.world.types import Decision
 from harness.world.world import World
 
@@ -73,7 +73,11 @@ def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None 
         records = read_records(d)
         have = {r.instr_id for r in records}
         eps = [e for e in w.episodes(m.config["split"]) if e.instr_id in have]
-        scored = score_trajectories(w, eps, [from_record(r) for r in records])
+        trajs = [from_record(r) for r in records]
+        # The same walk check as `score --run`: a non-edge move or an unknown episode is an
+        # error naming the run's records, not a number.
+        check_trajectories(w, eps, trajs, str(d / "episodes.parquet"), required=())
+        scored = score_trajectories(w, eps, trajs)
         out.append(LoadedRun(m, w, scored, stale=w.version != m.data_version))
     return out
 

@@ -31,6 +31,10 @@ def _harness_errors(f: Callable[..., Any]) -> Callable[..., Any]:
         try:
             return f(*a, **kw)
         except HarnessError as e:
+            ctx = click.get_current_context(silent=True)
+            if ctx is not None and getattr(ctx.find_root().command, "handles_harness_errors",
+                                           False):
+                raise  # under `harness`: its one error path reports it (--debug included)
             raise click.ClickException(str(e)) from None
     return wrapper
 

@@ -8,14 +8,14 @@ a ``WorldError`` that names the file and the viewpoint.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import networkx as nx
 
-from harness.errors import WorldError
+from harness import inputs
+from harness.errors import InputError, WorldError
 from harness.world.types import Viewpoint
 
 
@@ -24,31 +24,37 @@ def connectivity_path(root: Path, scan: str) -> Path:
 
 
 def read_json(path: Path, *, scan: str | None = None) -> Any:
-    """Parse a JSON file; a missing or unparseable file is a WorldError naming it."""
+    """Parse a JSON world file (``harness.inputs.read_json``); any failure is a WorldError
+    naming the file and the scan."""
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise WorldError(path, "file not found", scan=scan) from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        raise WorldError(path, f"bad JSON ({e.msg} at line {e.lineno} column {e.colno})",
-                         scan=scan) from None
+        return inputs.read_json(path)
+    except InputError as e:
+        raise WorldError(path, e.reason, scan=scan) from None
 
 
 def list_scans(root: Path) -> list[str]:
     """Scans named by ``connectivity/scans.txt``, or every ``*_connectivity.json`` if absent."""
     conn = root / "mp3d" / "connectivity"
-    if not conn.is_dir():
+    if not inputs.exists(conn):
         raise WorldError(conn, "no connectivity folder (expected <root>/mp3d/connectivity/)")
+    inputs.check_dir(conn)
     listed = conn / "scans.txt"
-    if listed.exists():
-        return [s.strip() for s in listed.read_text().splitlines() if s.strip()]
+    if inputs.exists(listed):
+        try:
+            lines = inputs.read_text(listed).splitlines()
+        except InputError as e:
+            raise WorldError(listed, e.reason) from None
+        return [s.strip() for s in lines if s.strip()]
     return sorted(p.name[: -len("_connectivity.json")] for p in conn.glob("*_connectivity.json"))
 
 
+#: Largest coordinate of a pose translation, in metres (a Matterport house spans tens of
+#: metres): beyond it distances lose all precision or overflow to inf.
+MAX_COORDINATE = 1e5
+
+
 def _is_number(x: object) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+    return inputs.is_finite_number(x)
 
 
 def load_connectivity(path: Path, scan: str) -> tuple[dict[str, Viewpoint], nx.Graph]:
@@ -70,6 +76,9 @@ def load_connectivity(path: Path, scan: str) -> tuple[dict[str, Viewpoint], nx.G
         pose = item.get("pose")
         if not isinstance(pose, list) or len(pose) != 16 or not all(map(_is_number, pose)):
             raise WorldError(path, "pose must be 16 finite numbers", scan=scan, viewpoint=vid)
+        if any(abs(float(pose[k])) > MAX_COORDINATE for k in (3, 7, 11)):
+            raise WorldError(path, f"pose translation beyond {MAX_COORDINATE:g} m", scan=scan,
+                             viewpoint=vid)
         height = item.get("height", 0.0)
         if not _is_number(height):
             raise WorldError(path, "height must be a number", scan=scan, viewpoint=vid)

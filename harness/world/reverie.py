@@ -8,9 +8,9 @@ and an entry with an empty ``visible_pos`` is not a sighting, as in REVERIE's ev
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
+from harness import inputs
 from harness.errors import WorldError
 from harness.world.mp3d import read_json
 from harness.world.types import N_VIEWS, ObjectSighting, ReverieEpisode
@@ -51,13 +51,12 @@ def load_reverie_episodes(path: Path) -> list[ReverieEpisode]:
             raise WorldError(path, "path must be a non-empty list of viewpoint ids", scan=scan,
                              episode=eid)
         heading = item.get("heading")
-        if not isinstance(heading, int | float) or isinstance(heading, bool) or not math.isfinite(
-                heading):
-            raise WorldError(path, "heading must be a number", scan=scan, episode=eid)
+        if not inputs.is_finite_number(heading):
+            raise WorldError(path, "heading must be a finite number", scan=scan, episode=eid)
         obj = item.get("objId")
-        if isinstance(obj, bool) or not isinstance(obj, int | str):
-            raise WorldError(path, "objId must be an integer (or a string of one)", scan=scan,
-                             episode=eid)
+        if not _is_object_id(obj):
+            raise WorldError(path, f"objId must be an integer (or a string of one), got "
+                             f"{_short(obj)}", scan=scan, episode=eid)
         instr = item.get("instructions")
         if not isinstance(instr, list) or not instr or not all(
                 isinstance(s, str) and s.strip() for s in instr):
@@ -72,6 +71,26 @@ def load_reverie_episodes(path: Path) -> list[ReverieEpisode]:
     return out
 
 
+def _is_object_id(x: object) -> bool:
+    """REVERIE object ids are non-negative integers (in BBox files, their decimal strings)."""
+    if isinstance(x, bool):
+        return False
+    if isinstance(x, int):
+        return x >= 0
+    return isinstance(x, str) and x.isascii() and x.isdigit() and len(x) <= 18
+
+
+def _short(x: object) -> str:
+    r = repr(x)
+    return r if len(r) <= 40 else r[:37] + "..."
+
+
+def _is_box(b: object) -> bool:
+    """[x, y, w, h] of finite, non-negative pixel values (REVERIE's boxes all are)."""
+    return (isinstance(b, list) and len(b) == 4
+            and all(inputs.is_finite_number(x) and x >= 0 for x in b))
+
+
 def load_bbox_file(path: Path, scan: str, viewpoint: str) -> dict[str, ObjectSighting]:
     """Read one viewpoint's visibility file into object id -> sighting."""
     data = read_json(path, scan=scan)
@@ -83,7 +102,10 @@ def load_bbox_file(path: Path, scan: str, viewpoint: str) -> dict[str, ObjectSig
         raise WorldError(path, "objects must be a JSON object", scan=scan, viewpoint=viewpoint)
     out: dict[str, ObjectSighting] = {}
     for oid, rec in objs.items():
-        where = f"object {oid}"
+        where = f"object {_short(oid)}"
+        if not _is_object_id(oid):
+            raise WorldError(path, f"{where}: object ids must be decimal integers", scan=scan,
+                             viewpoint=viewpoint)
         if not isinstance(rec, dict) or not isinstance(rec.get("name"), str):
             raise WorldError(path, f"{where}: needs a string name", scan=scan, viewpoint=viewpoint)
         views = rec.get("visible_pos", [])
@@ -93,11 +115,10 @@ def load_bbox_file(path: Path, scan: str, viewpoint: str) -> dict[str, ObjectSig
             raise WorldError(path, f"{where}: visible_pos must be view indices 0..35", scan=scan,
                              viewpoint=viewpoint)
         if not isinstance(boxes, list) or len(boxes) != len(views) or not all(
-                isinstance(b, list) and len(b) == 4
-                and all(isinstance(x, int | float) and not isinstance(x, bool) for x in b)
-                for b in boxes):
-            raise WorldError(path, f"{where}: bbox2d must hold one [x, y, w, h] per visible view",
-                             scan=scan, viewpoint=viewpoint)
+                map(_is_box, boxes)):
+            raise WorldError(path, f"{where}: bbox2d must hold one [x, y, w, h] of finite, "
+                             "non-negative numbers per visible view", scan=scan,
+                             viewpoint=viewpoint)
         if not views:
             # REVERIE's evaluation counts an object as visible only with a non-empty
             # visible_pos; about a quarter of the real entries have none.
@@ -115,7 +136,7 @@ def load_scan_sightings(root: Path, scan: str, viewpoints: list[str]
     out: dict[str, dict[str, ObjectSighting]] = {}
     for vp in viewpoints:
         p = d / f"{scan}_{vp}.json"
-        if p.exists():
+        if inputs.exists(p):
             sightings = load_bbox_file(p, scan, vp)
             if sightings:
                 out[vp] = sightings

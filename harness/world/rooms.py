@@ -15,7 +15,8 @@ from pathlib import Path
 
 import networkx as nx
 
-from harness.errors import WorldError
+from harness import inputs
+from harness.errors import InputError, WorldError
 from harness.world.mp3d import read_json
 from harness.world.types import Room
 
@@ -43,14 +44,18 @@ def panos_path(root: Path) -> Path:
 def load_region_labels(path: Path) -> list[str]:
     """Region codes in class-index order, from ``region_label.txt`` (``code,name`` lines)."""
     try:
-        lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
-    except FileNotFoundError:
-        raise WorldError(path, "file not found") from None
+        lines = [ln.strip() for ln in inputs.read_text(path).splitlines() if ln.strip()]
+    except InputError as e:
+        raise WorldError(path, e.reason) from None
+    if not lines:
+        raise WorldError(path, "no region labels (expected one 'code,name' line per class)")
     codes: list[str] = []
     for k, ln in enumerate(lines):
         code, sep, _name = ln.partition(",")
         if not sep or not code:
-            raise WorldError(path, f"line {k + 1} is not 'code,name': {ln!r}")
+            raise WorldError(path, f"line {k + 1} is not 'code,name': {ln[:60]!r}")
+        if code in codes:
+            raise WorldError(path, f"line {k + 1}: region code {code!r} listed twice")
         codes.append(code)
     return codes
 
@@ -67,7 +72,8 @@ def load_room_types(path: Path, codes: list[str]) -> dict[str, dict[str, str]]:
         m: dict[str, str] = {}
         for vp, idx in vps.items():
             if isinstance(idx, bool) or not isinstance(idx, int) or not 0 <= idx < len(codes):
-                raise WorldError(path, f"class index {idx!r} outside 0..{len(codes) - 1}",
+                raise WorldError(path, f"class index {str(idx)[:40]} outside 0..{len(codes) - 1}"
+                                 f" (the classes of {labels_path(path.parent.parent).name})",
                                  scan=scan, viewpoint=vp)
             m[vp] = codes[idx]
         out[scan] = m

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
-from harness.errors import WorldError
+from harness import inputs
+from harness.errors import InputError, WorldError
 from harness.world import mp3d, reverie, rooms
 from harness.world.types import Decision, Episode, Protocol, ReverieEpisode, Scan
 
@@ -58,8 +58,15 @@ class World:
             raise ValueError(f"unknown source {source!r}; expected one of {SOURCES}")
         self.root = Path(root)
         self.source = source
-        if not self.root.is_dir():
-            raise WorldError(self.root, "world folder not found")
+        try:
+            inputs.check_dir(self.root, "world folder")
+            if dataset:
+                # An explicit dataset folder must exist: falling back to REVERIE-only
+                # episodes would score a different benchmark without a word.
+                inputs.check_dir(dataset, "dataset folder (--dataset)")
+        except InputError as e:
+            raise WorldError(e.file, e.reason) from None
+        self.explicit_dataset = bool(dataset)
         self.dataset_dir = Path(dataset) if dataset else self.root / "vlnnf"
         self._scans: dict[str, Scan] = {}
 
@@ -77,7 +84,7 @@ class World:
         if scan_id in self._scans:
             return self._scans[scan_id]
         path = mp3d.connectivity_path(self.root, scan_id)
-        if not path.exists():
+        if not inputs.exists(path):
             raise WorldError(path, "missing scan: no connectivity file", scan=scan_id)
         vps, graph = mp3d.load_connectivity(path, scan_id)
         types = self._room_types.get(scan_id)
@@ -98,23 +105,48 @@ class World:
 
     # ---- episodes ----------------------------------------------------------------------------
     def splits(self) -> list[str]:
-        return [s for s in reverie.SPLITS if reverie.episodes_path(self.root, s).exists()]
+        return [s for s in reverie.SPLITS if inputs.exists(reverie.episodes_path(self.root, s))]
 
     def reverie_episodes(self, split: str) -> list[ReverieEpisode]:
         path = reverie.episodes_path(self.root, split)
-        if not path.exists():
+        if not inputs.exists(path):
             raise WorldError(path, f"no REVERIE episodes for split {split!r} "
                              f"(available: {', '.join(self.splits()) or 'none'})")
         return reverie.load_reverie_episodes(path)
 
     def has_dataset(self, split: str) -> bool:
-        return dataset_path(self.dataset_dir, split).exists()
+        return inputs.exists(dataset_path(self.dataset_dir, split))
+
+    def episodes_file(self, split: str) -> Path:
+        """The file the episodes of ``split`` come from (dataset or REVERIE)."""
+        if self.has_dataset(split):
+            return dataset_path(self.dataset_dir, split)
+        return reverie.episodes_path(self.root, split)
 
     def episodes(self, split: str) -> list[Episode]:
         """VLN-NF episodes of a split (paired dataset if present, else FOUND-only REVERIE)."""
         if self.has_dataset(split):
             return load_dataset(dataset_path(self.dataset_dir, split), split)
+        if self.explicit_dataset:
+            raise WorldError(dataset_path(self.dataset_dir, split),
+                             f"no VLN-NF episodes for split {split!r} in the --dataset folder")
         return found_episodes(self.reverie_episodes(split), split)
+
+    def validate_episode(self, ep: Episode) -> None:
+        """What ``check`` asks of every episode, for one: its scan exists, its path walks the
+        graph over known viewpoints and its goal has a room label. Raises WorldError naming
+        the episodes file, so no reader drops a broken episode without a word."""
+        file = self.episodes_file(ep.split)
+        if ep.scan not in self.scan_ids:
+            raise WorldError(file, f"missing scan (no {ep.scan}_connectivity.json under "
+                             f"{mp3d.connectivity_path(self.root, ep.scan).parent})",
+                             scan=ep.scan, episode=ep.instr_id)
+        s = self.scan(ep.scan)
+        check_path(s, ep.gt_path, file, ep.instr_id)
+        if ep.goal not in s.room_of:
+            raise WorldError(file, "goal viewpoint has no room label in "
+                             f"{rooms.panos_path(self.root).name}", scan=ep.scan,
+                             viewpoint=ep.goal, episode=ep.instr_id)
 
     # ---- provenance --------------------------------------------------------------------------
     @cached_property
@@ -130,7 +162,7 @@ class World:
             for p in sorted(p for p in folder.rglob("*") if p.is_file()):
                 h.update(f"{k}:{p.relative_to(folder)}".encode())
                 h.update(b"\0")
-                h.update(hashlib.sha256(p.read_bytes()).digest())
+                h.update(hashlib.sha256(inputs.read_bytes(p)).digest())
         return h.hexdigest()[:16]
 
     # ---- validation --------------------------------------------------------------------------
@@ -162,7 +194,9 @@ class World:
             not_seen = 0
             for e in rev:
                 if e.scan not in self.scan_ids:
-                    raise WorldError(path, "missing scan", scan=e.scan, episode=e.id)
+                    raise WorldError(path, f"missing scan (no {e.scan}_connectivity.json under "
+                                     f"{mp3d.connectivity_path(self.root, e.scan).parent})",
+                                     scan=e.scan, episode=e.id)
                 s = self.scan(e.scan)
                 check_path(s, e.path, path, e.id)
                 if e.path[-1] not in s.room_of:
@@ -174,13 +208,10 @@ class World:
                 warnings.append(f"{split}: {not_seen} episodes whose goal viewpoint does not "
                                 "list the target object in its BBox file")
             if self.has_dataset(split):
-                dpath = dataset_path(self.dataset_dir, split)
                 ds = self.episodes(split)
                 nf[split] = len(ds)
                 for ep in ds:
-                    if ep.scan not in self.scan_ids:
-                        raise WorldError(dpath, "missing scan", scan=ep.scan, episode=ep.instr_id)
-                    check_path(self.scan(ep.scan), ep.gt_path, dpath, ep.instr_id)
+                    self.validate_episode(ep)
         return WorldSummary(source=self.source, root=str(self.root), scans=len(self.scan_ids),
                             viewpoints=n_vp, edges=n_edges, rooms=n_rooms, episodes=eps,
                             instructions=instr, vlnnf_episodes=nf,
@@ -253,9 +284,8 @@ def load_dataset(path: Path, split: str) -> list[Episode]:
         if gt[0] != item["start"]:
             raise WorldError(path, "start is not the first viewpoint of path", episode=iid)
         heading = item.get("heading")
-        if not isinstance(heading, int | float) or isinstance(heading, bool) or not math.isfinite(
-                heading):
-            raise WorldError(path, "heading must be a number", episode=iid)
+        if not inputs.is_finite_number(heading):
+            raise WorldError(path, "heading must be a finite number", episode=iid)
         lm = item.get("has_landmark")
         if lm is not None and not isinstance(lm, bool):
             raise WorldError(path, "has_landmark must be true, false or null", episode=iid)

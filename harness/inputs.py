@@ -1,0 +1,179 @@
+"""Reading the harness's input files: one place that turns every OS-level and format failure
+into an ``InputError`` naming the file.
+
+Every loader (world files, the VLN-NF dataset, predictions, run manifests, agent configs) reads
+through ``read_text`` / ``read_json`` here instead of ``Path.read_text`` + ``json.loads``, so a
+missing file, a folder or a FIFO where a file is expected, a symlink loop, a permission
+problem, bytes that are not UTF-8, a file too large to be an input, JSON nested too deep or a
+number Python cannot hold all give one short line instead of a traceback (or, for a FIFO, a
+hang: the file type is checked with ``stat`` before anything opens it).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import math
+import os
+import stat
+from pathlib import Path
+from typing import Any, TypeGuard
+
+from harness.errors import InputError
+
+#: Largest input file read whole (the real REVERIE_train.json is about 13 MB); beyond it a
+#: file is refused rather than read into memory. ``HARNESS_MAX_INPUT_BYTES`` overrides it.
+MAX_INPUT_BYTES = 2 * 1024**3
+
+#: JSON nesting deeper than this is refused before Python's parser recurses into it (no input
+#: of the harness nests more than about ten levels).
+MAX_JSON_DEPTH = 200
+
+
+def _max_bytes() -> int:
+    raw = os.environ.get("HARNESS_MAX_INPUT_BYTES", "")
+    return int(raw) if raw.isdigit() else MAX_INPUT_BYTES
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a folder"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    return "not a regular file"
+
+
+def os_reason(e: OSError) -> str:
+    """A short reason for an OS error on a path (no errno numbers, no repeated path)."""
+    if e.errno == errno.ELOOP:
+        return "symlink loop"
+    if e.errno == errno.ENOENT:
+        return "file not found"
+    if e.errno in (errno.EACCES, errno.EPERM):
+        return "permission denied"
+    if e.errno == errno.ENOTDIR:
+        return "not found (a parent is not a folder)"
+    if e.errno == errno.EISDIR:
+        return "is a folder, expected a file"
+    return e.strerror or type(e).__name__
+
+
+def check_file(path: Path | str) -> os.stat_result:
+    """``stat`` of an input file that must be a readable regular file (symlinks followed)."""
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise InputError(path, os_reason(e)) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(path, f"is {_kind(st.st_mode)}, expected a file")
+    if st.st_size > _max_bytes():
+        raise InputError(path, f"too large to be an input ({st.st_size:,} bytes; the limit is "
+                               f"{_max_bytes():,}, HARNESS_MAX_INPUT_BYTES)")
+    return st
+
+
+def check_dir(path: Path | str, what: str = "folder") -> Path:
+    """An input folder that must exist and be a folder (symlinks followed)."""
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        reason = "not found" if e.errno == errno.ENOENT else os_reason(e)
+        raise InputError(path, f"{what} {reason}") from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise InputError(path, f"is {_kind(st.st_mode) if not stat.S_ISREG(st.st_mode) else 'a file'}"
+                               f", expected a {what}")
+    return Path(path)
+
+
+def exists(path: Path | str) -> bool:
+    """Whether something is at ``path``; a symlink loop or an unreadable parent is an error
+    (``Path.exists`` would say False and the file would be silently skipped)."""
+    try:
+        os.stat(path)
+    except FileNotFoundError:
+        return False
+    except OSError as e:
+        if e.errno == errno.ENOTDIR:
+            return False
+        raise InputError(path, os_reason(e)) from None
+    return True
+
+
+def read_bytes(path: Path | str) -> bytes:
+    check_file(path)
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError as e:
+        raise InputError(path, os_reason(e)) from None
+
+
+def read_text(path: Path | str) -> str:
+    """The file decoded as UTF-8 (a BOM is refused like any other non-JSON byte later)."""
+    data = read_bytes(path)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(path, f"not UTF-8 text (byte 0x{data[e.start]:02x} at offset "
+                               f"{e.start})") from None
+
+
+def _too_deep(text: str) -> bool:
+    """Whether brackets nest deeper than MAX_JSON_DEPTH (strings skipped); cheap and linear."""
+    if text.count("[") + text.count("{") <= MAX_JSON_DEPTH:
+        return False
+    depth = 0
+    in_str = esc = False
+    for ch in text:
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "[{":
+            depth += 1
+            if depth > MAX_JSON_DEPTH:
+                return True
+        elif ch in "]}":
+            depth -= 1
+    return False
+
+
+def parse_json(text: str, path: Path | str) -> Any:
+    """Parse JSON text read from ``path``; every failure is an InputError naming it."""
+    if _too_deep(text):
+        raise InputError(path, f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(path, f"bad JSON ({e.msg} at line {e.lineno} column {e.colno})"
+                         ) from None
+    except RecursionError:
+        raise InputError(path, "JSON nested too deep") from None
+    except ValueError as e:
+        # int() past sys.get_int_max_str_digits(): "Exceeds the limit (4300 digits) ..."
+        raise InputError(path, f"bad JSON number ({str(e).split(';')[0]})") from None
+
+
+def read_json(path: Path | str) -> Any:
+    """Parse a JSON input file (see the module docstring for what is checked)."""
+    return parse_json(read_text(path), path)
+
+
+def is_finite_number(x: object) -> TypeGuard[int | float]:
+    """A JSON number (not a bool) that is finite as a float: an integer too large for a float
+    (``1e400`` written out as digits) is not."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
