@@ -115,21 +115,21 @@ def _fields(cls: type) -> dict[str, Any]:
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """A ``.toml`` or ``.json`` file of key/value pairs (one flat table)."""
+    from harness import inputs
+    from harness.errors import InputError
+
     p = Path(path)
+    if p.suffix.lower() not in (".toml", ".json"):
+        raise ConfigError(f"{p}: a config file must end in .toml or .json")
     try:
-        raw = p.read_bytes()
-    except OSError as e:
-        raise ConfigError(f"{p}: cannot read the config file ({e.strerror or e})") from None
-    try:
-        if p.suffix.lower() == ".toml":
-            data: Any = tomllib.loads(raw.decode("utf-8"))
-        elif p.suffix.lower() == ".json":
-            data = json.loads(raw.decode("utf-8"))
-        else:
-            raise ConfigError(f"{p}: a config file must end in .toml or .json")
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError, json.JSONDecodeError,
-            RecursionError) as e:
-        raise ConfigError(f"{p}: not a valid config file ({e})") from None
+        # stat before open (a FIFO would hang), UTF-8, JSON depth and number limits
+        text = inputs.read_text(p)
+        data: Any = (tomllib.loads(text) if p.suffix.lower() == ".toml"
+                     else inputs.parse_json(text, p))
+    except InputError as e:
+        raise ConfigError(str(e)) from None
+    except (tomllib.TOMLDecodeError, RecursionError, ValueError) as e:
+        raise ConfigError(f"{p}: not a valid config file ({str(e)[:200]})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: the config must be a table of keys, got {type(data).__name__}")
     return data

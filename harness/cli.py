@@ -16,6 +16,7 @@ import click
 from harness.cli_options import (
     DEFAULT_FIXTURE_SEED,
     DEFAULT_FIXTURE_SIZE,
+    FRACTION,
     cache_dir_option,
     llm_options,
     open_world,
@@ -173,7 +174,7 @@ def world_check(source: str, root: str | None, dataset: str | None, cache_dir: s
 @click.option("--protocol", type=click.Choice(["auto", "localized", "coverage"]), default="auto",
               show_default=True, help="auto: each episode's own protocol (landmark cue -> "
                                       "localized).")
-@click.option("--threshold", type=float, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
+@click.option("--threshold", type=FRACTION, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
               help="Minimum reference coverage of the filter.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Parquet file to write (atomically).")
@@ -308,7 +309,7 @@ def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
               help="A run folder written by `harness replay`.")
 @click.option("--split", default="val_unseen", show_default=True)
-@click.option("--threshold", type=float, default=None,
+@click.option("--threshold", type=FRACTION, default=None,
               help="Minimum reference coverage of the scored set (default: 0.85 on a VLN-NF "
                    "dataset; none, i.e. every episode, on REVERIE's own episodes, as "
                    "REVERIE's official evaluation).")

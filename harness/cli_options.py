@@ -82,3 +82,40 @@ def llm_options(f: Callable[..., Any]) -> Callable[..., Any]:
 
 def llm_cache_mode(llm_replay: bool, mode: str) -> str:
     return "replay" if llm_replay else mode
+
+
+class FiniteFloat(click.ParamType):
+    """A finite float within [low, high] (either end optional): click's FloatRange lets NaN
+    through (every comparison with NaN is false), and a NaN threshold scores nothing."""
+
+    name = "float"
+
+    def __init__(self, low: float | None = None, high: float | None = None,
+                 low_open: bool = False) -> None:
+        self.low, self.high, self.low_open = low, high, low_open
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None
+                ) -> float:
+        import math
+
+        try:
+            x = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(x):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        if self.low is not None and (x < self.low or (self.low_open and x == self.low)):
+            self.fail(f"{value!r} is not {'>' if self.low_open else '>='} {self.low:g}", param,
+                      ctx)
+        if self.high is not None and x > self.high:
+            self.fail(f"{value!r} is not <= {self.high:g}", param, ctx)
+        return x
+
+    def __repr__(self) -> str:
+        return f"FiniteFloat({self.low}, {self.high})"
+
+
+#: A fraction in [0, 1]: coverage and confidence thresholds.
+FRACTION = FiniteFloat(0.0, 1.0)
+#: A length in metres, > 0.
+POSITIVE_LENGTH = FiniteFloat(0.0, None, low_open=True)

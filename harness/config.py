@@ -24,11 +24,22 @@ def cache_root(override: str | Path | None = None) -> Path:
     ``<repo root>/.harness-cache`` (git-ignored).
     """
     if override is not None and str(override) != "":
-        return Path(override).expanduser()
+        return _checked(Path(override).expanduser())
     env = os.environ.get(CACHE_DIR_ENV, "")
     if env:
-        return Path(env).expanduser()
-    return _REPO_ROOT / ".harness-cache"
+        return _checked(Path(env).expanduser())
+    return _checked(_REPO_ROOT / ".harness-cache")
+
+
+def _checked(root: Path) -> Path:
+    """The root as given; something there that is not a folder is an error now, not a
+    traceback from whichever cache first tries to create a folder under it."""
+    from harness.errors import HarnessError
+
+    if root.exists() and not root.is_dir():
+        raise HarnessError(f"{root}: the cache root (--cache-dir / {CACHE_DIR_ENV}) is a file, "
+                           "expected a folder")
+    return root
 
 
 def checkpoints_dir(override: str | Path | None = None) -> Path:

@@ -222,7 +222,10 @@ def _is_obj_id(x: object) -> bool:
 
 def _problem_report(source: str, problems: list[str], what: str = "problems",
                     shown: int = 20) -> str:
-    """One error message: the count, then the first ``shown`` problems by id."""
+    """One error message: the count, then the first ``shown`` problems by id (a single
+    problem on the one line)."""
+    if len(problems) == 1:
+        return f"{source}: {problems[0]}"
     head = f"{source}: {len(problems)} {what}:\n  " + "\n  ".join(problems[:shown])
     return head + (f"\n  ... and {len(problems) - shown} more" if len(problems) > shown else "")
 

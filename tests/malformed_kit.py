@@ -112,6 +112,8 @@ def snapshot(root: Path) -> dict[str, str]:
         for name in filenames + [d for d in dirnames if os.path.islink(os.path.join(dirpath, d))]:
             p = os.path.join(dirpath, name)
             rel = os.path.relpath(p, root)
+            if name.endswith(("-shm", "-wal")):
+                continue  # SQLite's own journal beside a database it was asked to open
             try:
                 st = os.stat(p)
             except OSError:

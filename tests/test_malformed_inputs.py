@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
 from malformed_kit import (
     Env,
     copy_tree,
@@ -335,7 +334,7 @@ CASES: list[Case] = [
     C("bbox-negative-box", bbox_obj(lambda o: first_obj(o)["bbox2d"][0].__setitem__(2, -5)),
       check, lambda e: (e.bbox().name, "bbox2d", "non-negative")),
     C("bbox-non-numeric-id", bbox_obj(lambda o: o.__setitem__("lamp", first_obj(o))), check,
-      lambda e: (e.bbox().name, "'lamp'", "object ids")),
+      lambda e: (e.bbox().name, "object lamp", "object ids")),
     C("bbox-view-36", bbox_obj(lambda o: first_obj(o)["visible_pos"].__setitem__(0, 36)),
       check, lambda e: (e.bbox().name, "visible_pos")),
     C("bbox-wrong-key", lambda e: rewrite(e.bbox(), lambda d: {"other": next(iter(d.values()))}),
@@ -412,7 +411,7 @@ CASES: list[Case] = [
       score_preds, ("preds.json", "not UTF-8")),
     C("pred-nested-deep", lambda e: e.predictions().write_text("[" * 50_000 + "]" * 50_000),
       score_preds, ("preds.json", "nested")),
-    C("pred-is-dir", lambda e: e.predictions().mkdir(), score_preds, ("preds.json", "folder")),
+    C("pred-is-dir", lambda e: e.predictions().mkdir(), score_preds, ("preds.json", "is a directory")),
     # ---- run folders ----
     C("run-manifest-list", lambda e: dump(e.run / "manifest.json", [1]), score_run,
       ("manifest.json", "JSON object")),
@@ -507,7 +506,7 @@ CASES: list[Case] = [
       lambda e: ["llm", "import", str(e.tmp / "x.parquet"), "--cache-dir", str(e.cache)],
       ("x.parquet",)),
     C("world-root-is-file", lambda e: (e.tmp / "rootfile").write_text("x"),
-      lambda e: ["world", "check", "--root", str(e.tmp / "rootfile")], ("rootfile", "folder")),
+      lambda e: ["world", "check", "--root", str(e.tmp / "rootfile")], ("rootfile", "is a file")),
     C("show-not-a-run", nothing, lambda e: ["show", str(e.world)],
       ("manifest.json", "not a run folder")),
 ]

@@ -159,7 +159,8 @@ def test_random_agent_args_in_manifest(root: Path, tmp_path: Path) -> None:
 
 def _manifest(run_id: str = "r1", episodes: int = 2) -> RunManifest:
     return RunManifest(format_version=FORMAT_VERSION, run_id=run_id, agent="oracle",
-                       agent_config={"k": [1, 2]}, config={"split": "val_unseen", "seed": 0},
+                       agent_config={"k": [1, 2]}, config={"split": "val_unseen", "seed": 0, "source": "fixture",
+                               "root": "/w", "dataset": None},
                        config_hash="ab" * 32, data_version="d" * 16, code_version="c" * 16,
                        episodes=episodes, outcomes={"FOUND": 1, "ERROR": 1},
                        models={"llm": {"backend": "mock", "model": "m", "endpoint": ""}},
@@ -189,7 +190,7 @@ def test_records_round_trip(tmp_path: Path) -> None:
 def test_read_errors(tmp_path: Path) -> None:
     with pytest.raises(HarnessError, match="no manifest.json"):
         read_manifest(tmp_path)
-    with pytest.raises(HarnessError, match="cannot read run records"):
+    with pytest.raises(HarnessError, match="episodes.parquet: file not found"):
         read_records(tmp_path)
     d = write_run(tmp_path / "r", _manifest(), RECORDS)
     m = json.loads((d / "manifest.json").read_text())

@@ -46,7 +46,7 @@ def _sets(pairs: tuple[str, ...]) -> dict[str, Any]:
 @click.option("--targets", type=click.Choice(["full", "reach"]), default=None,
               help="(default full) ""full: reference reach + exploration with the "
                                       "FOUND/NOT-FOUND label; reach: reach prefix with STOP.")
-@click.option("--epochs", type=int, default=None)
+@click.option("--epochs", type=click.IntRange(min=1), default=None)
 @click.option("--seed", type=int, default=None)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Any other TrainConfig field (lr, batch_size, train_alg, feature_dim, ...).")

@@ -58,7 +58,7 @@ def navigator_run_dir(cache_dir: str | None, config_name: str, cfg: Any, split: 
 @click.option("--select", "select_metric", default="reached", show_default=True,
               help="Metric the selected checkpoint maximises (reached = Reach SR, the "
                    "paper's choice).")
-@click.option("--epochs", type=int, default=None)
+@click.option("--epochs", type=click.IntRange(min=1), default=None)
 @click.option("--seed", type=int, default=None)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Any other DUET TrainConfig field (lr, batch_size, train_alg, limit, ...).")

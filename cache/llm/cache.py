@@ -54,8 +54,20 @@ def default_cache_dir(root: str | Path | None = None) -> Path:
 
 
 def _open_store(directory: Path) -> diskcache.Cache:
-    # eviction_policy "none": benchmark answers never expire or get culled for size.
-    return diskcache.Cache(str(directory), eviction_policy="none", statistics=False)
+    """The diskcache at ``directory``; a folder that is a file, or a database that is not a
+    readable SQLite file (garbled, truncated), is an LLMError naming it."""
+    import sqlite3
+
+    if directory.exists() and not directory.is_dir():
+        raise LLMError(f"{directory}: the LLM cache folder is a file, expected a folder")
+    try:
+        # eviction_policy "none": benchmark answers never expire or get culled for size.
+        store = diskcache.Cache(str(directory), eviction_policy="none", statistics=False)
+        store.get("\0probe", default=None)  # a query: a truncated database fails here
+    except sqlite3.DatabaseError as exc:
+        raise LLMError(f"{directory / 'cache.db'}: not a readable LLM cache ({exc}); move the "
+                       "folder away to start an empty one") from None
+    return store
 
 
 def _stored_value(request_obj: Any, response: LLMResponse) -> str:
@@ -269,8 +281,14 @@ def cache_stats(cache_dir: str | Path | None = None) -> CacheStats:
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     if not directory.exists():
         return CacheStats(directory, 0, 0)
+    import sqlite3
+
     with _open_store(directory) as store:
-        return CacheStats(directory, len(store), int(store.volume()))
+        try:
+            return CacheStats(directory, len(store), int(store.volume()))
+        except sqlite3.DatabaseError as exc:
+            raise LLMError(f"{directory / 'cache.db'}: not a readable LLM cache ({exc}); move "
+                           "the folder away to start an empty one") from None
 
 
 def clear_cache(cache_dir: str | Path | None = None) -> int:

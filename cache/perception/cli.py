@@ -17,7 +17,7 @@ from typing import Any
 
 import click
 
-from harness.cli_options import open_world, world_options
+from harness.cli_options import POSITIVE_LENGTH, open_world, world_options
 from harness.config import cache_root
 from harness.errors import HarnessError
 
@@ -171,7 +171,7 @@ def _only(backend: str, owner: str, *opts: tuple[str, str | None]) -> None:
                    "or with --obj-features.")
 @click.option("--labels", multiple=True, envvar="HARNESS_PERCEPTION_LABELS",
               help="Labels to add to the detection vocabulary (repeat or comma-list).")
-@click.option("--workers", type=int, default=1, show_default=True,
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               envvar="HARNESS_PRECOMPUTE_WORKERS", help="Local processes (one scan each).")
 @click.option("--image-size", default="64x48", show_default=True, envvar="HARNESS_IMAGE_SIZE",
               help="Render size of the views (masks and the hf models' input).")
@@ -185,7 +185,7 @@ def _only(backend: str, owner: str, *opts: tuple[str, str | None]) -> None:
               help="Resolution of the stored view images (default: --image-size, so the images "
                    "are the very renders the masks come from; e.g. 640x480, REVERIE's frame, "
                    "for real photographs).")
-@click.option("--jpeg-quality", type=int, default=90, show_default=True,
+@click.option("--jpeg-quality", type=click.IntRange(1, 100), default=90, show_default=True,
               envvar="HARNESS_JPEG_QUALITY", help="JPEG quality of projected real views.")
 @click.option("--feature-dim", type=click.IntRange(min=1), default=None,
               envvar="HARNESS_FEATURE_DIM",
@@ -222,9 +222,9 @@ def _only(backend: str, owner: str, *opts: tuple[str, str | None]) -> None:
               help="hf: SAM id or local folder.")
 @click.option("--device", envvar="HARNESS_DEVICE", default="auto", show_default=True,
               help="hf: cpu, cuda, cuda:1 or auto.")
-@click.option("--batch-size", type=int, default=12, show_default=True,
+@click.option("--batch-size", type=click.IntRange(min=1), default=12, show_default=True,
               envvar="HARNESS_BATCH_SIZE", help="hf: views per model batch.")
-@click.option("--max-distance", type=float, default=20.0, show_default=True,
+@click.option("--max-distance", type=POSITIVE_LENGTH, default=20.0, show_default=True,
               envvar="HARNESS_FREE_MAX_DISTANCE", help="FREE: cap on a ray, metres.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @_harness_errors

@@ -439,7 +439,15 @@ class Catalog:
         raise CatalogError(f"{self.path}: could not open the catalogue ({last})")
 
     def exists(self) -> bool:
-        return self.path.is_file()
+        # Something at the path that is not a file (a folder, a FIFO) is an error, not an
+        # empty cache: the user put it there or a copy went wrong.
+        from harness.inputs import exists
+
+        if not exists(self.path):
+            return False
+        if not self.path.is_file():
+            raise CatalogError(f"{self.path}: the catalogue is not a file; move it away")
+        return True
 
     def records(self, backend: str | None = None, scan: str | None = None) -> list[ShardRecord]:
         if not self.exists():

@@ -14,8 +14,8 @@ from typing import Any
 
 import click
 
+from harness.cli_options import FRACTION, llm_options
 from harness.cli_options import llm_cache_mode as llm_cache_mode_of
-from harness.cli_options import llm_options
 from harness.dataset.build import BuildConfig
 from harness.dataset.verify import DEFAULT_THRESHOLD, AnnotationVerifier, Verifier
 
@@ -74,13 +74,13 @@ def _splits(requested: Sequence[str], available: Sequence[str]) -> list[str]:
                    "cached are detected and cached); annotations: the BBox annotations.")
 @click.option("--detector", envvar="HARNESS_DETECTOR", default="sim", show_default=True,
               help="Perception backend of the detector (sim, hf).")
-@click.option("--threshold", envvar="HARNESS_VERIFIER_THRESHOLD", type=float,
+@click.option("--threshold", envvar="HARNESS_VERIFIER_THRESHOLD", type=FRACTION,
               default=DEFAULT_THRESHOLD, show_default=True,
               help="Verifier confidence at or above which a view rejects the new target.")
-@click.option("--max-retries", envvar="HARNESS_MAX_RETRIES", type=int,
+@click.option("--max-retries", envvar="HARNESS_MAX_RETRIES", type=click.IntRange(min=0),
               default=BuildConfig.max_retries, show_default=True,
               help="Resamples after the first rewriter (and landmark) answer.")
-@click.option("--min-coverage", envvar="HARNESS_MIN_COVERAGE", type=float,
+@click.option("--min-coverage", envvar="HARNESS_MIN_COVERAGE", type=FRACTION,
               default=BuildConfig.min_coverage, show_default=True,
               help="Minimum reference coverage (Alg. 3 filter).")
 @click.option("--seed", envvar="HARNESS_SEED", type=int, default=0, show_default=True,

@@ -102,7 +102,7 @@ def load_bbox_file(path: Path, scan: str, viewpoint: str) -> dict[str, ObjectSig
         raise WorldError(path, "objects must be a JSON object", scan=scan, viewpoint=viewpoint)
     out: dict[str, ObjectSighting] = {}
     for oid, rec in objs.items():
-        where = f"object {_short(oid)}"
+        where = f"object {str(oid)[:40]}"
         if not _is_object_id(oid):
             raise WorldError(path, f"{where}: object ids must be decimal integers", scan=scan,
                              viewpoint=viewpoint)
