@@ -194,7 +194,10 @@ def paired_test(a_values: Sequence[float] | np.ndarray, b_values: Sequence[float
     ap = np.ones(av.shape, bool) if a_pool is None else np.asarray(a_pool, dtype=bool)
     bp = np.ones(bv.shape, bool) if b_pool is None else np.asarray(b_pool, dtype=bool)
     n = av.size
-    observed = _mean(av, ap) - _mean(bv, bp) if n else float("nan")
+    if n == 0:  # no shared episode: nothing to compare
+        nan = float("nan")
+        return PairedTest(nan, nan, nan, nan, True, 0)
+    observed = _mean(av, ap) - _mean(bv, bp)
     idx = resample_indices(n, n_resamples, seed)
     lo, hi, _ = _bounds(_pool_means(av[idx], ap[idx]) - _pool_means(bv[idx], bp[idx]), level)
     chunks, exact = _swap_patterns(n, n_permutations, seed + 1)
@@ -207,7 +210,7 @@ def paired_test(a_values: Sequence[float] | np.ndarray, b_values: Sequence[float
                  - _pool_means(np.where(sw, av, bv), np.where(sw, ap, bp)) for sw in chunks]
     perm = np.concatenate(perms)
     perm = perm[~np.isnan(perm)]
-    if n == 0 or np.isnan(observed) or perm.size == 0:
+    if np.isnan(observed) or perm.size == 0:
         p = float("nan")
     else:
         # A tolerance, so a pattern equal to the observed one in exact arithmetic counts

@@ -130,6 +130,14 @@ def test_paired_test_of_identical_runs_and_of_a_clear_difference() -> None:
     assert clear.p_value == pytest.approx(1 / 10001)
 
 
+def test_paired_test_without_shared_episodes_is_undefined() -> None:
+    t = paired_test([], [])
+    assert t.shared == 0 and all(np.isnan(x) for x in (t.difference, t.low, t.high, t.p_value))
+    # A subset metric whose subset is empty in one run: undefined difference, no p-value.
+    t = paired_test([0.5, 0.5], [0.0, 0.0], [True, True], [False, False])
+    assert np.isnan(t.difference) and np.isnan(t.p_value)
+
+
 def test_paired_metric_tests_align_shared_episodes_by_id() -> None:
     a = [_score(i, rev_spl=0.5) for i in range(6)]
     # B holds four of A's episodes (in another order) and one of its own.
