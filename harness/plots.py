@@ -2,7 +2,7 @@
 
 * ``coverage-vs-length.png``: per run, mean in-room Coverage against mean exploration length
   Len (explore), both over the room-reaching episodes, with 95% bootstrap intervals on both
-  axes (``harness.stats``).
+  axes (``harness.stats``), over that run's room-reaching episodes as faint dots.
 * ``rev-spl.png``: REV-SPL per run with its 95% bootstrap interval.
 * ``tau-sweep.png``: Reach&Decision SR and REV-SPL of ROAM against the detector threshold tau,
   one line pair per sweep (``harness.sweep``), REV-SPL with its interval band.
@@ -75,6 +75,9 @@ def coverage_vs_length(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
             cov, le = cis["coverage"], cis["len_explore"]
             if cov.episodes == 0:  # no episode reached the room: nothing to place
                 continue
+            reached = [e for e in r.scored.scores if e.reached]
+            ax.scatter([e.len_explore for e in reached], [_pct(e.coverage) for e in reached],
+                       s=6, alpha=0.25, color=f"C{k % 10}", linewidths=0)
             ax.errorbar([le.estimate], [_pct(cov.estimate)],
                         xerr=[[le.estimate - le.low], [le.high - le.estimate]],
                         yerr=[[_pct(cov.estimate - cov.low)], [_pct(cov.high - cov.estimate)]],
