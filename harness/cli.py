@@ -17,6 +17,8 @@ from harness.cli_options import (
     DEFAULT_FIXTURE_SEED,
     DEFAULT_FIXTURE_SIZE,
     cache_dir_option,
+    engine_config,
+    engine_options,
     llm_options,
     open_world,
     world_options,
@@ -192,13 +194,14 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--resume", "resume_run", default=None, metavar="RUN",
               help="Continue the killed run RUN (its id as printed, e.g. navgpt-val_unseen-"
                    "1a2b3c4d5e) from its finished episodes; every other option comes from it.")
+@engine_options
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
            max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
            runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
            llm_backend: str, llm_model: str | None, llm_cache_mode: str,
-           llm_replay: bool) -> None:
+           llm_replay: bool, engine: str, ray_address: str | None) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode,
     each with its per-step trace). Episodes are kept as they finish, so a killed run continues
     with --resume."""
@@ -207,9 +210,10 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     from harness.replay import ReplayConfig, resume_replay
     from harness.replay import replay as do_replay
 
+    eng = engine_config(engine, workers, ray_address)
     if resume_run is not None:
         click.echo(str(resume_replay(Path(runs_dir), resume_run, progress=sys.stderr.isatty(),
-                                     workers=workers)))
+                                     workers=workers, engine=eng)))
         return
     if agent_name is None:
         raise click.UsageError("give --agent (or --resume RUN)")
@@ -230,7 +234,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),
                      progress=sys.stderr.isatty(),
                      llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
-                     cache_dir=cache_dir, workers=workers)
+                     cache_dir=cache_dir, workers=workers, engine=eng)
     click.echo(str(path))
 
 

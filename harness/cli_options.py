@@ -82,3 +82,30 @@ def llm_options(f: Callable[..., Any]) -> Callable[..., Any]:
 
 def llm_cache_mode(llm_replay: bool, mode: str) -> str:
     return "replay" if llm_replay else mode
+
+
+def engine_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    """--engine / --ray-address: where the shards by scan run (``harness.engine``)."""
+    f = click.option("--ray-address", envvar="RAY_ADDRESS", default=None, metavar="ADDRESS",
+                     help="With --engine ray: the Ray cluster to join (e.g. ray://head:10001 or "
+                          "head:6379; default: $RAY_ADDRESS, else a local cluster on this "
+                          "machine). Every node must see the world and cache folders at the "
+                          "same paths.")(f)
+    f = click.option("--engine", envvar="HARNESS_ENGINE", default="local", show_default=True,
+                     type=click.Choice(["local", "ray"]),
+                     help="local: --workers processes here; ray: one Ray task per shard "
+                          "(--workers caps the tasks in flight; default: the cluster's CPUs "
+                          "decide). The output does not depend on it.")(f)
+    return f
+
+
+def engine_config(engine: str, workers: int, ray_address: str | None) -> Any:
+    """The EngineConfig of the options; with ray, a --workers left at its default sets no cap."""
+    from click.core import ParameterSource
+
+    from harness.engine import EngineConfig
+
+    ctx = click.get_current_context(silent=True)
+    given = ctx is None or ctx.get_parameter_source("workers") not in (
+        ParameterSource.DEFAULT, None)
+    return EngineConfig(engine, workers if given or engine == "local" else None, ray_address)

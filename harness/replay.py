@@ -12,14 +12,14 @@ The agent is built through the registry by name (``harness.agent_api``) and sees
 
 Episodes are written as they finish to ``<runs>/.<run id>.partial/episodes.jsonl``; ``resume``
 continues a killed run from there, and the finished run is the same file an uninterrupted run
-writes. With ``workers > 1`` chunks of one scan's episodes run in separate processes; records
-are put back in episode order, so the output does not depend on the worker count.
+writes. With ``workers > 1`` (or ``--engine ray``) chunks of one scan's episodes run as shards of
+``harness.engine``; records are put back in episode order, so the output does not depend on the
+engine or the worker count.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import shutil
 from collections.abc import Iterator, Sequence
@@ -39,6 +39,7 @@ from harness.agent_api import (
 )
 from harness.agent_config import config_dict, resolve_config
 from harness.config import checkpoints_dir
+from harness.engine import EngineConfig, EngineError, Job, Shard, portable, run_shards
 from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
 from harness.env import Outcome as Outcome
 from harness.errors import CacheMiss, HarnessError
@@ -258,67 +259,33 @@ class _Runtime:
                               self.observer, self.log)
 
 
-_WORKER: _Runtime | None = None
-_WORKER_ERROR: HarnessError | None = None
+# ---- the engine's job: chunks of one scan's episodes ------------------------------------------
 
-
-def _portable(e: BaseException) -> HarnessError:
-    """An error a worker can hand to the parent: the harness's own errors keep their message
-    and whether they are a cache miss (their own constructors may not unpickle); anything else
-    names its type."""
-    if isinstance(e, CacheMiss):
-        return CacheMiss(str(e))
-    if isinstance(e, HarnessError):
-        return HarnessError(str(e))
-    return HarnessError(f"{type(e).__name__}: {e}")
-
-
-def _worker_init(spec_json: str) -> None:
-    # Never raise here: a pool whose initializer fails respawns workers forever. The error
-    # is kept and raised by the first chunk, which reaches the parent.
-    global _WORKER, _WORKER_ERROR
+def _setup_runtime(spec_json: str) -> _Runtime:
+    """A worker's runtime (once per process). Its errors reach the parent through the first
+    chunk, as the harness's own message."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
-        _WORKER = _Runtime(RunSpec.from_json(spec_json))
-    except BaseException as e:  # noqa: BLE001 - handed to the parent as it is
-        _WORKER_ERROR = _portable(e)
+        return _Runtime(RunSpec.from_json(spec_json))
+    except HarnessError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a setup failure is not worth a retry
+        raise portable(e) from None
 
 
-def _worker_run(instr_ids: list[str]) -> list[dict[str, Any]]:
-    if _WORKER_ERROR is not None:
-        raise _WORKER_ERROR
-    assert _WORKER is not None
-    try:
-        by_id = {e.instr_id: e for e in _WORKER.world.episodes(_WORKER.spec.config.split)}
-        return [asdict(r) for r in _WORKER.run([by_id[i] for i in instr_ids])]
-    except HarnessError as e:  # a cache miss stops the run; so does a setup error
-        raise _portable(e) from None
+def _run_chunk(runtime: _Runtime, instr_ids: list[str], report: Any) -> list[dict[str, Any]]:
+    by_id = {e.instr_id: e for e in runtime.world.episodes(runtime.spec.config.split)}
+    out = []
+    for rec in runtime.run([by_id[i] for i in instr_ids]):
+        out.append(asdict(rec))
+        report(1)
+    return out
 
 
-def _run_in_workers(spec: RunSpec, chunks: list[list[str]], workers: int, run_id: str
-                    ) -> Iterator[list[dict[str, Any]]]:
-    """Each chunk's records, as chunks finish, from ``workers`` spawned processes. A worker's
-    error stops the run (the rest is cancelled); a worker that dies (killed, out of memory)
-    is an error naming the run, never a hang."""
-    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(min(workers, len(chunks)), mp_context=ctx,
-                             initializer=_worker_init, initargs=(spec.to_json(),)) as pool:
-        pending = {pool.submit(_worker_run, c) for c in chunks}
-        try:
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                for f in sorted(finished, key=id):
-                    yield f.result()
-        except BrokenProcessPool:
-            raise HarnessError(f"replay {run_id}: a worker process died (killed, or out of "
-                               "memory); the finished episodes are kept: continue with "
-                               f"`harness replay --resume {run_id}`") from None
-        finally:
-            for f in pending:
-                f.cancel()
+def _chunk_shards(world: World, split: str, chunks: list[list[str]]) -> list[Shard]:
+    by_id = {e.instr_id: e for e in world.episodes(split)}
+    return [Shard(f"scan {by_id[c[0]].scan} episodes {c[0]}..{c[-1]}", c, len(c))
+            for c in chunks]
 
 
 def _chunks(episodes: Sequence[Episode]) -> list[list[str]]:
@@ -388,17 +355,18 @@ def resolved_agent_config(agent_name: str, values: dict[str, Any] | None = None,
 def replay(world: World, config: ReplayConfig, agent_name: str,
            agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool = True,
            llm_cache_mode: str = "read-write", cache_dir: str | None = None,
-           workers: int = 1, resume: bool = False) -> Path:
+           workers: int = 1, resume: bool = False, engine: EngineConfig | None = None
+           ) -> Path:
     """Run ``agent_name`` over the selected episodes; returns the run folder.
 
     ``agent_config`` is the agent's config as values (validated and completed with the
     defaults). ``llm_cache_mode`` (``replay`` for ``--llm-cache``), ``cache_dir`` and
-    ``workers`` say where answers come from and how the work is spread, not what the answers
-    are, so they stay out of the config hash. ``resume`` continues the partial run of the same
+    ``workers`` (or ``engine``, which wins: local processes or Ray tasks) say where answers
+    come from and how the work is spread, not what the answers are, so they stay out of the
+    config hash. ``resume`` continues the partial run of the same
     id (its finished episodes are kept); without it a partial run is started over.
     """
-    if workers < 1:
-        raise HarnessError(f"--workers must be >= 1, got {workers}")
+    eng = engine if engine is not None else EngineConfig(workers=workers)
     agent_cfg = resolved_agent_config(agent_name, agent_config)
     spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir)
     run_id, chash, models = run_id_of(spec, world)
@@ -413,7 +381,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     pdir.mkdir(parents=True, exist_ok=True)
     (pdir / "spec.json").write_text(spec.to_json() + "\n")
 
-    runtime = _Runtime(spec, world) if workers == 1 else None
+    runtime = _Runtime(spec, world) if eng.in_process else None
     refs = runtime.refs if runtime else References(world)
     episodes = select_episodes(world, config, refs)
     if not episodes:
@@ -426,15 +394,21 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
             out.write(json.dumps(asdict(rec), sort_keys=True, ensure_ascii=False) + "\n")
             out.flush()
             done[rec.instr_id] = rec
-            bar.update(1)
 
         if runtime is not None:
             for rec in runtime.run(todo):
                 keep(rec)
+                bar.update(1)
         elif todo:
-            for chunk in _run_in_workers(spec, _chunks(todo), workers, run_id):
-                for d in chunk:
-                    keep(_record_from(d))
+            job = Job(_setup_runtime, (spec.to_json(),), _run_chunk)
+            shards = _chunk_shards(world, config.split, _chunks(todo))
+            try:
+                for _, chunk in run_shards(job, shards, eng, bar.update, f"replay {run_id}"):
+                    for d in chunk:
+                        keep(_record_from(d))
+            except EngineError as e:
+                raise EngineError(f"{e}; the finished episodes are kept: continue with "
+                                  f"`harness replay --resume {run_id}`") from None
     bar.close()
     records = [done[e.instr_id] for e in episodes]
     model_info = dict(runtime.model_info if runtime else _describe_models(spec))
@@ -489,7 +463,8 @@ def _split_calls(records: Sequence[EpisodeRecord]
     return out, rows
 
 
-def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int = 1) -> Path:
+def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int = 1,
+                  engine: EngineConfig | None = None) -> Path:
     """Continue the killed run ``run`` (its id, or its partial folder) from where it stopped."""
     p = Path(run)
     pdir = p if p.name.endswith(".partial") else partial_dir(runs_dir, p.name)
@@ -504,4 +479,4 @@ def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int 
     world = World(cfg.root, cfg.source, dataset=cfg.dataset)
     return replay(world, cfg, spec.agent, spec.agent_config, pdir.parent, progress=progress,
                   llm_cache_mode=spec.llm_cache_mode, cache_dir=spec.cache_dir,
-                  workers=workers, resume=True)
+                  workers=workers, resume=True, engine=engine)

@@ -17,7 +17,7 @@ from typing import Any
 
 import click
 
-from harness.cli_options import open_world, world_options
+from harness.cli_options import engine_config, engine_options, open_world, world_options
 from harness.config import cache_root
 from harness.errors import HarnessError
 
@@ -223,6 +223,7 @@ def _only(backend: str, owner: str, *opts: tuple[str, str | None]) -> None:
 @click.option("--max-distance", type=float, default=20.0, show_default=True,
               envvar="HARNESS_FREE_MAX_DISTANCE", help="FREE: cap on a ray, metres.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
+@engine_options
 @_harness_errors
 def precompute_command(source: str, root: str | None, dataset: str | None,
                        cache_dir: str | None, split: str | None, scans: tuple[str, ...],
@@ -233,7 +234,8 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
                        obj_features_file: str | None, feature_model: str | None, seed: int,
                        similarity: str, captioner: str | None,
                        detector: str | None, segmenter: str | None, device: str,
-                       batch_size: int, max_distance: float, no_progress: bool) -> None:
+                       batch_size: int, max_distance: float, no_progress: bool, engine: str,
+                       ray_address: str | None) -> None:
     """Fill the perception cache for every viewpoint (36 views each) of the chosen scans.
     Resumable: stop it at any moment and run it again to finish."""
     from cache.perception.free import FreeConfig
@@ -295,7 +297,8 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
                            scans=_split_list(scans) or None, split=split,
                            labels=_split_list(labels), workers=workers,
                            free=FreeConfig(max_distance=max_distance),
-                           progress=not no_progress and sys.stderr.isatty())
+                           progress=not no_progress and sys.stderr.isatty(),
+                           engine=engine_config(engine, workers, ray_address))
     rep = precompute(world, cache_dir, cfg)
     click.echo(f"precompute {rep.backend}: {rep.scans} scan(s); {rep.computed} shard(s) "
                f"computed, {rep.skipped} already there and valid, {rep.unavailable} "

@@ -10,7 +10,8 @@ unavailable only where no valid images shard exists: one computed earlier is kep
 
 A task renders/perceives each included viewpoint of its scan, then writes its shards (temporary
 file, fsync, rename) and hands their hashes to the parent, which alone writes the catalogue,
-in one transaction per scan. ``workers`` > 1 runs tasks in that many spawned processes. Killing
+in one transaction per scan. ``workers`` > 1 runs tasks in that many spawned processes, and an
+``engine`` (``harness.engine``: local processes or Ray tasks) wherever it says. Killing
 the run at any moment (SIGKILL included) loses at most the tasks in flight: a rerun skips what
 is catalogued and valid and recomputes the rest, and because every shard's bytes are a pure
 function of its inputs, the result is identical to an uninterrupted run.
@@ -20,9 +21,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import fcntl
-import multiprocessing as mp
 import os
-import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -81,6 +80,7 @@ from cache.perception.types import (
     ViewMasks,
 )
 from cache.perception.vocab import canonical_labels, world_vocabulary
+from harness.engine import EngineConfig, Job, Shard, run_shards
 from harness.world import World
 
 MODEL_KINDS = (CAPTIONS, DETECTIONS, MASKS, FEATURES, IMAGES, OBJECTS)  # what perceive makes
@@ -97,6 +97,7 @@ class PrecomputeConfig:
     intersection).
     labels: labels added to the world vocabulary. vocabulary: replaces the world vocabulary.
     workers: local processes (1: in this process). free: FREE settings. progress: tqdm bar.
+    engine: where the scan tasks run (``harness.engine``; None: ``workers`` local processes).
     """
 
     backend: str = "sim"
@@ -109,6 +110,7 @@ class PrecomputeConfig:
     workers: int = 1
     free: FreeConfig = FreeConfig()
     progress: bool = True
+    engine: EngineConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -174,11 +176,9 @@ def _record(spec: dict[str, Any], **kw: Any) -> ShardRecord:
 
 # ---- the worker side -------------------------------------------------------------------------
 
-_STATE: dict[str, Any] = {}
-
-
-def _init_worker(backend: PerceptionBackend, root: str, source: str, pdir: str,
-                 free: FreeConfig, queue: Any, threads: int | None) -> None:
+def _setup_worker(backend: PerceptionBackend, root: str, source: str, pdir: str,
+                  free: FreeConfig, threads: int | None) -> dict[str, Any]:
+    """A worker process's state for ``harness.engine`` (once per process)."""
     if threads:
         try:
             import torch
@@ -186,14 +186,13 @@ def _init_worker(backend: PerceptionBackend, root: str, source: str, pdir: str,
             torch.set_num_threads(threads)
         except ImportError:
             pass
-    _STATE.update(backend=backend, world=World(root, source), pdir=Path(pdir), free=free,
-                  queue=queue)
+    return dict(backend=backend, world=World(root, source), pdir=Path(pdir), free=free)
 
 
-def _worker_run(task: ScanTask) -> ScanResult:
-    q = _STATE["queue"]
-    return run_scan_task(_STATE["backend"], _STATE["world"], _STATE["pdir"], _STATE["free"],
-                         task, (lambda n: q.put(n)) if q is not None else None)
+def _worker_run(state: dict[str, Any], task: ScanTask, report: Callable[[int], None]
+                ) -> ScanResult:
+    return run_scan_task(state["backend"], state["world"], state["pdir"], state["free"],
+                         task, report)
 
 
 def _masks_arrays(masks: Sequence[ViewMasks]) -> tuple[list[np.ndarray], list[Any]]:
@@ -543,37 +542,18 @@ def _run(tasks: list[ScanTask], backend: PerceptionBackend, world: World, pdir: 
          config: PrecomputeConfig, bar: Any) -> Any:
     if not tasks:
         return
-    if config.workers == 1 or len(tasks) == 1:
-        for t in tasks:
+    eng = config.engine or EngineConfig(workers=config.workers)
+    if eng.in_process or (eng.name == "local" and len(tasks) == 1):
+        for t in tasks:  # here, with the backend as prepared
             yield run_scan_task(backend, world, pdir, config.free, t, bar.update)
         return
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    stop = threading.Event()
-
-    def listen() -> None:
-        while not stop.is_set():
-            try:
-                n = queue.get(timeout=0.2)
-            except Exception:  # noqa: BLE001 - queue.Empty or a closed queue
-                continue
-            bar.update(n)
-
-    th = threading.Thread(target=listen, daemon=True)
-    th.start()
-    workers = min(config.workers, len(tasks))
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    pool = ctx.Pool(workers, initializer=_init_worker,
-                    initargs=(backend, str(world.root), world.source, str(pdir), config.free,
-                              queue, threads))
-    try:
-        order = sorted(tasks, key=lambda t: -t.n_viewpoints)  # big scans first
-        yield from pool.imap_unordered(_worker_run, order)
-        pool.close()
-        pool.join()
-    except BaseException:
-        pool.terminate()
-        raise
-    finally:
-        stop.set()
-        th.join(timeout=2)
+    # big scans first, so the last shards to finish are small ones
+    order = sorted(tasks, key=lambda t: -t.n_viewpoints)
+    # local: the cores split between the workers; ray: a task's one CPU (Ray sets the rest)
+    threads = (max(1, (os.cpu_count() or 1) // min(eng.workers or 1, len(tasks)))
+               if eng.name == "local" else None)
+    job = Job(_setup_worker, (backend, str(world.root), world.source, str(pdir), config.free,
+                              threads), _worker_run)
+    shards = [Shard(f"scan {t.scan}", t, t.n_viewpoints * N_VIEWS) for t in order]
+    for _, res in run_shards(job, shards, eng, bar.update, "precompute"):
+        yield res

@@ -1,0 +1,46 @@
+"""Module-level jobs for the engine tests (workers import them by name, so they live in a module
+of their own; the tests put this folder on the workers' path).
+
+Each shard's payload is ``(value, behaviour, marker dir)``; a shard counts its attempts in a
+file under the marker dir, so a test can see how often it ran in whatever process.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from harness.errors import CacheMiss, HarnessError
+
+
+def setup(factor: int) -> dict[str, int]:
+    return {"factor": factor, "pid": os.getpid()}
+
+
+def _attempt(marker: Path, value: int) -> int:
+    path = marker / f"shard-{value}"
+    n = int(path.read_text()) + 1 if path.exists() else 1
+    path.write_text(str(n))
+    return n
+
+
+def run(state: dict[str, int], payload: tuple[int, str, str], report: Callable[[int], None]
+        ) -> Any:
+    value, behaviour, marker = payload
+    n = _attempt(Path(marker), value)
+    report(1)  # one unit of the shard's weight of 2, the engine counts the rest
+    if behaviour == "flaky" and n == 1:
+        raise RuntimeError(f"flaky shard {value}, first attempt")
+    if behaviour == "broken":
+        raise RuntimeError(f"shard {value} is broken")
+    if behaviour == "die" and n == 1:
+        os._exit(3)  # the worker process dies mid-shard
+    if behaviour == "always-die":
+        os._exit(3)
+    if behaviour == "harness":
+        raise HarnessError(f"shard {value}: bad input")
+    if behaviour == "miss":
+        raise CacheMiss(f"shard {value}: not cached")
+    return value * state["factor"]

@@ -1,0 +1,183 @@
+"""The engine seam (harness.engine): shards by scan run in local processes or as Ray tasks,
+with progress, bounded retries of failures that may be transient, and the harness's own errors
+stopping the run at once; replay and precompute write the same bytes on either engine."""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import engine_jobs
+import pytest
+
+from harness.engine import EngineConfig, EngineError, Job, Shard, run_shards
+from harness.errors import CacheMiss, HarnessError
+
+HERE = Path(__file__).parent
+REPO = HERE.parent
+
+
+def _shards(marker: Path, behaviours: dict[int, str], n: int = 5) -> list[Shard]:
+    return [Shard(f"scan s{v}", (v, behaviours.get(v, "ok"), str(marker)), 2) for v in range(n)]
+
+
+def _run(cfg: EngineConfig, shards: list[Shard]) -> tuple[dict[int, Any], list[int]]:
+    ticks: list[int] = []
+    job = Job(engine_jobs.setup, (10,), engine_jobs.run)
+    out = dict(run_shards(job, shards, cfg, ticks.append, "test run"))
+    return out, ticks
+
+
+def _attempts(marker: Path, v: int) -> int:
+    return int((marker / f"shard-{v}").read_text())
+
+
+LOCAL = [EngineConfig(workers=1, retries=2), EngineConfig(workers=2, retries=2)]
+
+
+@pytest.mark.parametrize("cfg", LOCAL, ids=["inline", "two-processes"])
+def test_every_shard_once_with_its_progress(cfg: EngineConfig, tmp_path: Path) -> None:
+    out, ticks = _run(cfg, _shards(tmp_path, {}))
+    assert out == {v: 10 * v for v in range(5)}
+    assert sum(ticks) == 5 * 2  # each shard's weight, counted once
+    assert all(_attempts(tmp_path, v) == 1 for v in range(5))
+
+
+@pytest.mark.parametrize("cfg", LOCAL, ids=["inline", "two-processes"])
+def test_a_flaky_shard_is_retried_and_counted_once(cfg: EngineConfig, tmp_path: Path) -> None:
+    out, ticks = _run(cfg, _shards(tmp_path, {3: "flaky"}))
+    assert out == {v: 10 * v for v in range(5)}
+    assert _attempts(tmp_path, 3) == 2 and _attempts(tmp_path, 2) == 1
+    assert sum(ticks) == 10  # the failed attempt's progress is taken back
+
+
+@pytest.mark.parametrize("cfg", LOCAL, ids=["inline", "two-processes"])
+def test_a_shard_that_keeps_failing_is_named(cfg: EngineConfig, tmp_path: Path) -> None:
+    with pytest.raises(EngineError, match=r"test run: scan s1 failed after 3 attempt\(s\): "
+                                          r"RuntimeError: shard 1 is broken"):
+        _run(cfg, _shards(tmp_path, {1: "broken"}))
+    assert _attempts(tmp_path, 1) == 3
+
+
+@pytest.mark.parametrize("cfg", LOCAL, ids=["inline", "two-processes"])
+@pytest.mark.parametrize("behaviour,error", [("harness", HarnessError), ("miss", CacheMiss)])
+def test_the_harness_errors_stop_at_once(cfg: EngineConfig, behaviour: str,
+                                         error: type[HarnessError], tmp_path: Path) -> None:
+    with pytest.raises(error, match="shard 0: ") as info:
+        _run(cfg, _shards(tmp_path, {0: behaviour}))
+    assert not isinstance(info.value, EngineError)
+    assert _attempts(tmp_path, 0) == 1  # deterministic: never retried
+
+
+def test_a_dead_worker_is_replaced_and_its_shard_rerun(tmp_path: Path) -> None:
+    out, ticks = _run(EngineConfig(workers=2), _shards(tmp_path, {2: "die"}))
+    assert out == {v: 10 * v for v in range(5)} and sum(ticks) == 10
+    assert _attempts(tmp_path, 2) == 2
+
+
+def test_a_shard_whose_worker_always_dies_is_named(tmp_path: Path) -> None:
+    with pytest.raises(EngineError, match=r"scan s4 failed after 2 attempt\(s\): its worker "
+                                          r"process died"):
+        _run(EngineConfig(workers=2, retries=1), _shards(tmp_path, {4: "always-die"}))
+    assert _attempts(tmp_path, 4) == 2
+
+
+def test_bad_engine_settings_are_one_line_errors() -> None:
+    with pytest.raises(EngineError, match="--engine 'spark': engines are local, ray"):
+        EngineConfig("spark")
+    with pytest.raises(EngineError, match="--workers must be >= 1, got 0"):
+        EngineConfig(workers=0)
+
+
+def test_ray_absent_is_an_error_saying_what_to_install(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    with pytest.raises(EngineError, match=r"pip install 'vln-nf-harness\[ray\]'"):
+        _run(EngineConfig("ray"), _shards(tmp_path, {}))
+
+
+# ---- Ray: a local cluster of two CPUs ---------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def ray_cluster() -> Iterator[EngineConfig]:
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install "
+                                            "'vln-nf-harness[ray]')")
+    path = os.pathsep.join([str(REPO), str(HERE), os.environ.get("PYTHONPATH", "")])
+    cfg = EngineConfig("ray", ray_init={"num_cpus": 2, "runtime_env": {
+        "env_vars": {"PYTHONPATH": path}}})
+    from harness.engine import ray_connect
+
+    ray_connect(cfg)
+    yield cfg
+    ray.shutdown()
+
+
+@pytest.mark.slow
+def test_ray_runs_retries_and_names_shards(ray_cluster: EngineConfig, tmp_path: Path) -> None:
+    (tmp_path / "a").mkdir()
+    out, ticks = _run(ray_cluster, _shards(tmp_path / "a", {}))
+    assert out == {v: 10 * v for v in range(5)} and sum(ticks) == 10
+    (tmp_path / "b").mkdir()
+    out, _ = _run(ray_cluster, _shards(tmp_path / "b", {1: "flaky", 3: "die"}))
+    assert out == {v: 10 * v for v in range(5)}
+    assert _attempts(tmp_path / "b", 1) == 2 and _attempts(tmp_path / "b", 3) == 2
+    (tmp_path / "c").mkdir()
+    with pytest.raises(EngineError, match=r"scan s2 failed after 3 attempt\(s\): "
+                                          r"RuntimeError: shard 2 is broken"):
+        _run(ray_cluster, _shards(tmp_path / "c", {2: "broken"}))
+    (tmp_path / "d").mkdir()
+    with pytest.raises(CacheMiss, match="shard 0: not cached"):
+        _run(ray_cluster, _shards(tmp_path / "d", {0: "miss"}))
+    assert _attempts(tmp_path / "d", 0) == 1
+
+
+def _run_files(run: Path) -> dict[str, bytes]:
+    return {n: (run / n).read_bytes() for n in ("manifest.json", "episodes.parquet")}
+
+
+@pytest.mark.slow
+def test_ray_replay_and_precompute_write_the_local_bytes(ray_cluster: EngineConfig,
+                                                         small_world: Path,
+                                                         tmp_path: Path) -> None:
+    from cache.perception import PrecomputeConfig, precompute
+    from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
+    from harness.replay import ReplayConfig, replay
+    from harness.world import World
+
+    w = World(small_world)
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world), seed=3)
+    local = replay(w, cfg, "random", {}, tmp_path / "local", progress=False, workers=2)
+    on_ray = replay(w, cfg, "random", {}, tmp_path / "ray", progress=False, engine=ray_cluster)
+    assert local.name == on_ray.name and _run_files(local) == _run_files(on_ray)
+
+    scans = sorted({e.scan for e in w.episodes("val_unseen")})[:2]
+    shards = {}
+    for name, eng in (("local", EngineConfig(workers=2)), ("ray", ray_cluster)):
+        cache = tmp_path / f"cache-{name}"
+        precompute(w, cache, PrecomputeConfig(kinds=("captions", "detections"),
+                                              scans=tuple(scans), progress=False,
+                                              options={"similarity": "fallback"}, engine=eng))
+        pdir = perception_dir(cache)
+        recs = Catalog(pdir / CATALOG_NAME).records()
+        shards[name] = sorted((r.kind, r.scan, r.sha256, (pdir / r.path).read_bytes())
+                              for r in recs)
+    assert len(shards["local"]) == 4 and shards["local"] == shards["ray"]
+
+
+@pytest.mark.slow
+def test_replay_cli_takes_engine_ray(ray_cluster: EngineConfig, small_world: Path,
+                                     tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from harness.cli import main
+
+    args = ["replay", "--root", str(small_world), "--agent", "oracle", "--limit", "20"]
+    runs = []
+    for extra in (["--workers", "2"], ["--engine", "ray"]):
+        res = CliRunner().invoke(main, [*args, *extra, "--runs-dir", str(tmp_path / extra[1])])
+        assert res.exit_code == 0, res.output
+        runs.append(Path(res.output.strip().splitlines()[-1]))
+    assert _run_files(runs[0]) == _run_files(runs[1])
