@@ -236,7 +236,7 @@ def render(manifest: RunManifest, record: EpisodeRecord, cache: dict[tuple[str, 
             ("models", json.dumps({k: v for k, v in manifest.models.items()
                                    if k != "artifacts"}, sort_keys=True)),
             ("episode", record.instr_id), ("scan", scan.id),
-            ("instruction", episode.instruction), ("target", episode.target),
+            ("instruction", episode.instruction), ("target", episode.target or "-"),
             ("label", str(episode.label)), ("protocol", str(episode.protocol)),
             ("target room", f"{room.id} ({room.region_name})"),
             ("outcome", record.outcome), ("decision", record.decision or "-"),
