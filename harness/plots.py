@@ -2,7 +2,7 @@
 
 * ``coverage-vs-length.png``: per run, mean in-room Coverage against mean exploration length
   Len (explore), both over the room-reaching episodes, with 95% bootstrap intervals on both
-  axes (``harness.stats``).
+  axes (``harness.stats``), over that run's room-reaching episodes as faint dots.
 * ``rev-spl.png``: REV-SPL per run with its 95% bootstrap interval.
 * ``tau-sweep.png``: Reach&Decision SR and REV-SPL of ROAM against the detector threshold tau,
   one line pair per sweep (``harness.sweep``), REV-SPL with its interval band.
@@ -75,6 +75,9 @@ def coverage_vs_length(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
             cov, le = cis["coverage"], cis["len_explore"]
             if cov.episodes == 0:  # no episode reached the room: nothing to place
                 continue
+            reached = [e for e in r.scored.scores if e.reached]
+            ax.scatter([e.len_explore for e in reached], [_pct(e.coverage) for e in reached],
+                       s=6, alpha=0.25, color=f"C{k % 10}", linewidths=0)
             ax.errorbar([le.estimate], [_pct(cov.estimate)],
                         xerr=[[le.estimate - le.low], [le.high - le.estimate]],
                         yerr=[[_pct(cov.estimate - cov.low)], [_pct(cov.high - cov.estimate)]],
@@ -127,7 +130,7 @@ def tau_sweep(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
     from harness.stats import metric_intervals
     from harness.sweep import sweeps
 
-    found = sweeps(runs)
+    found = sweeps(runs, min_points=2)
     series: list[tuple[str, list[float], list[float], list[Any]]] = []
     for sw in found:
         taus = [t for t, _ in sw.points]
@@ -138,7 +141,7 @@ def tau_sweep(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
     def draw() -> Figure:
         fig, ax = _figure(4.2)
         if not series:
-            _empty(ax, "no ROAM runs")
+            _empty(ax, "no ROAM runs at two tau values or more")
         for k, (name, taus, rd, rev) in enumerate(series):
             c = f"C{k % 10}"
             ax.plot(taus, rd, marker="s", linestyle="--", color=c,

@@ -1,4 +1,5 @@
-"""Uncertainty of the main table: bootstrap confidence intervals and paired tests between runs.
+"""Uncertainty of the tables' metrics: bootstrap confidence intervals and paired tests between
+runs (the ``ci``, ``ci-reverie`` and ``paired`` tables of ``harness tables``).
 
 Both resample *episodes*, the unit the benchmark samples (Efron & Tibshirani's nonparametric
 bootstrap; the paired permutation test of Fisher / Pitman):
@@ -48,7 +49,11 @@ MAIN_METRICS: tuple[tuple[str, str], ...] = (
     ("reached", "Reach SR"), ("rd_success", "Reach&Decision SR"), ("reach_spl", "Reach SPL"),
     ("rev_spl", "REV-SPL"))
 #: The main table's length columns (metres); the others are rates shown as percentages.
-LENGTH_METRICS = frozenset({"len_reach", "len_explore"})
+LENGTH_METRICS = frozenset({"len_reach", "len_explore", "trajectory_length"})
+#: REVERIE's metrics (harness.tables.reverie_table), means over the FOUND episodes.
+REVERIE_METRICS: tuple[tuple[str, str], ...] = (
+    ("sr", "SR"), ("osr", "OSR"), ("spl", "SPL"), ("rgs", "RGS"), ("rgspl", "RGSPL"),
+    ("trajectory_length", "Length"))
 
 DEFAULT_RESAMPLES = 1000
 DEFAULT_PERMUTATIONS = 10000
@@ -189,15 +194,23 @@ def paired_test(a_values: Sequence[float] | np.ndarray, b_values: Sequence[float
     ap = np.ones(av.shape, bool) if a_pool is None else np.asarray(a_pool, dtype=bool)
     bp = np.ones(bv.shape, bool) if b_pool is None else np.asarray(b_pool, dtype=bool)
     n = av.size
-    observed = _mean(av, ap) - _mean(bv, bp) if n else float("nan")
+    if n == 0:  # no shared episode: nothing to compare
+        nan = float("nan")
+        return PairedTest(nan, nan, nan, nan, True, 0)
+    observed = _mean(av, ap) - _mean(bv, bp)
     idx = resample_indices(n, n_resamples, seed)
     lo, hi, _ = _bounds(_pool_means(av[idx], ap[idx]) - _pool_means(bv[idx], bp[idx]), level)
     chunks, exact = _swap_patterns(n, n_permutations, seed + 1)
-    perms = [_pool_means(np.where(sw, bv, av), np.where(sw, bp, ap))
-             - _pool_means(np.where(sw, av, bv), np.where(sw, ap, bp)) for sw in chunks]
+    if ap.all() and bp.all():
+        # A mean over all episodes: a swap flips the sign of that episode's difference.
+        d = av - bv
+        perms = [np.where(sw, -1.0, 1.0) @ d / n for sw in chunks]
+    else:
+        perms = [_pool_means(np.where(sw, bv, av), np.where(sw, bp, ap))
+                 - _pool_means(np.where(sw, av, bv), np.where(sw, ap, bp)) for sw in chunks]
     perm = np.concatenate(perms)
     perm = perm[~np.isnan(perm)]
-    if n == 0 or np.isnan(observed) or perm.size == 0:
+    if np.isnan(observed) or perm.size == 0:
         p = float("nan")
     else:
         # A tolerance, so a pattern equal to the observed one in exact arithmetic counts
@@ -246,15 +259,19 @@ def _fmt_signed(name: str, x: float) -> str:
     return s if s == "n/a" or s.startswith("-") else f"+{s}"
 
 
-def ci_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
-    """The main table's metrics per run as ``estimate [low, high]`` (95% bootstrap interval;
-    rates in %, lengths in metres). Coverage and Len (explore) are over room-reaching
-    episodes, each resample recomputing that subset's mean."""
+def ci_table(runs: Sequence[LoadedRun],
+             metrics: Sequence[tuple[str, str]] = MAIN_METRICS) -> pl.DataFrame:
+    """The metrics (default: the main table's) per run as ``estimate [low, high]`` (95%
+    bootstrap interval; rates in %, lengths in metres). Coverage and Len (explore) are over
+    room-reaching episodes and REVERIE's metrics over FOUND ones, each resample recomputing
+    that subset's mean; ``Episodes`` counts the metric's largest pool."""
     rows = []
+    names = [m for m, _ in metrics]
     for r, label in zip(runs, run_labels(runs), strict=True):
-        cis = metric_intervals(r.scored.scores)
-        row: dict[str, object] = {"Method": label, "Episodes": len(r.scored.scores)}
-        for name, col in MAIN_METRICS:
+        cis = metric_intervals(r.scored.scores, names)
+        row: dict[str, object] = {"Method": label,
+                                  "Episodes": max(ci.episodes for ci in cis.values())}
+        for name, col in metrics:
             ci = cis[name]
             row[col] = f"{_fmt(name, ci.estimate)} [{_fmt(name, ci.low)}, {_fmt(name, ci.high)}]"
         rows.append(row)
@@ -266,14 +283,28 @@ def _same_world(a: LoadedRun, b: LoadedRun) -> bool:
             and a.manifest.config["split"] == b.manifest.config["split"])
 
 
+#: Config keys that choose ROAM's model, not its method: a ROAM run that changes only these
+#: is the full method.
+_MODEL_KEYS = frozenset({"llm_backend", "llm_model"})
+
+
+def _model_names(r: LoadedRun) -> frozenset[str]:
+    """The models a run's agent called (every role but the trained artifacts)."""
+    return frozenset(str(v.get("model")) for role, v in r.manifest.models.items()
+                     if role != "artifacts" and isinstance(v, dict))
+
+
 def compared_pairs(runs: Sequence[LoadedRun]) -> list[tuple[int, int]]:
-    """(ROAM run, baseline run) index pairs: every ROAM run at its default grounding threshold
-    (the tau sweep has its own table) against every other agent's run but the oracle's, on the
-    same world and split."""
+    """(ROAM run, baseline run) index pairs: every ROAM run of the full method at its default
+    configuration (ablations and the tau sweep have their own tables) against every other
+    agent's run but the oracle's on the same world and split that called the same models
+    (the paper's rows compare under one LLM) or none (random, DUET)."""
     roam = [i for i, r in enumerate(runs)
-            if r.manifest.agent == "roam" and "tau" not in _changed_config(r.manifest)]
+            if r.manifest.agent == "roam" and set(_changed_config(r.manifest)) <= _MODEL_KEYS]
     base = [i for i, r in enumerate(runs) if r.manifest.agent not in ("roam", "oracle")]
-    return [(i, j) for i in roam for j in base if _same_world(runs[i], runs[j])]
+    return [(i, j) for i in roam for j in base
+            if _same_world(runs[i], runs[j])
+            and (not _model_names(runs[j]) or _model_names(runs[j]) == _model_names(runs[i]))]
 
 
 def paired_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
@@ -301,20 +332,31 @@ def _ci_report(runs: Sequence[LoadedRun]) -> Table:
         "room-reaching episodes, recomputed in every resample. Rates in %, lengths in metres.",))
 
 
+def _ci_reverie_report(runs: Sequence[LoadedRun]) -> Table:
+    return Table(ci_table(runs, REVERIE_METRICS), (
+        f"REVERIE's metrics over the FOUND episodes (Episodes: their count), estimate [95% "
+        f"interval]: percentile bootstrap over all episodes ({DEFAULT_RESAMPLES} resamples, "
+        f"seed {DEFAULT_SEED}), the FOUND subset recomputed in every resample. Rates in %, "
+        "Length in metres.",))
+
+
 def _paired_report(runs: Sequence[LoadedRun]) -> Table:
     notes: tuple[str, ...] = (
         "ROAM minus the baseline over the episodes both runs hold: difference [paired-bootstrap "
         f"95% interval] and the two-sided permutation p-value (episode-wise swaps: exact when "
         f"2^N <= {DEFAULT_PERMUTATIONS}, else {DEFAULT_PERMUTATIONS} random swaps, seed "
-        f"{DEFAULT_SEED}). Rates in points, lengths in metres. ROAM runs at another tau than "
-        "the default are in the tau table.",)
+        f"{DEFAULT_SEED}). Rates in points, lengths in metres. ROAM: the full method at its "
+        "default config (ablations and the tau sweep have their own tables); baselines: runs "
+        "under the same models, or none (random, DUET), on the same world and split.",)
     df = paired_table(runs)
     if df.is_empty():
-        notes += ("No pair: the runs hold no ROAM run at the default tau and a baseline on the "
-                  "same world and split.",)
+        notes += ("No pair: the runs hold no ROAM run of the full method with a baseline "
+                  "under its models (or none) on the same world and split.",)
     return Table(df, notes)
 
 
 register_table("ci", "95% bootstrap confidence intervals of the main table's metrics.",
                _ci_report)
+register_table("ci-reverie", "95% bootstrap confidence intervals of REVERIE's metrics.",
+               _ci_reverie_report)
 register_table("paired", "Paired tests: ROAM against each baseline.", _paired_report)
