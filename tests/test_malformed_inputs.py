@@ -543,3 +543,93 @@ def test_malformed_input(case: Case, base: Base, tmp_path: Path) -> None:
     for word in expected:
         assert word in line, (word, line)
     assert before == after, sorted(set(after.items()) ^ set(before.items()))[:5]
+
+
+# ---- the error path itself -------------------------------------------------------------------
+def test_debug_shows_the_traceback(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    args = ["world", "check", "--root", str(tmp_path / "absent")]
+    plain = invoke(args)
+    assert plain.exit_code == 1 and "Traceback" not in plain.stderr
+    assert error_line(plain) == f"error: {tmp_path / 'absent'}: world folder not found"
+    debug = invoke(["--debug", *args])
+    assert debug.exit_code == 1
+    assert "Traceback (most recent call last)" in debug.stderr
+    assert error_line(debug) == error_line(plain)  # the same line closes it
+    monkeypatch.setenv("HARNESS_DEBUG", "1")
+    assert "Traceback (most recent call last)" in invoke(args).stderr
+
+
+def test_fifo_does_not_hang_the_real_command(base: Base, tmp_path: Path) -> None:
+    """The console script, in its own process: a FIFO where a file is expected is refused by
+    its file type (opening it would block for ever)."""
+    import subprocess
+    import sys
+
+    e = _env(base, tmp_path)
+    replace_with_fifo(e.conn())
+    res = subprocess.run([sys.executable, "-m", "harness.cli", *check(e)], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines()[-1] == (
+        f"error: {e.conn()}: scan {e.scan}: is a FIFO, expected a file")
+    assert "Traceback" not in res.stderr
+
+
+# ---- hub ids of the hf backends on a machine without network ----------------------------------
+def test_hf_hub_id_offline_fails_at_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                         ) -> None:
+    import time
+
+    pytest.importorskip("huggingface_hub")
+    from huggingface_hub import constants
+
+    from cache.perception.backends.hf import check_hub_reachable, resolve_model
+    from cache.perception.errors import ModelLoadError
+
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    t0 = time.perf_counter()
+    assert resolve_model("org/tiny-model", "captioner") == ("org/tiny-model", "hub:unpinned")
+    with pytest.raises(ModelLoadError, match="org/tiny-model: not in the local Hugging Face cache "
+                                             "and HF_HUB_OFFLINE is set; download it"):
+        check_hub_reachable("org/tiny-model", "captioner")
+    # Not declared offline, but the endpoint refuses connections (a closed local port).
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.setattr(constants, "ENDPOINT", "http://127.0.0.1:9")
+    with pytest.raises(ModelLoadError, match="the model hub 127.0.0.1 cannot be reached"):
+        check_hub_reachable("org/tiny-model", "detector")
+    assert time.perf_counter() - t0 < 10
+
+
+def test_hf_hub_id_in_the_local_cache_loads_as_a_folder(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("huggingface_hub")
+    from huggingface_hub import constants
+
+    from cache.perception.backends.hf import resolve_model
+
+    repo = tmp_path / "hub" / "models--org--tiny-model"
+    snap = repo / "snapshots" / ("a" * 40)
+    snap.mkdir(parents=True)
+    (snap / "config.json").write_text('{"model_type": "vit"}')
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text("a" * 40)
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    src, rev = resolve_model("org/tiny-model", "features")
+    assert Path(src) == snap
+    assert not rev.startswith("hub:")
+
+
+def test_hf_llm_hub_id_fails_at_once(base: Base, tmp_path: Path) -> None:
+    """The hf LLM backend loads local folders only: a hub id is one line with the fix."""
+    e = _env(base, tmp_path)
+    before = snapshot(e.tmp)
+    out = invoke(["replay", "--agent", "navgpt", "--root", str(e.world), "--runs-dir",
+                  str(e.tmp / "new-runs"), "--cache-dir", str(e.cache), "--limit", "1",
+                  "--llm-backend", "hf", "--llm-model", "org/tiny-model"])
+    assert out.exit_code == 1
+    assert out.exception is None or isinstance(out.exception, SystemExit)
+    assert error_line(out).startswith("error: hf backend: model directory org/tiny-model does "
+                                      "not exist; the hf backend loads a local folder")
+    assert snapshot(e.tmp) == before

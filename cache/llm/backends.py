@@ -467,7 +467,14 @@ class HFBackend:
 
         self.path = Path(path)
         if not self.path.is_dir():
-            raise FileNotFoundError(f"hf backend: model directory {self.path} does not exist")
+            from cache.llm.errors import ModelNotFoundError
+
+            # Local folders only: a hub id fails here at once (no download retries), with
+            # the way to get the folder.
+            raise ModelNotFoundError(
+                f"hf backend: model directory {self.path} does not exist; the hf backend loads "
+                "a local folder: download the model where there is network (`huggingface-cli "
+                f"download {self.path} --local-dir DIR`) and pass --llm-model DIR")
         self.gguf_file = gguf_file
         self.dtype = dtype
         self.device = device

@@ -58,6 +58,10 @@ class CacheMissError(LLMError, CacheMiss):
         super().__init__("\n".join(lines))
 
 
+class ModelNotFoundError(LLMError, FileNotFoundError):
+    """The hf backend's model folder does not exist (it loads local folders only)."""
+
+
 class CacheImportError(LLMError):
     """A cache export cannot be imported; the message names the offending row."""
 

@@ -95,7 +95,48 @@ def resolve_model(spec: str, role: str) -> tuple[str, str]:
     if looks_local:
         raise ModelLoadError(f"{role} model path {spec} does not exist; pass a local model "
                              f"folder or a hub id (org/name)")
+    return _resolve_hub_id(spec, role)
+
+
+def _resolve_hub_id(spec: str, role: str) -> tuple[str, str]:
+    """A hub id: its snapshot in the local Hugging Face cache when there is one (then loaded
+    as a local folder), else the id itself (``check_hub_reachable`` before loading it)."""
+    try:
+        from huggingface_hub import try_to_load_from_cache
+    except ImportError:
+        return spec, "hub:unpinned"
+    cached = try_to_load_from_cache(spec, "config.json")
+    if isinstance(cached, str):
+        folder = Path(cached).parent
+        return str(folder), _folder_revision(folder)
     return spec, "hub:unpinned"
+
+
+def check_hub_reachable(spec: str, role: str) -> None:
+    """Before a hub id is downloaded: offline (``HF_HUB_OFFLINE``, or no connection to the
+    hub's endpoint) is a ModelLoadError now, with the fix, instead of about a minute of
+    download retries ending in a traceback."""
+    try:
+        from huggingface_hub import constants
+    except ImportError:
+        return
+    fix = (f"download it where there is network (`huggingface-cli download {spec} "
+           f"--local-dir DIR`) and pass DIR as the {role} model")
+    if constants.HF_HUB_OFFLINE:
+        raise ModelLoadError(f"{role} model {spec}: not in the local Hugging Face cache and "
+                             f"HF_HUB_OFFLINE is set; {fix}")
+    import socket
+    from urllib.parse import urlsplit
+
+    url = urlsplit(constants.ENDPOINT)
+    host = url.hostname or ""
+    try:
+        socket.create_connection((host, url.port or (443 if url.scheme == "https" else 80)),
+                                 timeout=3).close()
+    except OSError as e:
+        raise ModelLoadError(f"{role} model {spec}: not in the local Hugging Face cache and the "
+                             f"model hub {host} cannot be reached ({e.strerror or e}); "
+                             f"{fix}") from None
 
 
 def _feature_family(src: str, rev: str) -> str:
@@ -107,6 +148,7 @@ def _feature_family(src: str, rev: str) -> str:
 
         model_type = json.loads((Path(src) / "config.json").read_text()).get("model_type")
     else:
+        check_hub_reachable(src, "feature")
         try:
             from transformers import AutoConfig
 
@@ -246,6 +288,8 @@ class HfBackend:
             cls = ViTModel if self.feature_family == "vit" else CLIPVisionModelWithProjection
         src, rev = self.resolved[role]
         local = not rev.startswith("hub:")  # a local folder: never ask the Hub about it
+        if not local:
+            check_hub_reachable(src, role)
         kw: dict[str, Any] = {"add_pooling_layer": False} if cls is ViTModel else {}
         try:
             if role == "features":
