@@ -68,10 +68,33 @@ class HarnessGroup(click.Group):
             sys.exit(1)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr)))
+        lazy = set(LAZY_COMMANDS) if self.plugin_attr == "COMMANDS" else set()
+        return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr))
+                      | lazy)
 
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
-        return super().get_command(ctx, name) or _agent_commands(self.plugin_attr).get(name)
+        return (super().get_command(ctx, name) or _agent_commands(self.plugin_attr).get(name)
+                or (_lazy_command(name) if self.plugin_attr == "COMMANDS" else None))
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        # as click's, but the stage commands' help lines come from LAZY_COMMANDS (no import)
+        if self.plugin_attr != "COMMANDS":
+            super().format_commands(ctx, formatter)
+            return
+        names = self.list_commands(ctx)
+        limit = formatter.width - 6 - max((len(n) for n in names), default=0)
+        rows = []
+        for name in names:
+            if name in LAZY_COMMANDS and name not in self.commands:
+                line = click.Command(name, help=LAZY_COMMANDS[name][2]).get_short_help_str(limit)
+                rows.append((name, line))
+                continue
+            cmd = self.get_command(ctx, name)
+            if cmd is not None and not cmd.hidden:
+                rows.append((name, cmd.get_short_help_str(limit)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
 
 
 class TrainGroup(HarnessGroup):
@@ -359,19 +382,33 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
             (d / f"{name}.csv").write_text(T.to_csv(df))
 
 
-def _register_stage_commands() -> None:
-    """Commands owned by later stages, each defined beside the code it drives."""
-    from cache.llm.cli import llm_group
-    from cache.perception.cli import cache_group, precompute_command
-    from harness.dataset.cli import build_dataset_command
+#: Commands owned by later stages, each defined beside the code it drives: name -> (module,
+#: attribute, the one-line help ``harness --help`` lists). Imported only when run or asked for
+#: help, so ``harness --help`` loads no numpy/pyarrow/duckdb/torch (a test checks each line
+#: against the command's own short help).
+LAZY_COMMANDS: dict[str, tuple[str, str, str]] = {
+    "build-dataset": ("harness.dataset.cli", "build_dataset_command",
+                      "Build VLN-NF: paired FOUND/NF episodes by rewrite-and-verify (paper, "
+                      "section 3)."),
+    "cache": ("cache.perception.cli", "cache_group",
+              "The on-disk caches: perception (Parquet + DuckDB catalogue) and the others "
+              "beside it."),
+    "llm": ("cache.llm.cli", "llm_group", "The LLM answer cache (diskcache under <cache "
+            "dir>/llm)."),
+    "precompute": ("cache.perception.cli", "precompute_command",
+                   "Fill the perception cache for every viewpoint (36 views each) of the "
+                   "chosen scans."),
+}
 
-    main.add_command(build_dataset_command)
-    main.add_command(llm_group)
-    main.add_command(cache_group)
-    main.add_command(precompute_command)
 
+def _lazy_command(name: str) -> click.Command | None:
+    import importlib
 
-_register_stage_commands()
+    if name not in LAZY_COMMANDS:
+        return None
+    mod, attr, _ = LAZY_COMMANDS[name]
+    cmd: click.Command = getattr(importlib.import_module(mod), attr)
+    return cmd
 
 if __name__ == "__main__":
     main()

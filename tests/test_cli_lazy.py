@@ -1,0 +1,47 @@
+"""``harness --help`` stays light: the stage commands are imported only when used."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from click.testing import CliRunner
+
+from harness.cli import LAZY_COMMANDS, _lazy_command, main
+
+REPO = Path(__file__).resolve().parents[1]
+HEAVY = ("torch", "polars", "duckdb", "numpy", "pyarrow", "transformers", "diskcache")
+
+
+def test_help_imports_no_heavy_module() -> None:
+    code = ("import sys\n"
+            "from harness.cli import main\n"
+            "try:\n"
+            "    main(['--help'])\n"
+            "except SystemExit:\n"
+            "    pass\n"
+            f"heavy = sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))\n"
+            "print('HEAVY', ','.join(heavy))\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=60, check=True).stdout
+    assert "precompute" in out and "build-dataset" in out  # the lazy commands are listed
+    assert out.strip().splitlines()[-1] == "HEAVY"
+
+
+def test_lazy_help_lines_are_the_commands_own() -> None:
+    for name, (_, _, line) in LAZY_COMMANDS.items():
+        cmd = _lazy_command(name)
+        assert cmd is not None and cmd.name == name
+        assert line == cmd.get_short_help_str(1000), name
+
+
+def test_lazy_command_runs_and_lists() -> None:
+    r = CliRunner().invoke(main, ["--help"])
+    assert r.exit_code == 0
+    for name in LAZY_COMMANDS:
+        assert f"  {name} " in r.output
+    r = CliRunner().invoke(main, ["precompute", "--help"])
+    assert r.exit_code == 0 and "--workers" in r.output
