@@ -29,6 +29,7 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 from cache.perception import schema
 from cache.perception.errors import BackendError, CacheMissError
@@ -64,21 +65,77 @@ from cache.perception.types import (
 )
 
 IMAGE_MEMORY = 4  # viewpoints whose images a lookup keeps decoded from Parquet
+MAX_BYTES = 2 << 30  # Arrow memory of loaded scans a lookup keeps by default
+
+
+class _Rows:
+    """One kind's shards of a scan as Arrow tables, with each viewpoint's row range, so a
+    viewpoint's rows are turned into Python objects only when it is first observed (a replay
+    visits a fraction of a scan, and a scan may be loaded for a single episode)."""
+
+    def __init__(self, tables: list[pa.Table], records: list[ShardRecord]) -> None:
+        self.tables: list[pa.Table] = []
+        self.ranges: list[dict[str, tuple[int, int]]] = []
+        for t in tables:
+            try:
+                r = _ranges(t)
+            except _Unsorted:
+                t = _grouped(t)
+                r = _ranges(t)
+            self.tables.append(t)
+            self.ranges.append(r)
+        self.records = records
+        self.nbytes = sum(t.nbytes for t in tables)
+
+    def of(self, viewpoint: str) -> list[tuple[ShardRecord, pa.Table]]:
+        """(record, rows of ``viewpoint``) of every shard, in catalogue order (empty tables
+        where a shard has none)."""
+        out = []
+        for rec, t, r in zip(self.records, self.tables, self.ranges, strict=True):
+            start, stop = r.get(viewpoint, (0, 0))
+            out.append((rec, t.slice(start, stop - start)))
+        return out
+
+
+def _ranges(t: pa.Table) -> dict[str, tuple[int, int]]:
+    """viewpoint -> (first row, last row + 1); _Unsorted when a viewpoint's rows are not
+    together (shards are written sorted by viewpoint; ``_grouped`` reorders any other)."""
+    if t.num_rows == 0:
+        return {}
+    enc = t.column("viewpoint").combine_chunks().dictionary_encode()
+    codes = enc.indices.to_numpy(zero_copy_only=False)
+    names = enc.dictionary.to_pylist()
+    if np.any(np.diff(codes) < 0):
+        raise _Unsorted()
+    cuts = np.flatnonzero(np.diff(codes)) + 1
+    starts = np.concatenate([[0], cuts])
+    stops = np.concatenate([cuts, [len(codes)]])
+    return {names[codes[a]]: (int(a), int(b)) for a, b in zip(starts, stops, strict=True)}
+
+
+class _Unsorted(Exception):
+    pass
+
+
+def _grouped(t: pa.Table) -> pa.Table:
+    """``t`` with the rows of each viewpoint together (stable: their order kept)."""
+    codes = t.column("viewpoint").combine_chunks().dictionary_encode().indices
+    return t.take(pa.array(np.argsort(codes.to_numpy(zero_copy_only=False), kind="stable")))
 
 
 @dataclass
 class _ScanData:
-    captions: dict[str, dict[int, str]] | None
-    detections: dict[str, list[Detection]] | None
+    rows: dict[str, _Rows]  # kind -> its shards, read but not converted
     labels: frozenset[str]
-    masks: dict[str, dict[int, ViewMasks]] | None
-    free: dict[str, dict[str, FreeRay]] | None
-    features: dict[str, np.ndarray] | None
     unavailable: dict[str, str]
     missing: dict[str, str]
     viewpoints: set[str]
     images: list[LazyShard] | None = None
-    objects: dict[str, ObjectFeatures] | None = None
+    objects_dim: list[int] | None = None  # per objects shard: its catalogued feature width
+
+    @property
+    def nbytes(self) -> int:
+        return sum(r.nbytes for r in self.rows.values())
 
     def close(self) -> None:
         for sh in self.images or ():
@@ -100,11 +157,16 @@ class PerceptionCache:
         served when cached whatever the kinds; naming ``objects`` makes them required.
     world: if given, each shard's input hash is checked against the world's files, so a cache
         computed from other world files is reported stale instead of being used.
-    max_scans: loaded scans kept in memory (least recently used are dropped).
+    max_scans: loaded scans kept in memory at most (None: as many as ``max_bytes`` allows);
+        the least recently used are dropped. Episodes interleave scans (real val_unseen: 941
+        scan changes over 3,046 episodes), so a small fixed number reloads scans over and over.
+    max_bytes: Arrow memory of the loaded scans' shards before the least recently used are
+        dropped (the one in use always stays).
     """
 
     def __init__(self, pdir: Path, records: list[ShardRecord], backend: str | None = None,
-                 kinds: Iterable[str] = KINDS, world: Any = None, max_scans: int = 8) -> None:
+                 kinds: Iterable[str] = KINDS, world: Any = None, max_scans: int | None = None,
+                 max_bytes: int = MAX_BYTES) -> None:
         self.dir = pdir
         self.kinds = tuple(kinds)
         for k in self.kinds:
@@ -124,20 +186,22 @@ class PerceptionCache:
             self._by_scan.setdefault(r.scan, []).append(r)
         self.world = world
         self.max_scans = max_scans
+        self.max_bytes = max_bytes
         self._loaded: OrderedDict[str, _ScanData] = OrderedDict()
         self._obs: dict[tuple[str, str], ViewpointPerception] = {}
         self._images: OrderedDict[tuple[str, str], tuple[ViewImage, ...]] = OrderedDict()
+        self._vps_of: dict[str, frozenset[str]] = {}  # shard path -> its viewpoints
 
     @classmethod
     def open(cls, cache_dir: str | Path | None = None, backend: str | None = None,
              kinds: Iterable[str] = KINDS, world: Any = None,
-             max_scans: int = 8) -> PerceptionCache:
+             max_scans: int | None = None, max_bytes: int = MAX_BYTES) -> PerceptionCache:
         """Open the perception cache under cache root ``cache_dir`` (``--cache-dir``;
         default ``$HARNESS_CACHE_DIR`` or ``<repo>/.harness-cache``)."""
         pdir = perception_dir(cache_dir)
         records = Catalog(pdir / CATALOG_NAME).records()
         return cls(pdir, records, backend=backend, kinds=kinds, world=world,
-                   max_scans=max_scans)
+                   max_scans=max_scans, max_bytes=max_bytes)
 
     # ---- what is there ---------------------------------------------------------------------
     def scans(self) -> list[str]:
@@ -177,38 +241,72 @@ class PerceptionCache:
                                  "the world changed since precompute)", scan=scan,
                                  viewpoint=viewpoint, missing="viewpoint",
                                  command=self.fill_command(scan))
+        rows = data.rows
+        detections = None
+        if DETECTIONS in rows:
+            dets: list[Detection] = []
+            for _, t in rows[DETECTIONS].of(viewpoint):
+                dets += schema.detections_by_viewpoint(t).get(viewpoint, [])
+            dets.sort(key=lambda d: (d.view, d.label, -d.score))
+            detections = tuple(dets)
+        free = None
+        if FREE in rows:
+            rays: dict[str, FreeRay] = {}
+            for _, t in rows[FREE].of(viewpoint):
+                rays.update(schema.free_by_viewpoint(t).get(viewpoint, {}))
+            free = MappingProxyType(rays)
+        features = None
+        if FEATURES in rows:
+            feats: dict[str, np.ndarray] = {}
+            for _, t in rows[FEATURES].of(viewpoint):
+                feats.update(schema.features_by_viewpoint(t))
+            features = feats.get(viewpoint)
+        objects = None
+        if OBJECTS in rows:
+            objs: dict[str, ObjectFeatures] = {}
+            for (rec, t), dim in zip(rows[OBJECTS].of(viewpoint), data.objects_dim or [],
+                                     strict=True):
+                vps = [viewpoint] if viewpoint in self._shard_vps(rec) else []
+                if vps or t.num_rows:
+                    objs.update(schema.objects_by_viewpoint(t, vps, dim))
+            objects = objs.get(viewpoint)
         obs = ViewpointPerception(
             scan=scan, viewpoint=viewpoint, backend=self.backend,
             captions=self._captions(data, scan, viewpoint),
-            detections=tuple(data.detections.get(viewpoint, ()))
-            if data.detections is not None else None,
+            detections=detections,
             labels=data.labels,
             masks=self._masks(data, scan, viewpoint),
-            free=MappingProxyType(dict(data.free.get(viewpoint, {})))
-            if data.free is not None else None,
-            features=data.features.get(viewpoint) if data.features is not None else None,
+            free=free,
+            features=features,
             unavailable=MappingProxyType(dict(data.unavailable)),
             images=ViewImages(scan, viewpoint, self.images)
             if data.images is not None else None,
-            object_features=data.objects.get(viewpoint) if data.objects is not None else None)
+            object_features=objects)
         if len(self._obs) > 50_000:
             self._obs.clear()
         self._obs[key] = obs
         return obs
 
+    def _shard_vps(self, rec: ShardRecord) -> frozenset[str]:
+        return self._vps_of[rec.path]
+
     def _captions(self, data: _ScanData, scan: str, vp: str) -> tuple[str, ...] | None:
-        if data.captions is None:
+        if CAPTIONS not in data.rows:
             return None
-        caps = data.captions.get(vp, {})
+        caps: dict[int, str] = {}
+        for _, t in data.rows[CAPTIONS].of(vp):
+            caps.update(schema.captions_by_viewpoint(t).get(vp, {}))
         if len(caps) != N_VIEWS:
             raise CacheMissError(f"captions cover {len(caps)} of 36 views", scan=scan,
                                  viewpoint=vp, missing=CAPTIONS, command=self.fill_command(scan))
         return tuple(caps[i] for i in range(N_VIEWS))
 
     def _masks(self, data: _ScanData, scan: str, vp: str) -> tuple[ViewMasks, ...] | None:
-        if data.masks is None:
+        if MASKS not in data.rows:
             return None
-        m = data.masks.get(vp, {})
+        m: dict[int, ViewMasks] = {}
+        for _, t in data.rows[MASKS].of(vp):
+            m.update(schema.masks_by_viewpoint(t).get(vp, {}))
         if len(m) != N_VIEWS:
             raise CacheMissError(f"masks cover {len(m)} of 36 views", scan=scan, viewpoint=vp,
                                  missing=MASKS, command=self.fill_command(scan))
@@ -254,7 +352,9 @@ class PerceptionCache:
             return self._loaded[scan]
         data = self._load(scan)
         self._loaded[scan] = data
-        while len(self._loaded) > self.max_scans:
+        while len(self._loaded) > 1 and (
+                (self.max_scans is not None and len(self._loaded) > self.max_scans)
+                or sum(d.nbytes for d in self._loaded.values()) > self.max_bytes):
             self._loaded.popitem(last=False)[1].close()
         return data
 
@@ -265,7 +365,7 @@ class PerceptionCache:
             from cache.perception.inputs import input_hash
 
             expected = input_hash(self.world, scan)
-        data = _ScanData(None, None, frozenset(), None, None, None, {}, {}, set())
+        data = _ScanData({}, frozenset(), {}, {}, set())
         labels: set[str] = set()
         kinds = list(self.kinds)
         optional = OBJECTS not in kinds  # served when cached, never a miss
@@ -303,37 +403,17 @@ class PerceptionCache:
                     data.viewpoints |= set(sh.viewpoints)
                 continue
             tables = [read_shard(self.dir, r) for r in ok]
-            for t in tables:
-                data.viewpoints |= set(shard_viewpoints(t))
-            if kind == CAPTIONS:
-                data.captions = {}
-                for t in tables:
-                    data.captions.update(schema.captions_by_viewpoint(t))
-            elif kind == DETECTIONS:
-                data.detections = {}
-                for r, t in zip(ok, tables, strict=True):
+            for r, t in zip(ok, tables, strict=True):
+                vps = shard_viewpoints(t)
+                self._vps_of[r.path] = frozenset(vps)
+                data.viewpoints |= set(vps)
+            if kind == DETECTIONS:
+                for r in ok:
                     labels |= set(r.labels)
-                    for vp, dets in schema.detections_by_viewpoint(t).items():
-                        data.detections.setdefault(vp, []).extend(dets)
-                for dets in data.detections.values():
-                    dets.sort(key=lambda d: (d.view, d.label, -d.score))
-            elif kind == MASKS:
-                data.masks = {}
-                for t in tables:
-                    data.masks.update(schema.masks_by_viewpoint(t))
-            elif kind == FREE:
-                data.free = {}
-                for t in tables:
-                    data.free.update(schema.free_by_viewpoint(t))
-            elif kind == FEATURES:
-                data.features = {}
-                for t in tables:
-                    data.features.update(schema.features_by_viewpoint(t))
-            elif kind == OBJECTS:
-                data.objects = {}
-                for r, t in zip(ok, tables, strict=True):
-                    dim = int(json.loads(r.spec or "{}").get("params", {}).get("feature_dim", 0))
-                    data.objects.update(schema.objects_by_viewpoint(t, shard_viewpoints(t), dim))
+            if kind == OBJECTS:
+                data.objects_dim = [int(json.loads(r.spec or "{}").get("params", {}).get(
+                    "feature_dim", 0)) for r in ok]
+            data.rows[kind] = _Rows(tables, ok)
         data.labels = frozenset(labels)
         if not recs:
             data.missing = {k: f"nothing is cached for this scan from backend {self.backend}"

@@ -153,10 +153,16 @@ def captions_by_viewpoint(t: pa.Table) -> dict[str, dict[int, str]]:
 
 def detections_by_viewpoint(t: pa.Table) -> dict[str, list[Detection]]:
     out: dict[str, list[Detection]] = {}
-    cols = [t.column(c).to_pylist() for c in ("viewpoint", "view", "label", "score", "x", "y",
-                                               "w", "h", "obj_id")]
-    for vp, view, label, score, x, y, w, h, oid in zip(*cols, strict=True):
-        out.setdefault(vp, []).append(Detection(view, label, float(score), (x, y, w, h), oid))
+    vps, views, labels, scores, x, y, w, h, oids = (
+        t.column(c).to_pylist() for c in ("viewpoint", "view", "label", "score", "x", "y", "w",
+                                          "h", "obj_id"))
+    # columns to Python in C (float32 -> float), one map over the constructor (a replay turns
+    # every visited viewpoint's detections into objects: this is the lookup's hot loop)
+    dets = list(map(Detection, views, labels, scores, zip(x, y, w, h, strict=True), oids))
+    if len(set(vps)) == 1:  # one viewpoint's rows (what the lookup asks for)
+        return {vps[0]: dets}
+    for vp, d in zip(vps, dets, strict=True):
+        out.setdefault(vp, []).append(d)
     return out
 
 
@@ -166,8 +172,7 @@ def masks_by_viewpoint(t: pa.Table) -> dict[str, dict[int, ViewMasks]]:
                                                "door", "door_boxes", "door_scores")]
     for vp, view, h, w, fl, dr, boxes, scores in zip(*cols, strict=True):
         out.setdefault(vp, {})[view] = ViewMasks(
-            view, h, w, tuple(fl), tuple(dr),
-            tuple((b[0], b[1], b[2], b[3]) for b in boxes), tuple(scores))
+            view, h, w, tuple(fl), tuple(dr), tuple(map(tuple, boxes)), tuple(scores))
     return out
 
 

@@ -194,17 +194,38 @@ def _check_table(where: str, fix: str, schema: pa.Schema, rows: int, rec: ShardR
                                 f"{meta.get('scan')} from {meta.get('backend')}; {fix}")
 
 
+#: Files whose bytes this process has hashed and found equal to their catalogue row:
+#: (path, size, mtime_ns, inode, device) -> sha256. A rewrite (precompute renames a new file
+#: over it: another inode) or an edit in place (another mtime) is hashed again.
+_VERIFIED: dict[tuple[str, int, int, int, int], str] = {}
+
+
+def _file_key(path: Path, st: os.stat_result) -> tuple[str, int, int, int, int]:
+    return (str(path), st.st_size, st.st_mtime_ns, st.st_ino, st.st_dev)
+
+
 def read_shard(pdir: Path, rec: ShardRecord) -> pa.Table:
-    """Read and check one catalogued shard; CorruptShardError on any disagreement."""
+    """Read and check one catalogued shard; CorruptShardError on any disagreement (missing,
+    unreadable, truncated, other content, not Parquet, other rows or schema).
+
+    The sha256 is checked once per process and file version: the file is opened first and its
+    own descriptor's stat names the version, so what is read is what was (or is now) hashed.
+    """
     path, where, fix = _where(pdir, rec)
     try:
-        data = path.read_bytes()
+        with path.open("rb") as f:
+            key = _file_key(path, os.fstat(f.fileno()))
+            data = f.read()
     except FileNotFoundError:
         raise CorruptShardError(f"{where}: listed in the catalogue but the file is missing; "
                                 f"{fix}") from None
-    _check_digest(where, fix, len(data), hashlib.sha256(data).hexdigest(), rec)
+    except OSError as e:
+        raise CorruptShardError(f"{where}: unreadable ({e.strerror or e}); {fix}") from None
+    if _VERIFIED.get(key) != rec.sha256 or len(data) != rec.bytes:
+        _check_digest(where, fix, len(data), hashlib.sha256(data).hexdigest(), rec)
+        _VERIFIED[key] = rec.sha256
     try:
-        table = pq.read_table(io.BytesIO(data))
+        table = pq.read_table(pa.BufferReader(data))
     except (pa.ArrowException, OSError, ValueError) as e:
         raise CorruptShardError(f"{where}: not a readable Parquet file ({e}); {fix}") from None
     _check_table(where, fix, table.schema, table.num_rows, rec)
@@ -230,13 +251,22 @@ class LazyShard:
         except FileNotFoundError:
             raise CorruptShardError(f"{where}: listed in the catalogue but the file is "
                                     f"missing; {fix}") from None
+        except OSError as e:
+            raise CorruptShardError(f"{where}: unreadable ({e.strerror or e}); {fix}") from None
         try:
-            h = hashlib.sha256()
-            size = 0
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-                size += len(chunk)
-            _check_digest(where, fix, size, h.hexdigest(), rec)
+            key = _file_key(path, os.fstat(f.fileno()))
+            if _VERIFIED.get(key) != rec.sha256 or key[1] != rec.bytes:
+                h = hashlib.sha256()
+                size = 0
+                try:
+                    for chunk in iter(lambda: f.read(1 << 20), b""):
+                        h.update(chunk)
+                        size += len(chunk)
+                except OSError as e:
+                    raise CorruptShardError(f"{where}: unreadable ({e.strerror or e}); "
+                                            f"{fix}") from None
+                _check_digest(where, fix, size, h.hexdigest(), rec)
+                _VERIFIED[key] = rec.sha256
             f.seek(0)
             try:
                 pf = pq.ParquetFile(f)
@@ -298,16 +328,28 @@ def verify_file(pdir: Path, rec: ShardRecord, full: bool = True) -> str | None:
     stops after existence and size, without reading the file)."""
     path = pdir / rec.path
     try:
-        size = path.stat().st_size
+        st = path.stat()
     except FileNotFoundError:
         return "file missing"
-    if size != rec.bytes:
-        return f"{size} bytes, catalogue says {rec.bytes}"
+    except OSError as e:
+        return f"unreadable ({e.strerror or e})"
+    if not path.is_file():
+        return "not a file"
+    if st.st_size != rec.bytes:
+        return f"{st.st_size} bytes, catalogue says {rec.bytes}"
     if not full:
         return None
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    try:
+        with path.open("rb") as f:
+            key = _file_key(path, os.fstat(f.fileno()))
+            if _VERIFIED.get(key) == rec.sha256:
+                return None
+            digest = hashlib.file_digest(f, "sha256").hexdigest()
+    except OSError as e:
+        return f"unreadable ({e.strerror or e})"
     if digest != rec.sha256:
         return "content hash differs from the catalogue"
+    _VERIFIED[key] = rec.sha256
     return None
 
 
