@@ -29,9 +29,11 @@ class UnavailableError(CacheMissError):
     which ships no depth or masks); recorded as such in the catalogue, never invented."""
 
 
-class CorruptShardError(PerceptionError):
+class CorruptShardError(PerceptionError, CacheMiss):
     """A shard file is missing, truncated, unreadable, or disagrees with the catalogue
-    (content hash, row count, schema). It is never used; precompute recomputes it."""
+    (content hash, row count, schema). It is never used; precompute recomputes it. Like a
+    miss it stops a replay (every episode in the scan would meet it): a setup problem, never
+    an agent's failure."""
 
 
 class CatalogError(PerceptionError):

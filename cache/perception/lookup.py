@@ -32,9 +32,10 @@ import numpy as np
 import pyarrow as pa
 
 from cache.perception import schema
-from cache.perception.errors import BackendError, CacheMissError
+from cache.perception.errors import BackendError, CacheMissError, CorruptShardError
 from cache.perception.store import (
     CATALOG_NAME,
+    FIX_PREFIX,
     OK,
     UNAVAILABLE,
     Catalog,
@@ -359,6 +360,16 @@ class PerceptionCache:
         return data
 
     def _load(self, scan: str) -> _ScanData:
+        try:
+            return self._load_checked(scan)
+        except CorruptShardError as e:
+            # the store names the shard; the lookup knows the world and cache root, so the
+            # command it gives repairs this very cache
+            detail = str(e).rsplit(f"; {FIX_PREFIX}", 1)[0]
+            raise CorruptShardError(f"{detail}; repair it with: {self.fill_command(scan)}"
+                                    ) from None
+
+    def _load_checked(self, scan: str) -> _ScanData:
         recs = self._by_scan.get(scan, [])
         expected = None
         if self.world is not None:

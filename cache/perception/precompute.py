@@ -22,6 +22,7 @@ import datetime as _dt
 import fcntl
 import multiprocessing as mp
 import os
+import shutil
 import threading
 import time
 import uuid
@@ -533,8 +534,12 @@ def precompute(world: World, cache_dir: str | Path | None = None,
 def _remove_files(pdir: Path, rows: Sequence[ShardRecord]) -> None:
     for r in rows:
         if r.path:
+            p = pdir / r.path
             try:
-                (pdir / r.path).unlink()
+                if p.is_dir() and not p.is_symlink():  # something else at a shard's name
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
             except FileNotFoundError:
                 pass
 

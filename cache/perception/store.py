@@ -167,9 +167,13 @@ def write_shard(pdir: Path, backend: str, kind: str, scan: str, part: str, table
                         hashlib.sha256(data).hexdigest(), tuple(sorted(labels)))
 
 
+#: How every CorruptShardError of this module ends (the lookup puts its fuller command there).
+FIX_PREFIX = "rerun: harness precompute"
+
+
 def _where(pdir: Path, rec: ShardRecord) -> tuple[Path, str, str]:
     path = pdir / rec.path
-    fix = f"rerun: harness precompute --scans {rec.scan} --backend {rec.backend}"
+    fix = f"{FIX_PREFIX} --scans {rec.scan} --backend {rec.backend}"
     return path, f"{path} (scan {rec.scan}, {rec.kind}, backend {rec.backend})", fix
 
 
