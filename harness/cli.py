@@ -24,6 +24,7 @@ from harness.cli_options import (
 from harness.cli_options import llm_cache_mode as llm_cache_mode_of
 from harness.config import cache_root
 from harness.errors import HarnessError
+from harness.reference import DEFAULT_COVERAGE_THRESHOLD
 
 
 def _agent_cli_modules() -> list[str]:
@@ -167,7 +168,7 @@ def world_check(source: str, root: str | None, dataset: str | None, cache_dir: s
 @click.option("--protocol", type=click.Choice(["auto", "localized", "coverage"]), default="auto",
               show_default=True, help="auto: each episode's own protocol (landmark cue -> "
                                       "localized).")
-@click.option("--threshold", type=float, default=0.85, show_default=True,
+@click.option("--threshold", type=float, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
               help="Minimum reference coverage of the filter.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Parquet file to write (atomically).")
@@ -203,7 +204,8 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--limit", type=click.IntRange(min=1), default=None,
               help="Replay only the first N episodes.")
 @click.option("--all-episodes", is_flag=True,
-              help="Also replay episodes that fail the 0.85 reference-coverage filter.")
+              help=f"Also replay episodes that fail the {DEFAULT_COVERAGE_THRESHOLD} "
+                   "reference-coverage filter.")
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
               type=click.Path(file_okay=False))
 @click.option("--perception", envvar="HARNESS_PERCEPTION", default=None, metavar="BACKEND",
@@ -215,12 +217,15 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--resume", "resume_run", default=None, metavar="RUN",
               help="Continue the killed run RUN (its id as printed, e.g. navgpt-val_unseen-"
                    "1a2b3c4d5e) from its finished episodes; every other option comes from it.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing different run of the same id (by default it is kept "
+                   "and the replay stops; an identical rerun needs no flag).")
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
            max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
            runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
-           llm_backend: str, llm_model: str | None, llm_cache_mode: str,
+           overwrite: bool, llm_backend: str, llm_model: str | None, llm_cache_mode: str,
            llm_replay: bool) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode,
     each with its per-step trace). Episodes are kept as they finish, so a killed run continues
@@ -232,7 +237,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
 
     if resume_run is not None:
         click.echo(str(resume_replay(Path(runs_dir), resume_run, progress=sys.stderr.isatty(),
-                                     workers=workers)))
+                                     workers=workers, overwrite=overwrite)))
         return
     if agent_name is None:
         raise click.UsageError("give --agent (or --resume RUN)")
@@ -248,12 +253,13 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
                        dataset=str(Path(dataset).resolve()) if dataset else None,
                        max_steps=DEFAULT_MAX_STEPS if max_steps is None else max_steps,
                        seed=seed,
-                       threshold=None if all_episodes else 0.85, limit=limit,
+                       threshold=None if all_episodes else DEFAULT_COVERAGE_THRESHOLD,
+                       limit=limit,
                        llm_backend=llm_backend, llm_model=llm_model, perception=perception)
     path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),
                      progress=sys.stderr.isatty(),
                      llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
-                     cache_dir=cache_dir, workers=workers)
+                     cache_dir=cache_dir, workers=workers, overwrite=overwrite)
     click.echo(str(path))
 
 
@@ -272,6 +278,23 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
                else list_episodes(Path(run_dir)))
 
 
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--episode", "instr_id", required=True, help="The episode's instr_id "
+              "(`harness show RUN` lists them).")
+@click.option("--out", type=click.Path(dir_okay=False), required=True,
+              help="The HTML file to write.")
+@click.option("--root", type=click.Path(file_okay=False), default=None,
+              help="Read the scan from this world folder instead of the one the run names.")
+def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
+    """Write one episode as a self-contained HTML page: the floor plan with the agent's and
+    the reference path and the target room, and every step's observation, model answer and
+    parsed action."""
+    from harness.view import view_episode
+
+    click.echo(str(view_episode(Path(run_dir), instr_id, Path(out), root)))
+
+
 # ---- score -----------------------------------------------------------------------------------
 @main.command()
 @world_options
@@ -280,19 +303,28 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
               help="A run folder written by `harness replay`.")
 @click.option("--split", default="val_unseen", show_default=True)
-@click.option("--threshold", type=float, default=0.85, show_default=True)
+@click.option("--threshold", type=float, default=None,
+              help="Minimum reference coverage of the scored set (default: 0.85 on a VLN-NF "
+                   "dataset; none, i.e. every episode, on REVERIE's own episodes, as "
+                   "REVERIE's official evaluation).")
+@click.option("--no-filter", is_flag=True, help="Score every episode (no coverage filter).")
+@click.option("--filter-scope", type=click.Choice(["both", "coverage"]), default="both",
+              show_default=True, help="Protocols the coverage filter applies to: both, or "
+                                      "the coverage protocol alone (as Alg. 3 states it).")
 @click.option("--found-rule", type=click.Choice(["decision", "visible", "grounded"]),
               default="decision", show_default=True,
               help="What a correct FOUND needs beyond the decision (see harness.metrics).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object of the metrics.")
 def score(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
-          predictions: str | None, run_dir: str | None, split: str, threshold: float,
-          found_rule: str, as_json: bool) -> None:
+          predictions: str | None, run_dir: str | None, split: str, threshold: float | None,
+          no_filter: bool, filter_scope: str, found_rule: str, as_json: bool) -> None:
     """Score predictions (or a run) with the VLN-NF and REVERIE metrics."""
     from harness.records import read_records
     from harness.score import (
         References,
         check_trajectories,
+        default_threshold,
+        episode_set,
         evaluable_ids,
         from_record,
         load_predictions,
@@ -304,7 +336,12 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
     w = open_world(source, root, dataset, cache_dir)
     episodes = w.episodes(split)
     refs = References(w)
-    evaluable = evaluable_ids(refs, episodes, threshold)
+    if no_filter and threshold is not None:
+        raise click.UsageError("give at most one of --threshold and --no-filter")
+    if threshold is None and not no_filter:
+        threshold = default_threshold(w, split)
+    scope: Any = filter_scope
+    evaluable = evaluable_ids(refs, episodes, threshold, scope)
     if predictions:
         # Complete = every evaluable episode predicted; predictions of filtered-out episodes
         # are allowed and left out of the means, like the episodes themselves.
@@ -329,12 +366,16 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
         episodes = [e for e in episodes if e.instr_id in have]
         check_trajectories(w, episodes, trajs, str(run_dir))
     scored = score_trajectories(w, episodes, trajs, threshold=threshold,
-                                found_rule=found_rule, references=refs)  # type: ignore[arg-type]
+                                found_rule=found_rule, references=refs,  # type: ignore[arg-type]
+                                scope=scope)
     if run_dir:
         scored.summary["errors"] = float(sum(1 for r in records if r.outcome == "ERROR"))
+    covered = episode_set(threshold, scope)
     if as_json:
-        click.echo(json.dumps(scored.summary, sort_keys=True))
+        click.echo(json.dumps({**scored.summary, "episode_set": covered, "threshold": threshold,
+                               "filter_scope": filter_scope}, sort_keys=True))
         return
+    click.echo(f"{'scored':>22}: {covered}")
     from harness.metrics import RATE_FIELDS
 
     for k, v in scored.summary.items():
@@ -346,13 +387,14 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 @main.command()
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
 @click.option("--split", default=None, help="Only runs of this split.")
-@click.option("--table", "names", multiple=True, type=click.Choice(["main", "sensitivity",
-                                                                     "reverie", "stats"]),
-              help="Which tables (default: all).")
+@click.option("--table", "names", multiple=True, metavar="NAME",
+              help="Which tables or plots (default: all; see harness.tables for the "
+                   "registered names).")
 @click.option("--format", "fmt", type=click.Choice(["md", "latex", "csv"]), default="md",
               show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), default=None,
-              help="Also write every table in all three formats into this folder.")
+              help="Also write every table in all three formats (and every plot) into this "
+                   "folder.")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Rescore on this world folder instead of the one the runs name (it moved, "
                    "or the runs came from another machine).")
@@ -361,6 +403,12 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
     """Print the paper's tables over the runs present (reads run records only)."""
     from harness import tables as T
 
+    specs = {s.name: s for s in T.table_specs()}
+    plots = {s.name for s in T.plot_specs()}
+    for n in names:
+        if n not in specs and n not in plots:
+            raise click.UsageError(f"unknown table {n!r}; known: "
+                                   f"{', '.join([*specs, *sorted(plots)])}")
     runs = T.load_runs(Path(runs_dir), split, root)
     if not runs:
         raise click.UsageError(f"no runs under {runs_dir}; run `harness replay` first")
@@ -369,17 +417,63 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
             click.echo(f"warning: run {r.manifest.run_id} was replayed on other files of "
                        f"{r.manifest.config['root']} (data version {r.manifest.data_version}, "
                        f"now {r.world.version}); replay it again", err=True)
-    render = {"md": T.to_markdown, "latex": T.to_latex, "csv": T.to_csv}[fmt]
-    for name in names or tuple(T.TABLES):
-        df = T.TABLES[name](runs)
+    chosen = [n for n in (names or tuple(specs)) if n in specs]
+    for name in chosen:
+        t = T.build_table(specs[name], runs)
         click.echo(f"## {name}\n")
-        click.echo(render(df))
+        if fmt == "md":
+            click.echo(T.render_markdown(t))
+        elif fmt == "latex":
+            click.echo(T.to_latex(t.frame, caption=" ".join([specs[name].caption, *t.notes])))
+        else:
+            click.echo(T.to_csv(t.frame))
         if out:
-            d = Path(out)
-            d.mkdir(parents=True, exist_ok=True)
-            (d / f"{name}.md").write_text(T.to_markdown(df))
-            (d / f"{name}.tex").write_text(T.to_latex(df, caption=name))
-            (d / f"{name}.csv").write_text(T.to_csv(df))
+            T.write_table(specs[name], t, Path(out))
+    if out:
+        wanted = [n for n in (names or tuple(plots)) if n in plots]
+        if wanted:
+            T.write_outputs(runs, Path(out), wanted)
+
+
+@main.command()
+@click.option("--source", envvar="HARNESS_SOURCE", default="fixture", show_default=True,
+              type=click.Choice(["fixture", "reverie"]),
+              help="fixture: the generated world of --size; reverie: real data at --root.")
+@click.option("--size", type=click.Choice(["small", "paper"]), default=DEFAULT_FIXTURE_SIZE,
+              show_default=True, help="Fixture world size (small: CI minutes).")
+@click.option("--seed", type=int, default=DEFAULT_FIXTURE_SEED, show_default=True)
+@click.option("--root", envvar="HARNESS_ROOT", default=None, type=click.Path(file_okay=False),
+              help="World folder (needed with --source reverie, e.g. ../shared/data).")
+@cache_dir_option
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
+              type=click.Path(file_okay=False))
+@click.option("--split", default="val_unseen", show_default=True)
+@click.option("--limit", type=click.IntRange(min=1), default=None,
+              help="Replay only the first N episodes of each run (a quick look at real data).")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Perception precompute processes.")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Tables folder (default: <runs dir>/tables).")
+def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | None,
+          runs_dir: str, split: str, limit: int | None, workers: int, out: str | None) -> None:
+    """Build what the paper's tables need (world, perception, VLN-NF dataset, DUET and ROAM
+    navigator checkpoints, every run), reusing what is valid-cached, then write every table
+    into --out and print the main one and what was built / reused."""
+    from harness import suite as S
+    from harness import tables as T
+
+    cfg = S.SuiteConfig(source=source, size=size, seed=seed, root=root, cache_dir=cache_dir,
+                        runs_dir=runs_dir, split=split, limit=limit, workers=workers)
+    res = S.build_suite(cfg, progress=sys.stderr.isatty())
+    dest = Path(out) if out else Path(runs_dir) / "tables"
+    runs = T.load_runs(Path(runs_dir), split, only={p.name for p in res.run_dirs})
+    T.write_outputs(runs, dest)
+    if res.dataset_dir is not None:
+        S.copy_dataset_tables(res.dataset_dir, dest)
+    main_spec = next(s for s in T.table_specs() if s.name == "main")
+    click.echo(T.render_markdown(T.build_table(main_spec, runs)))
+    click.echo(f"tables: {dest}")
+    click.echo(res.summary())
 
 
 #: Commands owned by later stages, each defined beside the code it drives: name -> (module,
