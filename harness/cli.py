@@ -24,7 +24,10 @@ from harness.cli_options import (
 from harness.cli_options import llm_cache_mode as llm_cache_mode_of
 from harness.config import cache_root
 from harness.errors import HarnessError
-from harness.reference import DEFAULT_COVERAGE_THRESHOLD
+
+#: harness.reference's minimum coverage, spelled here so ``harness --help`` does not import
+#: numpy and networkx with it (tests/test_cli_lazy.py checks that the two agree).
+DEFAULT_COVERAGE_THRESHOLD = 0.85
 
 
 def _agent_cli_modules() -> list[str]:

@@ -45,3 +45,10 @@ def test_lazy_command_runs_and_lists() -> None:
         assert f"  {name} " in r.output
     r = CliRunner().invoke(main, ["precompute", "--help"])
     assert r.exit_code == 0 and "--workers" in r.output
+
+
+def test_cli_threshold_is_the_reference_default() -> None:
+    from harness import cli
+    from harness.reference import DEFAULT_COVERAGE_THRESHOLD
+
+    assert cli.DEFAULT_COVERAGE_THRESHOLD == DEFAULT_COVERAGE_THRESHOLD

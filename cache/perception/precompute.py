@@ -18,6 +18,7 @@ function of its inputs, the result is identical to an uninterrupted run.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import fcntl
 import multiprocessing as mp
@@ -26,7 +27,7 @@ import shutil
 import threading
 import time
 import uuid
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -544,6 +545,26 @@ def _remove_files(pdir: Path, rows: Sequence[ShardRecord]) -> None:
                 pass
 
 
+#: Environment variables that fix a worker's BLAS / OpenMP thread count at library load.
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+
+
+@contextlib.contextmanager
+def _thread_env(threads: int) -> Iterator[None]:
+    """Set THREAD_VARS to ``threads`` while the worker pool is spawned, then restore them."""
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update({k: str(threads) for k in THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _run(tasks: list[ScanTask], backend: PerceptionBackend, world: World, pdir: Path,
          config: PrecomputeConfig, bar: Any) -> Any:
     if not tasks:
@@ -568,9 +589,13 @@ def _run(tasks: list[ScanTask], backend: PerceptionBackend, world: World, pdir: 
     th.start()
     workers = min(config.workers, len(tasks))
     threads = max(1, (os.cpu_count() or 1) // workers)
-    pool = ctx.Pool(workers, initializer=_init_worker,
-                    initargs=(backend, str(world.root), world.source, str(pdir), config.free,
-                              queue, threads))
+    # The numeric libraries read their thread count once, when they load: set it in the
+    # environment the spawned workers inherit, before they import numpy or torch. Left at
+    # their defaults (one thread per core each), N workers oversubscribe the cores N times.
+    with _thread_env(threads):
+        pool = ctx.Pool(workers, initializer=_init_worker,
+                        initargs=(backend, str(world.root), world.source, str(pdir),
+                                  config.free, queue, threads))
     try:
         order = sorted(tasks, key=lambda t: -t.n_viewpoints)  # big scans first
         yield from pool.imap_unordered(_worker_run, order)
