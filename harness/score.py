@@ -28,6 +28,7 @@ from harness.errors import PredictionError
 from harness.metrics import EpisodeScore, FoundRule, aggregate, score_episode
 from harness.records import EpisodeRecord
 from harness.reference import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
+from harness.reference_cache import cached_reference
 from harness.world.types import Decision, Episode, Scan
 from harness.world.world import World
 
@@ -66,12 +67,15 @@ class References:
 
     def get(self, episode: Episode) -> Reference | str:
         if episode.instr_id not in self._memo:
-            try:
-                self._memo[episode.instr_id] = episode_reference(self.world.scan(episode.scan),
-                                                                 episode)
-            except (ValueError, KeyError) as e:
-                self._memo[episode.instr_id] = f"no reference: {e}"
+            self._memo[episode.instr_id] = cached_reference(  # computed once per world
+                self.world, episode, lambda: self._compute(episode))
         return self._memo[episode.instr_id]
+
+    def _compute(self, episode: Episode) -> Reference | str:
+        try:
+            return episode_reference(self.world.scan(episode.scan), episode)
+        except (ValueError, KeyError) as e:
+            return f"no reference: {e}"
 
     def __call__(self, episode: Episode) -> Reference:
         ref = self.get(episode)

@@ -121,16 +121,22 @@ class World:
     def version(self) -> str:
         """Content hash of the world's files (and of the dataset folder when it lies outside the
         root): what a run manifest records as the data version."""
+        from harness.memo import file_digests, tree_files
+
         h = hashlib.sha256()
         folders = [self.root]
         if self.dataset_dir.is_dir() and not self.dataset_dir.resolve().is_relative_to(
                 self.root.resolve()):
             folders.append(self.dataset_dir)
         for k, folder in enumerate(folders):
-            for p in sorted(p for p in folder.rglob("*") if p.is_file()):
-                h.update(f"{k}:{p.relative_to(folder)}".encode())
+            files = tree_files(folder)
+            # digests memoised per file by (size, mtime_ns, inode): unchanged files are not
+            # read again on every command
+            digests = file_digests(full for _, full in files)
+            for rel, full in files:
+                h.update(f"{k}:{rel}".encode())
                 h.update(b"\0")
-                h.update(hashlib.sha256(p.read_bytes()).digest())
+                h.update(bytes.fromhex(digests[full]))
         return h.hexdigest()[:16]
 
     # ---- validation --------------------------------------------------------------------------

@@ -1,0 +1,112 @@
+"""Small on-disk memos under the cache root, written atomically as canonical JSON.
+
+Owns two things: the JSON files of ``<cache root>/memo/`` (read tolerantly: a damaged or
+foreign memo is ignored and rewritten, never trusted) and ``file_digests``, the sha256 of
+files remembered by each file's (size, mtime_ns, inode): what ``World.version`` hashes on every
+command (~80 MB for the real data) is read again only when a file changed. A memo is a
+shortcut, never a source of truth: what is in it is what a fresh computation gives.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from harness.canonical import canonical_json
+from harness.config import cache_root
+from harness.tempfiles import clean_stale, temp_path
+
+MEMO_DIR = "memo"
+FORMAT = 1
+
+
+def memo_path(name: str, cache_dir: str | Path | None = None) -> Path:
+    """``<cache root>/memo/<name>.json`` (cache root: ``--cache-dir`` / ``HARNESS_CACHE_DIR``)."""
+    return cache_root(cache_dir) / MEMO_DIR / f"{name}.json"
+
+
+def read_memo(path: Path) -> dict[str, Any]:
+    """The memo's entries, or {} when it is absent, unreadable or of another format."""
+    try:
+        data = json.loads(path.read_text(encoding="ascii"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return {}
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        return {}
+    entries = data.get("entries")
+    return entries if isinstance(entries, dict) else {}
+
+
+def write_memo(path: Path, entries: dict[str, Any]) -> None:
+    """Write the memo via a temporary beside it and a rename (never half-written); a memo
+    that cannot be written (read-only cache) is skipped: it only saves time."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        clean_stale(path.parent, path.name)
+        tmp = temp_path(path, suffix=f"-{os.urandom(4).hex()}")
+        tmp.write_text(canonical_json({"format": FORMAT, "entries": entries}), encoding="ascii")
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def _stamp(st: os.stat_result) -> list[int]:
+    return [st.st_size, st.st_mtime_ns, st.st_ino]
+
+
+FILE_DIGESTS = "file-digests"
+
+
+def tree_files(folder: Path) -> list[tuple[str, str]]:
+    """(path relative to ``folder``, absolute path) of every file below it, in the order of
+    ``sorted(folder.rglob("*"))`` (by path parts), without building a Path per file (pathlib's
+    parsing and comparisons cost more than hashing the real data's 10,668 files). A tree with
+    a symlink is listed by pathlib itself, so links are followed exactly as before."""
+    base = os.path.abspath(folder)
+    out: list[tuple[str, str]] = []
+    stack = [""]
+    while stack:
+        rel = stack.pop()
+        with os.scandir(os.path.join(base, rel) if rel else base) as it:
+            for e in it:
+                if e.is_symlink():
+                    return [(str(p.relative_to(folder)), os.path.abspath(p))
+                            for p in sorted(q for q in Path(folder).rglob("*") if q.is_file())]
+                r = f"{rel}/{e.name}" if rel else e.name
+                if e.is_dir():
+                    stack.append(r)
+                elif e.is_file():
+                    out.append((r, e.path))
+    out.sort(key=lambda x: x[0].split("/"))
+    return out
+
+
+def file_digests(files: Iterable[str | Path], memo: bool = True,
+                 cache_dir: str | Path | None = None) -> dict[str, str]:
+    """sha256 hex of each file. With ``memo``, the digest of a file whose (size, mtime_ns,
+    inode) match the memo's is taken from it; the others are read, and the memo (one file,
+    keyed by absolute path) is updated, dropping entries of files that no longer exist."""
+    path = memo_path(FILE_DIGESTS, cache_dir) if memo else None
+    known = read_memo(path) if path else {}
+    fresh: dict[str, Any] = {}
+    out: dict[str, str] = {}
+    for p in files:
+        key = p if isinstance(p, str) and os.path.isabs(p) else os.path.abspath(p)
+        hit = known.get(key)
+        stamp = _stamp(os.stat(p))
+        if isinstance(hit, list) and len(hit) == 2 and hit[0] == stamp and isinstance(hit[1], str):
+            digest = hit[1]
+        else:
+            with open(p, "rb") as f:  # the stamp of the very file read
+                stamp = _stamp(os.fstat(f.fileno()))
+                digest = hashlib.file_digest(f, "sha256").hexdigest()
+        out[str(p)] = digest
+        fresh[key] = [stamp, digest]
+    if path is not None and any(known.get(k) != v for k, v in fresh.items()):
+        kept = {k: v for k, v in known.items() if k not in fresh and os.path.exists(k)}
+        write_memo(path, {**kept, **fresh})
+    return out
