@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import threading
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -112,7 +111,10 @@ class _Retryable(Exception):
 # ---- the worker side (same code under both engines) ----------------------------------------
 
 _STATE: dict[str, Any] = {}  # job key -> this process's state (one job at a time)
-_QUEUE: Any = None  # the local engine's progress queue, in its worker processes
+# The local engine's shared arrays, in its worker processes: per shard, the attempt that
+# started (attempt + 1) and the progress units reported. Shared memory rather than a queue: a
+# worker that dies mid-write cannot leave a lock held or a message half-sent.
+_SHARED: tuple[Any, Any] | None = None
 
 
 def _state(job: Job) -> Any:
@@ -125,35 +127,28 @@ def _state(job: Job) -> Any:
     return _STATE[key]
 
 
-def run_shard(job: Job, index: int, attempt: int, payload: Any, weight: int) -> Any:
+def run_shard(job: Job, index: int, attempt: int, payload: Any) -> Any:
     """Run one shard in this process. A HarnessError comes back as a portable HarnessError
-    (no retry); anything else as ``_Retryable`` with its text. Progress messages carry the
-    attempt, so the parent can drop those of a failed one."""
-    q = _QUEUE
-    done = 0
+    (no retry); anything else as ``_Retryable`` with its text."""
+    shared = _SHARED
 
     def report(n: int) -> None:
-        nonlocal done
-        done += n
-        if q is not None:
-            q.put(("progress", index, attempt, n))
+        if shared is not None:
+            shared[1][index] += n  # one process runs a shard at a time: no lock needed
 
-    if q is not None:
-        q.put(("start", index, attempt, 0))
+    if shared is not None:
+        shared[0][index] = attempt + 1
     try:
-        out = job.run(_state(job), payload, report)
+        return job.run(_state(job), payload, report)
     except HarnessError as e:
         raise portable(e) from None
     except Exception as e:  # noqa: BLE001 - anything else may be transient: retried
         raise _Retryable(f"{type(e).__name__}: {e}") from None
-    if q is not None and weight > done:
-        q.put(("progress", index, attempt, weight - done))
-    return out
 
 
-def _local_init(queue: Any) -> None:
-    global _QUEUE
-    _QUEUE = queue
+def _local_init(started: Any, units: Any) -> None:
+    global _SHARED
+    _SHARED = (started, units)
 
 
 # ---- engines ---------------------------------------------------------------------------------
@@ -164,7 +159,8 @@ Progress = Callable[[int], None]
 def run_shards(job: Job, shards: Sequence[Shard], config: EngineConfig,
                on_progress: Progress | None = None, what: str = "run") -> Iterator[tuple[int, Any]]:
     """(index into ``shards``, result) of every shard, as shards finish. ``what`` names the run
-    in errors (``replay RUN``, ``precompute``)."""
+    in errors (``replay RUN``, ``precompute``). ``on_progress(n)`` gets progress units (each
+    shard's ``weight`` in all; a negative n takes back a failed attempt's)."""
     if not shards:
         return iter(())
     progress = on_progress or (lambda n: None)
@@ -219,103 +215,77 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = multiprocessing.get_context("spawn")
-    attempts = [0] * len(shards)
-    reported = [0] * len(shards)
-    started: set[int] = set()
-    finished: set[int] = set()  # only the generator's thread touches it
-    lock = threading.Lock()
-    queue = ctx.Queue()
-    stop = threading.Event()
+    n = len(shards)
+    started = ctx.Array("i", n, lock=False)
+    units = ctx.Array("q", n, lock=False)
+    attempts = [0] * n
+    reported = [0] * n  # units passed on to ``progress``, per shard
+    finished: set[int] = set()
 
-    def listen() -> None:
-        import queue as _q
+    def sync(i: int, total: int | None = None) -> None:
+        now = units[i] if total is None else total
+        if now != reported[i]:
+            progress(now - reported[i])
+            reported[i] = now
 
-        while True:
-            try:
-                kind, i, attempt, n = queue.get(timeout=0.1)
-            except _q.Empty:
-                if stop.is_set():
-                    return
-                continue
-            except (EOFError, OSError):
-                return
-            with lock:
-                if attempt != attempts[i]:
-                    continue  # a failed attempt's late message
-                if kind == "start":
-                    started.add(i)
-                else:
-                    reported[i] += n
-                    progress(n)
-
-    def retry(i: int, failed: bool) -> None:
+    def again(i: int, failed: bool) -> None:
         # the shard runs again: its progress so far is taken back; ``failed`` counts an attempt
-        with lock:
-            progress(-reported[i])
-            reported[i] = 0
-            started.discard(i)
-            if failed:
-                attempts[i] += 1
+        sync(i, 0)
+        units[i] = 0
+        started[i] = 0
+        if failed:
+            attempts[i] += 1
 
-    listener = threading.Thread(target=listen, daemon=True)
-    listener.start()
-    todo = list(range(len(shards)))
-    try:
-        while todo:
-            pool = ProcessPoolExecutor(min(config.workers or 1, len(todo)), mp_context=ctx,
-                                       initializer=_local_init, initargs=(queue,))
-            futures: dict[Future[Any], int] = {
-                pool.submit(run_shard, job, i, attempts[i], shards[i].payload,
-                            shards[i].weight): i
-                for i in todo}
-            todo = []
-            broken = False
-            try:
-                pending = set(futures)
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in sorted(done, key=futures.__getitem__):
-                        i = futures[f]
-                        try:
-                            out = f.result()
-                        except BrokenProcessPool:
-                            broken = True
-                            continue
-                        except _Retryable as e:
-                            retry(i, failed=True)
-                            if attempts[i] > config.retries:
-                                raise _failed(what, shards[i], attempts[i], str(e)) from None
-                            todo.append(i)
-                            continue
-                        finished.add(i)
-                        yield i, out
-                    if broken:
-                        break
-            except BaseException:
-                # stopping: shards still running are of no use, so their processes go now
-                # (the executor has no public way to end them before Python 3.14)
-                for p in list(getattr(pool, "_processes", {}).values()):
-                    p.terminate()
-                raise
-            finally:
-                pool.shutdown(wait=True, cancel_futures=True)
-            if broken:
-                left = sorted(set(futures.values()) - finished - set(todo))
-                with lock:
-                    # the shards that had started are the suspects; if none is known to
-                    # have started (a lost message), all of them are, so this ends
-                    suspects = {i for i in left if i in started} or set(left)
-                for i in left:
-                    retry(i, failed=i in suspects)
-                for i in sorted(suspects):
-                    if attempts[i] > config.retries:
-                        raise _failed(what, shards[i], attempts[i],
-                                      "its worker process died (killed, or out of memory)")
-                todo = sorted(set(todo) | set(left))
-    finally:
-        stop.set()
-        listener.join(timeout=5)
-        queue.close()
+    todo = list(range(n))
+    while todo:
+        pool = ProcessPoolExecutor(min(config.workers or 1, len(todo)), mp_context=ctx,
+                                   initializer=_local_init, initargs=(started, units))
+        futures: dict[Future[Any], int] = {
+            pool.submit(run_shard, job, i, attempts[i], shards[i].payload): i for i in todo}
+        todo = []
+        broken = False
+        try:
+            pending = set(futures)
+            while pending and not broken:
+                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                for i in sorted(futures[f] for f in pending):
+                    sync(i)
+                for f in sorted(done, key=futures.__getitem__):
+                    i = futures[f]
+                    try:
+                        out = f.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        continue
+                    except _Retryable as e:
+                        again(i, failed=True)
+                        if attempts[i] > config.retries:
+                            raise _failed(what, shards[i], attempts[i], str(e)) from None
+                        todo.append(i)
+                        continue
+                    sync(i, shards[i].weight)
+                    finished.add(i)
+                    yield i, out
+        except BaseException:
+            # stopping: shards still running are of no use, so their processes go now
+            # (the executor has no public way to end them before Python 3.14)
+            for p in list(getattr(pool, "_processes", {}).values()):
+                p.terminate()
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        if broken:
+            left = sorted(set(futures.values()) - finished - set(todo))
+            # the shards whose current attempt had started are the suspects (a worker died
+            # in one of them); if none had, all of them are, so this always ends
+            suspects = {i for i in left if started[i] == attempts[i] + 1} or set(left)
+            for i in left:
+                again(i, failed=i in suspects)
+            for i in sorted(suspects):
+                if attempts[i] > config.retries:
+                    raise _failed(what, shards[i], attempts[i],
+                                  "its worker process died (killed, or out of memory)")
+            todo = sorted(set(todo) | set(left))
 
 
 def _ray_module() -> Any:
@@ -370,8 +340,7 @@ def _run_ray(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: 
         while waiting or running:
             while waiting and len(running) < cap:
                 i = waiting.pop(0)
-                running[remote.remote(job_ref, i, attempts[i], shards[i].payload,
-                                      shards[i].weight)] = i
+                running[remote.remote(job_ref, i, attempts[i], shards[i].payload)] = i
             ready, _ = ray.wait(list(running), num_returns=1)
             ref = ready[0]
             i = running.pop(ref)
