@@ -259,17 +259,18 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
 @click.argument("run_dir", type=click.Path(file_okay=False))
 @click.option("--episode", "instr_id", required=True, help="The episode's instr_id "
               "(`harness show RUN` lists them).")
-@click.option("--out", type=click.Path(dir_okay=False), required=True,
-              help="The HTML file to write.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None,
+              help="The HTML file to write (default: <run id>-<episode>.html here).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Read the scan from this world folder instead of the one the run names.")
-def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
+def view(run_dir: str, instr_id: str, out: str | None, root: str | None) -> None:
     """Write one episode as a self-contained HTML page: the floor plan with the agent's and
     the reference path and the target room, and every step's observation, model answer and
     parsed action."""
     from harness.view import view_episode
 
-    click.echo(str(view_episode(Path(run_dir), instr_id, Path(out), root)))
+    target = Path(out) if out else Path(f"{Path(run_dir).resolve().name}-{instr_id}.html")
+    click.echo(str(view_episode(Path(run_dir), instr_id, target, root)))
 
 
 # ---- score -----------------------------------------------------------------------------------

@@ -142,7 +142,8 @@ def test_levels_split_by_floor_height_with_landings_below(small_world: Path) -> 
     assert two, "the small fixture world has two-level scans"
 
 
-def test_cli_writes_the_page_and_names_a_bad_episode(run_dir: Path, tmp_path: Path) -> None:
+def test_cli_writes_the_page_and_names_a_bad_episode(run_dir: Path, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "p.html"
     r = CliRunner().invoke(main, ["view", str(run_dir), "--episode", "1_2_0_nf", "--out",
                                   str(out)])
@@ -154,6 +155,13 @@ def test_cli_writes_the_page_and_names_a_bad_episode(run_dir: Path, tmp_path: Pa
     assert bad.exit_code == 1
     assert "no episode '1_2_9'" in bad.output and "Traceback" not in bad.output
     assert len(bad.output.strip().splitlines()) == 1
+    # Without --out: <run id>-<episode>.html in the working folder.
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    r = CliRunner().invoke(main, ["view", str(run_dir), "--episode", "1_2_0_nf"])
+    assert r.exit_code == 0, r.output
+    assert [p.name for p in cwd.iterdir()] == ["navgpt-val_unseen-hand-1_2_0_nf.html"]
     with pytest.raises(HarnessError, match="does not exist"):
         view_episode(run_dir, "1_2_0_nf", tmp_path / "r.html", root=tmp_path / "nowhere")
 
