@@ -16,7 +16,10 @@ import click
 from harness.cli_options import (
     DEFAULT_FIXTURE_SEED,
     DEFAULT_FIXTURE_SIZE,
+    FRACTION,
     cache_dir_option,
+    engine_config,
+    engine_options,
     llm_options,
     open_world,
     world_options,
@@ -55,18 +58,44 @@ def _agent_commands(attr: str) -> dict[str, click.Command]:
     return out
 
 
+def _debug(ctx: click.Context) -> bool:
+    return bool(ctx.find_root().params.get("debug"))
+
+
 class HarnessGroup(click.Group):
-    """Turns the harness's own errors into one clear line and exit status 1, and adds the
-    commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
+    """The one error path of every command: at the top-level group, a ``HarnessError`` (and an
+    OS error on a named file that no loader caught) becomes one line ``error: ...`` on stderr
+    and exit status 1; ``--debug`` / ``HARNESS_DEBUG=1`` prints the traceback first. Also adds
+    the commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
 
     plugin_attr = "COMMANDS"
+    #: Subcommand modules that wrap HarnessError themselves re-raise it under this group.
+    handles_harness_errors = True
 
     def invoke(self, ctx: click.Context) -> Any:
+        if ctx.parent is not None:  # a nested group: the root reports
+            return super().invoke(ctx)
         try:
             return super().invoke(ctx)
         except HarnessError as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(1)
+            self._report(ctx, str(e))
+        except OSError as e:
+            # Outside the loaders' checks (an output folder, a cache file): still one line
+            # naming the file, never a traceback. OS errors without a file are bugs: re-raised.
+            if e.filename is None:
+                raise
+            from harness.inputs import os_reason
+
+            self._report(ctx, f"{e.filename}: {os_reason(e)}")
+
+    @staticmethod
+    def _report(ctx: click.Context, message: str) -> None:
+        if _debug(ctx):
+            import traceback
+
+            traceback.print_exc()
+        click.echo(f"error: {message}", err=True)
+        sys.exit(1)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr)))
@@ -80,7 +109,9 @@ class TrainGroup(HarnessGroup):
 
 
 @click.group(cls=HarnessGroup)
-def main() -> None:
+@click.option("--debug", is_flag=True, envvar="HARNESS_DEBUG",
+              help="On an error, print the traceback too (also HARNESS_DEBUG=1).")
+def main(debug: bool) -> None:
     """VLN-NF replay harness: worlds, reference paths, replays, scores and the paper's tables."""
 
 
@@ -145,7 +176,7 @@ def world_check(source: str, root: str | None, dataset: str | None, cache_dir: s
 @click.option("--protocol", type=click.Choice(["auto", "localized", "coverage"]), default="auto",
               show_default=True, help="auto: each episode's own protocol (landmark cue -> "
                                       "localized).")
-@click.option("--threshold", type=float, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
+@click.option("--threshold", type=FRACTION, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
               help="Minimum reference coverage of the filter.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Parquet file to write (atomically).")
@@ -197,13 +228,14 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--overwrite", is_flag=True,
               help="Replace an existing different run of the same id (by default it is kept "
                    "and the replay stops; an identical rerun needs no flag).")
+@engine_options
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
            max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
            runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
            overwrite: bool, llm_backend: str, llm_model: str | None, llm_cache_mode: str,
-           llm_replay: bool) -> None:
+           llm_replay: bool, engine: str, ray_address: str | None) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode,
     each with its per-step trace). Episodes are kept as they finish, so a killed run continues
     with --resume."""
@@ -212,9 +244,10 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     from harness.replay import ReplayConfig, resume_replay
     from harness.replay import replay as do_replay
 
+    eng = engine_config(engine, workers, ray_address)
     if resume_run is not None:
         click.echo(str(resume_replay(Path(runs_dir), resume_run, progress=sys.stderr.isatty(),
-                                     workers=workers, overwrite=overwrite)))
+                                     workers=workers, overwrite=overwrite, engine=eng)))
         return
     if agent_name is None:
         raise click.UsageError("give --agent (or --resume RUN)")
@@ -236,7 +269,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),
                      progress=sys.stderr.isatty(),
                      llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
-                     cache_dir=cache_dir, workers=workers, overwrite=overwrite)
+                     cache_dir=cache_dir, workers=workers, overwrite=overwrite, engine=eng)
     click.echo(str(path))
 
 
@@ -281,7 +314,7 @@ def view(run_dir: str, instr_id: str, out: str | None, root: str | None) -> None
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
               help="A run folder written by `harness replay`.")
 @click.option("--split", default="val_unseen", show_default=True)
-@click.option("--threshold", type=float, default=None,
+@click.option("--threshold", type=FRACTION, default=None,
               help="Minimum reference coverage of the scored set (default: 0.85 on a VLN-NF "
                    "dataset; none, i.e. every episode, on REVERIE's own episodes, as "
                    "REVERIE's official evaluation).")
