@@ -2,9 +2,9 @@
 threshold ``tau`` (FOUND as soon as D(v_t, o') >= tau; the paper fixes 0.75) at several values.
 
 A sweep is read from the runs present, never run here: the ROAM runs that agree on everything
-but ``agent_config["tau"]`` (same world, split, models and other config) form one sweep, whose
-points are ordered by tau. ``SWEEP_TAUS`` are the values a sweep is meant to replay (0.5 to
-0.9, the paper's 0.75 among them).
+but ``agent_config["tau"]`` (same world, replay config, models and other agent config) form
+one sweep, whose points are ordered by tau. ``SWEEP_TAUS`` are the values a sweep is meant to
+replay (0.5 to 0.9, the paper's 0.75 among them).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import polars as pl
 
 from harness.errors import HarnessError
+from harness.records import MACHINE_FIELDS
 from harness.tables import LoadedRun, Table, _label, _pct, register_table, world_label
 
 #: The tau values a sweep replays (``--set tau=...``), the paper's 0.75 among them.
@@ -47,7 +48,8 @@ def sweeps(runs: Sequence[LoadedRun], min_points: int = 1) -> list[Sweep]:
         if m.agent != "roam":
             continue
         rest = {k: v for k, v in m.agent_config.items() if k != "tau"}
-        key = json.dumps([world_label(m), m.config["split"], m.models, rest], sort_keys=True)
+        replay = {k: v for k, v in m.config.items() if k not in MACHINE_FIELDS}
+        key = json.dumps([world_label(m), replay, m.models, rest], sort_keys=True)
         groups.setdefault(key, []).append((run_tau(r), r))
         # The method label without the config changes (tau is the sweep's axis).
         names.setdefault(key, f"{_label(m)[1].split(' (')[0]} [{world_label(m)} "
