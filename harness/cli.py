@@ -16,6 +16,7 @@ import click
 from harness.cli_options import (
     DEFAULT_FIXTURE_SEED,
     DEFAULT_FIXTURE_SIZE,
+    FRACTION,
     cache_dir_option,
     engine_config,
     engine_options,
@@ -57,18 +58,44 @@ def _agent_commands(attr: str) -> dict[str, click.Command]:
     return out
 
 
+def _debug(ctx: click.Context) -> bool:
+    return bool(ctx.find_root().params.get("debug"))
+
+
 class HarnessGroup(click.Group):
-    """Turns the harness's own errors into one clear line and exit status 1, and adds the
-    commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
+    """The one error path of every command: at the top-level group, a ``HarnessError`` (and an
+    OS error on a named file that no loader caught) becomes one line ``error: ...`` on stderr
+    and exit status 1; ``--debug`` / ``HARNESS_DEBUG=1`` prints the traceback first. Also adds
+    the commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
 
     plugin_attr = "COMMANDS"
+    #: Subcommand modules that wrap HarnessError themselves re-raise it under this group.
+    handles_harness_errors = True
 
     def invoke(self, ctx: click.Context) -> Any:
+        if ctx.parent is not None:  # a nested group: the root reports
+            return super().invoke(ctx)
         try:
             return super().invoke(ctx)
         except HarnessError as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(1)
+            self._report(ctx, str(e))
+        except OSError as e:
+            # Outside the loaders' checks (an output folder, a cache file): still one line
+            # naming the file, never a traceback. OS errors without a file are bugs: re-raised.
+            if e.filename is None:
+                raise
+            from harness.inputs import os_reason
+
+            self._report(ctx, f"{e.filename}: {os_reason(e)}")
+
+    @staticmethod
+    def _report(ctx: click.Context, message: str) -> None:
+        if _debug(ctx):
+            import traceback
+
+            traceback.print_exc()
+        click.echo(f"error: {message}", err=True)
+        sys.exit(1)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr)))
@@ -82,7 +109,9 @@ class TrainGroup(HarnessGroup):
 
 
 @click.group(cls=HarnessGroup)
-def main() -> None:
+@click.option("--debug", is_flag=True, envvar="HARNESS_DEBUG",
+              help="On an error, print the traceback too (also HARNESS_DEBUG=1).")
+def main(debug: bool) -> None:
     """VLN-NF replay harness: worlds, reference paths, replays, scores and the paper's tables."""
 
 
@@ -147,7 +176,7 @@ def world_check(source: str, root: str | None, dataset: str | None, cache_dir: s
 @click.option("--protocol", type=click.Choice(["auto", "localized", "coverage"]), default="auto",
               show_default=True, help="auto: each episode's own protocol (landmark cue -> "
                                       "localized).")
-@click.option("--threshold", type=float, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
+@click.option("--threshold", type=FRACTION, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
               help="Minimum reference coverage of the filter.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Parquet file to write (atomically).")
@@ -263,17 +292,18 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
 @click.argument("run_dir", type=click.Path(file_okay=False))
 @click.option("--episode", "instr_id", required=True, help="The episode's instr_id "
               "(`harness show RUN` lists them).")
-@click.option("--out", type=click.Path(dir_okay=False), required=True,
-              help="The HTML file to write.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None,
+              help="The HTML file to write (default: <run id>-<episode>.html here).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Read the scan from this world folder instead of the one the run names.")
-def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
+def view(run_dir: str, instr_id: str, out: str | None, root: str | None) -> None:
     """Write one episode as a self-contained HTML page: the floor plan with the agent's and
     the reference path and the target room, and every step's observation, model answer and
     parsed action."""
     from harness.view import view_episode
 
-    click.echo(str(view_episode(Path(run_dir), instr_id, Path(out), root)))
+    target = Path(out) if out else Path(f"{Path(run_dir).resolve().name}-{instr_id}.html")
+    click.echo(str(view_episode(Path(run_dir), instr_id, target, root)))
 
 
 # ---- score -----------------------------------------------------------------------------------
@@ -284,7 +314,7 @@ def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
               help="A run folder written by `harness replay`.")
 @click.option("--split", default="val_unseen", show_default=True)
-@click.option("--threshold", type=float, default=None,
+@click.option("--threshold", type=FRACTION, default=None,
               help="Minimum reference coverage of the scored set (default: 0.85 on a VLN-NF "
                    "dataset; none, i.e. every episode, on REVERIE's own episodes, as "
                    "REVERIE's official evaluation).")
