@@ -16,8 +16,10 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from harness import inputs
 from harness.canonical import canonical_json
 from harness.config import cache_root
+from harness.errors import InputError
 from harness.tempfiles import clean_stale, temp_path
 
 MEMO_DIR = "memo"
@@ -97,13 +99,16 @@ def file_digests(files: Iterable[str | Path], memo: bool = True,
     for p in files:
         key = p if isinstance(p, str) and os.path.isabs(p) else os.path.abspath(p)
         hit = known.get(key)
-        stamp = _stamp(os.stat(p))
+        stamp = _stamp(inputs.check_file(p))  # a regular, readable-sized file, else InputError
         if isinstance(hit, list) and len(hit) == 2 and hit[0] == stamp and isinstance(hit[1], str):
             digest = hit[1]
         else:
-            with open(p, "rb") as f:  # the stamp of the very file read
-                stamp = _stamp(os.fstat(f.fileno()))
-                digest = hashlib.file_digest(f, "sha256").hexdigest()
+            try:
+                with open(p, "rb") as f:  # the stamp of the very file read
+                    stamp = _stamp(os.fstat(f.fileno()))
+                    digest = hashlib.file_digest(f, "sha256").hexdigest()
+            except OSError as e:
+                raise InputError(p, inputs.os_reason(e)) from None
         out[str(p)] = digest
         fresh[key] = [stamp, digest]
     if path is not None and any(known.get(k) != v for k, v in fresh.items()):
