@@ -27,7 +27,10 @@ from harness.cli_options import (
 from harness.cli_options import llm_cache_mode as llm_cache_mode_of
 from harness.config import cache_root
 from harness.errors import HarnessError
-from harness.reference import DEFAULT_COVERAGE_THRESHOLD
+
+#: harness.reference's minimum coverage, spelled here so ``harness --help`` does not import
+#: numpy and networkx with it (tests/test_cli_lazy.py checks that the two agree).
+DEFAULT_COVERAGE_THRESHOLD = 0.85
 
 
 def _agent_cli_modules() -> list[str]:
@@ -98,10 +101,33 @@ class HarnessGroup(click.Group):
         sys.exit(1)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr)))
+        lazy = set(LAZY_COMMANDS) if self.plugin_attr == "COMMANDS" else set()
+        return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr))
+                      | lazy)
 
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
-        return super().get_command(ctx, name) or _agent_commands(self.plugin_attr).get(name)
+        return (super().get_command(ctx, name) or _agent_commands(self.plugin_attr).get(name)
+                or (_lazy_command(name) if self.plugin_attr == "COMMANDS" else None))
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        # as click's, but the stage commands' help lines come from LAZY_COMMANDS (no import)
+        if self.plugin_attr != "COMMANDS":
+            super().format_commands(ctx, formatter)
+            return
+        names = self.list_commands(ctx)
+        limit = formatter.width - 6 - max((len(n) for n in names), default=0)
+        rows = []
+        for name in names:
+            if name in LAZY_COMMANDS and name not in self.commands:
+                line = click.Command(name, help=LAZY_COMMANDS[name][2]).get_short_help_str(limit)
+                rows.append((name, line))
+                continue
+            cmd = self.get_command(ctx, name)
+            if cmd is not None and not cmd.hidden:
+                rows.append((name, cmd.get_short_help_str(limit)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
 
 
 class TrainGroup(HarnessGroup):
@@ -292,17 +318,18 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
 @click.argument("run_dir", type=click.Path(file_okay=False))
 @click.option("--episode", "instr_id", required=True, help="The episode's instr_id "
               "(`harness show RUN` lists them).")
-@click.option("--out", type=click.Path(dir_okay=False), required=True,
-              help="The HTML file to write.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None,
+              help="The HTML file to write (default: <run id>-<episode>.html here).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Read the scan from this world folder instead of the one the run names.")
-def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
+def view(run_dir: str, instr_id: str, out: str | None, root: str | None) -> None:
     """Write one episode as a self-contained HTML page: the floor plan with the agent's and
     the reference path and the target room, and every step's observation, model answer and
     parsed action."""
     from harness.view import view_episode
 
-    click.echo(str(view_episode(Path(run_dir), instr_id, Path(out), root)))
+    target = Path(out) if out else Path(f"{Path(run_dir).resolve().name}-{instr_id}.html")
+    click.echo(str(view_episode(Path(run_dir), instr_id, target, root)))
 
 
 # ---- score -----------------------------------------------------------------------------------
@@ -489,19 +516,33 @@ def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | 
     click.echo(f"tables: {dest} (scored and written in {time.perf_counter() - t0:.0f} s)")
 
 
-def _register_stage_commands() -> None:
-    """Commands owned by later stages, each defined beside the code it drives."""
-    from cache.llm.cli import llm_group
-    from cache.perception.cli import cache_group, precompute_command
-    from harness.dataset.cli import build_dataset_command
+#: Commands owned by later stages, each defined beside the code it drives: name -> (module,
+#: attribute, the one-line help ``harness --help`` lists). Imported only when run or asked for
+#: help, so ``harness --help`` loads no numpy/pyarrow/duckdb/torch (a test checks each line
+#: against the command's own short help).
+LAZY_COMMANDS: dict[str, tuple[str, str, str]] = {
+    "build-dataset": ("harness.dataset.cli", "build_dataset_command",
+                      "Build VLN-NF: paired FOUND/NF episodes by rewrite-and-verify (paper, "
+                      "section 3)."),
+    "cache": ("cache.perception.cli", "cache_group",
+              "The on-disk caches: perception (Parquet + DuckDB catalogue) and the others "
+              "beside it."),
+    "llm": ("cache.llm.cli", "llm_group", "The LLM answer cache (diskcache under <cache "
+            "dir>/llm)."),
+    "precompute": ("cache.perception.cli", "precompute_command",
+                   "Fill the perception cache for every viewpoint (36 views each) of the "
+                   "chosen scans."),
+}
 
-    main.add_command(build_dataset_command)
-    main.add_command(llm_group)
-    main.add_command(cache_group)
-    main.add_command(precompute_command)
 
+def _lazy_command(name: str) -> click.Command | None:
+    import importlib
 
-_register_stage_commands()
+    if name not in LAZY_COMMANDS:
+        return None
+    mod, attr, _ = LAZY_COMMANDS[name]
+    cmd: click.Command = getattr(importlib.import_module(mod), attr)
+    return cmd
 
 if __name__ == "__main__":
     main()

@@ -28,6 +28,7 @@ from harness.errors import InputError, PredictionError
 from harness.metrics import EpisodeScore, FoundRule, aggregate, score_episode
 from harness.records import EpisodeRecord
 from harness.reference import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
+from harness.reference_cache import cached_reference
 from harness.world.types import Decision, Episode, Scan
 from harness.world.world import World
 
@@ -69,12 +70,15 @@ class References:
             # A broken episode (unknown scan or viewpoint, goal without a room label) is the
             # data's error, not a reference that fails the filter: never drop it silently.
             self.world.validate_episode(episode)
-            try:
-                self._memo[episode.instr_id] = episode_reference(self.world.scan(episode.scan),
-                                                                 episode)
-            except (ValueError, KeyError) as e:
-                self._memo[episode.instr_id] = f"no reference: {e}"
+            self._memo[episode.instr_id] = cached_reference(  # computed once per world
+                self.world, episode, lambda: self._compute(episode))
         return self._memo[episode.instr_id]
+
+    def _compute(self, episode: Episode) -> Reference | str:
+        try:
+            return episode_reference(self.world.scan(episode.scan), episode)
+        except (ValueError, KeyError) as e:
+            return f"no reference: {e}"
 
     def __call__(self, episode: Episode) -> Reference:
         ref = self.get(episode)
