@@ -59,6 +59,8 @@ def os_reason(e: OSError) -> str:
         return "not found (a parent is not a folder)"
     if e.errno == errno.EISDIR:
         return "is a folder, expected a file"
+    if e.errno == errno.EEXIST:
+        return "is a file where a folder is needed"
     return e.strerror or type(e).__name__
 
 

@@ -124,6 +124,9 @@ class CachedLLM:
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self._store: diskcache.Cache | None = None
         if mode != "off":
+            if self.cache_dir.exists() and not self.cache_dir.is_dir():
+                raise LLMError(f"{self.cache_dir}: the LLM cache folder is a file, expected a "
+                               "folder")
             self.cache_dir.mkdir(parents=True, exist_ok=True)
             self._store = _open_store(self.cache_dir)
 

@@ -489,6 +489,9 @@ class Catalog:
         # empty cache: the user put it there or a copy went wrong.
         from harness.inputs import exists
 
+        if self.path.parent.exists() and not self.path.parent.is_dir():
+            raise CatalogError(f"{self.path.parent}: the perception cache folder is a file, "
+                               "expected a folder")
         if not exists(self.path):
             return False
         if not self.path.is_file():

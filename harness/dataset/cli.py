@@ -106,6 +106,11 @@ def build_dataset_command(splits: tuple[str, ...], out: str, source: str, root: 
         raise click.UsageError(str(exc)) from None
     world = open_world(source, root, None, cache_dir)
     todo = _splits(splits, world.splits())
+    for split in todo:
+        # Read (and so check) the world's files before any cache is opened: a damaged
+        # input stops the build with nothing written, the LLM cache included.
+        for ep in world.episodes(split):
+            world.validate_episode(ep)
     llm = make_llm(llm_backend, llm_model, llm_cache_mode_of(llm_replay, llm_cache_mode),
                    cache_dir)
     ver = make_verifier(verifier, world, cache_dir, detector)
