@@ -61,9 +61,12 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
                     config={"split": "val_unseen", "source": "reverie", "root": str(root),
                             "dataset": None},
                     config_hash="hand", data_version=World(root).version, code_version="hand",
-                    episodes=1, outcomes={"NOT_FOUND": 1},
+                    episodes=2, outcomes={"NOT_FOUND": 2},
                     models={"llm": {"backend": "mock", "model": "mock-careful"}})
-    return write_run(tmp_path_factory.mktemp("runs") / m.run_id, m, [rec])
+    # 3_5_0 has no reference (its room {b4} holds no object): shown, not scored.
+    unref = EpisodeRecord(instr_id="3_5_0", trajectory=("h0", "b4"), outcome="NOT_FOUND",
+                          decision="NOT_FOUND", pred_obj_id=None, steps=1)
+    return write_run(tmp_path_factory.mktemp("runs") / m.run_id, m, [rec, unref])
 
 
 @pytest.fixture(scope="module")
@@ -100,6 +103,19 @@ def test_page_shows_plan_paths_and_steps(page: Path) -> None:
     assert "coverage 100.0% (reference 100.0%)" in text and "REV-SPL 100.0%" in text
 
 
+def test_an_episode_without_reference_is_shown_unscored(run_dir: Path, tmp_path: Path
+                                                        ) -> None:
+    text = view_episode(run_dir, "3_5_0", tmp_path / "u.html").read_text()
+    assert "not scored: no reference" in text
+    assert text.count('<line class="agent"') == 1 and '<line class="ref"' not in text
+    assert "(this agent records no steps)" in text
+
+
+def test_page_is_deterministic(page: Path, run_dir: Path, tmp_path: Path) -> None:
+    again = view_episode(run_dir, "1_2_0_nf", tmp_path / "again.html")
+    assert again.read_bytes() == page.read_bytes()
+
+
 def test_page_is_self_contained(page: Path) -> None:
     text = page.read_text()
     assert not re.search(r"\b(src|href)\s*=", text)
@@ -126,7 +142,8 @@ def test_levels_split_by_floor_height_with_landings_below(small_world: Path) -> 
     assert two, "the small fixture world has two-level scans"
 
 
-def test_cli_writes_the_page_and_names_a_bad_episode(run_dir: Path, tmp_path: Path) -> None:
+def test_cli_writes_the_page_and_names_a_bad_episode(run_dir: Path, tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "p.html"
     r = CliRunner().invoke(main, ["view", str(run_dir), "--episode", "1_2_0_nf", "--out",
                                   str(out)])
@@ -138,6 +155,13 @@ def test_cli_writes_the_page_and_names_a_bad_episode(run_dir: Path, tmp_path: Pa
     assert bad.exit_code == 1
     assert "no episode '1_2_9'" in bad.output and "Traceback" not in bad.output
     assert len(bad.output.strip().splitlines()) == 1
+    # Without --out: <run id>-<episode>.html in the working folder.
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    r = CliRunner().invoke(main, ["view", str(run_dir), "--episode", "1_2_0_nf"])
+    assert r.exit_code == 0, r.output
+    assert [p.name for p in cwd.iterdir()] == ["navgpt-val_unseen-hand-1_2_0_nf.html"]
     with pytest.raises(HarnessError, match="does not exist"):
         view_episode(run_dir, "1_2_0_nf", tmp_path / "r.html", root=tmp_path / "nowhere")
 
