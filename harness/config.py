@@ -36,3 +36,18 @@ def checkpoints_dir(override: str | Path | None = None) -> Path:
     is the one part of the cache root an agent is given (the fixture worlds, with their
     labels, live in the root too)."""
     return cache_root(override) / "checkpoints"
+
+
+def portable_path(path: str | Path, cache_dir: str | Path | None = None) -> str:
+    """``path`` as a written file records it: ``<cache>/REL`` under the cache root, else
+    ``<checkout>/REL`` under the repository, else the absolute path (a user's own data
+    folder is where it is). The same inputs under another cache root or checkout then give
+    the same bytes."""
+    p = Path(path).expanduser().resolve()
+    for label, top in (("<cache>", cache_root(cache_dir)), ("<checkout>", _REPO_ROOT)):
+        try:
+            rel = p.relative_to(Path(top).expanduser().resolve())
+        except ValueError:
+            continue
+        return f"{label}/{rel.as_posix()}" if str(rel) != "." else label
+    return p.as_posix()

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from harness.canonical import canonical_json
 from harness.errors import HarnessError
 
 if TYPE_CHECKING:
@@ -112,8 +113,7 @@ class StepRecord:
 
 
 def steps_to_json(steps: Sequence[StepRecord]) -> str:
-    return json.dumps([s.to_dict() for s in steps], sort_keys=True, separators=(",", ":"),
-                      ensure_ascii=False)
+    return canonical_json([s.to_dict() for s in steps])
 
 
 def steps_from_json(text: str) -> tuple[StepRecord, ...]:

@@ -53,12 +53,13 @@ def weights_sha256(path: str | Path) -> str:
     """sha256 of a checkpoint's model: its config and every tensor (name, dtype, shape, bytes),
     not the file, whose provenance names the machine's paths and the code version. Two files
     of the same model give the same hash; a retrained model gives another."""
-    import json
 
     raw = _load_file(path)
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a {FORMAT} checkpoint")
-    h = hashlib.sha256(json.dumps(raw["model_config"], sort_keys=True, default=str).encode())
+    from harness.canonical import canonical_json
+
+    h = hashlib.sha256(canonical_json(raw["model_config"]).encode())
     for name in sorted(raw["state_dict"]):
         t = raw["state_dict"][name].detach().cpu().contiguous()
         h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())

@@ -24,7 +24,6 @@ with ``harness.score``; ``selected.pt`` keeps the epoch with the best ``select``
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import time
@@ -48,6 +47,7 @@ from agents.duet.config import DuetConfig, TrainConfig, model_config
 from agents.duet.features import encode_instruction, vocab_sha256
 from agents.duet.model import DuetModel
 from agents.duet.policy import EpisodeState, Navigator, StepResult, TopoMap
+from harness.canonical import canonical_hash
 from harness.env import Action, GraphEnv, Observer
 from harness.errors import HarnessError
 from harness.metrics import RATE_FIELDS
@@ -248,7 +248,7 @@ def _features_provenance(observer: Any, scans: Sequence[str], backend: str) -> d
         shards = sorted((r.scan, r.kind, r.part, r.sha256 or r.status)
                         for r in records() if r.scan in scans and r.backend == backend
                         and r.kind in ("features", "detections"))
-        out["shards"] = hashlib.sha256(json.dumps(shards).encode()).hexdigest()[:16]
+        out["shards"] = canonical_hash(shards)[:16]
     return out
 
 
@@ -258,7 +258,7 @@ def run_key(cfg: TrainConfig, split: str, targets: str, world: World,
     not orphan a run; the provenance records it)."""
     payload = {"config": cfg.to_dict(), "split": split, "targets": targets,
                "data": world.version, "features": features}
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:10]
+    return canonical_hash(payload)[:10]
 
 
 def episodes_with_targets(world: World, split: str, refs: References, targets: TargetFn,

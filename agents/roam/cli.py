@@ -19,8 +19,6 @@ torch and the model are imported inside the command, so ``harness --help`` stays
 
 from __future__ import annotations
 
-import hashlib
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -44,7 +42,9 @@ def navigator_run_dir(cache_dir: str | None, config_name: str, cfg: Any, split: 
                         if r.backend == cfg.backend and r.kind in ("features", "detections"))
     payload = {"config": cfg.to_dict(), "split": split, "targets": "reach",
                "data": world.version, "shards": shards, "init": init or ""}
-    key = hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+    from harness.canonical import canonical_hash
+
+    key = canonical_hash(payload)
     return checkpoints_root(cache_dir) / f"{config_name}-{key[:10]}"
 
 

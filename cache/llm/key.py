@@ -11,20 +11,14 @@ field of ``LLMRequest``, so none can leak in.
 from __future__ import annotations
 
 import hashlib
-import json
 from typing import Any
 
 from cache.llm.types import ImagePart, LLMRequest, Message, TextPart
+from harness.canonical import canonical_json as canonical_json  # the project's one writer
 
 #: Bumped only if the canonical form itself changes (that invalidates every cached answer).
 #: 2: ``endpoint`` and ``choices`` joined the payload.
 KEY_FORMAT = 3
-
-
-def canonical_json(obj: Any) -> str:
-    """Canonical JSON: sorted keys, no whitespace, ASCII only, NaN/inf refused."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=False)
 
 
 def _part_payload(part: TextPart | ImagePart) -> dict[str, Any]:

@@ -54,7 +54,6 @@ from cache.perception.store import (
     Catalog,
     ShardRecord,
     WrittenShard,
-    canonical_json,
     code_version,
     labels_part,
     perception_dir,
@@ -81,6 +80,7 @@ from cache.perception.types import (
     ViewMasks,
 )
 from cache.perception.vocab import canonical_labels, world_vocabulary
+from harness.canonical import canonical_json
 from harness.world import World
 
 MODEL_KINDS = (CAPTIONS, DETECTIONS, MASKS, FEATURES, IMAGES, OBJECTS)  # what perceive makes

@@ -36,6 +36,7 @@ import pyarrow.parquet as pq
 from cache.perception.errors import CatalogError, CorruptShardError
 from cache.perception.schema import SCHEMAS
 from cache.perception.types import IMAGES, N_VIEWS
+from harness.canonical import canonical_json
 from harness.config import cache_root
 
 FORMAT_VERSION = 1
@@ -51,10 +52,6 @@ ALL_PART = "all"
 def perception_dir(cache_dir: str | Path | None = None) -> Path:
     """``<cache root>/perception`` for a cache root (``--cache-dir``/``HARNESS_CACHE_DIR``)."""
     return cache_root(cache_dir) / "perception"
-
-
-def canonical_json(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
 def spec_hash(spec: dict[str, Any]) -> str:

@@ -45,7 +45,6 @@ of its own and a replay-only rerun reproduces the build exactly.
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -54,6 +53,7 @@ from typing import Any, Protocol
 from cache.llm.cache import CachedLLM
 from cache.llm.errors import LLMCallError, LLMRefusalError
 from cache.llm.types import Message, Usage
+from harness.canonical import canonical_json
 from harness.dataset.target import (
     TargetSpan,
     avoid_conflict,
@@ -659,5 +659,5 @@ def build_split(world: WorldLike, split: str, llm: CachedLLM, verifier: Verifier
 
 
 def entry_json(entries: Sequence[DatasetEntry]) -> str:
-    """The dataset file's text: a JSON list, 1-space indented, keys in field order."""
-    return json.dumps([e.to_dict() for e in entries], indent=1, ensure_ascii=False) + "\n"
+    """The dataset file's text: a JSON list, 1-space indented, canonical (keys sorted)."""
+    return canonical_json([e.to_dict() for e in entries], indent=1) + "\n"

@@ -119,7 +119,8 @@ def build_dataset_command(splits: tuple[str, ...], out: str, source: str, root: 
 
     t0 = time.perf_counter()
     with llm:
-        summary = build_dataset(world, todo, llm, ver, Path(out), cfg, progress=progress)
+        summary = build_dataset(world, todo, llm, ver, Path(out), cfg, progress=progress,
+                                cache_dir=cache_dir)
     total = time.perf_counter() - t0
     for r in summary.results:
         rep = r.report()

@@ -30,6 +30,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from harness.canonical import canonical_json
 from harness.dataset.build import DATASET_FORMAT, DatasetEntry, SplitResult, entry_json
 from harness.dataset.shift import SHIFT_MEASURES, ShiftRow, instruction_words, shift_row
 from harness.errors import HarnessError
@@ -59,7 +60,7 @@ class OutputError(HarnessError):
 
 
 def _json(obj: Any) -> str:
-    return json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
+    return canonical_json(obj, indent=1) + "\n"
 
 
 def _csv(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -201,8 +202,7 @@ def _parquet_bytes(entries: Sequence[DatasetEntry]) -> bytes:
             values = [e.has_landmark for e in entries]
         else:  # provenance
             typ = pa.string()
-            values = [json.dumps(e.provenance, sort_keys=True, ensure_ascii=False)
-                      for e in entries]
+            values = [canonical_json(e.provenance) for e in entries]
         fields.append((name, typ))
         columns[name] = pa.array(values, type=typ)
     table = pa.table(columns, schema=pa.schema(fields))

@@ -10,6 +10,7 @@ from typing import Any
 
 from cache.llm.cache import CachedLLM
 from cache.llm.types import Usage
+from harness.config import portable_path
 from harness.dataset.build import BuildConfig, SplitResult, WorldLike, build_split
 from harness.dataset.output import write_build
 from harness.dataset.verify import Verifier
@@ -33,11 +34,21 @@ class BuildSummary:
     usage: Usage
 
 
+def _portable_paths(desc: dict[str, Any], cache_dir: str | Path | None) -> dict[str, Any]:
+    """A backend's description with its local model folder (``path``) made portable."""
+    if desc.get("path"):
+        return {**desc, "path": portable_path(desc["path"], cache_dir)}
+    return desc
+
+
 def build_dataset(world: WorldLike, splits: Sequence[str], llm: CachedLLM, verifier: Verifier,
                   out: Path | str, config: BuildConfig | None = None, *,
-                  progress: Callable[[str], Callable[[Sequence[Any]], Any]] | None = None
-                  ) -> BuildSummary:
+                  progress: Callable[[str], Callable[[Sequence[Any]], Any]] | None = None,
+                  cache_dir: str | Path | None = None) -> BuildSummary:
     """Build ``splits`` and write them, with their tables and audit sample, into ``out``.
+
+    ``cache_dir``: the cache root (``--cache-dir``), so the manifest can name a world folder
+    inside it relative to it.
 
     ``progress(split)`` may return a wrapper of the episode list (a tqdm bar). Everything is
     computed before anything is written, and written atomically (``output.write_build``).
@@ -55,9 +66,12 @@ def build_dataset(world: WorldLike, splits: Sequence[str], llm: CachedLLM, verif
         usage.merge(r.usage)
     manifest = {
         "config": cfg.to_dict(),
-        "world": {"source": getattr(world, "source", ""), "root": str(getattr(world, "root", "")),
+        # The world folder relative to the cache root or checkout it lies in: another cache
+        # root or checkout gives the same bytes (the content is pinned by the version).
+        "world": {"source": getattr(world, "source", ""),
+                  "root": portable_path(getattr(world, "root", ""), cache_dir),
                   "version": getattr(world, "version", "")},
-        "llm": llm.backend.describe(),
+        "llm": _portable_paths(llm.backend.describe(), cache_dir),
         "prompts": {"landmark": LANDMARK.version, "rewriter": REWRITER.version},
         "verifier": {**verifier.describe(), "threshold": cfg.threshold},
         # Only what a replay reproduces exactly: no hit/miss split, no latency, no spend.
