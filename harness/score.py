@@ -18,16 +18,17 @@ Episode sets, explicitly:
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from harness.errors import PredictionError
+from harness import inputs
+from harness.errors import InputError, PredictionError
 from harness.metrics import EpisodeScore, FoundRule, aggregate, score_episode
 from harness.records import EpisodeRecord
 from harness.reference import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
+from harness.reference_cache import cached_reference
 from harness.world.types import Decision, Episode, Scan
 from harness.world.world import World
 
@@ -66,12 +67,18 @@ class References:
 
     def get(self, episode: Episode) -> Reference | str:
         if episode.instr_id not in self._memo:
-            try:
-                self._memo[episode.instr_id] = episode_reference(self.world.scan(episode.scan),
-                                                                 episode)
-            except (ValueError, KeyError) as e:
-                self._memo[episode.instr_id] = f"no reference: {e}"
+            # A broken episode (unknown scan or viewpoint, goal without a room label) is the
+            # data's error, not a reference that fails the filter: never drop it silently.
+            self.world.validate_episode(episode)
+            self._memo[episode.instr_id] = cached_reference(  # computed once per world
+                self.world, episode, lambda: self._compute(episode))
         return self._memo[episode.instr_id]
+
+    def _compute(self, episode: Episode) -> Reference | str:
+        try:
+            return episode_reference(self.world.scan(episode.scan), episode)
+        except (ValueError, KeyError) as e:
+            return f"no reference: {e}"
 
     def __call__(self, episode: Episode) -> Reference:
         ref = self.get(episode)
@@ -163,11 +170,9 @@ def load_predictions(path: Path) -> list[Trajectory]:
     """Read ``[{"instr_id", "trajectory": [[vp, heading, elevation], ...], "predObjId",
     "decision"}]``; consecutive repeats of a viewpoint (turning in place) collapse to one."""
     try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise PredictionError(f"{path}: file not found") from None
-    except json.JSONDecodeError as e:
-        raise PredictionError(f"{path}: bad JSON ({e.msg} at line {e.lineno})") from None
+        data = inputs.read_json(path)
+    except InputError as e:
+        raise PredictionError(str(e)) from None
     if not isinstance(data, list):
         raise PredictionError(f"{path}: expected a JSON list of predictions")
     out: list[Trajectory] = []
@@ -199,15 +204,32 @@ def load_predictions(path: Path) -> list[Trajectory]:
         decision = None if dec is None else (Decision.FOUND if dec == "FOUND"
                                              else Decision.NOT_FOUND)
         pred = item.get("predObjId")
+        # REVERIE's predObjId is an object id: an int, or a string of one. Anything else
+        # (a dict, a bool, a list, a float) would become a str() that never matches.
+        if pred is not None and not _is_obj_id(pred):
+            problems.append(f"{iid}: predObjId must be an integer object id, got "
+                            f"{type(pred).__name__} {str(pred)[:30]}")
+            continue
         out.append(Trajectory(iid, tuple(vps), decision, None if pred is None else str(pred)))
     if problems:
         raise PredictionError(_problem_report(str(path), problems, "bad predictions"))
     return out
 
 
+def _is_obj_id(x: object) -> bool:
+    if isinstance(x, bool):
+        return False
+    if isinstance(x, int):
+        return x >= 0
+    return isinstance(x, str) and x.isascii() and x.isdigit()
+
+
 def _problem_report(source: str, problems: list[str], what: str = "problems",
                     shown: int = 20) -> str:
-    """One error message: the count, then the first ``shown`` problems by id."""
+    """One error message: the count, then the first ``shown`` problems by id (a single
+    problem on the one line)."""
+    if len(problems) == 1:
+        return f"{source}: {problems[0]}"
     head = f"{source}: {len(problems)} {what}:\n  " + "\n  ".join(problems[:shown])
     return head + (f"\n  ... and {len(problems) - shown} more" if len(problems) > shown else "")
 

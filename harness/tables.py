@@ -50,6 +50,7 @@ from harness.records import (
 from harness.score import (
     FILTER_SCOPES,
     Scored,
+    check_trajectories,
     default_threshold,
     episode_set,
     from_record,
@@ -113,7 +114,11 @@ def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None 
         records = read_records(d)
         have = {r.instr_id for r in records}
         eps = [e for e in w.episodes(m.config["split"]) if e.instr_id in have]
-        scored = score_trajectories(w, eps, [from_record(r) for r in records],
+        trajs = [from_record(r) for r in records]
+        # The same walk check as `score --run`: a non-edge move or an unknown episode is an
+        # error naming the run's records, not a number.
+        check_trajectories(w, eps, trajs, str(d / "episodes.parquet"), required=())
+        scored = score_trajectories(w, eps, trajs,
                                     threshold=default_threshold(w, m.config["split"]))
         out.append(LoadedRun(m, w, scored, stale=w.version != m.data_version,
                              records=tuple(records)))
