@@ -179,3 +179,12 @@ def is_finite_number(x: object) -> TypeGuard[int | float]:
         return math.isfinite(float(x))
     except OverflowError:
         return False
+
+
+def brief(e: BaseException, path: Path | str | None = None, limit: int = 160) -> str:
+    """A library's exception as a short reason: its first line, without the path the message
+    already starts with, cut at ``limit`` characters."""
+    text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    if path is not None:
+        text = text.replace(f"'{path}'", "the file").replace(str(path), "the file")
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -283,7 +283,8 @@ def read_records(run_dir: Path) -> list[EpisodeRecord]:
     except InputError as e:
         raise RunRecordError(str(e)) from None
     except (OSError, pa.ArrowException) as e:
-        raise RunRecordError(f"{path}: cannot read run records ({str(e)[:200]})") from None
+        raise RunRecordError(f"{path}: cannot read run records ({infiles.brief(e, path)})"
+                             ) from None
     names = set(table.schema.names)
     missing = [n for n in _SCHEMA.names if n not in names]
     if missing:
@@ -329,7 +330,8 @@ def read_calls(run_dir: Path) -> dict[tuple[str, int, int], str]:
     try:
         rows = pq.read_table(path).to_pylist()
     except (OSError, pa.ArrowInvalid) as e:
-        raise HarnessError(f"{path}: cannot read the run's call records ({e})") from None
+        raise RunRecordError(f"{path}: cannot read the run's call records "
+                             f"({infiles.brief(e, path)})") from None
     return {(r["instr_id"], int(r["step"]), int(r["call"])): str(r["cache"]) for r in rows}
 
 

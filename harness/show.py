@@ -10,7 +10,7 @@ from __future__ import annotations
 import textwrap
 from pathlib import Path
 
-from harness.errors import HarnessError
+from harness.errors import HarnessError, RunRecordError
 from harness.records import EpisodeRecord, RunManifest, read_calls, read_manifest, read_records
 from harness.trace import steps_from_json
 
@@ -43,6 +43,12 @@ def load_episode(run_dir: Path, instr_id: str
         near = sorted(i for i in recs if i.startswith(instr_id.split("_")[0]))[:5]
         raise HarnessError(f"{run_dir}: run {m.run_id} has no episode {instr_id!r}"
                            + (f" (similar: {', '.join(near)})" if near else ""))
+    try:  # the trace is read here, not by read_records (tables never needs it)
+        steps_from_json(r.trace)
+    except (ValueError, TypeError, KeyError, AttributeError) as e:
+        raise RunRecordError(f"{Path(run_dir) / 'episodes.parquet'}: episode {instr_id}: the "
+                             f"trace is not a list of steps ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0][:120]})") from None
     return m, r, read_calls(run_dir)
 
 

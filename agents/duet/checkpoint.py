@@ -97,8 +97,9 @@ def _load_file(path: str | Path) -> Any:
     try:
         return torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # a damaged or foreign pickle
+        # First line only: torch's unpickling errors run to a page of advice.
         raise CheckpointError(f"{p}: not a readable torch checkpoint ({type(e).__name__}: "
-                              f"{e})") from None
+                              f"{str(e).splitlines()[0][:200] if str(e) else ''})") from None
 
 
 @dataclass(frozen=True)
