@@ -422,7 +422,8 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 
 # ---- tables ----------------------------------------------------------------------------------
 @main.command()
-@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
+              type=click.Path(file_okay=False))
 @click.option("--split", default=None, help="Only runs of this split.")
 @click.option("--table", "names", multiple=True, metavar="NAME",
               help="Which tables or plots (default: all; see harness.tables for the "

@@ -45,7 +45,7 @@ def load_episode(run_dir: Path, instr_id: str
                            + (f" (similar: {', '.join(near)})" if near else ""))
     try:  # the trace is read here, not by read_records (tables never needs it)
         steps_from_json(r.trace)
-    except (ValueError, TypeError, KeyError, AttributeError) as e:
+    except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as e:
         raise RunRecordError(f"{Path(run_dir) / 'episodes.parquet'}: episode {instr_id}: the "
                              f"trace is not a list of steps ({type(e).__name__}: "
                              f"{str(e).splitlines()[0][:120]})") from None

@@ -513,6 +513,8 @@ CASES: list[Case] = [
     C("duet-checkpoint-garbage", lambda e: (e.tmp / "g.pt").write_text("garbage"),
       lambda e: replay(e, "--agent", "duet", "--set", f"checkpoint={e.tmp / 'g.pt'}"),
       ("g.pt", "not a readable torch checkpoint")),
+    C("tables-runs-dir-is-file", lambda e: (e.tmp / "afile").write_text("x"),
+      lambda e: ["tables", "--runs-dir", str(e.tmp / "afile")], ("afile", "is a file")),
     C("cache-dir-is-file", lambda e: (e.tmp / "cachefile").write_text("x"),
       lambda e: ["llm", "info", "--cache-dir", str(e.tmp / "cachefile")],
       ("cachefile", "folder")),
