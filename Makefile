@@ -12,7 +12,7 @@ RUNS ?= runs
 REAL_ROOT ?= ../shared/data
 LIMIT ?= 50
 
-.PHONY: setup fixtures tables tables-real test check golden clean
+.PHONY: setup fixtures tables tables-real test check golden clean bench
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -40,11 +40,14 @@ test: $(STAMP)  ## the test suite CI runs
 	$(PY) -m pytest -q
 
 check: $(STAMP)  ## lint and type-check
-	$(VENV)/bin/ruff check harness cache agents fixtures tests
-	$(VENV)/bin/mypy harness cache agents fixtures
+	$(VENV)/bin/ruff check harness cache agents fixtures tests bench
+	$(VENV)/bin/mypy harness cache agents fixtures bench
 
 clean:
 	rm -rf $(RUNS) .pytest_cache
 
 golden: $(STAMP)  ## regenerate fixtures/golden/ (after an intended change of behaviour)
 	$(PY) -m fixtures.golden
+
+bench: $(STAMP)  ## issue 10's benchmarks -> bench/results/bench.{md,json}; BENCH_QUICK=1: quick pass
+	BENCH_REAL_ROOT=$${BENCH_REAL_ROOT:-$(REAL_ROOT)} $(PY) -m bench

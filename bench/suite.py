@@ -1,0 +1,479 @@
+"""The benchmarks of issue 10, each a function of a ``Context`` (see ``bench.runner``).
+
+Every timing is the wall of a whole command in a fresh process, as a user runs it, from warm
+caches; what a benchmark needs (the paper fixture world, its sim perception) is built first,
+outside the timings, and reused by later runs. Ratios are taken per repeat between figures
+measured in the same run, one right after the other.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import sys
+import textwrap
+from collections.abc import Sequence
+from pathlib import Path
+
+from bench.runner import (
+    BenchError,
+    Benchmark,
+    Context,
+    Figure,
+    Skip,
+    linear_fit,
+    run_cmd,
+    show,
+)
+
+SPLIT = "val_unseen"
+KINDS = "captions,detections,masks,free,features"  # what --perception sim loads
+AGENT = "oracle"  # no model: the replay's cost is the environment, lookups and records
+
+
+# ---- inputs ----------------------------------------------------------------------------------
+
+def world_size(ctx: Context) -> str:
+    return "small" if ctx.quick else "paper"
+
+
+def fixture_world(ctx: Context) -> Path:
+    """The fixture world of the pass (paper; small when quick), built once under the cache."""
+    from fixtures import default_world_dir
+
+    size = world_size(ctx)
+    root = default_world_dir(ctx.cache, size, 0)
+    if not (root / "fixture.json").is_file():
+        run_cmd(ctx.harness("fixtures", "build", "--size", size, "--cache-dir", str(ctx.cache)),
+                ctx)
+    return root
+
+
+def quick_limit(ctx: Context) -> int | None:
+    return 12 if ctx.quick else None
+
+
+def replay_scans(root: Path, source: str, limit: int | None) -> list[str]:
+    from harness.replay import ReplayConfig, select_episodes
+    from harness.score import References
+    from harness.world import World
+
+    world = World(root, source)
+    cfg = ReplayConfig(split=SPLIT, source=source, root=str(root), limit=limit)
+    return sorted({e.scan for e in select_episodes(world, cfg, References(world))})
+
+
+def fixture_perception(ctx: Context, root: Path) -> list[str]:
+    """Sim perception of the scans the fixture replays visit (a no-op when valid)."""
+    scans = replay_scans(root, "fixture", quick_limit(ctx))
+    run_cmd(ctx.harness("precompute", "--root", str(root), "--cache-dir", str(ctx.cache),
+                        "--scans", ",".join(scans), "--kinds", KINDS, "--workers", "2",
+                        "--no-progress"), ctx)
+    return scans
+
+
+def replay_argv(ctx: Context, root: Path, runs: Path, source: str = "fixture",
+                extra: Sequence[str] = ()) -> list[str]:
+    limit = quick_limit(ctx)
+    return ctx.harness("replay", "--agent", AGENT, "--perception", "sim", "--source", source,
+                       "--root", str(root), "--split", SPLIT, "--cache-dir", str(ctx.cache),
+                       "--runs-dir", str(runs), *(["--limit", str(limit)] if limit else []),
+                       *extra)
+
+
+def _fresh(ctx: Context, name: str) -> Path:
+    import shutil
+
+    path = ctx.work / name
+    shutil.rmtree(path, ignore_errors=True)
+    path.mkdir(parents=True)
+    return path
+
+
+def _run_path(stdout: str) -> Path:
+    return Path(stdout.strip().splitlines()[-1])
+
+
+def visits_of(run: Path, root: Path, source: str, out: Path) -> int:
+    """Write the run's visits (per episode, in run order: scan, viewpoints) for the bare loop;
+    returns the number of visits."""
+    import pyarrow.parquet as pq
+
+    from harness.world import World
+
+    scan_of = {e.instr_id: e.scan for e in World(root, source).episodes(SPLIT)}
+    t = pq.read_table(run / "episodes.parquet", columns=["instr_id", "trajectory"])
+    visits = [[scan_of[i], list(traj)] for i, traj in zip(t.column("instr_id").to_pylist(),
+                                                          t.column("trajectory").to_pylist(),
+                                                          strict=True)]
+    out.write_text(json.dumps(visits))
+    return sum(len(v) for _, v in visits)
+
+
+def _replay_vs_bare(ctx: Context, root: Path, source: str, label: str) -> list[Figure]:
+    runs = _fresh(ctx, f"replay-{label}")
+    argv = replay_argv(ctx, root, runs / "warm", source)
+    _, out = run_cmd(argv, ctx)  # warm-up: OS file cache, and the run whose visits are read
+    run = _run_path(out)
+    visits_file = runs / "visits.json"
+    n_visits = visits_of(run, root, source, visits_file)
+    bare = [sys.executable, "-m", "bench.bare_read", str(visits_file),
+            str(ctx.cache / "perception"), str(root)]
+    rt, bt = [], []
+    for i in range(ctx.repeat):
+        rt.append(run_cmd(replay_argv(ctx, root, runs / f"r{i}", source), ctx)[0])
+        bt.append(run_cmd(bare, ctx)[0])
+    episodes = len(json.loads(visits_file.read_text()))
+    note = f"{episodes} episodes, {n_visits} viewpoint visits"
+    cmd = show(replay_argv(ctx, root, Path("RUNS"), source))
+    return [Figure(f"replay --perception sim, {label}", "s", tuple(rt), cmd, note=note),
+            Figure(f"bare-read loop, {label}", "s", tuple(bt), show(bare),
+                   note="same shards and graph rows, no harness"),
+            Figure(f"replay / bare read, {label}", "x",
+                   tuple(r / b for r, b in zip(rt, bt, strict=True)), goal="<= 2x")]
+
+
+# ---- the benchmarks --------------------------------------------------------------------------
+
+def bench_help(ctx: Context) -> list[Figure]:
+    argv = ctx.harness("--help")
+    run_cmd(argv, ctx)
+    times = [run_cmd(argv, ctx)[0] for _ in range(ctx.repeat if ctx.quick else
+                                                   max(ctx.repeat, 5))]
+    return [Figure("harness --help", "s", tuple(times), show(argv), goal="< 0.3 s")]
+
+
+def bench_replay_fixture(ctx: Context) -> list[Figure]:
+    root = fixture_world(ctx)
+    fixture_perception(ctx, root)
+    return _replay_vs_bare(ctx, root, "fixture", f"{world_size(ctx)} fixture")
+
+
+def real_perception_missing(ctx: Context, root: Path) -> str:
+    """Why the real val_unseen replay cannot run from this cache ('' when it can)."""
+    from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
+
+    scans = replay_scans(root, "reverie", None)
+    cat = perception_dir(ctx.cache) / CATALOG_NAME
+    have: set[tuple[str, str]] = set()
+    if cat.is_file():
+        have = {(r.kind, r.scan) for r in Catalog(cat).records(backend="sim")}
+    missing = [s for s in scans for k in KINDS.split(",") if (k, s) not in have]
+    return f"{len(missing)} (kind, scan) pairs not catalogued" if missing else ""
+
+
+def bench_replay_real(ctx: Context) -> list[Figure]:
+    root = ctx.real_root
+    make = (f"harness precompute --source reverie --root {root or 'DIR'} --split {SPLIT} "
+            f"--kinds {KINDS} --workers 2 --cache-dir {ctx.cache}")
+    if root is None or not (root / "mp3d" / "connectivity").is_dir():
+        raise Skip(f"no real data (set BENCH_REAL_ROOT to a folder laid out like "
+                   f"../shared/data); then make its cache: {make}")
+    if ctx.quick:
+        raise Skip("not in the quick pass")
+    why = real_perception_missing(ctx, root)
+    if why:
+        raise Skip(f"no sim perception of real {SPLIT} in {ctx.cache} ({why}); make it: {make}")
+    return _replay_vs_bare(ctx, root, "reverie", f"real {SPLIT}")
+
+
+def _reordered_dataset(root: Path, out: Path, order: str, keep: set[str]) -> Path:
+    """A copy of the world's VLN-NF dataset whose val_unseen episodes are those of ``keep``
+    (instr_ids), sorted by scan or shuffled (seeded): the same episodes, another order."""
+    import shutil
+
+    out.mkdir(parents=True, exist_ok=True)
+    for f in (root / "vlnnf").glob("VLNNF_*.json"):
+        shutil.copy(f, out / f.name)
+    path = out / f"VLNNF_{SPLIT}.json"
+    items = [e for e in json.loads(path.read_text()) if e["instr_id"] in keep]
+    if order == "sorted":
+        items.sort(key=lambda e: (e["scan"], e["instr_id"]))
+    else:
+        random.Random(0).shuffle(items)
+    path.write_text(json.dumps(items))
+    return out
+
+
+def bench_linear(ctx: Context) -> list[Figure]:
+    root = fixture_world(ctx)
+    fixture_perception(ctx, root)
+    chosen = _episodes(root, quick_limit(ctx))
+    n = len(chosen)
+    sizes = sorted({max(1, round(n * k / 4)) for k in (1, 2, 3, 4)})
+    runs = _fresh(ctx, "linear")
+    base = replay_argv(ctx, root, runs, "fixture")
+    if "--limit" in base:
+        i = base.index("--limit")
+        del base[i:i + 2]
+    run_cmd([*base, "--limit", str(sizes[0])], ctx)  # warm-up
+    medians = []
+    samples: dict[int, list[float]] = {s: [] for s in sizes}
+    for i in range(ctx.repeat):
+        for s in sizes:
+            argv = [*base, "--limit", str(s)]
+            argv[argv.index("--runs-dir") + 1] = str(runs / f"n{s}-{i}")
+            samples[s].append(run_cmd(argv, ctx)[0])
+    for s in sizes:
+        medians.append(sorted(samples[s])[len(samples[s]) // 2])
+    slope, intercept, r2 = linear_fit([float(s) for s in sizes], medians)
+    figs = [Figure(f"replay, {s} episodes", "s", tuple(samples[s]), show([*base, "--limit",
+                                                                           str(s)]))
+            for s in sizes]
+    figs += [Figure("cost per episode (slope over the sizes' medians)", "s/episode", (slope,),
+                    note=f"sizes {', '.join(map(str, sizes))}; intercept {intercept:.2f} s"),
+             Figure("R^2 of the linear fit", "count", (round(r2, 4),), goal="linear")]
+    # order: the same episodes sorted by scan, then shuffled
+    order_t: dict[str, list[float]] = {}
+    for order in ("sorted", "shuffled"):
+        ds = _reordered_dataset(root, ctx.work / f"dataset-{order}", order, chosen)
+        argv = [*base, "--dataset", str(ds)]
+        argv[argv.index("--runs-dir") + 1] = str(runs / f"{order}-warm")
+        run_cmd(argv, ctx)
+        order_t[order] = []
+        for i in range(ctx.repeat):
+            argv[argv.index("--runs-dir") + 1] = str(runs / f"{order}-{i}")
+            order_t[order].append(run_cmd(argv, ctx)[0])
+    figs += [Figure(f"replay, episodes {o}", "s", tuple(order_t[o]),
+                    show([*base, "--dataset", f"<{o} copy>"]),
+                    note=f"the {n} episodes above, in a dataset copy")
+             for o in order_t]
+    figs.append(Figure("shuffled / sorted", "x", tuple(
+        a / b for a, b in zip(order_t["shuffled"], order_t["sorted"], strict=True)),
+        goal="flat (about 1x)"))
+    return figs
+
+
+def _episodes(root: Path, limit: int | None) -> set[str]:
+    from harness.replay import ReplayConfig, select_episodes
+    from harness.score import References
+    from harness.world import World
+
+    world = World(root, "fixture")
+    cfg = ReplayConfig(split=SPLIT, source="fixture", root=str(root), limit=limit)
+    return {e.instr_id for e in select_episodes(world, cfg, References(world))}
+
+
+def _shard_bytes(cache: Path) -> list[tuple[str, str, str]]:
+    import hashlib
+
+    from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
+
+    pdir = perception_dir(cache)
+    return sorted((r.kind, r.scan, hashlib.sha256((pdir / r.path).read_bytes()).hexdigest())
+                  for r in Catalog(pdir / CATALOG_NAME).records() if r.path)
+
+
+def bench_workers(ctx: Context) -> list[Figure]:
+    """precompute and replay, --workers 2 against 1, with the outputs' bytes compared."""
+    from harness.world import World
+
+    small = fixture_world(Context(ctx.work, ctx.cache, ctx.repeat, True, ctx.env))
+    world = World(small, "fixture")
+    scans = sorted(world.scan_ids, key=lambda s: (len(world.scan(s).graph.nodes), s))[:2]
+    figs: list[Figure] = []
+    times: dict[int, list[float]] = {1: [], 2: []}
+    digests: dict[int, list[tuple[str, str, str]]] = {}
+    reps = max(1, min(ctx.repeat, 2))  # precompute is the long one: two repeats at most
+    for _ in range(reps):
+        for w in (1, 2):
+            cache = _fresh(ctx, f"precompute-w{w}")
+            argv = ctx.harness("precompute", "--root", str(small), "--cache-dir", str(cache),
+                               "--scans", ",".join(scans), "--kinds", KINDS, "--workers",
+                               str(w), "--no-progress")
+            times[w].append(run_cmd(argv, ctx)[0])
+            digests[w] = _shard_bytes(cache)
+    same = digests[1] == digests[2] and bool(digests[1])
+    views = sum(len(world.scan(s).graph.nodes) for s in scans) * 36
+    figs += [Figure(f"precompute sim --workers {w}", "s", tuple(times[w]),
+                    show(argv).replace("--workers 2", f"--workers {w}"),
+                    note=f"small fixture, 2 scans, {views} views")
+             for w in (1, 2)]
+    figs.append(Figure("precompute: 1 worker / 2 workers", "x", tuple(
+        a / b for a, b in zip(times[1], times[2], strict=True)), goal=">= 1.8x",
+        note=f"shard bytes identical: {'yes' if same else 'NO'}"))
+    if not same:
+        raise BenchError("precompute --workers 2 wrote other shard bytes than --workers 1")
+    # replay of the pass's world
+    root = fixture_world(ctx)
+    fixture_perception(ctx, root)
+    rt: dict[int, list[float]] = {1: [], 2: []}
+    files: dict[int, dict[str, bytes]] = {}
+    for i in range(ctx.repeat + 1):  # the first round warms up, and is not counted
+        for w in (1, 2):
+            runs = _fresh(ctx, f"replay-w{w}")
+            t, out = run_cmd(replay_argv(ctx, root, runs, extra=["--workers", str(w)]), ctx)
+            if i:
+                rt[w].append(t)
+            run = _run_path(out)
+            files[w] = {n: (run / n).read_bytes() for n in ("manifest.json", "episodes.parquet")}
+    rsame = files[1] == files[2]
+    figs += [Figure(f"replay --workers {w}", "s", tuple(rt[w]),
+                    show(replay_argv(ctx, root, Path("RUNS"), extra=["--workers", str(w)])))
+             for w in (1, 2)]
+    figs.append(Figure("replay: 1 worker / 2 workers", "x", tuple(
+        a / b for a, b in zip(rt[1], rt[2], strict=True)), goal=">= 1.8x",
+        note=f"manifest.json and episodes.parquet identical: {'yes' if rsame else 'NO'}"))
+    if not rsame:
+        raise BenchError("replay --workers 2 wrote another run than --workers 1")
+    return figs
+
+
+def bench_suite(ctx: Context) -> list[Figure]:
+    """Every agent, ablation and table of the paper-scale fixture, from warm caches."""
+    size = world_size(ctx)
+    stamps = ctx.cache / "suite"
+    warm_cmd = f"harness suite --size {size} --cache-dir {ctx.cache} --workers 2"
+    if not stamps.is_dir() or not any(stamps.iterdir()):
+        raise Skip(f"caches not warm (no suite stamps in {stamps}); warm them once with "
+                   f"`{warm_cmd}` (the perception of every scan, the dataset, the checkpoints)")
+    times = []
+    n_runs = 0
+    for i in range(1):  # one pass: it replays every run of the paper's tables
+        runs = _fresh(ctx, f"suite-{i}")
+        argv = ctx.harness("suite", "--size", size, "--cache-dir", str(ctx.cache),
+                           "--runs-dir", str(runs), "--workers", "2")
+        t, _ = run_cmd(argv, ctx, timeout=3600)
+        times.append(t)
+        n_runs = sum(1 for p in runs.iterdir() if (p / "manifest.json").is_file())
+    return [Figure(f"harness suite --size {size}, fresh runs dir", "s", tuple(times),
+                   show(argv).replace(str(runs), "NEW"), goal="<= 30 s",
+                   note=f"{n_runs} runs replayed and every table written, from warm caches")]
+
+
+_PEAK = textwrap.dedent("""\
+    import resource, subprocess, sys
+    rc = subprocess.call(sys.argv[1:], stdout=subprocess.DEVNULL)
+    print(rc, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+""")
+
+
+def _peak_mib(argv: Sequence[str], ctx: Context) -> tuple[float, float]:
+    """(wall s, peak RSS MiB) of a command, measured in a wrapper process of its own."""
+    t, out = run_cmd([sys.executable, "-c", _PEAK, *argv], ctx)
+    rc, kb = out.split()
+    if rc != "0":
+        raise BenchError(f"`{show(argv)}` exited {rc}")
+    return t, int(kb) / 1024
+
+
+def _fill_llm(ctx: Context, root: Path, cache: Path) -> Path:
+    """A replay of an LLM agent (NavGPT, mock LLM) that fills an LLM cache; returns its run."""
+    runs = _fresh(ctx, "llm-fill")
+    limit = "5" if ctx.quick else "200"
+    _, out = run_cmd(ctx.harness("replay", "--agent", "navgpt", "--perception", "sim",
+                                 "--root", str(root), "--cache-dir", str(cache),
+                                 "--runs-dir", str(runs), "--limit", limit,
+                                 "--llm-model", "mock-careful"), ctx)
+    return _run_path(out)
+
+
+def _llm_cache(ctx: Context) -> tuple[Path, Path]:
+    """(world, cache root) whose LLM cache a NavGPT replay filled; the cache root links the
+    bench's perception so the replay finds it."""
+    root = fixture_world(ctx)
+    fixture_perception(ctx, root)
+    cache = ctx.work / "llm-cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    if not (cache / "perception").exists():
+        (cache / "perception").symlink_to(ctx.cache / "perception")
+    if not (cache / "llm").exists():
+        _fill_llm(ctx, root, cache)
+    return root, cache
+
+
+def _tree_mib(path: Path) -> float:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2 ** 20
+
+
+def bench_llm_memory(ctx: Context) -> list[Figure]:
+    _, cache = _llm_cache(ctx)
+    size = _tree_mib(cache / "llm")
+    exp, imp = [], []
+    for _ in range(ctx.repeat):
+        out = _fresh(ctx, "llm-export") / "answers.parquet"
+        exp.append(_peak_mib(ctx.harness("llm", "export", str(out), "--cache-dir", str(cache)),
+                             ctx)[1])
+        dest = _fresh(ctx, "llm-import")
+        imp.append(_peak_mib(ctx.harness("llm", "import", str(out), "--cache-dir", str(dest)),
+                             ctx)[1])
+    note = f"LLM cache {size:.1f} MiB on disk, export {out.stat().st_size / 2 ** 20:.1f} MiB"
+    return [Figure("harness llm export, peak RSS", "MiB", tuple(exp),
+                   f"harness llm export OUT --cache-dir {cache}", goal="bounded (streamed)",
+                   note=note),
+            Figure("harness llm import, peak RSS", "MiB", tuple(imp),
+                   "harness llm import OUT --cache-dir NEW", goal="bounded (streamed)")]
+
+
+_COUNT_NET = textwrap.dedent("""\
+    # Counts every attempt to reach the network from this process (bench: --llm-cache replay).
+    import atexit, os, socket
+    _n = [0]
+    def _wrap(f):
+        def g(*a, **k):
+            _n[0] += 1
+            return f(*a, **k)
+        return g
+    socket.socket.connect = _wrap(socket.socket.connect)
+    socket.socket.connect_ex = _wrap(socket.socket.connect_ex)
+    socket.create_connection = _wrap(socket.create_connection)
+    socket.getaddrinfo = _wrap(socket.getaddrinfo)
+    @atexit.register
+    def _out():
+        with open(os.environ["BENCH_NET_COUNT"], "w") as fh:
+            fh.write(str(_n[0]))
+""")
+
+
+def bench_llm_network(ctx: Context) -> list[Figure]:
+    import pyarrow.parquet as pq
+
+    root, cache = _llm_cache(ctx)
+    hook = ctx.work / "nethook"
+    hook.mkdir(parents=True, exist_ok=True)
+    (hook / "sitecustomize.py").write_text(_COUNT_NET)
+    counts, hits = [], []
+    limit = "5" if ctx.quick else "200"
+    for i in range(ctx.repeat):
+        runs = _fresh(ctx, f"llm-replay-{i}")
+        count = runs / "net-count"
+        env = {**ctx.env, "BENCH_NET_COUNT": str(count),
+               "PYTHONPATH": f"{hook}:{ctx.env.get('PYTHONPATH', '')}"}
+        argv = ctx.harness("replay", "--agent", "navgpt", "--perception", "sim", "--root",
+                           str(root), "--cache-dir", str(cache), "--runs-dir", str(runs),
+                           "--limit", limit, "--llm-model", "mock-careful", "--llm-cache")
+        _, out = run_cmd(argv, ctx, env=env)
+        if not count.is_file():
+            raise BenchError("the network counter did not run (sitecustomize not loaded)")
+        counts.append(float(count.read_text()))
+        calls = pq.read_table(_run_path(out) / "calls.parquet").column("cache").to_pylist()
+        hits.append(float(sum(1 for c in calls if c == "hit")))
+    return [Figure("network calls of a --llm-cache replay", "count", tuple(counts),
+                   show(argv).replace(str(runs), "RUNS"), goal="0",
+                   note="socket connect / getaddrinfo attempts, mock backend"),
+            Figure("LLM calls answered from the cache", "count", tuple(hits),
+                   note="NavGPT, mock-careful")]
+
+
+BENCHMARKS = [
+    Benchmark("help", "`harness --help` wall time", bench_help),
+    Benchmark("replay-fixture", "replay --perception sim against the bare-read loop, fixture",
+              bench_replay_fixture),
+    Benchmark("replay-real", "replay --perception sim against the bare-read loop, real data",
+              bench_replay_real),
+    Benchmark("linear", "replay cost over 4 sizes, and over two episode orders", bench_linear),
+    Benchmark("workers", "precompute and replay, --workers 2 against 1", bench_workers),
+    Benchmark("suite", "every agent, ablation and table from warm caches", bench_suite),
+    Benchmark("llm-memory", "LLM-cache export / import peak memory", bench_llm_memory),
+    Benchmark("llm-network", "network calls of a --llm-cache replay", bench_llm_network),
+]
+
+
+def by_name(names: Sequence[str]) -> list[Benchmark]:
+    known = {b.name: b for b in BENCHMARKS}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise SystemExit(f"bench: unknown benchmark(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(known)}")
+    return [known[n] for n in names]
+
