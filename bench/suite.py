@@ -275,11 +275,13 @@ def bench_workers(ctx: Context) -> list[Figure]:
     times: dict[int, list[float]] = {1: [], 2: []}
     digests: dict[int, list[tuple[str, str, str]]] = {}
     reps = max(1, min(ctx.repeat, 2))  # precompute is the long one: two repeats at most
+    # the quick pass skips the rendered kinds (masks, FREE): it checks the runner, not speed
+    kinds = "captions,detections" if ctx.quick else KINDS
     for _ in range(reps):
         for w in (1, 2):
             cache = _fresh(ctx, f"precompute-w{w}")
             argv = ctx.harness("precompute", "--root", str(small), "--cache-dir", str(cache),
-                               "--scans", ",".join(scans), "--kinds", KINDS, "--workers",
+                               "--scans", ",".join(scans), "--kinds", kinds, "--workers",
                                str(w), "--no-progress")
             times[w].append(run_cmd(argv, ctx)[0])
             digests[w] = _shard_bytes(cache)
@@ -287,7 +289,7 @@ def bench_workers(ctx: Context) -> list[Figure]:
     views = sum(len(world.scan(s).graph.nodes) for s in scans) * 36
     figs += [Figure(f"precompute sim --workers {w}", "s", tuple(times[w]),
                     show(argv).replace("--workers 2", f"--workers {w}"),
-                    note=f"small fixture, 2 scans, {views} views")
+                    note=f"small fixture, 2 scans, {views} views, kinds {kinds}")
              for w in (1, 2)]
     figs.append(Figure("precompute: 1 worker / 2 workers", "x", tuple(
         a / b for a, b in zip(times[1], times[2], strict=True)), goal=">= 1.8x",
