@@ -30,6 +30,7 @@ import multiprocessing
 import os
 import uuid
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -146,6 +147,21 @@ def run_shard(job: Job, index: int, attempt: int, payload: Any) -> Any:
         raise _Retryable(f"{type(e).__name__}: {e}") from None
 
 
+@contextmanager
+def _environ(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
+    """This process's environment with ``env`` set, restored after."""
+    saved = {k: os.environ.get(k) for k, _ in env}
+    os.environ.update(dict(env))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _local_init(started: Any, units: Any) -> None:
     global _SHARED
     _SHARED = (started, units)
@@ -240,8 +256,12 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
     while todo:
         pool = ProcessPoolExecutor(min(config.workers or 1, len(todo)), mp_context=ctx,
                                    initializer=_local_init, initargs=(started, units))
-        futures: dict[Future[Any], int] = {
-            pool.submit(run_shard, job, i, attempts[i], shards[i].payload): i for i in todo}
+        # the submits spawn the workers: with job.env in the environment they inherit, since
+        # numpy/OpenBLAS read a thread count as they load (before the worker could set it)
+        with _environ(job.env):
+            futures: dict[Future[Any], int] = {
+                pool.submit(run_shard, job, i, attempts[i], shards[i].payload): i
+                for i in todo}
         todo = []
         broken = False
         try:

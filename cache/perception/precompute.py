@@ -22,6 +22,7 @@ from __future__ import annotations
 import datetime as _dt
 import fcntl
 import os
+import shutil
 import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -532,10 +533,27 @@ def precompute(world: World, cache_dir: str | Path | None = None,
 def _remove_files(pdir: Path, rows: Sequence[ShardRecord]) -> None:
     for r in rows:
         if r.path:
+            p = pdir / r.path
             try:
-                (pdir / r.path).unlink()
+                if p.is_dir() and not p.is_symlink():  # something else at a shard's name
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
             except FileNotFoundError:
                 pass
+
+
+#: Environment variables that fix a worker's BLAS / OpenMP thread count at library load.
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+
+
+def thread_env(threads: int | None) -> tuple[tuple[str, str], ...]:
+    """THREAD_VARS set to ``threads`` (none when None: Ray sets its workers' own), for the
+    environment a worker process is spawned with (``Job.env``): the numeric libraries read it
+    once, when they load, before any setup code of the worker could set it. Left at their
+    defaults (one thread per core each), N workers oversubscribe the cores N times."""
+    return tuple((k, str(threads)) for k in THREAD_VARS) if threads else ()
 
 
 def _run(tasks: list[ScanTask], backend: PerceptionBackend, world: World, pdir: Path,
@@ -553,7 +571,7 @@ def _run(tasks: list[ScanTask], backend: PerceptionBackend, world: World, pdir: 
     threads = (max(1, (os.cpu_count() or 1) // min(eng.workers or 1, len(tasks)))
                if eng.name == "local" else None)
     job = Job(_setup_worker, (backend, str(world.root), world.source, str(pdir), config.free,
-                              threads), _worker_run)
+                              threads), _worker_run, env=thread_env(threads))
     shards = [Shard(f"scan {t.scan}", t, t.n_viewpoints * N_VIEWS) for t in order]
     for _, res in run_shards(job, shards, eng, bar.update, "precompute"):
         yield res
