@@ -16,7 +16,10 @@ import click
 from harness.cli_options import (
     DEFAULT_FIXTURE_SEED,
     DEFAULT_FIXTURE_SIZE,
+    FRACTION,
     cache_dir_option,
+    engine_config,
+    engine_options,
     llm_options,
     open_world,
     world_options,
@@ -24,7 +27,10 @@ from harness.cli_options import (
 from harness.cli_options import llm_cache_mode as llm_cache_mode_of
 from harness.config import cache_root
 from harness.errors import HarnessError
-from harness.reference import DEFAULT_COVERAGE_THRESHOLD
+
+#: harness.reference's minimum coverage, spelled here so ``harness --help`` does not import
+#: numpy and networkx with it (tests/test_cli_lazy.py checks that the two agree).
+DEFAULT_COVERAGE_THRESHOLD = 0.85
 
 
 def _agent_cli_modules() -> list[str]:
@@ -55,24 +61,73 @@ def _agent_commands(attr: str) -> dict[str, click.Command]:
     return out
 
 
+def _debug(ctx: click.Context) -> bool:
+    return bool(ctx.find_root().params.get("debug"))
+
+
 class HarnessGroup(click.Group):
-    """Turns the harness's own errors into one clear line and exit status 1, and adds the
-    commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
+    """The one error path of every command: at the top-level group, a ``HarnessError`` (and an
+    OS error on a named file that no loader caught) becomes one line ``error: ...`` on stderr
+    and exit status 1; ``--debug`` / ``HARNESS_DEBUG=1`` prints the traceback first. Also adds
+    the commands agents ship (``agents/<name>/cli.py``: ``COMMANDS``)."""
 
     plugin_attr = "COMMANDS"
+    #: Subcommand modules that wrap HarnessError themselves re-raise it under this group.
+    handles_harness_errors = True
 
     def invoke(self, ctx: click.Context) -> Any:
+        if ctx.parent is not None:  # a nested group: the root reports
+            return super().invoke(ctx)
         try:
             return super().invoke(ctx)
         except HarnessError as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(1)
+            self._report(ctx, str(e))
+        except OSError as e:
+            # Outside the loaders' checks (an output folder, a cache file): still one line
+            # naming the file, never a traceback. OS errors without a file are bugs: re-raised.
+            if e.filename is None:
+                raise
+            from harness.inputs import os_reason
+
+            self._report(ctx, f"{e.filename}: {os_reason(e)}")
+
+    @staticmethod
+    def _report(ctx: click.Context, message: str) -> None:
+        if _debug(ctx):
+            import traceback
+
+            traceback.print_exc()
+        click.echo(f"error: {message}", err=True)
+        sys.exit(1)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr)))
+        lazy = set(LAZY_COMMANDS) if self.plugin_attr == "COMMANDS" else set()
+        return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr))
+                      | lazy)
 
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
-        return super().get_command(ctx, name) or _agent_commands(self.plugin_attr).get(name)
+        return (super().get_command(ctx, name) or _agent_commands(self.plugin_attr).get(name)
+                or (_lazy_command(name) if self.plugin_attr == "COMMANDS" else None))
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        # as click's, but the stage commands' help lines come from LAZY_COMMANDS (no import)
+        if self.plugin_attr != "COMMANDS":
+            super().format_commands(ctx, formatter)
+            return
+        names = self.list_commands(ctx)
+        limit = formatter.width - 6 - max((len(n) for n in names), default=0)
+        rows = []
+        for name in names:
+            if name in LAZY_COMMANDS and name not in self.commands:
+                line = click.Command(name, help=LAZY_COMMANDS[name][2]).get_short_help_str(limit)
+                rows.append((name, line))
+                continue
+            cmd = self.get_command(ctx, name)
+            if cmd is not None and not cmd.hidden:
+                rows.append((name, cmd.get_short_help_str(limit)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
 
 
 class TrainGroup(HarnessGroup):
@@ -80,7 +135,9 @@ class TrainGroup(HarnessGroup):
 
 
 @click.group(cls=HarnessGroup)
-def main() -> None:
+@click.option("--debug", is_flag=True, envvar="HARNESS_DEBUG",
+              help="On an error, print the traceback too (also HARNESS_DEBUG=1).")
+def main(debug: bool) -> None:
     """VLN-NF replay harness: worlds, reference paths, replays, scores and the paper's tables."""
 
 
@@ -145,7 +202,7 @@ def world_check(source: str, root: str | None, dataset: str | None, cache_dir: s
 @click.option("--protocol", type=click.Choice(["auto", "localized", "coverage"]), default="auto",
               show_default=True, help="auto: each episode's own protocol (landmark cue -> "
                                       "localized).")
-@click.option("--threshold", type=float, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
+@click.option("--threshold", type=FRACTION, default=DEFAULT_COVERAGE_THRESHOLD, show_default=True,
               help="Minimum reference coverage of the filter.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Parquet file to write (atomically).")
@@ -197,13 +254,14 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--overwrite", is_flag=True,
               help="Replace an existing different run of the same id (by default it is kept "
                    "and the replay stops; an identical rerun needs no flag).")
+@engine_options
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
            max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
            runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
            overwrite: bool, llm_backend: str, llm_model: str | None, llm_cache_mode: str,
-           llm_replay: bool) -> None:
+           llm_replay: bool, engine: str, ray_address: str | None) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode,
     each with its per-step trace). Episodes are kept as they finish, so a killed run continues
     with --resume."""
@@ -212,9 +270,10 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     from harness.replay import ReplayConfig, resume_replay
     from harness.replay import replay as do_replay
 
+    eng = engine_config(engine, workers, ray_address)
     if resume_run is not None:
         click.echo(str(resume_replay(Path(runs_dir), resume_run, progress=sys.stderr.isatty(),
-                                     workers=workers, overwrite=overwrite)))
+                                     workers=workers, overwrite=overwrite, engine=eng)))
         return
     if agent_name is None:
         raise click.UsageError("give --agent (or --resume RUN)")
@@ -236,7 +295,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),
                      progress=sys.stderr.isatty(),
                      llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
-                     cache_dir=cache_dir, workers=workers, overwrite=overwrite)
+                     cache_dir=cache_dir, workers=workers, overwrite=overwrite, engine=eng)
     click.echo(str(path))
 
 
@@ -259,17 +318,18 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
 @click.argument("run_dir", type=click.Path(file_okay=False))
 @click.option("--episode", "instr_id", required=True, help="The episode's instr_id "
               "(`harness show RUN` lists them).")
-@click.option("--out", type=click.Path(dir_okay=False), required=True,
-              help="The HTML file to write.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None,
+              help="The HTML file to write (default: <run id>-<episode>.html here).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Read the scan from this world folder instead of the one the run names.")
-def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
+def view(run_dir: str, instr_id: str, out: str | None, root: str | None) -> None:
     """Write one episode as a self-contained HTML page: the floor plan with the agent's and
     the reference path and the target room, and every step's observation, model answer and
     parsed action."""
     from harness.view import view_episode
 
-    click.echo(str(view_episode(Path(run_dir), instr_id, Path(out), root)))
+    target = Path(out) if out else Path(f"{Path(run_dir).resolve().name}-{instr_id}.html")
+    click.echo(str(view_episode(Path(run_dir), instr_id, target, root)))
 
 
 # ---- score -----------------------------------------------------------------------------------
@@ -280,7 +340,7 @@ def view(run_dir: str, instr_id: str, out: str, root: str | None) -> None:
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
               help="A run folder written by `harness replay`.")
 @click.option("--split", default="val_unseen", show_default=True)
-@click.option("--threshold", type=float, default=None,
+@click.option("--threshold", type=FRACTION, default=None,
               help="Minimum reference coverage of the scored set (default: 0.85 on a VLN-NF "
                    "dataset; none, i.e. every episode, on REVERIE's own episodes, as "
                    "REVERIE's official evaluation).")
@@ -362,7 +422,8 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 
 # ---- tables ----------------------------------------------------------------------------------
 @main.command()
-@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
+              type=click.Path(file_okay=False))
 @click.option("--split", default=None, help="Only runs of this split.")
 @click.option("--table", "names", multiple=True, metavar="NAME",
               help="Which tables or plots (default: all; see harness.tables for the "
@@ -456,19 +517,33 @@ def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | 
     click.echo(f"tables: {dest} (scored and written in {time.perf_counter() - t0:.0f} s)")
 
 
-def _register_stage_commands() -> None:
-    """Commands owned by later stages, each defined beside the code it drives."""
-    from cache.llm.cli import llm_group
-    from cache.perception.cli import cache_group, precompute_command
-    from harness.dataset.cli import build_dataset_command
+#: Commands owned by later stages, each defined beside the code it drives: name -> (module,
+#: attribute, the one-line help ``harness --help`` lists). Imported only when run or asked for
+#: help, so ``harness --help`` loads no numpy/pyarrow/duckdb/torch (a test checks each line
+#: against the command's own short help).
+LAZY_COMMANDS: dict[str, tuple[str, str, str]] = {
+    "build-dataset": ("harness.dataset.cli", "build_dataset_command",
+                      "Build VLN-NF: paired FOUND/NF episodes by rewrite-and-verify (paper, "
+                      "section 3)."),
+    "cache": ("cache.perception.cli", "cache_group",
+              "The on-disk caches: perception (Parquet + DuckDB catalogue) and the others "
+              "beside it."),
+    "llm": ("cache.llm.cli", "llm_group", "The LLM answer cache (diskcache under <cache "
+            "dir>/llm)."),
+    "precompute": ("cache.perception.cli", "precompute_command",
+                   "Fill the perception cache for every viewpoint (36 views each) of the "
+                   "chosen scans."),
+}
 
-    main.add_command(build_dataset_command)
-    main.add_command(llm_group)
-    main.add_command(cache_group)
-    main.add_command(precompute_command)
 
+def _lazy_command(name: str) -> click.Command | None:
+    import importlib
 
-_register_stage_commands()
+    if name not in LAZY_COMMANDS:
+        return None
+    mod, attr, _ = LAZY_COMMANDS[name]
+    cmd: click.Command = getattr(importlib.import_module(mod), attr)
+    return cmd
 
 if __name__ == "__main__":
     main()

@@ -24,11 +24,22 @@ def cache_root(override: str | Path | None = None) -> Path:
     ``<repo root>/.harness-cache`` (git-ignored).
     """
     if override is not None and str(override) != "":
-        return Path(override).expanduser()
+        return _checked(Path(override).expanduser())
     env = os.environ.get(CACHE_DIR_ENV, "")
     if env:
-        return Path(env).expanduser()
-    return _REPO_ROOT / ".harness-cache"
+        return _checked(Path(env).expanduser())
+    return _checked(_REPO_ROOT / ".harness-cache")
+
+
+def _checked(root: Path) -> Path:
+    """The root as given; something there that is not a folder is an error now, not a
+    traceback from whichever cache first tries to create a folder under it."""
+    from harness.errors import HarnessError
+
+    if root.exists() and not root.is_dir():
+        raise HarnessError(f"{root}: the cache root (--cache-dir / {CACHE_DIR_ENV}) is a file, "
+                           "expected a folder")
+    return root
 
 
 def checkpoints_dir(override: str | Path | None = None) -> Path:
@@ -36,3 +47,18 @@ def checkpoints_dir(override: str | Path | None = None) -> Path:
     is the one part of the cache root an agent is given (the fixture worlds, with their
     labels, live in the root too)."""
     return cache_root(override) / "checkpoints"
+
+
+def portable_path(path: str | Path, cache_dir: str | Path | None = None) -> str:
+    """``path`` as a written file records it: ``<cache>/REL`` under the cache root, else
+    ``<checkout>/REL`` under the repository, else the absolute path (a user's own data
+    folder is where it is). The same inputs under another cache root or checkout then give
+    the same bytes."""
+    p = Path(path).expanduser().resolve()
+    for label, top in (("<cache>", cache_root(cache_dir)), ("<checkout>", _REPO_ROOT)):
+        try:
+            rel = p.relative_to(Path(top).expanduser().resolve())
+        except ValueError:
+            continue
+        return f"{label}/{rel.as_posix()}" if str(rel) != "." else label
+    return p.as_posix()

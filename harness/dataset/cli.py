@@ -14,8 +14,8 @@ from typing import Any
 
 import click
 
+from harness.cli_options import FRACTION, llm_options
 from harness.cli_options import llm_cache_mode as llm_cache_mode_of
-from harness.cli_options import llm_options
 from harness.dataset.build import BuildConfig
 from harness.dataset.verify import DEFAULT_THRESHOLD, AnnotationVerifier, Verifier
 
@@ -74,13 +74,13 @@ def _splits(requested: Sequence[str], available: Sequence[str]) -> list[str]:
                    "cached are detected and cached); annotations: the BBox annotations.")
 @click.option("--detector", envvar="HARNESS_DETECTOR", default="sim", show_default=True,
               help="Perception backend of the detector (sim, hf).")
-@click.option("--threshold", envvar="HARNESS_VERIFIER_THRESHOLD", type=float,
+@click.option("--threshold", envvar="HARNESS_VERIFIER_THRESHOLD", type=FRACTION,
               default=DEFAULT_THRESHOLD, show_default=True,
               help="Verifier confidence at or above which a view rejects the new target.")
-@click.option("--max-retries", envvar="HARNESS_MAX_RETRIES", type=int,
+@click.option("--max-retries", envvar="HARNESS_MAX_RETRIES", type=click.IntRange(min=0),
               default=BuildConfig.max_retries, show_default=True,
               help="Resamples after the first rewriter (and landmark) answer.")
-@click.option("--min-coverage", envvar="HARNESS_MIN_COVERAGE", type=float,
+@click.option("--min-coverage", envvar="HARNESS_MIN_COVERAGE", type=FRACTION,
               default=BuildConfig.min_coverage, show_default=True,
               help="Minimum reference coverage (Alg. 3 filter).")
 @click.option("--seed", envvar="HARNESS_SEED", type=int, default=0, show_default=True,
@@ -106,6 +106,11 @@ def build_dataset_command(splits: tuple[str, ...], out: str, source: str, root: 
         raise click.UsageError(str(exc)) from None
     world = open_world(source, root, None, cache_dir)
     todo = _splits(splits, world.splits())
+    for split in todo:
+        # Read (and so check) the world's files before any cache is opened: a damaged
+        # input stops the build with nothing written, the LLM cache included.
+        for ep in world.episodes(split):
+            world.validate_episode(ep)
     llm = make_llm(llm_backend, llm_model, llm_cache_mode_of(llm_replay, llm_cache_mode),
                    cache_dir)
     ver = make_verifier(verifier, world, cache_dir, detector)
@@ -119,7 +124,8 @@ def build_dataset_command(splits: tuple[str, ...], out: str, source: str, root: 
 
     t0 = time.perf_counter()
     with llm:
-        summary = build_dataset(world, todo, llm, ver, Path(out), cfg, progress=progress)
+        summary = build_dataset(world, todo, llm, ver, Path(out), cfg, progress=progress,
+                                cache_dir=cache_dir)
     total = time.perf_counter() - t0
     for r in summary.results:
         rep = r.report()
