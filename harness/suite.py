@@ -10,8 +10,10 @@ or builds it, in this order (each step reads only what the ones before it wrote)
    resumable and a no-op when valid, so "reused" means it computed nothing.
 3. **dataset**: VLN-NF built by rewrite-and-verify (``harness build-dataset``, mock LLM,
    perception verifier) into ``<cache>/datasets/vlnnf-<world>``, reused when its stamp (world
-   content hash, build settings, LLM) matches. Beside it an empty ``reverie-only`` dataset
-   folder makes the world's own FOUND-only REVERIE episodes the episodes of the transfer runs.
+   content hash, build settings, LLM) matches. The transfer runs read the world's own
+   FOUND-only REVERIE episodes: on a world that ships ``vlnnf/`` (the fixture world) from a
+   copy of the world without it, ``<cache>/worlds/<world>-reverie-only`` (an explicit empty
+   dataset folder is an error, by design).
 4. **duet**, **roam-navigator**: the trained checkpoints (``harness train duet`` /
    ``harness train roam-navigator`` with the size's recipe), reused when their stamp matches
    and ``selected.pt`` exists; the agents find them by the default lookup under the cache.
@@ -289,20 +291,45 @@ def train_recipe(cfg: SuiteConfig) -> dict[str, Any]:
     return recipe
 
 
-def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path) -> Any:
+def reverie_world(root: Path, cache: Path) -> tuple[Path, bool]:
+    """(root, built?) of a world whose episodes are REVERIE's own: ``root`` itself when it
+    ships no ``vlnnf/``, else a copy without it under ``<cache>/worlds`` (same files, so the
+    same content hashes), remade when the world's files changed."""
+    if not (root / "vlnnf").exists():
+        return root, False
+    from harness.world import World
+
+    dest = cache / "worlds" / f"{root.name}-{REVERIE_ONLY}"
+    key = {"world": World(root, "reverie").version, "from": str(root)}
+    if _stamp_ok(cache, f"world-{dest.name}", key) and dest.is_dir():
+        return dest, False
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(root, tmp, ignore=lambda d, names: ["vlnnf"] if Path(d) == root else [])
+    if dest.exists():
+        shutil.rmtree(dest)
+    os.replace(tmp, dest)
+    _write_stamp(cache, f"world-{dest.name}", key)
+    return dest, True
+
+
+def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None) -> Any:
+    """``root``/``dataset``: the world and VLN-NF folder of a ``vlnnf`` run; the REVERIE-only
+    world and None of a ``reverie`` run."""
     from harness.replay import ReplayConfig
 
-    ds = dataset if run.episodes == "vlnnf" else dataset.parent / REVERIE_ONLY
+    ds = str(dataset) if dataset is not None else None
     limit = run.limit if cfg.limit is None else min(cfg.limit, run.limit or cfg.limit)
-    return ReplayConfig(split=cfg.split, source=cfg.source, root=str(root), dataset=str(ds),
+    return ReplayConfig(split=cfg.split, source=cfg.source, root=str(root), dataset=ds,
                         threshold=None, limit=limit, llm_model=run.model,
                         llm_backend=run.backend, perception="sim" if run.perception else None)
 
 
-def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: Path
+def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, cache: Path
              ) -> tuple[Path, bool]:
-    """(run folder, built?) of one suite run: reused when a finished run of the same id is
-    there (the id hashes everything that changes the output)."""
+    """(run folder, built?) of one suite run on world ``root`` with VLN-NF folder
+    ``dataset`` (None: the world's own episodes): reused when a finished run of the same id
+    is there (the id hashes everything that changes the output)."""
     from harness.agent_api import agent_names
     from harness.records import read_manifest
     from harness.replay import (
@@ -350,7 +377,7 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
                                                            real_llm=real_llm_applies(cfg))
     res = SuiteResult()
     replayed = any(r.llm_cache == "replay" for r in todo)
-    bar = tqdm(total=5 + replayed + len(todo), desc="suite", unit="step",
+    bar = tqdm(total=6 + replayed + len(todo), desc="suite", unit="step",
                disable=not progress, file=sys.stderr)
 
     def done(name: str, built: bool, t0: float) -> None:
@@ -374,9 +401,14 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
     t0 = time.perf_counter()
     bar.set_description("suite: dataset")
     dataset, built = _dataset_step(cfg, root, cache)
-    (dataset.parent / REVERIE_ONLY).mkdir(parents=True, exist_ok=True)
     res.dataset_dir = dataset
     done("dataset", built, t0)
+    rev_root: Path | None = None
+    if any(r.episodes == "reverie" for r in todo):
+        t0 = time.perf_counter()
+        bar.set_description("suite: reverie-world")
+        rev_root, built = reverie_world(root, cache)
+        done("reverie-world", built, t0)
     for step in ("duet", "roam-navigator"):
         t0 = time.perf_counter()
         bar.set_description(f"suite: {step}")
@@ -395,7 +427,11 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
     for run in todo:
         t0 = time.perf_counter()
         bar.set_description(f"suite: {run.name}")
-        path, built = run_step(cfg, run, root, dataset, cache)
+        if run.episodes == "reverie":
+            assert rev_root is not None
+            path, built = run_step(cfg, run, rev_root, None, cache)
+        else:
+            path, built = run_step(cfg, run, root, dataset, cache)
         if path not in seen:
             seen.add(path)
             res.run_dirs.append(path)

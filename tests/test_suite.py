@@ -32,9 +32,8 @@ def test_suite_runs_cover_every_table() -> None:
 
 
 def test_a_run_is_replayed_once_then_reused(tmp_path: Path) -> None:
-    root = wk.write_house(tmp_path / "world")
+    root = wk.write_house(tmp_path / "world", with_vlnnf=False)
     ds = tmp_path / "cache" / "datasets" / "house"
-    (ds.parent / S.REVERIE_ONLY).mkdir(parents=True)
     wk.write_json(ds / "VLNNF_val_unseen.json", wk.HOUSE_VLNNF)
     cfg = S.SuiteConfig(source="reverie", root=str(root), cache_dir=str(tmp_path / "cache"),
                         runs_dir=str(tmp_path / "runs"))
@@ -51,7 +50,9 @@ def test_a_run_is_replayed_once_then_reused(tmp_path: Path) -> None:
     # REVERIE's own episodes are another run: one FOUND episode per instruction.
     rev = S.SuiteRun("reverie/oracle", "reverie", "oracle", perception=False,
                      episodes="reverie")
-    rpath, built = S.run_step(cfg, rev, root, ds, tmp_path / "cache")
+    rev_root, copied = S.reverie_world(root, tmp_path / "cache")
+    assert (rev_root, copied) == (root, False)  # no vlnnf/ in it: the world itself
+    rpath, built = S.run_step(cfg, rev, rev_root, None, tmp_path / "cache")
     assert built and rpath != path
     assert json.loads((rpath / "manifest.json").read_text())["episodes"] == 5
 
@@ -66,3 +67,21 @@ def test_stamps_and_summary(tmp_path: Path) -> None:
                         seconds=20.4)
     assert res.summary() == ("built: world (2 s), main/duet (12 s)\nreused: perception\n"
                              "suite: 2 built, 1 reused in 20 s")
+
+
+def test_reverie_world_is_a_copy_without_vlnnf(tmp_path: Path) -> None:
+    from harness.world import World
+
+    root = wk.write_house(tmp_path / "world")  # ships vlnnf/
+    cache = tmp_path / "cache"
+    dest, built = S.reverie_world(root, cache)
+    assert built and dest == cache / "worlds" / "world-reverie-only"
+    assert not (dest / "vlnnf").exists() and (root / "vlnnf").exists()
+    w = World(dest, "reverie")
+    assert not w.has_dataset("val_unseen") and len(w.episodes("val_unseen")) == 5
+    assert S.reverie_world(root, cache) == (dest, False)
+    # A changed world file makes it a new copy.
+    p = next((root / "reverie" / "BBox").glob("*.json"))
+    p.write_text(p.read_text() + "\n")
+    assert S.reverie_world(root, cache) == (dest, True)
+    assert (dest / "reverie" / "BBox" / p.name).read_text() == p.read_text()

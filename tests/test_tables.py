@@ -159,7 +159,7 @@ def test_roam_variants_go_to_the_ablation_table_not_main(house: tuple[Path, Path
     _, runs = house
     recs = read_records(next(runs.iterdir()))
     models = {"llm": {"backend": "mock", "model": "mock-llm-v1"}}
-    for i, (values, tag) in enumerate([({}, "full"), ({"stages": "single", "use_free": False,
+    for i, (values, _tag) in enumerate([({}, "full"), ({"stages": "single", "use_free": False,
                                                       "explore_budget": 30,
                                                       "max_iterations": 60}, "single"),
                                        ({"use_free": False}, "no-free"),
