@@ -25,11 +25,6 @@ from harness.errors import InputError
 #: file is refused rather than read into memory. ``HARNESS_MAX_INPUT_BYTES`` overrides it.
 MAX_INPUT_BYTES = 2 * 1024**3
 
-#: JSON nesting deeper than this is refused before Python's parser recurses into it (no input
-#: of the harness nests more than about ten levels).
-MAX_JSON_DEPTH = 200
-
-
 def _max_bytes() -> int:
     raw = os.environ.get("HARNESS_MAX_INPUT_BYTES", "")
     return int(raw) if raw.isdigit() else MAX_INPUT_BYTES
@@ -124,41 +119,16 @@ def read_text(path: Path | str) -> str:
                                f"{e.start})") from None
 
 
-def _too_deep(text: str) -> bool:
-    """Whether brackets nest deeper than MAX_JSON_DEPTH (strings skipped); cheap and linear."""
-    if text.count("[") + text.count("{") <= MAX_JSON_DEPTH:
-        return False
-    depth = 0
-    in_str = esc = False
-    for ch in text:
-        if in_str:
-            if esc:
-                esc = False
-            elif ch == "\\":
-                esc = True
-            elif ch == '"':
-                in_str = False
-        elif ch == '"':
-            in_str = True
-        elif ch in "[{":
-            depth += 1
-            if depth > MAX_JSON_DEPTH:
-                return True
-        elif ch in "]}":
-            depth -= 1
-    return False
-
-
 def parse_json(text: str, path: Path | str) -> Any:
     """Parse JSON text read from ``path``; every failure is an InputError naming it."""
-    if _too_deep(text):
-        raise InputError(path, f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise InputError(path, f"bad JSON ({e.msg} at line {e.lineno} column {e.colno})"
                          ) from None
     except RecursionError:
+        # The C decoder guards its recursion: a deep input raises here, quickly, and never
+        # crashes (no input of the harness nests more than about ten levels).
         raise InputError(path, "JSON nested too deep") from None
     except ValueError as e:
         # int() past sys.get_int_max_str_digits(): "Exceeds the limit (4300 digits) ..."

@@ -36,16 +36,13 @@ def test_unreadable_file(tmp_path: Path) -> None:
         inputs.read_json(p)
 
 
-def test_brackets_inside_strings_do_not_count_as_nesting(tmp_path: Path) -> None:
+def test_json_nested_too_deep(tmp_path: Path) -> None:
     p = tmp_path / "a.json"
-    deep_text = "[" * 1000
-    p.write_text(json.dumps({"instruction": deep_text, "escaped": '\\"[[[' * 100}))
-    assert inputs.read_json(p)["instruction"] == deep_text
-    p.write_text("[" * 201 + "]" * 201)
-    with pytest.raises(InputError, match="nested deeper than 200 levels"):
+    p.write_text("[" * 200_000 + "]" * 200_000)
+    with pytest.raises(InputError, match=f"^{p}: JSON nested too deep$"):
         inputs.read_json(p)
-    p.write_text("[" * 200 + "]" * 200)  # at the limit: fine
-    assert inputs.read_json(p) is not None
+    p.write_text(json.dumps({"instruction": "[" * 200_000}))  # brackets in a string: text
+    assert len(inputs.read_json(p)["instruction"]) == 200_000
 
 
 def test_numbers() -> None:
