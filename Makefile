@@ -36,7 +36,7 @@ tables-real: $(STAMP)  ## the same tables on real REVERIE (REAL_ROOT) with sim p
 	$(HARNESS) suite --source reverie --root $(REAL_ROOT) --split $(SPLIT) \
 		$(if $(LIMIT),--limit $(LIMIT)) --runs-dir $(RUNS)/real --out $(RUNS)/real/tables
 
-test: $(STAMP)  ## the test suite CI runs
+test: $(STAMP) check  ## the test suite CI runs: lint and type-check first, then pytest
 	$(PY) -m pytest -q
 
 check: $(STAMP)  ## lint and type-check

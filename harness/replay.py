@@ -54,6 +54,7 @@ from harness.records import (
     write_run,
 )
 from harness.reference import DEFAULT_COVERAGE_THRESHOLD
+from harness.safepath import component
 from harness.score import References
 from harness.tempfiles import clean_stale, remove, write_atomic
 from harness.trace import (
@@ -305,7 +306,7 @@ def _chunks(episodes: Sequence[Episode]) -> list[list[str]]:
 
 
 def partial_dir(runs_dir: Path, run_id: str) -> Path:
-    return Path(runs_dir) / f".{run_id}.partial"
+    return Path(runs_dir) / f".{component(run_id, 'run id')}.partial"
 
 
 def _record_from(d: dict[str, Any]) -> EpisodeRecord:

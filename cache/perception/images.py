@@ -41,6 +41,7 @@ import numpy as np
 from cache.perception.errors import BackendError, PerceptionError
 from cache.perception.inputs import ScanContext
 from cache.perception.types import IMAGES, N_VIEWS, ViewImage
+from harness.safepath import component
 
 IMAGES_VERSION = "images-v1"
 NO_SKYBOX = "images unavailable: pass --images DIR with the Matterport3D skybox images"
@@ -150,6 +151,8 @@ def project_cube(cube: np.ndarray, rotation: np.ndarray, view: int, width: int,
 
 def skybox_files(images_dir: Path, scan: str, viewpoint: str) -> list[Path]:
     """The six skybox files of a viewpoint, k = 0..5."""
+    component(scan, "scan id")
+    component(viewpoint, "viewpoint id")
     return [Path(images_dir) / SKYBOX_TEMPLATE.format(scan=scan, viewpoint=viewpoint, k=k)
             for k in range(6)]
 

@@ -38,6 +38,7 @@ from cache.perception.schema import SCHEMAS
 from cache.perception.types import IMAGES, N_VIEWS
 from harness.canonical import canonical_json
 from harness.config import cache_root
+from harness.safepath import component, inside
 
 FORMAT_VERSION = 1
 CATALOG_NAME = "catalog.duckdb"
@@ -79,6 +80,10 @@ def code_version() -> str:
 
 
 def shard_relpath(backend: str, kind: str, scan: str, part: str) -> str:
+    # Each part one plain name: a scan id from a damaged world never leads out of the cache.
+    for value, what in ((backend, "backend"), (kind, "kind"), (scan, "scan id"),
+                        (part, "part")):
+        component(value, what)
     return f"{DATA_DIR}/backend={backend}/kind={kind}/scan={scan}/part-{part}.parquet"
 
 
@@ -169,7 +174,7 @@ FIX_PREFIX = "rerun: harness precompute"
 
 
 def _where(pdir: Path, rec: ShardRecord) -> tuple[Path, str, str]:
-    path = pdir / rec.path
+    path = inside(pdir, pdir / rec.path, f"catalogue row of scan {rec.scan}")
     fix = f"{FIX_PREFIX} --scans {rec.scan} --backend {rec.backend}"
     return path, f"{path} (scan {rec.scan}, {rec.kind}, backend {rec.backend})", fix
 

@@ -34,6 +34,7 @@ from harness.canonical import canonical_json
 from harness.dataset.build import DATASET_FORMAT, DatasetEntry, SplitResult, entry_json
 from harness.dataset.shift import SHIFT_MEASURES, ShiftRow, instruction_words, shift_row
 from harness.errors import HarnessError
+from harness.safepath import component
 from harness.tempfiles import clean_stale, temp_path
 
 __all__ = [
@@ -306,7 +307,7 @@ def write_build(out: Path | str, results: Sequence[SplitResult], manifest: Mappi
     try:
         tmp.mkdir()
         for name, data in files.items():
-            with open(tmp / name, "wb") as fh:
+            with open(tmp / component(name, "output file name"), "wb") as fh:
                 fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())

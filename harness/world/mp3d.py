@@ -16,10 +16,12 @@ import networkx as nx
 
 from harness import inputs
 from harness.errors import InputError, WorldError
+from harness.safepath import component, unsafe_reason
 from harness.world.types import Viewpoint
 
 
 def connectivity_path(root: Path, scan: str) -> Path:
+    component(scan, "scan id")  # an id from a file never reaches outside the world folder
     return root / "mp3d" / "connectivity" / f"{scan}_connectivity.json"
 
 
@@ -44,7 +46,12 @@ def list_scans(root: Path) -> list[str]:
             lines = inputs.read_text(listed).splitlines()
         except InputError as e:
             raise WorldError(listed, e.reason) from None
-        return [s.strip() for s in lines if s.strip()]
+        scans = [s.strip() for s in lines if s.strip()]
+        for s in scans:
+            if unsafe_reason(s):
+                raise WorldError(listed, f"scan id {s!r} {unsafe_reason(s)}; it cannot name "
+                                 "a file")
+        return scans
     return sorted(p.name[: -len("_connectivity.json")] for p in conn.glob("*_connectivity.json"))
 
 
@@ -71,6 +78,9 @@ def load_connectivity(path: Path, scan: str) -> tuple[dict[str, Viewpoint], nx.G
         vid = item.get("image_id")
         if not isinstance(vid, str) or not vid:
             raise WorldError(path, f"entry {i}: image_id must be a non-empty string", scan=scan)
+        if unsafe_reason(vid):
+            raise WorldError(path, f"entry {i}: image_id {vid!r} {unsafe_reason(vid)}; it "
+                             "cannot name a file", scan=scan)
         if vid in vps:
             raise WorldError(path, "duplicate image_id", scan=scan, viewpoint=vid)
         pose = item.get("pose")

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from harness import inputs
 from harness.errors import WorldError
+from harness.safepath import component, unsafe_reason
 from harness.world.mp3d import read_json
 from harness.world.types import N_VIEWS, ObjectSighting, ReverieEpisode
 
@@ -19,6 +20,7 @@ SPLITS = ("train", "val_seen", "val_unseen")
 
 
 def episodes_path(root: Path, split: str) -> Path:
+    component(split, "split")
     return root / "reverie" / "data_v2" / f"REVERIE_{split}.json"
 
 
@@ -46,6 +48,9 @@ def load_reverie_episodes(path: Path) -> list[ReverieEpisode]:
         seen.add(eid)
         if not isinstance(scan, str) or not scan:
             raise WorldError(path, "scan must be a string", episode=eid)
+        if unsafe_reason(scan):
+            raise WorldError(path, f"scan id {scan!r} {unsafe_reason(scan)}; it cannot name a "
+                             "file", episode=eid)
         p = item.get("path")
         if not isinstance(p, list) or not p or not all(isinstance(v, str) for v in p):
             raise WorldError(path, "path must be a non-empty list of viewpoint ids", scan=scan,
@@ -135,7 +140,7 @@ def load_scan_sightings(root: Path, scan: str, viewpoints: list[str]
     d = bbox_dir(root)
     out: dict[str, dict[str, ObjectSighting]] = {}
     for vp in viewpoints:
-        p = d / f"{scan}_{vp}.json"
+        p = d / f"{component(scan, 'scan id')}_{component(vp, 'viewpoint id')}.json"
         if inputs.exists(p):
             sightings = load_bbox_file(p, scan, vp)
             if sightings:

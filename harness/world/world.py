@@ -21,6 +21,7 @@ from pathlib import Path
 
 from harness import inputs
 from harness.errors import InputError, WorldError
+from harness.safepath import unsafe_reason
 from harness.world import mp3d, reverie, rooms
 from harness.world.types import Decision, Episode, Protocol, ReverieEpisode, Scan
 
@@ -279,6 +280,9 @@ def load_dataset(path: Path, split: str) -> list[Episode]:
         if iid in seen:
             raise WorldError(path, "duplicate instr_id", episode=iid)
         seen.add(iid)
+        if unsafe_reason(item["scan"]):
+            raise WorldError(path, f"scan id {item['scan']!r} {unsafe_reason(item['scan'])}; it "
+                             "cannot name a file", episode=iid)
         try:
             label = Decision(item["label"])
             protocol = Protocol(item["protocol"])
