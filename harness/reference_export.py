@@ -7,7 +7,6 @@ One row per episode of a split: reach path and its length, exploration path and 
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 
 import pyarrow as pa
@@ -15,6 +14,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from harness.score import episode_reference
+from harness.tempfiles import clean_stale, remove, temp_path
 from harness.world.types import Protocol
 from harness.world.world import World
 
@@ -47,8 +47,12 @@ def write_references(world: World, split: str, protocol: str, threshold: float, 
                        coverage=ref.coverage, passes=ref.passes(threshold), error=None)
         rows.append(row)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    pq.write_table(pa.Table.from_pylist(rows, schema=_SCHEMA), tmp)
-    tmp.replace(out)
+    clean_stale(out.parent, out.name)  # a killed export's temporary
+    tmp = temp_path(out)
+    try:
+        pq.write_table(pa.Table.from_pylist(rows, schema=_SCHEMA), tmp)
+        tmp.replace(out)
+    finally:
+        remove(tmp)
     return {"episodes": len(rows), "passes": sum(bool(r["passes"]) for r in rows),
             "failed": sum(r["error"] is not None for r in rows)}

@@ -35,6 +35,7 @@ from cache.llm.errors import (
 from cache.llm.key import canonical_json, key_parts, payload_key, request_key, request_payload
 from cache.llm.types import CacheStatus, LLMEvent, LLMRequest, LLMResponse, Message
 from harness.config import cache_root
+from harness.tempfiles import clean_stale, temp_path
 
 CacheMode: TypeAlias = Literal["off", "read-write", "replay"]
 CACHE_MODES: tuple[str, ...] = ("off", "read-write", "replay")
@@ -344,7 +345,8 @@ def export_cache(out_path: str | Path, cache_dir: str | Path | None = None,
     table = pa.table({name: pa.array([r[i] for r in rows], type=pa.string())
                       for i, name in enumerate(EXPORT_COLUMNS)})
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
+    clean_stale(out.parent, out.name)  # a killed export's temporary
+    tmp = temp_path(out, suffix=f"-{time.monotonic_ns()}")
     try:
         # zstd: prompts repeat a lot, so a shipped export stays small.
         pq.write_table(table, str(tmp), compression="zstd")
