@@ -10,7 +10,7 @@ SEED ?= 0
 SPLIT ?= val_unseen
 RUNS ?= runs
 REAL_ROOT ?= ../shared/data
-LIMIT ?= 50
+LIMIT ?= 20
 
 .PHONY: setup fixtures tables tables-real test check golden clean bench real-llm-cache
 

@@ -163,6 +163,7 @@ class SuiteResult:
 
     built: list[tuple[str, float]] = field(default_factory=list)
     reused: list[str] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
     run_dirs: list[Path] = field(default_factory=list)
     world_root: Path | None = None
     dataset_dir: Path | None = None
@@ -171,7 +172,8 @@ class SuiteResult:
     def summary(self) -> str:
         built = ", ".join(f"{n} ({s:.0f} s)" for n, s in self.built) or "nothing"
         reused = ", ".join(self.reused) or "nothing"
-        return (f"built: {built}\nreused: {reused}\n"
+        skipped = "".join(f"skipped: {n} ({why})\n" for n, why in self.skipped)
+        return (f"built: {built}\nreused: {reused}\n{skipped}"
                 f"suite: {len(self.built)} built, {len(self.reused)} reused in "
                 f"{self.seconds:.0f} s")
 
@@ -363,6 +365,22 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
                   llm_cache_mode=run.llm_cache, cache_dir=str(cache)), True
 
 
+def _cannot_run(cfg: SuiteConfig, run: SuiteRun) -> str | None:
+    """Why a run cannot be made on this world (None when it can): on real data the suite's
+    sim perception has no view images (the user's Matterport3D skyboxes are not given), so
+    agents that read images (Set-of-Marks) are left out, and said so."""
+    if cfg.source != "reverie" or not run.perception:
+        return None
+    from harness.agent_api import agent_entry
+    from harness.agent_config import resolve_config
+
+    entry = agent_entry(run.agent)
+    if entry.images(resolve_config(entry.config, run.agent_config())):
+        return ("reads view images, which real data lacks here: precompute with "
+                "--images DIR and replay it yourself")
+    return None
+
+
 def build_suite(cfg: SuiteConfig, progress: bool = True,
                 runs: Sequence[SuiteRun] | None = None,
                 log: Callable[[str], None] | None = None) -> SuiteResult:
@@ -425,6 +443,11 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
         done("llm-answers", added > 0, t0)
     seen: set[Path] = set()
     for run in todo:
+        why = _cannot_run(cfg, run)
+        if why:
+            res.skipped.append((run.name, why))
+            bar.update(1)
+            continue
         t0 = time.perf_counter()
         bar.set_description(f"suite: {run.name}")
         if run.episodes == "reverie":

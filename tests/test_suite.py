@@ -85,3 +85,12 @@ def test_reverie_world_is_a_copy_without_vlnnf(tmp_path: Path) -> None:
     p.write_text(p.read_text() + "\n")
     assert S.reverie_world(root, cache) == (dest, True)
     assert (dest / "reverie" / "BBox" / p.name).read_text() == p.read_text()
+
+
+def test_image_agents_are_skipped_on_real_data_and_said_so() -> None:
+    real = S.SuiteConfig(source="reverie", root="/data")
+    skipped = [r.name for r in S.suite_runs() if S._cannot_run(real, r)]
+    assert skipped == ["main/som-mock-llm-v1", "main/som-mock-noisy", "reverie/som-mock-llm-v1"]
+    assert not [r for r in S.suite_runs() if S._cannot_run(S.SuiteConfig(), r)]
+    res = S.SuiteResult(reused=["world"], skipped=[("main/som-mock-llm-v1", "no images")])
+    assert "skipped: main/som-mock-llm-v1 (no images)\n" in res.summary()
