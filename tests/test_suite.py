@@ -89,8 +89,11 @@ def test_reverie_world_is_a_copy_without_vlnnf(tmp_path: Path) -> None:
 
 def test_image_agents_are_skipped_on_real_data_and_said_so() -> None:
     real = S.SuiteConfig(source="reverie", root="/data")
-    skipped = [r.name for r in S.suite_runs() if S._cannot_run(real, r)]
+    # The agents without torch (DUET and ROAM would import it; they read no images).
+    light = [r for r in S.suite_runs() if r.agent in ("oracle", "random", "navgpt", "mapgpt",
+                                                      "som")]
+    skipped = [r.name for r in light if S._cannot_run(real, r)]
     assert skipped == ["main/som-mock-llm-v1", "main/som-mock-noisy", "reverie/som-mock-llm-v1"]
-    assert not [r for r in S.suite_runs() if S._cannot_run(S.SuiteConfig(), r)]
+    assert not [r for r in light if S._cannot_run(S.SuiteConfig(), r)]
     res = S.SuiteResult(reused=["world"], skipped=[("main/som-mock-llm-v1", "no images")])
     assert "skipped: main/som-mock-llm-v1 (no images)\n" in res.summary()
