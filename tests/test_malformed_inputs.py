@@ -383,9 +383,6 @@ CASES: list[Case] = [
     C("replay-dataset-folder-missing", nothing,
       lambda e: replay(e, "--dataset", str(e.tmp / "no-such-dataset")),
       ("no-such-dataset", "not found")),
-    C("replay-dataset-split-missing", lambda e: e.dataset().unlink(),
-      lambda e: replay(e, "--dataset", str(e.world / "vlnnf")),
-      ("VLNNF_val_unseen.json", "--dataset")),
     C("dataset-not-utf8", lambda e: write_bytes(e.dataset(), b"[" + NOT_UTF8 + b"]"), check,
       ("VLNNF_val_unseen.json", "not UTF-8")),
     # ---- predictions ----

@@ -67,7 +67,6 @@ class World:
                 inputs.check_dir(dataset, "dataset folder (--dataset)")
         except InputError as e:
             raise WorldError(e.file, e.reason) from None
-        self.explicit_dataset = bool(dataset)
         self.dataset_dir = Path(dataset) if dataset else self.root / "vlnnf"
         self._scans: dict[str, Scan] = {}
 
@@ -128,9 +127,9 @@ class World:
         """VLN-NF episodes of a split (paired dataset if present, else FOUND-only REVERIE)."""
         if self.has_dataset(split):
             return load_dataset(dataset_path(self.dataset_dir, split), split)
-        if self.explicit_dataset:
-            raise WorldError(dataset_path(self.dataset_dir, split),
-                             f"no VLN-NF episodes for split {split!r} in the --dataset folder")
+        # An existing dataset folder without this split's file gives REVERIE's own episodes
+        # (the suite points one at an empty folder for the REVERIE-transfer rows); only a
+        # folder that does not exist is refused (in __init__).
         return found_episodes(self.reverie_episodes(split), split)
 
     def validate_episode(self, ep: Episode) -> None:
