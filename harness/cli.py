@@ -82,6 +82,13 @@ class HarnessGroup(click.Group):
             return super().invoke(ctx)
         except HarnessError as e:
             self._report(ctx, str(e))
+        except BrokenPipeError:
+            # `harness tables | head`: the reader left; stop quietly, as other tools do
+            # (stdout pointed at devnull so the interpreter's final flush cannot fail again).
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            sys.exit(141)
         except OSError as e:
             # Outside the loaders' checks (an output folder, a cache file): still one line
             # naming the file, never a traceback. OS errors without a file are bugs: re-raised.
