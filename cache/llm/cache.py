@@ -309,30 +309,49 @@ def _iter_entries(store: diskcache.Cache, where: Path) -> Iterator[tuple[str, st
         yield (str(key), canonical_json(request_obj), canonical_json(response.to_json_dict()))
 
 
+#: Rows per Parquet row group of an export, and per batch read back by an import: both hold
+#: one batch in memory at a time, never the whole cache (hundreds of MB for a paid run).
+EXPORT_BATCH = 1000
+
+
+def _export_table(rows: list[tuple[str, str, str]]) -> Any:
+    import pyarrow as pa
+
+    return pa.table({name: pa.array([r[i] for r in rows], type=pa.string())
+                     for i, name in enumerate(EXPORT_COLUMNS)})
+
+
 def export_cache(out_path: str | Path, cache_dir: str | Path | None = None) -> int:
     """Write every entry to one Parquet file (sorted by key); returns the row count.
 
+    Streamed: entries are read and written ``EXPORT_BATCH`` at a time (one row group each).
     Written to a temporary name and renamed, so a failed export leaves no half-written file.
     """
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     out = Path(out_path)
-    rows: list[tuple[str, str, str]] = []
-    if directory.exists():
-        with _open_store(directory) as store:
-            rows = list(_iter_entries(store, directory))
-    table = pa.table({name: pa.array([r[i] for r in rows], type=pa.string())
-                      for i, name in enumerate(EXPORT_COLUMNS)})
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
+    n = 0
     try:
-        pq.write_table(table, str(tmp))
+        with pq.ParquetWriter(str(tmp), _export_table([]).schema) as writer:
+            batch: list[tuple[str, str, str]] = []
+            if directory.exists():
+                with _open_store(directory) as store:
+                    for row in _iter_entries(store, directory):
+                        batch.append(row)
+                        if len(batch) == EXPORT_BATCH:
+                            writer.write_table(_export_table(batch))
+                            n += len(batch)
+                            batch = []
+            if batch or n == 0:
+                writer.write_table(_export_table(batch))
+                n += len(batch)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
-    return len(rows)
+    return n
 
 
 @dataclass(frozen=True)
@@ -357,47 +376,44 @@ def import_cache(in_path: str | Path, cache_dir: str | Path | None = None, *,
     Every row is checked before anything is written: its key must be the sha256 of its
     request's canonical JSON and its response must be well formed; otherwise
     ``CacheImportError`` names the file and the row, and the cache is left untouched.
-    Existing keys are kept unless ``overwrite``.
+    Existing keys are kept unless ``overwrite``. Streamed: the file is read twice, a batch at
+    a time (once to check every row, once to store them), so memory stays bounded.
     """
     import pyarrow.parquet as pq
 
     src = Path(in_path)
     try:
-        table = pq.read_table(str(src))
+        pf = pq.ParquetFile(str(src))
     except Exception as exc:
         raise CacheImportError(f"{src}: not a readable Parquet file: {exc}") from None
-    missing = [c for c in EXPORT_COLUMNS if c not in table.column_names]
+    names = pf.schema_arrow.names
+    missing = [c for c in EXPORT_COLUMNS if c not in names]
     if missing:
         raise CacheImportError(f"{src}: missing column(s) {missing}; "
                                f"expected {list(EXPORT_COLUMNS)}")
-    cols = {c: table.column(c).to_pylist() for c in EXPORT_COLUMNS}
-    checked: list[tuple[str, str]] = []
-    for i in range(table.num_rows):
-        key, req_text, resp_text = (cols[c][i] for c in EXPORT_COLUMNS)
-        where = f"{src}: row {i} (key {key})"
-        if not isinstance(key, str) or not isinstance(req_text, str) \
-                or not isinstance(resp_text, str):
-            raise CacheImportError(f"{where}: null or non-string cell")
-        try:
-            request_obj = json.loads(req_text)
-            response_obj = json.loads(resp_text)
-        except ValueError as exc:
-            raise CacheImportError(f"{where}: invalid JSON: {exc}") from None
-        expected = payload_key(request_obj)
-        if key != expected:
-            raise CacheImportError(f"{where}: key does not match the sha256 of its request_json "
-                                   f"(that is {expected}); refusing the import")
-        try:
-            response = LLMResponse.from_json_dict(response_obj)
-        except ValueError as exc:
-            raise CacheImportError(f"{where}: {exc}") from None
-        checked.append((key, _stored_value(request_obj, response)))
 
+    def checked() -> Iterator[tuple[str, str]]:
+        i = 0
+        batches = pf.iter_batches(batch_size=EXPORT_BATCH, columns=list(EXPORT_COLUMNS))
+        while True:
+            try:
+                b = next(batches)
+            except StopIteration:
+                return
+            except Exception as exc:
+                raise CacheImportError(f"{src}: not a readable Parquet file: {exc}") from None
+            cols = [b.column(c).to_pylist() for c in EXPORT_COLUMNS]
+            for key, req_text, resp_text in zip(*cols, strict=True):
+                yield _checked_row(src, i, key, req_text, resp_text)
+                i += 1
+
+    for _ in checked():  # the first pass only checks: nothing is written unless all is good
+        pass
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
     added = replaced = skipped = 0
     with _open_store(directory) as store:
-        for key, value in checked:
+        for key, value in checked():
             if store.add(key, value, retry=True):
                 added += 1
             elif overwrite and store.get(key, retry=True) != value:
@@ -406,3 +422,25 @@ def import_cache(in_path: str | Path, cache_dir: str | Path | None = None, *,
             else:
                 skipped += 1
     return ImportStats(added, replaced, skipped)
+
+
+def _checked_row(src: Path, i: int, key: Any, req_text: Any, resp_text: Any) -> tuple[str, str]:
+    """(key, stored value) of export row ``i``; CacheImportError naming it when it is bad."""
+    where = f"{src}: row {i} (key {key})"
+    if not isinstance(key, str) or not isinstance(req_text, str) \
+            or not isinstance(resp_text, str):
+        raise CacheImportError(f"{where}: null or non-string cell")
+    try:
+        request_obj = json.loads(req_text)
+        response_obj = json.loads(resp_text)
+    except ValueError as exc:
+        raise CacheImportError(f"{where}: invalid JSON: {exc}") from None
+    expected = payload_key(request_obj)
+    if key != expected:
+        raise CacheImportError(f"{where}: key does not match the sha256 of its request_json "
+                               f"(that is {expected}); refusing the import")
+    try:
+        response = LLMResponse.from_json_dict(response_obj)
+    except ValueError as exc:
+        raise CacheImportError(f"{where}: {exc}") from None
+    return key, _stored_value(request_obj, response)
