@@ -59,6 +59,8 @@ def os_reason(e: OSError) -> str:
         return "not found (a parent is not a folder)"
     if e.errno == errno.EISDIR:
         return "is a folder, expected a file"
+    if e.errno == errno.EEXIST:
+        return "is a file where a folder is needed"
     return e.strerror or type(e).__name__
 
 
@@ -177,3 +179,12 @@ def is_finite_number(x: object) -> TypeGuard[int | float]:
         return math.isfinite(float(x))
     except OverflowError:
         return False
+
+
+def brief(e: BaseException, path: Path | str | None = None, limit: int = 160) -> str:
+    """A library's exception as a short reason: its first line, without the path the message
+    already starts with, cut at ``limit`` characters."""
+    text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    if path is not None:
+        text = text.replace(f"'{path}'", "the file").replace(str(path), "the file")
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -466,6 +466,55 @@ CASES: list[Case] = [
     C("llm-dir-is-file", lambda e: shutil.rmtree(e.cache / "llm") or
       (e.cache / "llm").write_text("x"),
       lambda e: ["llm", "info", "--cache-dir", str(e.cache)], ("llm", "folder")),
+    C("llm-dir-is-file-replay", lambda e: shutil.rmtree(e.cache / "llm") or
+      (e.cache / "llm").write_text("x"),
+      lambda e: ["replay", "--agent", "navgpt", "--root", str(e.world), "--runs-dir",
+                 str(e.tmp / "new-runs"), "--cache-dir", str(e.cache), "--limit", "1"],
+      ("llm", "is a file")),
+    C("perception-dir-is-file-replay", lambda e: shutil.rmtree(e.cache / "perception") or
+      (e.cache / "perception").write_text("x"), lambda e: replay(e, "--perception", "sim"),
+      ("perception", "is a file")),
+    C("reference-out-under-a-file", lambda e: (e.tmp / "afile").write_text("x"),
+      lambda e: ["reference", "--root", str(e.world), "--out", str(e.tmp / "afile" / "r.pq")],
+      ("afile",)),
+    C("precompute-features-not-hdf5", lambda e: (e.tmp / "f.hdf5").write_text("nope"),
+      lambda e: ["precompute", "--root", str(e.world), "--cache-dir", str(e.cache),
+                 "--backend", "duet-hdf5", "--features", str(e.tmp / "f.hdf5")],
+      ("f.hdf5", "HDF5")),
+    C("precompute-images-missing", nothing,
+      lambda e: ["precompute", "--root", str(e.world), "--cache-dir", str(e.cache),
+                 "--images", str(e.tmp / "no-images"), "--scans", e.scan],
+      ("no-images", "--images")),
+    C("check-dataset-folder-missing", nothing,
+      lambda e: [*check(e), "--dataset", str(e.tmp / "no-such-dataset")],
+      ("no-such-dataset", "not found")),
+    C("reference-damaged-world", pose_value("1e308"),
+      lambda e: ["reference", "--root", str(e.world), "--out", str(e.tmp / "ref.parquet")],
+      lambda e: (conn_name(e), "pose translation")),
+    C("build-dataset-damaged-world", lambda e: e.labels().write_text(""),
+      lambda e: ["build-dataset", "--root", str(e.world), "--cache-dir", str(e.cache),
+                 "--out", str(e.tmp / "ds"), "--verifier", "annotations"],
+      ("region_label.txt", "no region labels")),
+    C("score-predictions-int-too-long", lambda e: e.predictions().write_text(
+        '[{"instr_id": "x", "predObjId": ' + "7" * 5000 + "}]"), score_preds,
+      ("preds.json", "digits")),
+    C("tables-run-dataset-missing", lambda e: edit(e.run / "manifest.json", lambda d:
+                                                   d["config"].__setitem__("dataset",
+                                                                           "/no/such/ds")),
+      lambda e: ["tables", "--runs-dir", str(e.runs)], ("/no/such/ds", "not found")),
+    C("show-trace-not-json", rewrite_records(set_record("trace", "not json")),
+      lambda e: ["show", str(e.run), "--episode", first_instr(e)],
+      lambda e: ("episodes.parquet", first_instr(e), "trace")),
+    C("view-trace-not-steps", rewrite_records(set_record("trace", '[{"index": 0}]')),
+      lambda e: ["view", str(e.run), "--episode", first_instr(e), "--out",
+                 str(e.tmp / "v.html")], lambda e: ("episodes.parquet", first_instr(e), "trace")),
+    C("show-calls-garbage", garbage(lambda e: e.run / "calls.parquet"),
+      lambda e: ["show", str(e.run), "--episode", first_instr(e)], ("calls.parquet",)),
+    C("duet-checkpoint-garbage", lambda e: (e.tmp / "g.pt").write_text("garbage"),
+      lambda e: replay(e, "--agent", "duet", "--set", f"checkpoint={e.tmp / 'g.pt'}"),
+      ("g.pt", "not a readable torch checkpoint")),
+    C("tables-runs-dir-is-file", lambda e: (e.tmp / "afile").write_text("x"),
+      lambda e: ["tables", "--runs-dir", str(e.tmp / "afile")], ("afile", "is a file")),
     C("cache-dir-is-file", lambda e: (e.tmp / "cachefile").write_text("x"),
       lambda e: ["llm", "info", "--cache-dir", str(e.tmp / "cachefile")],
       ("cachefile", "folder")),
@@ -543,3 +592,93 @@ def test_malformed_input(case: Case, base: Base, tmp_path: Path) -> None:
     for word in expected:
         assert word in line, (word, line)
     assert before == after, sorted(set(after.items()) ^ set(before.items()))[:5]
+
+
+# ---- the error path itself -------------------------------------------------------------------
+def test_debug_shows_the_traceback(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    args = ["world", "check", "--root", str(tmp_path / "absent")]
+    plain = invoke(args)
+    assert plain.exit_code == 1 and "Traceback" not in plain.stderr
+    assert error_line(plain) == f"error: {tmp_path / 'absent'}: world folder not found"
+    debug = invoke(["--debug", *args])
+    assert debug.exit_code == 1
+    assert "Traceback (most recent call last)" in debug.stderr
+    assert error_line(debug) == error_line(plain)  # the same line closes it
+    monkeypatch.setenv("HARNESS_DEBUG", "1")
+    assert "Traceback (most recent call last)" in invoke(args).stderr
+
+
+def test_fifo_does_not_hang_the_real_command(base: Base, tmp_path: Path) -> None:
+    """The console script, in its own process: a FIFO where a file is expected is refused by
+    its file type (opening it would block for ever)."""
+    import subprocess
+    import sys
+
+    e = _env(base, tmp_path)
+    replace_with_fifo(e.conn())
+    res = subprocess.run([sys.executable, "-m", "harness.cli", *check(e)], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines()[-1] == (
+        f"error: {e.conn()}: scan {e.scan}: is a FIFO, expected a file")
+    assert "Traceback" not in res.stderr
+
+
+# ---- hub ids of the hf backends on a machine without network ----------------------------------
+def test_hf_hub_id_offline_fails_at_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                         ) -> None:
+    import time
+
+    pytest.importorskip("huggingface_hub")
+    from huggingface_hub import constants
+
+    from cache.perception.backends.hf import check_hub_reachable, resolve_model
+    from cache.perception.errors import ModelLoadError
+
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    t0 = time.perf_counter()
+    assert resolve_model("org/tiny-model", "captioner") == ("org/tiny-model", "hub:unpinned")
+    with pytest.raises(ModelLoadError, match="org/tiny-model: not in the local Hugging Face cache "
+                                             "and HF_HUB_OFFLINE is set; download it"):
+        check_hub_reachable("org/tiny-model", "captioner")
+    # Not declared offline, but the endpoint refuses connections (a closed local port).
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.setattr(constants, "ENDPOINT", "http://127.0.0.1:9")
+    with pytest.raises(ModelLoadError, match="the model hub 127.0.0.1 cannot be reached"):
+        check_hub_reachable("org/tiny-model", "detector")
+    assert time.perf_counter() - t0 < 10
+
+
+def test_hf_hub_id_in_the_local_cache_loads_as_a_folder(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("huggingface_hub")
+    from huggingface_hub import constants
+
+    from cache.perception.backends.hf import resolve_model
+
+    repo = tmp_path / "hub" / "models--org--tiny-model"
+    snap = repo / "snapshots" / ("a" * 40)
+    snap.mkdir(parents=True)
+    (snap / "config.json").write_text('{"model_type": "vit"}')
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text("a" * 40)
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    src, rev = resolve_model("org/tiny-model", "features")
+    assert Path(src) == snap
+    assert not rev.startswith("hub:")
+
+
+def test_hf_llm_hub_id_fails_at_once(base: Base, tmp_path: Path) -> None:
+    """The hf LLM backend loads local folders only: a hub id is one line with the fix."""
+    e = _env(base, tmp_path)
+    before = snapshot(e.tmp)
+    out = invoke(["replay", "--agent", "navgpt", "--root", str(e.world), "--runs-dir",
+                  str(e.tmp / "new-runs"), "--cache-dir", str(e.cache), "--limit", "1",
+                  "--llm-backend", "hf", "--llm-model", "org/tiny-model"])
+    assert out.exit_code == 1
+    assert out.exception is None or isinstance(out.exception, SystemExit)
+    assert error_line(out).startswith("error: hf backend: model directory org/tiny-model does "
+                                      "not exist; the hf backend loads a local folder")
+    assert snapshot(e.tmp) == before

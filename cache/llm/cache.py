@@ -17,7 +17,7 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple, TypeAlias
@@ -124,6 +124,9 @@ class CachedLLM:
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self._store: diskcache.Cache | None = None
         if mode != "off":
+            if self.cache_dir.exists() and not self.cache_dir.is_dir():
+                raise LLMError(f"{self.cache_dir}: the LLM cache folder is a file, expected a "
+                               "folder")
             self.cache_dir.mkdir(parents=True, exist_ok=True)
             self._store = _open_store(self.cache_dir)
 
@@ -235,8 +238,8 @@ def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "re
              cache_root_dir: str | Path | None = None) -> CachedLLM:
     """The cached LLM every command opens from its options (``--llm-backend``, ``--llm-model``,
     ``--llm-cache-mode`` / ``--llm-cache``, ``--cache-dir``). For ``hf`` the model is the model
-    directory or a ``.gguf`` file in one; for the others it is the model id (default: the
-    backend's own)."""
+    directory or a ``.gguf`` file in one (in ``replay`` mode it need not exist); for the others
+    it is the model id (default: the backend's own)."""
     from cache.llm.backends import create_backend
 
     if mode not in CACHE_MODES:
@@ -248,7 +251,10 @@ def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "re
         from cache.llm.backends import hf_model_spec
 
         path, gguf = hf_model_spec(model)
-        be = create_backend("hf", path=path, **({"gguf_file": gguf} if gguf else {}))
+        # A replay answers from the cache alone: the model files need not be there (a miss
+        # is a CacheMissError before the backend is asked).
+        be = create_backend("hf", path=path, require_files=mode != "replay",
+                            **({"gguf_file": gguf} if gguf else {}))
     else:
         be = create_backend(backend, **({"model": model} if model else {}))
     return CachedLLM(be, default_cache_dir(cache_root_dir), mode=mode)  # type: ignore[arg-type]
@@ -300,8 +306,12 @@ def clear_cache(cache_dir: str | Path | None = None) -> int:
         return int(store.clear(retry=True))
 
 
-def _iter_entries(store: diskcache.Cache, where: Path) -> Iterator[tuple[str, str, str]]:
+def _iter_entries(store: diskcache.Cache, where: Path, only: Collection[str] | None = None
+                  ) -> Iterator[tuple[str, str, str]]:
+    wanted = set(only) if only is not None else None
     for key in sorted(store.iterkeys()):
+        if wanted is not None and key not in wanted:
+            continue
         raw = store.get(key, default=None, retry=True)
         if raw is None:  # removed while iterating
             continue
@@ -321,8 +331,11 @@ def _export_table(rows: list[tuple[str, str, str]]) -> Any:
                      for i, name in enumerate(EXPORT_COLUMNS)})
 
 
-def export_cache(out_path: str | Path, cache_dir: str | Path | None = None) -> int:
-    """Write every entry to one Parquet file (sorted by key); returns the row count.
+def export_cache(out_path: str | Path, cache_dir: str | Path | None = None,
+                 keys: Collection[str] | None = None) -> int:
+    """Write every entry (or only those under ``keys``) to one zstd-compressed Parquet file,
+    sorted by key; returns the row count. A key in ``keys`` that the cache lacks is an
+    ``LLMError`` naming it (an export for someone's replay must not silently miss answers).
 
     Streamed: entries are read and written ``EXPORT_BATCH`` at a time (one row group each).
     Written to a temporary name and renamed, so a failed export leaves no half-written file.
@@ -334,17 +347,27 @@ def export_cache(out_path: str | Path, cache_dir: str | Path | None = None) -> i
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
     n = 0
+    found: set[str] = set()
     try:
-        with pq.ParquetWriter(str(tmp), _export_table([]).schema) as writer:
+        # zstd: prompts repeat a lot, so a shipped export stays small.
+        with pq.ParquetWriter(str(tmp), _export_table([]).schema,
+                              compression="zstd") as writer:
             batch: list[tuple[str, str, str]] = []
             if directory.exists():
                 with _open_store(directory) as store:
-                    for row in _iter_entries(store, directory):
+                    for row in _iter_entries(store, directory, keys):
                         batch.append(row)
+                        if keys is not None:
+                            found.add(row[0])
                         if len(batch) == EXPORT_BATCH:
                             writer.write_table(_export_table(batch))
                             n += len(batch)
                             batch = []
+            if keys is not None:
+                missing = sorted(set(keys) - found)
+                if missing:
+                    raise LLMError(f"{directory}: {len(missing)} requested answer(s) not in "
+                                   f"the cache, first key {missing[0]}")
             if batch or n == 0:
                 writer.write_table(_export_table(batch))
                 n += len(batch)
