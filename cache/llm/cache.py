@@ -35,6 +35,7 @@ from cache.llm.errors import (
 from cache.llm.key import canonical_json, key_parts, payload_key, request_key, request_payload
 from cache.llm.types import CacheStatus, LLMEvent, LLMRequest, LLMResponse, Message
 from harness.config import cache_root
+from harness.tempfiles import clean_stale, temp_path
 
 CacheMode: TypeAlias = Literal["off", "read-write", "replay"]
 CACHE_MODES: tuple[str, ...] = ("off", "read-write", "replay")
@@ -345,7 +346,8 @@ def export_cache(out_path: str | Path, cache_dir: str | Path | None = None,
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
+    clean_stale(out.parent, out.name)  # a killed export's temporary
+    tmp = temp_path(out, suffix=f"-{time.monotonic_ns()}")
     n = 0
     found: set[str] = set()
     try:
