@@ -367,6 +367,11 @@ CASES: list[Case] = [
       check, ("VLNNF_val_unseen.json", "start")),
     C("dataset-missing-field", dataset_episode(lambda e, x: x.pop("scan")), check,
       ("VLNNF_val_unseen.json", "'scan'")),
+    C("dataset-provenance-list", dataset_episode(lambda e, x: x.__setitem__("provenance", [1])),
+      check, ("VLNNF_val_unseen.json", "provenance")),
+    C("dataset-empty-scan", dataset_episode(lambda e, x: x.__setitem__("scan", "")), replay,
+      lambda e: ("VLNNF_val_unseen.json", next(x["instr_id"] for x in load(e.dataset())
+                                                if x["scan"] == ""), "scan", "empty")),
     C("dataset-duplicate", lambda e: edit(e.dataset(), lambda d: d.append(d[0])), check,
       ("VLNNF_val_unseen.json", "duplicate instr_id")),
     C("dataset-heading-nan", lambda e: e.dataset().write_text(

@@ -298,6 +298,11 @@ def load_dataset(path: Path, split: str) -> list[Episode]:
         lm = item.get("has_landmark")
         if lm is not None and not isinstance(lm, bool):
             raise WorldError(path, "has_landmark must be true, false or null", episode=iid)
+        for key in ("instr_id", "scan", "start"):
+            if not item[key]:
+                raise WorldError(path, f"field {key!r} is empty", episode=iid)
+        if not isinstance(item.get("provenance", {}), dict):
+            raise WorldError(path, "provenance must be a JSON object", episode=iid)
         out.append(Episode(instr_id=iid, pair_id=item["pair_id"], reverie_id=item["reverie_id"],
                            split=split, scan=item["scan"], start=item["start"],
                            heading=float(heading), instruction=item["instruction"],
