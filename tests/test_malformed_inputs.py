@@ -684,3 +684,25 @@ def test_hf_llm_hub_id_fails_at_once(base: Base, tmp_path: Path) -> None:
     assert error_line(out).startswith("error: hf backend: model directory org/tiny-model does "
                                       "not exist; the hf backend loads a local folder")
     assert snapshot(e.tmp) == before
+
+
+def test_a_garbled_llm_answer_stops_a_replay_like_a_miss(tmp_path: Path) -> None:
+    """A cached answer that cannot be read is the cache's fault: it stops the run (a CacheMiss,
+    as replay treats one), instead of becoming one episode's agent ERROR."""
+    import diskcache
+
+    from cache.llm import open_llm
+    from cache.llm.errors import CorruptCacheError
+    from cache.llm.types import Message
+    from harness.errors import CacheMiss
+
+    with open_llm("mock", None, "read-write", tmp_path) as llm:
+        first = llm.chat(Message.user("Say hi"))
+    assert first.event.cache == "miss"
+    with diskcache.Cache(str(tmp_path / "llm")) as dc:
+        (key,) = list(dc.iterkeys())
+        dc.set(key, '{"format": 1, "request": {}, "response": "garbled"}')
+    with open_llm("mock", None, "replay", tmp_path) as llm, \
+            pytest.raises(CorruptCacheError, match=f"corrupt LLM cache entry {key}") as err:
+        llm.chat(Message.user("Say hi"))
+    assert isinstance(err.value, CacheMiss)

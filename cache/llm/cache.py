@@ -28,6 +28,7 @@ from cache.llm.backends import LLMBackend, backend_endpoint, request_target
 from cache.llm.errors import (
     CacheImportError,
     CacheMissError,
+    CorruptCacheError,
     LLMBackendError,
     LLMCallError,
     LLMError,
@@ -66,9 +67,13 @@ def _open_store(directory: Path) -> diskcache.Cache:
         store = diskcache.Cache(str(directory), eviction_policy="none", statistics=False)
         store.get("\0probe", default=None)  # a query: a truncated database fails here
     except sqlite3.DatabaseError as exc:
-        raise LLMError(f"{directory / 'cache.db'}: not a readable LLM cache ({exc}); move the "
-                       "folder away to start an empty one") from None
+        raise _unreadable(directory, exc) from None
     return store
+
+
+def _unreadable(directory: Path, exc: Exception) -> CorruptCacheError:
+    return CorruptCacheError(f"{directory / 'cache.db'}: not a readable LLM cache ({exc}); "
+                             "move the folder away to start an empty one")
 
 
 def _stored_value(request_obj: Any, response: LLMResponse) -> str:
@@ -86,7 +91,7 @@ def _parse_stored(raw: Any, key: str, where: Path) -> tuple[dict[str, Any], LLMR
             raise ValueError(f"unknown value format {obj.get('format')!r}")
         return obj["request"], LLMResponse.from_json_dict(obj["response"], cache="hit")
     except (ValueError, KeyError, AttributeError, TypeError) as exc:
-        raise LLMError(f"{where}: corrupt LLM cache entry {key}: {exc}") from None
+        raise CorruptCacheError(f"{where}: corrupt LLM cache entry {key}: {exc}") from None
 
 
 class LLMResult(NamedTuple):
@@ -200,7 +205,12 @@ class CachedLLM:
             response = _with_status(response, "off")
             return LLMResult(response, _event(request, key, "off", response))
 
-        raw = self._store.get(key, default=None, retry=True)
+        import sqlite3
+
+        try:
+            raw = self._store.get(key, default=None, retry=True)
+        except sqlite3.DatabaseError as exc:  # damaged after it was opened
+            raise _unreadable(self.cache_dir, exc) from None
         if raw is not None:
             _, response = _parse_stored(raw, key, self.cache_dir)
             return LLMResult(response, _event(request, key, "hit", response))
@@ -294,8 +304,7 @@ def cache_stats(cache_dir: str | Path | None = None) -> CacheStats:
         try:
             return CacheStats(directory, len(store), int(store.volume()))
         except sqlite3.DatabaseError as exc:
-            raise LLMError(f"{directory / 'cache.db'}: not a readable LLM cache ({exc}); move "
-                           "the folder away to start an empty one") from None
+            raise _unreadable(directory, exc) from None
 
 
 def clear_cache(cache_dir: str | Path | None = None) -> int:

@@ -62,6 +62,12 @@ class ModelNotFoundError(LLMError, FileNotFoundError):
     """The hf backend's model folder does not exist (it loads local folders only)."""
 
 
+class CorruptCacheError(LLMError, CacheMiss):
+    """The LLM cache's database, or an entry in it, cannot be read. Like a miss it stops a
+    replay (every later call may meet it; recording it as one episode's agent error would
+    score a broken cache as a bad agent); the message names the file or key."""
+
+
 class CacheImportError(LLMError):
     """A cache export cannot be imported; the message names the offending row."""
 
