@@ -225,6 +225,9 @@ def inputs_note(runs: Sequence[LoadedRun]) -> str:
     world = {"fixture": "the generated fixture world (simulated scans and episodes)",
              "reverie": "real Matterport3D graphs and REVERIE annotations"}
     parts = [f"World: {' and '.join(world.get(s, s) for s in sources)}."]
+    if "reverie" in sources:
+        parts.append("FREE: unavailable on these files (no depth): runs asking for it run "
+                     "without clearances.")
     built = sorted({d for r in runs if (d := _dataset_note(r))})
     if built:
         parts.append(f"VLN-NF dataset: {'; '.join(built)}.")
