@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any
 
 from harness.canonical import canonical_json
@@ -65,6 +65,9 @@ class ModelCall:
     error: str | None = None
 
 
+_CALL_FIELDS = tuple(f.name for f in fields(ModelCall))
+
+
 @dataclass(frozen=True)
 class StepEvent:
     """Something that happened during a step: ``kind`` (one of ``EVENT_KINDS``) and a short
@@ -99,7 +102,13 @@ class StepRecord:
     observation: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        # asdict's result, built by hand: asdict deep-copies field by field, which was half
+        # of a replay's time (every step of every episode is serialised)
+        return {"index": self.index, "viewpoint": self.viewpoint, "action": self.action,
+                "parsed": self.parsed, "kind": self.kind,
+                "events": tuple({"kind": e.kind, "detail": e.detail} for e in self.events),
+                "calls": tuple({f: getattr(c, f) for f in _CALL_FIELDS} for c in self.calls),
+                "observation": self.observation}
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> StepRecord:

@@ -87,6 +87,25 @@ class _Rows:
             self.ranges.append(r)
         self.records = records
         self.nbytes = sum(t.nbytes for t in tables)
+        self._det: list[_DetectionColumns] | None = None
+        self._masks: list[_MaskColumns] | None = None
+
+    def detections(self, viewpoint: str) -> list[Detection]:
+        """The viewpoint's detections of every shard, in catalogue then row order."""
+        if self._det is None:
+            self._det = [_DetectionColumns(t) for t in self.tables]
+        out: list[Detection] = []
+        for cols, r in zip(self._det, self.ranges, strict=True):
+            if viewpoint in r:
+                out += cols.rows(*r[viewpoint])
+        return out
+
+    def masks(self, viewpoint: str) -> list[list[ViewMasks]]:
+        """The viewpoint's masks, per shard in catalogue order, in row order."""
+        if self._masks is None:
+            self._masks = [_MaskColumns(t) for t in self.tables]
+        return [cols.rows(*r[viewpoint]) for cols, r in zip(self._masks, self.ranges,
+                                                           strict=True) if viewpoint in r]
 
     def of(self, viewpoint: str) -> list[tuple[ShardRecord, pa.Table]]:
         """(record, rows of ``viewpoint``) of every shard, in catalogue order (empty tables
@@ -95,6 +114,77 @@ class _Rows:
         for rec, t, r in zip(self.records, self.tables, self.ranges, strict=True):
             start, stop = r.get(viewpoint, (0, 0))
             out.append((rec, t.slice(start, stop - start)))
+        return out
+
+
+class _DetectionColumns:
+    """A detections shard as numpy columns (labels and object ids as codes into their distinct
+    values): a viewpoint's rows become Detections through numpy's ``tolist``, several times
+    cheaper per value than Arrow's ``to_pylist``, and with the same Python values."""
+
+    def __init__(self, t: pa.Table) -> None:
+        def np_col(name: str) -> np.ndarray:
+            return t.column(name).combine_chunks().to_numpy(zero_copy_only=False)
+
+        def codes(name: str) -> tuple[np.ndarray, list[Any]]:
+            enc = t.column(name).combine_chunks().dictionary_encode()
+            idx = enc.indices.fill_null(-1).to_numpy(zero_copy_only=False)
+            return idx, enc.dictionary.to_pylist() + [None]  # index -1: a null
+
+        self.view = np_col("view")
+        self.score, self.x, self.y, self.w, self.h = (np_col(c) for c in
+                                                      ("score", "x", "y", "w", "h"))
+        self.label, self.labels = codes("label")
+        self.obj, self.objs = codes("obj_id")
+
+    def rows(self, start: int, stop: int) -> list[Detection]:
+        labels, objs = self.labels, self.objs
+        box = zip(self.x[start:stop].tolist(), self.y[start:stop].tolist(),
+                  self.w[start:stop].tolist(), self.h[start:stop].tolist(), strict=True)
+        return list(map(Detection, self.view[start:stop].tolist(),
+                        [labels[i] for i in self.label[start:stop].tolist()],
+                        self.score[start:stop].tolist(), box,
+                        [objs[i] for i in self.obj[start:stop].tolist()]))
+
+
+class _MaskColumns:
+    """A masks shard as numpy columns: each list column as (offsets, flat values), so a view's
+    RLE counts, boxes and scores are numpy slices turned into tuples (same values as Arrow's
+    ``to_pylist``, without its per-value cost)."""
+
+    def __init__(self, t: pa.Table) -> None:
+        def np_col(name: str) -> list[Any]:
+            return t.column(name).combine_chunks().to_numpy(zero_copy_only=False).tolist()
+
+        def lists(name: str) -> tuple[list[int], np.ndarray]:
+            col = t.column(name).combine_chunks()
+            if col.null_count:
+                raise ValueError(f"masks column {name} has nulls")
+            return (col.offsets.to_numpy().tolist(),
+                    col.values.to_numpy(zero_copy_only=False))
+
+        self.view, self.height, self.width = (np_col(c) for c in ("view", "height", "width"))
+        self.floor = lists("floor")
+        self.door = lists("door")
+        self.scores = lists("door_scores")
+        col = t.column("door_boxes").combine_chunks()
+        if col.null_count or col.values.null_count:
+            raise ValueError("masks column door_boxes has nulls")
+        self.box_offsets = col.offsets.to_numpy().tolist()
+        self.box_values = col.values.values.to_numpy(zero_copy_only=False).reshape(-1, 4)
+
+    def rows(self, start: int, stop: int) -> list[ViewMasks]:
+        out = []
+        fo, fv = self.floor
+        do, dv = self.door
+        so, sv = self.scores
+        bo, bv = self.box_offsets, self.box_values
+        for i in range(start, stop):
+            out.append(ViewMasks(
+                self.view[i], self.height[i], self.width[i],
+                tuple(fv[fo[i]:fo[i + 1]].tolist()), tuple(dv[do[i]:do[i + 1]].tolist()),
+                tuple(map(tuple, bv[bo[i]:bo[i + 1]].tolist())),
+                tuple(sv[so[i]:so[i + 1]].tolist())))
         return out
 
 
@@ -245,9 +335,7 @@ class PerceptionCache:
         rows = data.rows
         detections = None
         if DETECTIONS in rows:
-            dets: list[Detection] = []
-            for _, t in rows[DETECTIONS].of(viewpoint):
-                dets += schema.detections_by_viewpoint(t).get(viewpoint, [])
+            dets = rows[DETECTIONS].detections(viewpoint)
             dets.sort(key=lambda d: (d.view, d.label, -d.score))
             detections = tuple(dets)
         free = None
@@ -306,8 +394,8 @@ class PerceptionCache:
         if MASKS not in data.rows:
             return None
         m: dict[int, ViewMasks] = {}
-        for _, t in data.rows[MASKS].of(vp):
-            m.update(schema.masks_by_viewpoint(t).get(vp, {}))
+        for masks in data.rows[MASKS].masks(vp):
+            m.update((x.view, x) for x in masks)
         if len(m) != N_VIEWS:
             raise CacheMissError(f"masks cover {len(m)} of 36 views", scan=scan, viewpoint=vp,
                                  missing=MASKS, command=self.fill_command(scan))
