@@ -488,18 +488,22 @@ def false_nf_table(runs: Sequence[LoadedRun]) -> Table:
 
 
 def stats_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
-    """The dataset statistics (paper, Table "dataset_stats") of every world the runs used:
-    #Scans, #Pairs, #Instr., #FOUND, #NF per split, over the world's VLN-NF episodes."""
+    """The dataset statistics (paper, Table "dataset_stats") of every VLN-NF world the runs
+    used (every world when none has a VLN-NF dataset): #Scans, #Pairs, #Instr., #FOUND, #NF
+    per split, over the world's VLN-NF episodes (the splits its dataset folder holds)."""
     from harness.dataset.output import STATS_COLUMNS, split_stats
 
     rows = []
     seen: set[str] = set()
-    for r in runs:
+    vlnnf = [r for r in runs if on_vlnnf(r)]
+    for r in vlnnf or list(runs):
         label = world_label(r.manifest)
         if label in seen:
             continue
         seen.add(label)
         for split in r.world.splits():
+            if vlnnf and not r.world.has_dataset(split):
+                continue  # a dataset folder of some splits only: those are its statistics
             row = split_stats(split, r.world.episodes(split))
             rows.append({"World": label, **dict(zip(STATS_COLUMNS, row, strict=True))})
     return pl.DataFrame(rows)

@@ -199,3 +199,17 @@ def test_reverie_table_scores_every_reverie_episode(tmp_path: Path) -> None:
     # Five instructions; 3_5_0 has no reference (its room has no objects).
     assert t.frame.select("Episodes", "Without reference", "Reach SR").rows() == [(4, 1, 100.0)]
     assert t.notes[0].startswith("Episodes: every episode (no reference-coverage filter)")
+
+
+def test_stats_of_a_dataset_folder_with_one_split(tmp_path: Path) -> None:
+    # A --dataset folder with val_unseen only: its statistics, no error for the other splits.
+    root = wk.write_house(tmp_path / "world", with_vlnnf=False)
+    ds = tmp_path / "ds"
+    wk.write_json(ds / "VLNNF_val_unseen.json", wk.HOUSE_VLNNF)
+    runs = tmp_path / "runs"
+    replay(World(root, "reverie", dataset=ds),
+           ReplayConfig(split="val_unseen", source="reverie", root=str(root), dataset=str(ds)),
+           "oracle", {}, runs, progress=False)
+    t = T.stats_table(T.load_runs(runs))
+    assert t["Split"].to_list() == ["Val-unseen"]
+    assert t["#Instr."].to_list() == [len(wk.HOUSE_VLNNF)]
