@@ -46,7 +46,7 @@ def _agent_cli_modules() -> list[str]:
             if p.is_dir() and (p / "cli.py").is_file() and not p.name.startswith("_")]
 
 
-def _agent_commands(attr: str) -> dict[str, click.Command]:
+def agent_commands(attr: str) -> dict[str, click.Command]:
     """The commands agents contribute under ``attr`` (``COMMANDS``: top level, ``TRAIN``:
     ``harness train ...``): each agent's ``cli.py`` maps names to click commands and keeps
     its heavy imports (torch) inside them, so ``harness --help`` stays light."""
@@ -109,11 +109,11 @@ class HarnessGroup(click.Group):
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         lazy = set(LAZY_COMMANDS) if self.plugin_attr == "COMMANDS" else set()
-        return sorted(set(super().list_commands(ctx)) | set(_agent_commands(self.plugin_attr))
+        return sorted(set(super().list_commands(ctx)) | set(agent_commands(self.plugin_attr))
                       | lazy)
 
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
-        return (super().get_command(ctx, name) or _agent_commands(self.plugin_attr).get(name)
+        return (super().get_command(ctx, name) or agent_commands(self.plugin_attr).get(name)
                 or (_lazy_command(name) if self.plugin_attr == "COMMANDS" else None))
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:

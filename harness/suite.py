@@ -251,34 +251,36 @@ def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool
 def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: Path
                 ) -> bool:
     """Train DUET (``duet``) or ROAM's navigator (``roam-navigator``) with the size's recipe,
-    where the agents' default lookup under ``cache`` finds it."""
-    from agents.duet.config import train_config
-    from agents.duet.train import train
+    through the agent's own ``harness train STEP`` command (found by name, as the CLI finds
+    it: the suite trains exactly what a user's command would), into
+    ``<checkpoints>/STEP/<size>-suite`` where the agent's default lookup finds it."""
+    import contextlib
+
+    from harness.cli import agent_commands
+    from harness.config import checkpoints_dir
     from harness.world import World
 
     world = World(root, cfg.source, dataset=dataset)
     recipe = train_recipe(cfg)
-    key = {"world": world.version, "recipe": recipe, "step": step}
-    if step == "duet":
-        from agents.duet.checkpoint import checkpoints_root
-
-        out = checkpoints_root(cache) / "small-suite"
-        tc = train_config("small", **recipe)
-    else:
-        from agents.roam.navigator import checkpoints_root as nav_root
-
-        out = nav_root(cache) / "small-suite"
-        tc = train_config("small", **{**recipe, "targets": "reach", "select": "reached"})
+    key = {"world": world.version, "recipe": recipe, "step": step, "via": "train command"}
+    # Each trainer writes under <checkpoints>/<its train command>, where its lookup searches.
+    out = checkpoints_dir(cache) / step / f"{'real' if cfg.source == 'reverie' else cfg.size}-suite"
     if _stamp_ok(cache, step, key) and (out / "selected.pt").is_file():
         return False
-    import contextlib
-
+    commands = agent_commands("TRAIN")
+    if step not in commands:
+        raise HarnessError(f"suite: no agent ships the train command {step!r} "
+                           f"(found: {', '.join(sorted(commands)) or 'none'})")
+    args = ["--source", cfg.source, "--root", str(root), "--dataset", str(dataset),
+            "--cache-dir", str(cache), "--config", "small", "--out", str(out)]
+    for k, v in sorted(recipe.items()):
+        args += ["--set", f"{k}={v}"]
     # The trainer prints one line per epoch; they go to a log beside the stamp, not the table.
     logf = _stamp_path(cache, step).with_suffix(".log")
     logf.parent.mkdir(parents=True, exist_ok=True)
     with open(logf, "w") as fh, contextlib.redirect_stdout(fh):
-        train(tc, world, "train", targets="reach" if step != "duet" else None, cache_dir=cache,
-              out_dir=out, progress=False)
+        commands[step].main(args=args, prog_name=f"harness train {step}",
+                            standalone_mode=False)
     _write_stamp(cache, step, key)
     return True
 
