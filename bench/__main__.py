@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench.runner import REPO, Context, machine, run_all, write_tables
+from bench.runner import REPO, Context, Outcome, machine, run_all, write_tables
 from bench.suite import BENCHMARKS, by_name
 
 
@@ -47,14 +47,20 @@ def main(argv: list[str] | None = None) -> int:
     info = machine()
     info["date"] = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     t0 = time.perf_counter()
-    outcomes = run_all(benchmarks, ctx, log=lambda s: print(s, file=sys.stderr, flush=True))
-    info["load_end"] = round(os.getloadavg()[0], 2)
-    info["shared"] = max(info["load_1min"], info["load_end"]) > (info["cores"] or 1)
-    info["bench_seconds"] = round(time.perf_counter() - t0, 1)
     command = shlex.join(["python", "-m", "bench", *(argv if argv is not None else sys.argv[1:])])
     if args.quick and "--quick" not in command:
         command += "  # BENCH_QUICK=1"
-    md, js = write_tables(outcomes, info, command, args.out)
+
+    def write(outcomes: list[Outcome]) -> tuple[Path, Path]:
+        info["load_end"] = round(os.getloadavg()[0], 2)
+        info["shared"] = max(info["load_1min"], info["load_end"]) > (info["cores"] or 1)
+        info["bench_seconds"] = round(time.perf_counter() - t0, 1)
+        info["complete"] = len(outcomes) == len(benchmarks)
+        return write_tables(outcomes, info, command, args.out)
+
+    outcomes = run_all(benchmarks, ctx, log=lambda s: print(s, file=sys.stderr, flush=True),
+                       after=write)
+    md, js = write(outcomes)
     print(md.read_text())
     print(f"wrote {md} and {js} in {info['bench_seconds']} s", file=sys.stderr)
     return 1 if any(o.failed for o in outcomes) else 0

@@ -157,8 +157,11 @@ def machine() -> dict[str, Any]:
 
 
 def run_all(benchmarks: Sequence[Benchmark], ctx: Context,
-            log: Callable[[str], None] = print) -> list[Outcome]:
-    out = []
+            log: Callable[[str], None] = print,
+            after: Callable[[list[Outcome]], object] | None = None) -> list[Outcome]:
+    """Run each benchmark; ``after`` gets the outcomes so far after each one (the tables are
+    rewritten as benchmarks finish, so a stopped run keeps what it measured)."""
+    out: list[Outcome] = []
     for b in benchmarks:
         log(f"bench {b.name}: {b.title}")
         oc = Outcome(b.name, b.title)
@@ -177,6 +180,8 @@ def run_all(benchmarks: Sequence[Benchmark], ctx: Context,
         if oc.skipped or oc.failed:
             log(f"  {'skipped' if oc.skipped else 'FAILED'}: {oc.skipped or oc.failed}")
         out.append(oc)
+        if after is not None:
+            after(out)
     return out
 
 
@@ -208,6 +213,8 @@ def write_tables(outcomes: Sequence[Outcome], info: dict[str, Any], command: str
              f"{info['python']}; 1-minute load {info['load_1min']} at the start"
              f"{', ' + str(info['load_end']) + ' at the end' if 'load_end' in info else ''}"
              f"{' (shared with other work)' if info.get('shared') else ''}.",
+             *([] if info.get("complete", True) else
+               ["", f"Partial: {len(outcomes)} benchmark(s) finished so far."]),
              "",
              "| benchmark | figure | median | min .. max | n | goal | command |",
              "|---|---|---|---|---|---|---|"]
