@@ -3,9 +3,10 @@
 It reads what a replay with ``--perception sim`` must read, and nothing else, without the
 harness: for each episode in order and each viewpoint it visited, that viewpoint's rows of
 every perception kind's Parquet shards of its scan (every part) and its row of the scan's MP3D
-connectivity file (its neighbours), turned into Python values. Each scan's shards and graph are
-read once and kept (the cheapest possible cache). It imports only pyarrow and the standard
-library, so its time is the floor a replay is compared with.
+connectivity file (its neighbours). Each scan's shards are read and decoded once (text as
+Python strings, numbers as numpy arrays, never Python lists of numbers) and each visit takes
+its viewpoint's slices of them: the cheapest way to read the same rows. It imports only
+pyarrow, numpy and the standard library, so its time is the floor a replay is compared with.
 
     python -m bench.bare_read VISITS.json PERCEPTION_DIR WORLD_ROOT [KIND,KIND...]
 
@@ -20,25 +21,59 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 KINDS = ("captions", "detections", "masks", "free", "features")
 
 
-def _scan_tables(pdir: Path, scan: str, kinds: tuple[str, ...]
-                 ) -> dict[str, tuple[pa.Table, dict[str, list[int]]]]:
-    out = {}
+class _Kind:
+    """One kind's rows of one scan, decoded once: text columns as Python lists, numeric ones
+    as numpy arrays (list columns as offsets + flat values), rows grouped by viewpoint."""
+
+    def __init__(self, table: pa.Table) -> None:
+        table = table.sort_by("viewpoint")
+        vps = table.column("viewpoint").to_pylist()
+        self.ranges: dict[str, tuple[int, int]] = {}
+        for i, vp in enumerate(vps):
+            lo, _ = self.ranges.get(vp, (i, i))
+            self.ranges[vp] = (lo, i + 1)
+        self.columns: list[Any] = []
+        for col in table.columns:
+            arr = col.combine_chunks()
+            offsets = []
+            while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
+                if pa.types.is_list(arr.type):
+                    offsets.append(arr.offsets.to_numpy())
+                else:
+                    offsets.append(np.arange(len(arr) + 1) * arr.type.list_size)
+                arr = arr.flatten()
+            if pa.types.is_string(arr.type) or pa.types.is_large_string(arr.type):
+                values: Any = arr.to_pylist()
+            else:
+                values = arr.to_numpy(zero_copy_only=False)
+            self.columns.append((offsets, values))
+
+    def rows(self, vp: str) -> int:
+        """Take the viewpoint's rows out of every column (slices, as a reader would)."""
+        lo, hi = self.ranges.get(vp, (0, 0))
+        for offsets, values in self.columns:
+            a, b = lo, hi
+            for off in offsets:
+                a, b = int(off[a]), int(off[b])
+            values[a:b]
+        return hi - lo
+
+
+def _scan_kinds(pdir: Path, scan: str, kinds: tuple[str, ...]) -> list[_Kind]:
+    out = []
     for kind in kinds:
         parts = sorted((pdir / "data" / "backend=sim" / f"kind={kind}" / f"scan={scan}")
                        .glob("part-*.parquet"))
         if not parts:
             continue  # not cached (real data has no masks or FREE): nothing to read
-        table = pa.concat_tables([pq.read_table(p) for p in parts])
-        index: dict[str, list[int]] = {}
-        for i, vp in enumerate(table.column("viewpoint").to_pylist()):
-            index.setdefault(vp, []).append(i)
-        out[kind] = (table, index)
+        out.append(_Kind(pa.concat_tables([pq.read_table(p) for p in parts])))
     return out
 
 
@@ -50,20 +85,19 @@ def _graph(root: Path, scan: str) -> dict[str, Any]:
 
 def bare_read(visits: list[tuple[str, list[str]]], pdir: Path, root: Path,
               kinds: tuple[str, ...] = KINDS) -> dict[str, int]:
-    tables: dict[str, dict[str, tuple[pa.Table, dict[str, list[int]]]]] = {}
+    tables: dict[str, list[_Kind]] = {}
     graphs: dict[str, dict[str, Any]] = {}
     rows = n_visits = 0
     for scan, viewpoints in visits:
         if scan not in tables:
-            tables[scan] = _scan_tables(pdir, scan, kinds)
+            tables[scan] = _scan_kinds(pdir, scan, kinds)
             graphs[scan] = _graph(root, scan)
         for vp in viewpoints:
             n_visits += 1
             node = graphs[scan][vp]
             rows += sum(1 for linked in node["unobstructed"] if linked)
-            for table, index in tables[scan].values():
-                took = table.take(index.get(vp, [])).to_pylist()
-                rows += len(took)
+            for kind in tables[scan]:
+                rows += kind.rows(vp)
     return {"episodes": len(visits), "visits": n_visits, "rows": rows, "scans": len(tables)}
 
 

@@ -362,7 +362,7 @@ def _peak_mib(argv: Sequence[str], ctx: Context) -> tuple[float, float]:
 def _fill_llm(ctx: Context, root: Path, cache: Path) -> Path:
     """A replay of an LLM agent (NavGPT, mock LLM) that fills an LLM cache; returns its run."""
     runs = _fresh(ctx, "llm-fill")
-    limit = "5" if ctx.quick else "200"
+    limit = "5" if ctx.quick else "100"
     _, out = run_cmd(ctx.harness("replay", "--agent", "navgpt", "--perception", "sim",
                                  "--root", str(root), "--cache-dir", str(cache),
                                  "--runs-dir", str(runs), "--limit", limit,
@@ -435,7 +435,7 @@ def bench_llm_network(ctx: Context) -> list[Figure]:
     hook.mkdir(parents=True, exist_ok=True)
     (hook / "sitecustomize.py").write_text(_COUNT_NET)
     counts, hits = [], []
-    limit = "5" if ctx.quick else "200"
+    limit = "5" if ctx.quick else "100"
     for i in range(ctx.repeat):
         runs = _fresh(ctx, f"llm-replay-{i}")
         count = runs / "net-count"
