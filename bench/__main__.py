@@ -47,9 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     info = machine()
     info["date"] = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     t0 = time.perf_counter()
-    command = shlex.join(["python", "-m", "bench", *(argv if argv is not None else sys.argv[1:])])
-    if args.quick and "--quick" not in command:
-        command += "  # BENCH_QUICK=1"
+    # the command as run, with the BENCH_* settings it read from the environment
+    settings = [f"{k}={v}" for k, v in sorted(os.environ.items()) if k.startswith("BENCH_")]
+    command = shlex.join([*settings, "python", "-m", "bench",
+                          *(argv if argv is not None else sys.argv[1:])])
 
     def write(outcomes: list[Outcome]) -> tuple[Path, Path]:
         info["load_end"] = round(os.getloadavg()[0], 2)

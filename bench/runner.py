@@ -149,6 +149,9 @@ def machine() -> dict[str, Any]:
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, text=True,
                                 capture_output=True).stdout.strip()
+        if subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                          text=True, capture_output=True).stdout.strip():
+            commit += " + uncommitted changes"
     except OSError:
         commit = ""
     return {"cores": os.cpu_count(), "cpu": model or platform.processor(), "memory": mem,
