@@ -217,6 +217,7 @@ def test_two_workers_write_the_same_run_as_one(root: Path, tmp_path: Path) -> No
     assert one.name == two.name and _files(one) == _files(two)
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_gives_the_uninterrupted_run(root: Path, tmp_path: Path) -> None:
     w = World(root)
     cfg = _cfg(root, seed=2)

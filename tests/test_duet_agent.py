@@ -192,6 +192,7 @@ def test_flipping_labels_changes_nothing_duet_does(ckpt: Path, small_world: Path
     assert walks[0] == walks[1]
 
 
+@pytest.mark.slow
 def test_tiny_checkpoint_is_found_by_default(small_world: Path, small_perception: Path,
                                              tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:

@@ -68,6 +68,7 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
     return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
 
 
+@pytest.mark.slow
 def test_training_is_deterministic(run_a, world: World, small_perception: Path,  # type: ignore[no-untyped-def]
                                    tmp_path: Path) -> None:
     b = train(tiny(), world, SPLIT, cache_dir=small_perception, out_dir=tmp_path, progress=False)
@@ -82,6 +83,7 @@ def test_training_is_deterministic(run_a, world: World, small_perception: Path, 
     assert run_a.selected.read_bytes() == b.selected.read_bytes()
 
 
+@pytest.mark.slow
 def test_resume_after_kill_gives_the_same_weights(run_a, world: World,  # type: ignore[no-untyped-def]
                                                    small_perception: Path, tmp_path: Path) -> None:
     first = train(tiny(), world, SPLIT, cache_dir=small_perception, out_dir=tmp_path,

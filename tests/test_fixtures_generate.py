@@ -78,6 +78,7 @@ def _graph(conn: list[dict[str, Any]]) -> nx.Graph:
 
 # --- determinism and writing -------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_same_seed_gives_byte_identical_files(world: Path, tmp_path: Path) -> None:
     # in another process with another string-hash seed: no set or dict order may leak out
     again = tmp_path / "again"
@@ -97,6 +98,7 @@ def test_different_seed_gives_a_different_world(world: Path, tmp_path: Path) -> 
     assert _json(other / "fixture.json")["seed"] == 1
 
 
+@pytest.mark.slow
 def test_build_is_atomic_and_replaces_an_old_world(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "w"
 
