@@ -29,6 +29,7 @@ def _opts(models, **kw):  # type: ignore[no-untyped-def]
             "width": 32, "height": 24, "caption_max_tokens": 4, **kw}
 
 
+@pytest.mark.slow
 def test_hf_precompute_end_to_end(tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
     world = sub_world(tmp_path_factory, 3)  # three viewpoints of one rendered scan
     scan = world.scan_ids[0]

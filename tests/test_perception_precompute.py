@@ -208,6 +208,7 @@ def uninterrupted(tmp_path_factory):  # type: ignore[no-untyped-def]
     return world, scans, _hashes(ref), time.monotonic() - t0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers,trigger", [(2, "first-file"), (1, "timer")])
 def test_sigkill_mid_run_then_rerun_equals_uninterrupted(tmp_path_factory, uninterrupted,
                                                          workers, trigger) -> None:  # type: ignore[no-untyped-def]

@@ -16,6 +16,7 @@ LABELS = sorted(set(CATEGORIES) | {f"{a} {b}" for a in ("small", "old", "wooden"
                                    for b in CATEGORIES})
 
 
+@pytest.mark.slow
 def test_embeddings_do_not_depend_on_torch_threads(tmp_path: Path) -> None:
     torch = pytest.importorskip("torch")
     before = torch.get_num_threads()

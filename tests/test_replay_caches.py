@@ -50,6 +50,7 @@ def _config(world: World, **kw: Any) -> ReplayConfig:
                         perception="sim", **kw)
 
 
+@pytest.mark.slow
 def test_replay_reads_observations_from_the_cache(world: World, tmp_path: Path) -> None:
     scan = world.episodes("val_unseen")[0].scan
     cache = tmp_path / "cache"
