@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import atexit
 import hashlib
+import os
 from collections.abc import Callable
 from dataclasses import asdict
 from functools import lru_cache
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from harness.canonical import canonical_json
+from harness.config import CACHE_DIR_ENV
 from harness.memo import memo_path, read_memo, write_memo
 from harness.reference import Reference
 from harness.world.types import Episode
@@ -104,10 +106,11 @@ _MEMOS: dict[str, _WorldMemo] = {}
 
 
 def _memo(version: str) -> _WorldMemo:
-    path = memo_path(f"references-{version}-{code_hash()}")
-    m = _MEMOS.get(str(path))
+    # keyed without building the path (pathlib per lookup cost more than the lookup)
+    key = f"{version}\0{os.environ.get(CACHE_DIR_ENV, '')}"
+    m = _MEMOS.get(key)
     if m is None:
-        m = _MEMOS[str(path)] = _WorldMemo(path)
+        m = _MEMOS[key] = _WorldMemo(memo_path(f"references-{version}-{code_hash()}"))
     return m
 
 
