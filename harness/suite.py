@@ -10,8 +10,10 @@ or builds it, in this order (each step reads only what the ones before it wrote)
    resumable and a no-op when valid, so "reused" means it computed nothing.
 3. **dataset**: VLN-NF built by rewrite-and-verify (``harness build-dataset``, mock LLM,
    perception verifier) into ``<cache>/datasets/vlnnf-<world>``, reused when its stamp (world
-   content hash, build settings, LLM) matches. Beside it an empty ``reverie-only`` dataset
-   folder makes the world's own FOUND-only REVERIE episodes the episodes of the transfer runs.
+   content hash, build settings, LLM) matches. The transfer runs read the world's own
+   FOUND-only REVERIE episodes: on a world that ships ``vlnnf/`` (the fixture world) from a
+   copy of the world without it, ``<cache>/worlds/<world>-reverie-only`` (an explicit empty
+   dataset folder is an error, by design).
 4. **duet**, **roam-navigator**: the trained checkpoints (``harness train duet`` /
    ``harness train roam-navigator`` with the size's recipe), reused when their stamp matches
    and ``selected.pt`` exists; the agents find them by the default lookup under the cache.
@@ -161,6 +163,7 @@ class SuiteResult:
 
     built: list[tuple[str, float]] = field(default_factory=list)
     reused: list[str] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
     run_dirs: list[Path] = field(default_factory=list)
     world_root: Path | None = None
     dataset_dir: Path | None = None
@@ -169,7 +172,8 @@ class SuiteResult:
     def summary(self) -> str:
         built = ", ".join(f"{n} ({s:.0f} s)" for n, s in self.built) or "nothing"
         reused = ", ".join(self.reused) or "nothing"
-        return (f"built: {built}\nreused: {reused}\n"
+        skipped = "".join(f"skipped: {n} ({why})\n" for n, why in self.skipped)
+        return (f"built: {built}\nreused: {reused}\n{skipped}"
                 f"suite: {len(self.built)} built, {len(self.reused)} reused in "
                 f"{self.seconds:.0f} s")
 
@@ -289,20 +293,45 @@ def train_recipe(cfg: SuiteConfig) -> dict[str, Any]:
     return recipe
 
 
-def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path) -> Any:
+def reverie_world(root: Path, cache: Path) -> tuple[Path, bool]:
+    """(root, built?) of a world whose episodes are REVERIE's own: ``root`` itself when it
+    ships no ``vlnnf/``, else a copy without it under ``<cache>/worlds`` (same files, so the
+    same content hashes), remade when the world's files changed."""
+    if not (root / "vlnnf").exists():
+        return root, False
+    from harness.world import World
+
+    dest = cache / "worlds" / f"{root.name}-{REVERIE_ONLY}"
+    key = {"world": World(root, "reverie").version, "from": str(root)}
+    if _stamp_ok(cache, f"world-{dest.name}", key) and dest.is_dir():
+        return dest, False
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(root, tmp, ignore=lambda d, names: ["vlnnf"] if Path(d) == root else [])
+    if dest.exists():
+        shutil.rmtree(dest)
+    os.replace(tmp, dest)
+    _write_stamp(cache, f"world-{dest.name}", key)
+    return dest, True
+
+
+def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None) -> Any:
+    """``root``/``dataset``: the world and VLN-NF folder of a ``vlnnf`` run; the REVERIE-only
+    world and None of a ``reverie`` run."""
     from harness.replay import ReplayConfig
 
-    ds = dataset if run.episodes == "vlnnf" else dataset.parent / REVERIE_ONLY
+    ds = str(dataset) if dataset is not None else None
     limit = run.limit if cfg.limit is None else min(cfg.limit, run.limit or cfg.limit)
-    return ReplayConfig(split=cfg.split, source=cfg.source, root=str(root), dataset=str(ds),
+    return ReplayConfig(split=cfg.split, source=cfg.source, root=str(root), dataset=ds,
                         threshold=None, limit=limit, llm_model=run.model,
                         llm_backend=run.backend, perception="sim" if run.perception else None)
 
 
-def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: Path
+def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, cache: Path
              ) -> tuple[Path, bool]:
-    """(run folder, built?) of one suite run: reused when a finished run of the same id is
-    there (the id hashes everything that changes the output)."""
+    """(run folder, built?) of one suite run on world ``root`` with VLN-NF folder
+    ``dataset`` (None: the world's own episodes): reused when a finished run of the same id
+    is there (the id hashes everything that changes the output)."""
     from harness.agent_api import agent_names
     from harness.records import read_manifest
     from harness.replay import (
@@ -336,6 +365,22 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: 
                   llm_cache_mode=run.llm_cache, cache_dir=str(cache)), True
 
 
+def _cannot_run(cfg: SuiteConfig, run: SuiteRun) -> str | None:
+    """Why a run cannot be made on this world (None when it can): on real data the suite's
+    sim perception has no view images (the user's Matterport3D skyboxes are not given), so
+    agents that read images (Set-of-Marks) are left out, and said so."""
+    if cfg.source != "reverie" or not run.perception:
+        return None
+    from harness.agent_api import agent_entry
+    from harness.agent_config import resolve_config
+
+    entry = agent_entry(run.agent)
+    if entry.images(resolve_config(entry.config, run.agent_config())):
+        return ("reads view images, which real data lacks here: precompute with "
+                "--images DIR and replay it yourself")
+    return None
+
+
 def build_suite(cfg: SuiteConfig, progress: bool = True,
                 runs: Sequence[SuiteRun] | None = None,
                 log: Callable[[str], None] | None = None) -> SuiteResult:
@@ -350,7 +395,7 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
                                                            real_llm=real_llm_applies(cfg))
     res = SuiteResult()
     replayed = any(r.llm_cache == "replay" for r in todo)
-    bar = tqdm(total=5 + replayed + len(todo), desc="suite", unit="step",
+    bar = tqdm(total=6 + replayed + len(todo), desc="suite", unit="step",
                disable=not progress, file=sys.stderr)
 
     def done(name: str, built: bool, t0: float) -> None:
@@ -374,9 +419,14 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
     t0 = time.perf_counter()
     bar.set_description("suite: dataset")
     dataset, built = _dataset_step(cfg, root, cache)
-    (dataset.parent / REVERIE_ONLY).mkdir(parents=True, exist_ok=True)
     res.dataset_dir = dataset
     done("dataset", built, t0)
+    rev_root: Path | None = None
+    if any(r.episodes == "reverie" for r in todo):
+        t0 = time.perf_counter()
+        bar.set_description("suite: reverie-world")
+        rev_root, built = reverie_world(root, cache)
+        done("reverie-world", built, t0)
     for step in ("duet", "roam-navigator"):
         t0 = time.perf_counter()
         bar.set_description(f"suite: {step}")
@@ -393,9 +443,18 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
         done("llm-answers", added > 0, t0)
     seen: set[Path] = set()
     for run in todo:
+        why = _cannot_run(cfg, run)
+        if why:
+            res.skipped.append((run.name, why))
+            bar.update(1)
+            continue
         t0 = time.perf_counter()
         bar.set_description(f"suite: {run.name}")
-        path, built = run_step(cfg, run, root, dataset, cache)
+        if run.episodes == "reverie":
+            assert rev_root is not None
+            path, built = run_step(cfg, run, rev_root, None, cache)
+        else:
+            path, built = run_step(cfg, run, root, dataset, cache)
         if path not in seen:
             seen.add(path)
             res.run_dirs.append(path)

@@ -28,6 +28,7 @@ from cache.llm.backends import LLMBackend, backend_endpoint, request_target
 from cache.llm.errors import (
     CacheImportError,
     CacheMissError,
+    CorruptCacheError,
     LLMBackendError,
     LLMCallError,
     LLMError,
@@ -35,6 +36,7 @@ from cache.llm.errors import (
 from cache.llm.key import canonical_json, key_parts, payload_key, request_key, request_payload
 from cache.llm.types import CacheStatus, LLMEvent, LLMRequest, LLMResponse, Message
 from harness.config import cache_root
+from harness.tempfiles import clean_stale, temp_path
 
 CacheMode: TypeAlias = Literal["off", "read-write", "replay"]
 CACHE_MODES: tuple[str, ...] = ("off", "read-write", "replay")
@@ -65,9 +67,13 @@ def _open_store(directory: Path) -> diskcache.Cache:
         store = diskcache.Cache(str(directory), eviction_policy="none", statistics=False)
         store.get("\0probe", default=None)  # a query: a truncated database fails here
     except sqlite3.DatabaseError as exc:
-        raise LLMError(f"{directory / 'cache.db'}: not a readable LLM cache ({exc}); move the "
-                       "folder away to start an empty one") from None
+        raise _unreadable(directory, exc) from None
     return store
+
+
+def _unreadable(directory: Path, exc: Exception) -> CorruptCacheError:
+    return CorruptCacheError(f"{directory / 'cache.db'}: not a readable LLM cache ({exc}); "
+                             "move the folder away to start an empty one")
 
 
 def _stored_value(request_obj: Any, response: LLMResponse) -> str:
@@ -85,7 +91,7 @@ def _parse_stored(raw: Any, key: str, where: Path) -> tuple[dict[str, Any], LLMR
             raise ValueError(f"unknown value format {obj.get('format')!r}")
         return obj["request"], LLMResponse.from_json_dict(obj["response"], cache="hit")
     except (ValueError, KeyError, AttributeError, TypeError) as exc:
-        raise LLMError(f"{where}: corrupt LLM cache entry {key}: {exc}") from None
+        raise CorruptCacheError(f"{where}: corrupt LLM cache entry {key}: {exc}") from None
 
 
 class LLMResult(NamedTuple):
@@ -199,7 +205,12 @@ class CachedLLM:
             response = _with_status(response, "off")
             return LLMResult(response, _event(request, key, "off", response))
 
-        raw = self._store.get(key, default=None, retry=True)
+        import sqlite3
+
+        try:
+            raw = self._store.get(key, default=None, retry=True)
+        except sqlite3.DatabaseError as exc:  # damaged after it was opened
+            raise _unreadable(self.cache_dir, exc) from None
         if raw is not None:
             _, response = _parse_stored(raw, key, self.cache_dir)
             return LLMResult(response, _event(request, key, "hit", response))
@@ -293,8 +304,7 @@ def cache_stats(cache_dir: str | Path | None = None) -> CacheStats:
         try:
             return CacheStats(directory, len(store), int(store.volume()))
         except sqlite3.DatabaseError as exc:
-            raise LLMError(f"{directory / 'cache.db'}: not a readable LLM cache ({exc}); move "
-                           "the folder away to start an empty one") from None
+            raise _unreadable(directory, exc) from None
 
 
 def clear_cache(cache_dir: str | Path | None = None) -> int:
@@ -319,39 +329,63 @@ def _iter_entries(store: diskcache.Cache, where: Path, only: Collection[str] | N
         yield (str(key), canonical_json(request_obj), canonical_json(response.to_json_dict()))
 
 
+#: Rows per Parquet row group of an export, and per batch read back by an import: both hold
+#: one batch in memory at a time, never the whole cache (hundreds of MB for a paid run).
+EXPORT_BATCH = 1000
+
+
+def _export_table(rows: list[tuple[str, str, str]]) -> Any:
+    import pyarrow as pa
+
+    return pa.table({name: pa.array([r[i] for r in rows], type=pa.string())
+                     for i, name in enumerate(EXPORT_COLUMNS)})
+
+
 def export_cache(out_path: str | Path, cache_dir: str | Path | None = None,
                  keys: Collection[str] | None = None) -> int:
     """Write every entry (or only those under ``keys``) to one zstd-compressed Parquet file,
     sorted by key; returns the row count. A key in ``keys`` that the cache lacks is an
     ``LLMError`` naming it (an export for someone's replay must not silently miss answers).
 
+    Streamed: entries are read and written ``EXPORT_BATCH`` at a time (one row group each).
     Written to a temporary name and renamed, so a failed export leaves no half-written file.
     """
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     out = Path(out_path)
-    rows: list[tuple[str, str, str]] = []
-    if directory.exists():
-        with _open_store(directory) as store:
-            rows = list(_iter_entries(store, directory, keys))
-    if keys is not None:
-        missing = sorted(set(keys) - {r[0] for r in rows})
-        if missing:
-            raise LLMError(f"{directory}: {len(missing)} requested answer(s) not in the "
-                           f"cache, first key {missing[0]}")
-    table = pa.table({name: pa.array([r[i] for r in rows], type=pa.string())
-                      for i, name in enumerate(EXPORT_COLUMNS)})
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
+    clean_stale(out.parent, out.name)  # a killed export's temporary
+    tmp = temp_path(out, suffix=f"-{time.monotonic_ns()}")
+    n = 0
+    found: set[str] = set()
     try:
         # zstd: prompts repeat a lot, so a shipped export stays small.
-        pq.write_table(table, str(tmp), compression="zstd")
+        with pq.ParquetWriter(str(tmp), _export_table([]).schema,
+                              compression="zstd") as writer:
+            batch: list[tuple[str, str, str]] = []
+            if directory.exists():
+                with _open_store(directory) as store:
+                    for row in _iter_entries(store, directory, keys):
+                        batch.append(row)
+                        if keys is not None:
+                            found.add(row[0])
+                        if len(batch) == EXPORT_BATCH:
+                            writer.write_table(_export_table(batch))
+                            n += len(batch)
+                            batch = []
+            if keys is not None:
+                missing = sorted(set(keys) - found)
+                if missing:
+                    raise LLMError(f"{directory}: {len(missing)} requested answer(s) not in "
+                                   f"the cache, first key {missing[0]}")
+            if batch or n == 0:
+                writer.write_table(_export_table(batch))
+                n += len(batch)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
-    return len(rows)
+    return n
 
 
 @dataclass(frozen=True)
@@ -376,47 +410,44 @@ def import_cache(in_path: str | Path, cache_dir: str | Path | None = None, *,
     Every row is checked before anything is written: its key must be the sha256 of its
     request's canonical JSON and its response must be well formed; otherwise
     ``CacheImportError`` names the file and the row, and the cache is left untouched.
-    Existing keys are kept unless ``overwrite``.
+    Existing keys are kept unless ``overwrite``. Streamed: the file is read twice, a batch at
+    a time (once to check every row, once to store them), so memory stays bounded.
     """
     import pyarrow.parquet as pq
 
     src = Path(in_path)
     try:
-        table = pq.read_table(str(src))
+        pf = pq.ParquetFile(str(src))
     except Exception as exc:
         raise CacheImportError(f"{src}: not a readable Parquet file: {exc}") from None
-    missing = [c for c in EXPORT_COLUMNS if c not in table.column_names]
+    names = pf.schema_arrow.names
+    missing = [c for c in EXPORT_COLUMNS if c not in names]
     if missing:
         raise CacheImportError(f"{src}: missing column(s) {missing}; "
                                f"expected {list(EXPORT_COLUMNS)}")
-    cols = {c: table.column(c).to_pylist() for c in EXPORT_COLUMNS}
-    checked: list[tuple[str, str]] = []
-    for i in range(table.num_rows):
-        key, req_text, resp_text = (cols[c][i] for c in EXPORT_COLUMNS)
-        where = f"{src}: row {i} (key {key})"
-        if not isinstance(key, str) or not isinstance(req_text, str) \
-                or not isinstance(resp_text, str):
-            raise CacheImportError(f"{where}: null or non-string cell")
-        try:
-            request_obj = json.loads(req_text)
-            response_obj = json.loads(resp_text)
-        except ValueError as exc:
-            raise CacheImportError(f"{where}: invalid JSON: {exc}") from None
-        expected = payload_key(request_obj)
-        if key != expected:
-            raise CacheImportError(f"{where}: key does not match the sha256 of its request_json "
-                                   f"(that is {expected}); refusing the import")
-        try:
-            response = LLMResponse.from_json_dict(response_obj)
-        except ValueError as exc:
-            raise CacheImportError(f"{where}: {exc}") from None
-        checked.append((key, _stored_value(request_obj, response)))
 
+    def checked() -> Iterator[tuple[str, str]]:
+        i = 0
+        batches = pf.iter_batches(batch_size=EXPORT_BATCH, columns=list(EXPORT_COLUMNS))
+        while True:
+            try:
+                b = next(batches)
+            except StopIteration:
+                return
+            except Exception as exc:
+                raise CacheImportError(f"{src}: not a readable Parquet file: {exc}") from None
+            cols = [b.column(c).to_pylist() for c in EXPORT_COLUMNS]
+            for key, req_text, resp_text in zip(*cols, strict=True):
+                yield _checked_row(src, i, key, req_text, resp_text)
+                i += 1
+
+    for _ in checked():  # the first pass only checks: nothing is written unless all is good
+        pass
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
     added = replaced = skipped = 0
     with _open_store(directory) as store:
-        for key, value in checked:
+        for key, value in checked():
             if store.add(key, value, retry=True):
                 added += 1
             elif overwrite and store.get(key, retry=True) != value:
@@ -425,3 +456,25 @@ def import_cache(in_path: str | Path, cache_dir: str | Path | None = None, *,
             else:
                 skipped += 1
     return ImportStats(added, replaced, skipped)
+
+
+def _checked_row(src: Path, i: int, key: Any, req_text: Any, resp_text: Any) -> tuple[str, str]:
+    """(key, stored value) of export row ``i``; CacheImportError naming it when it is bad."""
+    where = f"{src}: row {i} (key {key})"
+    if not isinstance(key, str) or not isinstance(req_text, str) \
+            or not isinstance(resp_text, str):
+        raise CacheImportError(f"{where}: null or non-string cell")
+    try:
+        request_obj = json.loads(req_text)
+        response_obj = json.loads(resp_text)
+    except ValueError as exc:
+        raise CacheImportError(f"{where}: invalid JSON: {exc}") from None
+    expected = payload_key(request_obj)
+    if key != expected:
+        raise CacheImportError(f"{where}: key does not match the sha256 of its request_json "
+                               f"(that is {expected}); refusing the import")
+    try:
+        response = LLMResponse.from_json_dict(response_obj)
+    except ValueError as exc:
+        raise CacheImportError(f"{where}: {exc}") from None
+    return key, _stored_value(request_obj, response)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from harness import inputs
 from harness.errors import InputError, WorldError
+from harness.safepath import unsafe_reason
 from harness.world import mp3d, reverie, rooms
 from harness.world.types import Decision, Episode, Protocol, ReverieEpisode, Scan
 
@@ -66,7 +67,6 @@ class World:
                 inputs.check_dir(dataset, "dataset folder (--dataset)")
         except InputError as e:
             raise WorldError(e.file, e.reason) from None
-        self.explicit_dataset = bool(dataset)
         self.dataset_dir = Path(dataset) if dataset else self.root / "vlnnf"
         self._scans: dict[str, Scan] = {}
 
@@ -127,9 +127,9 @@ class World:
         """VLN-NF episodes of a split (paired dataset if present, else FOUND-only REVERIE)."""
         if self.has_dataset(split):
             return load_dataset(dataset_path(self.dataset_dir, split), split)
-        if self.explicit_dataset:
-            raise WorldError(dataset_path(self.dataset_dir, split),
-                             f"no VLN-NF episodes for split {split!r} in the --dataset folder")
+        # An existing dataset folder without this split's file gives REVERIE's own episodes
+        # (the suite points one at an empty folder for the REVERIE-transfer rows); only a
+        # folder that does not exist is refused (in __init__).
         return found_episodes(self.reverie_episodes(split), split)
 
     def validate_episode(self, ep: Episode) -> None:
@@ -279,6 +279,9 @@ def load_dataset(path: Path, split: str) -> list[Episode]:
         if iid in seen:
             raise WorldError(path, "duplicate instr_id", episode=iid)
         seen.add(iid)
+        if unsafe_reason(item["scan"]):
+            raise WorldError(path, f"scan id {item['scan']!r} {unsafe_reason(item['scan'])}; it "
+                             "cannot name a file", episode=iid)
         try:
             label = Decision(item["label"])
             protocol = Protocol(item["protocol"])
@@ -295,6 +298,11 @@ def load_dataset(path: Path, split: str) -> list[Episode]:
         lm = item.get("has_landmark")
         if lm is not None and not isinstance(lm, bool):
             raise WorldError(path, "has_landmark must be true, false or null", episode=iid)
+        for key in ("instr_id", "scan", "start"):
+            if not item[key]:
+                raise WorldError(path, f"field {key!r} is empty", episode=iid)
+        if not isinstance(item.get("provenance", {}), dict):
+            raise WorldError(path, "provenance must be a JSON object", episode=iid)
         out.append(Episode(instr_id=iid, pair_id=item["pair_id"], reverie_id=item["reverie_id"],
                            split=split, scan=item["scan"], start=item["start"],
                            heading=float(heading), instruction=item["instruction"],
