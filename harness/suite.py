@@ -44,7 +44,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from harness.errors import HarnessError
+from harness.errors import CacheMiss, HarnessError
 
 #: The mock LLM profiles of the main table's LLM rows (stand-ins for the paper's two LLMs).
 PROFILES = ("mock-llm-v1", "mock-noisy")
@@ -454,7 +454,18 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
             assert rev_root is not None
             path, built = run_step(cfg, run, rev_root, None, cache)
         else:
-            path, built = run_step(cfg, run, root, dataset, cache)
+            try:
+                path, built = run_step(cfg, run, root, dataset, cache)
+            except CacheMiss as e:
+                if run.llm_cache != "replay":
+                    raise
+                # A run replayed from shipped answers whose prompts changed here (another
+                # navigator checkpoint, say): its row is left out and said so, the other
+                # tables still come; `harness replay ... --llm-cache` shows the whole miss.
+                res.skipped.append((run.name, "not replayable from the shipped answers: "
+                                    + str(e).splitlines()[0]))
+                bar.update(1)
+                continue
         if path not in seen:
             seen.add(path)
             res.run_dirs.append(path)

@@ -123,3 +123,28 @@ def test_the_suite_replays_the_real_rows_on_their_world_only() -> None:
     assert {r.model for r in real} == {R.NOMINAL_MODEL}
     assert {r.agent: r.limit for r in real} == _provenance()["limits"]
     assert not [r for r in S.suite_runs() if r.backend == "hf"]
+
+
+def test_a_shipped_run_that_misses_is_left_out_and_said_so(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    from cache.llm import CacheMissError
+    from harness import suite as S
+
+    def miss(cfg: Any, run: Any, *args: Any) -> Any:
+        raise CacheMissError({"key": "k" * 64, "backend": "hf", "model": R.model_name()})
+
+    monkeypatch.setattr(S, "_world_step", lambda cfg, cache: (tmp_path, False))
+    monkeypatch.setattr(S, "_perception_step", lambda cfg, root, cache: False)
+    monkeypatch.setattr(S, "_dataset_step", lambda cfg, root, cache: (tmp_path / "ds", False))
+    monkeypatch.setattr(S, "_train_step", lambda *a: False)
+    monkeypatch.setattr(S, "run_step", miss)
+    monkeypatch.setattr(R, "import_shipped", lambda cache: (0, 1))
+    cfg = S.SuiteConfig(cache_dir=str(tmp_path / "cache"), runs_dir=str(tmp_path / "runs"))
+    res = S.build_suite(cfg, progress=False, runs=R.real_runs())
+    assert [n for n, _ in res.skipped] == [r.name for r in R.real_runs()]
+    assert all("k" * 64 in why for _, why in res.skipped) and not res.run_dirs
+    assert "skipped: main/navgpt-smollm2-135m (not replayable" in res.summary()
+    # A miss of a run that may call its model is a real error, never skipped.
+    with pytest.raises(CacheMissError):
+        S.build_suite(cfg, progress=False,
+                      runs=[S.SuiteRun("main/navgpt", "main", "navgpt", model="mock-llm-v1")])
