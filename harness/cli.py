@@ -82,6 +82,13 @@ class HarnessGroup(click.Group):
             return super().invoke(ctx)
         except HarnessError as e:
             self._report(ctx, str(e))
+        except BrokenPipeError:
+            # `harness tables | head`: the reader left; stop quietly, as other tools do
+            # (stdout pointed at devnull so the interpreter's final flush cannot fail again).
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            sys.exit(141)
         except OSError as e:
             # Outside the loaders' checks (an output folder, a cache file): still one line
             # naming the file, never a traceback. OS errors without a file are bugs: re-raised.
@@ -422,7 +429,8 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 
 # ---- tables ----------------------------------------------------------------------------------
 @main.command()
-@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True)
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
+              type=click.Path(file_okay=False))
 @click.option("--split", default=None, help="Only runs of this split.")
 @click.option("--table", "names", multiple=True, metavar="NAME",
               help="Which tables or plots (default: all; see harness.tables for the "

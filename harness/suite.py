@@ -10,12 +10,16 @@ or builds it, in this order (each step reads only what the ones before it wrote)
    resumable and a no-op when valid, so "reused" means it computed nothing.
 3. **dataset**: VLN-NF built by rewrite-and-verify (``harness build-dataset``, mock LLM,
    perception verifier) into ``<cache>/datasets/vlnnf-<world>``, reused when its stamp (world
-   content hash, build settings, LLM) matches. Beside it an empty ``reverie-only`` dataset
-   folder makes the world's own FOUND-only REVERIE episodes the episodes of the transfer runs.
+   content hash, build settings, LLM) matches. The transfer runs read the world's own
+   FOUND-only REVERIE episodes: on a world that ships ``vlnnf/`` (the fixture world) from a
+   copy of the world without it, ``<cache>/worlds/<world>-reverie-only`` (an explicit empty
+   dataset folder is an error, by design).
 4. **duet**, **roam-navigator**: the trained checkpoints (``harness train duet`` /
    ``harness train roam-navigator`` with the size's recipe), reused when their stamp matches
    and ``selected.pt`` exists; the agents find them by the default lookup under the cache.
-5. **runs**: every ``SuiteRun`` of ``suite_runs()``, replayed through ``harness.replay`` over
+5. **llm-answers**: the shipped LLM answers (``fixtures/llm/*.parquet``) imported into the LLM
+   cache, when a run is replayed from them (the real model's rows, ``fixtures.real_llm``).
+6. **runs**: every ``SuiteRun`` of ``suite_runs()``, replayed through ``harness.replay`` over
    every episode of the split (no coverage filter at replay time: scoring applies it, so the
    sensitivity table can widen or narrow it over the same trajectories); a run whose id (a
    hash of agent, config, models, artifacts and data) already has a folder is reused.
@@ -23,7 +27,9 @@ or builds it, in this order (each step reads only what the ones before it wrote)
 The runs the tables read, and why each is there, are ``suite_runs()``: the main comparison
 (every agent, the LLM agents under two mock LLM profiles), ROAM's ablation configs
 (``agents/roam/configs``), the tau sweep (ROAM full with ``tau`` 0.5 ... 0.9; the report
-finds them by ``manifest.agent_config["tau"]``) and the REVERIE transfer runs.
+finds them by ``manifest.agent_config["tau"]``), the REVERIE transfer runs, and on the small
+fixture world of seed 0 the real model's NavGPT and ROAM rows (SmolLM2-135M, replayed from
+``fixtures/llm`` with ``--llm-cache``: no model package needed).
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from harness.errors import HarnessError
+from harness.errors import CacheMiss, HarnessError
 
 #: The mock LLM profiles of the main table's LLM rows (stand-ins for the paper's two LLMs).
 PROFILES = ("mock-llm-v1", "mock-noisy")
@@ -62,6 +68,9 @@ class SuiteRun:
     None). sets: config values on top of it (``tau``). model: mock LLM profile, None for agents
     without an LLM. perception: whether the agent reads the sim perception cache.
     episodes: ``vlnnf`` (the built VLN-NF dataset) or ``reverie`` (REVERIE's own episodes).
+    backend: the LLM backend (``hf`` for the real model's row). limit: replay only the first N
+    episodes (None: the suite's own limit). llm_cache: the LLM cache mode (``replay``: every
+    answer from the cache, as the real model's row is replayed from ``fixtures/llm``).
     """
 
     name: str
@@ -72,6 +81,9 @@ class SuiteRun:
     model: str | None = None
     perception: bool = True
     episodes: str = "vlnnf"
+    backend: str = "mock"
+    limit: int | None = None
+    llm_cache: str = "read-write"
 
     def agent_config(self) -> dict[str, Any]:
         from harness.agent_config import read_config_file
@@ -80,9 +92,11 @@ class SuiteRun:
         return {**values, **dict(self.sets)}
 
 
-def suite_runs(profiles: Sequence[str] = PROFILES) -> list[SuiteRun]:
+def suite_runs(profiles: Sequence[str] = PROFILES, real_llm: bool = False) -> list[SuiteRun]:
     """Every run of the tables, in table order (duplicates across tables appear once: the
-    main table's ROAM row is the ablation's full row and the tau sweep's default point)."""
+    main table's ROAM row is the ablation's full row and the tau sweep's default point).
+    ``real_llm``: also the main table's real-model rows (``fixtures.real_llm``: NavGPT and
+    ROAM with SmolLM2-135M, replayed from the answers shipped in ``fixtures/llm``)."""
     runs = [SuiteRun("main/oracle", "main", "oracle", perception=False),
             SuiteRun("main/random", "main", "random", perception=False),
             SuiteRun("main/duet", "main", "duet")]
@@ -103,7 +117,20 @@ def suite_runs(profiles: Sequence[str] = PROFILES) -> list[SuiteRun]:
     runs += [SuiteRun(f"reverie/roam-{c}-{profiles[0]}", "reverie", "roam", f"{c}.toml",
                       model=profiles[0], episodes="reverie")
              for c in ("ablation-single", "ablation-no-free", "full")]
+    if real_llm:
+        from fixtures.real_llm import real_runs
+
+        runs += real_runs()
     return runs
+
+
+def real_llm_applies(cfg: SuiteConfig) -> bool:
+    """The shipped real-model answers were made on one world (``fixtures.real_llm``): its
+    rows join the suite only there, and only while the file is shipped."""
+    from fixtures import real_llm as R
+
+    return (cfg.source, cfg.size, cfg.seed, cfg.split) == ("fixture", R.SIZE, R.SEED, R.SPLIT) \
+        and R.PARQUET.is_file()
 
 
 @dataclass(frozen=True)
@@ -136,6 +163,7 @@ class SuiteResult:
 
     built: list[tuple[str, float]] = field(default_factory=list)
     reused: list[str] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
     run_dirs: list[Path] = field(default_factory=list)
     world_root: Path | None = None
     dataset_dir: Path | None = None
@@ -144,7 +172,8 @@ class SuiteResult:
     def summary(self) -> str:
         built = ", ".join(f"{n} ({s:.0f} s)" for n, s in self.built) or "nothing"
         reused = ", ".join(self.reused) or "nothing"
-        return (f"built: {built}\nreused: {reused}\n"
+        skipped = "".join(f"skipped: {n} ({why})\n" for n, why in self.skipped)
+        return (f"built: {built}\nreused: {reused}\n{skipped}"
                 f"suite: {len(self.built)} built, {len(self.reused)} reused in "
                 f"{self.seconds:.0f} s")
 
@@ -264,19 +293,45 @@ def train_recipe(cfg: SuiteConfig) -> dict[str, Any]:
     return recipe
 
 
-def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path) -> Any:
+def reverie_world(root: Path, cache: Path) -> tuple[Path, bool]:
+    """(root, built?) of a world whose episodes are REVERIE's own: ``root`` itself when it
+    ships no ``vlnnf/``, else a copy without it under ``<cache>/worlds`` (same files, so the
+    same content hashes), remade when the world's files changed."""
+    if not (root / "vlnnf").exists():
+        return root, False
+    from harness.world import World
+
+    dest = cache / "worlds" / f"{root.name}-{REVERIE_ONLY}"
+    key = {"world": World(root, "reverie").version, "from": str(root)}
+    if _stamp_ok(cache, f"world-{dest.name}", key) and dest.is_dir():
+        return dest, False
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(root, tmp, ignore=lambda d, names: ["vlnnf"] if Path(d) == root else [])
+    if dest.exists():
+        shutil.rmtree(dest)
+    os.replace(tmp, dest)
+    _write_stamp(cache, f"world-{dest.name}", key)
+    return dest, True
+
+
+def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None) -> Any:
+    """``root``/``dataset``: the world and VLN-NF folder of a ``vlnnf`` run; the REVERIE-only
+    world and None of a ``reverie`` run."""
     from harness.replay import ReplayConfig
 
-    ds = dataset if run.episodes == "vlnnf" else dataset.parent / REVERIE_ONLY
-    return ReplayConfig(split=cfg.split, source=cfg.source, root=str(root), dataset=str(ds),
-                        threshold=None, limit=cfg.limit, llm_model=run.model,
-                        perception="sim" if run.perception else None)
+    ds = str(dataset) if dataset is not None else None
+    limit = run.limit if cfg.limit is None else min(cfg.limit, run.limit or cfg.limit)
+    return ReplayConfig(split=cfg.split, source=cfg.source, root=str(root), dataset=ds,
+                        threshold=None, limit=limit, llm_model=run.model,
+                        llm_backend=run.backend, perception="sim" if run.perception else None)
 
 
-def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: Path
+def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, cache: Path
              ) -> tuple[Path, bool]:
-    """(run folder, built?) of one suite run: reused when a finished run of the same id is
-    there (the id hashes everything that changes the output)."""
+    """(run folder, built?) of one suite run on world ``root`` with VLN-NF folder
+    ``dataset`` (None: the world's own episodes): reused when a finished run of the same id
+    is there (the id hashes everything that changes the output)."""
     from harness.agent_api import agent_names
     from harness.records import read_manifest
     from harness.replay import (
@@ -295,7 +350,7 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: 
     rcfg = _replay_config(cfg, run, root, dataset)
     world = World(root, cfg.source, dataset=rcfg.dataset)
     agent_cfg = resolved_agent_config(run.agent, run.agent_config())
-    spec = RunSpec(run.agent, agent_cfg, rcfg, "read-write", str(cache))
+    spec = RunSpec(run.agent, agent_cfg, rcfg, run.llm_cache, str(cache))
     # The id replay gives this run: it hashes the perception shards of the scans it reads.
     scans = sorted({e.scan for e in select_episodes(world, rcfg, References(world))})
     run_id, _, _ = run_id_of(spec, world, perception_snapshot(spec, scans))
@@ -307,7 +362,23 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path, cache: 
         except HarnessError:
             pass  # unreadable: replay it again (write_run replaces the folder atomically)
     return replay(world, rcfg, run.agent, agent_cfg, Path(cfg.runs_dir), progress=False,
-                  cache_dir=str(cache)), True
+                  llm_cache_mode=run.llm_cache, cache_dir=str(cache)), True
+
+
+def _cannot_run(cfg: SuiteConfig, run: SuiteRun) -> str | None:
+    """Why a run cannot be made on this world (None when it can): on real data the suite's
+    sim perception has no view images (the user's Matterport3D skyboxes are not given), so
+    agents that read images (Set-of-Marks) are left out, and said so."""
+    if cfg.source != "reverie" or not run.perception:
+        return None
+    from harness.agent_api import agent_entry
+    from harness.agent_config import resolve_config
+
+    entry = agent_entry(run.agent)
+    if entry.images(resolve_config(entry.config, run.agent_config())):
+        return ("reads view images, which real data lacks here: precompute with "
+                "--images DIR and replay it yourself")
+    return None
 
 
 def build_suite(cfg: SuiteConfig, progress: bool = True,
@@ -320,10 +391,12 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
 
     t_all = time.perf_counter()
     cache = cache_root(cfg.cache_dir).resolve()
-    todo = list(runs) if runs is not None else suite_runs(cfg.profiles)
+    todo = list(runs) if runs is not None else suite_runs(cfg.profiles,
+                                                           real_llm=real_llm_applies(cfg))
     res = SuiteResult()
-    bar = tqdm(total=5 + len(todo), desc="suite", unit="step", disable=not progress,
-               file=sys.stderr)
+    replayed = any(r.llm_cache == "replay" for r in todo)
+    bar = tqdm(total=6 + replayed + len(todo), desc="suite", unit="step",
+               disable=not progress, file=sys.stderr)
 
     def done(name: str, built: bool, t0: float) -> None:
         if built:
@@ -346,9 +419,14 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
     t0 = time.perf_counter()
     bar.set_description("suite: dataset")
     dataset, built = _dataset_step(cfg, root, cache)
-    (dataset.parent / REVERIE_ONLY).mkdir(parents=True, exist_ok=True)
     res.dataset_dir = dataset
     done("dataset", built, t0)
+    rev_root: Path | None = None
+    if any(r.episodes == "reverie" for r in todo):
+        t0 = time.perf_counter()
+        bar.set_description("suite: reverie-world")
+        rev_root, built = reverie_world(root, cache)
+        done("reverie-world", built, t0)
     for step in ("duet", "roam-navigator"):
         t0 = time.perf_counter()
         bar.set_description(f"suite: {step}")
@@ -356,11 +434,38 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
                      (r.agent == "roam" and "single" not in (r.config_file or ""))
                      for r in todo)
         done(step, needed and _train_step(step, cfg, root, dataset, cache), t0)
+    if replayed:  # the answers of runs replayed from the cache: the shipped Parquet file
+        from fixtures.real_llm import import_shipped
+
+        t0 = time.perf_counter()
+        bar.set_description("suite: llm-answers")
+        added, _ = import_shipped(cache)
+        done("llm-answers", added > 0, t0)
     seen: set[Path] = set()
     for run in todo:
+        why = _cannot_run(cfg, run)
+        if why:
+            res.skipped.append((run.name, why))
+            bar.update(1)
+            continue
         t0 = time.perf_counter()
         bar.set_description(f"suite: {run.name}")
-        path, built = run_step(cfg, run, root, dataset, cache)
+        if run.episodes == "reverie":
+            assert rev_root is not None
+            path, built = run_step(cfg, run, rev_root, None, cache)
+        else:
+            try:
+                path, built = run_step(cfg, run, root, dataset, cache)
+            except CacheMiss as e:
+                if run.llm_cache != "replay":
+                    raise
+                # A run replayed from shipped answers whose prompts changed here (another
+                # navigator checkpoint, say): its row is left out and said so, the other
+                # tables still come; `harness replay ... --llm-cache` shows the whole miss.
+                res.skipped.append((run.name, "not replayable from the shipped answers: "
+                                    + str(e).splitlines()[0]))
+                bar.update(1)
+                continue
         if path not in seen:
             seen.add(path)
             res.run_dirs.append(path)

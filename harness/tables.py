@@ -138,11 +138,23 @@ def _changed_config(m: RunManifest) -> dict[str, object]:
     return {k: v for k, v in m.agent_config.items() if defaults.get(k, object()) != v}
 
 
+#: Config keys that only fit the LLM calls to a model (a weak local one answers choice-
+#: constrained, with short free-text answers): a ROAM run that changes only these is still the
+#: full method, in the main table.
+LLM_MODE_KEYS = frozenset({"constrained", "choice_norm", "max_tokens", "extractor_max_tokens",
+                           "plan_max_tokens", "history_max_tokens"})
+
+
 def _label(m: RunManifest) -> tuple[str, str]:
+    from fixtures.real_llm import shipped_label
+
     setting, method = SETTINGS.get(m.agent, ("other", m.agent))
     models = sorted({str(v.get("model")) for role, v in m.models.items()
                      if role != "artifacts" and isinstance(v, dict)})
-    if models:
+    shipped = shipped_label(m)
+    if shipped:
+        method = f"{method}-{shipped}"
+    elif models:
         method = f"{method}-{'+'.join(models)}"
     changed = _changed_config(m)
     if changed:
@@ -185,7 +197,7 @@ def on_vlnnf(r: LoadedRun) -> bool:
 def is_roam_variant(r: LoadedRun) -> bool:
     """A ROAM run with a config other than the full method's defaults (an ablation row or a
     tau-sweep point): it belongs to those tables, not to the main comparison."""
-    return r.manifest.agent == "roam" and bool(_changed_config(r.manifest))
+    return r.manifest.agent == "roam" and bool(set(_changed_config(r.manifest)) - LLM_MODE_KEYS)
 
 
 def ordered(runs: Sequence[LoadedRun]) -> list[LoadedRun]:
@@ -213,6 +225,12 @@ def inputs_note(runs: Sequence[LoadedRun]) -> str:
     world = {"fixture": "the generated fixture world (simulated scans and episodes)",
              "reverie": "real Matterport3D graphs and REVERIE annotations"}
     parts = [f"World: {' and '.join(world.get(s, s) for s in sources)}."]
+    if "reverie" in sources:
+        parts.append("FREE: unavailable on these files (no depth): runs asking for it run "
+                     "without clearances.")
+    built = sorted({d for r in runs if (d := _dataset_note(r))})
+    if built:
+        parts.append(f"VLN-NF dataset: {'; '.join(built)}.")
     perc = sorted({str(r.manifest.config.get("perception")) for r in runs
                    if r.manifest.config.get("perception")})
     if perc:
@@ -224,14 +242,38 @@ def inputs_note(runs: Sequence[LoadedRun]) -> str:
                    if role != "artifacts" and isinstance(v, dict)})
     if llms:
         mock = all(m.startswith("mock:") for m in llms)
+        some = any(m.startswith("mock:") for m in llms)
         parts.append(f"LLM: {', '.join(m.split(':', 1)[1] if mock else m for m in llms)}"
                      + (" (mock LLMs: deterministic stand-ins, not real models)." if mock
-                        else "."))
+                        else " (mock:*: deterministic stand-ins; the others real models)."
+                        if some else "."))
     return " ".join(parts)
 
 
+def _dataset_note(r: LoadedRun) -> str:
+    """How the run's VLN-NF episodes were made: by ``harness build-dataset`` (its manifest
+    names the rewriter LLM and the verifier) or the fixture generator's own pairs."""
+    split = r.manifest.config["split"]
+    if not r.world.has_dataset(split):
+        return ""
+    import json
+
+    try:
+        m = json.loads((r.world.dataset_dir / "manifest.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return ("the fixture generator's own pairs" if r.manifest.config["source"] == "fixture"
+                else f"pairs from {r.world.dataset_dir.name} (no build manifest)")
+    llm, ver = m.get("llm", {}), m.get("verifier", {})
+    mock = " (a mock LLM)" if llm.get("backend") == "mock" else ""
+    return (f"rewritten by {llm.get('backend')}:{llm.get('model')}{mock}, verified by the "
+            f"{ver.get('backend')} verifier ({ver.get('detector', '-')} detector)")
+
+
 def _notes(runs: Sequence[LoadedRun], *lines: str) -> tuple[str, ...]:
-    return tuple(x for x in (*lines, inputs_note(runs)) if x)
+    from fixtures.real_llm import shipped_note
+
+    return tuple(x for x in (*lines, inputs_note(runs),
+                             shipped_note([r.manifest for r in runs])) if x)
 
 
 # ---- the paper's tables ----------------------------------------------------------------------
@@ -446,18 +488,22 @@ def false_nf_table(runs: Sequence[LoadedRun]) -> Table:
 
 
 def stats_table(runs: Sequence[LoadedRun]) -> pl.DataFrame:
-    """The dataset statistics (paper, Table "dataset_stats") of every world the runs used:
-    #Scans, #Pairs, #Instr., #FOUND, #NF per split, over the world's VLN-NF episodes."""
+    """The dataset statistics (paper, Table "dataset_stats") of every VLN-NF world the runs
+    used (every world when none has a VLN-NF dataset): #Scans, #Pairs, #Instr., #FOUND, #NF
+    per split, over the world's VLN-NF episodes (the splits its dataset folder holds)."""
     from harness.dataset.output import STATS_COLUMNS, split_stats
 
     rows = []
     seen: set[str] = set()
-    for r in runs:
+    vlnnf = [r for r in runs if on_vlnnf(r)]
+    for r in vlnnf or list(runs):
         label = world_label(r.manifest)
         if label in seen:
             continue
         seen.add(label)
         for split in r.world.splits():
+            if vlnnf and not r.world.has_dataset(split):
+                continue  # a dataset folder of some splits only: those are its statistics
             row = split_stats(split, r.world.episodes(split))
             rows.append({"World": label, **dict(zip(STATS_COLUMNS, row, strict=True))})
     return pl.DataFrame(rows)
