@@ -15,12 +15,13 @@ is written to a temporary name and renamed.
 
 from __future__ import annotations
 
-import os
+import io
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from harness.tables import LoadedRun, register_plot, run_labels
+from harness.tempfiles import write_atomic
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -46,9 +47,9 @@ def _render(path: Path, draw: Callable[[], Figure]) -> Path:
         matplotlib.rcParams["backend"] = "agg"
         matplotlib.rcParams["svg.hashsalt"] = "vln-nf"
         fig = draw()
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        fig.savefig(tmp, format="png", dpi=DPI, metadata={"Software": None})
-    os.replace(tmp, path)
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": None})
+    write_atomic(path, buf.getvalue())
     return path
 
 

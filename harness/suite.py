@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from harness.errors import CacheMiss, HarnessError
+from harness.tempfiles import clean_stale, temp_path, write_atomic
 
 #: The mock LLM profiles of the main table's LLM rows (stand-ins for the paper's two LLMs).
 PROFILES = ("mock-llm-v1", "mock-noisy")
@@ -192,10 +193,7 @@ def _stamp_ok(cache: Path, step: str, key: dict[str, Any]) -> bool:
 
 def _write_stamp(cache: Path, step: str, key: dict[str, Any]) -> None:
     p = _stamp_path(cache, step)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(key, sort_keys=True, indent=1) + "\n")
-    os.replace(tmp, p)
+    write_atomic(p, (json.dumps(key, sort_keys=True, indent=1) + "\n").encode())
 
 
 def _world_step(cfg: SuiteConfig, cache: Path) -> tuple[Path, bool]:
@@ -307,8 +305,9 @@ def reverie_world(root: Path, cache: Path) -> tuple[Path, bool]:
     key = {"world": World(root, "reverie").version, "from": str(root)}
     if _stamp_ok(cache, f"world-{dest.name}", key) and dest.is_dir():
         return dest, False
-    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(dest.parent, dest.name)
+    tmp = temp_path(dest)
     shutil.copytree(root, tmp, ignore=lambda d, names: ["vlnnf"] if Path(d) == root else [])
     if dest.exists():
         shutil.rmtree(dest)
@@ -487,9 +486,7 @@ def copy_dataset_tables(dataset: Path, out_dir: Path) -> list[Path]:
             p = dataset / f"{src}{ext}"
             if p.is_file():
                 dest = out_dir / f"{stem}{ext}"
-                tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-                shutil.copyfile(p, tmp)
-                os.replace(tmp, dest)
+                write_atomic(dest, p.read_bytes())
                 written.append(dest)
     return written
 

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import importlib
 import math
-import os
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +55,7 @@ from harness.score import (
     from_record,
     score_trajectories,
 )
+from harness.tempfiles import write_atomic
 from harness.world.types import Decision, Episode, Scan
 from harness.world.world import World
 
@@ -597,12 +597,6 @@ def build_table(spec: TableSpec, runs: Sequence[LoadedRun]) -> Table:
     return out if isinstance(out, Table) else Table(out)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def render_markdown(t: Table) -> str:
     notes = "".join(f"\n{n}\n" for n in t.notes)
     return to_markdown(t.frame) + notes
@@ -617,7 +611,7 @@ def write_table(spec: TableSpec, t: Table, out_dir: Path) -> list[Path]:
              out_dir / f"{spec.name}.tex": to_latex(t.frame, caption=caption),
              out_dir / f"{spec.name}.csv": to_csv(t.frame)}
     for path, text in files.items():
-        _write_atomic(path, text)
+        write_atomic(path, text.encode("utf-8"))
     return list(files)
 
 

@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import html
 import json
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 from harness.errors import HarnessError
 from harness.records import EpisodeRecord, RunManifest
 from harness.show import load_episode
+from harness.tempfiles import write_atomic
 from harness.trace import StepRecord, steps_from_json
 from harness.world.types import Episode, Scan
 
@@ -294,8 +294,5 @@ def view_episode(run_dir: Path, instr_id: str, out: Path, root: str | Path | Non
     ep = eps[instr_id]
     page = render(m, r, cache, ep, w.scan(ep.scan))
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
-    tmp.write_text(page, encoding="utf-8")
-    os.replace(tmp, out)
+    write_atomic(out, page.encode("utf-8"))
     return out
