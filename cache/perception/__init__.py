@@ -44,6 +44,7 @@ from cache.perception.types import (
     KINDS,
     MASKS,
     OBJECTS,
+    Deferred,
     Detection,
     FreeRay,
     ObjectFeatures,
@@ -57,7 +58,7 @@ from cache.perception.vocab import canonical_label, world_vocabulary
 __all__ = [
     "ALL_KINDS", "CAPTIONS", "DETECTIONS", "EVERY_KIND", "FEATURES", "FREE", "IMAGES", "KINDS",
     "MASKS", "OBJECTS", "BackendError", "CacheInfo", "CacheMissError", "Catalog", "CatalogError",
-    "CorruptShardError", "Detection", "FreeConfig", "FreeRay", "ImageSizeError",
+    "CorruptShardError", "Deferred", "Detection", "FreeConfig", "FreeRay", "ImageSizeError",
     "ModelLoadError", "ObjectFeatures", "PerceptionBackend", "PerceptionCache", "PerceptionError",
     "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport", "ShardRecord",
     "UnavailableError", "ViewImage", "ViewImages", "ViewMasks", "ViewpointOutput",

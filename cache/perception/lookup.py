@@ -24,6 +24,7 @@ import json
 from collections import OrderedDict
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -56,6 +57,7 @@ from cache.perception.types import (
     MASKS,
     N_VIEWS,
     OBJECTS,
+    Deferred,
     Detection,
     FreeRay,
     ObjectFeatures,
@@ -333,11 +335,10 @@ class PerceptionCache:
                                  viewpoint=viewpoint, missing="viewpoint",
                                  command=self.fill_command(scan))
         rows = data.rows
-        detections = None
-        if DETECTIONS in rows:
-            dets = rows[DETECTIONS].detections(viewpoint)
-            dets.sort(key=lambda d: (d.view, d.label, -d.score))
-            detections = tuple(dets)
+        # Detections and masks become objects only when the agent reads them (the builders
+        # look the scan up again, so an observation never pins an evicted scan's columns).
+        detections = (Deferred(partial(self._detections, scan, viewpoint))
+                      if DETECTIONS in rows else None)
         free = None
         if FREE in rows:
             rays: dict[str, FreeRay] = {}
@@ -364,7 +365,7 @@ class PerceptionCache:
             captions=self._captions(data, scan, viewpoint),
             detections=detections,
             labels=data.labels,
-            masks=self._masks(data, scan, viewpoint),
+            masks=Deferred(partial(self._masks, scan, viewpoint)) if MASKS in rows else None,
             free=free,
             features=features,
             unavailable=MappingProxyType(dict(data.unavailable)),
@@ -390,9 +391,13 @@ class PerceptionCache:
                                  viewpoint=vp, missing=CAPTIONS, command=self.fill_command(scan))
         return tuple(caps[i] for i in range(N_VIEWS))
 
-    def _masks(self, data: _ScanData, scan: str, vp: str) -> tuple[ViewMasks, ...] | None:
-        if MASKS not in data.rows:
-            return None
+    def _detections(self, scan: str, vp: str) -> list[Detection]:
+        dets = self._scan(scan).rows[DETECTIONS].detections(vp)
+        dets.sort(key=lambda d: (d.view, d.label, -d.score))
+        return dets
+
+    def _masks(self, scan: str, vp: str) -> tuple[ViewMasks, ...]:
+        data = self._scan(scan)
         m: dict[int, ViewMasks] = {}
         for masks in data.rows[MASKS].masks(vp):
             m.update((x.view, x) for x in masks)

@@ -10,9 +10,10 @@ right; elevation 0 is the horizon, positive up), as VLN-DUET's feature files sto
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
+from typing import Any, Generic, TypeVar, overload
 
 import numpy as np
 
@@ -43,6 +44,59 @@ VIEW_WIDTH, VIEW_HEIGHT = 640, 480
 N_VIEWS = 36
 
 Box = tuple[float, float, float, float]
+
+_T = TypeVar("_T")
+
+
+class Deferred(Sequence[_T], Generic[_T]):
+    """A read-only sequence whose items are built on first use, then kept: a lookup hands an
+    observation's detections and masks out this way, so an agent that never reads a kind
+    never pays for turning its rows into objects (a random walk reads none). It behaves as
+    the tuple it stands for: length, indexing, iteration, and equality with that tuple.
+    ``make`` raises what reading the rows raises (a cache miss names the viewpoint)."""
+
+    __slots__ = ("_make", "_items")
+
+    def __init__(self, make: Callable[[], Sequence[_T]]) -> None:
+        self._make: Callable[[], Sequence[_T]] | None = make
+        self._items: tuple[_T, ...] | None = None
+
+    def items(self) -> tuple[_T, ...]:
+        """The items as a tuple (built now if not yet)."""
+        if self._items is None:
+            assert self._make is not None
+            self._items = tuple(self._make())
+            self._make = None  # drop what the builder held (the scan's columns)
+        return self._items
+
+    def __len__(self) -> int:
+        return len(self.items())
+
+    @overload
+    def __getitem__(self, i: int) -> _T: ...
+    @overload
+    def __getitem__(self, i: slice) -> tuple[_T, ...]: ...
+    def __getitem__(self, i: int | slice) -> _T | tuple[_T, ...]:
+        return self.items()[i]
+
+    def __iter__(self) -> Iterator[_T]:
+        return iter(self.items())
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, Deferred):
+            return self.items() == other.items()
+        if isinstance(other, tuple):
+            return self.items() == other
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(self.items())
+
+    def __repr__(self) -> str:
+        return repr(self.items())
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (tuple, (self.items(),))  # pickles as the plain tuple
 
 
 @dataclass(frozen=True)
@@ -245,10 +299,11 @@ class ViewpointPerception:
 
     scan, viewpoint: where. backend: which backend produced it (``sim``, ``hf``).
     captions: one caption per view, indexed by view (36), None if the kind is unavailable.
-    detections: every stored detection over the queried vocabulary, sorted by (view, label).
+    detections: every stored detection over the queried vocabulary, sorted by (view, label)
+        (a lookup gives a ``Deferred``: built on first use, equal to the tuple).
     labels: the vocabulary the detections cover: a label in here without a detection was
         queried and not found; a label outside it was never queried (``score`` raises).
-    masks: one ``ViewMasks`` per view (36), None if unavailable.
+    masks: one ``ViewMasks`` per view (36), None if unavailable (a lookup's is ``Deferred``).
     free: neighbour id -> ``FreeRay``, None if unavailable.
     features: (36, D) float32 per-view feature vectors (read-only; row = view index), None if
         unavailable. D is what the precompute asked for (sim ``--feature-dim``, 128 by default;
@@ -264,9 +319,9 @@ class ViewpointPerception:
     viewpoint: str
     backend: str
     captions: tuple[str, ...] | None
-    detections: tuple[Detection, ...] | None
+    detections: Sequence[Detection] | None
     labels: frozenset[str]
-    masks: tuple[ViewMasks, ...] | None
+    masks: Sequence[ViewMasks] | None
     free: Mapping[str, FreeRay] | None
     features: np.ndarray | None = field(default=None, compare=False, repr=False)
     unavailable: Mapping[str, str] = field(default_factory=lambda: _frozen(None))

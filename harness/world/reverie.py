@@ -8,6 +8,7 @@ and an entry with an empty ``visible_pos`` is not a sighting, as in REVERIE's ev
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from harness import inputs
@@ -90,10 +91,18 @@ def _short(x: object) -> str:
     return r if len(r) <= 40 else r[:37] + "..."
 
 
+_NUMBER_TYPES = (int, float)  # exact types: a bool is not a pixel value
+_FLOAT_MAX = sys.float_info.max
+
+
 def _is_box(b: object) -> bool:
-    """[x, y, w, h] of finite, non-negative pixel values (REVERIE's boxes all are)."""
-    return (isinstance(b, list) and len(b) == 4
-            and all(inputs.is_finite_number(x) and x >= 0 for x in b))
+    """[x, y, w, h] of finite, non-negative pixel values (REVERIE's boxes all are).
+
+    The same test as ``inputs.is_finite_number(x) and x >= 0``, written for the ~200k values
+    of a scan's files: NaN fails both comparisons, and an integer beyond the largest float
+    (which ``float()`` could not convert) compares above it exactly."""
+    return (type(b) is list and len(b) == 4
+            and all(type(x) in _NUMBER_TYPES and 0 <= x <= _FLOAT_MAX for x in b))
 
 
 def load_bbox_file(path: Path, scan: str, viewpoint: str) -> dict[str, ObjectSighting]:
