@@ -324,6 +324,8 @@ def ray_connect(config: EngineConfig) -> Any:
     if ray.is_initialized():
         return ray
     address = config.ray_address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        check_reachable(address)
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                               "configure_logging": False, **config.ray_init}
     try:
@@ -332,6 +334,24 @@ def ray_connect(config: EngineConfig) -> Any:
         where = address or "a new local cluster"
         raise EngineError(f"--engine ray: cannot connect to Ray at {where}: {e}") from None
     return ray
+
+
+def check_reachable(address: str, timeout: float = 5.0) -> None:
+    """A ``host:port`` cluster address must accept a connection: Ray itself keeps retrying an
+    unreachable one for minutes. ``auto``, ``local`` and ``ray://`` addresses are Ray's to
+    check."""
+    import socket
+
+    if "://" in address or ":" not in address:
+        return
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except (OSError, ValueError) as e:
+        raise EngineError(f"--ray-address {address}: no Ray cluster answers there ({e}); "
+                          "start one with `ray start --head` or leave the address out for a "
+                          "local cluster") from None
 
 
 def _ray_error(ray: Any, e: BaseException) -> tuple[bool, str]:

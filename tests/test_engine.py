@@ -181,3 +181,18 @@ def test_replay_cli_takes_engine_ray(ray_cluster: EngineConfig, small_world: Pat
         assert res.exit_code == 0, res.output
         runs.append(Path(res.output.strip().splitlines()[-1]))
     assert _run_files(runs[0]) == _run_files(runs[1])
+
+
+def test_an_unreachable_cluster_address_is_a_one_line_error() -> None:
+    import socket
+
+    from harness.engine import check_reachable
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(EngineError, match=rf"--ray-address 127.0.0.1:{port}: no Ray cluster "
+                                          "answers there"):
+        check_reachable(f"127.0.0.1:{port}", timeout=2)
+    check_reachable("ray://head:10001")  # Ray Client addresses are Ray's own to check
+    check_reachable("auto")
