@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from harness.errors import CacheMiss, HarnessError
+from harness.tempfiles import clean_stale, temp_path, write_atomic
 
 #: The mock LLM profiles of the main table's LLM rows (stand-ins for the paper's two LLMs).
 PROFILES = ("mock-llm-v1", "mock-noisy")
@@ -192,10 +193,7 @@ def _stamp_ok(cache: Path, step: str, key: dict[str, Any]) -> bool:
 
 def _write_stamp(cache: Path, step: str, key: dict[str, Any]) -> None:
     p = _stamp_path(cache, step)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(key, sort_keys=True, indent=1) + "\n")
-    os.replace(tmp, p)
+    write_atomic(p, (json.dumps(key, sort_keys=True, indent=1) + "\n").encode())
 
 
 def _world_step(cfg: SuiteConfig, cache: Path) -> tuple[Path, bool]:
@@ -251,34 +249,36 @@ def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool
 def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: Path
                 ) -> bool:
     """Train DUET (``duet``) or ROAM's navigator (``roam-navigator``) with the size's recipe,
-    where the agents' default lookup under ``cache`` finds it."""
-    from agents.duet.config import train_config
-    from agents.duet.train import train
+    through the agent's own ``harness train STEP`` command (found by name, as the CLI finds
+    it: the suite trains exactly what a user's command would), into
+    ``<checkpoints>/STEP/<size>-suite`` where the agent's default lookup finds it."""
+    import contextlib
+
+    from harness.cli import agent_commands
+    from harness.config import checkpoints_dir
     from harness.world import World
 
     world = World(root, cfg.source, dataset=dataset)
     recipe = train_recipe(cfg)
-    key = {"world": world.version, "recipe": recipe, "step": step}
-    if step == "duet":
-        from agents.duet.checkpoint import checkpoints_root
-
-        out = checkpoints_root(cache) / "small-suite"
-        tc = train_config("small", **recipe)
-    else:
-        from agents.roam.navigator import checkpoints_root as nav_root
-
-        out = nav_root(cache) / "small-suite"
-        tc = train_config("small", **{**recipe, "targets": "reach", "select": "reached"})
+    key = {"world": world.version, "recipe": recipe, "step": step, "via": "train command"}
+    # Each trainer writes under <checkpoints>/<its train command>, where its lookup searches.
+    out = checkpoints_dir(cache) / step / f"{'real' if cfg.source == 'reverie' else cfg.size}-suite"
     if _stamp_ok(cache, step, key) and (out / "selected.pt").is_file():
         return False
-    import contextlib
-
+    commands = agent_commands("TRAIN")
+    if step not in commands:
+        raise HarnessError(f"suite: no agent ships the train command {step!r} "
+                           f"(found: {', '.join(sorted(commands)) or 'none'})")
+    args = ["--source", cfg.source, "--root", str(root), "--dataset", str(dataset),
+            "--cache-dir", str(cache), "--config", "small", "--out", str(out)]
+    for k, v in sorted(recipe.items()):
+        args += ["--set", f"{k}={v}"]
     # The trainer prints one line per epoch; they go to a log beside the stamp, not the table.
     logf = _stamp_path(cache, step).with_suffix(".log")
     logf.parent.mkdir(parents=True, exist_ok=True)
     with open(logf, "w") as fh, contextlib.redirect_stdout(fh):
-        train(tc, world, "train", targets="reach" if step != "duet" else None, cache_dir=cache,
-              out_dir=out, progress=False)
+        commands[step].main(args=args, prog_name=f"harness train {step}",
+                            standalone_mode=False)
     _write_stamp(cache, step, key)
     return True
 
@@ -305,8 +305,9 @@ def reverie_world(root: Path, cache: Path) -> tuple[Path, bool]:
     key = {"world": World(root, "reverie").version, "from": str(root)}
     if _stamp_ok(cache, f"world-{dest.name}", key) and dest.is_dir():
         return dest, False
-    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(dest.parent, dest.name)
+    tmp = temp_path(dest)
     shutil.copytree(root, tmp, ignore=lambda d, names: ["vlnnf"] if Path(d) == root else [])
     if dest.exists():
         shutil.rmtree(dest)
@@ -485,9 +486,7 @@ def copy_dataset_tables(dataset: Path, out_dir: Path) -> list[Path]:
             p = dataset / f"{src}{ext}"
             if p.is_file():
                 dest = out_dir / f"{stem}{ext}"
-                tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-                shutil.copyfile(p, tmp)
-                os.replace(tmp, dest)
+                write_atomic(dest, p.read_bytes())
                 written.append(dest)
     return written
 
