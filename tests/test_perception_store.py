@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -114,3 +116,23 @@ def test_unreadable_catalogue_is_a_clear_error(tmp_path) -> None:  # type: ignor
     bad.write_bytes(b"this is not a duckdb file" * 100)
     with pytest.raises(CatalogError, match="unreadable catalogue"):
         Catalog(bad).records()
+
+
+def test_a_catalogue_whose_first_writer_died_before_its_tables_reads_as_empty(
+        tmp_path: Path) -> None:
+    # A SIGKILL between DuckDB creating the file and the DDL's commit leaves a catalogue with
+    # no tables at all; readers see an empty cache (as before the first precompute), and the
+    # next writer creates the tables in it.
+    import duckdb
+
+    path = tmp_path / "catalog.duckdb"
+    duckdb.connect(str(path)).close()
+    cat = Catalog(path)
+    assert cat.records() == []
+    cat._connect(read_only=False).close()
+    assert cat.records() == []
+    con = duckdb.connect(str(path), read_only=True)
+    try:
+        assert con.execute("SELECT value FROM meta WHERE key='format_version'").fetchone()
+    finally:
+        con.close()

@@ -466,7 +466,10 @@ class Catalog:
                     con.execute(_DDL)
                     con.execute("INSERT OR IGNORE INTO meta VALUES ('format_version', ?)",
                                 [str(FORMAT_VERSION)])
-                fv = con.execute("SELECT value FROM meta WHERE key='format_version'").fetchone()
+                # A catalogue whose first writer was killed before its tables were committed
+                # holds none: empty, like a new one (a read-only connection cannot create them).
+                fv = (con.execute("SELECT value FROM meta WHERE key='format_version'").fetchone()
+                      if _has_table(con, "meta") else None)
                 if fv is not None and fv[0] != str(FORMAT_VERSION):
                     con.close()
                     raise CatalogError(f"{self.path}: catalogue format version {fv[0]}, this "
