@@ -9,14 +9,14 @@ import os
 import shutil
 import subprocess
 import sys
-import threading
 from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from pathlib import Path
 from typing import Any
 
 import pytest
 from click.testing import CliRunner
+from fake_http import send_json, serving
 
 from harness.cli import main
 
@@ -163,24 +163,13 @@ def echo_server() -> Iterator[str]:
                                                  "content": "Final Answer: Not found"}}],
                         "usage": {"prompt_tokens": 10, "completion_tokens": 3}}
             data = json.dumps(body).encode()
-            self.send_response(status)
-            self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(data)))
-            self.end_headers()
-            self.wfile.write(data)
+            send_json(self, status, data)
 
         def log_message(self, *args: Any) -> None:
             pass
 
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.02},
-                              daemon=True)
-    thread.start()
-    try:
-        yield f"http://user:{URL_PASSWORD}@127.0.0.1:{httpd.server_address[1]}/v1"
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
+    with serving(Handler) as port:
+        yield f"http://user:{URL_PASSWORD}@127.0.0.1:{port}/v1"
 
 
 def test_no_api_key_in_any_written_file_or_log(small_world: Path, small_perception: Path,
