@@ -68,9 +68,6 @@ from harness.trace import (
 from harness.world.types import Episode
 from harness.world.world import World
 
-#: Episodes per work unit with several workers (a unit never spans two scans).
-CHUNK_EPISODES = 16
-
 
 @dataclass(frozen=True)
 class ReplayConfig:
@@ -287,19 +284,19 @@ def _run_chunk(runtime: _Runtime, instr_ids: list[str], report: Any) -> list[dic
 
 def _chunk_shards(world: World, split: str, chunks: list[list[str]]) -> list[Shard]:
     by_id = {e.instr_id: e for e in world.episodes(split)}
-    return [Shard(f"scan {by_id[c[0]].scan} episodes {c[0]}..{c[-1]}", c, len(c))
+    return [Shard(f"scan {by_id[c[0]].scan} ({len(c)} episodes, {c[0]}..{c[-1]})", c, len(c))
             for c in chunks]
 
 
 def _chunks(episodes: Sequence[Episode]) -> list[list[str]]:
+    """One work unit per scan, the scans with most episodes first: a scan's world files and
+    perception shards are loaded by one worker only (units of a few episodes had every worker
+    load nearly every scan, which cost more than the second worker gained), and handing out
+    the longest units first keeps the workers busy to the end (longest-processing-time)."""
     by_scan: dict[str, list[str]] = {}
     for e in episodes:
         by_scan.setdefault(e.scan, []).append(e.instr_id)
-    out = []
-    for scan in sorted(by_scan):
-        ids = by_scan[scan]
-        out += [ids[i:i + CHUNK_EPISODES] for i in range(0, len(ids), CHUNK_EPISODES)]
-    return out
+    return [by_scan[s] for s in sorted(by_scan, key=lambda s: (-len(by_scan[s]), s))]
 
 
 # ---- the partial run -------------------------------------------------------------------------
