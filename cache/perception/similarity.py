@@ -116,9 +116,18 @@ class LabelEmbedder:
 
         if self._model is None:
             from transformers import AutoModel, AutoTokenizer
+            from transformers.utils import logging as hf_logging
 
-            self._tok = AutoTokenizer.from_pretrained(str(self._dir))
-            self._model = AutoModel.from_pretrained(str(self._dir)).eval()
+            # transformers draws a "Loading weights" bar for every load; for this small
+            # internal embedder it is only noise in precompute's and the suite's output.
+            bar = hf_logging.is_progress_bar_enabled()
+            hf_logging.disable_progress_bar()
+            try:
+                self._tok = AutoTokenizer.from_pretrained(str(self._dir))
+                self._model = AutoModel.from_pretrained(str(self._dir)).eval()
+            finally:
+                if bar:
+                    hf_logging.enable_progress_bar()
         assert self._tok is not None and self._model is not None
         ids = {lab: self._tok(lab)["input_ids"] for lab in labels}
         by_len: dict[int, list[str]] = {}
