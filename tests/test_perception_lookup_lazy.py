@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from cache.perception import PerceptionCache, schema
+from cache.perception import Deferred, PerceptionCache, schema
 from cache.perception.lookup import _grouped, _ranges, _Unsorted
 from cache.perception.store import read_shard
 from cache.perception.types import DETECTIONS, MASKS
@@ -59,3 +59,39 @@ def test_step_to_dict_is_asdict() -> None:
                  StepRecord(2, "vp2", "move vp3", "move vp3", "retry",
                             (StepEvent("retry", "bad"), StepEvent("ok")), (call, call), "obs")):
         assert step.to_dict() == asdict(step)
+
+
+def _reachable(root: object) -> list[object]:
+    """Every object reachable from ``root`` through its references, not entering modules,
+    classes or functions (a module-level builder's globals are not the observation's)."""
+    import gc
+    import types
+
+    skip = (types.ModuleType, type, types.FunctionType, types.BuiltinFunctionType)
+    seen: dict[int, object] = {}
+    todo = [root]
+    while todo:
+        obj = todo.pop()
+        if id(obj) in seen or isinstance(obj, skip):
+            continue
+        seen[id(obj)] = obj
+        todo.extend(gc.get_referents(obj))
+    return list(seen.values())
+
+
+def test_unread_detections_and_masks_reach_no_world_or_lookup(small_world: Path,
+                                                              small_perception: Path) -> None:
+    # What an agent is handed must not lead to the world (labels, targets) or to the lookup
+    # holding it: the deferred builders hold the scan's rows only.
+    from harness.world import World
+
+    world = World(small_world, "fixture")
+    pc = PerceptionCache.open(small_perception, backend="sim", world=world)
+    scan = pc.scans()[0]
+    masks_rec = next(r for r in pc.records(scan) if r.kind == MASKS and r.status == "ok")
+    vp = sorted(schema.masks_by_viewpoint(read_shard(pc.dir, masks_rec)))[0]
+    obs = pc.observation(scan, vp)
+    assert isinstance(obs.detections, Deferred) and isinstance(obs.masks, Deferred)
+    for part in (obs.detections, obs.masks):
+        assert [o for o in _reachable(part) if isinstance(o, World | PerceptionCache)] == []
+    assert len(obs.masks) == 36  # and they still build

@@ -216,6 +216,24 @@ def _grouped(t: pa.Table) -> pa.Table:
     return t.take(pa.array(np.argsort(codes.to_numpy(zero_copy_only=False), kind="stable")))
 
 
+def _sorted_detections(rows: _Rows, vp: str) -> list[Detection]:
+    """A viewpoint's detections, sorted by (view, label, best score first)."""
+    dets = rows.detections(vp)
+    dets.sort(key=lambda d: (d.view, d.label, -d.score))
+    return dets
+
+
+def _view_masks(rows: _Rows, scan: str, vp: str, fill: str) -> tuple[ViewMasks, ...]:
+    """A viewpoint's 36 view masks, by view; a miss names ``fill``, the repairing command."""
+    m: dict[int, ViewMasks] = {}
+    for masks in rows.masks(vp):
+        m.update((x.view, x) for x in masks)
+    if len(m) != N_VIEWS:
+        raise CacheMissError(f"masks cover {len(m)} of 36 views", scan=scan, viewpoint=vp,
+                             missing=MASKS, command=fill)
+    return tuple(m[i] for i in range(N_VIEWS))
+
+
 @dataclass
 class _ScanData:
     rows: dict[str, _Rows]  # kind -> its shards, read but not converted
@@ -282,6 +300,7 @@ class PerceptionCache:
         self.max_bytes = max_bytes
         self._loaded: OrderedDict[str, _ScanData] = OrderedDict()
         self._obs: dict[tuple[str, str], ViewpointPerception] = {}
+        self._fills: dict[str, str] = {}  # scan -> fill_command(scan), for the mask builders
         self._images: OrderedDict[tuple[str, str], tuple[ViewImage, ...]] = OrderedDict()
         self._vps_of: dict[str, frozenset[str]] = {}  # shard path -> its viewpoints
 
@@ -313,6 +332,12 @@ class PerceptionCache:
             cmd += f" --source {self.world.source} --root {shlex_quote(str(self.world.root))}"
         return cmd + f" --cache-dir {shlex_quote(str(self.dir.parent))}"
 
+    def _fill(self, scan: str) -> str:
+        cmd = self._fills.get(scan)
+        if cmd is None:
+            cmd = self._fills[scan] = self.fill_command(scan)
+        return cmd
+
     # ---- lookup ----------------------------------------------------------------------------
     def __call__(self, scan: str, viewpoint: str) -> ViewpointPerception:
         """The environment's observer signature: (scan, viewpoint) -> perception."""
@@ -335,9 +360,10 @@ class PerceptionCache:
                                  viewpoint=viewpoint, missing="viewpoint",
                                  command=self.fill_command(scan))
         rows = data.rows
-        # Detections and masks become objects only when the agent reads them (the builders
-        # look the scan up again, so an observation never pins an evicted scan's columns).
-        detections = (Deferred(partial(self._detections, scan, viewpoint))
+        # Detections and masks become objects only when the agent reads them. Their builders
+        # hold the scan's rows and nothing else: an observation is handed to the agent, and a
+        # builder bound to this lookup would reach the world (labels included) through it.
+        detections = (Deferred(partial(_sorted_detections, rows[DETECTIONS], viewpoint))
                       if DETECTIONS in rows else None)
         free = None
         if FREE in rows:
@@ -365,7 +391,8 @@ class PerceptionCache:
             captions=self._captions(data, scan, viewpoint),
             detections=detections,
             labels=data.labels,
-            masks=Deferred(partial(self._masks, scan, viewpoint)) if MASKS in rows else None,
+            masks=Deferred(partial(_view_masks, rows[MASKS], scan, viewpoint, self._fill(scan)))
+            if MASKS in rows else None,
             free=free,
             features=features,
             unavailable=MappingProxyType(dict(data.unavailable)),
@@ -390,21 +417,6 @@ class PerceptionCache:
             raise CacheMissError(f"captions cover {len(caps)} of 36 views", scan=scan,
                                  viewpoint=vp, missing=CAPTIONS, command=self.fill_command(scan))
         return tuple(caps[i] for i in range(N_VIEWS))
-
-    def _detections(self, scan: str, vp: str) -> list[Detection]:
-        dets = self._scan(scan).rows[DETECTIONS].detections(vp)
-        dets.sort(key=lambda d: (d.view, d.label, -d.score))
-        return dets
-
-    def _masks(self, scan: str, vp: str) -> tuple[ViewMasks, ...]:
-        data = self._scan(scan)
-        m: dict[int, ViewMasks] = {}
-        for masks in data.rows[MASKS].masks(vp):
-            m.update((x.view, x) for x in masks)
-        if len(m) != N_VIEWS:
-            raise CacheMissError(f"masks cover {len(m)} of 36 views", scan=scan, viewpoint=vp,
-                                 missing=MASKS, command=self.fill_command(scan))
-        return tuple(m[i] for i in range(N_VIEWS))
 
     def images(self, scan: str, viewpoint: str) -> tuple[ViewImage, ...]:
         """The 36 view images of a viewpoint (what an observation's ``images`` reads)."""
@@ -449,7 +461,11 @@ class PerceptionCache:
         while len(self._loaded) > 1 and (
                 (self.max_scans is not None and len(self._loaded) > self.max_scans)
                 or sum(d.nbytes for d in self._loaded.values()) > self.max_bytes):
-            self._loaded.popitem(last=False)[1].close()
+            gone, old = self._loaded.popitem(last=False)
+            old.close()
+            # Unread observations of it would keep its rows alive through their builders.
+            for key in [k for k in self._obs if k[0] == gone]:
+                del self._obs[key]
         return data
 
     def _load(self, scan: str) -> _ScanData:
