@@ -11,10 +11,11 @@ Conventions: see ``agents.navgpt.observation``.
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from cache.perception.types import VIEW_HEIGHT, VIEW_WIDTH, Detection
+from cache.perception.types import VIEW_HEIGHT, VIEW_WIDTH, Deferred, Detection
 
 #: NavGPT's direction names, clockwise from the agent's heading, 45 degrees apart.
 DIRECTIONS: tuple[str, ...] = ("Front", "Front Right", "Right", "Rear Right", "Rear",
@@ -111,12 +112,49 @@ class SeenObject:
 
 def _best_per_box(detections: Sequence[Detection]) -> list[Detection]:
     """One detection per (view, box): its best-scoring label (ties: the first label)."""
-    best: dict[tuple[int, tuple[float, ...]], Detection] = {}
+    best: dict[tuple[int, float, float, float, float], Detection] = {}
     for d in detections:
-        key = (d.view, tuple(round(v, 1) for v in d.box))
+        x, y, w, h = d.box
+        key = (d.view, round(x, 1), round(y, 1), round(w, 1), round(h, 1))
         if key not in best or d.score > best[key].score:
             best[key] = d
     return list(best.values())
+
+
+#: (detection, absolute heading of its floor point, its distance) of the boxes near enough
+_Sighting = tuple[Detection, float, float | None]
+_MEMO_SIZE = 4096
+_memo: OrderedDict[tuple[int, float, float, float], tuple[Sequence[Detection], list[_Sighting]]]
+_memo = OrderedDict()
+
+
+def _sightings(detections: Sequence[Detection], camera_height: float, radius_m: float,
+               min_score: float) -> list[_Sighting]:
+    """The best detection of each box, at least ``min_score`` and within ``radius_m`` (or of
+    unknown distance), with where its floor point lies: none of it depends on the agent's
+    heading, so an immutable sequence (a cached observation's detections, seen again at every
+    visit of its viewpoint) is worked out once; the memo keeps the sequence itself, so its id
+    cannot be reused while the entry lives."""
+    memo = isinstance(detections, (tuple, Deferred))
+    key = (id(detections), camera_height, radius_m, min_score)
+    if memo:
+        hit = _memo.get(key)
+        if hit is not None and hit[0] is detections:
+            _memo.move_to_end(key)
+            return hit[1]
+    out: list[_Sighting] = []
+    for d in _best_per_box(detections):
+        if d.score < min_score:
+            continue
+        offset, dist = floor_point(d.box, d.view, camera_height)
+        if dist is not None and dist > radius_m:
+            continue
+        out.append((d, view_angles(d.view)[0] + offset, dist))
+    if memo:
+        _memo[key] = (detections, out)
+        if len(_memo) > _MEMO_SIZE:
+            _memo.popitem(last=False)
+    return out
 
 
 def _same_object(a: SeenObject, b: SeenObject) -> bool:
@@ -133,15 +171,8 @@ def nearby_objects(detections: Sequence[Detection], heading_deg: float, camera_h
                    *, radius_m: float = 3.0, min_score: float = 0.5) -> list[SeenObject]:
     """The objects within ``radius_m`` (and those of unknown distance), one entry per object,
     nearest first (unknown distances last), each from its highest-scoring sighting."""
-    seen: list[SeenObject] = []
-    for d in _best_per_box(detections):
-        if d.score < min_score:
-            continue
-        offset, dist = floor_point(d.box, d.view, camera_height)
-        if dist is not None and dist > radius_m:
-            continue
-        rel = wrap_deg(view_angles(d.view)[0] + offset - heading_deg)
-        seen.append(SeenObject(d.label, d.score, rel, dist, d.obj_id, d.view))
+    seen = [SeenObject(d.label, d.score, wrap_deg(at - heading_deg), dist, d.obj_id, d.view)
+            for d, at, dist in _sightings(detections, camera_height, radius_m, min_score)]
     # Highest score first, so the sighting kept for an object is its best one.
     seen.sort(key=lambda o: (-o.score, o.view, o.label))
     kept: list[SeenObject] = []

@@ -11,7 +11,10 @@ process's expensive state once (world, agent, backend; cached per process by ``J
 
 Engines:
 
-- ``local``: ``workers`` spawned processes (``concurrent.futures``); progress inside shards.
+- ``local``: ``workers`` processes (``concurrent.futures``, spawned); when the caller hands
+  over its own state (``run_shards(here=...)``: replay and precompute do), this process is one
+  of them, so ``--workers 2`` spawns one helper and the work starts at once. Every worker
+  takes the next shard when it is free; progress is counted inside shards.
 - ``ray``: one Ray task per shard on ``ray.init(address)``: a running cluster (``--ray-address``
   / ``RAY_ADDRESS``) or, without an address, a local one on this machine's cores. The world
   and cache folders must be at the same path on every node (a shared filesystem), and the
@@ -37,6 +40,9 @@ from typing import Any
 from harness.errors import CacheMiss, HarnessError
 
 ENGINES = ("local", "ray")
+#: Environment variables that fix a worker's BLAS / OpenMP thread count at library load.
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 #: Attempts after the first for a shard that fails in a way that is not the harness's own error.
 DEFAULT_RETRIES = 2
 
@@ -93,6 +99,22 @@ class EngineConfig:
     def in_process(self) -> bool:
         """True when the work runs in the calling process (local engine, one worker)."""
         return self.name == "local" and (self.workers or 1) == 1
+
+
+def thread_env(threads: int | None) -> tuple[tuple[str, str], ...]:
+    """THREAD_VARS set to ``threads`` (none when None: Ray sets its workers' own), for the
+    environment a worker process is spawned with (``Job.env``): the numeric libraries read it
+    once, when they load, before any setup code of the worker could set it. Left at their
+    defaults (one thread per core each), N workers oversubscribe the cores N times."""
+    return tuple((k, str(threads)) for k in THREAD_VARS) if threads else ()
+
+
+def local_threads(config: EngineConfig, shards: int) -> int | None:
+    """Threads per local worker: the cores split between the workers that run at once
+    (None under Ray, which sets its tasks' own)."""
+    if config.name != "local":
+        return None
+    return max(1, (os.cpu_count() or 1) // max(1, min(config.workers or 1, shards)))
 
 
 def portable(e: BaseException) -> HarnessError:
@@ -170,21 +192,31 @@ def _local_init(started: Any, units: Any) -> None:
 # ---- engines ---------------------------------------------------------------------------------
 
 Progress = Callable[[int], None]
+_ABSENT: Any = object()  # ``run_shards(here=...)`` not given
 
 
 def run_shards(job: Job, shards: Sequence[Shard], config: EngineConfig,
-               on_progress: Progress | None = None, what: str = "run") -> Iterator[tuple[int, Any]]:
+               on_progress: Progress | None = None, what: str = "run",
+               here: Any = _ABSENT) -> Iterator[tuple[int, Any]]:
     """(index into ``shards``, result) of every shard, as shards finish. ``what`` names the run
     in errors (``replay RUN``, ``precompute``). ``on_progress(n)`` gets progress units (each
-    shard's ``weight`` in all; a negative n takes back a failed attempt's)."""
+    shard's ``weight`` in all; a negative n takes back a failed attempt's).
+
+    ``here``: the state ``job.setup`` would build, already built in this process (the caller's
+    world, agent, backend). Given, the local engine runs shards in this process too: one
+    worker alone runs them all here, and N workers are this process plus N - 1 spawned
+    helpers. A shard that kills its process (``os._exit``, out of memory) then kills the
+    caller when it runs here, as with one worker; without ``here`` every shard of N >= 2
+    workers runs in a helper process."""
     if not shards:
         return iter(())
     progress = on_progress or (lambda n: None)
     if config.name == "ray":
         return _run_ray(job, shards, config, progress, what)
-    if config.in_process:
-        return _run_inline(job, shards, config, progress, what)
-    return _run_local(job, shards, config, progress, what)
+    with_here = here is not _ABSENT
+    if config.in_process or (with_here and min(config.workers or 1, len(shards)) == 1):
+        return _run_inline(job, shards, config, progress, what, here, with_here)
+    return _run_local(job, shards, config, progress, what, here, with_here)
 
 
 def _failed(what: str, shard: Shard, attempts: int, why: str) -> EngineError:
@@ -192,15 +224,16 @@ def _failed(what: str, shard: Shard, attempts: int, why: str) -> EngineError:
 
 
 def _run_inline(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: Progress,
-                what: str) -> Iterator[tuple[int, Any]]:
+                what: str, here: Any = None, with_here: bool = False
+                ) -> Iterator[tuple[int, Any]]:
     try:
-        yield from _inline(job, shards, config, progress, what)
+        yield from _inline(job, shards, config, progress, what, here, with_here)
     finally:
         _STATE.clear()  # the caller's process keeps no job state after the run
 
 
 def _inline(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: Progress,
-            what: str) -> Iterator[tuple[int, Any]]:
+            what: str, here: Any, with_here: bool) -> Iterator[tuple[int, Any]]:
     for i, sh in enumerate(shards):
         for attempt in range(config.retries + 1):
             done = 0
@@ -211,7 +244,7 @@ def _inline(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: P
                 progress(n)
 
             try:
-                out = job.run(_state(job), sh.payload, report)
+                out = job.run(here if with_here else _state(job), sh.payload, report)
             except HarnessError:
                 raise
             except Exception as e:  # noqa: BLE001 - retried, then named
@@ -225,18 +258,73 @@ def _inline(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: P
             break
 
 
+class _Stop(BaseException):
+    """Raised from this process's shard (at its next progress report) when the run stops: a
+    BaseException, so no ``except Exception`` in the shard's code can swallow it."""
+
+
+@contextmanager
+def _thread_limits(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
+    """This process's BLAS / OpenMP / torch thread pools held to the job's
+    ``OMP_NUM_THREADS`` (when it sets one) while it works beside its helpers: they start with
+    that count, and this process loaded its libraries with the default of one per core."""
+    n = dict(env).get("OMP_NUM_THREADS")
+    if not n:
+        yield
+        return
+    import sys
+
+    from threadpoolctl import threadpool_limits
+
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else None
+    with threadpool_limits(limits=int(n)):
+        if torch is not None:
+            torch.set_num_threads(int(n))
+        try:
+            yield
+        finally:
+            if torch is not None and before is not None:
+                torch.set_num_threads(before)
+
+
 def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: Progress,
-               what: str) -> Iterator[tuple[int, Any]]:
+               what: str, here: Any = None, with_here: bool = False
+               ) -> Iterator[tuple[int, Any]]:
+    """Shards over spawned helper processes; with ``with_here``, this process is one of the
+    ``workers`` too (a thread of it runs shards on ``here``, the caller's own state), so only
+    workers - 1 processes are spawned and the work starts before any of them has loaded.
+
+    Every worker takes the next shard from one queue (the caller's order: the longest first)
+    when it is free, so the shards spread by how long they take. A helper holds one shard at
+    a time; a shard whose helper died is rerun (see ``run_shards``)."""
+    import queue
+    import threading
+    from collections import deque
     from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = multiprocessing.get_context("spawn")
     n = len(shards)
+    width = min(config.workers or 1, n)
+    helpers = width - 1 if with_here else width
     started = ctx.Array("i", n, lock=False)
     units = ctx.Array("q", n, lock=False)
     attempts = [0] * n
     reported = [0] * n  # units passed on to ``progress``, per shard
     finished: set[int] = set()
+    pending: deque[int] = deque(range(n))
+    lock = threading.Lock()  # pending is shared with this process's shard thread
+    results: queue.Queue[tuple[int, str, Any]] = queue.Queue()
+    stop = threading.Event()
+
+    def take() -> int | None:
+        with lock:
+            return pending.popleft() if pending else None
+
+    def put_back(i: int) -> None:
+        with lock:
+            pending.appendleft(i)
 
     def sync(i: int, total: int | None = None) -> None:
         now = units[i] if total is None else total
@@ -252,60 +340,185 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
         if failed:
             attempts[i] += 1
 
-    todo = list(range(n))
-    while todo:
-        pool = ProcessPoolExecutor(min(config.workers or 1, len(todo)), mp_context=ctx,
-                                   initializer=_local_init, initargs=(started, units))
-        # the submits spawn the workers: with job.env in the environment they inherit, since
-        # numpy/OpenBLAS read a thread count as they load (before the worker could set it)
-        with _environ(job.env):
-            futures: dict[Future[Any], int] = {
-                pool.submit(run_shard, job, i, attempts[i], shards[i].payload): i
-                for i in todo}
-        todo = []
-        broken = False
-        try:
-            pending = set(futures)
-            while pending and not broken:
-                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                for i in sorted(futures[f] for f in pending):
-                    sync(i)
-                for f in sorted(done, key=futures.__getitem__):
-                    i = futures[f]
+    def here_loop() -> None:
+        # this process's worker: results go to the main thread, which yields them
+        while not stop.is_set():
+            i = take()
+            if i is None:
+                break
+
+            def report(k: int, i: int = i) -> None:
+                if stop.is_set():
+                    raise _Stop
+                units[i] += k  # only this thread writes shard i's units while it runs it
+
+            try:
+                out = job.run(here, shards[i].payload, report)
+            except _Stop:
+                return
+            except HarnessError as e:
+                results.put((i, "fatal", e))
+                return
+            except Exception as e:  # noqa: BLE001 - may be transient: retried, then named
+                results.put((i, "retry", f"{type(e).__name__}: {e}"))
+                continue
+            except BaseException as e:  # noqa: BLE001 - SystemExit and the like: stop
+                results.put((i, "fatal", e))
+                return
+            results.put((i, "ok", out))
+        results.put((-1, "done", None))
+
+    pool: ProcessPoolExecutor | None = None
+    futures: dict[Future[Any], int] = {}
+    # With this process working, a helper is handed shards only once it has started and built
+    # its state (a warm-up task): until then this process takes them all, so a short run never
+    # waits for a helper that it ends up not needing.
+    warming: set[Future[Any]] = set()
+    ready = 0 if with_here else helpers
+    failed_starts = 0
+    thread: threading.Thread | None = None
+    here_busy = False
+    ok = False
+
+    def new_pool() -> ProcessPoolExecutor:
+        nonlocal warming, ready
+        made = ProcessPoolExecutor(helpers, mp_context=ctx, initializer=_local_init,
+                                   initargs=(started, units))
+        if with_here:
+            # the submits spawn the helpers: with job.env in the environment they inherit,
+            # since numpy/OpenBLAS read a thread count as they load
+            with _environ(job.env):
+                warming = {made.submit(_warm_up, job) for _ in range(helpers)}
+            ready = 0
+        return made
+
+    try:
+        with _thread_limits(job.env if with_here else ()):
+            if with_here:
+                pool = new_pool()  # the helpers start now, while this process works
+                thread = threading.Thread(target=here_loop, name="engine-here", daemon=True)
+                here_busy = True
+                thread.start()
+            while True:
+                if pool is None and with_here and pending:
+                    pool = new_pool()  # after helpers died: new ones, handed shards when ready
+                while len(futures) < ready:
+                    i = take()
+                    if i is None:
+                        break
+                    if pool is None:
+                        pool = new_pool()
+                    with _environ(job.env):
+                        futures[pool.submit(run_shard, job, i, attempts[i],
+                                            shards[i].payload)] = i
+                if not futures and not here_busy:
+                    with lock:
+                        if not pending:
+                            break
+                got: list[tuple[int, str, Any]] = []
+                if futures or warming:
+                    done, _ = wait({*futures, *warming}, timeout=0.05,
+                                   return_when=FIRST_COMPLETED)
+                else:
+                    done = set()
+                    try:
+                        got.append(results.get(timeout=0.05))
+                    except queue.Empty:
+                        pass
+                while True:
+                    try:
+                        got.append(results.get_nowait())
+                    except queue.Empty:
+                        break
+                for i in range(n):
+                    if i not in finished:
+                        sync(i)
+                for i, kind, value in got:
+                    if kind == "done":
+                        here_busy = False
+                    elif kind == "fatal":
+                        raise value
+                    elif kind == "retry":
+                        again(i, failed=True)
+                        if attempts[i] > config.retries:
+                            raise _failed(what, shards[i], attempts[i], value) from None
+                        put_back(i)
+                    else:
+                        sync(i, shards[i].weight)
+                        finished.add(i)
+                        yield i, value
+                broken = False
+                for f in done & warming:
+                    warming.discard(f)
+                    try:
+                        f.result()
+                    except (BrokenProcessPool, _Retryable):
+                        broken = True
+                        failed_starts += 1
+                        continue
+                    ready += 1
+                for f in sorted((f for f in done if f in futures), key=futures.__getitem__):
+                    i = futures.pop(f)
                     try:
                         out = f.result()
                     except BrokenProcessPool:
                         broken = True
+                        futures[f] = i  # sorted out with the others below
                         continue
                     except _Retryable as e:
                         again(i, failed=True)
                         if attempts[i] > config.retries:
                             raise _failed(what, shards[i], attempts[i], str(e)) from None
-                        todo.append(i)
+                        put_back(i)
                         continue
                     sync(i, shards[i].weight)
                     finished.add(i)
                     yield i, out
-        except BaseException:
-            # stopping: shards still running are of no use, so their processes go now
-            # (the executor has no public way to end them before Python 3.14)
-            for p in list(getattr(pool, "_processes", {}).values()):
-                p.terminate()
-            raise
-        finally:
+                if broken:
+                    assert pool is not None
+                    for p in list(getattr(pool, "_processes", {}).values()):
+                        p.terminate()
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    pool, warming, ready = None, set(), 0 if with_here else helpers
+                    if failed_starts > config.retries:
+                        raise EngineError(f"{what}: helper processes died {failed_starts} "
+                                          "time(s) as they started (killed, or out of memory)")
+                    left = sorted(set(futures.values()) - finished)
+                    futures = {}
+                    # the shards whose current attempt had started are the suspects (a helper
+                    # died in one of them); if none had, all of them are, so this always ends
+                    suspects = {i for i in left if started[i] == attempts[i] + 1} or set(left)
+                    for i in left:
+                        again(i, failed=i in suspects)
+                    for i in sorted(suspects):
+                        if attempts[i] > config.retries:
+                            raise _failed(what, shards[i], attempts[i],
+                                          "its worker process died (killed, or out of memory)")
+                    for i in reversed(left):
+                        put_back(i)
+            ok = True
+    finally:
+        stop.set()
+        if pool is not None:
+            if not ok or warming:
+                # stopping, or helpers still starting that are of no use now: their processes
+                # go at once (the executor has no public way to end them before Python 3.14)
+                for p in list(getattr(pool, "_processes", {}).values()):
+                    p.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
-        if broken:
-            left = sorted(set(futures.values()) - finished - set(todo))
-            # the shards whose current attempt had started are the suspects (a worker died
-            # in one of them); if none had, all of them are, so this always ends
-            suspects = {i for i in left if started[i] == attempts[i] + 1} or set(left)
-            for i in left:
-                again(i, failed=i in suspects)
-            for i in sorted(suspects):
-                if attempts[i] > config.retries:
-                    raise _failed(what, shards[i], attempts[i],
-                                  "its worker process died (killed, or out of memory)")
-            todo = sorted(set(todo) | set(left))
+        if thread is not None:
+            thread.join()  # it stops at its shard's next progress report
+
+
+def _warm_up(job: Job) -> bool:
+    """A helper's first task: build its state, so it is handed shards only once it is ready."""
+    try:
+        _state(job)
+    except HarnessError as e:
+        raise portable(e) from None
+    except Exception as e:  # noqa: BLE001 - reported, and the helper counted as not started
+        raise _Retryable(f"{type(e).__name__}: {e}") from None
+    return True
 
 
 def _ray_module() -> Any:

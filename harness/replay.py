@@ -40,7 +40,16 @@ from harness.agent_api import (
 from harness.agent_config import config_dict, resolve_config
 from harness.canonical import canonical_hash, canonical_json
 from harness.config import checkpoints_dir
-from harness.engine import EngineConfig, EngineError, Job, Shard, portable, run_shards
+from harness.engine import (
+    EngineConfig,
+    EngineError,
+    Job,
+    Shard,
+    local_threads,
+    portable,
+    run_shards,
+    thread_env,
+)
 from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
 from harness.env import Outcome as Outcome
 from harness.errors import CacheMiss, HarnessError
@@ -453,7 +462,8 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     runs_dir = Path(runs_dir)
     agent_cfg = resolved_agent_config(agent_name, agent_config)
     spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir)
-    runtime = _Runtime(spec, world) if eng.in_process else None
+    # locally this process is one of the workers (harness.engine); under Ray it only collects
+    runtime = _Runtime(spec, world) if eng.name == "local" else None
     refs = runtime.refs if runtime else References(world)
     episodes = select_episodes(world, config, refs)
     if not episodes:
@@ -482,16 +492,20 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
                 out.flush()
                 done[rec.instr_id] = rec
 
-            if runtime is not None:
+            if eng.in_process:
+                assert runtime is not None
                 for rec in runtime.run(todo):
                     keep(rec)
                     bar.update(1)
             elif todo:
-                job = Job(_setup_runtime, (spec.to_json(),), _run_chunk)
+                threads = local_threads(eng, len({e.scan for e in todo}))
+                job = Job(_setup_runtime, (spec.to_json(),), _run_chunk,
+                          env=thread_env(threads))
                 shards = _chunk_shards(world, config.split, _chunks(todo))
+                kw = {"here": runtime} if runtime is not None else {}
                 try:
                     for _, chunk in run_shards(job, shards, eng, bar.update,
-                                               f"replay {run_id}"):
+                                               f"replay {run_id}", **kw):
                         for d in chunk:
                             keep(_record_from(d))
                 except EngineError as e:

@@ -8,6 +8,7 @@ file under the marker dir, so a test can see how often it ran in whatever proces
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,12 @@ from harness.errors import CacheMiss, HarnessError
 
 def setup(factor: int) -> dict[str, int]:
     return {"factor": factor, "pid": os.getpid()}
+
+
+def slow_setup(factor: int) -> dict[str, int]:
+    """A worker that takes five seconds to get ready (a big world to load, say)."""
+    time.sleep(5.0)
+    return setup(factor)
 
 
 def _attempt(marker: Path, value: int) -> int:
@@ -43,4 +50,11 @@ def run(state: dict[str, int], payload: tuple[int, str, str], report: Callable[[
         raise HarnessError(f"shard {value}: bad input")
     if behaviour == "miss":
         raise CacheMiss(f"shard {value}: not cached")
+    if behaviour == "pid":  # half a second: the other worker takes the other shard meanwhile
+        time.sleep(0.5)
+        return state["pid"]
+    if behaviour == "slow":  # ten seconds of work, reported in small steps
+        for _ in range(200):
+            time.sleep(0.05)
+            report(0)
     return value * state["factor"]

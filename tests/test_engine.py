@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,10 +25,12 @@ def _shards(marker: Path, behaviours: dict[int, str], n: int = 5) -> list[Shard]
     return [Shard(f"scan s{v}", (v, behaviours.get(v, "ok"), str(marker)), 2) for v in range(n)]
 
 
-def _run(cfg: EngineConfig, shards: list[Shard]) -> tuple[dict[int, Any], list[int]]:
+def _run(cfg: EngineConfig, shards: list[Shard], here: bool = False
+         ) -> tuple[dict[int, Any], list[int]]:
     ticks: list[int] = []
     job = Job(engine_jobs.setup, (10,), engine_jobs.run)
-    out = dict(run_shards(job, shards, cfg, ticks.append, "test run"))
+    kw = {"here": engine_jobs.setup(10)} if here else {}
+    out = dict(run_shards(job, shards, cfg, ticks.append, "test run", **kw))
     return out, ticks
 
 
@@ -35,41 +38,78 @@ def _attempts(marker: Path, v: int) -> int:
     return int((marker / f"shard-{v}").read_text())
 
 
-LOCAL = [EngineConfig(workers=1, retries=2), EngineConfig(workers=2, retries=2)]
+# (workers, whether this process works too): one worker here; two helper processes; this
+# process and one helper (replay and precompute hand over their state: ``here``)
+LOCAL = [(EngineConfig(workers=1, retries=2), False), (EngineConfig(workers=2, retries=2), False),
+         (EngineConfig(workers=2, retries=2), True)]
+LOCAL_IDS = ["inline", "two-processes", "here-and-a-helper"]
 
 
-@pytest.mark.parametrize("cfg", LOCAL, ids=["inline", "two-processes"])
-def test_every_shard_once_with_its_progress(cfg: EngineConfig, tmp_path: Path) -> None:
-    out, ticks = _run(cfg, _shards(tmp_path, {}))
+@pytest.mark.parametrize("cfg,here", LOCAL, ids=LOCAL_IDS)
+def test_every_shard_once_with_its_progress(cfg: EngineConfig, here: bool,
+                                            tmp_path: Path) -> None:
+    out, ticks = _run(cfg, _shards(tmp_path, {}), here)
     assert out == {v: 10 * v for v in range(5)}
     assert sum(ticks) == 5 * 2  # each shard's weight, counted once
     assert all(_attempts(tmp_path, v) == 1 for v in range(5))
 
 
-@pytest.mark.parametrize("cfg", LOCAL, ids=["inline", "two-processes"])
-def test_a_flaky_shard_is_retried_and_counted_once(cfg: EngineConfig, tmp_path: Path) -> None:
-    out, ticks = _run(cfg, _shards(tmp_path, {3: "flaky"}))
+@pytest.mark.parametrize("cfg,here", LOCAL, ids=LOCAL_IDS)
+def test_a_flaky_shard_is_retried_and_counted_once(cfg: EngineConfig, here: bool,
+                                                   tmp_path: Path) -> None:
+    out, ticks = _run(cfg, _shards(tmp_path, {3: "flaky"}), here)
     assert out == {v: 10 * v for v in range(5)}
     assert _attempts(tmp_path, 3) == 2 and _attempts(tmp_path, 2) == 1
     assert sum(ticks) == 10  # the failed attempt's progress is taken back
 
 
-@pytest.mark.parametrize("cfg", LOCAL, ids=["inline", "two-processes"])
-def test_a_shard_that_keeps_failing_is_named(cfg: EngineConfig, tmp_path: Path) -> None:
+@pytest.mark.parametrize("cfg,here", LOCAL, ids=LOCAL_IDS)
+def test_a_shard_that_keeps_failing_is_named(cfg: EngineConfig, here: bool,
+                                             tmp_path: Path) -> None:
     with pytest.raises(EngineError, match=r"test run: scan s1 failed after 3 attempt\(s\): "
                                           r"RuntimeError: shard 1 is broken"):
-        _run(cfg, _shards(tmp_path, {1: "broken"}))
+        _run(cfg, _shards(tmp_path, {1: "broken"}), here)
     assert _attempts(tmp_path, 1) == 3
 
 
-@pytest.mark.parametrize("cfg", LOCAL, ids=["inline", "two-processes"])
+@pytest.mark.parametrize("cfg,here", LOCAL, ids=LOCAL_IDS)
 @pytest.mark.parametrize("behaviour,error", [("harness", HarnessError), ("miss", CacheMiss)])
-def test_the_harness_errors_stop_at_once(cfg: EngineConfig, behaviour: str,
+def test_the_harness_errors_stop_at_once(cfg: EngineConfig, here: bool, behaviour: str,
                                          error: type[HarnessError], tmp_path: Path) -> None:
     with pytest.raises(error, match="shard 0: ") as info:
-        _run(cfg, _shards(tmp_path, {0: behaviour}))
+        _run(cfg, _shards(tmp_path, {0: behaviour}), here)
     assert not isinstance(info.value, EngineError)
     assert _attempts(tmp_path, 0) == 1  # deterministic: never retried
+
+
+def test_here_and_a_helper_both_take_shards(tmp_path: Path) -> None:
+    # two shards, two workers: this process takes one, the spawned helper is handed the other
+    out, ticks = _run(EngineConfig(workers=2), _shards(tmp_path, {0: "pid", 1: "pid"}, n=2),
+                      here=True)
+    assert os.getpid() in out.values() and len(set(out.values())) == 2
+    assert sum(ticks) == 4
+
+
+def test_a_short_run_does_not_wait_for_its_helper(tmp_path: Path) -> None:
+    # the helper needs five seconds to get ready; this process does the quick shards alone
+    # meanwhile and the run ends without waiting for it
+    t0 = time.monotonic()
+    job = Job(engine_jobs.slow_setup, (10,), engine_jobs.run)
+    out = dict(run_shards(job, _shards(tmp_path, {}), EngineConfig(workers=2),
+                          here=engine_jobs.setup(10)))
+    assert out == {v: 10 * v for v in range(5)}
+    assert time.monotonic() - t0 < 4.0
+
+
+def test_a_fatal_error_stops_the_shard_running_here(tmp_path: Path) -> None:
+    # one shard of ten seconds and one failing at once: whichever worker runs the slow one
+    # (this process: it stops at its next report; the helper: terminated), the error comes
+    # back in well under its ten seconds
+    t0 = time.monotonic()
+    with pytest.raises(HarnessError, match="shard 1: bad input"):
+        _run(EngineConfig(workers=2), _shards(tmp_path, {0: "slow", 1: "harness"}, n=2),
+             here=True)
+    assert time.monotonic() - t0 < 8.0
 
 
 def test_a_dead_worker_is_replaced_and_its_shard_rerun(tmp_path: Path) -> None:

@@ -110,6 +110,28 @@ def test_nearby_objects_best_label_dedup_radius_and_unknown_distance() -> None:
         "lamp": 0.0, "chair": -180.0, "picture": -90.0}
 
 
+def test_nearby_objects_of_a_cached_observation_are_the_same_at_every_visit() -> None:
+    # A cached observation's detections (a tuple or a lookup's Deferred) are worked out once
+    # per sequence; every later visit, under any heading, must give what a fresh list gives.
+    from cache.perception.types import Deferred
+
+    rows = [_det(15, "lamp", 0.9, (300, 380, 40, 100), "2"),
+            _det(21, "chair", 0.6, (300, 380, 40, 100), None),
+            _det(12, "picture", 0.8, (300, 100, 40, 100), "5"),
+            _det(3, "bed", 0.7, (100, 300, 200, 150), None)]
+    for seq in (tuple(rows), Deferred(lambda: rows)):
+        for heading in (0.0, 90.0, -135.0, 0.0, 271.5):
+            for radius in (3.0, 10.0):
+                want = nearby_objects(list(rows), heading, H, radius_m=radius)
+                assert nearby_objects(seq, heading, H, radius_m=radius) == want
+    # another sequence at the same address after the first is gone is not served its entry
+    first = tuple(rows[:1])
+    assert [o.label for o in nearby_objects(first, 0.0, H)] == ["lamp"]
+    del first
+    second = tuple(rows[1:2])
+    assert [o.label for o in nearby_objects(second, 0.0, H)] == ["chair"]
+
+
 def _perception(**kw: object) -> ViewpointPerception:
     caps = tuple(f"view {v}" for v in range(36))
     base: dict[str, object] = dict(

@@ -9,8 +9,7 @@ import os
 import pytest
 import thread_jobs
 
-from cache.perception.precompute import THREAD_VARS, thread_env
-from harness.engine import EngineConfig, Job, Shard, run_shards
+from harness.engine import THREAD_VARS, EngineConfig, Job, Shard, run_shards, thread_env
 
 
 def test_local_workers_start_with_the_thread_count() -> None:

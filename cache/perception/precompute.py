@@ -81,7 +81,7 @@ from cache.perception.types import (
 )
 from cache.perception.vocab import canonical_labels, world_vocabulary
 from harness.canonical import canonical_json
-from harness.engine import EngineConfig, Job, Shard, run_shards
+from harness.engine import EngineConfig, Job, Shard, local_threads, run_shards, thread_env
 from harness.world import World
 
 MODEL_KINDS = (CAPTIONS, DETECTIONS, MASKS, FEATURES, IMAGES, OBJECTS)  # what perceive makes
@@ -543,19 +543,6 @@ def _remove_files(pdir: Path, rows: Sequence[ShardRecord]) -> None:
                 pass
 
 
-#: Environment variables that fix a worker's BLAS / OpenMP thread count at library load.
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
-
-
-def thread_env(threads: int | None) -> tuple[tuple[str, str], ...]:
-    """THREAD_VARS set to ``threads`` (none when None: Ray sets its workers' own), for the
-    environment a worker process is spawned with (``Job.env``): the numeric libraries read it
-    once, when they load, before any setup code of the worker could set it. Left at their
-    defaults (one thread per core each), N workers oversubscribe the cores N times."""
-    return tuple((k, str(threads)) for k in THREAD_VARS) if threads else ()
-
-
 def _run(tasks: list[ScanTask], backend: PerceptionBackend, world: World, pdir: Path,
          config: PrecomputeConfig, bar: Any) -> Any:
     if not tasks:
@@ -568,10 +555,12 @@ def _run(tasks: list[ScanTask], backend: PerceptionBackend, world: World, pdir: 
     # big scans first, so the last shards to finish are small ones
     order = sorted(tasks, key=lambda t: -t.n_viewpoints)
     # local: the cores split between the workers; ray: a task's one CPU (Ray sets the rest)
-    threads = (max(1, (os.cpu_count() or 1) // min(eng.workers or 1, len(tasks)))
-               if eng.name == "local" else None)
+    threads = local_threads(eng, len(tasks))
     job = Job(_setup_worker, (backend, str(world.root), world.source, str(pdir), config.free,
                               threads), _worker_run, env=thread_env(threads))
     shards = [Shard(f"scan {t.scan}", t, t.n_viewpoints * N_VIEWS) for t in order]
-    for _, res in run_shards(job, shards, eng, bar.update, "precompute"):
+    # locally this process is one of the workers, on the backend as prepared (harness.engine)
+    here = dict(backend=backend, world=world, pdir=pdir, free=config.free)
+    kw = {"here": here} if eng.name == "local" else {}
+    for _, res in run_shards(job, shards, eng, bar.update, "precompute", **kw):
         yield res
