@@ -33,6 +33,7 @@ from cache.llm import (
     import_cache,
     request_key,
 )
+from cache.llm.cache import SEGMENT_PREFIX
 
 
 class CountingBackend:
@@ -125,19 +126,28 @@ def test_values_are_json_never_pickles_and_never_evicted(tmp_path: Path) -> None
     with CachedLLM(CountingBackend(), tmp_path) as llm:
         llm.complete(req("a"))
         llm.complete(req("b" * 50_000))  # large enough for diskcache to use a value file
+    answers = 0
     with diskcache.Cache(str(tmp_path)) as store:
         assert store.eviction_policy == "none"
         for key in store.iterkeys():
             value = json.loads(store.get(key))
+            if key.startswith(SEGMENT_PREFIX):  # a piece of a prompt's text: a JSON string
+                assert isinstance(value, str)
+                continue
+            answers += 1
+            assert value["format"] == 2
             assert value["response"]["text"].startswith("answer to ")
             assert value["request"]["backend"] == "count"
-    # diskcache's mode column: 4 is MODE_PICKLE.
+        n_rows = len(store)
+    # diskcache's mode column: 4 is MODE_PICKLE; 3 (MODE_TEXT) is the 50 KB segment's file.
     with sqlite3.connect(tmp_path / "cache.db") as db:
         modes = [m for (m,) in db.execute("SELECT mode FROM Cache")]
-    assert len(modes) == 2 and 4 not in modes
+    assert answers == 2 and len(modes) == n_rows == 3 and 4 not in modes and 3 in modes
     stats = cache_stats(tmp_path)
-    assert stats.entries == 2 and stats.volume_bytes > 50_000
+    assert stats.entries == 2 and stats.volume_bytes > 50_000  # answers, not segments
     assert clear_cache(tmp_path) == 2 and cache_stats(tmp_path).entries == 0
+    with diskcache.Cache(str(tmp_path)) as store:
+        assert len(store) == 0  # the segments went too
 
 
 def test_default_dir_follows_cache_root(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -247,8 +257,8 @@ def test_two_processes_share_one_directory(tmp_path: Path) -> None:
     results = {tag: json.loads((tmp_path / f"{tag}.json").read_text()) for tag in jobs}
     for r in results.values():
         assert set(r["second"]) == {"hit"}
+    assert cache_stats(cache_dir).entries == OVERLAP_START + N_KEYS
     with diskcache.Cache(cache_dir) as store:
-        assert len(store) == OVERLAP_START + N_KEYS
         for i in range(OVERLAP_START + N_KEYS):
             key = request_key(req(f"k{i}"))
             stored = json.loads(store.get(key))["response"]["text"]

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 import cache.llm.cache as llm_cache
-from cache.llm.cache import _open_store, _stored_value, export_cache, import_cache
-from cache.llm.key import request_key, request_payload
+from cache.llm.cache import _count_answers, _open_store, _put, export_cache, import_cache
+from cache.llm.key import canonical_json, request_key, request_payload
 from cache.llm.types import LLMRequest, LLMResponse, Message
 
 WORDS = ["left", "right", "kitchen", "sofa", "door", "hallway", "stairs", "towel"]
@@ -26,9 +26,10 @@ def _fill(directory: Path, n: int, words: int = 1500) -> int:
             req = LLMRequest(backend="mock", model="m", messages=(Message.user(text),))
             resp = LLMResponse(text=f"answer {i}", prompt_tokens=1, completion_tokens=1,
                                latency_s=0.0, created=0.0, cost_usd=None)
-            value = _stored_value(request_payload(req), resp)
-            size += len(value)
-            store.set(request_key(req), value)
+            payload = request_payload(req)
+            # The answers' full size, as an export (or a format-1 cache) holds them.
+            size += len(canonical_json(payload)) + len(canonical_json(resp.to_json_dict()))
+            assert _put(store, request_key(req), payload, resp)
     return size
 
 
@@ -67,4 +68,4 @@ def test_a_bad_row_in_a_late_batch_writes_nothing(tmp_path: Path,
     with pytest.raises(llm_cache.CacheImportError, match="row 33"):
         import_cache(tmp_path / "bad.parquet", tmp_path / "b")
     with _open_store(tmp_path / "b") as store:
-        assert len(store) == 0
+        assert len(store) == 0 and _count_answers(store) == 0

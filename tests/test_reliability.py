@@ -89,17 +89,18 @@ def test_three_runs_of_the_whole_pipeline_are_byte_identical(tmp_path: Path) -> 
 
 
 def _check_llm_cache(directory: Path) -> int:
-    """Every entry parses and is stored under the hash of its own request; the count."""
+    """Every answer parses, its request rebuilds from its segments, and it is stored under
+    the hash of its own request; the count of answers."""
     import diskcache
 
-    from cache.llm.cache import _parse_stored
+    from cache.llm.cache import _answer_keys, _read_entry
     from cache.llm.key import payload_key
 
     with diskcache.Cache(str(directory)) as store:
-        keys = list(store.iterkeys())
+        keys = list(_answer_keys(store))
         for key in keys:
-            request, _ = _parse_stored(store.get(key), str(key), directory)
-            assert payload_key(request) == key
+            request, _ = _read_entry(store, store.get(key), str(key), directory)
+            assert payload_key(request) == key  # _read_entry checks it too
     return len(keys)
 
 

@@ -9,11 +9,40 @@ else ``CacheMissError``). Entries never expire (no eviction); failed calls are n
 The store is ``diskcache`` (SQLite underneath), safe for several processes sharing one
 directory; when two processes miss the same key at once, the first stored answer wins and both
 return it, so every process sees the answer the cache will replay.
+
+Stored values (canonical JSON text; readers accept formats 1 and 2, writers write 2):
+
+- An answer lives under its request key (``payload_key``: 64 lowercase hex digits).
+  Format 1: ``{"format": 1, "request": <request payload>, "response": <response>}``.
+  Format 2: ``{"format": 2, "request": <payload>, "request_text": [[m, p, [id, ...]], ...],
+  "response": <response>}``, where the text of part ``p`` of message ``m`` is left out of
+  ``request`` (that part keeps only its other fields) and is the concatenation of the
+  segments ``id, ...``. Text parts under ``SEGMENT_MIN_CHARS`` stay inline.
+- A segment lives under ``SEGMENT_PREFIX + id`` (never a request key: it holds a ``:``); its
+  value is the segment's text as a JSON string and ``id`` is the first ``SEGMENT_ID_HEX`` hex
+  digits of that value's sha256. Segments are whole lines grouped into blocks whose ends
+  depend only on the lines' own content (see ``_split_text``), so prompts that share a
+  prefix -- a history that grows within an episode, one system prompt for every call --
+  share its segments and store that text once.
+
+Writing: segments first (``add``: the first writer's copy stays, and it is the same text),
+then the answer (``add``). A kill between leaves orphan segments, which are harmless; a reader
+never sees an answer before its segments. Nothing deletes single segments (only
+``clear_cache`` deletes, and it deletes everything; run while another process stores, it can
+leave that process's last answer without its segments: a hit still answers, an export says
+the entry is corrupt).
+
+Reading: a hit parses only the value's ``response`` (its last member), never the request. Any
+reader that returns the request (export, ``_read_entry``) rebuilds it from its segments and
+checks that ``payload_key`` of the rebuilt payload is the entry's key; a missing or altered
+segment is a ``CorruptCacheError`` naming the cache file and the key, never a wrong request.
+Counts (``len(CachedLLM)``, ``cache_stats``, ``clear_cache``) are of answers, not segments.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -41,10 +70,31 @@ from harness.tempfiles import clean_stale, temp_path
 CacheMode: TypeAlias = Literal["off", "read-write", "replay"]
 CACHE_MODES: tuple[str, ...] = ("off", "read-write", "replay")
 
-#: Version of the stored value's JSON layout; bump if it changes. (The response's optional
-#: ``choice_scores`` key did not bump it: readers ignore keys they do not know, and
-#: ``LLMResponse.from_json_dict`` reads entries without it.)
-VALUE_FORMAT = 1
+#: Version of the stored value's JSON layout written now; bump if it changes. (The response's
+#: optional ``choice_scores`` key did not bump it: readers ignore keys they do not know, and
+#: ``LLMResponse.from_json_dict`` reads entries without it.) 2: request text in segments.
+VALUE_FORMAT = 2
+
+#: Value formats readers accept (see the module docstring).
+READ_FORMATS: tuple[int, ...] = (1, 2)
+
+#: Key prefix of a stored text segment; the ``:`` keeps it apart from every request key.
+SEGMENT_PREFIX = "seg:"
+
+#: Hex digits of a segment id (128 bits). A segment id only finds text: the rebuilt request is
+#: checked against its full sha256 key, so even a collision could not give a wrong request.
+SEGMENT_ID_HEX = 32
+
+#: Text parts shorter than this stay inline: a reference and a row of their own cost more.
+SEGMENT_MIN_CHARS = 64
+
+#: A line ends a segment when the first 4 bytes of its sha256 are 0 modulo this (blocks of
+#: about 16 lines), or once the segment holds ``SEGMENT_MAX_CHARS``. Chosen by measuring
+#: NavGPT/MapGPT answers (commit message): a segment per line stores more references than it
+#: saves text; much longer blocks re-store too much of a history that grew by a few lines.
+#: Changing either only changes how much is shared, never what a stored value means.
+SEGMENT_BOUNDARY_ONE_IN = 16
+SEGMENT_MAX_CHARS = 2048
 
 #: Column names of a cache export.
 EXPORT_COLUMNS: tuple[str, str, str] = ("key", "request_json", "response_json")
@@ -76,22 +126,182 @@ def _unreadable(directory: Path, exc: Exception) -> CorruptCacheError:
                              "move the folder away to start an empty one")
 
 
-def _stored_value(request_obj: Any, response: LLMResponse) -> str:
-    return canonical_json({"format": VALUE_FORMAT, "request": request_obj,
-                           "response": response.to_json_dict()})
+def _corrupt(where: Path, key: str, why: object) -> CorruptCacheError:
+    return CorruptCacheError(f"{where / 'cache.db'}: corrupt LLM cache entry {key}: {why}")
 
 
-def _parse_stored(raw: Any, key: str, where: Path) -> tuple[dict[str, Any], LLMResponse]:
-    """(request payload, response) of a stored value; a malformed entry is an error."""
+def _split_text(text: str) -> list[str]:
+    """``text`` cut at line ends into segments (joined, they give ``text`` back).
+
+    Whether a line ends a segment depends on that line alone (and on the length since the
+    last end), so two texts that share a prefix are cut the same way up to the last end
+    inside it: an episode's next prompt reuses every segment of its history but the last.
+    """
+    pieces: list[str] = []
+    start = pos = 0
+    while pos < len(text):
+        nl = text.find("\n", pos)
+        end = len(text) if nl < 0 else nl + 1
+        line = hashlib.sha256(text[pos:end].encode("utf-8", "surrogatepass")).digest()
+        if (int.from_bytes(line[:4], "big") % SEGMENT_BOUNDARY_ONE_IN == 0
+                or end - start >= SEGMENT_MAX_CHARS):
+            pieces.append(text[start:end])
+            start = end
+        pos = end
+    if start < len(text):
+        pieces.append(text[start:])
+    return pieces
+
+
+def _segment(piece: str) -> tuple[str, str]:
+    """(segment id, stored value) of one piece of text."""
+    value = canonical_json(piece)  # JSON, ASCII: any str (lone surrogates too) stores safely
+    return hashlib.sha256(value.encode("ascii")).hexdigest()[:SEGMENT_ID_HEX], value
+
+
+def _stored_value(payload: Any, response: LLMResponse) -> tuple[str, dict[str, str]]:
+    """The format-2 value of an answer and the segments it refers to (key -> value).
+
+    Only text parts of the shape ``request_payload`` writes (``{"type": "text", "text":
+    str}``) are cut; anything else (an imported payload of another shape) stays inline.
+    """
+    segments: dict[str, str] = {}
+    request_text: list[list[Any]] = []
+    skeleton = payload
+    messages = payload.get("messages") if isinstance(payload, dict) else None
+    if isinstance(messages, list):
+        new_messages: list[Any] = []
+        for m, message in enumerate(messages):
+            content = message.get("content") if isinstance(message, dict) else None
+            if not isinstance(content, list):
+                new_messages.append(message)
+                continue
+            new_content: list[Any] = []
+            for p, part in enumerate(content):
+                text = part.get("text") if isinstance(part, dict) else None
+                if (not isinstance(text, str) or len(text) < SEGMENT_MIN_CHARS
+                        or part.get("type") != "text"):
+                    new_content.append(part)
+                    continue
+                ids = []
+                for piece in _split_text(text):
+                    seg_id, value = _segment(piece)
+                    segments[SEGMENT_PREFIX + seg_id] = value
+                    ids.append(seg_id)
+                request_text.append([m, p, ids])
+                new_content.append({k: v for k, v in part.items() if k != "text"})
+            new_messages.append({**message, "content": new_content})
+        skeleton = {**payload, "messages": new_messages}
+    value = canonical_json({"format": VALUE_FORMAT, "request": skeleton,
+                            "request_text": request_text, "response": response.to_json_dict()})
+    return value, segments
+
+
+def _put(store: diskcache.Cache, key: str, payload: Any, response: LLMResponse, *,
+         replace: bool = False) -> bool:
+    """Store an answer: its segments, then its value (``add``, or ``set`` with ``replace``);
+    whether the value was stored (``False``: ``add`` found one there)."""
+    value, segments = _stored_value(payload, response)
+    if segments:
+        # One transaction for all of them; committed before the value that refers to them.
+        with store.transact(retry=True):
+            for seg_key, seg_value in segments.items():
+                store.add(seg_key, seg_value, retry=True)
+    if replace:
+        store.set(key, value, retry=True)
+        return True
+    return bool(store.add(key, value, retry=True))
+
+
+#: In canonical JSON this text occurs only where the top-level ``response`` member starts: a
+#: string holds a quote only as ``\"``, and no other object of a value has a ``response`` key.
+_RESPONSE_AT = ',"response":{'
+_FAST_PREFIXES = tuple(f'{{"format":{f},"request":' for f in READ_FORMATS)
+
+
+def _read_response(raw: Any, key: str, where: Path) -> LLMResponse:
+    """The response of a stored value, parsing neither its request nor its segments (the hit
+    path): ``response`` is the last member of a canonical value, so only that tail is parsed.
+    A value of another layout is parsed whole; a malformed one is a CorruptCacheError."""
+    try:
+        if not isinstance(raw, str):
+            raise ValueError(f"value is {type(raw).__name__}, not JSON text")
+        obj: Any = None
+        if raw.startswith(_FAST_PREFIXES) and raw.endswith("}"):
+            at = raw.rfind(_RESPONSE_AT)
+            if at > 0:
+                try:  # a wrong cut would leave an unbalanced brace: it never parses
+                    obj = json.loads(raw[at + len(_RESPONSE_AT) - 1:-1])
+                except ValueError:
+                    obj = None
+        if obj is None:
+            whole = json.loads(raw)
+            if not isinstance(whole, dict) or whole.get("format") not in READ_FORMATS:
+                raise ValueError(f"unknown value format {_format_of(whole)!r}")
+            obj = whole["response"]
+        return LLMResponse.from_json_dict(obj, cache="hit")
+    except (ValueError, KeyError, AttributeError, TypeError) as exc:
+        raise _corrupt(where, key, exc) from None
+
+
+def _format_of(obj: Any) -> Any:
+    return obj.get("format") if isinstance(obj, dict) else None
+
+
+def _read_entry(store: diskcache.Cache, raw: Any, key: str, where: Path
+                ) -> tuple[Any, LLMResponse]:
+    """(request payload, response) of a stored value, the request rebuilt from its segments
+    and checked against the key; a malformed entry, a missing segment or a rebuilt request
+    whose sha256 is not ``key`` is a CorruptCacheError naming the cache file and the key."""
+    import sqlite3
+
     try:
         if not isinstance(raw, str):
             raise ValueError(f"value is {type(raw).__name__}, not JSON text")
         obj = json.loads(raw)
-        if obj.get("format") != VALUE_FORMAT:
-            raise ValueError(f"unknown value format {obj.get('format')!r}")
-        return obj["request"], LLMResponse.from_json_dict(obj["response"], cache="hit")
-    except (ValueError, KeyError, AttributeError, TypeError) as exc:
-        raise CorruptCacheError(f"{where}: corrupt LLM cache entry {key}: {exc}") from None
+        fmt = _format_of(obj)
+        if fmt not in READ_FORMATS:
+            raise ValueError(f"unknown value format {fmt!r}")
+        response = LLMResponse.from_json_dict(obj["response"], cache="hit")
+        request = obj["request"]
+        if fmt == 1:
+            return request, response
+        for m, p, ids in obj["request_text"]:
+            part = request["messages"][m]["content"][p]
+            if not isinstance(part, dict) or "text" in part:
+                raise ValueError(f"request_text names message {m} part {p}, which is not a "
+                                 "text part without its text")
+            pieces = []
+            for seg_id in ids:
+                seg = store.get(SEGMENT_PREFIX + str(seg_id), default=None, retry=True)
+                if seg is None:
+                    raise ValueError(f"segment {SEGMENT_PREFIX}{seg_id} is missing")
+                piece = json.loads(seg) if isinstance(seg, str) else None
+                if not isinstance(piece, str):
+                    raise ValueError(f"segment {SEGMENT_PREFIX}{seg_id} is not a JSON string")
+                pieces.append(piece)
+            part["text"] = "".join(pieces)
+    except sqlite3.DatabaseError as exc:
+        raise _unreadable(where, exc) from None
+    except (ValueError, KeyError, IndexError, AttributeError, TypeError) as exc:
+        raise _corrupt(where, key, exc) from None
+    rebuilt = payload_key(request)
+    if rebuilt != key:
+        raise _corrupt(where, key, f"the request rebuilt from its segments hashes to "
+                                   f"{rebuilt}, not to its key")
+    return request, response
+
+
+def _answer_keys(store: diskcache.Cache) -> Iterator[str]:
+    """The store's answer keys in key order (segments left out), read lazily (bounded
+    memory: diskcache pages through its keys)."""
+    for key in store.iterkeys():
+        if not (isinstance(key, str) and key.startswith(SEGMENT_PREFIX)):
+            yield key
+
+
+def _count_answers(store: diskcache.Cache) -> int:
+    return sum(1 for _ in _answer_keys(store))
 
 
 class LLMResult(NamedTuple):
@@ -212,18 +422,18 @@ class CachedLLM:
         except sqlite3.DatabaseError as exc:  # damaged after it was opened
             raise _unreadable(self.cache_dir, exc) from None
         if raw is not None:
-            _, response = _parse_stored(raw, key, self.cache_dir)
+            # Only the response: the request is the key's, so it is neither read nor rebuilt.
+            response = _read_response(raw, key, self.cache_dir)
             return LLMResult(response, _event(request, key, "hit", response))
         if self.mode == "replay":
             raise CacheMissError(key_parts(request))
 
         response = self._call_backend(request, key, "miss")
-        stored = _stored_value(payload, response)
-        if not self._store.add(key, stored, retry=True):
+        if not _put(self._store, key, payload, response):
             # Another process stored this key first: use its answer, the one that will replay.
             raw = self._store.get(key, default=None, retry=True)
             if raw is not None:
-                _, response = _parse_stored(raw, key, self.cache_dir)
+                response = _read_response(raw, key, self.cache_dir)
         response = _with_status(response, "miss")
         return LLMResult(response, _event(request, key, "miss", response))
 
@@ -232,7 +442,8 @@ class CachedLLM:
         return self._store is not None and request_key(request) in self._store
 
     def __len__(self) -> int:
-        return 0 if self._store is None else len(self._store)
+        """Stored answers (segments are not answers)."""
+        return 0 if self._store is None else _count_answers(self._store)
 
     def close(self) -> None:
         if self._store is not None:
@@ -284,8 +495,8 @@ class CacheStats:
 
     Attributes:
         directory: the cache directory.
-        entries: number of stored answers.
-        volume_bytes: bytes on disk (SQLite file plus any value files).
+        entries: number of stored answers (text segments not counted).
+        volume_bytes: bytes on disk (SQLite file plus any value files), segments included.
     """
 
     directory: Path
@@ -302,30 +513,33 @@ def cache_stats(cache_dir: str | Path | None = None) -> CacheStats:
 
     with _open_store(directory) as store:
         try:
-            return CacheStats(directory, len(store), int(store.volume()))
+            return CacheStats(directory, _count_answers(store), int(store.volume()))
         except sqlite3.DatabaseError as exc:
             raise _unreadable(directory, exc) from None
 
 
 def clear_cache(cache_dir: str | Path | None = None) -> int:
-    """Delete every entry of a cache directory; returns how many were removed."""
+    """Delete every entry of a cache directory, segments included; returns how many answers
+    were removed."""
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     if not directory.exists():
         return 0
     with _open_store(directory) as store:
-        return int(store.clear(retry=True))
+        answers = _count_answers(store)
+        store.clear(retry=True)
+        return answers
 
 
 def _iter_entries(store: diskcache.Cache, where: Path, only: Collection[str] | None = None
                   ) -> Iterator[tuple[str, str, str]]:
     wanted = set(only) if only is not None else None
-    for key in sorted(store.iterkeys()):
+    for key in _answer_keys(store):  # key order, as sorted() of str keys gives it
         if wanted is not None and key not in wanted:
             continue
         raw = store.get(key, default=None, retry=True)
         if raw is None:  # removed while iterating
             continue
-        request_obj, response = _parse_stored(raw, str(key), where)
+        request_obj, response = _read_entry(store, raw, str(key), where)
         yield (str(key), canonical_json(request_obj), canonical_json(response.to_json_dict()))
 
 
@@ -426,7 +640,7 @@ def import_cache(in_path: str | Path, cache_dir: str | Path | None = None, *,
         raise CacheImportError(f"{src}: missing column(s) {missing}; "
                                f"expected {list(EXPORT_COLUMNS)}")
 
-    def checked() -> Iterator[tuple[str, str]]:
+    def checked() -> Iterator[tuple[str, Any, LLMResponse]]:
         i = 0
         batches = pf.iter_batches(batch_size=EXPORT_BATCH, columns=list(EXPORT_COLUMNS))
         while True:
@@ -447,19 +661,32 @@ def import_cache(in_path: str | Path, cache_dir: str | Path | None = None, *,
     directory.mkdir(parents=True, exist_ok=True)
     added = replaced = skipped = 0
     with _open_store(directory) as store:
-        for key, value in checked():
-            if store.add(key, value, retry=True):
+        for key, request_obj, response in checked():
+            if _put(store, key, request_obj, response):
                 added += 1
-            elif overwrite and store.get(key, retry=True) != value:
-                store.set(key, value, retry=True)
+            elif overwrite and not _same_answer(store, key, response, directory):
+                _put(store, key, request_obj, response, replace=True)
                 replaced += 1
             else:
                 skipped += 1
     return ImportStats(added, replaced, skipped)
 
 
-def _checked_row(src: Path, i: int, key: Any, req_text: Any, resp_text: Any) -> tuple[str, str]:
-    """(key, stored value) of export row ``i``; CacheImportError naming it when it is bad."""
+def _same_answer(store: diskcache.Cache, key: str, response: LLMResponse, where: Path) -> bool:
+    """Whether the stored entry under ``key`` reads whole and holds this response (a format-1
+    entry of the same answer is the same answer; a damaged entry is not)."""
+    raw = store.get(key, default=None, retry=True)
+    try:
+        _, stored = _read_entry(store, raw, key, where)
+    except CorruptCacheError:
+        return False
+    return stored.to_json_dict() == response.to_json_dict()
+
+
+def _checked_row(src: Path, i: int, key: Any, req_text: Any, resp_text: Any
+                 ) -> tuple[str, Any, LLMResponse]:
+    """(key, request payload, response) of export row ``i``; CacheImportError naming it when
+    it is bad."""
     where = f"{src}: row {i} (key {key})"
     if not isinstance(key, str) or not isinstance(req_text, str) \
             or not isinstance(resp_text, str):
@@ -477,4 +704,4 @@ def _checked_row(src: Path, i: int, key: Any, req_text: Any, resp_text: Any) -> 
         response = LLMResponse.from_json_dict(response_obj)
     except ValueError as exc:
         raise CacheImportError(f"{where}: {exc}") from None
-    return key, _stored_value(request_obj, response)
+    return key, request_obj, response
