@@ -457,6 +457,53 @@ def bench_llm_network(ctx: Context) -> list[Figure]:
                    note="NavGPT, mock-careful")]
 
 
+def _llm_formats(cache_dir: Path) -> dict[str, int]:
+    """Answers per stored value format (the bench's LLM cache may predate format 2)."""
+    import json as _json
+
+    from cache.llm.cache import _answer_keys, _open_store
+
+    counts: dict[str, int] = {}
+    with _open_store(cache_dir) as store:
+        for key in _answer_keys(store):
+            raw = store.get(key)
+            fmt = str(_json.loads(raw).get("format")) if isinstance(raw, str) else "?"
+            counts[fmt] = counts.get(fmt, 0) + 1
+    return counts
+
+
+def bench_llm_store(ctx: Context) -> list[Figure]:
+    """Bytes on disk per stored answer, and what a hit costs, of the cache a NavGPT replay
+    filled (format 2 stores each prompt's shared text once, as segments)."""
+    from cache.llm import cache_stats
+
+    root, cache = _llm_cache(ctx)
+    stats = cache_stats(cache / "llm")
+    if stats.entries == 0:
+        raise BenchError(f"{cache / 'llm'} holds no answers")
+    formats = ", ".join(f"{n} format {f}" for f, n in sorted(_llm_formats(cache / "llm").items()))
+    hits_argv = [sys.executable, "-m", "bench.llm_hits", str(cache), "5"]
+    limit = "5" if ctx.quick else "100"
+    per_hit, walls = [], []
+    for i in range(ctx.repeat):
+        _, out = run_cmd(hits_argv, ctx)
+        per_hit.append(float(out.split()[0]))
+        runs = _fresh(ctx, f"llm-store-replay-{i}")
+        argv = ctx.harness("replay", "--agent", "navgpt", "--perception", "sim", "--root",
+                           str(root), "--cache-dir", str(cache), "--runs-dir", str(runs),
+                           "--limit", limit, "--llm-model", "mock-careful", "--llm-cache")
+        walls.append(run_cmd(argv, ctx)[0])
+    return [Figure("LLM cache on disk per answer", "B", (stats.volume_bytes / stats.entries,),
+                   f"harness llm info --cache-dir {cache}",
+                   note=f"{stats.entries} answers ({formats}), "
+                        f"{stats.volume_bytes / 2 ** 20:.2f} MiB, NavGPT mock-careful"),
+            Figure("LLM cache hit, CachedLLM.complete in replay mode", "us", tuple(per_hit),
+                   show(hits_argv), goal="no slower than format 1",
+                   note="every cached request once per pass, median of 5 passes"),
+            Figure("--llm-cache replay, NavGPT", "s", tuple(walls),
+                   show(argv).replace(str(runs), "RUNS"), note="every call a hit")]
+
+
 BENCHMARKS = [
     Benchmark("help", "`harness --help` wall time", bench_help),
     Benchmark("replay-fixture", "replay --perception sim against the bare-read loop, fixture",
@@ -468,6 +515,7 @@ BENCHMARKS = [
     Benchmark("suite", "every agent, ablation and table from warm caches", bench_suite),
     Benchmark("llm-memory", "LLM-cache export / import peak memory", bench_llm_memory),
     Benchmark("llm-network", "network calls of a --llm-cache replay", bench_llm_network),
+    Benchmark("llm-store", "LLM-cache bytes per answer and hit latency", bench_llm_store),
 ]
 
 
