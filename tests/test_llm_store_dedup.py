@@ -16,6 +16,7 @@ import multiprocessing
 import random
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import diskcache
@@ -246,7 +247,8 @@ def test_a_hit_parses_only_the_response(tmp_path: Path, monkeypatch: pytest.Monk
         parsed.append(text)
         return real_loads(text, *a, **k)
 
-    monkeypatch.setattr(llm_cache.json, "loads", loads)
+    # cache.llm.cache's own json only (it uses nothing of it but loads)
+    monkeypatch.setattr(llm_cache, "json", SimpleNamespace(loads=loads))
     monkeypatch.setattr(llm_cache, "_read_entry", None)  # a hit must not rebuild
     with CachedLLM(EchoBackend(), tmp_path / "a", "replay") as llm:
         for r in requests:
