@@ -245,23 +245,22 @@ class ModelHandle:
         try:
             result = self._llm.complete(request)
         except LLMCallError as e:
-            self._trace.get().call(self._record(request, rendered, "", e.event.cache,
-                                                error=e.event.error))
+            self._trace.get().call(self._record(request, e.event.key, rendered, "",
+                                                e.event.cache, error=e.event.error))
             raise
         ev, resp = result.event, result.response
-        self._trace.get().call(self._record(request, rendered, resp.text, ev.cache,
+        self._trace.get().call(self._record(request, ev.key, rendered, resp.text, ev.cache,
                                             prompt_tokens=ev.prompt_tokens,
                                             completion_tokens=ev.completion_tokens,
                                             cost_usd=ev.cost_usd))
         return resp
 
-    def _record(self, request: Any, rendered: str, output: str, cache: str,
+    def _record(self, request: Any, key: str, rendered: str, output: str, cache: str,
                 **extra: Any) -> ModelCall:
-        from cache.llm import request_key
-
+        # key: the one the cache computed for this request (its event's), not hashed again
         return ModelCall(role=self.role, backend=request.backend, model=request.model,
                          endpoint=str(getattr(request, "endpoint", "")),
-                         key=request_key(request), prompt_version=request.prompt_version,
+                         key=key, prompt_version=request.prompt_version,
                          input=rendered, output=output, cache=cache,
                          choices=tuple(getattr(request, "choices", ())), **extra)
 
