@@ -11,6 +11,7 @@ SPLIT ?= val_unseen
 RUNS ?= runs
 REAL_ROOT ?= ../shared/data
 LIMIT ?= 20
+WORKERS ?= 1
 
 .PHONY: setup fixtures tables tables-real test check golden clean bench real-llm-cache
 
@@ -30,11 +31,12 @@ fixtures: $(STAMP)  ## build the embedded fixture world (deterministic for SIZE/
 
 tables: $(STAMP)  ## build what is missing (world, perception, dataset, checkpoints, runs), write every table
 	$(HARNESS) suite --size $(SIZE) --seed $(SEED) --split $(SPLIT) --runs-dir $(RUNS)/$(SIZE) \
-		--out $(RUNS)/$(SIZE)/tables
+		--workers $(WORKERS) --out $(RUNS)/$(SIZE)/tables
 
 tables-real: $(STAMP)  ## the same tables on real REVERIE (REAL_ROOT) with sim perception, LIMIT episodes a run
 	$(HARNESS) suite --source reverie --root $(REAL_ROOT) --split $(SPLIT) \
-		$(if $(LIMIT),--limit $(LIMIT)) --runs-dir $(RUNS)/real --out $(RUNS)/real/tables
+		$(if $(LIMIT),--limit $(LIMIT)) --workers $(WORKERS) --runs-dir $(RUNS)/real \
+		--out $(RUNS)/real/tables
 
 test: $(STAMP) check  ## the test suite CI runs: lint and type-check first, then pytest
 	$(PY) -m pytest -q

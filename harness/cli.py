@@ -496,7 +496,8 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
 @click.option("--limit", type=click.IntRange(min=1), default=None,
               help="Replay only the first N episodes of each run (a quick look at real data).")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Perception precompute processes.")
+              help="Processes of the perception precompute and of each replay (this one among "
+                   "them); the outputs are the same bytes for any number.")
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Tables folder (default: <runs dir>/tables).")
 def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | None,

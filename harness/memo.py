@@ -62,6 +62,25 @@ def _stamp(st: os.stat_result) -> list[int]:
 
 FILE_DIGESTS = "file-digests"
 
+# The file-digests memo as this process last read or wrote it, by its path: (the memo file's
+# stamp, its entries). One memo covers every world a cache has seen (tens of thousands of
+# files), and a command that opens worlds many times (the suite: one per run) would parse it
+# at every open; it is parsed again only when its file changed (another process wrote it).
+_DIGESTS_READ: dict[Path, tuple[list[int], dict[str, Any]]] = {}
+
+
+def _digests_memo(path: Path) -> dict[str, Any]:
+    try:
+        stamp = _stamp(os.stat(path))
+    except OSError:
+        return {}
+    hit = _DIGESTS_READ.get(path)
+    if hit is not None and hit[0] == stamp:
+        return hit[1]
+    entries = read_memo(path)
+    _DIGESTS_READ[path] = (stamp, entries)
+    return entries
+
 
 def tree_files(folder: Path) -> list[tuple[str, str]]:
     """(path relative to ``folder``, absolute path) of every file below it, in the order of
@@ -93,7 +112,7 @@ def file_digests(files: Iterable[str | Path], memo: bool = True,
     inode) match the memo's is taken from it; the others are read, and the memo (one file,
     keyed by absolute path) is updated, dropping entries of files that no longer exist."""
     path = memo_path(FILE_DIGESTS, cache_dir) if memo else None
-    known = read_memo(path) if path else {}
+    known = _digests_memo(path) if path else {}
     fresh: dict[str, Any] = {}
     out: dict[str, str] = {}
     for p in files:
@@ -113,5 +132,10 @@ def file_digests(files: Iterable[str | Path], memo: bool = True,
         fresh[key] = [stamp, digest]
     if path is not None and any(known.get(k) != v for k, v in fresh.items()):
         kept = {k: v for k, v in known.items() if k not in fresh and os.path.exists(k)}
-        write_memo(path, {**kept, **fresh})
+        entries = {**kept, **fresh}
+        write_memo(path, entries)
+        try:
+            _DIGESTS_READ[path] = (_stamp(os.stat(path)), entries)
+        except OSError:
+            _DIGESTS_READ.pop(path, None)
     return out

@@ -32,6 +32,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Literal
+from weakref import WeakKeyDictionary
 
 import networkx as nx
 
@@ -148,6 +149,21 @@ def reverie_scores(episode: Episode, trajectory: Sequence[str], pred_obj_id: str
             "trajectory_length": length}
 
 
+# Shortest-path lengths from a goal, per graph: the same goal is scored in every run of a table
+# (thirty runs of one episode set), and a graph is never changed once loaded.
+_GOAL_DISTANCES: WeakKeyDictionary[nx.Graph, dict[str, Mapping[str, float]]] = \
+    WeakKeyDictionary()
+
+
+def goal_distances(graph: nx.Graph, goal: str) -> Mapping[str, float]:
+    """Weighted shortest-path length from ``goal`` to every viewpoint it reaches (networkx's
+    Dijkstra, computed once per graph and goal; callers only read it)."""
+    per_graph = _GOAL_DISTANCES.setdefault(graph, {})
+    if goal not in per_graph:
+        per_graph[goal] = nx.single_source_dijkstra_path_length(graph, goal, weight="weight")
+    return per_graph[goal]
+
+
 def score_episode(episode: Episode, trajectory: Sequence[str], decision: Decision | None,
                   pred_obj_id: str | None, scan: Scan, reference: Reference,
                   found_rule: FoundRule = "decision") -> EpisodeScore:
@@ -163,7 +179,7 @@ def score_episode(episode: Episode, trajectory: Sequence[str], decision: Decisio
         cov = coverage(suffix, room, scan.visibility, room_objects(room, scan.visibility))
     reached = entry is not None
     correct = decision_correct(episode, decision, trajectory, pred_obj_id, scan, found_rule)
-    dist = nx.single_source_dijkstra_path_length(scan.graph, episode.goal, weight="weight")
+    dist = goal_distances(scan.graph, episode.goal)
     rev = reverie_scores(episode, trajectory, pred_obj_id, scan, dist)
     return EpisodeScore(
         instr_id=episode.instr_id, label=str(episode.label), reached=float(reached),

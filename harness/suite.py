@@ -141,7 +141,8 @@ class SuiteConfig:
     source: ``fixture`` (generated world of ``size`` / ``seed``) or ``reverie`` (``root``).
     cache_dir: the cache root (world, perception, datasets, checkpoints, LLM answers).
     runs_dir: where runs go. split: the evaluation split. limit: replay only the first N
-    episodes of each run (a quick look at real data). workers: precompute processes.
+    episodes of each run (a quick look at real data). workers: processes of the
+    precompute and of each replay (this one among them: see ``harness.engine``).
     profiles: the two mock LLM profiles.
     """
 
@@ -363,7 +364,8 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
         except HarnessError:
             pass  # unreadable: replay it again (write_run replaces the folder atomically)
     return replay(world, rcfg, run.agent, agent_cfg, Path(cfg.runs_dir), progress=False,
-                  llm_cache_mode=run.llm_cache, cache_dir=str(cache)), True
+                  llm_cache_mode=run.llm_cache, cache_dir=str(cache),
+                  workers=cfg.workers), True
 
 
 def _cannot_run(cfg: SuiteConfig, run: SuiteRun) -> str | None:

@@ -85,3 +85,26 @@ def test_tree_files_order_is_pathlib_order(tmp_path: Path) -> None:
         p.write_text(rel)
     want = [str(p.relative_to(tmp_path)) for p in sorted(tmp_path.rglob("*")) if p.is_file()]
     assert [r for r, _ in memo.tree_files(tmp_path)] == want
+
+
+def test_digests_memo_is_parsed_again_only_when_its_file_changed(
+        world_copy: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    v1 = World(world_copy, "fixture").version  # writes the memo
+    reads: list[Path] = []
+    real = memo.read_memo
+
+    def counted(path: Path) -> dict[str, object]:
+        reads.append(path)
+        return real(path)
+
+    monkeypatch.setattr(memo, "read_memo", counted)
+    for _ in range(3):  # a command opening the world again and again
+        assert World(world_copy, "fixture").version == v1
+    assert reads == []
+    # another process rewrites the memo (here: with nothing in it): it is read again, and the
+    # version is still what hashing the files gives
+    path = memo.memo_path(memo.FILE_DIGESTS)
+    memo.write_memo(path, {})
+    os.utime(path, ns=(1, 1))
+    assert World(world_copy, "fixture").version == v1
+    assert reads == [path]
