@@ -554,6 +554,11 @@ def _describe_models(spec: RunSpec) -> dict[str, dict[str, Any]]:
     return out
 
 
+# In a trace's canonical JSON a step with a call has ``"calls":[{``; a quote inside a string is
+# always escaped, so the text cannot occur anywhere else.
+_NO_CALL_MARK = '"calls":[{'
+
+
 def _split_calls(records: Sequence[EpisodeRecord]
                  ) -> tuple[list[EpisodeRecord], list[tuple[str, int, int, str, str]],
                             str | None]:
@@ -564,6 +569,9 @@ def _split_calls(records: Sequence[EpisodeRecord]
     answers: list[list[str | None]] = []
     out = []
     for r in records:
+        if _NO_CALL_MARK not in r.trace:
+            out.append(r)  # no step called a model: nothing to take out (the oracle, DUET)
+            continue
         steps = steps_from_json(r.trace)
         clean = []
         for step in steps:
