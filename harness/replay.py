@@ -494,7 +494,10 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
 
             if eng.in_process:
                 assert runtime is not None
-                for rec in runtime.run(todo):
+                # scan by scan, as the workers take them (the records keep the episodes'
+                # order): the cost does not depend on how the split interleaves its scans
+                by_id = {e.instr_id: e for e in todo}
+                for rec in runtime.run([by_id[i] for chunk in _chunks(todo) for i in chunk]):
                     keep(rec)
                     bar.update(1)
             elif todo:
