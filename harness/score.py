@@ -22,6 +22,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
+from weakref import WeakKeyDictionary
 
 from harness import inputs
 from harness.errors import InputError, PredictionError
@@ -139,6 +140,18 @@ def from_record(r: EpisodeRecord) -> Trajectory:
                       r.pred_obj_id)
 
 
+_WORLD_REFERENCES: WeakKeyDictionary[World, References] = WeakKeyDictionary()
+
+
+def references_of(world: World) -> References:
+    """The References every scoring of ``world`` shares in this process (a table scores the
+    same episodes for every run and filter threshold)."""
+    refs = _WORLD_REFERENCES.get(world)
+    if refs is None:
+        refs = _WORLD_REFERENCES[world] = References(world)
+    return refs
+
+
 def score_trajectories(world: World, episodes: Sequence[Episode],
                        trajectories: Iterable[Trajectory], *,
                        threshold: float | None = DEFAULT_COVERAGE_THRESHOLD,
@@ -147,7 +160,7 @@ def score_trajectories(world: World, episodes: Sequence[Episode],
                        scope: FilterScope = "both") -> Scored:
     """Score trajectories against episodes; every trajectory must be a valid walk.
     ``threshold`` / ``scope``: the coverage filter (see the module docstring)."""
-    refs = references or References(world)
+    refs = references or references_of(world)
     by_id = {t.instr_id: t for t in trajectories}
     scores: list[EpisodeScore] = []
     excluded: dict[str, str] = {}

@@ -53,6 +53,7 @@ from harness.score import (
     default_threshold,
     episode_set,
     from_record,
+    references_of,
     score_trajectories,
 )
 from harness.tempfiles import write_atomic
@@ -352,14 +353,23 @@ def sensitivity_table(runs: Sequence[LoadedRun]) -> Table:
     rows = []
     filtered_at_replay = [r.manifest.run_id for r in chosen
                           if r.manifest.config.get("threshold") is not None]
+    # An episode's scores do not depend on the filter: every run is scored once, unfiltered,
+    # and each (scope, threshold) keeps the episodes its filter retains, in episode order.
+    unfiltered = {}
+    for r in chosen:
+        have = {x.instr_id for x in r.records}
+        eps = [e for e in r.world.episodes(r.manifest.config["split"]) if e.instr_id in have]
+        every = score_trajectories(r.world, eps, [from_record(x) for x in r.records],
+                                   threshold=None).scores
+        unfiltered[r.manifest.run_id] = (eps, {x.instr_id: x for x in every})
     for scope in FILTER_SCOPES:
         scored = {}
         for r in chosen:
-            have = {x.instr_id for x in r.records}
-            eps = [e for e in r.world.episodes(r.manifest.config["split"]) if e.instr_id in have]
-            trajs = [from_record(x) for x in r.records]
+            eps, by_id = unfiltered[r.manifest.run_id]
+            refs = references_of(r.world)
             scored[r.manifest.run_id] = {
-                th: score_trajectories(r.world, eps, trajs, threshold=th, scope=scope).scores
+                th: tuple(by_id[e.instr_id] for e in eps if e.instr_id in by_id
+                          and refs.excluded_reason(e, th, scope) is None)
                 for th in THRESHOLDS}
         for th in THRESHOLDS:
             row: dict[str, object] = {"Filter on": "both protocols" if scope == "both"

@@ -464,3 +464,20 @@ def test_view_index_round_trip_all_36() -> None:
     assert view_index(math.radians(44), math.radians(20)) == 24 + 1
     with pytest.raises(ValueError):
         view_heading_elevation(36)
+
+
+def test_episodes_are_read_again_when_their_file_changes(small_world: Path,
+                                                          tmp_path: Path) -> None:
+    import shutil
+
+    root = Path(shutil.copytree(small_world, tmp_path / "world"))
+    w = World(root, "fixture")
+    first = w.episodes("val_unseen")
+    first.clear()  # a caller's list: the world's own copy is untouched
+    again = w.episodes("val_unseen")
+    assert again and again == World(root, "fixture").episodes("val_unseen")
+    # the dataset file is rewritten without its first episode: the next read sees it
+    path = w.episodes_file("val_unseen")
+    items = json.loads(path.read_text())
+    path.write_text(json.dumps(items[1:]))
+    assert [e.instr_id for e in w.episodes("val_unseen")] == [e.instr_id for e in again[1:]]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -69,6 +70,8 @@ class World:
             raise WorldError(e.file, e.reason) from None
         self.dataset_dir = Path(dataset) if dataset else self.root / "vlnnf"
         self._scans: dict[str, Scan] = {}
+        # split -> ((file, its stamp), episodes): parsed again only when the file changed
+        self._episodes: dict[str, tuple[tuple[Path, tuple[int, int, int]], tuple[Episode, ...]]] = {}
 
     # ---- scans -------------------------------------------------------------------------------
     @cached_property
@@ -124,13 +127,28 @@ class World:
         return reverie.episodes_path(self.root, split)
 
     def episodes(self, split: str) -> list[Episode]:
-        """VLN-NF episodes of a split (paired dataset if present, else FOUND-only REVERIE)."""
+        """VLN-NF episodes of a split (paired dataset if present, else FOUND-only REVERIE).
+        Parsed once per world and file content stamp (size, mtime, inode): the tables read
+        the same split for every run."""
+        file = self.episodes_file(split)
+        try:
+            st = os.stat(file)
+            stamp = (file, (st.st_size, st.st_mtime_ns, st.st_ino))
+        except OSError:
+            stamp = None  # absent or unreadable: the loaders below say so
+        hit = self._episodes.get(split)
+        if stamp is not None and hit is not None and hit[0] == stamp:
+            return list(hit[1])
         if self.has_dataset(split):
-            return load_dataset(dataset_path(self.dataset_dir, split), split)
-        # An existing dataset folder without this split's file gives REVERIE's own episodes
-        # (the suite points one at an empty folder for the REVERIE-transfer rows); only a
-        # folder that does not exist is refused (in __init__).
-        return found_episodes(self.reverie_episodes(split), split)
+            eps = load_dataset(dataset_path(self.dataset_dir, split), split)
+        else:
+            # An existing dataset folder without this split's file gives REVERIE's own
+            # episodes (the suite points one at an empty folder for the REVERIE-transfer
+            # rows); only a folder that does not exist is refused (in __init__).
+            eps = found_episodes(self.reverie_episodes(split), split)
+        if stamp is not None:
+            self._episodes[split] = (stamp, tuple(eps))
+        return list(eps)
 
     def validate_episode(self, ep: Episode) -> None:
         """What ``check`` asks of every episode, for one: its scan exists, its path walks the
