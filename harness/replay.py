@@ -282,11 +282,13 @@ def _setup_runtime(spec_json: str) -> _Runtime:
         raise portable(e) from None
 
 
-def _run_chunk(runtime: _Runtime, instr_ids: list[str], report: Any) -> list[dict[str, Any]]:
+def _run_chunk(runtime: _Runtime, instr_ids: list[str], report: Any) -> list[EpisodeRecord]:
+    """One scan's episodes; the records go back as they are (frozen dataclasses pickle), so
+    the process that writes them converts each once."""
     by_id = {e.instr_id: e for e in runtime.world.episodes(runtime.spec.config.split)}
     out = []
     for rec in runtime.run([by_id[i] for i in instr_ids]):
-        out.append(asdict(rec))
+        out.append(rec)
         report(1)
     return out
 
@@ -509,8 +511,8 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
                 try:
                     for _, chunk in run_shards(job, shards, eng, bar.update,
                                                f"replay {run_id}", **kw):
-                        for d in chunk:
-                            keep(_record_from(d))
+                        for rec in chunk:
+                            keep(rec)
                 except EngineError as e:
                     raise EngineError(f"{e}; the finished episodes are kept: continue with "
                                       f"`harness replay --resume {run_id}`") from None
