@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 from collections import OrderedDict
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -234,6 +234,32 @@ def _view_masks(rows: _Rows, scan: str, vp: str, fill: str) -> tuple[ViewMasks, 
     return tuple(m[i] for i in range(N_VIEWS))
 
 
+def _read_view_images(shards: tuple[LazyShard, ...], why: str | None,
+                      memory: OrderedDict[tuple[str, str], tuple[ViewImage, ...]], fill: str,
+                      scan: str, viewpoint: str) -> tuple[ViewImage, ...]:
+    """The 36 view images of a viewpoint from its scan's images shards (kept in ``memory``,
+    the lookup's, up to IMAGE_MEMORY viewpoints); ``why``: why the scan has none."""
+    key = (scan, viewpoint)
+    hit = memory.get(key)
+    if hit is not None:
+        memory.move_to_end(key)
+        return hit
+    if why is not None:
+        raise CacheMissError(why, scan=scan, viewpoint=viewpoint, missing=IMAGES, command=fill)
+    got: dict[int, ViewImage] = {}
+    for sh in shards:
+        for im in schema.images_by_viewpoint(sh.read(viewpoint)).get(viewpoint, []):
+            got[im.view] = im
+    if len(got) != N_VIEWS:
+        raise CacheMissError(f"images cover {len(got)} of 36 views", scan=scan,
+                             viewpoint=viewpoint, missing=IMAGES, command=fill)
+    out = tuple(got[i] for i in range(N_VIEWS))
+    memory[key] = out
+    while len(memory) > IMAGE_MEMORY:
+        memory.popitem(last=False)
+    return out
+
+
 @dataclass
 class _ScanData:
     rows: dict[str, _Rows]  # kind -> its shards, read but not converted
@@ -396,7 +422,7 @@ class PerceptionCache:
             free=free,
             features=features,
             unavailable=MappingProxyType(dict(data.unavailable)),
-            images=ViewImages(scan, viewpoint, self.images)
+            images=ViewImages(scan, viewpoint, self._image_reader(scan, data))
             if data.images is not None else None,
             object_features=objects)
         if len(self._obs) > 50_000:
@@ -420,31 +446,21 @@ class PerceptionCache:
 
     def images(self, scan: str, viewpoint: str) -> tuple[ViewImage, ...]:
         """The 36 view images of a viewpoint (what an observation's ``images`` reads)."""
-        key = (scan, viewpoint)
-        hit = self._images.get(key)
-        if hit is not None:
-            self._images.move_to_end(key)
-            return hit
         if IMAGES not in self.kinds:
             raise ValueError("this lookup was opened without the images kind")
-        data = self._scan(scan)
+        return self._image_reader(scan, self._scan(scan))(scan, viewpoint)
+
+    def _image_reader(self, scan: str, data: _ScanData
+                      ) -> Callable[[str, str], tuple[ViewImage, ...]]:
+        """What an observation's ``ViewImages`` reads through: the scan's images shards, this
+        lookup's image memory and the fill command, and nothing else. It is handed to the
+        agent with the observation, so it must not reach this lookup (or its world, labels
+        included) by its references."""
+        why = None
         if IMAGES in data.missing or IMAGES in data.unavailable or data.images is None:
             why = data.unavailable.get(IMAGES) or data.missing.get(IMAGES, "no images cached")
-            raise CacheMissError(why, scan=scan, viewpoint=viewpoint, missing=IMAGES,
-                                 command=self.fill_command(scan))
-        got: dict[int, ViewImage] = {}
-        for sh in data.images:
-            for im in schema.images_by_viewpoint(sh.read(viewpoint)).get(viewpoint, []):
-                got[im.view] = im
-        if len(got) != N_VIEWS:
-            raise CacheMissError(f"images cover {len(got)} of 36 views", scan=scan,
-                                 viewpoint=viewpoint, missing=IMAGES,
-                                 command=self.fill_command(scan))
-        out = tuple(got[i] for i in range(N_VIEWS))
-        self._images[key] = out
-        while len(self._images) > IMAGE_MEMORY:
-            self._images.popitem(last=False)
-        return out
+        return partial(_read_view_images, tuple(data.images or ()), why, self._images,
+                       self._fill(scan))
 
     def close(self) -> None:
         """Close the images shards held open (a later lookup opens them again)."""

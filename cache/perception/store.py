@@ -244,11 +244,18 @@ class LazyShard:
     Opening checks the whole file against its catalogue row (size, sha256, row count, schema,
     file metadata) by streaming it, without holding it, and keeps that very file open, so what
     is read later is what was checked even if a precompute renames a new file over it.
-    ``read(viewpoint)`` reads only the row groups holding that viewpoint.
+    ``read(viewpoint)`` reads only the row groups holding that viewpoint; after ``close()``
+    (its lookup evicted the scan while an observation still holds it) it opens and checks the
+    file again.
     """
 
     def __init__(self, pdir: Path, rec: ShardRecord) -> None:
         self.record = rec
+        self._pdir = pdir
+        self._open()
+
+    def _open(self) -> None:
+        pdir, rec = self._pdir, self.record
         path, where, fix = _where(pdir, rec)
         self._where = where
         self._fix = fix
@@ -308,6 +315,10 @@ class LazyShard:
         groups = self._groups.get(viewpoint)
         if not groups:
             return SCHEMAS[self.record.kind].empty_table()
+        if self._file.closed:
+            # closed by its lookup (evicted, or close()) while an observation still reads it:
+            # opened again, and checked again against its catalogue row
+            self._open()
         try:
             t = self._pf.read_row_groups(groups)
         except (pa.ArrowException, OSError, ValueError) as e:
