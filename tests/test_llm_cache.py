@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import multiprocessing
 import sqlite3
-import time
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +15,7 @@ import diskcache
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from proc_kit import run_together
 
 from cache.llm import (
     CachedLLM,
@@ -247,12 +247,7 @@ def test_two_processes_share_one_directory(tmp_path: Path) -> None:
     procs = [ctx.Process(target=_worker, args=(cache_dir, orders[tag], tag, barrier,
                                                str(tmp_path / f"{tag}.json")))
              for tag in jobs]
-    for p in procs:
-        p.start()
-    deadline = time.monotonic() + 120
-    for p in procs:
-        p.join(timeout=max(1.0, deadline - time.monotonic()))
-    assert [p.exitcode for p in procs] == [0, 0]
+    assert run_together(procs) == [0, 0]
 
     results = {tag: json.loads((tmp_path / f"{tag}.json").read_text()) for tag in jobs}
     for r in results.values():

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import multiprocessing
 import random
-import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -22,6 +21,7 @@ from typing import Any
 import diskcache
 import pytest
 from click.testing import CliRunner
+from proc_kit import run_together
 
 import cache.llm.cache as llm_cache
 from cache.llm import (
@@ -334,12 +334,7 @@ def test_two_processes_storing_overlapping_prompts_export_as_one_would(tmp_path:
     # every prompt shares the system prompt's segments.
     procs = [ctx.Process(target=_worker, args=(shared, eps, barrier))
              for eps in ([1, 0], [1, 2])]
-    for p in procs:
-        p.start()
-    deadline = time.monotonic() + 120
-    for p in procs:
-        p.join(timeout=max(1.0, deadline - time.monotonic()))
-    assert [p.exitcode for p in procs] == [0, 0]
+    assert run_together(procs) == [0, 0]
     _fill(tmp_path / "serial", [r for e in range(3) for r in episode(e, 6)])
     assert cache_stats(shared).entries == cache_stats(tmp_path / "serial").entries == 18
     assert _export_bytes(Path(shared), tmp_path / "shared.parquet") == \

@@ -141,15 +141,16 @@ def test_fixture_images_are_the_rendered_views(filled) -> None:  # type: ignore[
 def test_an_observations_images_reach_no_world_or_lookup(filled) -> None:  # type: ignore[no-untyped-def]
     # An images-reading agent (Set-of-Marks) is handed obs.images: it must not lead to the
     # world (labels, targets) or to the lookup holding it, before or after a read.
+    from reachable import reachable
+
     from harness.world import World
-    from test_perception_lookup_lazy import _reachable
 
     world, scan, cache, _ = filled
     pc = PerceptionCache.open(cache, world=world, kinds=ALL_KINDS)
     obs = pc.observation(scan, sorted(world.scan(scan).graph.nodes)[0])
     assert obs.images is not None
     for _ in range(2):
-        assert [o for o in _reachable(obs.images)
+        assert [o for o in reachable(obs.images)
                 if isinstance(o, World | PerceptionCache)] == []
         assert len(obs.images.all()) == 36
 

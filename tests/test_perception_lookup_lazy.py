@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pyarrow as pa
+from reachable import reachable
 
 from cache.perception import Deferred, PerceptionCache, schema
 from cache.perception.lookup import _grouped, _ranges, _Unsorted
@@ -61,24 +62,6 @@ def test_step_to_dict_is_asdict() -> None:
         assert step.to_dict() == asdict(step)
 
 
-def _reachable(root: object) -> list[object]:
-    """Every object reachable from ``root`` through its references, not entering modules,
-    classes or functions (a module-level builder's globals are not the observation's)."""
-    import gc
-    import types
-
-    skip = (types.ModuleType, type, types.FunctionType, types.BuiltinFunctionType)
-    seen: dict[int, object] = {}
-    todo = [root]
-    while todo:
-        obj = todo.pop()
-        if id(obj) in seen or isinstance(obj, skip):
-            continue
-        seen[id(obj)] = obj
-        todo.extend(gc.get_referents(obj))
-    return list(seen.values())
-
-
 def test_unread_detections_and_masks_reach_no_world_or_lookup(small_world: Path,
                                                               small_perception: Path) -> None:
     # What an agent is handed must not lead to the world (labels, targets) or to the lookup
@@ -93,5 +76,5 @@ def test_unread_detections_and_masks_reach_no_world_or_lookup(small_world: Path,
     obs = pc.observation(scan, vp)
     assert isinstance(obs.detections, Deferred) and isinstance(obs.masks, Deferred)
     for part in (obs.detections, obs.masks):
-        assert [o for o in _reachable(part) if isinstance(o, World | PerceptionCache)] == []
+        assert [o for o in reachable(part) if isinstance(o, World | PerceptionCache)] == []
     assert len(obs.masks) == 36  # and they still build
