@@ -26,7 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dir", type=Path, default=Path(os.environ.get("BENCH_DIR", REPO / ".bench")),
                     help="scratch and cache folder (env BENCH_DIR; default .bench)")
     ap.add_argument("--cache-dir", type=Path, default=os.environ.get("BENCH_CACHE"),
-                    help="cache root of the warm caches (env BENCH_CACHE; default <dir>/cache)")
+                    help="cache root of the warm caches (env BENCH_CACHE; default <dir>/cache; the "
+                         "quick pass uses <cache>-quick)")
     ap.add_argument("--real-root", type=Path, default=os.environ.get("BENCH_REAL_ROOT")
                     or (REPO.parent / "shared" / "data"),
                     help="real data, laid out like ../shared/data (env BENCH_REAL_ROOT)")
@@ -37,6 +38,11 @@ def main(argv: list[str] | None = None) -> int:
     repeat = args.repeat or (1 if args.quick else 3)
     bench_dir = args.dir.resolve()
     cache = (args.cache_dir or bench_dir / "cache").resolve()
+    if args.quick:
+        # The small and the paper fixture worlds share scan ids, so the sim perception of one
+        # makes the other's shards of those scans stale in a shared cache root: the quick
+        # pass (small world) keeps its own.
+        cache = cache.with_name(cache.name + "-quick")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])}
     ctx = Context(work=bench_dir / "work", cache=cache, repeat=repeat, quick=args.quick,
