@@ -56,6 +56,8 @@ TAU_SWEEP = (0.5, 0.6, 0.7, 0.8, 0.9)
 TRAIN_RECIPES: dict[str, dict[str, Any]] = {"small": {"epochs": 3, "threads": 1},
                                             "paper": {}, "real": {}}
 REVERIE_ONLY = "reverie-only"
+#: The train config (of DUET and of ROAM's navigator) the suite trains, with TRAIN_RECIPES.
+TRAIN_CONFIG = "small"
 ROAM_CONFIGS = Path(__file__).resolve().parent.parent / "agents" / "roam" / "configs"
 
 
@@ -252,7 +254,8 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
     """Train DUET (``duet``) or ROAM's navigator (``roam-navigator``) with the size's recipe,
     through the agent's own ``harness train STEP`` command (found by name, as the CLI finds
     it: the suite trains exactly what a user's command would), into
-    ``<checkpoints>/STEP/<size>-suite`` where the agent's default lookup finds it."""
+    ``<checkpoints>/STEP/`` + ``suite_checkpoint_name(cfg)``, where the agent's default
+    lookup finds it."""
     import contextlib
 
     from harness.cli import agent_commands
@@ -263,7 +266,7 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
     recipe = train_recipe(cfg)
     key = {"world": world.version, "recipe": recipe, "step": step, "via": "train command"}
     # Each trainer writes under <checkpoints>/<its train command>, where its lookup searches.
-    out = checkpoints_dir(cache) / step / f"{'real' if cfg.source == 'reverie' else cfg.size}-suite"
+    out = checkpoints_dir(cache) / step / suite_checkpoint_name(cfg)
     if _stamp_ok(cache, step, key) and (out / "selected.pt").is_file():
         return False
     commands = agent_commands("TRAIN")
@@ -271,7 +274,7 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
         raise HarnessError(f"suite: no agent ships the train command {step!r} "
                            f"(found: {', '.join(sorted(commands)) or 'none'})")
     args = ["--source", cfg.source, "--root", str(root), "--dataset", str(dataset),
-            "--cache-dir", str(cache), "--config", "small", "--out", str(out)]
+            "--cache-dir", str(cache), "--config", TRAIN_CONFIG, "--out", str(out)]
     for k, v in sorted(recipe.items()):
         args += ["--set", f"{k}={v}"]
     # The trainer prints one line per epoch; they go to a log beside the stamp, not the table.
@@ -282,6 +285,15 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
                             standalone_mode=False)
     _write_stamp(cache, step, key)
     return True
+
+
+def suite_checkpoint_name(cfg: SuiteConfig) -> str:
+    """The folder a suite training writes under ``<checkpoints>/STEP``. The agents' default
+    lookup takes the newest ``<train config>-*/selected.pt`` (``harness train ... --config
+    NAME`` names its folders so), so the name starts with the config the suite trains
+    (``small-suite`` on the small world, ``small-paper-suite``, ``small-real-suite``)."""
+    label = "real" if cfg.source == "reverie" else cfg.size
+    return f"{TRAIN_CONFIG}-suite" if label == TRAIN_CONFIG else f"{TRAIN_CONFIG}-{label}-suite"
 
 
 def train_recipe(cfg: SuiteConfig) -> dict[str, Any]:

@@ -97,3 +97,23 @@ def test_image_agents_are_skipped_on_real_data_and_said_so() -> None:
     assert not [r for r in light if S._cannot_run(S.SuiteConfig(), r)]
     res = S.SuiteResult(reused=["world"], skipped=[("main/som-mock-llm-v1", "no images")])
     assert "skipped: main/som-mock-llm-v1 (no images)\n" in res.summary()
+
+
+def test_suite_checkpoints_are_where_the_agents_look(tmp_path: Path) -> None:
+    # Every suite trains into a folder the agents' default lookup (the newest
+    # <train config>-*/selected.pt) finds; "paper-suite" once was not, and DUET's row failed.
+    from agents.duet.checkpoint import find_selected as duet_find
+    from agents.duet.config import DuetConfig
+    from agents.roam.config import ROAMConfig
+    from agents.roam.navigator import find_selected as roam_find
+
+    for cfg in (S.SuiteConfig(), S.SuiteConfig(size="paper"),
+                S.SuiteConfig(source="reverie", root=str(tmp_path))):
+        cache = tmp_path / f"cache-{cfg.source}-{cfg.size}"
+        name = S.suite_checkpoint_name(cfg)
+        for step in ("duet", "roam-navigator"):
+            (cache / "checkpoints" / step / name).mkdir(parents=True)
+            (cache / "checkpoints" / step / name / "selected.pt").write_bytes(b"x")
+        assert duet_find(DuetConfig().train_config, cache).parent.name == name
+        assert roam_find(ROAMConfig().navigator_train_config, cache).parent.name == name
+    assert len({S.suite_checkpoint_name(S.SuiteConfig(size=s)) for s in ("small", "paper")}) == 2
