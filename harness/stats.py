@@ -25,6 +25,7 @@ Everything is deterministic per seed: the same runs and seed give the same numbe
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -131,9 +132,19 @@ def _bounds(stats: np.ndarray, level: float) -> tuple[float, float, int]:
 
 def resample_indices(n: int, n_resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED
                      ) -> np.ndarray:
-    """``n_resamples`` x ``n`` episode indices drawn with replacement (seeded)."""
+    """``n_resamples`` x ``n`` episode indices drawn with replacement (seeded; read-only)."""
+    return _resample_indices(n, n_resamples, seed)
+
+
+# Draws are a function of (size, count, seed) alone, and every test and interval of a report
+# over one episode set asks for the same ones (98 paired tests on the paper fixture): they are
+# drawn once per process and handed out read-only.
+@functools.lru_cache(maxsize=16)
+def _resample_indices(n: int, n_resamples: int, seed: int) -> np.ndarray:
     rng = np.random.Generator(np.random.PCG64(seed))
-    return rng.integers(0, n, size=(n_resamples, n)) if n else np.zeros((n_resamples, 0), int)
+    out = rng.integers(0, n, size=(n_resamples, n)) if n else np.zeros((n_resamples, 0), int)
+    out.flags.writeable = False
+    return out
 
 
 def bootstrap_ci(values: Sequence[float] | np.ndarray, pool: Sequence[bool] | np.ndarray | None
@@ -170,15 +181,21 @@ def metric_intervals(scores: Sequence[EpisodeScore], metrics: Sequence[str] | No
 _CHUNK = 1000
 
 
+@functools.lru_cache(maxsize=8)
 def _swap_patterns(n: int, n_permutations: int, seed: int) -> tuple[list[np.ndarray], bool]:
     """(pattern chunks, exact): every one of the 2^n swap patterns when that is at most
-    ``n_permutations``, else ``n_permutations`` random ones (seeded), in chunks of rows."""
+    ``n_permutations``, else ``n_permutations`` random ones (seeded), in chunks of rows.
+    Drawn once per process for each (n, count, seed), like ``resample_indices``; read-only."""
     if n < 63 and 2 ** n <= n_permutations:
         every = np.array(list(itertools.product((False, True), repeat=n)), dtype=bool)
-        return [every.reshape(2 ** n, n)], True
-    rng = np.random.Generator(np.random.PCG64(seed))
-    sizes = [min(_CHUNK, n_permutations - k) for k in range(0, n_permutations, _CHUNK)]
-    return [rng.random((m, n)) < 0.5 for m in sizes], False
+        chunks, exact = [every.reshape(2 ** n, n)], True
+    else:
+        rng = np.random.Generator(np.random.PCG64(seed))
+        sizes = [min(_CHUNK, n_permutations - k) for k in range(0, n_permutations, _CHUNK)]
+        chunks, exact = [rng.random((m, n)) < 0.5 for m in sizes], False
+    for c in chunks:
+        c.flags.writeable = False
+    return chunks, exact
 
 
 def paired_test(a_values: Sequence[float] | np.ndarray, b_values: Sequence[float] | np.ndarray,
