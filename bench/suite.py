@@ -361,12 +361,7 @@ def bench_workers(ctx: Context) -> list[Figure]:
     if not same:
         raise BenchError("precompute --workers 2 wrote other shard bytes than --workers 1")
     # replay of the pass's world
-    root = fixture_world(ctx)
-    fixture_perception(ctx, root)
-    llm = ctx.work / "llm-workers"
-    llm.mkdir(parents=True, exist_ok=True)
-    if not (llm / "perception").exists():
-        (llm / "perception").symlink_to(ctx.cache / "perception")
+    root, llm = _linked_cache(ctx, "llm-workers")
 
     def navgpt(runs: Path, w: int | None) -> list[str]:
         limit = quick_limit(ctx)
@@ -443,15 +438,21 @@ def _fill_llm(ctx: Context, root: Path, cache: Path) -> Path:
     return _run_path(out)
 
 
-def _llm_cache(ctx: Context) -> tuple[Path, Path]:
-    """(world, cache root) whose LLM cache a NavGPT replay filled; the cache root links the
-    bench's perception so the replay finds it."""
+def _linked_cache(ctx: Context, name: str) -> tuple[Path, Path]:
+    """(the pass's world, a cache root ``<work>/name`` of its own for LLM answers) whose
+    perception is a link to the bench's, so a replay there finds it."""
     root = fixture_world(ctx)
     fixture_perception(ctx, root)
-    cache = ctx.work / "llm-cache"
+    cache = ctx.work / name
     cache.mkdir(parents=True, exist_ok=True)
     if not (cache / "perception").exists():
         (cache / "perception").symlink_to(ctx.cache / "perception")
+    return root, cache
+
+
+def _llm_cache(ctx: Context) -> tuple[Path, Path]:
+    """(world, cache root) whose LLM cache a NavGPT replay filled (``_linked_cache``)."""
+    root, cache = _linked_cache(ctx, "llm-cache")
     if not (cache / "llm").exists():
         _fill_llm(ctx, root, cache)
     return root, cache
