@@ -56,7 +56,8 @@ def write_memo(path: Path, entries: dict[str, Any]) -> None:
         pass
 
 
-def _stamp(st: os.stat_result) -> list[int]:
+def file_stamp(st: os.stat_result) -> list[int]:
+    """What says a file is unchanged: its (size, mtime_ns, inode)."""
     return [st.st_size, st.st_mtime_ns, st.st_ino]
 
 
@@ -71,7 +72,7 @@ _DIGESTS_READ: dict[Path, tuple[list[int], dict[str, Any]]] = {}
 
 def _digests_memo(path: Path) -> dict[str, Any]:
     try:
-        stamp = _stamp(os.stat(path))
+        stamp = file_stamp(os.stat(path))
     except OSError:
         return {}
     hit = _DIGESTS_READ.get(path)
@@ -118,13 +119,13 @@ def file_digests(files: Iterable[str | Path], memo: bool = True,
     for p in files:
         key = p if isinstance(p, str) and os.path.isabs(p) else os.path.abspath(p)
         hit = known.get(key)
-        stamp = _stamp(inputs.check_file(p))  # a regular, readable-sized file, else InputError
+        stamp = file_stamp(inputs.check_file(p))  # a regular, readable-sized file, else InputError
         if isinstance(hit, list) and len(hit) == 2 and hit[0] == stamp and isinstance(hit[1], str):
             digest = hit[1]
         else:
             try:
                 with open(p, "rb") as f:  # the stamp of the very file read
-                    stamp = _stamp(os.fstat(f.fileno()))
+                    stamp = file_stamp(os.fstat(f.fileno()))
                     digest = hashlib.file_digest(f, "sha256").hexdigest()
             except OSError as e:
                 raise InputError(p, inputs.os_reason(e)) from None
@@ -135,7 +136,7 @@ def file_digests(files: Iterable[str | Path], memo: bool = True,
         entries = {**kept, **fresh}
         write_memo(path, entries)
         try:
-            _DIGESTS_READ[path] = (_stamp(os.stat(path)), entries)
+            _DIGESTS_READ[path] = (file_stamp(os.stat(path)), entries)
         except OSError:
             _DIGESTS_READ.pop(path, None)
     return out

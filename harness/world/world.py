@@ -71,7 +71,7 @@ class World:
         self.dataset_dir = Path(dataset) if dataset else self.root / "vlnnf"
         self._scans: dict[str, Scan] = {}
         # split -> ((file, its stamp), episodes): parsed again only when the file changed
-        self._episodes: dict[str, tuple[tuple[Path, tuple[int, int, int]], tuple[Episode, ...]]] = {}
+        self._episodes: dict[str, tuple[tuple[Path, tuple[int, ...]], tuple[Episode, ...]]] = {}
 
     # ---- scans -------------------------------------------------------------------------------
     @cached_property
@@ -130,10 +130,11 @@ class World:
         """VLN-NF episodes of a split (paired dataset if present, else FOUND-only REVERIE).
         Parsed once per world and file content stamp (size, mtime, inode): the tables read
         the same split for every run."""
+        from harness.memo import file_stamp
+
         file = self.episodes_file(split)
         try:
-            st = os.stat(file)
-            stamp = (file, (st.st_size, st.st_mtime_ns, st.st_ino))
+            stamp = (file, tuple(file_stamp(os.stat(file))))
         except OSError:
             stamp = None  # absent or unreadable: the loaders below say so
         hit = self._episodes.get(split)
