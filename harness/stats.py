@@ -147,6 +147,42 @@ def _resample_indices(n: int, n_resamples: int, seed: int) -> np.ndarray:
     return out
 
 
+def _counts_of(indices: np.ndarray) -> np.ndarray:
+    """(B, N) float multiplicities: how often each episode is drawn in each resample."""
+    b, n = indices.shape
+    flat = (np.arange(b)[:, None] * n + indices).ravel()
+    return np.bincount(flat, minlength=b * n).reshape(b, n).astype(np.float64)
+
+
+@functools.lru_cache(maxsize=16)
+def _resample_counts(n: int, n_resamples: int, seed: int) -> np.ndarray:
+    out = _counts_of(_resample_indices(n, n_resamples, seed))
+    out.flags.writeable = False
+    return out
+
+
+def _resampled_means(values: np.ndarray, pools: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(B, K) means over each column's pool of ``values`` (N, K) in each resample whose
+    multiplicities are ``counts`` (B, N): a resample's mean is sum(count * value) /
+    sum(count) over the pool, two matrix products for every metric at once. NaN where a
+    resample draws no pool episode, or draws a non-finite value of the pool."""
+    finite = np.isfinite(values)
+    num = counts @ np.where(pools & finite, values, 0.0)
+    den = counts @ pools.astype(np.float64)
+    out = np.full(num.shape, np.nan)
+    np.divide(num, den, out=out, where=den > 0)
+    bad = pools & ~finite
+    if bad.any():
+        out[(counts @ bad.astype(np.float64)) > 0] = np.nan
+    return out
+
+
+def _columns(arrays: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(values, pools), each (N, K), of K metrics' (values, pool) pairs."""
+    return (np.stack([v for v, _ in arrays], axis=1).astype(np.float64),
+            np.stack([p for _, p in arrays], axis=1).astype(bool))
+
+
 def bootstrap_ci(values: Sequence[float] | np.ndarray, pool: Sequence[bool] | np.ndarray | None
                  = None, *, n_resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED,
                  level: float = LEVEL, indices: np.ndarray | None = None) -> Interval:
@@ -157,10 +193,25 @@ def bootstrap_ci(values: Sequence[float] | np.ndarray, pool: Sequence[bool] | np
     """
     v = np.asarray(values, dtype=np.float64)
     p = np.ones(v.shape, dtype=bool) if pool is None else np.asarray(pool, dtype=bool)
-    idx = resample_indices(len(v), n_resamples, seed) if indices is None else indices
-    lo, hi, kept = _bounds(_pool_means(v[idx], p[idx]), level) if len(v) else (
-        float("nan"), float("nan"), 0)
-    return Interval(_mean(v, p) if len(v) else float("nan"), lo, hi, int(p.sum()), kept)
+    counts = (_resample_counts(len(v), n_resamples, seed) if indices is None
+              else _counts_of(np.asarray(indices)))
+    return _intervals(v[:, None], p[:, None], counts, level)[0]
+
+
+def _intervals(values: np.ndarray, pools: np.ndarray, counts: np.ndarray, level: float
+               ) -> list[Interval]:
+    """The interval of each of the K metrics of ``values``/``pools`` (N, K) on the resamples
+    of ``counts`` (B, N)."""
+    nan = float("nan")
+    if values.shape[0] == 0:
+        return [Interval(nan, nan, nan, 0, 0) for _ in range(values.shape[1])]
+    stats = _resampled_means(values, pools, counts)
+    out = []
+    for k in range(values.shape[1]):
+        lo, hi, kept = _bounds(stats[:, k], level)
+        out.append(Interval(_mean(values[:, k], pools[:, k]), lo, hi, int(pools[:, k].sum()),
+                            kept))
+    return out
 
 
 def metric_intervals(scores: Sequence[EpisodeScore], metrics: Sequence[str] | None = None, *,
@@ -169,12 +220,9 @@ def metric_intervals(scores: Sequence[EpisodeScore], metrics: Sequence[str] | No
     """The interval of every main metric (or of ``metrics``) of one run's episode scores, all
     on the same resampled episode sets."""
     names = [m for m, _ in MAIN_METRICS] if metrics is None else list(metrics)
-    idx = resample_indices(len(scores), n_resamples, seed)
-    out = {}
-    for name in names:
-        v, p = metric_arrays(scores, name)
-        out[name] = bootstrap_ci(v, p, level=level, indices=idx)
-    return out
+    values, pools = _columns([metric_arrays(scores, name) for name in names])
+    counts = _resample_counts(len(scores), n_resamples, seed)
+    return dict(zip(names, _intervals(values, pools, counts, level), strict=True))
 
 
 #: Rows of swap patterns evaluated at once (bounds memory at paper scale: 1,400 episodes).
@@ -198,6 +246,64 @@ def _swap_patterns(n: int, n_permutations: int, seed: int) -> tuple[list[np.ndar
     return chunks, exact
 
 
+def _swapped_differences(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray],
+                         chunks: Sequence[np.ndarray]) -> np.ndarray:
+    """(P, K): mean(A) - mean(B) of each of K metrics (values, pools (N, K)) under each swap
+    pattern (rows of ``chunks``, (m, N) bool: True swaps that episode's two results).
+
+    A swapped A's pool sum is sum(A) + sw . (B - A), over the pools, and its pool size
+    |A| + sw . (pool B - pool A); B's are the mirror images: two matrix products per chunk
+    for every metric at once."""
+    (av, ap), (bv, bp) = a, b
+    avp, bvp = np.where(ap, av, 0.0), np.where(bp, bv, 0.0)
+    k = av.shape[1]
+    step = np.concatenate([bvp - avp, bp.astype(np.float64) - ap], axis=1)
+    sa, sb = avp.sum(axis=0), bvp.sum(axis=0)
+    na, nb = ap.sum(axis=0).astype(np.float64), bp.sum(axis=0).astype(np.float64)
+    out = []
+    for sw in chunks:
+        xy = sw.astype(np.float64) @ step
+        x, y = xy[:, :k], xy[:, k:]
+        mean_a = np.full(x.shape, np.nan)
+        mean_b = np.full(x.shape, np.nan)
+        np.divide(sa + x, na + y, out=mean_a, where=(na + y) > 0)
+        np.divide(sb - x, nb - y, out=mean_b, where=(nb - y) > 0)
+        out.append(mean_a - mean_b)
+    return np.concatenate(out, axis=0)
+
+
+def _paired_tests(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], *,
+                  n_resamples: int, n_permutations: int, seed: int, level: float
+                  ) -> list[PairedTest]:
+    """``paired_test`` of K metrics at once: ``a`` and ``b`` are (values, pools), (N, K)."""
+    (av, ap), (bv, bp) = a, b
+    if av.shape != bv.shape:
+        raise ValueError(f"paired_test: {av.shape[0]} values of A against {bv.shape[0]} of B")
+    n, k = av.shape
+    nan = float("nan")
+    if n == 0:  # no shared episode: nothing to compare
+        return [PairedTest(nan, nan, nan, nan, True, 0) for _ in range(k)]
+    counts = _resample_counts(n, n_resamples, seed)
+    boot = _resampled_means(av, ap, counts) - _resampled_means(bv, bp, counts)
+    chunks, exact = _swap_patterns(n, n_permutations, seed + 1)
+    perms = _swapped_differences(a, b, chunks)
+    out = []
+    for j in range(k):
+        observed = _mean(av[:, j], ap[:, j]) - _mean(bv[:, j], bp[:, j])
+        lo, hi, _ = _bounds(boot[:, j], level)
+        perm = perms[:, j]
+        perm = perm[~np.isnan(perm)]
+        if not np.isfinite(observed) or perm.size == 0:
+            p = nan
+        else:
+            # A tolerance, so a pattern equal to the observed one in exact arithmetic counts
+            # although float sums in another order differ in the last bits.
+            hits = int(np.count_nonzero(np.abs(perm) >= abs(observed) - 1e-12))
+            p = hits / perm.size if exact else (1 + hits) / (1 + perm.size)
+        out.append(PairedTest(observed, lo, hi, p, exact, n))
+    return out
+
+
 def paired_test(a_values: Sequence[float] | np.ndarray, b_values: Sequence[float] | np.ndarray,
                 a_pool: Sequence[bool] | np.ndarray | None = None,
                 b_pool: Sequence[bool] | np.ndarray | None = None, *,
@@ -206,35 +312,11 @@ def paired_test(a_values: Sequence[float] | np.ndarray, b_values: Sequence[float
     """Paired bootstrap interval and permutation p-value of mean(A) - mean(B); element i of
     each array is the same episode. Pools as in ``bootstrap_ci`` (default: all episodes)."""
     av, bv = np.asarray(a_values, dtype=np.float64), np.asarray(b_values, dtype=np.float64)
-    if av.shape != bv.shape:
-        raise ValueError(f"paired_test: {av.size} values of A against {bv.size} of B")
     ap = np.ones(av.shape, bool) if a_pool is None else np.asarray(a_pool, dtype=bool)
     bp = np.ones(bv.shape, bool) if b_pool is None else np.asarray(b_pool, dtype=bool)
-    n = av.size
-    if n == 0:  # no shared episode: nothing to compare
-        nan = float("nan")
-        return PairedTest(nan, nan, nan, nan, True, 0)
-    observed = _mean(av, ap) - _mean(bv, bp)
-    idx = resample_indices(n, n_resamples, seed)
-    lo, hi, _ = _bounds(_pool_means(av[idx], ap[idx]) - _pool_means(bv[idx], bp[idx]), level)
-    chunks, exact = _swap_patterns(n, n_permutations, seed + 1)
-    if ap.all() and bp.all():
-        # A mean over all episodes: a swap flips the sign of that episode's difference.
-        d = av - bv
-        perms = [np.where(sw, -1.0, 1.0) @ d / n for sw in chunks]
-    else:
-        perms = [_pool_means(np.where(sw, bv, av), np.where(sw, bp, ap))
-                 - _pool_means(np.where(sw, av, bv), np.where(sw, ap, bp)) for sw in chunks]
-    perm = np.concatenate(perms)
-    perm = perm[~np.isnan(perm)]
-    if np.isnan(observed) or perm.size == 0:
-        p = float("nan")
-    else:
-        # A tolerance, so a pattern equal to the observed one in exact arithmetic counts
-        # although float sums in another order differ in the last bits.
-        hits = int(np.count_nonzero(np.abs(perm) >= abs(observed) - 1e-12))
-        p = hits / perm.size if exact else (1 + hits) / (1 + perm.size)
-    return PairedTest(observed, lo, hi, p, exact, n)
+    return _paired_tests((av[:, None], ap[:, None]), (bv[:, None], bp[:, None]),
+                         n_resamples=n_resamples, n_permutations=n_permutations, seed=seed,
+                         level=level)[0]
 
 
 def paired_scores(a: Sequence[EpisodeScore], b: Sequence[EpisodeScore]
@@ -254,13 +336,11 @@ def paired_metric_tests(a: Sequence[EpisodeScore], b: Sequence[EpisodeScore],
     """``paired_test`` of every main metric (or of ``metrics``) over the shared episodes."""
     sa, sb = paired_scores(a, b)
     names = [m for m, _ in MAIN_METRICS] if metrics is None else list(metrics)
-    out = {}
-    for name in names:
-        av, ap = metric_arrays(sa, name)
-        bv, bp = metric_arrays(sb, name)
-        out[name] = paired_test(av, bv, ap, bp, n_resamples=n_resamples,
-                                n_permutations=n_permutations, seed=seed)
-    return out
+    tests = _paired_tests(_columns([metric_arrays(sa, m) for m in names]),
+                          _columns([metric_arrays(sb, m) for m in names]),
+                          n_resamples=n_resamples, n_permutations=n_permutations, seed=seed,
+                          level=LEVEL)
+    return dict(zip(names, tests, strict=True))
 
 
 # ---- tables over loaded runs ------------------------------------------------------------------

@@ -138,6 +138,51 @@ def test_paired_test_without_shared_episodes_is_undefined() -> None:
     assert np.isnan(t.difference) and np.isnan(t.p_value)
 
 
+def _subset_mean(values: list[float], pool: list[bool]) -> float:
+    kept = [v for v, p in zip(values, pool, strict=True) if p]
+    return sum(kept) / len(kept) if kept else float("nan")
+
+
+def test_subset_metric_permutation_p_value_matches_brute_force_swaps() -> None:
+    # Coverage-like metric: each run's mean over its own reaching episodes. Every one of the
+    # 2^9 swap patterns is applied by hand (swap both the value and the pool membership).
+    rng = np.random.default_rng(3)
+    n = 9
+    av, bv = list(rng.random(n)), list(rng.random(n) * 0.5)
+    ap, bp = list(rng.random(n) < 0.6), list(rng.random(n) < 0.7)
+    obs = _subset_mean(av, ap) - _subset_mean(bv, bp)
+    diffs = []
+    for sw in itertools.product((False, True), repeat=n):
+        xa = [b if s else a for a, b, s in zip(av, bv, sw, strict=True)]
+        xb = [a if s else b for a, b, s in zip(av, bv, sw, strict=True)]
+        pa = [q if s else p for p, q, s in zip(ap, bp, sw, strict=True)]
+        pb = [p if s else q for p, q, s in zip(ap, bp, sw, strict=True)]
+        d = _subset_mean(xa, pa) - _subset_mean(xb, pb)
+        if d == d:  # a pattern that empties a pool has no mean: left out
+            diffs.append(d)
+    want = sum(abs(d) >= abs(obs) - 1e-12 for d in diffs) / len(diffs)
+    t = paired_test(av, bv, ap, bp)
+    assert t.exact and t.difference == pytest.approx(obs, abs=1e-12)
+    assert t.p_value == pytest.approx(want, abs=1e-12)
+
+
+def test_bootstrap_bounds_match_per_resample_means_computed_by_hand() -> None:
+    from harness.stats import resample_indices
+
+    rng = np.random.default_rng(4)
+    values, pool = list(rng.random(25) * 7), list(rng.random(25) < 0.5)
+    idx = resample_indices(25, 300, 9)
+    means = [_subset_mean([values[i] for i in row], [pool[i] for i in row]) for row in idx]
+    kept = [m for m in means if m == m]
+    lo, hi = np.quantile(kept, [0.025, 0.975])
+    ci = bootstrap_ci(values, pool, n_resamples=300, seed=9)
+    assert ci.resamples == len(kept)
+    assert ci.low == pytest.approx(lo, abs=1e-12) and ci.high == pytest.approx(hi, abs=1e-12)
+    assert ci.estimate == pytest.approx(_subset_mean(values, pool), abs=1e-12)
+    # The same draws handed in explicitly give the same interval.
+    assert bootstrap_ci(values, pool, indices=idx) == ci
+
+
 def test_paired_metric_tests_align_shared_episodes_by_id() -> None:
     a = [_score(i, rev_spl=0.5) for i in range(6)]
     # B holds four of A's episodes (in another order) and one of its own.
