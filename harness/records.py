@@ -194,10 +194,8 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
     tmp.mkdir()
     old = None
     try:
-        cols: dict[str, list[Any]] = {f.name: [] for f in fields(EpisodeRecord)}
-        for r in records:
-            for k, v in asdict(r).items():
-                cols[k].append(list(v) if k == "trajectory" else v)
+        # a column at a time (asdict deep-copies every record field by field)
+        cols = {name: [getattr(r, name) for r in records] for name in _SCHEMA.names}
         # zstd: the traces hold every prompt, and repeat much of it (6x smaller than snappy).
         pq.write_table(pa.table(cols, schema=_SCHEMA), tmp / "episodes.parquet",
                        compression="zstd")

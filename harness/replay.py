@@ -19,11 +19,12 @@ engine or the worker count.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +71,7 @@ from harness.trace import (
     EpisodeTrace,
     ModelHandle,
     StepEvent,
+    StepRecord,
     TraceRef,
     steps_from_json,
     steps_to_json,
@@ -130,7 +132,16 @@ def run_episode(world: World, agent: Agent, episode: Episode, max_steps: int,
     """One episode; an agent's error ends it with outcome ERROR, a cache miss stops the run.
 
     ``log`` is the agent context's step log: the runtime points it at this episode's trace.
+    The record's trace keeps each call's cache status (``finish`` takes them out).
     """
+    rec, steps = _play(world, agent, episode, max_steps, observer, log)
+    return replace(rec, trace=steps_to_json(steps))
+
+
+def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
+          observer: Observer | None, log: TraceRef | None
+          ) -> tuple[EpisodeRecord, list[StepRecord]]:
+    """``run_episode``'s record without its trace, and the trace's steps."""
     env = GraphEnv(world.scan(episode.scan), episode, max_steps=max_steps, observer=observer)
     trace = EpisodeTrace()
     ref = log if log is not None else TraceRef()
@@ -166,10 +177,9 @@ def run_episode(world: World, agent: Agent, episode: Episode, max_steps: int,
     return EpisodeRecord(
         instr_id=episode.instr_id, trajectory=tuple(env.trajectory), outcome=str(outcome),
         decision=str(decision) if decision else None, pred_obj_id=env.pred_obj_id,
-        steps=env.steps, error=error, trace=steps_to_json(trace.steps),
-        prompt_tokens=sum(c.prompt_tokens for c in calls),
+        steps=env.steps, error=error, prompt_tokens=sum(c.prompt_tokens for c in calls),
         completion_tokens=sum(c.completion_tokens for c in calls),
-        cost_usd=sum(c.cost_usd or 0.0 for c in calls))
+        cost_usd=sum(c.cost_usd or 0.0 for c in calls)), trace.steps
 
 
 # ---- building the agent ----------------------------------------------------------------------
@@ -262,10 +272,10 @@ class _Runtime:
                                "with --perception BACKEND (sim or hf, after `harness "
                                "precompute`)")
 
-    def run(self, episodes: Sequence[Episode]) -> Iterator[EpisodeRecord]:
+    def run(self, episodes: Sequence[Episode]) -> Iterator[Finished]:
         for ep in episodes:
-            yield run_episode(self.world, self.agent, ep, self.spec.config.max_steps,
-                              self.observer, self.log)
+            yield _finished(*_play(self.world, self.agent, ep, self.spec.config.max_steps,
+                                   self.observer, self.log))
 
 
 # ---- the engine's job: chunks of one scan's episodes ------------------------------------------
@@ -282,13 +292,13 @@ def _setup_runtime(spec_json: str) -> _Runtime:
         raise portable(e) from None
 
 
-def _run_chunk(runtime: _Runtime, instr_ids: list[str], report: Any) -> list[EpisodeRecord]:
-    """One scan's episodes; the records go back as they are (frozen dataclasses pickle), so
-    the process that writes them converts each once."""
+def _run_chunk(runtime: _Runtime, instr_ids: list[str], report: Any) -> list[Finished]:
+    """One scan's episodes, each made ready to keep where it ran (``finish``): the process
+    that writes the run only writes what comes back."""
     by_id = {e.instr_id: e for e in runtime.world.episodes(runtime.spec.config.split)}
     out = []
-    for rec in runtime.run([by_id[i] for i in instr_ids]):
-        out.append(rec)
+    for f in runtime.run([by_id[i] for i in instr_ids]):
+        out.append(f)
         report(1)
     return out
 
@@ -321,19 +331,39 @@ def _record_from(d: dict[str, Any]) -> EpisodeRecord:
     return EpisodeRecord(**{**d, "trajectory": tuple(d["trajectory"])})
 
 
-def _read_partial(pdir: Path) -> dict[str, EpisodeRecord]:
+def _read_partial(pdir: Path) -> dict[str, Finished]:
     """Episodes finished before a kill; a line cut short by the kill is dropped."""
-    out: dict[str, EpisodeRecord] = {}
+    out: dict[str, Finished] = {}
     path = pdir / "episodes.jsonl"
     if not path.exists():
         return out
     for line in path.read_text(encoding="utf-8").splitlines():
         try:
-            rec = _record_from(json.loads(line))
+            f = _from_partial_line(line)
         except (ValueError, TypeError, KeyError):
             continue
-        out[rec.instr_id] = rec
+        out[f.record.instr_id] = f
     return out
+
+
+# A partial run's line: the JSON of a record's other fields, its calls' rows and answers, then
+# a tab and the record's trace as it is (itself JSON: quoting it would escape every quote of
+# every prompt). Compact JSON holds no raw tab, so the first tab ends the first part.
+def _partial_line(f: Finished) -> str:
+    meta = {k: getattr(f.record, k) for k in _RECORD_META}
+    return (canonical_json({"record": meta, "calls": f.calls, "answers": f.answers}) + "\t"
+            + f.record.trace + "\n")
+
+
+def _from_partial_line(line: str) -> Finished:
+    head, tab, trace = line.partition("\t")
+    d = json.loads(head)
+    if not tab:  # a line of a partial run written before (the whole record, statuses kept)
+        rec = _record_from(d)
+        return _finished(replace(rec, trace="[]"), list(steps_from_json(rec.trace)))
+    return Finished(_record_from({**d["record"], "trace": trace}),
+                    tuple((str(a), int(b), int(c), str(k), str(st))
+                          for a, b, c, k, st in d["calls"]), str(d["answers"]))
 
 
 def artifacts_of(spec: RunSpec) -> dict[str, str]:
@@ -478,7 +508,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     # Writes of replays killed before their rename (dead pids only) go first.
     clean_stale(runs_dir, None, kinds=("tmp", "old"), restore_old=True)
     with _claim(pdir, run_id):
-        done: dict[str, EpisodeRecord] = {}
+        done: dict[str, Finished] = {}
         if resume:
             done = _read_partial(pdir)
         else:
@@ -489,18 +519,19 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
         bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
                    desc=f"replay {agent_name}", disable=not progress)
         with open(pdir / "episodes.jsonl", "a", encoding="utf-8") as out:
-            def keep(rec: EpisodeRecord) -> None:
-                out.write(canonical_json(asdict(rec)) + "\n")
+            def keep(finished: Sequence[Finished]) -> None:
+                out.write("".join(_partial_line(f) for f in finished))
                 out.flush()
-                done[rec.instr_id] = rec
+                for f in finished:
+                    done[f.record.instr_id] = f
 
             if eng.in_process:
                 assert runtime is not None
                 # scan by scan, as the workers take them (the records keep the episodes'
                 # order): the cost does not depend on how the split interleaves its scans
                 by_id = {e.instr_id: e for e in todo}
-                for rec in runtime.run([by_id[i] for chunk in _chunks(todo) for i in chunk]):
-                    keep(rec)
+                for f in runtime.run([by_id[i] for chunk in _chunks(todo) for i in chunk]):
+                    keep((f,))
                     bar.update(1)
             elif todo:
                 threads = local_threads(eng, len({e.scan for e in todo}))
@@ -511,20 +542,21 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
                 try:
                     for _, chunk in run_shards(job, shards, eng, bar.update,
                                                f"replay {run_id}", **kw):
-                        for rec in chunk:
-                            keep(rec)
+                        keep(chunk)
                 except EngineError as e:
                     raise EngineError(f"{e}; the finished episodes are kept: continue with "
                                       f"`harness replay --resume {run_id}`") from None
         bar.close()
-        records = [done[e.instr_id] for e in episodes]
+        kept = [done[e.instr_id] for e in episodes]
+        records = [f.record for f in kept]
         model_info = dict(runtime.model_info if runtime else _describe_models(spec))
         if "artifacts" in models:
             model_info["artifacts"] = models["artifacts"]
         outcomes: dict[str, int] = {}
         for r in records:
             outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
-        records, calls, answers = _split_calls(records)
+        calls = [row for f in kept for row in f.calls]
+        answers = answers_hash(f.answers for f in kept)
         manifest = RunManifest(format_version=FORMAT_VERSION, run_id=run_id, agent=agent_name,
                                agent_config=agent_cfg, config=portable_config(config),
                                config_hash=chash,
@@ -559,33 +591,48 @@ def _describe_models(spec: RunSpec) -> dict[str, dict[str, Any]]:
     return out
 
 
-# In a trace's canonical JSON a step with a call has ``"calls":[{``; a quote inside a string is
-# always escaped, so the text cannot occur anywhere else.
-_NO_CALL_MARK = '"calls":[{'
+@dataclass(frozen=True)
+class Finished:
+    """An episode as the run keeps it, made where the episode ran (a worker, or this
+    process), so that the process writing the run only writes.
+
+    record: the episode record with each call's cache status taken out of its trace (how an
+    answer was obtained is not part of what was answered). calls: its calls.parquet rows
+    (instr_id, step, call index, key, cache status). answers: the canonical JSON of each of
+    its calls' [key, answer, error], joined by commas ("" without a call; see
+    ``answers_hash``)."""
+
+    record: EpisodeRecord
+    calls: tuple[tuple[str, int, int, str, str], ...] = ()
+    answers: str = ""
 
 
-def _split_calls(records: Sequence[EpisodeRecord]
-                 ) -> tuple[list[EpisodeRecord], list[tuple[str, int, int, str, str]],
-                            str | None]:
-    """The records with each call's cache status taken out of the trace, those statuses as
-    calls.parquet rows (how answers were obtained is not part of what was answered), and the
-    hash of every call's (key, answer, error) in order (None when there was no call)."""
+_RECORD_META = tuple(f.name for f in fields(EpisodeRecord) if f.name != "trace")
+
+
+def _finished(rec: EpisodeRecord, steps: Sequence[StepRecord]) -> Finished:
+    """The ``Finished`` episode of record ``rec`` (its trace left out) and its steps."""
     rows: list[tuple[str, int, int, str, str]] = []
-    answers: list[list[str | None]] = []
-    out = []
-    for r in records:
-        if _NO_CALL_MARK not in r.trace:
-            out.append(r)  # no step called a model: nothing to take out (the oracle, DUET)
-            continue
-        steps = steps_from_json(r.trace)
-        clean = []
-        for step in steps:
+    answers: list[str] = []
+    clean = []
+    for step in steps:
+        if step.calls:
             for k, call in enumerate(step.calls):
-                rows.append((r.instr_id, step.index, k, call.key, call.cache))
-                answers.append([call.key, call.output, call.error])
-            clean.append(replace(step, calls=tuple(replace(c, cache="") for c in step.calls)))
-        out.append(replace(r, trace=steps_to_json(clean)))
-    return out, rows, canonical_hash(answers) if answers else None
+                rows.append((rec.instr_id, step.index, k, call.key, call.cache))
+                answers.append(canonical_json([call.key, call.output, call.error]))
+            step = replace(step, calls=tuple(replace(c, cache="") for c in step.calls))
+        clean.append(step)
+    return Finished(replace(rec, trace=steps_to_json(clean)), tuple(rows), ",".join(answers))
+
+
+def answers_hash(parts: Iterable[str]) -> str | None:
+    """The hash of every call's [key, answer, error] of a run in order: ``canonical_hash``
+    of that list, built from the episodes' ``Finished.answers`` (a compact JSON list is its
+    items' JSON joined by commas); None when no episode called a model."""
+    text = ",".join(p for p in parts if p)
+    if not text:
+        return None
+    return hashlib.sha256(f"[{text}]".encode("ascii")).hexdigest()
 
 
 def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int = 1,

@@ -129,3 +129,87 @@ def test_llm_replay_only_miss_stops_the_run_and_hits_are_recorded(world: World,
     call = steps[0][0]["calls"][0]
     assert call["role"] == "llm" and call["backend"] == "mock" and "Where is" in call["input"]
     assert call["output"] and call["cache"] == ""
+
+
+#: The episode at which the stopping asker stops the run (None: it never does).
+STOP: dict[str, str | None] = {"id": None}
+
+
+class StoppingAsker(Asker):
+    """The asker, stopping the run (as a strict cache miss does) at episode STOP["id"], after
+    its question was answered."""
+
+    def act(self, observation: Observation) -> Action:
+        action = super().act(observation)
+        if self.spec.instr_id == STOP["id"]:
+            raise CacheMiss(f"test stop at {self.spec.instr_id}")
+        return action
+
+
+@agent("llm-asker-stopping", models=("llm",))
+def _stopping_asker(context: AgentContext) -> StoppingAsker:
+    return StoppingAsker(context)
+
+
+def _with_statuses(line: str) -> str:
+    """A partial-run line as replays before this format wrote it: the whole record as JSON,
+    its trace holding each call's cache status."""
+    from harness.canonical import canonical_json
+    from harness.replay import _from_partial_line
+    from harness.trace import steps_from_json, steps_to_json
+
+    f = _from_partial_line(line)
+    status = {(step, k): st for _, step, k, _, st in f.calls}
+    steps = [dataclasses.replace(s, calls=tuple(dataclasses.replace(c, cache=status[s.index, k])
+                                                for k, c in enumerate(s.calls)))
+             for s in steps_from_json(f.record.trace)]
+    rec = dataclasses.replace(f.record, trace=steps_to_json(steps))
+    return canonical_json(dataclasses.asdict(rec))
+
+
+def test_a_resumed_run_keeps_the_calls_of_its_finished_episodes(world: World,
+                                                                tmp_path: Path) -> None:
+    from harness.replay import _chunks, partial_dir, resume_replay, select_episodes
+    from harness.score import References
+
+    cfg = dataclasses.replace(_config(world), perception=None)
+    cache = str(tmp_path / "cache")
+    order = [i for c in _chunks(select_episodes(world, cfg, References(world))) for i in c]
+    assert len(order) == 3
+    STOP["id"] = order[-1]
+    try:
+        with pytest.raises(CacheMiss, match="test stop"):
+            replay(world, cfg, "llm-asker-stopping", {}, tmp_path / "runs", progress=False,
+                   cache_dir=cache)
+    finally:
+        STOP["id"] = None
+    (pdir,) = (tmp_path / "runs").iterdir()
+    lines = (pdir / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and all("\t" in line for line in lines)
+    # one finished episode as an older replay wrote it: both formats resume
+    (pdir / "episodes.jsonl").write_text(f"{lines[0]}\n{_with_statuses(lines[1])}\n")
+    run = resume_replay(tmp_path / "runs", pdir.name[1:-len(".partial")], progress=False)
+    assert not partial_dir(tmp_path / "runs", run.name).exists()
+    # The finished episodes keep their misses; the stopped one was answered before it
+    # stopped, so its question is a hit in the resumed run.
+    calls = read_calls(run)
+    assert {k[0]: v for k, v in calls.items()} == {order[0]: "miss", order[1]: "miss",
+                                                   order[2]: "hit"}
+    # The records and the manifest (its answers hash) are those of an uninterrupted run.
+    whole = replay(world, cfg, "llm-asker-stopping", {}, tmp_path / "runs2", progress=False,
+                   cache_dir=cache)
+    for name in ("manifest.json", "episodes.parquet"):
+        assert (whole / name).read_bytes() == (run / name).read_bytes(), name
+    assert set(read_calls(whole).values()) == {"hit"}
+
+
+def test_answers_hash_is_the_hash_of_every_call_in_order() -> None:
+    from harness.canonical import canonical_hash, canonical_json
+    from harness.replay import answers_hash
+
+    calls = [["k1", "go to \"vp2\"\n\tthen stop", None], ["k2", "", "TimeoutError: x"],
+             ["k3", "é ✓ \\", None]]
+    # episodes of one, none and two calls, joined as the run joins them
+    parts = [canonical_json(calls[0]), "", ",".join(canonical_json(c) for c in calls[1:])]
+    assert answers_hash(parts) == canonical_hash(calls)
+    assert answers_hash(["", ""]) is None
