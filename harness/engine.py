@@ -402,15 +402,23 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
             while True:
                 if pool is None and with_here and pending:
                     pool = new_pool()  # after helpers died: new ones, handed shards when ready
+                broken = False
                 while len(futures) < ready:
                     i = take()
                     if i is None:
                         break
                     if pool is None:
                         pool = new_pool()
-                    with _environ(job.env):
-                        futures[pool.submit(run_shard, job, i, attempts[i],
-                                            shards[i].payload)] = i
+                    try:
+                        with _environ(job.env):
+                            futures[pool.submit(run_shard, job, i, attempts[i],
+                                                shards[i].payload)] = i
+                    except BrokenProcessPool:
+                        # a helper died since the last look (its shard's future says so
+                        # below): this shard was never handed over
+                        put_back(i)
+                        broken = True
+                        break
                 if not futures and not here_busy:
                     with lock:
                         if not pending:
@@ -447,7 +455,6 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                         sync(i, shards[i].weight)
                         finished.add(i)
                         yield i, value
-                broken = False
                 for f in done & warming:
                     warming.discard(f)
                     try:

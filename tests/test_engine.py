@@ -118,6 +118,31 @@ def test_a_dead_worker_is_replaced_and_its_shard_rerun(tmp_path: Path) -> None:
     assert _attempts(tmp_path, 2) == 2
 
 
+@pytest.mark.parametrize("here", [False, True], ids=["two-processes", "here-and-a-helper"])
+def test_a_pool_found_broken_when_handing_out_a_shard_is_replaced(
+        here: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A helper can die between the look at the running shards and the hand-out of the next
+    # one: the hand-out itself then fails. Here it is made to, on the third hand-out.
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    submit = ProcessPoolExecutor.submit
+    calls = {"n": 0}
+
+    def flaky_submit(self: Any, fn: Any, /, *args: Any, **kwargs: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise BrokenProcessPool("a child process terminated abruptly")
+        return submit(self, fn, *args, **kwargs)
+
+    monkeypatch.setattr(ProcessPoolExecutor, "submit", flaky_submit)
+    # half a second a shard, so that a helper (ready after about a second) takes some
+    slow = {v: "pid" for v in range(6)}
+    out, ticks = _run(EngineConfig(workers=2), _shards(tmp_path, slow, n=6), here)
+    assert sorted(out) == list(range(6)) and sum(ticks) == 12
+    assert calls["n"] > 3  # the pool was made anew and handed shards again
+
+
 def test_a_shard_whose_worker_always_dies_is_named(tmp_path: Path) -> None:
     with pytest.raises(EngineError, match=r"scan s4 failed after 2 attempt\(s\): its worker "
                                           r"process died"):
