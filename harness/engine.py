@@ -288,6 +288,26 @@ def _thread_limits(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
                 torch.set_num_threads(before)
 
 
+#: The GIL switch interval while this process works beside its helpers (Python's default is
+#: 5 ms): the thread that receives a helper's result reads it from a pipe 64 KB at a time and
+#: waits for the GIL before each read, so with the default a 10 MB result took 0.2 s to come
+#: in, and the helper waited for its next shard meanwhile.
+_SWITCH_INTERVAL = 0.0002
+
+
+@contextmanager
+def _quick_switches(on: bool) -> Iterator[None]:
+    import sys
+
+    before = sys.getswitchinterval()
+    if on:
+        sys.setswitchinterval(min(before, _SWITCH_INTERVAL))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(before)
+
+
 def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: Progress,
                what: str, here: Any = None, with_here: bool = False
                ) -> Iterator[tuple[int, Any]]:
@@ -380,6 +400,25 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
     here_busy = False
     ok = False
 
+    def hand_out() -> bool:
+        """Every ready helper without a shard gets the next one; True when the pool was found
+        broken (a helper died since the last look: its own shard's future says so)."""
+        nonlocal pool
+        while len(futures) < ready:
+            i = take()
+            if i is None:
+                break
+            if pool is None:
+                pool = new_pool()
+            try:
+                with _environ(job.env):
+                    futures[pool.submit(run_shard, job, i, attempts[i],
+                                        shards[i].payload)] = i
+            except BrokenProcessPool:
+                put_back(i)  # never handed over
+                return True
+        return False
+
     def new_pool() -> ProcessPoolExecutor:
         nonlocal warming, ready
         made = ProcessPoolExecutor(helpers, mp_context=ctx, initializer=_local_init,
@@ -393,32 +432,17 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
         return made
 
     try:
-        with _thread_limits(job.env if with_here else ()):
+        with _thread_limits(job.env if with_here else ()), _quick_switches(with_here):
             if with_here:
                 pool = new_pool()  # the helpers start now, while this process works
                 thread = threading.Thread(target=here_loop, name="engine-here", daemon=True)
                 here_busy = True
                 thread.start()
+            broken = False
             while True:
                 if pool is None and with_here and pending:
                     pool = new_pool()  # after helpers died: new ones, handed shards when ready
-                broken = False
-                while len(futures) < ready:
-                    i = take()
-                    if i is None:
-                        break
-                    if pool is None:
-                        pool = new_pool()
-                    try:
-                        with _environ(job.env):
-                            futures[pool.submit(run_shard, job, i, attempts[i],
-                                                shards[i].payload)] = i
-                    except BrokenProcessPool:
-                        # a helper died since the last look (its shard's future says so
-                        # below): this shard was never handed over
-                        put_back(i)
-                        broken = True
-                        break
+                broken = hand_out() or broken
                 if not futures and not here_busy:
                     with lock:
                         if not pending:
@@ -464,6 +488,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                         failed_starts += 1
                         continue
                     ready += 1
+                back: list[tuple[int, Any]] = []  # helpers' results, handed on below
                 for f in sorted((f for f in done if f in futures), key=futures.__getitem__):
                     i = futures.pop(f)
                     try:
@@ -480,7 +505,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                         continue
                     sync(i, shards[i].weight)
                     finished.add(i)
-                    yield i, out
+                    back.append((i, out))
                 if broken:
                     assert pool is not None
                     for p in list(getattr(pool, "_processes", {}).values()):
@@ -503,6 +528,12 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                                           "its worker process died (killed, or out of memory)")
                     for i in reversed(left):
                         put_back(i)
+                    broken = False
+                else:
+                    # the helpers that just finished get their next shards before the caller
+                    # takes its time over their results
+                    broken = hand_out()
+                yield from back
             ok = True
     finally:
         stop.set()
@@ -512,7 +543,8 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                 # go at once (the executor has no public way to end them before Python 3.14)
                 for p in list(getattr(pool, "_processes", {}).values()):
                     p.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
+            # done: the helpers exit on their own while the caller writes its output
+            pool.shutdown(wait=not ok, cancel_futures=True)
         if thread is not None:
             thread.join()  # it stops at its shard's next progress report
 

@@ -309,15 +309,32 @@ def _chunk_shards(world: World, split: str, chunks: list[list[str]]) -> list[Sha
             for c in chunks]
 
 
-def _chunks(episodes: Sequence[Episode]) -> list[list[str]]:
+#: Pieces each of the last ``workers`` scans is cut into (see ``_chunks``).
+_TAIL_PIECES = 4
+
+
+def _chunks(episodes: Sequence[Episode], workers: int = 1) -> list[list[str]]:
     """One work unit per scan, the scans with most episodes first: a scan's world files and
     perception shards are loaded by one worker only (units of a few episodes had every worker
     load nearly every scan, which cost more than the second worker gained), and handing out
-    the longest units first keeps the workers busy to the end (longest-processing-time)."""
+    the longest units first keeps the workers busy to the end (longest-processing-time).
+
+    With several workers the last ``workers`` scans are each cut into ``_TAIL_PIECES``
+    pieces, put last: scans hold similar numbers of episodes, so whole scans alone left one
+    worker idle for most of a scan at the end; a piece costs a second load of its scan only
+    when another worker takes it (about a tenth of a second)."""
     by_scan: dict[str, list[str]] = {}
     for e in episodes:
         by_scan.setdefault(e.scan, []).append(e.instr_id)
-    return [by_scan[s] for s in sorted(by_scan, key=lambda s: (-len(by_scan[s]), s))]
+    units = [by_scan[s] for s in sorted(by_scan, key=lambda s: (-len(by_scan[s]), s))]
+    if workers < 2 or len(units) <= workers:
+        return units
+    head, tail = units[:-workers], units[-workers:]
+    pieces = []
+    for unit in tail:
+        size = -(-len(unit) // _TAIL_PIECES)
+        pieces += [unit[k:k + size] for k in range(0, len(unit), size)]
+    return head + sorted(pieces, key=len, reverse=True)
 
 
 # ---- the partial run -------------------------------------------------------------------------
@@ -537,7 +554,8 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
                 threads = local_threads(eng, len({e.scan for e in todo}))
                 job = Job(_setup_runtime, (spec.to_json(),), _run_chunk,
                           env=thread_env(threads))
-                shards = _chunk_shards(world, config.split, _chunks(todo))
+                shards = _chunk_shards(world, config.split,
+                                       _chunks(todo, min(eng.workers or 1, len(todo))))
                 kw = {"here": runtime} if runtime is not None else {}
                 try:
                     for _, chunk in run_shards(job, shards, eng, bar.update,

@@ -435,3 +435,28 @@ def test_tables_stats_and_stale_runs(tmp_path: Path) -> None:
     p.write_text(p.read_text() + "\n")
     res = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs), "--table", "main"])
     assert res.exit_code == 0 and "was replayed on other files" in res.output
+
+
+def test_work_units_are_whole_scans_but_the_last_few_are_cut_for_the_workers() -> None:
+    from types import SimpleNamespace
+
+    from harness.replay import _chunks
+
+    sizes = {"sA": 9, "sB": 8, "sC": 8, "sD": 5, "sE": 3}
+    eps = [SimpleNamespace(scan=s, instr_id=f"{s}_{k}") for k in range(9)
+           for s, n in sizes.items() if k < n]  # the split interleaves its scans
+    one = _chunks(eps)  # type: ignore[arg-type]
+    assert [len(u) for u in one] == [9, 8, 8, 5, 3]
+    assert [u[0].split("_")[0] for u in one] == ["sA", "sB", "sC", "sD", "sE"]
+    two = _chunks(eps, workers=2)  # type: ignore[arg-type]
+    # the three longest scans whole and first; sD (5) and sE (3) in 4 pieces each at most,
+    # longest first; every episode once, in its scan's order
+    assert two[:3] == one[:3]
+    tail = two[3:]
+    assert [len(u) for u in tail] == sorted((len(u) for u in tail), reverse=True)
+    assert {len(u) for u in tail} <= {1, 2} and len(tail) == 6
+    for scan in ("sD", "sE"):
+        got = [i for u in tail for i in u if i.startswith(scan)]
+        assert got == [i for u in one for i in u if i.startswith(scan)]
+    assert all(len({i.split("_")[0] for i in u}) == 1 for u in two)
+    assert _chunks(eps[:2], workers=2) == _chunks(eps[:2])  # no more scans than workers
