@@ -162,7 +162,8 @@ def real_perception_missing(ctx: Context, root: Path) -> str:
     return f"{len(missing)} (kind, scan) pairs not catalogued" if missing else ""
 
 
-def bench_replay_real(ctx: Context) -> list[Figure]:
+def real_root(ctx: Context) -> Path:
+    """The real data's folder, its sim perception in the bench's cache (else Skip)."""
     root = ctx.real_root
     make = (f"harness precompute --source reverie --root {root or 'DIR'} --split {SPLIT} "
             f"--kinds {KINDS} --workers 2 --cache-dir {ctx.cache}")
@@ -174,7 +175,11 @@ def bench_replay_real(ctx: Context) -> list[Figure]:
     why = real_perception_missing(ctx, root)
     if why:
         raise Skip(f"no sim perception of real {SPLIT} in {ctx.cache} ({why}); make it: {make}")
-    return _replay_vs_bare(ctx, root, "reverie", f"real {SPLIT}")
+    return root
+
+
+def bench_replay_real(ctx: Context) -> list[Figure]:
+    return _replay_vs_bare(ctx, real_root(ctx), "reverie", f"real {SPLIT}")
 
 
 def _reordered_dataset(root: Path, out: Path, order: str, keep: set[str]) -> Path:
@@ -285,16 +290,17 @@ def _shard_bytes(cache: Path) -> list[tuple[str, str, str]]:
 
 
 def _replay_workers(ctx: Context, label: str, argv_of: Callable[[Path, int], list[str]],
-                    note: str) -> list[Figure]:
+                    note: str, rounds: int | None = None, warm: bool = True) -> list[Figure]:
     """replay --workers 1 against 2 of one command (``argv_of(runs_dir, workers)``), with the
-    run's bytes compared; the first round warms up and is not counted."""
+    run's bytes compared: ``rounds`` counted (default ``ctx.repeat``), after one that warms up
+    and is not counted when ``warm``."""
     rt: dict[int, list[float]] = {1: [], 2: []}
     files: dict[int, dict[str, bytes]] = {}
-    for i in range(ctx.repeat + 1):
+    for i in range((ctx.repeat if rounds is None else rounds) + warm):
         for w in (1, 2):
             runs = _fresh(ctx, f"replay-w{w}")
-            t, out = run_cmd(argv_of(runs, w), ctx)
-            if i:
+            t, out = run_cmd(argv_of(runs, w), ctx, timeout=3600)
+            if i or not warm:
                 rt[w].append(t)
             run = _run_path(out)
             files[w] = {n: (run / n).read_bytes() for n in ("manifest.json", "episodes.parquet")}
@@ -443,11 +449,35 @@ def _linked_cache(ctx: Context, name: str) -> tuple[Path, Path]:
     perception is a link to the bench's, so a replay there finds it."""
     root = fixture_world(ctx)
     fixture_perception(ctx, root)
+    return root, _perception_linked(ctx, name)
+
+
+def _perception_linked(ctx: Context, name: str) -> Path:
     cache = ctx.work / name
     cache.mkdir(parents=True, exist_ok=True)
     if not (cache / "perception").exists():
         (cache / "perception").symlink_to(ctx.cache / "perception")
-    return root, cache
+    return cache
+
+
+def bench_workers_real(ctx: Context) -> list[Figure]:
+    """replay --workers 2 against 1 on real val_unseen: NavGPT answered from its LLM cache
+    (filled once, untimed; that fill also warms the page cache, so no round is thrown away).
+    Two rounds at most: a round is two replays of about a minute."""
+    root = real_root(ctx)
+    cache = _perception_linked(ctx, "llm-workers-real")
+
+    def navgpt(runs: Path, w: int | None) -> list[str]:
+        return ctx.harness("replay", "--agent", "navgpt", "--perception", "sim", "--source",
+                           "reverie", "--root", str(root), "--split", SPLIT, "--cache-dir",
+                           str(cache), "--runs-dir", str(runs), "--llm-model", "mock-llm-v1",
+                           *(["--llm-cache", "--workers", str(w)] if w else []))
+
+    if not (cache / "llm").exists():
+        run_cmd(navgpt(_fresh(ctx, "llm-workers-real-fill"), None), ctx, timeout=3600)
+    return _replay_workers(ctx, "NavGPT --llm-cache, real val_unseen", navgpt,
+                           f"real {SPLIT}, mock-llm-v1 answers cached",
+                           rounds=max(1, min(ctx.repeat, 2)), warm=False)
 
 
 def _llm_cache(ctx: Context) -> tuple[Path, Path]:
@@ -586,6 +616,8 @@ BENCHMARKS = [
               bench_replay_real),
     Benchmark("linear", "replay cost over 4 sizes, and over two episode orders", bench_linear),
     Benchmark("workers", "precompute and replay, --workers 2 against 1", bench_workers),
+    Benchmark("workers-real", "replay --workers 2 against 1 on real val_unseen",
+              bench_workers_real),
     Benchmark("suite", "every agent, ablation and table from warm caches", bench_suite),
     Benchmark("llm-memory", "LLM-cache export / import peak memory", bench_llm_memory),
     Benchmark("llm-network", "network calls of a --llm-cache replay", bench_llm_network),

@@ -7,11 +7,19 @@ a world share one decorator. ``harness --help`` and ``harness COMMAND --help`` e
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
 import click
+
+# Arrow on the C library's allocator in the harness's processes (its helpers inherit it),
+# unless the user chose one: a replay writes its run's columns once, in one go (about 100 MB
+# of traces for a NavGPT run of the paper fixture), and under Arrow's default (mimalloc) that
+# first conversion and write took 0.6-1.05 s here, under the system allocator 0.45-0.5 s,
+# the bytes the same. Arrow reads this when it first allocates, after this module's import.
+os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
 from harness.cli_options import (
     DEFAULT_FIXTURE_SEED,
@@ -85,8 +93,6 @@ class HarnessGroup(click.Group):
         except BrokenPipeError:
             # `harness tables | head`: the reader left; stop quietly, as other tools do
             # (stdout pointed at devnull so the interpreter's final flush cannot fail again).
-            import os
-
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             sys.exit(141)
         except OSError as e:
