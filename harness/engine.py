@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -288,6 +289,9 @@ def _thread_limits(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
                 torch.set_num_threads(before)
 
 
+#: A ready helper is handed no more shards once this process would do all that is left in
+#: less than this many seconds at its own pace (see ``_run_local``).
+_HAND_OVER_S = 0.3
 #: The GIL switch interval while this process works beside its helpers (Python's default is
 #: 5 ms): the thread that receives a helper's result reads it from a pipe 64 KB at a time and
 #: waits for the GIL before each read, so with the default a 10 MB result took 0.2 s to come
@@ -306,6 +310,18 @@ def _quick_switches(on: bool) -> Iterator[None]:
         yield
     finally:
         sys.setswitchinterval(before)
+
+
+def worth_a_helper(left: float, done_here: float, seconds_here: float,
+                   threshold: float = _HAND_OVER_S) -> bool:
+    """Whether a ready helper should get one of the shards left (``left`` progress units in
+    all) while this process works too: not when this process, at its pace so far
+    (``done_here`` units in ``seconds_here``), would do them all within ``threshold``
+    seconds (a helper's first shard costs it a cold start and a transfer, and the run would
+    wait for that at its end). Without a pace yet, it should."""
+    if done_here <= 0 or seconds_here <= 0:
+        return True
+    return left >= done_here / seconds_here * threshold
 
 
 def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: Progress,
@@ -371,6 +387,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                 if stop.is_set():
                     raise _Stop
                 units[i] += k  # only this thread writes shard i's units while it runs it
+                here_pace[1] += k
 
             try:
                 out = job.run(here, shards[i].payload, report)
@@ -388,6 +405,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
             results.put((i, "ok", out))
         results.put((-1, "done", None))
 
+    here_pace = [time.monotonic(), 0]  # when this process's worker started, units it did
     pool: ProcessPoolExecutor | None = None
     futures: dict[Future[Any], int] = {}
     # With this process working, a helper is handed shards only once it has started and built
@@ -400,11 +418,19 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
     here_busy = False
     ok = False
 
+    def worth_handing_out() -> bool:
+        if not with_here or not here_busy:
+            return True
+        with lock:
+            left = sum(shards[i].weight for i in pending)
+        return worth_a_helper(left, here_pace[1], time.monotonic() - here_pace[0])
+
     def hand_out() -> bool:
-        """Every ready helper without a shard gets the next one; True when the pool was found
-        broken (a helper died since the last look: its own shard's future says so)."""
+        """Every ready helper without a shard gets the next one (while that is worth it);
+        True when the pool was found broken (a helper died since the last look: its own
+        shard's future says so)."""
         nonlocal pool
-        while len(futures) < ready:
+        while len(futures) < ready and worth_handing_out():
             i = take()
             if i is None:
                 break
@@ -437,6 +463,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                 pool = new_pool()  # the helpers start now, while this process works
                 thread = threading.Thread(target=here_loop, name="engine-here", daemon=True)
                 here_busy = True
+                here_pace[0] = time.monotonic()
                 thread.start()
             broken = False
             while True:

@@ -261,3 +261,14 @@ def test_an_unreachable_cluster_address_is_a_one_line_error() -> None:
         check_reachable(f"127.0.0.1:{port}", timeout=2)
     check_reachable("ray://head:10001")  # Ray Client addresses are Ray's own to check
     check_reachable("auto")
+
+
+def test_a_helper_gets_no_shard_that_this_process_would_finish_first() -> None:
+    from harness.engine import worth_a_helper
+
+    # this process did 300 episodes in 1 s: 60 left take it 0.2 s (< 0.3 s), 120 take 0.4 s
+    assert not worth_a_helper(60, 300, 1.0)
+    assert worth_a_helper(120, 300, 1.0)
+    assert worth_a_helper(90, 300, 1.0) and not worth_a_helper(89, 300, 1.0)
+    # no pace yet (nothing done, or no time passed): the helper gets it
+    assert worth_a_helper(1, 0, 2.0) and worth_a_helper(1, 5, 0.0)
