@@ -132,7 +132,7 @@ def run_episode(world: World, agent: Agent, episode: Episode, max_steps: int,
     """One episode; an agent's error ends it with outcome ERROR, a cache miss stops the run.
 
     ``log`` is the agent context's step log: the runtime points it at this episode's trace.
-    The record's trace keeps each call's cache status (``finish`` takes them out).
+    The record's trace keeps each call's cache status (``Finished`` has them apart).
     """
     rec, steps = _play(world, agent, episode, max_steps, observer, log)
     return replace(rec, trace=steps_to_json(steps))
@@ -293,7 +293,7 @@ def _setup_runtime(spec_json: str) -> _Runtime:
 
 
 def _run_chunk(runtime: _Runtime, instr_ids: list[str], report: Any) -> list[Finished]:
-    """One scan's episodes, each made ready to keep where it ran (``finish``): the process
+    """One scan's episodes, each made ready to keep where it ran (``Finished``): the process
     that writes the run only writes what comes back."""
     by_id = {e.instr_id: e for e in runtime.world.episodes(runtime.spec.config.split)}
     out = []
@@ -349,12 +349,13 @@ def _record_from(d: dict[str, Any]) -> EpisodeRecord:
 
 
 def _read_partial(pdir: Path) -> dict[str, Finished]:
-    """Episodes finished before a kill; a line cut short by the kill is dropped."""
+    """Episodes finished before a kill; a line cut short by the kill (no newline at its end:
+    every line is written with its own) is dropped."""
     out: dict[str, Finished] = {}
     path = pdir / "episodes.jsonl"
     if not path.exists():
         return out
-    for line in path.read_text(encoding="utf-8").splitlines():
+    for line in path.read_text(encoding="utf-8").split("\n")[:-1]:
         try:
             f = _from_partial_line(line)
         except (ValueError, TypeError, KeyError):

@@ -186,8 +186,11 @@ def test_a_resumed_run_keeps_the_calls_of_its_finished_episodes(world: World,
     (pdir,) = (tmp_path / "runs").iterdir()
     lines = (pdir / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 2 and all("\t" in line for line in lines)
-    # one finished episode as an older replay wrote it: both formats resume
-    (pdir / "episodes.jsonl").write_text(f"{lines[0]}\n{_with_statuses(lines[1])}\n")
+    # one finished episode as an older replay wrote it: both formats resume; and a line cut
+    # short in its trace by a kill (no newline at its end) is dropped, though its first part
+    # reads
+    cut = lines[1][:lines[1].index("\t") + len(lines[1]) // 4]
+    (pdir / "episodes.jsonl").write_text(f"{lines[0]}\n{_with_statuses(lines[1])}\n{cut}")
     run = resume_replay(tmp_path / "runs", pdir.name[1:-len(".partial")], progress=False)
     assert not partial_dir(tmp_path / "runs", run.name).exists()
     # The finished episodes keep their misses; the stopped one was answered before it
