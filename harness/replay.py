@@ -555,8 +555,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
                 threads = local_threads(eng, len({e.scan for e in todo}))
                 job = Job(_setup_runtime, (spec.to_json(),), _run_chunk,
                           env=thread_env(threads))
-                shards = _chunk_shards(world, config.split,
-                                       _chunks(todo, min(eng.workers or 1, len(todo))))
+                shards = _chunk_shards(world, config.split, _chunks(todo, eng.workers or 1))
                 kw = {"here": runtime} if runtime is not None else {}
                 try:
                     for _, chunk in run_shards(job, shards, eng, bar.update,

@@ -108,17 +108,10 @@ def metric_arrays(scores: Sequence[EpisodeScore], name: str) -> tuple[np.ndarray
     return values, pool
 
 
-def _pool_means(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
-    """Row-wise mean of ``values`` over ``pool`` (both (B, N)); NaN where a row's pool is empty."""
-    num = np.where(pool, values, 0.0).sum(axis=1)
-    den = pool.sum(axis=1)
-    out = np.full(num.shape, np.nan)
-    np.divide(num, den, out=out, where=den > 0)
-    return out
-
-
 def _mean(values: np.ndarray, pool: np.ndarray) -> float:
-    return float(_pool_means(values[None, :], pool[None, :])[0])
+    """The mean of ``values`` over ``pool``; NaN when the pool is empty."""
+    den = int(pool.sum())
+    return float(np.where(pool, values, 0.0).sum() / den) if den else float("nan")
 
 
 def _bounds(stats: np.ndarray, level: float) -> tuple[float, float, int]:
