@@ -289,6 +289,16 @@ def _shard_bytes(cache: Path) -> list[tuple[str, str, str]]:
                   for r in Catalog(pdir / CATALOG_NAME).records() if r.path)
 
 
+def _navgpt_argv(ctx: Context, root: Path, cache: Path, runs: Path, workers: int | None,
+                 *extra: str) -> list[str]:
+    """A NavGPT replay (mock-llm-v1) of ``root``'s val_unseen: with ``workers``, answered from
+    the LLM cache of ``cache`` by that many workers; without, filling it."""
+    return ctx.harness("replay", "--agent", "navgpt", "--perception", "sim", *extra, "--root",
+                       str(root), "--split", SPLIT, "--cache-dir", str(cache), "--runs-dir",
+                       str(runs), "--llm-model", "mock-llm-v1",
+                       *(["--llm-cache", "--workers", str(workers)] if workers else []))
+
+
 def _replay_workers(ctx: Context, label: str, argv_of: Callable[[Path, int], list[str]],
                     note: str, rounds: int | None = None, warm: bool = True) -> list[Figure]:
     """replay --workers 1 against 2 of one command (``argv_of(runs_dir, workers)``), with the
@@ -371,11 +381,7 @@ def bench_workers(ctx: Context) -> list[Figure]:
 
     def navgpt(runs: Path, w: int | None) -> list[str]:
         limit = quick_limit(ctx)
-        return ctx.harness("replay", "--agent", "navgpt", "--perception", "sim", "--root",
-                           str(root), "--split", SPLIT, "--cache-dir", str(llm),
-                           "--runs-dir", str(runs), "--llm-model", "mock-llm-v1",
-                           *(["--limit", str(limit)] if limit else []),
-                           *(["--llm-cache", "--workers", str(w)] if w else []))
+        return _navgpt_argv(ctx, root, llm, runs, w, *(["--limit", str(limit)] if limit else []))
 
     run_cmd(navgpt(_fresh(ctx, "llm-workers-fill"), None), ctx)  # untimed: fills the answers
     figs += _replay_workers(ctx, "NavGPT --llm-cache", navgpt,
@@ -468,10 +474,7 @@ def bench_workers_real(ctx: Context) -> list[Figure]:
     cache = _perception_linked(ctx, "llm-workers-real")
 
     def navgpt(runs: Path, w: int | None) -> list[str]:
-        return ctx.harness("replay", "--agent", "navgpt", "--perception", "sim", "--source",
-                           "reverie", "--root", str(root), "--split", SPLIT, "--cache-dir",
-                           str(cache), "--runs-dir", str(runs), "--llm-model", "mock-llm-v1",
-                           *(["--llm-cache", "--workers", str(w)] if w else []))
+        return _navgpt_argv(ctx, root, cache, runs, w, "--source", "reverie")
 
     if not (cache / "llm").exists():
         run_cmd(navgpt(_fresh(ctx, "llm-workers-real-fill"), None), ctx, timeout=3600)
