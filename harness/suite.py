@@ -341,11 +341,13 @@ def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | 
                         llm_backend=run.backend, perception="sim" if run.perception else None)
 
 
-def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, cache: Path
-             ) -> tuple[Path, bool]:
+def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, cache: Path,
+             worlds: dict[tuple[str, str | None], Any] | None = None) -> tuple[Path, bool]:
     """(run folder, built?) of one suite run on world ``root`` with VLN-NF folder
     ``dataset`` (None: the world's own episodes): reused when a finished run of the same id
-    is there (the id hashes everything that changes the output)."""
+    is there (the id hashes everything that changes the output). ``worlds``: the worlds
+    loaded by earlier runs, by (root, dataset), shared (their scans and episodes are parsed
+    once for the suite)."""
     from harness.agent_api import agent_names
     from harness.records import read_manifest
     from harness.replay import (
@@ -356,17 +358,21 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
         run_id_of,
         select_episodes,
     )
-    from harness.score import References
+    from harness.score import references_of
     from harness.world import World
 
     if run.agent not in agent_names():
         raise HarnessError(f"suite run {run.name}: agent {run.agent!r} is not registered")
     rcfg = _replay_config(cfg, run, root, dataset)
-    world = World(root, cfg.source, dataset=rcfg.dataset)
+    worlds = {} if worlds is None else worlds
+    key = (str(root), rcfg.dataset)
+    if key not in worlds:
+        worlds[key] = World(root, cfg.source, dataset=rcfg.dataset)
+    world = worlds[key]
     agent_cfg = resolved_agent_config(run.agent, run.agent_config())
     spec = RunSpec(run.agent, agent_cfg, rcfg, run.llm_cache, str(cache))
     # The id replay gives this run: it hashes the perception shards of the scans it reads.
-    scans = sorted({e.scan for e in select_episodes(world, rcfg, References(world))})
+    scans = sorted({e.scan for e in select_episodes(world, rcfg, references_of(world))})
     run_id, _, _ = run_id_of(spec, world, perception_snapshot(spec, scans))
     path = Path(cfg.runs_dir) / run_id
     if (path / "manifest.json").is_file():
@@ -457,6 +463,7 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
         added, _ = import_shipped(cache)
         done("llm-answers", added > 0, t0)
     seen: set[Path] = set()
+    worlds: dict[tuple[str, str | None], Any] = {}
     for run in todo:
         why = _cannot_run(cfg, run)
         if why:
@@ -467,10 +474,10 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
         bar.set_description(f"suite: {run.name}")
         if run.episodes == "reverie":
             assert rev_root is not None
-            path, built = run_step(cfg, run, rev_root, None, cache)
+            path, built = run_step(cfg, run, rev_root, None, cache, worlds)
         else:
             try:
-                path, built = run_step(cfg, run, root, dataset, cache)
+                path, built = run_step(cfg, run, root, dataset, cache, worlds)
             except CacheMiss as e:
                 if run.llm_cache != "replay":
                     raise
