@@ -36,6 +36,7 @@ from harness.registry import Registry
 from harness.trace import ModelHandle, TraceRef
 
 if TYPE_CHECKING:
+    from harness.agent_memo import AgentMemo
     from harness.reference import Reference
     from harness.world.types import Episode, Scan
 
@@ -119,6 +120,9 @@ class AgentContext:
     checkpoints: where trained models live (``<cache root>/checkpoints`` of the run's
         ``--cache-dir``; ``harness.config.checkpoints_dir``). Agents get this folder, not the
         cache root, whose fixture worlds hold the labels.
+    memo: memos of the agent's own deterministic work across runs (``harness.agent_memo``;
+        None when off): it returns only what the agent stored, under keys that also hold the
+        run's inputs the agent does not see (code, data and perception versions).
     """
 
     graph: Callable[[str], NavGraphView]
@@ -128,6 +132,7 @@ class AgentContext:
     models: Mapping[str, ModelHandle] = field(default_factory=dict)
     log: TraceRef = field(default_factory=TraceRef)
     checkpoints: Path | None = None
+    memo: AgentMemo | None = None
 
     def model(self, role: str = "llm") -> ModelHandle:
         try:

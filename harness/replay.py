@@ -30,6 +30,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from harness import agent_memo
 from harness.agent_api import (
     Agent,
     AgentContext,
@@ -40,7 +41,7 @@ from harness.agent_api import (
 )
 from harness.agent_config import config_dict, resolve_config
 from harness.canonical import canonical_hash, canonical_json
-from harness.config import checkpoints_dir
+from harness.config import cache_root, checkpoints_dir
 from harness.engine import (
     EngineConfig,
     EngineError,
@@ -54,6 +55,7 @@ from harness.engine import (
 from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
 from harness.env import Outcome as Outcome
 from harness.errors import CacheMiss, HarnessError
+from harness.memo import MEMO_DIR
 from harness.records import (
     FORMAT_VERSION,
     EpisodeRecord,
@@ -248,9 +250,11 @@ class _Runtime:
                 views[scan_id] = NavGraphView(self.world.scan(scan_id))
             return views[scan_id]
 
+        self.observer: Observer | None = None
         common: dict[str, Any] = dict(graph=graph, max_steps=cfg.max_steps, seed=cfg.seed,
                                       config=agent_cfg, models=self.models, log=self.log,
-                                      checkpoints=checkpoints_dir(spec.cache_dir))
+                                      checkpoints=checkpoints_dir(spec.cache_dir),
+                                      memo=self._agent_memo() if agent_memo.enabled() else None)
         context: AgentContext
         if entry.privileged:
             by_id = {e.instr_id: e for e in self.world.episodes(cfg.split)}
@@ -259,7 +263,6 @@ class _Runtime:
         else:
             context = AgentContext(**common)
         self.agent = entry.factory(context)
-        self.observer: Observer | None = None
         if cfg.perception is not None:
             from cache.perception import PerceptionCache
             from cache.perception.types import ALL_KINDS, KINDS
@@ -271,6 +274,29 @@ class _Runtime:
             raise HarnessError(f"agent {spec.agent} reads the perception cache: replay it "
                                "with --perception BACKEND (sim or hf, after `harness "
                                "precompute`)")
+
+    def _agent_memo(self) -> agent_memo.AgentMemo:
+        """The agent's memo: keyed also by the code, the world, the step budget and the
+        perception shards of each scan the observations read (``harness.agent_memo``)."""
+        cfg = self.spec.config
+
+        def inputs() -> dict[str, Any]:
+            return {"code": code_version(), "data": self.world.version, "source": cfg.source,
+                    "max_steps": cfg.max_steps}
+
+        def scan_inputs(scan: str) -> dict[str, Any] | None:
+            if self.observer is None:
+                return None
+            from cache.perception import PerceptionCache
+
+            obs = self.observer
+            assert isinstance(obs, PerceptionCache)  # the only observer a runtime opens
+            return {"backend": obs.backend, "kinds": sorted(obs.kinds),
+                    "shards": sorted([r.kind, r.part, r.status, r.sha256]
+                                     for r in obs.records(scan) if r.kind in obs.kinds)}
+
+        return agent_memo.AgentMemo(cache_root(self.spec.cache_dir) / MEMO_DIR
+                                    / agent_memo.SUBDIR, inputs, scan_inputs)
 
     def run(self, episodes: Sequence[Episode]) -> Iterator[Finished]:
         for ep in episodes:

@@ -141,8 +141,15 @@ def navigator_artifacts(cfg: ROAMConfig, checkpoints: Path) -> dict[str, str]:
 
 
 def load_navigator(context: AgentContext) -> RoomNavigator:
-    """ROAM's stage-1 navigator for a run: DUET on ``navigator_path``."""
-    return DuetRoomNavigator(context, navigator_path(context.config, context.checkpoints))
+    """ROAM's stage-1 navigator for a run: DUET on ``navigator_path``, behind the run's agent
+    memo when it has one (``agents.roam.navigator_memo``: stage 1 computed once for every run
+    that shares it)."""
+    path = navigator_path(context.config, context.checkpoints)
+    if context.memo is not None:
+        from agents.roam.navigator_memo import MemoNavigator
+
+        return MemoNavigator(context, path, context.memo)
+    return DuetRoomNavigator(context, path)
 
 
 def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen") -> Path:
