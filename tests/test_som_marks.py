@@ -125,3 +125,24 @@ def test_drawing_on_a_jpeg_and_near_the_edge() -> None:
     assert abs(int(out[240, 100].mean()) - 90) <= 2  # far away: the picture itself
     with pytest.raises(ValueError, match="digits"):
         draw_marks(jpeg, [Mark(-1, 5.0, 5.0)])
+
+
+def test_each_disk_is_every_pixel_whose_centre_is_within_the_radius() -> None:
+    """Brute force over the whole image: a pixel is red or white exactly when its centre is
+    within r of a marker's (clamped) centre, for markers anywhere, edges and overlaps too."""
+    rng = np.random.default_rng(7)
+    h, w = 60, 80
+    base = np.full((h, w, 3), 40, dtype=np.uint8)
+    img = _png(base)
+    r = default_radius(w, h)
+    for _ in range(12):
+        marks = [Mark(int(rng.integers(1, 99)), float(rng.uniform(-5, w + 5)),
+                      float(rng.uniform(-5, h + 5))) for _ in range(int(rng.integers(1, 4)))]
+        px = _pixels(draw_marks(img, marks))
+        ys, xs = np.mgrid[0:h, 0:w]
+        inside = np.zeros((h, w), dtype=bool)
+        for m in marks:
+            cx, cy = min(max(m.x, r), w - r), min(max(m.y, r), h - r)
+            inside |= (xs + 0.5 - cx) ** 2 + (ys + 0.5 - cy) ** 2 <= r * r
+        painted = np.any(px != 40, axis=2)
+        assert np.array_equal(painted, inside), marks

@@ -158,12 +158,16 @@ def draw_marks(image: bytes, marks: Sequence[Mark], radius: int | None = None) -
     r = default_radius(w, h) if radius is None else int(radius)
     if r < 1:
         raise ValueError(f"marker radius must be positive, not {radius}")
-    ys, xs = np.mgrid[0:h, 0:w]
     for m in marks:
         cx = min(max(float(m.x), r), w - r)
         cy = min(max(float(m.y), r), h - r)
+        # the pixels whose centre is within r of (cx, cy), tested only in the box around it
+        bx0, bx1 = max(0, math.floor(cx - r) - 1), min(w, math.ceil(cx + r) + 1)
+        by0, by1 = max(0, math.floor(cy - r) - 1), min(h, math.ceil(cy + r) + 1)
+        xs = np.arange(bx0, bx1)[None, :]
+        ys = np.arange(by0, by1)[:, None]
         disk = (xs + 0.5 - cx) ** 2 + (ys + 0.5 - cy) ** 2 <= r * r
-        rgb[disk] = RED
+        rgb[by0:by1, bx0:bx1][disk] = RED
         glyph = _glyphs(str(int(m.label)))
         # the largest integer scale that fits the number inside the circle's inner square
         inner = 2 * r / math.sqrt(2)
