@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import random
+import shutil
 import sys
 import textwrap
 from collections.abc import Callable, Sequence
@@ -82,8 +83,6 @@ def replay_argv(ctx: Context, root: Path, runs: Path, source: str = "fixture",
 
 
 def _fresh(ctx: Context, name: str) -> Path:
-    import shutil
-
     path = ctx.work / name
     shutil.rmtree(path, ignore_errors=True)
     path.mkdir(parents=True)
@@ -185,8 +184,6 @@ def bench_replay_real(ctx: Context) -> list[Figure]:
 def _reordered_dataset(root: Path, out: Path, order: str, keep: set[str]) -> Path:
     """A copy of the world's VLN-NF dataset whose val_unseen episodes are those of ``keep``
     (instr_ids): sorted by scan, shuffled (seeded), or in the dataset's order (``as-is``)."""
-    import shutil
-
     out.mkdir(parents=True, exist_ok=True)
     for f in (root / "vlnnf").glob("VLNNF_*.json"):
         shutil.copy(f, out / f.name)
@@ -349,8 +346,6 @@ def bench_workers(ctx: Context) -> list[Figure]:
                            "--scans", ",".join(scans), "--kinds", kinds, "--workers", str(w),
                            "--no-progress")
 
-    import shutil
-
     seed = _fresh(ctx, "precompute-labels")
     run_cmd(pre_argv(seed, 2), ctx)  # untimed: stores the label vectors the timed runs reuse
     labels = seed / "perception" / "embeddings"
@@ -413,14 +408,23 @@ def bench_suite(ctx: Context) -> list[Figure]:
     run_cmd(argv_of(kept), ctx, timeout=7200)  # untimed: every run there (a no-op when warm)
     again = [run_cmd(argv_of(kept), ctx, timeout=3600)[0] for _ in range(ctx.repeat)]
     n_runs = sum(1 for p in kept.iterdir() if (p / "manifest.json").is_file())
-    fresh = _fresh(ctx, "suite-fresh")
-    t, _ = run_cmd(argv_of(fresh), ctx, timeout=7200)  # one pass: it replays every run
+    # one pass each: they replay every run; the first without the agents' memos (ROAM's
+    # stage 1 computed once and shared by the runs that walk it), the second with them
+    from harness.agent_memo import SUBDIR
+    from harness.memo import MEMO_DIR
+
+    shutil.rmtree(ctx.cache / MEMO_DIR / SUBDIR, ignore_errors=True)
+    cold, _ = run_cmd(argv_of(_fresh(ctx, "suite-fresh")), ctx, timeout=7200)
+    warm, _ = run_cmd(argv_of(_fresh(ctx, "suite-fresh")), ctx, timeout=7200)
+    note = f"{n_runs} runs replayed from warm caches, every table written"
     return [Figure(f"harness suite --size {size}, every run there", "s", tuple(again),
                    show(argv_of(Path("RUNS"))), goal="<= 30 s",
                    note=f"{n_runs} runs reused, every table written"),
-            Figure(f"harness suite --size {size}, fresh runs folder", "s", (t,),
-                   show(argv_of(Path("NEW"))),
-                   note=f"{n_runs} runs replayed from warm caches, every table written")]
+            Figure(f"harness suite --size {size}, fresh runs folder, no agent memo", "s",
+                   (cold,), show(argv_of(Path("NEW"))), note=note),
+            Figure(f"harness suite --size {size}, fresh runs folder, agent memo there", "s",
+                   (warm,), show(argv_of(Path("NEW"))),
+                   note=note + " (the first pass left ROAM's stage 1 in the agent memo)")]
 
 
 _PEAK = textwrap.dedent("""\

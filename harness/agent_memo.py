@@ -51,7 +51,7 @@ class AgentMemo:
 
     def __init__(self, folder: Path, inputs: Callable[[], Any],
                  scan_inputs: Callable[[str], Any]) -> None:
-        self.folder = Path(folder)
+        self._folder = Path(folder)
         self._inputs_of = inputs
         self._scan_inputs_of = scan_inputs
         self._inputs: str | None = None
@@ -66,7 +66,7 @@ class AgentMemo:
             self._scans[scan] = canonical_hash(self._scan_inputs_of(scan))
         digest = canonical_hash({"format": FORMAT, "name": name, "inputs": self._inputs,
                                  "scan": self._scans[scan], "key": key})
-        return self.folder / name / digest[:2] / f"{digest}.json", digest
+        return self._folder / name / digest[:2] / f"{digest}.json", digest
 
     def path(self, name: str, scan: str, key: Any) -> Path:
         """The file of entry ``key`` of memo ``name`` for an episode on ``scan``."""
