@@ -146,3 +146,30 @@ def test_each_disk_is_every_pixel_whose_centre_is_within_the_radius() -> None:
             inside |= (xs + 0.5 - cx) ** 2 + (ys + 0.5 - cy) ** 2 <= r * r
         painted = np.any(px != 40, axis=2)
         assert np.array_equal(painted, inside), marks
+
+
+def test_a_marked_image_is_drawn_once_per_process_within_its_byte_budget(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from cachetools import LRUCache
+
+    import agents.som.marks as marks
+
+    drawn: list[tuple[Mark, ...]] = []
+    real = marks._draw
+
+    def counting(image: bytes, ms: tuple[Mark, ...], radius: int | None) -> bytes:
+        drawn.append(ms)
+        return real(image, ms, radius)
+
+    monkeypatch.setattr(marks, "_draw", counting)
+    monkeypatch.setattr(marks, "_drawn", LRUCache(10_000, getsizeof=len))
+    rng = np.random.default_rng(3)
+    img = _png(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8))
+    one = draw_marks(img, [Mark(1, 20.0, 24.0)])
+    assert draw_marks(img, (Mark(1, 20.0, 24.0),)) == one and len(drawn) == 1
+    assert draw_marks(img, [Mark(1, 20.5, 24.0)]) != one and len(drawn) == 2
+    assert one == real(img, (Mark(1, 20.0, 24.0),), None)
+    for i in range(20):  # each ~9 KB of noise: the budget holds about one of them
+        draw_marks(img, [Mark(1, float(i), 10.0)])
+    assert marks._drawn.currsize <= 10_000
+    assert draw_marks(img, [Mark(1, 20.0, 24.0)]) == one and len(drawn) == 23  # evicted

@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from cachetools import LRUCache
 
 VFOV_DEG = 60.0
 N_HEADINGS = 12
@@ -146,10 +147,29 @@ def default_radius(width: int, height: int) -> int:
     return max(5, round(0.04 * min(width, height)))
 
 
+#: Marked images of this process by (image bytes, marks, radius), at most this many bytes of
+#: output: episodes that stand where others stood, facing the same way, draw the same marks
+#: on the same views (on the paper fixture 831 different images of 6,841 drawn).
+DRAWN_BYTES = 64 << 20
+_drawn: LRUCache[tuple[bytes, tuple[Mark, ...], int | None], bytes] = LRUCache(
+    DRAWN_BYTES, getsizeof=len)
+
+
 def draw_marks(image: bytes, marks: Sequence[Mark], radius: int | None = None) -> bytes:
     """PNG bytes of ``image`` (PNG or JPEG bytes) with a filled red circle and a white number
     at each mark. A marker is moved just inside the frame when its centre is too close to an
-    edge to show whole. Deterministic: same bytes and marks, same output bytes."""
+    edge to show whole. Deterministic: same bytes and marks, same output bytes (memoised per
+    process, ``DRAWN_BYTES``)."""
+    key = (bytes(image), tuple(marks), radius)
+    out = _drawn.get(key)
+    if out is None:
+        out = _draw(*key)
+        if len(out) <= _drawn.maxsize:
+            _drawn[key] = out
+    return out
+
+
+def _draw(image: bytes, marks: Sequence[Mark], radius: int | None) -> bytes:
     from PIL import Image
 
     with Image.open(io.BytesIO(image)) as im:
