@@ -208,3 +208,32 @@ def test_tiny_checkpoint_is_found_by_default(small_world: Path, small_perception
     run = _replay(small_world, cache, tmp_path / "runs", {}, limit=2)
     assert "small-tiny/selected.pt" in steps_from_json(read_records(run)[0].trace)[0] \
         .events[0].detail
+
+
+def test_the_panorama_memo_changes_no_byte_and_skips_repeated_passes(
+        ckpt: Path, small_world: Path, small_perception: Path, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import agents.duet.agent as duet_agent
+    from agents.duet.model import DuetModel
+
+    passes: list[int] = []
+    real = DuetModel.forward_panorama
+
+    def counted(self: DuetModel, pano: object) -> object:
+        passes.append(1)
+        return real(self, pano)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(DuetModel, "forward_panorama", counted)
+    runs = []
+    for size in (duet_agent.PANO_MEMO_BYTES, 0):
+        monkeypatch.setattr(duet_agent, "PANO_MEMO_BYTES", size)
+        passes.clear()
+        run = _replay(small_world, small_perception, tmp_path / str(size),
+                      {"checkpoint": str(ckpt)}, limit=24)
+        decisions = sum(s.observation.startswith(f"at {s.viewpoint} (step")
+                        for r in read_records(run) for s in steps_from_json(r.trace))
+        runs.append((run, len(passes), decisions))
+    (memo, with_memo, decisions), (plain, without, same_decisions) = runs
+    assert (memo / "episodes.parquet").read_bytes() == (plain / "episodes.parquet").read_bytes()
+    assert without == decisions == same_decisions  # one pass per decision without the memo
+    assert with_memo < without  # episodes of one start repeat its first panorama at least

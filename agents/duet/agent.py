@@ -52,6 +52,9 @@ from harness.config import checkpoints_dir
 from harness.env import Action, Observation
 from harness.errors import HarnessError
 
+#: The agent's memo of panorama passes (``Navigator``), in bytes of tensors and tokens.
+PANO_MEMO_BYTES = 64 << 20
+
 
 @dataclass
 class _Episode:
@@ -84,7 +87,8 @@ class DuetAgent:
         if cfg.feature_dim and cfg.feature_dim != mc.image_feat_size:
             raise HarnessError(f"duet: feature_dim={cfg.feature_dim} but the checkpoint's model "
                                f"reads {mc.image_feat_size}-d view features")
-        self.nav = Navigator(model, max_objects=cfg.max_objects, backend=cfg.features or None)
+        self.nav = Navigator(model, max_objects=cfg.max_objects, backend=cfg.features or None,
+                             pano_memo_bytes=PANO_MEMO_BYTES)
         self.ep: _Episode | None = None
 
     def describe(self) -> str:

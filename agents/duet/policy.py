@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import networkx as nx
 import numpy as np
 import torch
+from cachetools import LRUCache
 from torch import Tensor
 
 from agents.duet.features import VpTokens, angle_features, vp_tokens
@@ -157,14 +159,39 @@ class StepResult:
         return torch.softmax(self.outs.fused_logits, 1)
 
 
+@dataclass(frozen=True)
+class _Pano:
+    """A memoised panorama pass: the perception it read (kept alive, so its id stays its
+    own), the tokens, the pass's inputs and outputs."""
+
+    perception: Any
+    tokens: VpTokens
+    inputs: PanoInputs
+    embeds: Tensor
+    masks: Tensor
+
+    def nbytes(self) -> int:
+        t = self.tokens
+        return (self.embeds.nbytes + self.masks.nbytes + t.view_fts.nbytes + t.view_loc.nbytes
+                + t.obj_fts.nbytes + t.obj_loc.nbytes
+                + sum(x.nbytes for x in (self.inputs.view_fts, self.inputs.loc_fts,
+                                         self.inputs.nav_types) if x is not None))
+
+
 class Navigator:
     """Runs DUET's decisions with one model (see the module docstring)."""
 
-    def __init__(self, model: DuetModel, max_objects: int = 20, backend: str | None = None
-                 ) -> None:
+    def __init__(self, model: DuetModel, max_objects: int = 20, backend: str | None = None,
+                 pano_memo_bytes: int = 0) -> None:
         self.model = model
         self.max_objects = max_objects
         self.backend = backend
+        # One episode's decision at a time (the agent): the tokens and panorama pass of each
+        # (perception object, heading, candidates) seen, up to this many bytes of embeddings;
+        # episodes that stand where others stood facing the same way repeat both. Never for
+        # batches (training): padding to a batch's longest panorama is another computation.
+        self._pano_memo: LRUCache[tuple[int, float, tuple[Any, ...]], _Pano] | None = (
+            LRUCache(pano_memo_bytes, getsizeof=_Pano.nbytes) if pano_memo_bytes > 0 else None)
 
     @property
     def device(self) -> torch.device:
@@ -207,6 +234,28 @@ class Navigator:
                           obj_lens=torch.tensor([t.n_objs if has_obj else 0 for t in toks],
                                                 device=dev))
 
+    def _panorama(self, states: list[EpisodeState]
+                  ) -> tuple[list[VpTokens], PanoInputs, Tensor, Tensor]:
+        """The tokens of each state's observation and the panorama pass over them (from the
+        memo for a single episode that stood here facing this way before)."""
+        memo = self._pano_memo if len(states) == 1 else None
+        key = None
+        if memo is not None:
+            obs = states[0].obs
+            key = (id(obs.perception), obs.heading, obs.candidates)
+            hit = memo.get(key)
+            # the same perception object: an id is only reused once its object is gone
+            if hit is not None and hit.perception is obs.perception:
+                return [hit.tokens], hit.inputs, hit.embeds, hit.masks
+        toks = [self.tokens(s.obs) for s in states]
+        pano = self._pano_inputs(toks)
+        embeds, masks = self.model.forward_panorama(pano)
+        if memo is not None and key is not None:
+            entry = _Pano(states[0].obs.perception, toks[0], pano, embeds, masks)
+            if entry.nbytes() <= memo.maxsize:
+                memo[key] = entry
+        return toks, pano, embeds, masks
+
     def step(self, states: list[EpisodeState], txt_embeds: Tensor, txt_masks: Tensor,
              positions: list[dict[str, tuple[float, float, float]]]) -> StepResult:
         """One decision of every episode in ``states`` (their text rows in ``txt_*``):
@@ -215,9 +264,7 @@ class Navigator:
         for s, pos in zip(states, positions, strict=True):
             s.tmap.update(s.obs, pos)
             s.tmap.step_ids[s.obs.viewpoint] = s.t + 1
-        toks = [self.tokens(s.obs) for s in states]
-        pano = self._pano_inputs(toks)
-        pano_embeds, pano_masks = self.model.forward_panorama(pano)
+        toks, pano, pano_embeds, pano_masks = self._panorama(states)
         m = pano_masks.unsqueeze(2).float()
         avg = (pano_embeds * m).sum(1) / m.sum(1)
         for i, (s, t) in enumerate(zip(states, toks, strict=True)):
