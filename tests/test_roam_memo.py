@@ -91,6 +91,24 @@ def test_a_run_sharing_stage_one_reads_it_from_the_memo_with_the_same_bytes(
     assert any("decision 1: " in r.trace for r in records)
 
 
+def test_the_same_checkpoint_under_another_name_is_another_entry(
+        world: World, cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The navigator's first line names its checkpoint file: a copy elsewhere (same sha256)
+    must not replay the original's line."""
+    from agents.roam.navigator import find_selected
+
+    _run(world, cache, tmp_path / "fill", monkeypatch)
+    copy = tmp_path / "imported" / "navigator.pt"
+    copy.parent.mkdir()
+    shutil.copy(find_selected("small", cache), copy)
+    computed = _run(world, cache, tmp_path / "computed", monkeypatch, memo=False,
+                    navigator_checkpoint=str(copy))
+    memoised = _run(world, cache, tmp_path / "memoised", monkeypatch,
+                    navigator_checkpoint=str(copy))
+    _same_run(computed, memoised)
+    assert "imported/navigator.pt" in read_records(memoised)[0].trace
+
+
 def _rewrite(path: Path, change: Any) -> None:
     data = json.loads(path.read_text())
     change(data["value"])

@@ -97,8 +97,11 @@ class MemoNavigator:
         self.inner = DuetRoomNavigator(dataclasses.replace(context, log=self.tap), checkpoint)
         self.checkpoint = self.inner.checkpoint
         self.targets = self.inner.targets
-        # what decides the navigator's numbers besides its inputs
+        # what decides the navigator's numbers and lines besides its observations: the
+        # checkpoint's content, and its name as the agent's first line shows it
+        describe = getattr(self.inner.agent, "describe", None)
         self.model_key = {"checkpoint": self.inner.checkpoint.sha256,
+                          "shown": describe() if describe is not None else None,
                           "torch": torch.__version__, "threads": torch.get_num_threads()}
         self.spec: EpisodeSpec | None = None
         self.key: dict[str, Any] = {}
