@@ -17,6 +17,7 @@ shortest known path to it, one move per step.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -161,10 +162,11 @@ class StepResult:
 
 @dataclass(frozen=True)
 class _Pano:
-    """A memoised panorama pass: the perception it read (kept alive, so its id stays its
-    own), the tokens, the pass's inputs and outputs."""
+    """A memoised panorama pass: a weak reference to the perception it read (the memo must
+    not keep a scan the perception cache let go, nor its rows, alive; a dead one is a miss,
+    so a reused id is never taken for it), the tokens, the pass's inputs and outputs."""
 
-    perception: Any
+    perception: weakref.ref[Any]
     tokens: VpTokens
     inputs: PanoInputs
     embeds: Tensor
@@ -244,14 +246,13 @@ class Navigator:
             obs = states[0].obs
             key = (id(obs.perception), obs.heading, obs.candidates)
             hit = memo.get(key)
-            # the same perception object: an id is only reused once its object is gone
-            if hit is not None and hit.perception is obs.perception:
+            if hit is not None and hit.perception() is obs.perception:
                 return [hit.tokens], hit.inputs, hit.embeds, hit.masks
         toks = [self.tokens(s.obs) for s in states]
         pano = self._pano_inputs(toks)
         embeds, masks = self.model.forward_panorama(pano)
         if memo is not None and key is not None:
-            entry = _Pano(states[0].obs.perception, toks[0], pano, embeds, masks)
+            entry = _Pano(weakref.ref(states[0].obs.perception), toks[0], pano, embeds, masks)
             if entry.nbytes() <= memo.maxsize:
                 memo[key] = entry
         return toks, pano, embeds, masks
