@@ -237,3 +237,34 @@ def test_the_panorama_memo_changes_no_byte_and_skips_repeated_passes(
     assert (memo / "episodes.parquet").read_bytes() == (plain / "episodes.parquet").read_bytes()
     assert without == decisions == same_decisions  # one pass per decision without the memo
     assert with_memo < without  # episodes of one start repeat its first panorama at least
+
+
+def test_the_map_pair_distances_are_the_known_path_lengths_both_ways(
+        ckpt: Path, small_world: Path, small_perception: Path, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every decision's gmap_pair_dists against each pair's own shortest known path (by
+    networkx, from the row's node), zero on the diagonal and for [stop] and the padding."""
+    import networkx as nx
+    import torch
+
+    from agents.duet.policy import Navigator
+
+    real = Navigator.step
+    checked: list[int] = []
+
+    def checking(self: Navigator, states: list, *args: object) -> object:
+        res = real(self, states, *args)  # type: ignore[arg-type]
+        for i, s in enumerate(states):
+            vpids = res.gmap_vpids[i]
+            want = torch.zeros(res.inputs.gmap_pair_dists.shape[1:])
+            for a in range(1, len(vpids)):
+                for b in range(a + 1, len(vpids)):
+                    d = nx.dijkstra_path_length(s.tmap.graph, vpids[a], vpids[b])
+                    want[a, b] = want[b, a] = d
+            assert torch.equal(res.inputs.gmap_pair_dists[i], want)
+            checked.append(len(vpids))
+        return res
+
+    monkeypatch.setattr(Navigator, "step", checking)
+    _replay(small_world, small_perception, tmp_path, {"checkpoint": str(ckpt)}, limit=6)
+    assert checked and max(checked) >= 4  # maps of several nodes were checked

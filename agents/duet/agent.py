@@ -102,7 +102,8 @@ class DuetAgent:
                 f"(model {what}, epoch {prov.get('epoch', prov.get('duet_epoch', '?'))})")
 
     def reset(self, spec: EpisodeSpec) -> None:
-        self.model.eval()
+        if any(m.training for m in self.model.modules()):  # eval() walks every module
+            self.model.eval()
         graph = self.context.graph(spec.scan)
         state = EpisodeState(instr_id=spec.instr_id,
                              txt_ids=encode_instruction(spec.instruction),

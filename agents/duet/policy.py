@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import weakref
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import networkx as nx
 import numpy as np
@@ -81,6 +81,10 @@ class TopoMap:
         if src not in self._paths:
             self._paths[src] = nx.single_source_dijkstra(self.graph, src)
         return self._paths[src]
+
+    def lengths_from(self, src: str) -> dict[str, float]:
+        """The known-path length from ``src`` to every node it reaches."""
+        return self._sp(src)[0]
 
     def distance(self, a: str, b: str) -> float:
         return 0.0 if a == b else float(self._sp(a)[0][b])
@@ -289,11 +293,13 @@ class Navigator:
             g_pos.append(torch.from_numpy(tm.pos_fts(s.obs.viewpoint, vpids, s.obs.heading, 0.0,
                                                      c.angle_feat_size)))
             g_visited.append(torch.tensor([v is not None and v in tm.visited for v in vpids]))
-            for a in range(1, len(vpids)):
-                for b in range(a + 1, len(vpids)):
-                    va, vb = vpids[a], vpids[b]
-                    assert va is not None and vb is not None
-                    g_dists[i, a, b] = g_dists[i, b, a] = tm.distance(va, vb)
+            named = cast(list[str], vpids[1:])  # every node after [stop] has an id
+            for a in range(1, len(vpids) - 1):
+                # the known-path lengths from node a to the later nodes (their row and column)
+                lengths = tm.lengths_from(named[a - 1])
+                row = torch.tensor([float(lengths[vb]) for vb in named[a:]])
+                g_dists[i, a, a + 1:len(vpids)] = row
+                g_dists[i, a + 1:len(vpids), a] = row
         g_lens = torch.tensor([len(v) for v in all_vpids])
 
         # local inputs: [stop] + the panorama tokens
