@@ -42,6 +42,7 @@ from agents.mapgpt.prompts import (
     system_prompt,
 )
 from agents.mapgpt.topomap import TopoMap
+from agents.perception_memo import PerceptionMemo
 from cache.llm.types import ImagePart, Message, Part, TextPart
 from harness.agent_api import AgentContext, EpisodeSpec, agent
 from harness.env import Action, Observation
@@ -156,6 +157,15 @@ def objects_here(p: ViewpointPerception | None, threshold: float) -> list[str] |
     return sorted(best, key=lambda lab: (-best[lab], lab))
 
 
+#: This process's object lists per perception and threshold (``agents.perception_memo``).
+_OBJECTS: PerceptionMemo[tuple[str, ...] | None] = PerceptionMemo()
+
+
+def _objects(p: ViewpointPerception | None, threshold: float) -> tuple[str, ...] | None:
+    found = objects_here(p, threshold)
+    return None if found is None else tuple(found)
+
+
 # ---- the agent -------------------------------------------------------------------------------
 
 class MapGPTAgent:
@@ -205,7 +215,7 @@ class MapGPTAgent:
         options = build_options(moves, decide=decide, mode=cfg.mode)
 
         here = self.map.place(obs.viewpoint)
-        objs = objects_here(p, cfg.object_threshold)
+        objs = _OBJECTS.get(p, cfg.object_threshold, lambda: _objects(p, cfg.object_threshold))
         current = f"Place {here}. Objects detected around you: " + (
             ", ".join(objs) if objs else "none" if objs is not None
             else f"unavailable ({_unavailable(p, 'detections')})") + "."

@@ -64,6 +64,7 @@ from agents.navgpt.prompts import (
     template_history,
     turn_description,
 )
+from agents.perception_memo import PerceptionMemo
 from agents.react import format_scratchpad
 from cache.llm import Message
 from harness.agent_api import AgentContext, EpisodeSpec, agent
@@ -131,6 +132,16 @@ class _Step:
     move: bool
     note: str = ""
     summary: str | None = None
+
+
+#: This process's summaries and their text (``agents.perception_memo``).
+_SEEN: PerceptionMemo[tuple[ViewpointSummary, str]] = PerceptionMemo()
+
+
+def _summary(obs: Observation, height: float, radius_m: float, min_score: float
+             ) -> tuple[ViewpointSummary, str]:
+    summary = summarise(obs, height, radius_m=radius_m, min_score=min_score)
+    return summary, format_observation(summary)
 
 
 def _strip_plan(text: str) -> str:
@@ -233,9 +244,12 @@ class NavGPTAgent:
             raise RuntimeError("act() before reset()")
         log = self.context.log
         height = self.context.graph(observation.scan).height(observation.viewpoint)
-        summary = summarise(observation, height, radius_m=self.config.object_radius_m,
-                            min_score=self.config.object_min_score)
-        current = format_observation(summary)
+        radius, min_score = self.config.object_radius_m, self.config.object_min_score
+        # what summarise reads besides the perception
+        args = (observation.viewpoint, observation.heading, observation.candidates, height,
+                radius, min_score)
+        summary, current = _SEEN.get(observation.perception, args,
+                                     lambda: _summary(observation, height, radius, min_score))
         log.observation(current)
         if not self.history:
             self.history.append(initial_history(summary))
