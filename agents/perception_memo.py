@@ -23,12 +23,16 @@ T = TypeVar("T")
 
 
 class PerceptionMemo(Generic[T]):
-    """The values of one pure function of a perception object and ``args``, at most
-    ``entries`` of them."""
+    """The values of one pure function of a perception object and ``args``: at most
+    ``entries`` of them, or with ``size`` (a value's size) at most ``entries`` in total of
+    that size (a larger value is not kept). ``entries`` 0 keeps nothing."""
 
-    def __init__(self, entries: int = 4096) -> None:
-        self._values: LRUCache[tuple[int, Hashable], tuple[weakref.ref[Any], T]] | None = (
-            LRUCache(entries) if entries > 0 else None)  # 0: keep nothing
+    def __init__(self, entries: int = 4096, size: Callable[[T], int] | None = None) -> None:
+        self._size = size
+        self._values: LRUCache[tuple[int, Hashable], tuple[weakref.ref[Any], T]] | None = None
+        if entries > 0:
+            self._values = (LRUCache(entries) if size is None else
+                            LRUCache(entries, getsizeof=lambda held: size(held[1])))
 
     def get(self, perception: Any, args: Hashable, compute: Callable[[], T]) -> T:
         """``compute()``'s value for ``perception`` and ``args``, computed once while it
@@ -40,5 +44,6 @@ class PerceptionMemo(Generic[T]):
         if hit is not None and hit[0]() is perception:
             return hit[1]
         value = compute()
-        self._values[key] = (weakref.ref(perception), value)
+        if self._size is None or self._size(value) <= self._values.maxsize:
+            self._values[key] = (weakref.ref(perception), value)
         return value

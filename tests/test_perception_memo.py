@@ -39,6 +39,23 @@ def test_a_value_is_computed_once_per_object_and_arguments() -> None:
     assert off.get(p, 1, value(6)) == 6 and off.get(p, 1, value(7)) == 7
 
 
+def test_a_size_bounded_memo_keeps_at_most_its_budget() -> None:
+    memo: PerceptionMemo[bytes] = PerceptionMemo(100, size=len)
+    calls: list[int] = []
+    p = _P()
+
+    def value(n: int) -> Any:
+        return lambda: calls.append(n) or bytes(n)
+
+    memo.get(p, "big", value(150))  # larger than the budget: not kept
+    memo.get(p, "big", value(150))
+    for n in (40, 41, 42):
+        memo.get(p, n, value(n))
+    memo.get(p, 42, value(42))  # the newest is kept
+    memo.get(p, 40, value(40))  # the oldest went: 40 + 41 + 42 > 100
+    assert calls == [150, 150, 40, 41, 42, 40]
+
+
 def test_a_dead_objects_entry_is_never_returned_for_a_new_one_at_its_id() -> None:
     memo: PerceptionMemo[str] = PerceptionMemo()
     for _ in range(1000):

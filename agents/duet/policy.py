@@ -17,18 +17,17 @@ shortest known path to it, one move per step.
 from __future__ import annotations
 
 import math
-import weakref
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import cast
 
 import networkx as nx
 import numpy as np
 import torch
-from cachetools import LRUCache
 from torch import Tensor
 
 from agents.duet.features import VpTokens, angle_features, vp_tokens
 from agents.duet.model import DuetModel, NavInputs, NavOutputs, PanoInputs, pad_stack, seq_mask
+from agents.perception_memo import PerceptionMemo
 from harness.env import Observation
 from harness.world.geometry import relative_heading_elevation
 
@@ -166,20 +165,17 @@ class StepResult:
 
 @dataclass(frozen=True)
 class _Pano:
-    """A memoised panorama pass: a weak reference to the perception it read (the memo must
-    not keep a scan the perception cache let go, nor its rows, alive; a dead one is a miss,
-    so a reused id is never taken for it), the tokens, the pass's inputs and outputs."""
+    """A memoised panorama pass: the tokens, the pass's inputs and outputs."""
 
-    perception: weakref.ref[Any]
-    tokens: VpTokens
+    tokens: list[VpTokens]
     inputs: PanoInputs
     embeds: Tensor
     masks: Tensor
 
     def nbytes(self) -> int:
-        t = self.tokens
-        return (self.embeds.nbytes + self.masks.nbytes + t.view_fts.nbytes + t.view_loc.nbytes
-                + t.obj_fts.nbytes + t.obj_loc.nbytes
+        return (self.embeds.nbytes + self.masks.nbytes
+                + sum(t.view_fts.nbytes + t.view_loc.nbytes + t.obj_fts.nbytes
+                      + t.obj_loc.nbytes for t in self.tokens)
                 + sum(x.nbytes for x in (self.inputs.view_fts, self.inputs.loc_fts,
                                          self.inputs.nav_types) if x is not None))
 
@@ -196,8 +192,8 @@ class Navigator:
         # (perception object, heading, candidates) seen, up to this many bytes of embeddings;
         # episodes that stand where others stood facing the same way repeat both. Never for
         # batches (training): padding to a batch's longest panorama is another computation.
-        self._pano_memo: LRUCache[tuple[int, float, tuple[Any, ...]], _Pano] | None = (
-            LRUCache(pano_memo_bytes, getsizeof=_Pano.nbytes) if pano_memo_bytes > 0 else None)
+        self._pano_memo: PerceptionMemo[_Pano] | None = (
+            PerceptionMemo(pano_memo_bytes, size=_Pano.nbytes) if pano_memo_bytes > 0 else None)
 
     @property
     def device(self) -> torch.device:
@@ -244,22 +240,19 @@ class Navigator:
                   ) -> tuple[list[VpTokens], PanoInputs, Tensor, Tensor]:
         """The tokens of each state's observation and the panorama pass over them (from the
         memo for a single episode that stood here facing this way before)."""
-        memo = self._pano_memo if len(states) == 1 else None
-        key = None
-        if memo is not None:
-            obs = states[0].obs
-            key = (id(obs.perception), obs.heading, obs.candidates)
-            hit = memo.get(key)
-            if hit is not None and hit.perception() is obs.perception:
-                return [hit.tokens], hit.inputs, hit.embeds, hit.masks
-        toks = [self.tokens(s.obs) for s in states]
-        pano = self._pano_inputs(toks)
-        embeds, masks = self.model.forward_panorama(pano)
-        if memo is not None and key is not None:
-            entry = _Pano(weakref.ref(states[0].obs.perception), toks[0], pano, embeds, masks)
-            if entry.nbytes() <= memo.maxsize:
-                memo[key] = entry
-        return toks, pano, embeds, masks
+        def run() -> _Pano:
+            toks = [self.tokens(s.obs) for s in states]
+            pano = self._pano_inputs(toks)
+            embeds, masks = self.model.forward_panorama(pano)
+            return _Pano(toks, pano, embeds, masks)
+
+        if self._pano_memo is None or len(states) != 1:
+            done = run()
+        else:
+            obs = states[0].obs  # the tokens read its perception, heading and candidates
+            done = self._pano_memo.get(obs.perception, (obs.viewpoint, obs.heading,
+                                                        obs.candidates), run)
+        return done.tokens, done.inputs, done.embeds, done.masks
 
     def step(self, states: list[EpisodeState], txt_embeds: Tensor, txt_masks: Tensor,
              positions: list[dict[str, tuple[float, float, float]]]) -> StepResult:
