@@ -84,14 +84,20 @@ def test_the_memo_keeps_no_perception_alive() -> None:
     assert ref() is None
 
 
+ROAM_SINGLE = Path(__file__).resolve().parent.parent / "agents/roam/configs/ablation-single.toml"
+
+
 @pytest.mark.parametrize("agent, module, memo_name, inner", [
     ("navgpt", "agents.navgpt.agent", "_SEEN", "summarise"),
     ("mapgpt", "agents.mapgpt.agent", "_OBJECTS", "objects_here"),
+    ("roam", "agents.roam.explorer", "_SEEN", "describe"),  # the explorer from the start
 ])
 def test_replays_are_byte_identical_with_and_without_the_memo(
         agent: str, module: str, memo_name: str, inner: str, small_world: Path,
         small_perception: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import importlib
+
+    from harness.agent_config import read_config_file
 
     mod = importlib.import_module(module)
     computed: list[int] = []
@@ -109,8 +115,9 @@ def test_replays_are_byte_identical_with_and_without_the_memo(
     for entries in (4096, 0):
         monkeypatch.setattr(mod, memo_name, PerceptionMemo(entries))
         computed.clear()
-        run = replay(world, cfg, agent, None, tmp_path / str(entries), progress=False,
-                     cache_dir=str(small_perception))
+        run = replay(world, cfg, agent,
+                     read_config_file(ROAM_SINGLE) if agent == "roam" else None,
+                     tmp_path / str(entries), progress=False, cache_dir=str(small_perception))
         out.append(((run / "episodes.parquet").read_bytes(), len(computed)))
     (with_memo, fewer), (without, every) = out
     assert with_memo == without

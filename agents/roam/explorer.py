@@ -34,7 +34,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
+from agents.perception_memo import PerceptionMemo
 from agents.react import format_scratchpad
 from agents.roam.config import ROAMConfig
 from agents.roam.extractor import Extraction, fallback_label
@@ -48,6 +50,7 @@ from agents.roam.observation import (
 from agents.roam.parser import AnswerError, Decision, parse_answer
 from agents.roam.prompts import (
     STOP,
+    ObservationText,
     action_plan,
     allowed_answers,
     build_explorer_prompt,
@@ -58,6 +61,15 @@ from agents.roam.prompts import (
 from cache.llm import Message
 from harness.agent_api import AgentContext, EpisodeSpec
 from harness.env import Action, Observation
+
+#: This process's observation texts (``agents.perception_memo``).
+_SEEN: PerceptionMemo[tuple[ObservationText, str]] = PerceptionMemo()
+
+
+def _described(obs: Observation, height: float, shown: dict[str, Any]
+               ) -> tuple[ObservationText, str]:
+    text = describe(obs, height, **shown)
+    return text, format_observation(text)
 
 
 @dataclass
@@ -157,11 +169,12 @@ class Explorer:
         free_note = st.free_note
         if st.free_shown and free_status(obs.perception) is not None:
             free_note = free_status(obs.perception)
-        text = describe(obs, height, free_shown=st.free_shown, tau=cfg.tau,
-                        target=st.label, score=score, target_note=st.label_note,
-                        free_note=free_note, radius_m=cfg.object_radius_m,
-                        min_score=cfg.object_min_score)
-        rendered = format_observation(text)
+        # describe reads the perception and these (agents.perception_memo)
+        shown = dict(free_shown=st.free_shown, tau=cfg.tau, target=st.label, score=score,
+                     target_note=st.label_note, free_note=free_note,
+                     radius_m=cfg.object_radius_m, min_score=cfg.object_min_score)
+        args = (obs.viewpoint, obs.heading, obs.candidates, height, *sorted(shown.items()))
+        text, rendered = _SEEN.get(obs.perception, args, lambda: _described(obs, height, shown))
         objects = None if text.objects is None else [o.label for o in text.objects]
         # The move that led here is shown in full now, as a summary once superseded.
         for step in reversed(st.steps):
