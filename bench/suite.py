@@ -454,6 +454,28 @@ def _fill_llm(ctx: Context, root: Path, cache: Path) -> Path:
     return _run_path(out)
 
 
+def bench_workers_duet(ctx: Context) -> list[Figure]:
+    """replay --workers 2 against 1 for DUET on the fixture world of the bench's size: about
+    5 ms of model work per decision, so a replay's serial part (about 2 s: imports, world,
+    writing the run) is a small share of it, unlike NavGPT's on the same world. Reads the
+    DUET checkpoint ``harness suite`` trained under the cache root. Two rounds."""
+    root = fixture_world(ctx)
+    fixture_perception(ctx, root)
+    if not any((ctx.cache / "checkpoints" / "duet").glob("small-*/selected.pt")):
+        raise Skip(f"no DUET checkpoint under {ctx.cache}/checkpoints/duet; train it once with "
+                   f"`harness suite --size {world_size(ctx)} --cache-dir {ctx.cache}`")
+    limit = quick_limit(ctx)
+
+    def duet(runs: Path, w: int) -> list[str]:
+        return ctx.harness("replay", "--agent", "duet", "--perception", "sim", "--root",
+                           str(root), "--split", SPLIT, "--cache-dir", str(ctx.cache),
+                           "--runs-dir", str(runs), "--workers", str(w),
+                           *(["--limit", str(limit)] if limit else []))
+
+    return _replay_workers(ctx, f"DUET, {world_size(ctx)} fixture", duet, rounds=2,
+                           note="the suite's DUET checkpoint, val_unseen, sim perception")
+
+
 def _linked_cache(ctx: Context, name: str) -> tuple[Path, Path]:
     """(the pass's world, a cache root ``<work>/name`` of its own for LLM answers) whose
     perception is a link to the bench's, so a replay there finds it."""
@@ -625,6 +647,8 @@ BENCHMARKS = [
     Benchmark("workers", "precompute and replay, --workers 2 against 1", bench_workers),
     Benchmark("workers-real", "replay --workers 2 against 1 on real val_unseen",
               bench_workers_real),
+    Benchmark("workers-duet", "replay --workers 2 against 1, DUET on the fixture world",
+              bench_workers_duet),
     Benchmark("suite", "every agent, ablation and table from warm caches", bench_suite),
     Benchmark("llm-memory", "LLM-cache export / import peak memory", bench_llm_memory),
     Benchmark("llm-network", "network calls of a --llm-cache replay", bench_llm_network),
