@@ -26,6 +26,28 @@ MEMO_DIR = "memo"
 FORMAT = 1
 
 
+def clear_memos(cache_dir: str | Path | None = None, agents_only: bool = False
+                ) -> tuple[int, int]:
+    """Remove the memo folder ``<cache root>/memo`` (or only ``memo/agents``, the agents'
+    memos, ``harness.agent_memo``): (files removed, their bytes). Safe at any time: a memo
+    only saves time, and what it held is computed again when needed. The agents' memos grow
+    with every code version (an entry is keyed by it), so a tree whose agents are edited often
+    gathers entries that no longer match."""
+    import shutil
+
+    from harness.agent_memo import SUBDIR
+
+    folder = cache_root(cache_dir) / MEMO_DIR
+    if agents_only:
+        folder = folder / SUBDIR
+    if not folder.is_dir():
+        return 0, 0
+    files = [p for p in folder.rglob("*") if p.is_file()]
+    size = sum(p.stat().st_size for p in files)
+    shutil.rmtree(folder)
+    return len(files), size
+
+
 def memo_path(name: str, cache_dir: str | Path | None = None) -> Path:
     """``<cache root>/memo/<name>.json`` (cache root: ``--cache-dir`` / ``HARNESS_CACHE_DIR``)."""
     return cache_root(cache_dir) / MEMO_DIR / f"{name}.json"

@@ -108,3 +108,28 @@ def test_digests_memo_is_parsed_again_only_when_its_file_changed(
     os.utime(path, ns=(1, 1))
     assert World(world_copy, "fixture").version == v1
     assert reads == [path]
+
+
+def test_clear_memo_removes_the_agents_memos_or_every_memo(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from harness.agent_memo import AgentMemo
+    from harness.cli import main
+
+    cache = tmp_path / "cache"
+    am = AgentMemo(cache / "memo" / "agents", lambda: {"code": "c"}, lambda scan: None)
+    for k in range(3):
+        am.put("roam-navigator", "scanA", {"k": k}, {"steps": list(range(k))})
+    memo.write_memo(memo.memo_path("file-digests", cache), {"/x": [[1, 2, 3], "ab"]})
+    runner = CliRunner()
+    out = runner.invoke(main, ["cache", "clear-memo", "--agents", "--cache-dir", str(cache)])
+    assert out.exit_code == 0, out.output
+    assert "removed 3 file(s)" in out.output
+    assert not (cache / "memo" / "agents").exists()
+    assert memo.read_memo(memo.memo_path("file-digests", cache)) == {"/x": [[1, 2, 3], "ab"]}
+    assert am.get("roam-navigator", "scanA", {"k": 1}) is None  # gone: computed again
+    out = runner.invoke(main, ["cache", "clear-memo", "--cache-dir", str(cache)])
+    assert out.exit_code == 0 and "removed 1 file(s)" in out.output
+    assert not (cache / "memo").exists()
+    out = runner.invoke(main, ["cache", "clear-memo", "--cache-dir", str(cache)])
+    assert out.exit_code == 0 and "no memo to remove" in out.output

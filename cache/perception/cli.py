@@ -140,6 +140,27 @@ def cache_clear_cmd(cache_dir: str | None, backend: str | None, kinds: tuple[str
         click.echo(f"removed {len(rows)} shard(s)")
 
 
+@cache_group.command("clear-memo")
+@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+              help="Root of every cache of the project.")
+@click.option("--agents", "agents_only", is_flag=True,
+              help="Only the agents' memos (memo/agents: ROAM's stage 1, ...), not the file "
+                   "digests and reference paths.")
+@_harness_errors
+def cache_clear_memo_cmd(cache_dir: str | None, agents_only: bool) -> None:
+    """Remove the memos under the cache root (<cache root>/memo): file digests, reference
+    paths and the agents' memos. Nothing is lost: each is computed again when needed. Entries
+    of the agents' memos are keyed by the code version, so editing agents leaves old ones
+    behind; this is how to drop them."""
+    from harness.agent_memo import SUBDIR
+    from harness.memo import MEMO_DIR, clear_memos
+
+    files, size = clear_memos(cache_dir, agents_only=agents_only)
+    where = cache_root(cache_dir) / MEMO_DIR / (SUBDIR if agents_only else "")
+    click.echo(f"removed {files} file(s), {size / 2 ** 20:.1f} MiB, from {where}"
+               if files else f"{where}: no memo to remove")
+
+
 # ---- harness precompute ------------------------------------------------------------------------
 
 def _image_size(value: str) -> tuple[int, int]:
