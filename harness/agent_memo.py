@@ -27,7 +27,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from harness import inputs
 from harness.canonical import canonical_hash, canonical_json
+from harness.errors import InputError
 from harness.tempfiles import clean_stale, temp_path
 
 FORMAT = 1
@@ -76,8 +78,9 @@ class AgentMemo:
         """The value stored under ``key``, or None (absent, unreadable, damaged, foreign)."""
         path, digest = self._entry(name, scan, key)
         try:
+            inputs.check_file(path)  # a regular file of sane size (a FIFO would block a read)
             data = json.loads(path.read_bytes())
-        except (OSError, ValueError):
+        except (InputError, OSError, ValueError):
             return None
         if (not isinstance(data, dict) or data.get("format") != FORMAT
                 or data.get("entry") != digest or "value" not in data):

@@ -173,6 +173,17 @@ def test_the_key_holds_each_input_the_agent_does_not_see(tmp_path: Path) -> None
         m.path("../up", "scanA", key)
 
 
+def test_an_entry_that_is_not_a_regular_file_reads_as_absent(tmp_path: Path) -> None:
+    import os
+
+    m = AgentMemo(tmp_path, lambda: {}, lambda scan: None)
+    fifo, folder = m.path("nav", "s", {"k": 1}), m.path("nav", "s", {"k": 2})
+    fifo.parent.mkdir(parents=True, exist_ok=True)
+    os.mkfifo(fifo)  # reading it would block the replay
+    folder.mkdir(parents=True)
+    assert m.get("nav", "s", {"k": 1}) is None and m.get("nav", "s", {"k": 2}) is None
+
+
 def test_an_unwritable_memo_is_skipped(tmp_path: Path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
