@@ -291,9 +291,9 @@ class _Runtime:
 
             obs = self.observer
             assert isinstance(obs, PerceptionCache)  # the only observer a runtime opens
-            return {"backend": obs.backend, "kinds": sorted(obs.kinds),
-                    "shards": sorted([r.kind, r.part, r.status, r.sha256]
-                                     for r in obs.records(scan) if r.kind in obs.kinds)}
+            # the rows a run id hashes (``perception_snapshot``), of this scan only
+            return {"backend": obs.backend, "shards": shard_rows(
+                obs.records(scan), perception_kinds(self.spec), [scan])}
 
         return agent_memo.AgentMemo(cache_root(self.spec.cache_dir) / MEMO_DIR
                                     / agent_memo.SUBDIR, inputs, scan_inputs)
@@ -438,12 +438,18 @@ def perception_snapshot(spec: RunSpec, scans: Sequence[str]) -> dict[str, Any] |
         return None
     from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
 
-    kinds = set(perception_kinds(spec))
-    wanted = set(scans)
-    rows = sorted([r.kind, r.scan, r.part, r.status, r.sha256]
-                  for r in Catalog(perception_dir(spec.cache_dir) / CATALOG_NAME).records(
-                      backend=backend) if r.scan in wanted and r.kind in kinds)
-    return {"backend": backend, "shards": canonical_hash(rows)}
+    records = Catalog(perception_dir(spec.cache_dir) / CATALOG_NAME).records(backend=backend)
+    return {"backend": backend,
+            "shards": canonical_hash(shard_rows(records, perception_kinds(spec), scans))}
+
+
+def shard_rows(records: Iterable[Any], kinds: Iterable[str], scans: Iterable[str]
+               ) -> list[list[str]]:
+    """(kind, scan, part, status, file sha256) of the catalogue rows of ``kinds`` for
+    ``scans``, sorted: what decides the perception a replay reads."""
+    wanted, kinds = set(scans), set(kinds)
+    return sorted([r.kind, r.scan, r.part, r.status, r.sha256]
+                  for r in records if r.scan in wanted and r.kind in kinds)
 
 
 def _portable_model(backend: str, model: str | None) -> str | None:

@@ -190,3 +190,35 @@ def test_an_unwritable_memo_is_skipped(tmp_path: Path) -> None:
     m = AgentMemo(blocker / "agents", lambda: {}, lambda scan: None)
     m.put("nav", "s", {"k": 1}, [1])  # no error: a memo only saves time
     assert m.get("nav", "s", {"k": 1}) is None
+
+
+def test_the_runtime_keys_entries_by_every_shard_the_lookup_serves(
+        small_world: Path, small_perception: Path) -> None:
+    """The harness's part of the key holds each perception shard of the scan that the
+    lookup serves, the objects kind too (served whenever cached, whatever the kinds
+    loaded): a changed or added shard of the scan is another entry, another scan's is not."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from cache.perception.types import OBJECTS
+    from harness.replay import RunSpec, _Runtime
+
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world),
+                       perception="sim", llm_backend="mock", llm_model="mock-llm-v1")
+    world = World(small_world, "fixture")
+    scan = world.episodes("val_unseen")[0].scan
+
+    def entry(change: Any = None) -> Path:
+        rt = _Runtime(RunSpec("navgpt", {}, cfg, cache_dir=str(small_perception)), world)
+        records = rt.observer.records  # type: ignore[union-attr]
+        if change is not None:
+            rt.observer.records = lambda s: change(records(s), s)  # type: ignore[union-attr]
+        return rt.agent.context.memo.path("nav", scan, {"k": 1})  # type: ignore[attr-defined]
+
+    base = entry()
+    assert entry() == base  # a new process, the same inputs
+    objects = SimpleNamespace(kind=OBJECTS, scan=scan, part="all", status="ok", sha256="ab")
+    assert entry(lambda rs, s: [*rs, objects] if s == scan else rs) != base
+    assert entry(lambda rs, s: [replace(rs[0], sha256="0" * 64), *rs[1:]] if rs else rs) != base
+    other = SimpleNamespace(kind=OBJECTS, scan="elsewhere", part="all", status="ok", sha256="ab")
+    assert entry(lambda rs, s: [*rs, other]) == base
