@@ -90,6 +90,9 @@ class ScriptedNavigator:
             return NavigatorStep("move", self.steps.pop(0), "scripted")
         return NavigatorStep("stop", detail="scripted STOP")
 
+    def finish(self) -> None:
+        pass
+
 
 def agent_for(world: World, answers: Sequence[str], navigator: Any = None,
               **config: Any) -> tuple[ROAMAgent, TraceRef, ScriptedLLM]:

@@ -113,9 +113,7 @@ class ROAMAgent:
         log.event("ok", f"hand-off to the in-room explorer at step {obs.step} "
                         f"({obs.viewpoint}): {cause}")
         self.stage = "explore"
-        finish = getattr(self.navigator, "finish", None)  # a memoised stage 1 is complete
-        if finish is not None:
-            finish()
+        self.navigator.finish()
         return None
 
 

@@ -2,7 +2,7 @@
 
 ``RoomNavigator`` is the small protocol the agent drives: ``reset(spec)`` per episode, then
 ``act(observation)`` -> ``NavigatorStep``: a move to a candidate, or ``stop`` (the navigator
-thinks it has entered the target room). Any VLN policy able to reach rooms fits ("we adopt DUET
+thinks it has entered the target room); ``finish()`` at the hand-off. Any VLN policy able to reach rooms fits ("we adopt DUET
 as the backbone, though any VLN policy capable of room-level navigation can be used").
 
 ``DuetRoomNavigator`` is the paper's: the DUET agent (``agents.duet.agent.DuetAgent``, batched
@@ -50,6 +50,10 @@ class RoomNavigator(Protocol):
     def reset(self, spec: EpisodeSpec) -> None: ...
 
     def act(self, observation: Observation) -> NavigatorStep: ...
+
+    def finish(self) -> None:
+        """Stage 1 of this episode is over (the hand-off): a navigator that keeps what it did
+        (``MemoNavigator``) stores it now."""
 
 
 def checkpoints_root(cache_dir: Path | str | None = None) -> Path:
@@ -115,6 +119,9 @@ class DuetRoomNavigator:
         what = {ActionKind.FOUND: "STOP", ActionKind.NOT_FOUND: "NOT-FOUND",
                 ActionKind.GIVE_UP: "no decision"}[action.kind]
         return NavigatorStep("stop", detail=f"DUET's decision: {what}")
+
+    def finish(self) -> None:
+        pass  # nothing kept
 
 
 def navigator_path(cfg: ROAMConfig, checkpoints: Path | None) -> Path:

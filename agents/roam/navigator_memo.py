@@ -95,8 +95,6 @@ class MemoNavigator:
         self.memo = memo
         self.tap = _Tap(context.log)
         self.inner = DuetRoomNavigator(dataclasses.replace(context, log=self.tap), checkpoint)
-        self.checkpoint = self.inner.checkpoint
-        self.targets = self.inner.targets
         # what decides the navigator's numbers and lines besides its observations: the
         # checkpoint's content, and its name as the agent's first line shows it
         describe = getattr(self.inner.agent, "describe", None)
