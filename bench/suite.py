@@ -410,10 +410,9 @@ def bench_suite(ctx: Context) -> list[Figure]:
     n_runs = sum(1 for p in kept.iterdir() if (p / "manifest.json").is_file())
     # one pass each: they replay every run; the first without the agents' memos (ROAM's
     # stage 1 computed once and shared by the runs that walk it), the second with them
-    from harness.agent_memo import SUBDIR
-    from harness.memo import MEMO_DIR
+    from harness.memo import clear_memos
 
-    shutil.rmtree(ctx.cache / MEMO_DIR / SUBDIR, ignore_errors=True)
+    clear_memos(ctx.cache, agents_only=True)
     cold, _ = run_cmd(argv_of(_fresh(ctx, "suite-fresh")), ctx, timeout=7200)
     warm, _ = run_cmd(argv_of(_fresh(ctx, "suite-fresh")), ctx, timeout=7200)
     note = f"{n_runs} runs replayed from warm caches, every table written"

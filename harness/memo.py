@@ -27,12 +27,12 @@ FORMAT = 1
 
 
 def clear_memos(cache_dir: str | Path | None = None, agents_only: bool = False
-                ) -> tuple[int, int]:
+                ) -> tuple[Path, int, int]:
     """Remove the memo folder ``<cache root>/memo`` (or only ``memo/agents``, the agents'
-    memos, ``harness.agent_memo``): (files removed, their bytes). Safe at any time: a memo
-    only saves time, and what it held is computed again when needed. The agents' memos grow
-    with every code version (an entry is keyed by it), so a tree whose agents are edited often
-    gathers entries that no longer match."""
+    memos, ``harness.agent_memo``): (the folder, files removed, their bytes). Safe at any
+    time: a memo only saves time, and what it held is computed again when needed. The
+    agents' memos grow with every code version (an entry is keyed by it), so a tree whose
+    agents are edited often gathers entries that no longer match."""
     import shutil
 
     from harness.agent_memo import SUBDIR
@@ -41,11 +41,11 @@ def clear_memos(cache_dir: str | Path | None = None, agents_only: bool = False
     if agents_only:
         folder = folder / SUBDIR
     if not folder.is_dir():
-        return 0, 0
+        return folder, 0, 0
     files = [p for p in folder.rglob("*") if p.is_file()]
     size = sum(p.stat().st_size for p in files)
     shutil.rmtree(folder)
-    return len(files), size
+    return folder, len(files), size
 
 
 def memo_path(name: str, cache_dir: str | Path | None = None) -> Path:

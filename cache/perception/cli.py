@@ -152,11 +152,9 @@ def cache_clear_memo_cmd(cache_dir: str | None, agents_only: bool) -> None:
     paths and the agents' memos. Nothing is lost: each is computed again when needed. Entries
     of the agents' memos are keyed by the code version, so editing agents leaves old ones
     behind; this is how to drop them."""
-    from harness.agent_memo import SUBDIR
-    from harness.memo import MEMO_DIR, clear_memos
+    from harness.memo import clear_memos
 
-    files, size = clear_memos(cache_dir, agents_only=agents_only)
-    where = cache_root(cache_dir) / MEMO_DIR / (SUBDIR if agents_only else "")
+    where, files, size = clear_memos(cache_dir, agents_only=agents_only)
     click.echo(f"removed {files} file(s), {size / 2 ** 20:.1f} MiB, from {where}"
                if files else f"{where}: no memo to remove")
 
