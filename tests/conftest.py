@@ -1,4 +1,5 @@
-"""Session fixtures shared by the agent tests: the small fixture world and its perception.
+"""Fixtures shared by the agent tests: the small fixture world (its folder, once per session;
+loaded as a ``World``, once per module) and its perception.
 
 Computing the sim perception of a scan takes seconds, so the suite does it once: every test
 that replays a perception-reading agent on the small fixture world uses ``small_perception``
@@ -12,6 +13,7 @@ import pytest
 
 from fixtures import build_fixture_world
 from fixtures.golden import GOLDEN_SEED, GOLDEN_SIZE, golden_scans
+from harness.world import World
 
 
 @pytest.fixture(scope="session")
@@ -21,11 +23,16 @@ def small_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
                                GOLDEN_SEED)
 
 
+@pytest.fixture(scope="module")
+def world(small_world: Path) -> World:
+    """The small fixture world loaded, once per test module (a module may override it)."""
+    return World(small_world, "fixture")
+
+
 @pytest.fixture(scope="session")
 def small_perception(small_world: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A cache root holding the sim perception of the golden episodes' scans."""
     from cache.perception import PrecomputeConfig, precompute
-    from harness.world import World
 
     cache = tmp_path_factory.mktemp("small-cache")
     precompute(World(small_world, "fixture"), cache,

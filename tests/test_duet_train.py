@@ -26,11 +26,6 @@ def tiny(**over: object) -> TrainConfig:
     return train_config("small", **{**base, **over})
 
 
-@pytest.fixture(scope="module")
-def world(small_world: Path) -> World:
-    return World(small_world, "fixture")
-
-
 def test_targets_full_and_reach(world: World) -> None:
     refs = References(world)
     eps = world.episodes(SPLIT)

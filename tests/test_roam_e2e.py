@@ -29,11 +29,6 @@ ABLATIONS = ("full", "ablation-no-free", "ablation-single")
 
 
 @pytest.fixture(scope="module")
-def world(small_world: Path) -> World:
-    return World(small_world, "fixture")
-
-
-@pytest.fixture(scope="module")
 def nav_cache(small_world: Path, world: World, tmp_path_factory: pytest.TempPathFactory
               ) -> Path:
     """A cache root where `harness train roam-navigator` trained one epoch on the first 8

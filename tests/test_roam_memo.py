@@ -26,11 +26,6 @@ RUN_FILES = ("manifest.json", "episodes.parquet")  # calls.parquet: the LLM cach
 
 
 @pytest.fixture(scope="module")
-def world(small_world: Path) -> World:
-    return World(small_world, "fixture")
-
-
-@pytest.fixture(scope="module")
 def cache(world: World, small_perception: Path, tmp_path_factory: pytest.TempPathFactory
           ) -> Path:
     """A cache root of its own (the memo is written under it) with the tiny navigator."""

@@ -47,11 +47,6 @@ def test_parse_answer_errors(text: str, why: str) -> None:
 # ---- the agent on the fixture world, with a scripted VLM -------------------------------------
 
 @pytest.fixture(scope="module")
-def world(small_world: Path) -> World:
-    return World(small_world, "fixture")
-
-
-@pytest.fixture(scope="module")
 def observer(small_perception: Path, world: World) -> PerceptionCache:
     return PerceptionCache.open(small_perception, backend="sim", kinds=ALL_KINDS, world=world)
 
