@@ -8,10 +8,15 @@ instruction names; its ``obj_id`` is REVERIE's ``predObjId``.
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Iterable
 
 from cache.perception.types import Detection, ViewpointPerception
+
+_WORD = re.compile(r"[a-z0-9]+")
+#: What may follow a label's last word where an instruction names it (a plural).
+_ENDINGS = ("", "s", "es")
 
 
 def singular(word: str) -> str:
@@ -26,14 +31,26 @@ def singular(word: str) -> str:
     return word
 
 
+@functools.lru_cache(maxsize=1 << 16)
+def _phrase(label: str) -> str:
+    """A label's words joined by single spaces ("" for a label without any)."""
+    return " ".join(_WORD.findall(label.lower()))
+
+
 def named_labels(instruction: str, labels: Iterable[str]) -> list[str]:
-    """The detection labels an instruction names (whole words, plural allowed), sorted."""
-    text = " ".join(re.findall(r"[a-z0-9]+", instruction.lower()))
+    """The detection labels an instruction names, sorted: the label's words, in order, as
+    whole words of the instruction, the last one also with an "s" or "es" (``lamps`` names
+    ``lamp``; ``bedroom`` does not name ``bed``).
+
+    Both are cut into their runs of ``[a-z0-9]`` (lower-cased), so the instruction padded
+    with spaces holds " <label words><ending> " exactly when it names the label. (A regular
+    expression per label did the same and was recompiled on most calls: real REVERIE has more
+    labels than the ``re`` module keeps compiled, and that was most of a NavGPT replay.)"""
+    text = " " + " ".join(_WORD.findall(instruction.lower())) + " "
     out = []
     for lab in sorted(labels):
-        words = re.findall(r"[a-z0-9]+", lab.lower())
-        if words and re.search(r"\b" + r"\s+".join(map(re.escape, words)) + r"(?:e?s)?\b",
-                               text):
+        phrase = _phrase(lab)
+        if phrase and any(f" {phrase}{end} " in text for end in _ENDINGS):
             out.append(lab)
     return out
 

@@ -1,0 +1,58 @@
+"""Which detection labels an instruction names (agents.grounding.named_labels), against the
+definition written as one regular expression per label (the reference it replaced)."""
+
+from __future__ import annotations
+
+import random
+import re
+
+from agents.grounding import named_labels
+
+
+def _by_regex(instruction: str, labels: list[str]) -> list[str]:
+    # The definition: the label's [a-z0-9] words, in order, separated by whitespace, as whole
+    # words of the instruction's words joined by spaces, the last one plural ("s"/"es") too.
+    text = " ".join(re.findall(r"[a-z0-9]+", instruction.lower()))
+    out = []
+    for lab in sorted(labels):
+        words = re.findall(r"[a-z0-9]+", lab.lower())
+        if words and re.search(r"\b" + r"\s+".join(map(re.escape, words)) + r"(?:e?s)?\b",
+                               text):
+            out.append(lab)
+    return out
+
+
+_WORDS = ["lamp", "lamps", "lampes", "bed", "bedroom", "beds", "tv", "stand", "stands", "glass",
+          "glasses", "bus", "buses", "es", "s", "a", "the", "2", "x2", "chair", "armchair",
+          "tv-stand", "Lamp", "BED", "café", "caf", "é"]
+_GLUE = [" ", "  ", ", ", ". ", "-", "/", "\n", "'s ", "_"]
+
+
+def _text(rng: random.Random, n: int) -> str:
+    out = rng.choice(["", " ", "("])
+    for _ in range(n):
+        out += rng.choice(_WORDS) + rng.choice(_GLUE)
+    return out
+
+
+def test_named_labels_agree_with_the_regular_expression_on_random_text() -> None:
+    rng = random.Random(7)
+    named = 0
+    for _ in range(3000):
+        instruction = _text(rng, rng.randint(0, 12))
+        labels = list({_text(rng, rng.randint(1, 3)).strip(" (") for _ in range(rng.randint(0, 8))}
+                      | {"", "!!", "tv stand", "lamp", "es"})
+        want = _by_regex(instruction, labels)
+        assert named_labels(instruction, labels) == want, (instruction, labels)
+        named += len(want)
+    assert named > 3000  # the draws do name labels, not only the empty answer
+
+
+def test_named_labels_by_hand() -> None:
+    labels = ["lamp", "bed", "tv stand", "glass", "bus", "chair", "es", "Bed-Side table"]
+    assert named_labels("Find the LAMPS near the tv-stands.", labels) == ["lamp", "tv stand"]
+    # a word inside another word names nothing; "es" alone is a word only where it stands alone
+    assert named_labels("the bedroom armchair, its glasses and buses", labels) == ["bus", "glass"]
+    assert named_labels("es", labels) == ["es"]
+    assert named_labels("the bed side table by the bed", labels) == ["Bed-Side table", "bed"]
+    assert named_labels("", labels) == []
