@@ -154,6 +154,20 @@ def main(debug: bool) -> None:
     """VLN-NF replay harness: worlds, reference paths, replays, scores and the paper's tables."""
 
 
+def entry() -> None:
+    """The ``harness`` console script: ``main`` as a command line, then the interpreter's exit
+    without its last collections' walk over every object the command left (0.8 s after a
+    real val_unseen replay). The heap is frozen only here, where the process ends: in-process
+    callers (tests, ``CliRunner``) call ``main`` itself. Files are closed and runs renamed
+    into place before this, and the interpreter's exit still runs every ``atexit`` hook."""
+    import gc
+
+    try:
+        main()  # standalone: ends in SystemExit with the command's status
+    finally:
+        gc.freeze()
+
+
 @main.group(cls=TrainGroup)
 def train() -> None:
     """Train the supervised agents (DUET, ROAM's room navigator) on the fixture world or real
@@ -560,4 +574,4 @@ def _lazy_command(name: str) -> click.Command | None:
     return cmd
 
 if __name__ == "__main__":
-    main()
+    entry()

@@ -52,3 +52,33 @@ def test_cli_threshold_is_the_reference_default() -> None:
     from harness.reference import DEFAULT_COVERAGE_THRESHOLD
 
     assert cli.DEFAULT_COVERAGE_THRESHOLD == DEFAULT_COVERAGE_THRESHOLD
+
+
+def test_console_script_keeps_the_status_and_freezes_the_heap_only_at_its_end(
+        tmp_path: Path) -> None:
+    """``entry`` (the console script) exits with the command's status and its one error line,
+    and freezes the heap only after the command (``main``, which tests call, never does)."""
+    code = ("import gc, sys\n"
+            "from harness.cli import entry\n"
+            "sys.argv = ['harness', *sys.argv[1:]]\n"
+            "before = gc.get_freeze_count()\n"
+            "try:\n"
+            "    entry()\n"
+            "except SystemExit as e:\n"
+            "    print('STATUS', e.code, before, gc.get_freeze_count() > 0)\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True,
+                              text=True, timeout=60)
+
+    ok = run("--help")
+    assert ok.stdout.strip().splitlines()[-1] == "STATUS 0 0 True"
+    bad = run("score", "--run", str(tmp_path / "none"))
+    assert bad.stdout.strip().splitlines()[-1] == "STATUS 1 0 True"
+    assert bad.stderr.strip() == f"error: {tmp_path / 'none' / 'episodes.parquet'}: file not found"
+    import gc
+
+    frozen = gc.get_freeze_count()
+    assert CliRunner().invoke(main, ["--help"]).exit_code == 0
+    assert gc.get_freeze_count() == frozen  # in-process callers keep a collectable heap
