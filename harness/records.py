@@ -151,26 +151,53 @@ class RunExistsError(HarnessError):
     """A different run of the same id is already there (and ``overwrite`` was not given)."""
 
 
-def _difference(run_dir: Path, manifest: bytes, episodes: bytes) -> str | None:
-    """None when ``run_dir`` holds this very run (same episodes bytes, same manifest bytes or
-    only another code version), else a few words on what differs."""
+def _same_rows(a: Path, b: Path) -> bool:
+    """Whether two episodes files hold the same rows (their bytes may differ: another pyarrow
+    version, or another row-group layout); an unreadable one holds none."""
+    try:
+        return pq.read_table(a).equals(pq.read_table(b))
+    except (OSError, pa.ArrowException):
+        return False
+
+
+def _difference(run_dir: Path, manifest: bytes, episodes: Path) -> str | None:
+    """None when ``run_dir`` holds this very run (the same episode rows, the same manifest
+    bytes or only another code version), else a few words on what differs."""
     try:
         old_manifest = (run_dir / "manifest.json").read_bytes()
         old_episodes = (run_dir / "episodes.parquet").read_bytes()
     except OSError:
         return "the folder there is not a readable run"
-    if old_manifest == manifest and old_episodes == episodes:
+    same = old_episodes == episodes.read_bytes() or _same_rows(run_dir / "episodes.parquet",
+                                                               episodes)
+    if old_manifest == manifest and same:
         return None
     try:
         a, b = json.loads(old_manifest), json.loads(manifest)
         keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     except (ValueError, AttributeError):
         keys = ["manifest"]
-    if old_episodes == episodes and keys == ["code_version"]:
+    if same and keys == ["code_version"]:
         return None  # the same result, written by edited code: nothing is lost
     if keys:
         return "its manifest differs in " + ", ".join(keys)
     return "its episode records differ"
+
+
+#: Episodes per row group of episodes.parquet: a fixed count, so the file never depends on the
+#: worker count, and each group is made into Arrow columns just before it is written (the
+#: whole run at once took one more copy of every trace: 240 MB on real val_unseen NavGPT).
+ROW_GROUP = 256
+
+
+def _write_episodes(path: Path, records: list[EpisodeRecord]) -> None:
+    # zstd: the traces hold every prompt, and repeat much of it (6x smaller than snappy).
+    with pq.ParquetWriter(path, _SCHEMA, compression="zstd") as out:
+        for start in range(0, len(records), ROW_GROUP):
+            part = records[start:start + ROW_GROUP]
+            # a column at a time (asdict deep-copies every record field by field)
+            out.write_table(pa.table({name: [getattr(r, name) for r in part]
+                                      for name in _SCHEMA.names}, schema=_SCHEMA))
 
 
 def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord],
@@ -178,8 +205,8 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
               overwrite: bool = False) -> Path:
     """Write a run atomically (temporary folder, then rename into place).
 
-    An existing run folder is replaced only by the same run (byte-identical episodes and
-    manifest but for the code version; calls.parquet may differ: hits instead of misses) or
+    An existing run folder is replaced only by the same run (the same episode rows, and the
+    same manifest but for the code version; calls.parquet may differ: hits instead of misses) or
     with ``overwrite``; a different one raises RunExistsError and the folder is left as it
     was. Temporaries of writers that were killed are removed first (a previous run moved aside
     by a writer killed mid-swap is put back).
@@ -194,11 +221,7 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
     tmp.mkdir()
     old = None
     try:
-        # a column at a time (asdict deep-copies every record field by field)
-        cols = {name: [getattr(r, name) for r in records] for name in _SCHEMA.names}
-        # zstd: the traces hold every prompt, and repeat much of it (6x smaller than snappy).
-        pq.write_table(pa.table(cols, schema=_SCHEMA), tmp / "episodes.parquet",
-                       compression="zstd")
+        _write_episodes(tmp / "episodes.parquet", records)
         rows = calls or []
         pq.write_table(pa.table({name: [r[i] for r in rows] for i, name
                                  in enumerate(_CALLS_SCHEMA.names)}, schema=_CALLS_SCHEMA),
@@ -206,7 +229,7 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
         manifest_bytes = (canonical_json(asdict(manifest), indent=2) + "\n").encode()
         (tmp / "manifest.json").write_bytes(manifest_bytes)
         if run_dir.exists():
-            why = _difference(run_dir, manifest_bytes, (tmp / "episodes.parquet").read_bytes())
+            why = _difference(run_dir, manifest_bytes, tmp / "episodes.parquet")
             if why is not None and not overwrite:
                 raise RunExistsError(
                     f"{run_dir}: a different run of id {run_dir.name} is already there ({why}); "

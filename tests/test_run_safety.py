@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
 import pytest
 
 from harness.agent_api import AgentContext, EpisodeSpec, agent
@@ -174,6 +175,32 @@ def test_a_different_run_of_the_same_id_needs_overwrite(world: World, tmp_path: 
         ANSWER["found"] = False
     assert {r.decision for r in read_records(good)} == {"FOUND"}
     assert sorted(p.name for p in runs.iterdir()) == [good.name]
+
+
+def test_the_same_rows_in_another_file_layout_are_the_same_run(world: World,
+                                                              tmp_path: Path) -> None:
+    """A run there whose episodes.parquet holds the same rows in other bytes (written by
+    another pyarrow, in other row groups, with another codec) is this run: a rerun replaces
+    it without --overwrite. A changed row in that layout is still another run."""
+    import pyarrow.parquet as pq
+
+    runs = tmp_path / "runs"
+    ANSWER["found"] = False
+    good = replay(world, _config(world), "test-flaky", {}, runs, progress=False)
+    before = _bytes(good)
+    path = good / "episodes.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table, path, row_group_size=3, compression="snappy")
+    assert path.read_bytes() != before["episodes.parquet"]
+    assert replay(world, _config(world), "test-flaky", {}, runs, progress=False) == good
+    assert _bytes(good) == before  # this writer's bytes again
+    changed = table.set_column(table.schema.get_field_index("steps"), "steps",
+                               pa.array([s + 1 for s in table.column("steps").to_pylist()],
+                                        pa.int32()))
+    pq.write_table(changed, path, row_group_size=3, compression="snappy")
+    with pytest.raises(RunExistsError, match="its episode records differ"):
+        replay(world, _config(world), "test-flaky", {}, runs, progress=False)
+    assert pq.read_table(path).equals(changed)  # left as it was
 
 
 def test_a_second_replay_of_a_run_being_replayed_stops(world: World, tmp_path: Path) -> None:
