@@ -33,8 +33,8 @@ def singular(word: str) -> str:
 
 @functools.lru_cache(maxsize=1 << 16)
 def _phrase(label: str) -> str:
-    """A label's words joined by single spaces ("" for a label without any)."""
-    return " ".join(_WORD.findall(label.lower()))
+    """A label's words, each after a space ("" for a label without any)."""
+    return "".join(" " + w for w in _WORD.findall(label.lower()))
 
 
 def named_labels(instruction: str, labels: Iterable[str]) -> list[str]:
@@ -48,11 +48,12 @@ def named_labels(instruction: str, labels: Iterable[str]) -> list[str]:
     labels than the ``re`` module keeps compiled, and that was most of a NavGPT replay.)"""
     text = " " + " ".join(_WORD.findall(instruction.lower())) + " "
     out = []
-    for lab in sorted(labels):
-        phrase = _phrase(lab)
-        if phrase and any(f" {phrase}{end} " in text for end in _ENDINGS):
+    for lab in labels:
+        head = _phrase(lab)  # " <words>", or "" for a label without any
+        # most labels are not in the instruction at all: one search tells
+        if head and head in text and any(f"{head}{end} " in text for end in _ENDINGS):
             out.append(lab)
-    return out
+    return sorted(out)
 
 
 def ground(perception: ViewpointPerception | None, instruction: str) -> Detection | None:
