@@ -29,8 +29,10 @@ still fails stops the run with an error naming it.
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing
 import os
+import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -188,6 +190,20 @@ def _environ(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
 def _local_init(started: Any, units: Any) -> None:
     global _SHARED
     _SHARED = (started, units)
+    # Registered before any job's module loads, so it runs after their exit hooks (atexit
+    # runs them last-registered first): those still run (the reference memo is written), and
+    # then the helper ends without the interpreter's teardown. That teardown took 0.7 s in
+    # a helper with torch and a world loaded, and the caller's own exit waited for it.
+    atexit.register(_end_now)
+
+
+def _end_now() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):  # closed or replaced: nothing to flush
+            pass
+    os._exit(0)
 
 
 # ---- engines ---------------------------------------------------------------------------------
@@ -273,8 +289,6 @@ def _thread_limits(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
     if not n:
         yield
         return
-    import sys
-
     from threadpoolctl import threadpool_limits
 
     torch = sys.modules.get("torch")
@@ -301,8 +315,6 @@ _SWITCH_INTERVAL = 0.0002
 
 @contextmanager
 def _quick_switches(on: bool) -> Iterator[None]:
-    import sys
-
     before = sys.getswitchinterval()
     if on:
         sys.setswitchinterval(min(before, _SWITCH_INTERVAL))

@@ -7,6 +7,7 @@ file under the marker dir, so a test can see how often it ran in whatever proces
 
 from __future__ import annotations
 
+import atexit
 import os
 import time
 from collections.abc import Callable
@@ -23,6 +24,24 @@ def setup(factor: int) -> dict[str, int]:
 def slow_setup(factor: int) -> dict[str, int]:
     """A worker that takes five seconds to get ready (a big world to load, say)."""
     time.sleep(5.0)
+    return setup(factor)
+
+
+class _SlowToDelete:
+    """Deleted only by the interpreter's teardown (a module global), which it holds up 30 s."""
+
+    def __del__(self) -> None:
+        time.sleep(30.0)
+
+
+_HELD: list[_SlowToDelete] = []
+
+
+def slow_teardown_setup(factor: int, marker: str) -> dict[str, int]:
+    """A worker whose interpreter teardown would take 30 seconds, and that leaves an exit hook
+    writing ``exit-hook-<pid>`` under ``marker``."""
+    _HELD.append(_SlowToDelete())
+    atexit.register(Path(marker, f"exit-hook-{os.getpid()}").write_text, "ran")
     return setup(factor)
 
 
