@@ -221,6 +221,12 @@ def agent_entry(name: str) -> AgentEntry:
     return entry
 
 
+def agent_module(name: str) -> str | None:
+    """The module that registers agent ``name`` when it ships as a folder (imported by nobody
+    here: a helper process imports it ahead of its work), else None."""
+    return _discover().get(name)
+
+
 def agent_names() -> list[str]:
     return AGENTS.names()
 

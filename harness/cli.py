@@ -294,7 +294,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     with --resume."""
     from harness.agent_config import parse_sets, read_config_file, resolve_config
     from harness.env import DEFAULT_MAX_STEPS
-    from harness.replay import ReplayConfig, resume_replay
+    from harness.replay import ReplayConfig, replay_helpers, resume_replay
     from harness.replay import replay as do_replay
 
     eng = engine_config(engine, workers, ray_address)
@@ -307,22 +307,25 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     from harness.agent_api import agent_entry
     from harness.agent_config import config_dict
 
-    entry = agent_entry(agent_name)
-    values = read_config_file(config_file) if config_file else {}
-    agent_cfg = config_dict(resolve_config(entry.config, values, parse_sets(sets),
-                                           where=f"agent {agent_name}"))
-    w = open_world(source, root, dataset, cache_dir)
-    cfg = ReplayConfig(split=split, source=source, root=str(w.root.resolve()),
-                       dataset=str(Path(dataset).resolve()) if dataset else None,
-                       max_steps=DEFAULT_MAX_STEPS if max_steps is None else max_steps,
-                       seed=seed,
-                       threshold=None if all_episodes else DEFAULT_COVERAGE_THRESHOLD,
-                       limit=limit,
-                       llm_backend=llm_backend, llm_model=llm_model, perception=perception)
-    path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),
-                     progress=sys.stderr.isatty(),
-                     llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
-                     cache_dir=cache_dir, workers=workers, overwrite=overwrite, engine=eng)
+    # the helper processes start now, and import what they need while this one loads
+    with replay_helpers(eng, agent_name) as helpers:
+        entry = agent_entry(agent_name)
+        values = read_config_file(config_file) if config_file else {}
+        agent_cfg = config_dict(resolve_config(entry.config, values, parse_sets(sets),
+                                               where=f"agent {agent_name}"))
+        w = open_world(source, root, dataset, cache_dir)
+        cfg = ReplayConfig(split=split, source=source, root=str(w.root.resolve()),
+                           dataset=str(Path(dataset).resolve()) if dataset else None,
+                           max_steps=DEFAULT_MAX_STEPS if max_steps is None else max_steps,
+                           seed=seed,
+                           threshold=None if all_episodes else DEFAULT_COVERAGE_THRESHOLD,
+                           limit=limit,
+                           llm_backend=llm_backend, llm_model=llm_model, perception=perception)
+        path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),
+                         progress=sys.stderr.isatty(),
+                         llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
+                         cache_dir=cache_dir, workers=workers, overwrite=overwrite,
+                         engine=eng, helpers=helpers)
     click.echo(str(path))
 
 

@@ -14,7 +14,9 @@ Engines:
 - ``local``: ``workers`` processes (``concurrent.futures``, spawned); when the caller hands
   over its own state (``run_shards(here=...)``: replay and precompute do), this process is one
   of them, so ``--workers 2`` spawns one helper and the work starts at once. Every worker
-  takes the next shard when it is free; progress is counted inside shards.
+  takes the next shard when it is free; progress is counted inside shards. The helpers can be
+  started before the job is known (``start_helpers``): they load their libraries while the
+  caller still reads its inputs, and ``run_shards(helpers=...)`` hands them the job.
 - ``ray``: one Ray task per shard on ``ray.init(address)``: a running cluster (``--ray-address``
   / ``RAY_ADDRESS``) or, without an address, a local one on this machine's cores. The world
   and cache folders must be at the same path on every node (a shared filesystem), and the
@@ -30,6 +32,7 @@ still fails stops the run with an error naming it.
 from __future__ import annotations
 
 import atexit
+import importlib
 import multiprocessing
 import os
 import sys
@@ -187,7 +190,7 @@ def _environ(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _local_init(started: Any, units: Any) -> None:
+def _local_init(started: Any, units: Any, preload: tuple[str, ...] = ()) -> None:
     global _SHARED
     _SHARED = (started, units)
     # Registered before any job's module loads, so it runs after their exit hooks (atexit
@@ -195,6 +198,11 @@ def _local_init(started: Any, units: Any) -> None:
     # then the helper ends without the interpreter's teardown. That teardown took 0.7 s in
     # a helper with torch and a world loaded, and the caller's own exit waited for it.
     atexit.register(_end_now)
+    for name in preload:
+        try:
+            importlib.import_module(name)
+        except Exception:  # noqa: BLE001 - the job's setup imports it again and says why
+            pass
 
 
 def _end_now() -> None:
@@ -206,6 +214,98 @@ def _end_now() -> None:
     os._exit(0)
 
 
+def _started() -> bool:
+    """A helper's first task when started ahead (``start_helpers``): submitting it spawns
+    the process, which runs its initializer (the preload) before it."""
+    return True
+
+
+# ---- helpers started ahead of their job ------------------------------------------------------
+
+#: The most shards a run can hand to helpers started ahead (their shared arrays are made
+#: before the run's shard count is known); a run of more shards starts helpers of its own.
+AHEAD_SLOTS = 1 << 14
+
+
+class Helpers:
+    """Local helper processes started before their job is known (``start_helpers``): they
+    spawn and import ``preload`` while the caller still loads its inputs and picks its work.
+    ``run_shards(helpers=...)`` takes them when they fit the run (the same worker count and
+    thread environment, at most ``AHEAD_SLOTS`` shards); otherwise, and when no run takes
+    them, they are ended (``close``, or leaving a ``with`` block). Inert (nothing started)
+    for one worker or Ray."""
+
+    def __init__(self, pool: Any = None, started: Any = None, units: Any = None,
+                 count: int = 0, env: tuple[tuple[str, str], ...] = ()) -> None:
+        self._pool, self._started, self._units = pool, started, units
+        self.count, self.env = count, env
+
+    @property
+    def running(self) -> bool:
+        return self._pool is not None
+
+    def take(self, env: tuple[tuple[str, str], ...], count: int, shards: int
+             ) -> tuple[Any, Any, Any] | None:
+        """(pool, started, units) for a run of ``shards`` shards over ``count`` helpers with
+        ``env``, which owns them from now on; None (and these are ended) when they do not
+        fit it."""
+        if self._pool is None:
+            return None
+        if env != self.env or count != self.count or shards > AHEAD_SLOTS:
+            self.close()
+            return None
+        out = (self._pool, self._started, self._units)
+        self._pool = None
+        return out
+
+    def close(self) -> None:
+        """End the helpers unless a run took them (again: nothing to do)."""
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            _end_pool(pool)
+
+    def __enter__(self) -> Helpers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def start_helpers(config: EngineConfig, env: tuple[tuple[str, str], ...],
+                  preload: Sequence[str] = (), with_here: bool = True) -> Helpers:
+    """The helpers a local run of ``config`` will have (``workers - 1`` when this process
+    works too, ``with_here``; else ``workers``), spawned now with ``env`` in their
+    environment and ``preload`` (module names) imported; inert when there are none."""
+    workers = config.workers or 1
+    count = workers - 1 if with_here else workers
+    if config.name != "local" or workers < 2 or count < 1:
+        return Helpers()
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = multiprocessing.get_context("spawn")
+    started = ctx.Array("i", AHEAD_SLOTS, lock=False)
+    units = ctx.Array("q", AHEAD_SLOTS, lock=False)
+    pool = ProcessPoolExecutor(count, mp_context=ctx, initializer=_local_init,
+                               initargs=(started, units, tuple(preload)))
+    with _environ(env):  # each submit spawns a helper, which inherits this environment
+        for _ in range(count):
+            pool.submit(_started)
+    return Helpers(pool, started, units, count, env)
+
+
+def _terminate(pool: Any) -> None:
+    """A pool's processes ended at once (the executor has no public way to end them before
+    Python 3.14)."""
+    for p in list(getattr(pool, "_processes", {}).values()):
+        p.terminate()
+
+
+def _end_pool(pool: Any) -> None:
+    """A pool ended at once, without waiting for its processes to go."""
+    _terminate(pool)
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
 # ---- engines ---------------------------------------------------------------------------------
 
 Progress = Callable[[int], None]
@@ -214,7 +314,8 @@ _ABSENT: Any = object()  # ``run_shards(here=...)`` not given
 
 def run_shards(job: Job, shards: Sequence[Shard], config: EngineConfig,
                on_progress: Progress | None = None, what: str = "run",
-               here: Any = _ABSENT) -> Iterator[tuple[int, Any]]:
+               here: Any = _ABSENT, helpers: Helpers | None = None
+               ) -> Iterator[tuple[int, Any]]:
     """(index into ``shards``, result) of every shard, as shards finish. ``what`` names the run
     in errors (``replay RUN``, ``precompute``). ``on_progress(n)`` gets progress units (each
     shard's ``weight`` in all; a negative n takes back a failed attempt's).
@@ -224,7 +325,12 @@ def run_shards(job: Job, shards: Sequence[Shard], config: EngineConfig,
     worker alone runs them all here, and N workers are this process plus N - 1 spawned
     helpers. A shard that kills its process (``os._exit``, out of memory) then kills the
     caller when it runs here, as with one worker; without ``here`` every shard of N >= 2
-    workers runs in a helper process."""
+    workers runs in a helper process.
+
+    ``helpers``: local helpers started ahead (``start_helpers``); the run takes them when
+    they fit it, and ends them when it does not."""
+    if helpers is not None and (not shards or config.name == "ray" or config.in_process):
+        helpers.close()
     if not shards:
         return iter(())
     progress = on_progress or (lambda n: None)
@@ -232,8 +338,10 @@ def run_shards(job: Job, shards: Sequence[Shard], config: EngineConfig,
         return _run_ray(job, shards, config, progress, what)
     with_here = here is not _ABSENT
     if config.in_process or (with_here and min(config.workers or 1, len(shards)) == 1):
+        if helpers is not None:
+            helpers.close()
         return _run_inline(job, shards, config, progress, what, here, with_here)
-    return _run_local(job, shards, config, progress, what, here, with_here)
+    return _run_local(job, shards, config, progress, what, here, with_here, helpers)
 
 
 def _failed(what: str, shard: Shard, attempts: int, why: str) -> EngineError:
@@ -337,8 +445,8 @@ def worth_a_helper(left: float, done_here: float, seconds_here: float,
 
 
 def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: Progress,
-               what: str, here: Any = None, with_here: bool = False
-               ) -> Iterator[tuple[int, Any]]:
+               what: str, here: Any = None, with_here: bool = False,
+               ahead: Helpers | None = None) -> Iterator[tuple[int, Any]]:
     """Shards over spawned helper processes; with ``with_here``, this process is one of the
     ``workers`` too (a thread of it runs shards on ``here``, the caller's own state), so only
     workers - 1 processes are spawned and the work starts before any of them has loaded.
@@ -356,8 +464,14 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
     n = len(shards)
     width = min(config.workers or 1, n)
     helpers = width - 1 if with_here else width
-    started = ctx.Array("i", n, lock=False)
-    units = ctx.Array("q", n, lock=False)
+    # helpers started ahead, when they fit this run: their pool is the first one
+    took = ahead.take(job.env, helpers, n) if ahead is not None else None
+    first_pool: ProcessPoolExecutor | None = None
+    if took is not None:
+        first_pool, started, units = took
+    else:
+        started = ctx.Array("i", n, lock=False)
+        units = ctx.Array("q", n, lock=False)
     attempts = [0] * n
     reported = [0] * n  # units passed on to ``progress``, per shard
     finished: set[int] = set()
@@ -458,9 +572,11 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
         return False
 
     def new_pool() -> ProcessPoolExecutor:
-        nonlocal warming, ready
-        made = ProcessPoolExecutor(helpers, mp_context=ctx, initializer=_local_init,
-                                   initargs=(started, units))
+        nonlocal warming, ready, first_pool
+        made = first_pool or ProcessPoolExecutor(helpers, mp_context=ctx,
+                                                 initializer=_local_init,
+                                                 initargs=(started, units))
+        first_pool = None
         if with_here:
             # the submits spawn the helpers: with job.env in the environment they inherit,
             # since numpy/OpenBLAS read a thread count as they load
@@ -547,8 +663,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                     back.append((i, out))
                 if broken:
                     assert pool is not None
-                    for p in list(getattr(pool, "_processes", {}).values()):
-                        p.terminate()
+                    _terminate(pool)
                     pool.shutdown(wait=True, cancel_futures=True)
                     pool, warming, ready = None, set(), 0 if with_here else helpers
                     if failed_starts > config.retries:
@@ -579,11 +694,12 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
         if pool is not None:
             if not ok or warming:
                 # stopping, or helpers still starting that are of no use now: their processes
-                # go at once (the executor has no public way to end them before Python 3.14)
-                for p in list(getattr(pool, "_processes", {}).values()):
-                    p.terminate()
+                # go at once
+                _terminate(pool)
             # done: the helpers exit on their own while the caller writes its output
             pool.shutdown(wait=not ok, cancel_futures=True)
+        if first_pool is not None:  # taken from the helpers started ahead, never used
+            _end_pool(first_pool)
         if thread is not None:
             thread.join()  # it stops at its shard's next progress report
 

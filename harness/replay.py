@@ -38,6 +38,7 @@ from harness.agent_api import (
     NavGraphView,
     PrivilegedContext,
     agent_entry,
+    agent_module,
 )
 from harness.agent_config import config_dict, resolve_config
 from harness.canonical import canonical_hash, canonical_json
@@ -45,11 +46,13 @@ from harness.config import cache_root, checkpoints_dir
 from harness.engine import (
     EngineConfig,
     EngineError,
+    Helpers,
     Job,
     Shard,
     local_threads,
     portable,
     run_shards,
+    start_helpers,
     thread_env,
 )
 from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
@@ -524,11 +527,20 @@ def _claim(pdir: Path, run_id: str) -> Iterator[None]:
         os.close(fd)
 
 
+def replay_helpers(eng: EngineConfig, agent_name: str) -> Helpers:
+    """The helper processes of a local replay of ``agent_name`` over ``eng.workers`` workers,
+    started now: they import the harness and the agent's modules (torch, for a trained agent)
+    while this process loads the world and picks the episodes. Inert for one worker or Ray."""
+    module = agent_module(agent_name)
+    return start_helpers(eng, thread_env(local_threads(eng, eng.workers or 1)),
+                         preload=("harness.replay", *([module] if module else [])))
+
+
 def replay(world: World, config: ReplayConfig, agent_name: str,
            agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool = True,
            llm_cache_mode: str = "read-write", cache_dir: str | None = None,
            workers: int = 1, resume: bool = False, overwrite: bool = False,
-           engine: EngineConfig | None = None) -> Path:
+           engine: EngineConfig | None = None, helpers: Helpers | None = None) -> Path:
     """Run ``agent_name`` over the selected episodes; returns the run folder.
 
     ``agent_config`` is the agent's config as values (validated and completed with the
@@ -539,9 +551,20 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     id (its finished episodes are kept); without it a partial run is started over. An existing
     different run of the same id is replaced only with ``overwrite`` (else RunExistsError,
     and the new episodes stay in the partial folder for ``--resume RUN --overwrite``).
+    ``helpers``: this replay's helper processes, started ahead (``replay_helpers``; the CLI
+    starts them before it loads the world); without, they are started here. They are ended
+    when the replay ends.
     """
     eng = engine if engine is not None else EngineConfig(workers=workers)
-    runs_dir = Path(runs_dir)
+    with helpers if helpers is not None else replay_helpers(eng, agent_name) as early:
+        return _replay(world, config, agent_name, agent_config, Path(runs_dir), progress,
+                       llm_cache_mode, cache_dir, eng, resume, overwrite, early)
+
+
+def _replay(world: World, config: ReplayConfig, agent_name: str,
+            agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool,
+            llm_cache_mode: str, cache_dir: str | None, eng: EngineConfig, resume: bool,
+            overwrite: bool, helpers: Helpers) -> Path:
     agent_cfg = resolved_agent_config(agent_name, agent_config)
     spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir)
     # locally this process is one of the workers (harness.engine); under Ray it only collects
@@ -591,7 +614,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
                 kw = {"here": runtime} if runtime is not None else {}
                 try:
                     for _, chunk in run_shards(job, shards, eng, bar.update,
-                                               f"replay {run_id}", **kw):
+                                               f"replay {run_id}", helpers=helpers, **kw):
                         keep(chunk)
                 except EngineError as e:
                     raise EngineError(f"{e}; the finished episodes are kept: continue with "

@@ -215,6 +215,11 @@ def test_two_workers_write_the_same_run_as_one(root: Path, tmp_path: Path) -> No
                  workers=2)
     assert len({e.scan for e in w.episodes("val_unseen")}) >= 2
     assert one.name == two.name and _files(one) == _files(two)
+    # the command starts its helper before it loads the world, and hands it to the replay
+    res = _cli("replay", "--root", str(root), "--agent", "random", "--seed", "5",
+               "--runs-dir", str(tmp_path / "cli"), "--workers", "2")
+    assert res.exit_code == 0, res.output  # type: ignore[attr-defined]
+    assert _files(Path(res.output.strip().splitlines()[-1])) == _files(one)  # type: ignore[attr-defined]
 
 
 @pytest.mark.slow

@@ -14,7 +14,7 @@ from typing import Any
 import engine_jobs
 import pytest
 
-from harness.engine import EngineConfig, EngineError, Job, Shard, run_shards
+from harness.engine import EngineConfig, EngineError, Job, Shard, run_shards, start_helpers
 from harness.errors import CacheMiss, HarnessError
 
 HERE = Path(__file__).parent
@@ -116,6 +116,76 @@ def test_helpers_run_their_exit_hooks_and_skip_their_teardown(tmp_path: Path) ->
         time.sleep(0.05)
     assert not any(Path(f"/proc/{p}").exists() for p in pids)
     assert {p.name for p in tmp_path.glob("exit-hook-*")} >= {f"exit-hook-{p}" for p in pids}
+
+
+def _until(what: Any, seconds: float = 15.0) -> Any:
+    deadline = time.monotonic() + seconds
+    while not (got := what()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return got
+
+
+def _ahead(marker: Path) -> set[int]:
+    """The pids of the helpers started ahead (each left a mark as it preloaded)."""
+    return {int(p.name.split("-")[1]) for p in marker.glob("preloaded-*")}
+
+
+def _gone(pids: set[int]) -> bool:
+    return not any(Path(f"/proc/{p}").exists() for p in pids)
+
+
+PRELOAD = ("engine_preload",)
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="reads /proc")
+def test_helpers_started_ahead_run_the_shards_they_fit(tmp_path: Path) -> None:
+    env = (("ENGINE_TEST_MARKER", str(tmp_path)),)
+    cfg = EngineConfig(workers=2)
+    with start_helpers(cfg, env, PRELOAD) as helpers:
+        assert helpers.running and _until(lambda: _ahead(tmp_path))  # preloaded before the job
+        job = Job(engine_jobs.setup, (10,), engine_jobs.run, env=env)
+        out = dict(run_shards(job, _shards(tmp_path, {v: "pid" for v in range(4)}, n=4), cfg,
+                              here=engine_jobs.setup(10), helpers=helpers))
+        assert not helpers.running  # the run took them
+    ahead = _ahead(tmp_path)
+    assert len(ahead) == 1  # workers - 1: this process is the other worker
+    assert set(out.values()) == {os.getpid(), *ahead}  # no other process was started
+    assert _until(lambda: _gone(ahead))
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="reads /proc")
+def test_helpers_started_ahead_that_do_not_fit_the_run_are_ended(tmp_path: Path) -> None:
+    # started with another environment than the job's (a thread count read as numpy loads):
+    # the run starts helpers of its own and the ones started ahead go
+    env = (("ENGINE_TEST_MARKER", str(tmp_path)),)
+    cfg = EngineConfig(workers=2)
+    with start_helpers(cfg, env, PRELOAD) as helpers:
+        assert _until(lambda: _ahead(tmp_path))
+        job = Job(engine_jobs.setup, (10,), engine_jobs.run,
+                  env=(*env, ("VLN_NF_TEST_OTHER", "1")))
+        out = dict(run_shards(job, _shards(tmp_path, {v: "pid" for v in range(4)}, n=4), cfg,
+                              here=engine_jobs.setup(10), helpers=helpers))
+    ahead = _ahead(tmp_path)
+    assert len(out) == 4 and not ahead & set(out.values())
+    assert _until(lambda: _gone(ahead))
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="reads /proc")
+def test_helpers_started_ahead_that_no_run_takes_end_with_their_block(tmp_path: Path) -> None:
+    env = (("ENGINE_TEST_MARKER", str(tmp_path)),)
+    with pytest.raises(HarnessError, match="no world"):
+        with start_helpers(EngineConfig(workers=3), env, PRELOAD) as helpers:
+            assert _until(lambda: len(_ahead(tmp_path)) == 2)
+            raise HarnessError("no world")  # the caller's inputs were bad, say
+    assert not helpers.running
+    assert _until(lambda: _gone(_ahead(tmp_path)))
+
+
+def test_one_worker_or_ray_starts_no_helpers_ahead() -> None:
+    assert not start_helpers(EngineConfig(workers=1), ()).running
+    assert not start_helpers(EngineConfig(name="ray", workers=4), ()).running
+    with start_helpers(EngineConfig(workers=2), (), with_here=False) as two:
+        assert two.running and two.count == 2  # no worker here: both are helpers
 
 
 def test_a_fatal_error_stops_the_shard_running_here(tmp_path: Path) -> None:

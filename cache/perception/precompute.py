@@ -561,6 +561,6 @@ def _run(tasks: list[ScanTask], backend: PerceptionBackend, world: World, pdir: 
     shards = [Shard(f"scan {t.scan}", t, t.n_viewpoints * N_VIEWS) for t in order]
     # locally this process is one of the workers, on the backend as prepared (harness.engine)
     here = dict(backend=backend, world=world, pdir=pdir, free=config.free)
-    kw = {"here": here} if eng.name == "local" else {}
+    kw: dict[str, Any] = {"here": here} if eng.name == "local" else {}
     for _, res in run_shards(job, shards, eng, bar.update, "precompute", **kw):
         yield res
