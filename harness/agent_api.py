@@ -222,8 +222,9 @@ def agent_entry(name: str) -> AgentEntry:
 
 
 def agent_module(name: str) -> str | None:
-    """The module that registers agent ``name`` when it ships as a folder (imported by nobody
-    here: a helper process imports it ahead of its work), else None."""
+    """The module that registers agent ``name`` when it ships as a folder
+    (``agents.<name>.agent``), found without importing it (a replay's helpers import it
+    ahead of their work); None for an agent registered elsewhere."""
     return _discover().get(name)
 
 

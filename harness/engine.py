@@ -195,8 +195,10 @@ def _local_init(started: Any, units: Any, preload: tuple[str, ...] = ()) -> None
     _SHARED = (started, units)
     # Registered before any job's module loads, so it runs after their exit hooks (atexit
     # runs them last-registered first): those still run (the reference memo is written), and
-    # then the helper ends without the interpreter's teardown. That teardown took 0.7 s in
-    # a helper with torch and a world loaded, and the caller's own exit waited for it.
+    # then the helper ends, with status 0, without the interpreter's teardown. That teardown
+    # took 0.7 s in a helper with torch and a world loaded, and the caller's own exit waited
+    # for it. Hooks registered before this one (logging's, loaded with concurrent.futures) do
+    # not run: a helper writes no log file, and its stdout and stderr are flushed here.
     atexit.register(_end_now)
     for name in preload:
         try:
