@@ -101,23 +101,6 @@ def test_a_short_run_does_not_wait_for_its_helper(tmp_path: Path) -> None:
     assert time.monotonic() - t0 < 4.0
 
 
-@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="reads /proc")
-def test_helpers_run_their_exit_hooks_and_skip_their_teardown(tmp_path: Path) -> None:
-    # once the run is done its helpers end at once, without the interpreter's teardown (the
-    # caller's own exit waits for them; here that teardown would take 30 s), and their exit
-    # hooks still run first (the reference memo is written by one)
-    job = Job(engine_jobs.slow_teardown_setup, (10, str(tmp_path)), engine_jobs.run)
-    out = dict(run_shards(job, _shards(tmp_path, {0: "pid", 1: "pid"}, n=2),
-                          EngineConfig(workers=2)))
-    pids = set(out.values())
-    assert os.getpid() not in pids
-    deadline = time.monotonic() + 15.0
-    while any(Path(f"/proc/{p}").exists() for p in pids) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not any(Path(f"/proc/{p}").exists() for p in pids)
-    assert {p.name for p in tmp_path.glob("exit-hook-*")} >= {f"exit-hook-{p}" for p in pids}
-
-
 def _until(what: Any, seconds: float = 15.0) -> Any:
     deadline = time.monotonic() + seconds
     while not (got := what()) and time.monotonic() < deadline:
@@ -135,6 +118,20 @@ def _gone(pids: set[int]) -> bool:
 
 
 PRELOAD = ("engine_preload",)
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="reads /proc")
+def test_helpers_run_their_exit_hooks_and_skip_their_teardown(tmp_path: Path) -> None:
+    # once the run is done its helpers end at once, without the interpreter's teardown (the
+    # caller's own exit waits for them; here that teardown would take 30 s), and their exit
+    # hooks still run first (the reference memo is written by one)
+    job = Job(engine_jobs.slow_teardown_setup, (10, str(tmp_path)), engine_jobs.run)
+    out = dict(run_shards(job, _shards(tmp_path, {0: "pid", 1: "pid"}, n=2),
+                          EngineConfig(workers=2)))
+    pids = set(out.values())
+    assert os.getpid() not in pids
+    assert _until(lambda: _gone(pids))  # well before the 30 s
+    assert {p.name for p in tmp_path.glob("exit-hook-*")} >= {f"exit-hook-{p}" for p in pids}
 
 
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="reads /proc")
