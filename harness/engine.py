@@ -241,23 +241,36 @@ class Helpers:
                  count: int = 0, env: tuple[tuple[str, str], ...] = ()) -> None:
         self._pool, self._started, self._units = pool, started, units
         self.count, self.env = count, env
+        self._warming: set[Any] = set()  # the warm-up tasks of ``_warmed``
+        self._warmed: str | None = None  # the key of the job they build their state for
 
     @property
     def running(self) -> bool:
         return self._pool is not None
 
-    def take(self, env: tuple[tuple[str, str], ...], count: int, shards: int
-             ) -> tuple[Any, Any, Any] | None:
-        """(pool, started, units) for a run of ``shards`` shards over ``count`` helpers with
-        ``env``, which owns them from now on; None (and these are ended) when they do not
-        fit it."""
+    def warm(self, job: Job) -> None:
+        """Have the helpers build ``job``'s state now (its ``setup``), while the caller
+        still gets its shards ready; a run of that job then hands them shards as soon as
+        they are done. Nothing when they are not running or ``job`` needs another
+        environment (they would not fit its run)."""
+        if self._pool is None or job.env != self.env or self._warmed is not None:
+            return
+        self._warming = {self._pool.submit(_warm_up, job) for _ in range(self.count)}
+        self._warmed = job.key
+
+    def take(self, job: Job, count: int, shards: int
+             ) -> tuple[Any, Any, Any, set[Any]] | None:
+        """(pool, started, units, warm-up tasks) for a run of ``job`` in ``shards`` shards
+        over ``count`` helpers, which owns them from now on (the warm-up tasks are those of
+        ``warm(job)``, else none); None (and these are ended) when they do not fit it."""
         if self._pool is None:
             return None
-        if env != self.env or count != self.count or shards > AHEAD_SLOTS:
+        if job.env != self.env or count != self.count or shards > AHEAD_SLOTS:
             self.close()
             return None
-        out = (self._pool, self._started, self._units)
-        self._pool = None
+        warming = self._warming if self._warmed == job.key else set()
+        out = (self._pool, self._started, self._units, warming)
+        self._pool, self._warming = None, set()
         return out
 
     def close(self) -> None:
@@ -466,11 +479,13 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
     n = len(shards)
     width = min(config.workers or 1, n)
     helpers = width - 1 if with_here else width
-    # helpers started ahead, when they fit this run: their pool is the first one
-    took = ahead.take(job.env, helpers, n) if ahead is not None else None
+    # helpers started ahead, when they fit this run: their pool is the first one (and the
+    # warm-up tasks they may have been given for this job already)
+    took = ahead.take(job, helpers, n) if ahead is not None else None
     first_pool: ProcessPoolExecutor | None = None
+    first_warming: set[Future[Any]] = set()
     if took is not None:
-        first_pool, started, units = took
+        first_pool, started, units, first_warming = took
     else:
         started = ctx.Array("i", n, lock=False)
         units = ctx.Array("q", n, lock=False)
@@ -574,16 +589,19 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
         return False
 
     def new_pool() -> ProcessPoolExecutor:
-        nonlocal warming, ready, first_pool
+        nonlocal warming, ready, first_pool, first_warming
         made = first_pool or ProcessPoolExecutor(helpers, mp_context=ctx,
                                                  initializer=_local_init,
                                                  initargs=(started, units))
-        first_pool = None
+        warmed, first_pool, first_warming = first_warming, None, set()
         if with_here:
-            # the submits spawn the helpers: with job.env in the environment they inherit,
-            # since numpy/OpenBLAS read a thread count as they load
-            with _environ(job.env):
-                warming = {made.submit(_warm_up, job) for _ in range(helpers)}
+            if warmed:  # helpers started ahead, already building this job's state
+                warming = warmed
+            else:
+                # the submits spawn the helpers: with job.env in the environment they
+                # inherit, since numpy/OpenBLAS read a thread count as they load
+                with _environ(job.env):
+                    warming = {made.submit(_warm_up, job) for _ in range(helpers)}
             ready = 0
         return made
 

@@ -567,6 +567,8 @@ def _replay(world: World, config: ReplayConfig, agent_name: str,
             overwrite: bool, helpers: Helpers) -> Path:
     agent_cfg = resolved_agent_config(agent_name, agent_config)
     spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir)
+    job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=helpers.env)
+    helpers.warm(job)  # the helpers build their runtime while this process builds its own
     # locally this process is one of the workers (harness.engine); under Ray it only collects
     runtime = _Runtime(spec, world) if eng.name == "local" else None
     refs = runtime.refs if runtime else References(world)
@@ -607,9 +609,9 @@ def _replay(world: World, config: ReplayConfig, agent_name: str,
                     keep((f,))
                     bar.update(1)
             elif todo:
-                threads = local_threads(eng, len({e.scan for e in todo}))
-                job = Job(_setup_runtime, (spec.to_json(),), _run_chunk,
-                          env=thread_env(threads))
+                env = thread_env(local_threads(eng, len({e.scan for e in todo})))
+                if env != job.env:  # fewer scans than workers: the threads split otherwise
+                    job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=env)
                 shards = _chunk_shards(world, config.split, _chunks(todo, eng.workers or 1))
                 kw = {"here": runtime} if runtime is not None else {}
                 try:

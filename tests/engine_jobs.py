@@ -45,6 +45,12 @@ def slow_teardown_setup(factor: int, marker: str) -> dict[str, int]:
     return setup(factor)
 
 
+def marked_setup(factor: int, marker: str) -> dict[str, int]:
+    """``setup`` that leaves ``setup-<pid>-<time>`` under ``marker`` each time it runs."""
+    Path(marker, f"setup-{os.getpid()}-{time.monotonic_ns()}").write_text("")
+    return setup(factor)
+
+
 def _attempt(marker: Path, value: int) -> int:
     path = marker / f"shard-{value}"
     n = int(path.read_text()) + 1 if path.exists() else 1

@@ -151,6 +151,23 @@ def test_helpers_started_ahead_run_the_shards_they_fit(tmp_path: Path) -> None:
 
 
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="reads /proc")
+def test_helpers_started_ahead_build_the_jobs_state_before_its_run(tmp_path: Path) -> None:
+    # warmed for the job, the helper builds its state while the caller still gets its shards
+    # ready, and the run keeps that state (built once per process)
+    env = (("ENGINE_TEST_MARKER", str(tmp_path)),)
+    cfg = EngineConfig(workers=2)
+    job = Job(engine_jobs.marked_setup, (10, str(tmp_path)), engine_jobs.run, env=env)
+    with start_helpers(cfg, env, PRELOAD) as helpers:
+        helpers.warm(job)
+        (ahead,) = _until(lambda: _ahead(tmp_path))
+        assert _until(lambda: list(tmp_path.glob(f"setup-{ahead}-*")))  # before any shard
+        out = dict(run_shards(job, _shards(tmp_path, {v: "pid" for v in range(4)}, n=4), cfg,
+                              here=engine_jobs.setup(10), helpers=helpers))
+    assert set(out.values()) == {os.getpid(), ahead}
+    assert len(list(tmp_path.glob(f"setup-{ahead}-*"))) == 1
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="reads /proc")
 def test_helpers_started_ahead_that_do_not_fit_the_run_are_ended(tmp_path: Path) -> None:
     # started with another environment than the job's (a thread count read as numpy loads):
     # the run starts helpers of its own and the ones started ahead go
