@@ -275,7 +275,7 @@ class Helpers:
 
     def close(self) -> None:
         """End the helpers unless a run took them (again: nothing to do)."""
-        pool, self._pool = self._pool, None
+        pool, self._pool, self._warming = self._pool, None, set()
         if pool is not None:
             _end_pool(pool)
 
