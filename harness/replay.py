@@ -529,8 +529,9 @@ def _claim(pdir: Path, run_id: str) -> Iterator[None]:
 
 def replay_helpers(eng: EngineConfig, agent_name: str) -> Helpers:
     """The helper processes of a local replay of ``agent_name`` over ``eng.workers`` workers,
-    started now: they import the harness and the agent's modules (torch, for a trained agent)
-    while this process loads the world and picks the episodes. Inert for one worker or Ray."""
+    started now: they import the harness and the agent's module while this process loads the
+    world, then build the replay's runtime once ``replay`` knows its spec (``Helpers.warm``).
+    Inert for one worker or Ray."""
     module = agent_module(agent_name)
     return start_helpers(eng, thread_env(local_threads(eng, eng.workers or 1)),
                          preload=("harness.replay", *([module] if module else [])))
