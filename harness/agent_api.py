@@ -225,7 +225,7 @@ def agent_module(name: str) -> str | None:
     """The module that registers agent ``name`` when it ships as a folder
     (``agents.<name>.agent``), found without importing it (a replay's helpers import it
     ahead of their work); None for an agent registered elsewhere."""
-    return _discover().get(name)
+    return AGENTS.lazy.get(name)
 
 
 def agent_names() -> list[str]:
