@@ -344,17 +344,16 @@ def run_shards(job: Job, shards: Sequence[Shard], config: EngineConfig,
 
     ``helpers``: local helpers started ahead (``start_helpers``); the run takes them when
     they fit it, and ends them when it does not."""
-    if helpers is not None and (not shards or config.name == "ray" or config.in_process):
-        helpers.close()
+    with_here = here is not _ABSENT
+    inline = config.in_process or (with_here and min(config.workers or 1, len(shards)) == 1)
+    if helpers is not None and (not shards or config.name == "ray" or inline):
+        helpers.close()  # only a local run of several workers takes them
     if not shards:
         return iter(())
     progress = on_progress or (lambda n: None)
     if config.name == "ray":
         return _run_ray(job, shards, config, progress, what)
-    with_here = here is not _ABSENT
-    if config.in_process or (with_here and min(config.workers or 1, len(shards)) == 1):
-        if helpers is not None:
-            helpers.close()
+    if inline:
         return _run_inline(job, shards, config, progress, what, here, with_here)
     return _run_local(job, shards, config, progress, what, here, with_here, helpers)
 
