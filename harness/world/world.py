@@ -154,17 +154,22 @@ class World:
     def validate_episode(self, ep: Episode) -> None:
         """What ``check`` asks of every episode, for one: its scan exists, its path walks the
         graph over known viewpoints and its goal has a room label. Raises WorldError naming
-        the episodes file, so no reader drops a broken episode without a word."""
-        file = self.episodes_file(ep.split)
+        the episodes file, so no reader drops a broken episode without a word. The file is
+        looked up only for an error (a stat per episode was a fifth of a real replay's episode
+        selection)."""
         if ep.scan not in self.scan_ids:
-            raise WorldError(file, f"missing scan (no {ep.scan}_connectivity.json under "
+            raise WorldError(self.episodes_file(ep.split),
+                             f"missing scan (no {ep.scan}_connectivity.json under "
                              f"{mp3d.connectivity_path(self.root, ep.scan).parent})",
                              scan=ep.scan, episode=ep.instr_id)
         s = self.scan(ep.scan)
-        check_path(s, ep.gt_path, file, ep.instr_id)
+        problem = path_problem(s, ep.gt_path)
+        if problem is not None:
+            raise WorldError(self.episodes_file(ep.split), problem[0], scan=ep.scan,
+                             viewpoint=problem[1], episode=ep.instr_id)
         if ep.goal not in s.room_of:
-            raise WorldError(file, "goal viewpoint has no room label in "
-                             f"{rooms.panos_path(self.root).name}", scan=ep.scan,
+            raise WorldError(self.episodes_file(ep.split), "goal viewpoint has no room label "
+                             f"in {rooms.panos_path(self.root).name}", scan=ep.scan,
                              viewpoint=ep.goal, episode=ep.instr_id)
 
     # ---- provenance --------------------------------------------------------------------------
@@ -244,16 +249,23 @@ class World:
                             warnings=tuple(warnings))
 
 
-def check_path(scan: Scan, path: tuple[str, ...], file: Path, episode: str) -> None:
-    """Every viewpoint of ``path`` is an included viewpoint and each step is an edge."""
+def path_problem(scan: Scan, path: tuple[str, ...]) -> tuple[str, str] | None:
+    """(what is wrong, the viewpoint) with ``path`` in ``scan``, or None when every viewpoint
+    of it is an included viewpoint and each step is an edge."""
     for v in path:
         if v not in scan.graph:
-            raise WorldError(file, "unknown viewpoint in path", scan=scan.id, viewpoint=v,
-                             episode=episode)
+            return "unknown viewpoint in path", v
     for a, b in zip(path, path[1:], strict=False):
         if a != b and not scan.graph.has_edge(a, b):
-            raise WorldError(file, f"path step {a} -> {b} is not an edge of the graph",
-                             scan=scan.id, viewpoint=a, episode=episode)
+            return f"path step {a} -> {b} is not an edge of the graph", a
+    return None
+
+
+def check_path(scan: Scan, path: tuple[str, ...], file: Path, episode: str) -> None:
+    """``path_problem`` as a WorldError naming ``file`` and ``episode``."""
+    problem = path_problem(scan, path)
+    if problem is not None:
+        raise WorldError(file, problem[0], scan=scan.id, viewpoint=problem[1], episode=episode)
 
 
 def found_episodes(rev: list[ReverieEpisode], split: str) -> list[Episode]:
