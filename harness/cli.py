@@ -14,12 +14,14 @@ from typing import Any
 
 import click
 
-# Arrow on the C library's allocator in the harness's processes (its helpers inherit it),
-# unless the user chose one: a replay writes its run's columns once, in one go (about 100 MB
-# of traces for a NavGPT run of the paper fixture), and under Arrow's default (mimalloc) that
-# first conversion and write took 0.6-1.05 s here, under the system allocator 0.45-0.5 s,
-# the bytes the same. Arrow reads this when it first allocates, after this module's import.
-os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+# Arrow's allocator in the harness's processes (its helpers inherit it), unless the user chose
+# one: mimalloc (Arrow's own default on Linux). A replay writes its traces in row groups of 256
+# episodes (harness.records). On the 2-core AMD EPYC machine the write of a real val_unseen
+# NavGPT replay took 0.4-0.6 s under mimalloc and 1.15-1.4 s under the C library's allocator or
+# jemalloc (the replay's page faults: 370,000, 792,000 and 959,000), on the paper fixture
+# 0.33-0.35 s against 0.56-0.60 s; the bytes the same. (When the run was one table, written at
+# once, the C library's allocator was the faster.) Arrow reads this at its first allocation.
+os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "mimalloc")
 
 from harness.cli_options import (
     DEFAULT_FIXTURE_SEED,

@@ -82,3 +82,24 @@ def test_console_script_keeps_the_status_and_freezes_the_heap_only_at_its_end(
     frozen = gc.get_freeze_count()
     assert CliRunner().invoke(main, ["--help"]).exit_code == 0
     assert gc.get_freeze_count() == frozen  # in-process callers keep a collectable heap
+
+
+def test_arrow_allocator_is_mimalloc_unless_the_user_chose_one() -> None:
+    """The harness's processes write runs through Arrow's mimalloc pool (the write of a real
+    replay's traces took half the time of the C library's allocator); a pool the user set in
+    ``ARROW_DEFAULT_MEMORY_POOL`` is kept."""
+    code = ("import harness.cli\n"
+            "import pyarrow as pa\n"
+            "print('POOL', pa.default_memory_pool().backend_name)\n")
+
+    def pool(chosen: str | None) -> str:
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        env.pop("ARROW_DEFAULT_MEMORY_POOL", None)
+        if chosen is not None:
+            env["ARROW_DEFAULT_MEMORY_POOL"] = chosen
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, timeout=60, check=True).stdout
+        return out.strip().splitlines()[-1]
+
+    assert pool(None) == "POOL mimalloc"
+    assert pool("system") == "POOL system"
