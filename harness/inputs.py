@@ -25,7 +25,9 @@ from harness.errors import InputError
 #: file is refused rather than read into memory. ``HARNESS_MAX_INPUT_BYTES`` overrides it.
 MAX_INPUT_BYTES = 2 * 1024**3
 
-def _max_bytes() -> int:
+
+def max_input_bytes() -> int:
+    """The size limit of an input file now (``HARNESS_MAX_INPUT_BYTES``, else the default)."""
     raw = os.environ.get("HARNESS_MAX_INPUT_BYTES", "")
     return int(raw) if raw.isdigit() else MAX_INPUT_BYTES
 
@@ -59,17 +61,20 @@ def os_reason(e: OSError) -> str:
     return e.strerror or type(e).__name__
 
 
-def check_file(path: Path | str) -> os.stat_result:
-    """``stat`` of an input file that must be a readable regular file (symlinks followed)."""
+def check_file(path: Path | str, max_bytes: int | None = None) -> os.stat_result:
+    """``stat`` of an input file that must be a readable regular file (symlinks followed).
+    ``max_bytes``: the size limit, when the caller already read it (``max_input_bytes``) for
+    many files; else it is read here."""
     try:
         st = os.stat(path)
     except OSError as e:
         raise InputError(path, os_reason(e)) from None
     if not stat.S_ISREG(st.st_mode):
         raise InputError(path, f"is {_kind(st.st_mode)}, expected a file")
-    if st.st_size > _max_bytes():
+    limit = max_input_bytes() if max_bytes is None else max_bytes
+    if st.st_size > limit:
         raise InputError(path, f"too large to be an input ({st.st_size:,} bytes; the limit is "
-                               f"{_max_bytes():,}, HARNESS_MAX_INPUT_BYTES)")
+                               f"{limit:,}, HARNESS_MAX_INPUT_BYTES)")
     return st
 
 

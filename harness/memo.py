@@ -138,10 +138,12 @@ def file_digests(files: Iterable[str | Path], memo: bool = True,
     known = _digests_memo(path) if path else {}
     fresh: dict[str, Any] = {}
     out: dict[str, str] = {}
+    limit = inputs.max_input_bytes()  # once: the real data has 10,668 files
     for p in files:
         key = p if isinstance(p, str) and os.path.isabs(p) else os.path.abspath(p)
         hit = known.get(key)
-        stamp = file_stamp(inputs.check_file(p))  # a regular, readable-sized file, else InputError
+        # a regular, readable-sized file, else InputError
+        stamp = file_stamp(inputs.check_file(p, limit))
         if isinstance(hit, list) and len(hit) == 2 and hit[0] == stamp and isinstance(hit[1], str):
             digest = hit[1]
         else:
