@@ -358,6 +358,13 @@ def run_shards(job: Job, shards: Sequence[Shard], config: EngineConfig,
     return _run_local(job, shards, config, progress, what, here, with_here, helpers)
 
 
+#: Why helper processes die before they run anything, as errors say it: the commonest cause in
+#: a user's own script is its missing main guard (a spawned helper imports the main module).
+_START_DEATH = ("killed, out of memory, or started again by the script it imports: a helper "
+                "imports the main module anew, so a script that runs the harness does so under "
+                '`if __name__ == "__main__":`; the helper\'s own error is printed above')
+
+
 def _failed(what: str, shard: Shard, attempts: int, why: str) -> EngineError:
     return EngineError(f"{what}: {shard.name} failed after {attempts} attempt(s): {why}")
 
@@ -687,18 +694,21 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                     pool, warming, ready = None, set(), 0 if with_here else helpers
                     if failed_starts > config.retries:
                         raise EngineError(f"{what}: helper processes died {failed_starts} "
-                                          "time(s) as they started (killed, or out of memory)")
+                                          f"time(s) as they started ({_START_DEATH})")
                     left = sorted(set(futures.values()) - finished)
                     futures = {}
                     # the shards whose current attempt had started are the suspects (a helper
                     # died in one of them); if none had, all of them are, so this always ends
-                    suspects = {i for i in left if started[i] == attempts[i] + 1} or set(left)
+                    running = {i for i in left if started[i] == attempts[i] + 1}
+                    suspects = running or set(left)
                     for i in left:
                         again(i, failed=i in suspects)
                     for i in sorted(suspects):
                         if attempts[i] > config.retries:
                             raise _failed(what, shards[i], attempts[i],
-                                          "its worker process died (killed, or out of memory)")
+                                          "its worker process died (killed, or out of memory)"
+                                          if running else "its worker process died before "
+                                          f"it started the shard ({_START_DEATH})")
                     for i in reversed(left):
                         put_back(i)
                     broken = False

@@ -5,6 +5,7 @@ stopping the run at once; replay and precompute write the same bytes on either e
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -249,6 +250,29 @@ def test_a_shard_whose_worker_always_dies_is_named(tmp_path: Path) -> None:
                                           r"process died"):
         _run(EngineConfig(workers=2, retries=1), _shards(tmp_path, {4: "always-die"}))
     assert _attempts(tmp_path, 4) == 2
+
+
+def test_a_script_without_a_main_guard_is_told_why_its_helpers_died(tmp_path: Path) -> None:
+    """A script that starts helpers at import (no ``__main__`` guard) makes every helper run
+    it again as it starts, and die: the error says so, with the guard to add."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import engine_jobs\n"
+        "from harness.engine import EngineConfig, Job, Shard, run_shards\n"
+        f"shards = [Shard(f'scan s{{v}}', (v, 'ok', {str(tmp_path)!r}), 1) for v in range(4)]\n"
+        "job = Job(engine_jobs.setup, (10,), engine_jobs.run)\n"
+        "print(dict(run_shards(job, shards, EngineConfig(workers=2, retries=1), "
+        "lambda n: None, 'test run')))\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(HERE)]))
+    r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode != 0
+    last = r.stderr.strip().splitlines()[-1]
+    assert ("test run: scan s0 failed after 2 attempt(s): its worker process died before it "
+            "started the shard (killed, out of memory, or started again by the script") in last
+    assert 'under `if __name__ == "__main__":`' in last
+    # what the helpers printed as they died: Python's own word on the missing guard
+    assert "bootstrapping phase" in r.stderr
 
 
 def test_bad_engine_settings_are_one_line_errors() -> None:
