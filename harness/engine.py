@@ -35,12 +35,16 @@ import atexit
 import importlib
 import multiprocessing
 import os
+import pickle
+import shutil
 import sys
+import tempfile
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from harness.errors import CacheMiss, HarnessError
@@ -142,8 +146,79 @@ class _Retryable(Exception):
 _STATE: dict[str, Any] = {}  # job key -> this process's state (one job at a time)
 # The local engine's shared arrays, in its worker processes: per shard, the attempt that
 # started (attempt + 1) and the progress units reported. Shared memory rather than a queue: a
-# worker that dies mid-write cannot leave a lock held or a message half-sent.
-_SHARED: tuple[Any, Any] | None = None
+# worker that dies mid-write cannot leave a lock held or a message half-sent. Then the pool's
+# results folder (see ``_InFile``).
+_SHARED: tuple[Any, Any, str | None] | None = None
+
+#: A local helper's shard result whose pickle is larger than this comes back through a file in
+#: its pool's results folder rather than the pool's pipe (``_InFile``).
+RESULT_FILE_BYTES = 1 << 20
+
+
+@dataclass(frozen=True)
+class _InFile:
+    """A helper's shard result left as its pickle in a file, for the caller to read (and
+    remove). Through the pool's pipe a 40 MB result (one scan's NavGPT traces on real
+    val_unseen) took 0.2 to 0.5 s to come in, and the helper waited for its next shard all the
+    while: the caller reads it in chunks, each after the GIL that this process's own shard
+    thread holds. Written to a file it costs the helper about 0.06 s."""
+
+    path: str
+
+
+def _sent(out: Any, index: int, attempt: int) -> Any:
+    """What a local helper hands back for a shard's result ``out``: itself, or an ``_InFile``
+    when it is large. A file that cannot be written leaves it to the pipe (the same result,
+    only slower to come in)."""
+    folder = _SHARED[2] if _SHARED is not None else None
+    if folder is None:
+        return out
+    from multiprocessing.reduction import ForkingPickler  # what the pool's pipe pickles with
+
+    data = bytes(ForkingPickler.dumps(out, pickle.HIGHEST_PROTOCOL))
+    if len(data) <= RESULT_FILE_BYTES:
+        return out
+    path = os.path.join(folder, f"shard-{index}-{attempt}-{os.getpid()}.pickle")
+    try:
+        with open(path, "wb") as f:
+            f.write(data)
+    except OSError:
+        _remove(path)
+        return out
+    return _InFile(path)
+
+
+def _received(out: Any, what: str, shard: Shard) -> Any:
+    """A helper's result as its shard made it (read from its file, which goes)."""
+    if not isinstance(out, _InFile):
+        return out
+    try:
+        with open(out.path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise EngineError(f"{what}: the result of {shard.name} is lost ({out.path}: "
+                          f"{e.strerror or e})") from None
+    finally:
+        _remove(out.path)
+    return pickle.loads(data)
+
+
+def _remove(path: str) -> None:
+    try:
+        os.remove(path)
+    except OSError:
+        pass  # never written, or already gone
+
+
+def _results_folder() -> str:
+    """A new pool's results folder, ``.harness-results.tmp-<pid>-<random>`` in the system's
+    temp folder: removed when the pool ends, and those of processes killed before (SIGKILL)
+    when a later pool starts (``harness.tempfiles``)."""
+    from harness.tempfiles import clean_stale
+
+    base = tempfile.gettempdir()
+    clean_stale(Path(base), "harness-results")
+    return tempfile.mkdtemp(prefix=f".harness-results.tmp-{os.getpid()}-", dir=base)
 
 
 def _state(job: Job) -> Any:
@@ -168,11 +243,12 @@ def run_shard(job: Job, index: int, attempt: int, payload: Any) -> Any:
     if shared is not None:
         shared[0][index] = attempt + 1
     try:
-        return job.run(_state(job), payload, report)
+        out = job.run(_state(job), payload, report)
     except HarnessError as e:
         raise portable(e) from None
     except Exception as e:  # noqa: BLE001 - anything else may be transient: retried
         raise _Retryable(f"{type(e).__name__}: {e}") from None
+    return _sent(out, index, attempt)
 
 
 @contextmanager
@@ -190,9 +266,10 @@ def _environ(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _local_init(started: Any, units: Any, preload: tuple[str, ...] = ()) -> None:
+def _local_init(started: Any, units: Any, preload: tuple[str, ...] = (),
+                results: str | None = None) -> None:
     global _SHARED
-    _SHARED = (started, units)
+    _SHARED = (started, units, results)
     # Registered before any job's module loads, so it runs after their exit hooks (atexit
     # runs them last-registered first): those still run (the reference memo is written), and
     # then the helper ends, with status 0, without the interpreter's teardown. That teardown
@@ -238,8 +315,10 @@ class Helpers:
     for one worker or Ray."""
 
     def __init__(self, pool: Any = None, started: Any = None, units: Any = None,
-                 count: int = 0, env: tuple[tuple[str, str], ...] = ()) -> None:
+                 count: int = 0, env: tuple[tuple[str, str], ...] = (),
+                 results: str | None = None) -> None:
         self._pool, self._started, self._units = pool, started, units
+        self._results = results  # the pool's results folder (``_InFile``)
         self.count, self.env = count, env
         self._warming: set[Any] = set()  # the warm-up tasks of ``_warmed``
         self._warmed: str | None = None  # the key of the job they build their state for
@@ -259,25 +338,30 @@ class Helpers:
         self._warmed = job.key
 
     def take(self, job: Job, count: int, shards: int
-             ) -> tuple[Any, Any, Any, set[Any]] | None:
-        """(pool, started, units, warm-up tasks) for a run of ``job`` in ``shards`` shards
-        over ``count`` helpers, which owns them from now on (the warm-up tasks are those of
-        ``warm(job)``, else none); None (and these are ended) when they do not fit it."""
+             ) -> tuple[Any, Any, Any, set[Any], str] | None:
+        """(pool, started, units, warm-up tasks, results folder) for a run of ``job`` in
+        ``shards`` shards over ``count`` helpers, which owns them from now on (the warm-up
+        tasks are those of ``warm(job)``, else none); None (and these are ended) when they do
+        not fit it."""
         if self._pool is None:
             return None
         if job.env != self.env or count != self.count or shards > AHEAD_SLOTS:
             self.close()
             return None
         warming = self._warming if self._warmed == job.key else set()
-        out = (self._pool, self._started, self._units, warming)
-        self._pool, self._warming = None, set()
+        assert self._results is not None
+        out = (self._pool, self._started, self._units, warming, self._results)
+        self._pool, self._warming, self._results = None, set(), None
         return out
 
     def close(self) -> None:
         """End the helpers unless a run took them (again: nothing to do)."""
         pool, self._pool, self._warming = self._pool, None, set()
+        results, self._results = self._results, None
         if pool is not None:
             _end_pool(pool)
+        if results is not None:
+            shutil.rmtree(results, ignore_errors=True)
 
     def __enter__(self) -> Helpers:
         return self
@@ -300,12 +384,13 @@ def start_helpers(config: EngineConfig, env: tuple[tuple[str, str], ...],
     ctx = multiprocessing.get_context("spawn")
     started = ctx.Array("i", AHEAD_SLOTS, lock=False)
     units = ctx.Array("q", AHEAD_SLOTS, lock=False)
+    results = _results_folder()
     pool = ProcessPoolExecutor(count, mp_context=ctx, initializer=_local_init,
-                               initargs=(started, units, tuple(preload)))
+                               initargs=(started, units, tuple(preload), results))
     with _environ(env):  # each submit spawns a helper, which inherits this environment
         for _ in range(count):
             pool.submit(_started)
-    return Helpers(pool, started, units, count, env)
+    return Helpers(pool, started, units, count, env, results)
 
 
 def _terminate(pool: Any) -> None:
@@ -491,10 +576,11 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
     first_pool: ProcessPoolExecutor | None = None
     first_warming: set[Future[Any]] = set()
     if took is not None:
-        first_pool, started, units, first_warming = took
+        first_pool, started, units, first_warming, results_dir = took
     else:
         started = ctx.Array("i", n, lock=False)
         units = ctx.Array("q", n, lock=False)
+        results_dir = _results_folder()
     attempts = [0] * n
     reported = [0] * n  # units passed on to ``progress``, per shard
     finished: set[int] = set()
@@ -598,7 +684,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
         nonlocal warming, ready, first_pool, first_warming
         made = first_pool or ProcessPoolExecutor(helpers, mp_context=ctx,
                                                  initializer=_local_init,
-                                                 initargs=(started, units))
+                                                 initargs=(started, units, (), results_dir))
         warmed, first_pool, first_warming = first_warming, None, set()
         if with_here:
             if warmed:  # helpers started ahead, already building this job's state
@@ -716,7 +802,8 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
                     # the helpers that just finished get their next shards before the caller
                     # takes its time over their results
                     broken = hand_out()
-                yield from back
+                for i, out in back:  # read after the hand-out: the helpers work meanwhile
+                    yield i, _received(out, what, shards[i])
             ok = True
     finally:
         stop.set()
@@ -731,6 +818,8 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
             _end_pool(first_pool)
         if thread is not None:
             thread.join()  # it stops at its shard's next progress report
+        # every result read (or the run stopped); a helper ending on its own writes none
+        shutil.rmtree(results_dir, ignore_errors=True)
 
 
 def _warm_up(job: Job) -> bool:

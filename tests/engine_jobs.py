@@ -78,6 +78,8 @@ def run(state: dict[str, int], payload: tuple[int, str, str], report: Callable[[
     if behaviour == "pid":  # half a second: the other worker takes the other shard meanwhile
         time.sleep(0.5)
         return state["pid"]
+    if behaviour == "big":  # a result of 3 MB (one scan's traces, say), and who made it
+        return value, os.getpid(), f"{value}:" + "x" * 3_000_000
     if behaviour == "slow":  # ten seconds of work, reported in small steps
         for _ in range(200):
             time.sleep(0.05)

@@ -196,6 +196,69 @@ def test_helpers_started_ahead_that_no_run_takes_end_with_their_block(tmp_path: 
     assert _until(lambda: _gone(_ahead(tmp_path)))
 
 
+def _results_folders(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """Where the engine's results folders go in this test (the system's temp folder, made
+    this test's own)."""
+    import tempfile
+
+    folder = tmp_path / "tmp"
+    folder.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    return folder
+
+
+def test_large_results_come_back_through_files_that_go_with_the_run(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from harness import engine
+
+    temp = _results_folders(monkeypatch, tmp_path)
+    seen: list[bool] = []
+    received = engine._received
+
+    def spy(out: Any, what: str, shard: Shard) -> Any:
+        seen.append(isinstance(out, engine._InFile))
+        return received(out, what, shard)
+
+    monkeypatch.setattr(engine, "_received", spy)
+    behaviours = {0: "big", 1: "big", 2: "big", 3: "ok"}
+    out, _ = _run(EngineConfig(workers=2), _shards(tmp_path, behaviours, n=4))
+    for v in range(3):
+        value, pid, text = out[v]
+        assert (value, text) == (v, f"{v}:" + "x" * 3_000_000) and pid != os.getpid()
+    assert out[3] == 30
+    assert sorted(seen) == [False, True, True, True]  # the 3 MB results came in files
+    assert list(temp.iterdir()) == []  # read and removed, and the run's folder with them
+
+
+def test_a_stopped_run_leaves_no_results_behind(tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    temp = _results_folders(monkeypatch, tmp_path)
+    behaviours = {0: "big", 1: "big", 2: "big", 3: "harness", 4: "big"}
+    with pytest.raises(HarnessError, match="shard 3: bad input"):
+        _run(EngineConfig(workers=2), _shards(tmp_path, behaviours, n=5))
+    assert list(temp.iterdir()) == []
+    with start_helpers(EngineConfig(workers=2), ()) as helpers:  # ended before any run
+        assert helpers.running and len(list(temp.iterdir())) == 1
+    assert list(temp.iterdir()) == []
+
+
+def test_results_of_a_killed_run_go_when_the_next_one_starts(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    temp = _results_folders(monkeypatch, tmp_path)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    killed = temp / f".harness-results.tmp-{dead}-abc"  # its run was killed (SIGKILL)
+    live = temp / f".harness-results.tmp-{os.getppid()}-def"  # another run, still going
+    for folder in (killed, live):
+        folder.mkdir()
+        (folder / "shard-0-0-1.pickle").write_bytes(b"x" * 1000)
+    other = temp / "harness-results-of-someone-else"
+    other.mkdir()
+    out, _ = _run(EngineConfig(workers=2), _shards(tmp_path, {}, n=2))
+    assert out == {0: 0, 1: 10}
+    assert sorted(p.name for p in temp.iterdir()) == sorted([live.name, other.name])
+
+
 def test_one_worker_or_ray_starts_no_helpers_ahead() -> None:
     assert not start_helpers(EngineConfig(workers=1), ()).running
     assert not start_helpers(EngineConfig(name="ray", workers=4), ()).running
@@ -267,7 +330,8 @@ def test_a_script_without_a_main_guard_is_told_why_its_helpers_died(tmp_path: Pa
     r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode != 0
-    last = r.stderr.strip().splitlines()[-1]
+    # the error's line (the resource tracker may warn after it about the helpers' semaphores)
+    (last,) = [line for line in r.stderr.splitlines() if line.startswith("harness.engine.")]
     assert ("test run: scan s0 failed after 2 attempt(s): its worker process died before it "
             "started the shard (killed, out of memory, or started again by the script") in last
     assert 'under `if __name__ == "__main__":`' in last
