@@ -15,7 +15,7 @@ from typing import Any
 import click
 
 # Arrow's allocator in the harness's processes (its helpers inherit it), unless the user chose
-# one: mimalloc (Arrow's own default on Linux). A replay writes its traces in row groups of 256
+# one: mimalloc (the pyarrow wheels' default). A replay writes its traces in row groups of 256
 # episodes (harness.records). On the 2-core AMD EPYC machine the write of a real val_unseen
 # NavGPT replay took 0.4-0.6 s under mimalloc and 1.15-1.4 s under the C library's allocator or
 # jemalloc (the replay's page faults: 370,000, 792,000 and 959,000), on the paper fixture
