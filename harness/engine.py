@@ -210,15 +210,24 @@ def _remove(path: str) -> None:
         pass  # never written, or already gone
 
 
-def _results_folder() -> str:
+def _results_folder() -> str | None:
     """A new pool's results folder, ``.harness-results.tmp-<pid>-<random>`` in the system's
     temp folder: removed when the pool ends, and those of processes killed before (SIGKILL)
-    when a later pool starts (``harness.tempfiles``)."""
+    when a later pool starts (``harness.tempfiles``). None when the temp folder takes none
+    (read-only, say): every result then comes through the pipe."""
     from harness.tempfiles import clean_stale
 
-    base = tempfile.gettempdir()
-    clean_stale(Path(base), "harness-results")
-    return tempfile.mkdtemp(prefix=f".harness-results.tmp-{os.getpid()}-", dir=base)
+    try:
+        base = tempfile.gettempdir()
+        clean_stale(Path(base), "harness-results")
+        return tempfile.mkdtemp(prefix=f".harness-results.tmp-{os.getpid()}-", dir=base)
+    except OSError:
+        return None
+
+
+def _remove_folder(folder: str | None) -> None:
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _state(job: Job) -> Any:
@@ -338,7 +347,7 @@ class Helpers:
         self._warmed = job.key
 
     def take(self, job: Job, count: int, shards: int
-             ) -> tuple[Any, Any, Any, set[Any], str] | None:
+             ) -> tuple[Any, Any, Any, set[Any], str | None] | None:
         """(pool, started, units, warm-up tasks, results folder) for a run of ``job`` in
         ``shards`` shards over ``count`` helpers, which owns them from now on (the warm-up
         tasks are those of ``warm(job)``, else none); None (and these are ended) when they do
@@ -349,7 +358,6 @@ class Helpers:
             self.close()
             return None
         warming = self._warming if self._warmed == job.key else set()
-        assert self._results is not None
         out = (self._pool, self._started, self._units, warming, self._results)
         self._pool, self._warming, self._results = None, set(), None
         return out
@@ -360,8 +368,7 @@ class Helpers:
         results, self._results = self._results, None
         if pool is not None:
             _end_pool(pool)
-        if results is not None:
-            shutil.rmtree(results, ignore_errors=True)
+        _remove_folder(results)
 
     def __enter__(self) -> Helpers:
         return self
@@ -819,7 +826,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
         if thread is not None:
             thread.join()  # it stops at its shard's next progress report
         # every result read (or the run stopped); a helper ending on its own writes none
-        shutil.rmtree(results_dir, ignore_errors=True)
+        _remove_folder(results_dir)
 
 
 def _warm_up(job: Job) -> bool:

@@ -242,6 +242,16 @@ def test_a_stopped_run_leaves_no_results_behind(tmp_path: Path,
     assert list(temp.iterdir()) == []
 
 
+def test_a_temp_folder_that_takes_no_results_leaves_them_to_the_pipe(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "absent"))  # mkdtemp fails
+    out, _ = _run(EngineConfig(workers=2), _shards(tmp_path, {0: "big", 1: "big"}, n=2))
+    assert [out[v][0] for v in range(2)] == [0, 1]
+    assert out[1][2] == "1:" + "x" * 3_000_000
+
+
 def test_results_of_a_killed_run_go_when_the_next_one_starts(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     temp = _results_folders(monkeypatch, tmp_path)
