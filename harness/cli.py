@@ -17,9 +17,9 @@ import click
 # Arrow's allocator in the harness's processes (its helpers inherit it), unless the user chose
 # one: mimalloc (the pyarrow wheels' default). A replay writes its traces in row groups of 256
 # episodes (harness.records). On the 2-core AMD EPYC machine the write of a real val_unseen
-# NavGPT replay took 0.4-0.6 s under mimalloc and 1.15-1.4 s under the C library's allocator or
-# jemalloc (the replay's page faults: 370,000, 792,000 and 959,000), on the paper fixture
-# 0.33-0.35 s against 0.56-0.60 s; the bytes the same. (When the run was one table, written at
+# NavGPT replay took 0.4-0.8 s under mimalloc, 1.05-1.2 s under the C library's allocator and
+# 1.15-1.45 s under jemalloc (the replay's page faults: 370,000, 792,000 and 959,000), on the
+# paper fixture 0.33-0.35 s against 0.56-0.60 s (C library); the bytes the same. (When the run was one table, written at
 # once, the C library's allocator was the faster.) Arrow reads this at its first allocation.
 os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "mimalloc")
 
