@@ -36,7 +36,6 @@ import importlib
 import multiprocessing
 import os
 import pickle
-import shutil
 import sys
 import tempfile
 import time
@@ -48,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from harness.errors import CacheMiss, HarnessError
+from harness.tempfiles import clean_stale, remove
 
 ENGINES = ("local", "ray")
 #: Environment variables that fix a worker's BLAS / OpenMP thread count at library load.
@@ -166,10 +166,18 @@ class _InFile:
     path: str
 
 
+@dataclass(frozen=True)
+class _Pickled:
+    """A helper's shard result small enough for the pool's pipe, as the pickle made to weigh
+    it (the pipe then carries these bytes, not the result pickled once more)."""
+
+    data: bytes
+
+
 def _sent(out: Any, index: int, attempt: int) -> Any:
-    """What a local helper hands back for a shard's result ``out``: itself, or an ``_InFile``
-    when it is large. A file that cannot be written leaves it to the pipe (the same result,
-    only slower to come in)."""
+    """What a local helper hands back for a shard's result ``out``: an ``_InFile`` when it is
+    large, else its ``_Pickled`` bytes; ``out`` itself without a results folder. A file that
+    cannot be written leaves it to the pipe (the same result, only slower to come in)."""
     folder = _SHARED[2] if _SHARED is not None else None
     if folder is None:
         return out
@@ -177,37 +185,30 @@ def _sent(out: Any, index: int, attempt: int) -> Any:
 
     data = bytes(ForkingPickler.dumps(out, pickle.HIGHEST_PROTOCOL))
     if len(data) <= RESULT_FILE_BYTES:
-        return out
-    path = os.path.join(folder, f"shard-{index}-{attempt}-{os.getpid()}.pickle")
+        return _Pickled(data)
+    path = Path(folder, f"shard-{index}-{attempt}-{os.getpid()}.pickle")
     try:
-        with open(path, "wb") as f:
-            f.write(data)
+        path.write_bytes(data)
     except OSError:
-        _remove(path)
-        return out
-    return _InFile(path)
+        remove(path)
+        return _Pickled(data)
+    return _InFile(str(path))
 
 
 def _received(out: Any, what: str, shard: Shard) -> Any:
     """A helper's result as its shard made it (read from its file, which goes)."""
+    if isinstance(out, _Pickled):
+        return pickle.loads(out.data)
     if not isinstance(out, _InFile):
         return out
     try:
-        with open(out.path, "rb") as f:
-            data = f.read()
+        data = Path(out.path).read_bytes()
     except OSError as e:
         raise EngineError(f"{what}: the result of {shard.name} is lost ({out.path}: "
                           f"{e.strerror or e})") from None
     finally:
-        _remove(out.path)
+        remove(Path(out.path))
     return pickle.loads(data)
-
-
-def _remove(path: str) -> None:
-    try:
-        os.remove(path)
-    except OSError:
-        pass  # never written, or already gone
 
 
 def _results_folder() -> str | None:
@@ -215,8 +216,6 @@ def _results_folder() -> str | None:
     temp folder: removed when the pool ends, and those of processes killed before (SIGKILL)
     when a later pool starts (``harness.tempfiles``). None when the temp folder takes none
     (read-only, say): every result then comes through the pipe."""
-    from harness.tempfiles import clean_stale
-
     try:
         base = tempfile.gettempdir()
         clean_stale(Path(base), "harness-results")
@@ -227,7 +226,7 @@ def _results_folder() -> str | None:
 
 def _remove_folder(folder: str | None) -> None:
     if folder is not None:
-        shutil.rmtree(folder, ignore_errors=True)
+        remove(Path(folder))
 
 
 def _state(job: Job) -> Any:
