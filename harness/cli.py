@@ -19,8 +19,9 @@ import click
 # episodes (harness.records). On the 2-core AMD EPYC machine the write of a real val_unseen
 # NavGPT replay took 0.4-0.8 s under mimalloc, 1.05-1.2 s under the C library's allocator and
 # 1.15-1.45 s under jemalloc (the replay's page faults: 370,000, 792,000 and 959,000), on the
-# paper fixture 0.33-0.35 s against 0.56-0.60 s (C library); the bytes the same. (When the run was one table, written at
-# once, the C library's allocator was the faster.) Arrow reads this at its first allocation.
+# paper fixture 0.33-0.35 s against 0.56-0.60 s (C library); the bytes the same. (When the run
+# was one table, written at once, the C library's allocator was the faster.) Arrow reads this
+# at its first allocation.
 os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "mimalloc")
 
 from harness.cli_options import (
