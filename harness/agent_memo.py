@@ -1,4 +1,5 @@
-"""Memos an agent keeps of its own deterministic work, across runs: ``AgentContext.memo``.
+"""Memos an agent keeps of its own deterministic work, across runs: the store behind
+``AgentContext.memo`` (``harness.agent_api.AgentMemo``, whose calls reach it through the host).
 
 Some of an agent's work is the same in many runs. ROAM's room navigator, for one, walks the
 same first stage in every run that shares its checkpoint, whatever the explorer's threshold,
@@ -42,8 +43,8 @@ def enabled() -> bool:
     return os.environ.get(ENV_SWITCH, "on").strip().lower() not in ("off", "0", "no", "false")
 
 
-class AgentMemo:
-    """An agent's memo entries under ``folder`` (``<cache root>/memo/agents``).
+class MemoStore:
+    """The agents' memo entries under ``folder`` (``<cache root>/memo/agents``).
 
     inputs: a function giving the run's inputs, besides the agent, that decide the
         observations (called once, on first use: code version, data version, ...).

@@ -95,7 +95,8 @@ class Candidate:
 class Observation:
     """What an agent receives each step.
 
-    instr_id, instruction: the episode being run.
+    handle: the episode's opaque handle (``EpisodeSpec.handle``; never the dataset's id).
+    instruction: the text to follow.
     scan, viewpoint: where the agent is.
     heading: absolute heading, radians (the start heading, then the direction of the last move).
     step: number of moves made so far; steps_left: moves left in the budget.
@@ -103,7 +104,7 @@ class Observation:
     perception: the cached perception of this viewpoint (None when no observer is attached).
     """
 
-    instr_id: str
+    handle: str
     instruction: str
     scan: str
     viewpoint: str
@@ -121,7 +122,9 @@ class GraphEnv:
     """One episode on one scan's navigation graph."""
 
     def __init__(self, scan: Scan, episode: Episode, max_steps: int = DEFAULT_MAX_STEPS,
-                 observer: Observer | None = None) -> None:
+                 observer: Observer | None = None, handle: str | None = None) -> None:
+        """``handle``: what the observations call the episode (its opaque handle; the
+        dataset's id when none is given, as in tests of the environment itself)."""
         if episode.start not in scan.graph:
             raise HarnessError(f"episode {episode.instr_id}: start viewpoint {episode.start} is "
                                f"not an included viewpoint of scan {scan.id}")
@@ -129,6 +132,7 @@ class GraphEnv:
         self.episode = episode
         self.max_steps = max_steps
         self.observer = observer
+        self.handle = handle if handle is not None else episode.instr_id
         self.trajectory: list[str] = [episode.start]
         self.heading = episode.heading
         self.outcome: Outcome | None = None
@@ -163,7 +167,7 @@ class GraphEnv:
     def observe(self) -> Observation:
         here = self.trajectory[-1]
         return Observation(
-            instr_id=self.episode.instr_id, instruction=self.episode.instruction,
+            handle=self.handle, instruction=self.episode.instruction,
             scan=self.scan.id, viewpoint=here, heading=self.heading, step=self.steps,
             steps_left=self.max_steps - self.steps, candidates=self.candidates(),
             perception=self.observer(self.scan.id, here) if self.observer else None)

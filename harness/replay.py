@@ -39,6 +39,7 @@ from harness.agent_api import (
     PrivilegedContext,
     agent_entry,
     agent_module,
+    episode_handles,
 )
 from harness.agent_config import config_dict, resolve_config
 from harness.canonical import canonical_hash, canonical_json
@@ -58,6 +59,7 @@ from harness.engine import (
 from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
 from harness.env import Outcome as Outcome
 from harness.errors import CacheMiss, HarnessError
+from harness.host import Session, run_salt
 from harness.memo import MEMO_DIR
 from harness.records import (
     FORMAT_VERSION,
@@ -74,10 +76,8 @@ from harness.score import References
 from harness.tempfiles import clean_stale, remove, write_atomic
 from harness.trace import (
     EpisodeTrace,
-    ModelHandle,
     StepEvent,
     StepRecord,
-    TraceRef,
     steps_from_json,
     steps_to_json,
 )
@@ -132,29 +132,43 @@ def _action_text(action: Action) -> str:
 
 
 def run_episode(world: World, agent: Agent, episode: Episode, max_steps: int,
-                observer: Observer | None = None, log: TraceRef | None = None
+                observer: Observer | None = None, session: Session | None = None
                 ) -> EpisodeRecord:
     """One episode; an agent's error ends it with outcome ERROR, a cache miss stops the run.
 
-    ``log`` is the agent context's step log: the runtime points it at this episode's trace.
-    The record's trace keeps each call's cache status (``Finished`` has them apart).
+    ``session`` is the host of the agent's handles (``Session.context`` builds the agent's
+    context): the runtime points its trace at this episode's and adds the episode's scan to
+    its ``NavGraphs`` (a session of its own when None: an agent without handles). The
+    record's trace keeps each call's cache status (``Finished`` has them apart).
     """
-    rec, steps = _play(world, agent, episode, max_steps, observer, log)
+    own = session is None
+    sess = session if session is not None else Session()
+    try:
+        rec, steps = _play(world, agent, episode, max_steps, observer, sess)
+    finally:
+        if own:
+            sess.close()
     return replace(rec, trace=steps_to_json(steps))
 
 
 def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
-          observer: Observer | None, log: TraceRef | None
+          observer: Observer | None, session: Session, handle: str | None = None
           ) -> tuple[EpisodeRecord, list[StepRecord]]:
-    """``run_episode``'s record without its trace, and the trace's steps."""
-    env = GraphEnv(world.scan(episode.scan), episode, max_steps=max_steps, observer=observer)
+    """``run_episode``'s record without its trace, and the trace's steps. The agent knows the
+    episode only by ``handle`` (the session's keyed hash of its id when None)."""
+    if handle is None:
+        handle = episode_handles(session.salt, [episode.instr_id])[episode.instr_id]
+    scan = world.scan(episode.scan)
+    if episode.scan not in session.graphs:
+        session.graphs.add(NavGraphView.of(scan))
+    env = GraphEnv(scan, episode, max_steps=max_steps, observer=observer, handle=handle)
     trace = EpisodeTrace()
-    ref = log if log is not None else TraceRef()
+    ref = session.trace
     ref.set(trace)
     error = None
     try:
         obs: Observation | None = env.reset()
-        agent.reset(EpisodeSpec.of(episode))
+        agent.reset(EpisodeSpec.of(episode, handle))
         while obs is not None:
             trace.begin(obs.step, obs.viewpoint)
             try:
@@ -235,36 +249,29 @@ class _Runtime:
         self.refs = References(self.world)
         entry = agent_entry(spec.agent)
         agent_cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
-        self.log = TraceRef()
-        self.models: dict[str, ModelHandle] = {}
+        llms: dict[str, Any] = {}
         self.model_info: dict[str, dict[str, Any]] = {}
         for role, ms in model_specs(spec).items():
             from cache.llm import open_llm
 
             llm = open_llm(ms["backend"], ms["model"], spec.llm_cache_mode, spec.cache_dir)
-            handle = ModelHandle(role, llm, self.log)
-            self.models[role] = handle
+            llms[role] = llm
             self.model_info[role] = {"backend": llm.name, "model": llm.model,
                                      "endpoint": str(getattr(llm.backend, "endpoint", ""))}
-        views: dict[str, NavGraphView] = {}
-
-        def graph(scan_id: str) -> NavGraphView:
-            if scan_id not in views:
-                views[scan_id] = NavGraphView(self.world.scan(scan_id))
-            return views[scan_id]
-
         self.observer: Observer | None = None
-        common: dict[str, Any] = dict(graph=graph, max_steps=cfg.max_steps, seed=cfg.seed,
-                                      config=agent_cfg, models=self.models, log=self.log,
-                                      checkpoints=checkpoints_dir(spec.cache_dir),
-                                      memo=self._agent_memo() if agent_memo.enabled() else None)
-        context: AgentContext
+        self.session = Session(llms, self._agent_memo() if agent_memo.enabled() else None,
+                               salt=run_salt(self.world.version, cfg.split, cfg.seed))
+        episodes = self.world.episodes(cfg.split)
+        #: instr_id -> the handle the agent knows it by
+        self.handles = episode_handles(self.session.salt, [e.instr_id for e in episodes])
+        context: AgentContext = self.session.context(
+            max_steps=cfg.max_steps, seed=cfg.seed, config=agent_cfg,
+            checkpoints=checkpoints_dir(spec.cache_dir))
         if entry.privileged:
-            by_id = {e.instr_id: e for e in self.world.episodes(cfg.split)}
-            context = PrivilegedContext(**common, episode=by_id.__getitem__,
-                                        reference=self.refs)
-        else:
-            context = AgentContext(**common)
+            by_handle = {self.handles[e.instr_id]: e for e in episodes}
+            context = PrivilegedContext(**{f.name: getattr(context, f.name)
+                                           for f in fields(context)},
+                                        episode=by_handle.__getitem__, reference=self.refs)
         self.agent = entry.factory(context)
         if cfg.perception is not None:
             from cache.perception import PerceptionCache
@@ -278,7 +285,7 @@ class _Runtime:
                                "with --perception BACKEND (sim or hf, after `harness "
                                "precompute`)")
 
-    def _agent_memo(self) -> agent_memo.AgentMemo:
+    def _agent_memo(self) -> agent_memo.MemoStore:
         """The agent's memo: keyed also by the code, the world, the step budget and the
         perception shards of each scan the observations read (``harness.agent_memo``)."""
         cfg = self.spec.config
@@ -298,13 +305,13 @@ class _Runtime:
             return {"backend": obs.backend, "shards": shard_rows(
                 obs.records(scan), perception_kinds(self.spec), [scan])}
 
-        return agent_memo.AgentMemo(cache_root(self.spec.cache_dir) / MEMO_DIR
+        return agent_memo.MemoStore(cache_root(self.spec.cache_dir) / MEMO_DIR
                                     / agent_memo.SUBDIR, inputs, scan_inputs)
 
     def run(self, episodes: Sequence[Episode]) -> Iterator[Finished]:
         for ep in episodes:
             yield _finished(*_play(self.world, self.agent, ep, self.spec.config.max_steps,
-                                   self.observer, self.log))
+                                   self.observer, self.session, self.handles[ep.instr_id]))
 
 
 # ---- the engine's job: chunks of one scan's episodes ------------------------------------------
@@ -591,7 +598,12 @@ def _replay(world: World, config: ReplayConfig, agent_name: str,
             for p in pdir.iterdir():  # a killed run's episodes: started over
                 remove(p)
         write_atomic(pdir / "spec.json", (spec.to_json() + "\n").encode())
-        todo = [e for e in episodes if e.instr_id not in done]
+        # The agent meets the episodes in the order of their handles, not the dataset's (where
+        # a NOT-FOUND episode follows its FOUND twin); records keep the dataset's order.
+        order = episode_handles(run_salt(world.version, config.split, config.seed),
+                                [e.instr_id for e in episodes])
+        todo = sorted((e for e in episodes if e.instr_id not in done),
+                      key=lambda e: order[e.instr_id])
         bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
                    desc=f"replay {agent_name}", disable=not progress)
         with open(pdir / "episodes.jsonl", "a", encoding="utf-8") as out:

@@ -3,7 +3,8 @@
 The runtime, not the agent, records what happened (inspect_ai's model wrapper records each
 call into the sample's transcript the same way). For every step the replay loop opens a
 ``StepRecord``: where the agent stood, the action the environment executed, every model call
-made while the agent decided (through a ``ModelHandle``, which the agent cannot bypass), the
+made while the agent decided (through its ``ModelHandle``, answered and recorded here by a
+``ModelRecorder``, which the agent cannot bypass), the
 agent's own reading of its last answer (``parsed``) and the step's events (``ok``,
 ``parse_error``, ``invalid_viewpoint``, ``retry``, ``iteration_cap``, ``budget``, ``error``).
 A run folder therefore explains every decision without the LLM cache.
@@ -208,14 +209,11 @@ def render_messages(messages: Sequence[Message]) -> str:
     return "\n\n".join(out)
 
 
-class ModelHandle:
-    """The model an agent is given: one role (``llm``, ``vlm``) of one run, bound to the
-    replay's current episode and step through the trace it writes into.
-
-    ``chat`` answers through the cached LLM and records the call (its input, raw output,
-    cache status, tokens, cost) into the open step, also when the call fails. A replay-only
-    cache miss is not recorded: it stops the run.
-    """
+class ModelRecorder:
+    """The harness's side of one model role of a run: answers an agent's ``ModelHandle``
+    calls through the cached LLM and records each (its input, raw output, cache status,
+    tokens, cost) into the open step of the trace ``TraceRef`` points at, also when the call
+    fails. A replay-only cache miss is not recorded: it stops the run."""
 
     def __init__(self, role: str, llm: CachedLLM, trace: TraceRef) -> None:
         self.role = role
@@ -230,17 +228,10 @@ class ModelHandle:
     def model(self) -> str:
         return self._llm.model
 
-    def describe(self) -> dict[str, Any]:
-        d = self._llm.backend.describe()
-        return {k: v for k, v in d.items() if k not in ("answers",)}
-
-    def chat(self, messages: Sequence[Message] | Message, **options: Any) -> LLMResponse:
-        """One call (options as ``CachedLLM.request``: temperature, max_tokens, stop, seed,
-        prompt_version, sample_index, choices)."""
+    def chat(self, messages: Sequence[Message], **options: Any) -> LLMResponse:
         from cache.llm import LLMCallError
 
-        msgs = (messages,) if not isinstance(messages, Sequence) else tuple(messages)
-        request = self._llm.request(msgs, **options)
+        request = self._llm.request(tuple(messages), **options)
         rendered = render_messages(request.messages)
         try:
             result = self._llm.complete(request)
@@ -266,7 +257,8 @@ class ModelHandle:
 
 
 class TraceRef:
-    """The replay loop's pointer to the current episode's trace (handles hold this)."""
+    """The replay loop's pointer to the current episode's trace (the host's recorders and
+    step log write through it; agents never hold it)."""
 
     def __init__(self) -> None:
         self._trace: EpisodeTrace | None = None
@@ -279,7 +271,7 @@ class TraceRef:
             raise HarnessError("a model was called outside an episode (in the agent factory?)")
         return self._trace
 
-    # The agent's step log: each writes into the current step of the current episode.
+    # The step log's methods: each writes into the current step of the current episode.
     def event(self, kind: str, detail: str = "") -> None:
         self.get().event(kind, detail)
 

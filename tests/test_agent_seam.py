@@ -4,6 +4,7 @@ workers do not change the output, runs are portable and explain themselves."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
@@ -29,7 +30,8 @@ from harness.cli import main
 from harness.env import Candidate, Observation
 from harness.errors import HarnessError
 from harness.records import list_runs, read_manifest, read_records
-from harness.replay import ReplayConfig, partial_dir, replay, resume_replay
+from harness.replay import ReplayConfig, partial_dir, replay, resume_replay, select_episodes
+from harness.score import References
 from harness.world import World
 
 #: Words that name ground truth: none may be a field of what a non-oracle agent gets.
@@ -63,7 +65,7 @@ def _cfg(root: Path, **kw: object) -> ReplayConfig:
 
 def test_spec_observation_and_candidate_carry_no_ground_truth() -> None:
     assert [f.name for f in dataclasses.fields(EpisodeSpec)] == [
-        "instr_id", "scan", "start", "heading", "instruction"]
+        "handle", "scan", "start", "heading", "instruction"]
     for cls in (EpisodeSpec, Observation, Candidate, AgentContext):
         assert not GROUND_TRUTH & {f.name for f in dataclasses.fields(cls)}, cls
     # Only the privileged context adds the episodes and references.
@@ -75,11 +77,12 @@ def test_spec_observation_and_candidate_carry_no_ground_truth() -> None:
 def test_nav_graph_view_has_no_sightings_or_rooms(root: Path) -> None:
     w = World(root)
     scan = w.scan(w.episodes("val_unseen")[0].scan)
-    view = NavGraphView(scan)
+    view = NavGraphView.of(scan)
     public = {n for n in dir(view) if not n.startswith("_")}
     assert not GROUND_TRUTH & public
     assert public == {"graph", "id", "viewpoints", "neighbours", "position", "height",
-                      "distance"}
+                      "distance", "of", "to_dict", "from_dict"}
+    assert NavGraphView.from_dict(view.to_dict()).to_dict() == view.to_dict()
     assert all(attrs == {} for _, attrs in view.graph.nodes(data=True))
     assert all(set(attrs) == {"weight"} for _, _, attrs in view.graph.edges(data=True))
     assert ({frozenset(e) for e in view.graph.edges()}
@@ -97,27 +100,54 @@ def test_a_non_oracle_agent_gets_a_plain_context_spec_and_observations(root: Pat
     assert {type(x) for x in rest} == {EpisodeSpec, Observation}
 
 
-def _flip(root: Path, dest: Path) -> Path:
-    shutil.copytree(root, dest)
-    for p in (dest / "vlnnf").glob("VLNNF_*.json"):
-        eps = json.loads(p.read_text())
-        for e in eps:
-            e["label"] = "NOT_FOUND" if e["label"] == "FOUND" else "FOUND"
-        p.write_text(json.dumps(eps))
-    return dest
-
-
-def _walks(run: Path) -> list[tuple[str, tuple[str, ...], str | None, str | None, str]]:
-    return [(r.instr_id, r.trajectory, r.decision, r.pred_obj_id, r.outcome)
-            for r in read_records(run)]
-
-
 FLIP_EPISODES = 12
 
 
+def _renamed(instr_id: str) -> str:
+    """The flipped world's name for an episode: nothing of the original id (no ``_nf``)."""
+    return "ep" + hashlib.sha256(instr_id.encode()).hexdigest()[:12]
+
+
+def _variant(root: Path, dest: Path, keep: list[str], flip: bool) -> Path:
+    """A copy of the world whose val_unseen holds only the episodes ``keep``; with ``flip``,
+    every label flipped, every id (and pair id) renamed and the episodes in reverse order."""
+    shutil.copytree(root, dest)
+    p = dest / "vlnnf" / "VLNNF_val_unseen.json"
+    by_id = {e["instr_id"]: e for e in json.loads(p.read_text())}
+    eps = [by_id[i] for i in keep]
+    if flip:
+        for e in eps:
+            e["label"] = "NOT_FOUND" if e["label"] == "FOUND" else "FOUND"
+            e["instr_id"], e["pair_id"] = _renamed(e["instr_id"]), _renamed(e["pair_id"])
+        eps.reverse()
+    p.write_text(json.dumps(eps))
+    return dest
+
+
+def _walks(run: Path, rename: bool = False
+           ) -> list[tuple[str, tuple[str, ...], str | None, str | None, str]]:
+    """Each episode's walk and decision, by its id in the unflipped world."""
+    back = {_renamed(i): i for i in FLIPPED_IDS} if rename else None
+    return sorted(((back[r.instr_id] if back else r.instr_id), r.trajectory, r.decision,
+                   r.pred_obj_id, r.outcome) for r in read_records(run))
+
+
+#: the original ids of the label-flip test's episodes (set by the ``trimmed`` fixture)
+FLIPPED_IDS: list[str] = []
+
+
 @pytest.fixture(scope="module")
-def flipped(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _flip(root, tmp_path_factory.mktemp("flipped") / "world")
+def trimmed(root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    w = World(root)
+    keep = [e.instr_id for e in select_episodes(w, _cfg(root, limit=FLIP_EPISODES),
+                                                References(w))]
+    FLIPPED_IDS[:] = keep
+    return _variant(root, tmp_path_factory.mktemp("trimmed") / "world", keep, flip=False)
+
+
+@pytest.fixture(scope="module")
+def flipped(root: Path, trimmed: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _variant(root, tmp_path_factory.mktemp("flipped") / "world", FLIPPED_IDS, flip=True)
 
 
 @pytest.fixture(scope="module")
@@ -137,31 +167,34 @@ def perception_cache(small_world: Path, small_perception: Path,
 
 
 @pytest.mark.parametrize("name", sorted(set(agent_folders()) - {"oracle"}))
-def test_flipping_every_label_changes_no_non_oracle_agent(name: str, root: Path,
+def test_flipping_every_label_changes_no_non_oracle_agent(name: str, trimmed: Path,
                                                           flipped: Path,
                                                           perception_cache: Path,
                                                           tmp_path: Path) -> None:
+    """Every label flipped, every id renamed (no ``_nf`` left to read) and the dataset in
+    reverse order: a non-oracle agent walks and decides exactly as before."""
     perception = None if name in NO_PERCEPTION else "sim"
     runs = []
-    for world_root in (root, flipped):
+    for world_root in (trimmed, flipped):
         w = World(world_root)
-        runs.append(replay(w, _cfg(world_root, limit=FLIP_EPISODES, perception=perception),
+        runs.append(replay(w, _cfg(world_root, perception=perception),
                            name, {}, tmp_path / "runs", progress=False,
                            cache_dir=str(perception_cache)))
     a, b = runs
     assert a != b  # other files, so another run
-    assert _walks(a) == _walks(b)
+    assert len(_walks(a)) == FLIP_EPISODES
+    assert _walks(a) == _walks(b, rename=True)
 
 
-def test_flipping_labels_does_change_the_oracle(root: Path, flipped: Path,
+def test_flipping_labels_does_change_the_oracle(trimmed: Path, flipped: Path,
                                                tmp_path: Path) -> None:
     # The check above can fail: the privileged oracle reads the labels and its decisions flip.
-    a = read_records(replay(World(root), _cfg(root, limit=6), "oracle", {}, tmp_path / "r",
-                            progress=False))
-    b = read_records(replay(World(flipped), _cfg(flipped, limit=6), "oracle", {},
-                            tmp_path / "r", progress=False))
-    assert [x.trajectory for x in a] == [x.trajectory for x in b]
-    assert all(x.decision != y.decision for x, y in zip(a, b, strict=True))
+    a = _walks(replay(World(trimmed), _cfg(trimmed), "oracle", {}, tmp_path / "r",
+                      progress=False))
+    b = _walks(replay(World(flipped), _cfg(flipped), "oracle", {}, tmp_path / "r",
+                      progress=False), rename=True)
+    assert [x[:2] for x in a] == [x[:2] for x in b]
+    assert all(x[2] != y[2] for x, y in zip(a, b, strict=True))
 
 
 # ---- typed configs ---------------------------------------------------------------------------

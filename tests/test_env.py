@@ -35,7 +35,7 @@ def test_start_observation(scan: Scan, episode: Episode) -> None:
     env = GraphEnv(scan, episode, max_steps=5)
     obs = env.reset()
     assert (obs.viewpoint, obs.step, obs.steps_left, obs.heading) == ("h0", 0, 5, 0.0)
-    assert obs.instr_id == "1_2_0" and obs.scan == "house1"
+    assert obs.handle == "1_2_0" and obs.scan == "house1"
     assert obs.instruction == episode.instruction
     assert obs.perception is None
     assert not env.done and env.decision is None

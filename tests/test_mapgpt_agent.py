@@ -29,10 +29,10 @@ from agents.mock_llm import ScriptedLLM
 from cache.llm import CachedLLM
 from cache.llm.types import ImagePart, TextPart
 from cache.perception.types import Detection, ViewImage, ViewImages, ViewpointPerception
-from harness.agent_api import AgentContext, NavGraphView
+from harness.host import Session
 from harness.records import EpisodeRecord
 from harness.replay import run_episode
-from harness.trace import ModelHandle, StepRecord, TraceRef, steps_from_json
+from harness.trace import StepRecord, steps_from_json
 from harness.world import World
 from harness.world.types import Episode
 
@@ -91,10 +91,8 @@ def run(world: World, episode: Episode, answers: Sequence[str], obs: Any = None,
         max_steps: int = 10, **cfg: Any) -> tuple[EpisodeRecord, tuple[StepRecord, ...],
                                                   ScriptedLLM]:
     scripted = ScriptedLLM(answers)
-    log = TraceRef()
-    handle = ModelHandle("llm", CachedLLM(scripted, mode="off"), log)
-    ctx = AgentContext(graph=lambda s: NavGraphView(world.scan(s)), max_steps=max_steps,
-                       seed=0, config=MapGPTConfig(**cfg), models={"llm": handle}, log=log)
+    log = Session({"llm": CachedLLM(scripted, mode="off")})
+    ctx = log.context(max_steps=max_steps, seed=0, config=MapGPTConfig(**cfg))
     record = run_episode(world, make_mapgpt(ctx), episode, max_steps,
                          obs if obs is not None else observer(), log)
     assert record.error is None, record.error

@@ -18,9 +18,9 @@ from smollm2 import GGUF_NAME, model_dir
 from agents.mapgpt.agent import MapGPTConfig, make_mapgpt
 from agents.mapgpt.prompts import canonical_answer
 from cache.perception import PerceptionCache
-from harness.agent_api import AgentContext, NavGraphView
+from harness.host import Session
 from harness.replay import run_episode
-from harness.trace import ModelHandle, TraceRef, steps_from_json
+from harness.trace import steps_from_json
 from harness.world import World
 
 pytestmark = pytest.mark.integration
@@ -43,13 +43,11 @@ def test_smollm2_drives_mapgpt_constrained(request: pytest.FixtureRequest,
     episodes = world.episodes("val_unseen")[:EPISODES]  # scans in the shared cache
     observer = PerceptionCache.open(small_perception, backend="sim", world=world)
     backend = create_backend("hf", path=folder, gguf_file=GGUF_NAME)
-    log = TraceRef()
     with CachedLLM(backend, tmp_path / "llm") as llm:
-        handle = ModelHandle("llm", llm, log)
+        log = Session({"llm": llm})
         # stop_after=1: the decision options are offered from the second step on.
-        ctx = AgentContext(graph=lambda s: NavGraphView(world.scan(s)), max_steps=MAX_STEPS,
-                           seed=0, config=MapGPTConfig(constrained=True, stop_after=1),
-                           models={"llm": handle}, log=log)
+        ctx = log.context(max_steps=MAX_STEPS, seed=0,
+                          config=MapGPTConfig(constrained=True, stop_after=1))
         agent = make_mapgpt(ctx)
         for ep in episodes:
             start = time.perf_counter()

@@ -113,11 +113,11 @@ def test_digests_memo_is_parsed_again_only_when_its_file_changed(
 def test_clear_memo_removes_the_agents_memos_or_every_memo(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from harness.agent_memo import AgentMemo
+    from harness.agent_memo import MemoStore
     from harness.cli import main
 
     cache = tmp_path / "cache"
-    am = AgentMemo(cache / "memo" / "agents", lambda: {"code": "c"}, lambda scan: None)
+    am = MemoStore(cache / "memo" / "agents", lambda: {"code": "c"}, lambda scan: None)
     for k in range(3):
         am.put("roam-navigator", "scanA", {"k": k}, {"steps": list(range(k))})
     memo.write_memo(memo.memo_path("file-digests", cache), {"/x": [[1, 2, 3], "ab"]})

@@ -20,10 +20,10 @@ from agents.navgpt.agent import NavGPTConfig, make_navgpt
 from agents.navgpt.prompts import FOUND_ANSWER, NOT_FOUND_ANSWER, move_answer
 from cache.llm import CachedLLM
 from cache.perception.types import Detection, FreeRay, ViewpointPerception
-from harness.agent_api import AgentContext, NavGraphView
+from harness.host import Session
 from harness.records import EpisodeRecord
 from harness.replay import run_episode
-from harness.trace import ModelHandle, StepRecord, TraceRef, steps_from_json
+from harness.trace import StepRecord, steps_from_json
 from harness.world import World
 from harness.world.types import Episode
 
@@ -63,16 +63,14 @@ def observer(scan: str, vp: str) -> ViewpointPerception:
 
 
 def agent_for(world: World, answers: Sequence[str] | None = None, backend: Any = None,
-              **config: Any) -> tuple[Any, TraceRef, Any]:
-    log = TraceRef()
+              **config: Any) -> tuple[Any, Session, Any]:
     llm = backend if backend is not None else ScriptedLLM(list(answers or ()))
-    handle = ModelHandle("llm", CachedLLM(llm, mode="off"), log)
-    ctx = AgentContext(graph=lambda s: NavGraphView(world.scan(s)), max_steps=40, seed=0,
-                       config=NavGPTConfig(**config), models={"llm": handle}, log=log)
-    return make_navgpt(ctx), log, llm
+    session = Session({"llm": CachedLLM(llm, mode="off")})
+    ctx = session.context(max_steps=40, seed=0, config=NavGPTConfig(**config))
+    return make_navgpt(ctx), session, llm
 
 
-def run(world: World, episode: Episode, agent: Any, log: TraceRef, max_steps: int = 40,
+def run(world: World, episode: Episode, agent: Any, log: Session, max_steps: int = 40,
         obs: Any = observer) -> tuple[EpisodeRecord, tuple[StepRecord, ...]]:
     rec = run_episode(world, agent, episode, max_steps, obs, log)
     return rec, steps_from_json(rec.trace)

@@ -33,9 +33,8 @@ def test_smollm2_constrained_navgpt_always_acts_validly(tmp_path: Path) -> None:
     from cache.perception import PerceptionCache, PrecomputeConfig, precompute
     from cache.perception.types import KINDS
     from fixtures import build_fixture_world
-    from harness.agent_api import AgentContext, NavGraphView
+    from harness.host import Session
     from harness.replay import run_episode
-    from harness.trace import ModelHandle, TraceRef
     from harness.world import World
 
     world = World(build_fixture_world(tmp_path / "world", "small", 0), "fixture")
@@ -48,14 +47,12 @@ def test_smollm2_constrained_navgpt_always_acts_validly(tmp_path: Path) -> None:
 
     backend = create_backend("hf", path=folder, gguf_file=GGUF_NAME,
                              device="cuda" if torch.cuda.is_available() else "cpu")
-    log = TraceRef()
     # Short plan/history answers and a small cap keep the run to a few minutes on a CPU.
     config = NavGPTConfig(constrained=True, max_iterations=4, plan_max_tokens=32,
                           history_max_tokens=32)
     with CachedLLM(backend, tmp_path / "llm") as llm:
-        handle = ModelHandle("llm", llm, log)
-        ctx = AgentContext(graph=lambda s: NavGraphView(world.scan(s)), max_steps=40, seed=0,
-                           config=config, models={"llm": handle}, log=log)
+        log = Session({"llm": llm})
+        ctx = log.context(max_steps=40, seed=0, config=config)
         agent = make_navgpt(ctx)
         outcomes: Counter[str] = Counter()
         for ep in episodes:

@@ -260,8 +260,14 @@ def test_interrupted_overwrite_shows_no_half_written_run(tmp_path: Path,
 
 # ---- agents that fail ------------------------------------------------------------------------
 
+#: episode handle -> what the teleporter does on that episode ("jump", "bug"); an agent knows
+#: an episode only by its handle, which the test works out as the runtime does
+TELEPORT: dict[str, str] = {}
+
+
 class Teleporter:
-    """Jumps h0 -> b1 (no edge) on 1_2_0, raises a plain bug on 2_9_0, else NOT-FOUND."""
+    """Jumps h0 -> b1 (no edge) where TELEPORT says "jump", raises a plain bug where it says
+    "bug", else NOT-FOUND."""
 
     def __init__(self) -> None:
         self.ep: EpisodeSpec | None = None
@@ -271,11 +277,11 @@ class Teleporter:
 
     def act(self, observation: Observation) -> Action:
         assert self.ep is not None
-        if self.ep.instr_id == "1_2_0":
+        if TELEPORT.get(self.ep.handle) == "jump":
             if observation.viewpoint == "h0" and observation.step == 0:
                 return Action.move("h1")
             return Action.move("b1")  # from h1: not an edge
-        if self.ep.instr_id == "2_9_0":
+        if TELEPORT.get(self.ep.handle) == "bug":
             raise RuntimeError("agent bug")
         return Action.not_found()
 
@@ -286,6 +292,12 @@ def make_teleporter(context: AgentContext) -> Teleporter:
 
 
 def test_illegal_move_is_an_error_record_and_the_run_goes_on(root: Path, tmp_path: Path) -> None:
+    from harness.agent_api import episode_handle
+    from harness.host import run_salt
+
+    salt = run_salt(World(root).version, "val_unseen", 0)
+    TELEPORT.clear()
+    TELEPORT.update({episode_handle(salt, "1_2_0"): "jump", episode_handle(salt, "2_9_0"): "bug"})
     recs = {r.instr_id: r for r in read_records(run(root, tmp_path, "test-teleporter"))}
     assert len(recs) == 6
     bad = recs["1_2_0"]

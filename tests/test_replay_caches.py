@@ -99,7 +99,7 @@ class Asker:
     def act(self, observation: Observation) -> Action:
         from cache.llm import Message
 
-        self.context.model("llm").chat([Message.user(f"Where is {self.spec.instr_id}?")])
+        self.context.model("llm").chat([Message.user(f"Where is {self.spec.handle}?")])
         return Action.not_found()
 
 
@@ -131,18 +131,20 @@ def test_llm_replay_only_miss_stops_the_run_and_hits_are_recorded(world: World,
     assert call["output"] and call["cache"] == ""
 
 
-#: The episode at which the stopping asker stops the run (None: it never does).
-STOP: dict[str, str | None] = {"id": None}
+#: The stopping asker stops the run at the episode it is the ``at``-th to see (None: never);
+#: ``seen`` counts them.
+STOP: dict[str, int | None] = {"at": None, "seen": 0}
 
 
 class StoppingAsker(Asker):
-    """The asker, stopping the run (as a strict cache miss does) at episode STOP["id"], after
-    its question was answered."""
+    """The asker, stopping the run (as a strict cache miss does) at the STOP["at"]-th episode
+    it sees, after its question was answered."""
 
     def act(self, observation: Observation) -> Action:
         action = super().act(observation)
-        if self.spec.instr_id == STOP["id"]:
-            raise CacheMiss(f"test stop at {self.spec.instr_id}")
+        STOP["seen"] = (STOP["seen"] or 0) + 1
+        if STOP["seen"] == STOP["at"]:
+            raise CacheMiss(f"test stop at {self.spec.handle}")
         return action
 
 
@@ -169,20 +171,26 @@ def _with_statuses(line: str) -> str:
 
 def test_a_resumed_run_keeps_the_calls_of_its_finished_episodes(world: World,
                                                                 tmp_path: Path) -> None:
-    from harness.replay import _chunks, partial_dir, resume_replay, select_episodes
+    from harness.replay import (
+        _chunks,
+        _from_partial_line,
+        partial_dir,
+        resume_replay,
+        select_episodes,
+    )
     from harness.score import References
 
     cfg = dataclasses.replace(_config(world), perception=None)
     cache = str(tmp_path / "cache")
     order = [i for c in _chunks(select_episodes(world, cfg, References(world))) for i in c]
     assert len(order) == 3
-    STOP["id"] = order[-1]
+    STOP.update(at=3, seen=0)
     try:
         with pytest.raises(CacheMiss, match="test stop"):
             replay(world, cfg, "llm-asker-stopping", {}, tmp_path / "runs", progress=False,
                    cache_dir=cache)
     finally:
-        STOP["id"] = None
+        STOP.update(at=None, seen=0)
     (pdir,) = (tmp_path / "runs").iterdir()
     lines = (pdir / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 2 and all("\t" in line for line in lines)
@@ -196,8 +204,10 @@ def test_a_resumed_run_keeps_the_calls_of_its_finished_episodes(world: World,
     # The finished episodes keep their misses; the stopped one was answered before it
     # stopped, so its question is a hit in the resumed run.
     calls = read_calls(run)
-    assert {k[0]: v for k, v in calls.items()} == {order[0]: "miss", order[1]: "miss",
-                                                   order[2]: "hit"}
+    finished = {_from_partial_line(line).record.instr_id for line in lines}
+    (stopped,) = set(order) - finished
+    assert {k[0]: v for k, v in calls.items()} == {
+        **{i: "miss" for i in finished}, stopped: "hit"}
     # The records and the manifest (its answers hash) are those of an uninterrupted run.
     whole = replay(world, cfg, "llm-asker-stopping", {}, tmp_path / "runs2", progress=False,
                    cache_dir=cache)

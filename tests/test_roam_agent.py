@@ -23,11 +23,12 @@ from agents.roam.navigator import NavigatorStep
 from agents.roam.prompts import FREE_PARAGRAPHS, NOT_FOUND_ANSWER, move_answer
 from cache.llm import CachedLLM
 from cache.perception.types import Detection, FreeRay, ViewpointPerception
-from harness.agent_api import AgentContext, EpisodeSpec, NavGraphView
+from harness.agent_api import EpisodeSpec
 from harness.env import Observation
+from harness.host import Session
 from harness.records import EpisodeRecord
 from harness.replay import run_episode
-from harness.trace import ModelHandle, StepRecord, TraceRef, steps_from_json
+from harness.trace import StepRecord, steps_from_json
 from harness.world import World
 from harness.world.types import Episode
 
@@ -95,17 +96,15 @@ class ScriptedNavigator:
 
 
 def agent_for(world: World, answers: Sequence[str], navigator: Any = None,
-              **config: Any) -> tuple[ROAMAgent, TraceRef, ScriptedLLM]:
-    log = TraceRef()
+              **config: Any) -> tuple[ROAMAgent, Session, ScriptedLLM]:
     llm = ScriptedLLM(list(answers))
-    handle = ModelHandle("llm", CachedLLM(llm, mode="off"), log)
+    session = Session({"llm": CachedLLM(llm, mode="off")})
     config.setdefault("stages", "single" if navigator is None else "two")
-    ctx = AgentContext(graph=lambda s: NavGraphView(world.scan(s)), max_steps=40, seed=0,
-                       config=ROAMConfig(**config), models={"llm": handle}, log=log)
-    return ROAMAgent(ctx, navigator=navigator), log, llm
+    ctx = session.context(max_steps=40, seed=0, config=ROAMConfig(**config))
+    return ROAMAgent(ctx, navigator=navigator), session, llm
 
 
-def run(world: World, episode: Episode, agent: Any, log: TraceRef, obs: Any = None,
+def run(world: World, episode: Episode, agent: Any, log: Session, obs: Any = None,
         max_steps: int = 40) -> tuple[EpisodeRecord, tuple[StepRecord, ...]]:
     rec = run_episode(world, agent, episode, max_steps, obs or observer_for(), log)
     assert rec.error is None, rec.error

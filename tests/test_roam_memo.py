@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from harness.agent_config import read_config_file
-from harness.agent_memo import AgentMemo
+from harness.agent_memo import MemoStore
 from harness.canonical import canonical_json
 from harness.records import read_records
 from harness.replay import ReplayConfig, replay
@@ -138,8 +138,8 @@ def test_damaged_altered_or_short_entries_are_computed_again(
 
 
 def test_the_key_holds_each_input_the_agent_does_not_see(tmp_path: Path) -> None:
-    def memo(inputs: dict[str, Any], shards: str = "s1") -> AgentMemo:
-        return AgentMemo(tmp_path, lambda: inputs, lambda scan: {"scan": scan, "sh": shards})
+    def memo(inputs: dict[str, Any], shards: str = "s1") -> MemoStore:
+        return MemoStore(tmp_path, lambda: inputs, lambda scan: {"scan": scan, "sh": shards})
 
     base = {"code": "c1", "data": "d1", "max_steps": 40}
     key = {"checkpoint": "abc", "episode": {"instr_id": "e1"}}
@@ -171,7 +171,7 @@ def test_the_key_holds_each_input_the_agent_does_not_see(tmp_path: Path) -> None
 def test_an_entry_that_is_not_a_regular_file_reads_as_absent(tmp_path: Path) -> None:
     import os
 
-    m = AgentMemo(tmp_path, lambda: {}, lambda scan: None)
+    m = MemoStore(tmp_path, lambda: {}, lambda scan: None)
     fifo, folder = m.path("nav", "s", {"k": 1}), m.path("nav", "s", {"k": 2})
     fifo.parent.mkdir(parents=True, exist_ok=True)
     os.mkfifo(fifo)  # reading it would block the replay
@@ -182,7 +182,7 @@ def test_an_entry_that_is_not_a_regular_file_reads_as_absent(tmp_path: Path) -> 
 def test_an_unwritable_memo_is_skipped(tmp_path: Path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    m = AgentMemo(blocker / "agents", lambda: {}, lambda scan: None)
+    m = MemoStore(blocker / "agents", lambda: {}, lambda scan: None)
     m.put("nav", "s", {"k": 1}, [1])  # no error: a memo only saves time
     assert m.get("nav", "s", {"k": 1}) is None
 
@@ -208,7 +208,7 @@ def test_the_runtime_keys_entries_by_every_shard_the_lookup_serves(
         records = rt.observer.records  # type: ignore[union-attr]
         if change is not None:
             rt.observer.records = lambda s: change(records(s), s)  # type: ignore[union-attr]
-        return rt.agent.context.memo.path("nav", scan, {"k": 1})  # type: ignore[attr-defined]
+        return rt.session.store.path("nav", scan, {"k": 1})  # type: ignore[union-attr]
 
     base = entry()
     assert entry() == base  # a new process, the same inputs

@@ -15,11 +15,11 @@ from agents.som.parser import AnswerError, SoMAction, parse_answer
 from cache.llm import CachedLLM
 from cache.perception import PerceptionCache
 from cache.perception.types import ALL_KINDS
-from harness.agent_api import AgentContext, NavGraphView
+from harness.host import Session
 from harness.records import read_records
 from harness.replay import ReplayConfig, replay, run_episode, select_episodes
 from harness.score import References
-from harness.trace import ModelHandle, TraceRef, steps_from_json
+from harness.trace import steps_from_json
 from harness.world import World
 
 
@@ -53,11 +53,8 @@ def observer(small_perception: Path, world: World) -> PerceptionCache:
 
 def _run(world: World, observer: PerceptionCache, answers: list[str], max_steps: int = 40,
          **cfg: object) -> tuple[object, list]:
-    log = TraceRef()
-    handle = ModelHandle("vlm", CachedLLM(ScriptedLLM(answers), mode="off"), log)
-    ctx = AgentContext(graph=lambda s: NavGraphView(world.scan(s)), max_steps=max_steps,
-                       seed=0, config=SoMConfig(**cfg), models={"vlm": handle},  # type: ignore[arg-type]
-                       log=log)
+    log = Session({"vlm": CachedLLM(ScriptedLLM(answers), mode="off")})
+    ctx = log.context(max_steps=max_steps, seed=0, config=SoMConfig(**cfg))  # type: ignore[arg-type]
     cfg_ = ReplayConfig(split="val_unseen", source="fixture", root=str(world.root), limit=1)
     ep = select_episodes(world, cfg_, References(world))[0]
     rec = run_episode(world, SoMAgent(ctx), ep, max_steps, observer, log)

@@ -105,7 +105,7 @@ class DuetAgent:
         if any(m.training for m in self.model.modules()):  # eval() walks every module
             self.model.eval()
         graph = self.context.graph(spec.scan)
-        state = EpisodeState(instr_id=spec.instr_id,
+        state = EpisodeState(instr_id=spec.handle,
                              txt_ids=encode_instruction(spec.instruction),
                              tmap=TopoMap(spec.start), obs=None)  # type: ignore[arg-type]
         with torch.no_grad():

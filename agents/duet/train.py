@@ -279,27 +279,23 @@ def validate(model: DuetModel, world: World, observer: Observer, episodes: Seque
              cfg: TrainConfig, refs: References) -> dict[str, float]:
     """Replay the agent with ``model`` on ``episodes`` and score them (harness.score)."""
     from agents.duet.agent import DuetAgent
-    from harness.agent_api import AgentContext, NavGraphView
+    from harness.host import Session
     from harness.replay import run_episode
     from harness.score import from_record, score_trajectories
-    from harness.trace import TraceRef
 
-    views: dict[str, NavGraphView] = {}
-
-    def graph(scan: str) -> NavGraphView:
-        if scan not in views:
-            views[scan] = NavGraphView(world.scan(scan))
-        return views[scan]
-
-    log = TraceRef()
-    ctx = AgentContext(graph=graph, max_steps=cfg.max_steps, seed=cfg.seed,
-                       config=DuetConfig(features=cfg.backend, max_objects=cfg.max_objects,
-                                         max_action_len=cfg.max_action_len,
-                                         threads=cfg.threads), log=log)
+    session = Session()
+    ctx = session.context(max_steps=cfg.max_steps, seed=cfg.seed,
+                          config=DuetConfig(features=cfg.backend, max_objects=cfg.max_objects,
+                                            max_action_len=cfg.max_action_len,
+                                            threads=cfg.threads))
     agent = DuetAgent(ctx, model=model)
     was = model.training
     model.eval()
-    records = [run_episode(world, agent, ep, cfg.max_steps, observer, log) for ep in episodes]
+    try:
+        records = [run_episode(world, agent, ep, cfg.max_steps, observer, session)
+                   for ep in episodes]
+    finally:
+        session.close()
     model.train(was)
     errors = [r for r in records if r.outcome == "ERROR"]
     if errors:

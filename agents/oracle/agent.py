@@ -21,7 +21,7 @@ class OracleAgent:
 
     def reset(self, spec: EpisodeSpec) -> None:
         assert self.context.episode is not None and self.context.reference is not None
-        episode = self.context.episode(spec.instr_id)
+        episode = self.context.episode(spec.handle)
         ref = self.context.reference(episode)
         walk = list(ref.reach_path) + list(ref.explore_path[1:])
         self.plan = walk[1:]

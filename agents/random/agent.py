@@ -1,7 +1,8 @@
 """The random agent: a seeded random walk that stops at random with a random decision.
 
-Per-episode randomness comes from sha256(seed, instr_id), so a run is reproducible and an
-episode's walk does not depend on which other episodes ran before it.
+Per-episode randomness comes from sha256 of the run seed and what the episode is (scan, start,
+heading, instruction), so a run is reproducible, an episode's walk does not depend on which other
+episodes ran before it, and renaming or reordering a dataset changes no walk.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import random
 from dataclasses import dataclass
 
 from harness.agent_api import AgentContext, EpisodeSpec, agent
+from harness.canonical import canonical_json
 from harness.env import Action, Observation
 
 
@@ -32,7 +34,8 @@ class RandomAgent:
         self.rng = random.Random(0)
 
     def reset(self, spec: EpisodeSpec) -> None:
-        digest = hashlib.sha256(f"{self.seed}:{spec.instr_id}".encode()).digest()
+        what = canonical_json([self.seed, spec.scan, spec.start, spec.heading, spec.instruction])
+        digest = hashlib.sha256(what.encode()).digest()
         self.rng = random.Random(int.from_bytes(digest[:8], "big"))
 
     def act(self, observation: Observation) -> Action:

@@ -21,8 +21,8 @@ from typing import Literal
 
 from agents.roam.prompts import EXTRACTOR, EXTRACTOR_RETRY, build_extractor_prompt
 from cache.llm import Message
+from harness.agent_api import ModelHandle, StepLog
 from harness.prompts import ParseError, load_dict
-from harness.trace import ModelHandle, TraceRef
 
 #: Room names the heuristic fallback looks for, longest first (MP3D region types as
 #: instructions write them).
@@ -112,7 +112,7 @@ def heuristic_extraction(instruction: str) -> Extraction:
     return Extraction(room, None, "fallback")
 
 
-def extract(llm: ModelHandle, log: TraceRef, instruction: str, *, retries: int,
+def extract(llm: ModelHandle, log: StepLog, instruction: str, *, retries: int,
             max_tokens: int, temperature: float, seed: int) -> Extraction:
     """Ask the extractor (re-asking on unreadable answers), else the recorded fallback."""
     messages = [Message.user(build_extractor_prompt(instruction))]

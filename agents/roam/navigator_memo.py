@@ -21,10 +21,8 @@ import dataclasses
 from typing import Any
 
 from agents.roam.navigator import DuetRoomNavigator, NavigatorStep
-from harness.agent_api import AgentContext, EpisodeSpec
-from harness.agent_memo import AgentMemo
+from harness.agent_api import AgentContext, AgentMemo, EpisodeSpec, StepLog
 from harness.env import Observation
-from harness.trace import TraceRef
 
 #: The memo's folder name under ``<cache root>/memo/agents``.
 MEMO_NAME = "roam-navigator"
@@ -32,11 +30,13 @@ MEMO_NAME = "roam-navigator"
 _LOG_METHODS = {"event": 2, "parsed": 1, "observation": 1}
 
 
-class _Tap(TraceRef):
+class _Tap(StepLog):
     """The navigator's step log: writes through to the run's log (unless muted) and keeps
     each call while recording."""
 
-    def __init__(self, log: TraceRef) -> None:
+    __slots__ = ("log", "calls", "muted")
+
+    def __init__(self, log: StepLog) -> None:
         super().__init__()
         self.log = log
         self.calls: list[list[str]] | None = None
