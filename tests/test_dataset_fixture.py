@@ -74,6 +74,24 @@ def test_runs_in_seconds_and_is_byte_identical(built: dict[str, Any]) -> None:
     assert "misses 0" in built["outputs"][2]
 
 
+def test_the_builders_answers_live_apart_from_the_agents(built: dict[str, Any]) -> None:
+    """The rewriter's answers name the NOT-FOUND episodes and their target rooms' objects:
+    they go to ``<cache>/llm-dataset``, and the agents' store ``<cache>/llm`` (what a replay
+    opens for its model handles) holds none of them."""
+    from cache.llm import open_llm
+    from cache.llm.cache import cache_stats, default_cache_dir
+
+    cache = built["caches"][0]
+    assert default_cache_dir(cache, "dataset") == cache / "llm-dataset"
+    assert cache_stats(cache / "llm-dataset").entries > 0
+    assert not (cache / "llm").exists()
+    with open_llm("mock", None, "read-write", cache) as agents_llm:
+        assert agents_llm.cache_dir == cache / "llm"
+    assert cache_stats(cache / "llm").entries == 0
+    with pytest.raises(ValueError, match="unknown LLM store"):
+        default_cache_dir(cache, "shared")
+
+
 def test_pairs_share_context_and_nf_targets_are_absent(built: dict[str, Any]) -> None:
     out = built["dirs"][0]
     world = World(built["root"], "fixture", dataset=out)

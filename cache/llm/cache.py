@@ -100,9 +100,20 @@ SEGMENT_MAX_CHARS = 2048
 EXPORT_COLUMNS: tuple[str, str, str] = ("key", "request_json", "response_json")
 
 
-def default_cache_dir(root: str | Path | None = None) -> Path:
-    """``<cache root>/llm`` (see ``harness.config.cache_root``)."""
-    return cache_root(root) / "llm"
+#: The LLM answer stores under a cache root: the agents' answers (``<root>/llm``) and the
+#: dataset builder's (``<root>/llm-dataset``: its rewriter answers hold the NOT-FOUND labels,
+#: the original targets and the target rooms' objects, so no agent's store may hold them).
+STORES: dict[str, str] = {"agents": "llm", "dataset": "llm-dataset"}
+
+
+def default_cache_dir(root: str | Path | None = None, store: str = "agents") -> Path:
+    """The folder of LLM answer store ``store`` (``STORES``) under the cache root (see
+    ``harness.config.cache_root``): ``<root>/llm`` for the agents."""
+    try:
+        return cache_root(root) / STORES[store]
+    except KeyError:
+        raise ValueError(f"unknown LLM store {store!r}; expected one of "
+                         f"{', '.join(STORES)}") from None
 
 
 def _open_store(directory: Path) -> diskcache.Cache:
@@ -457,11 +468,12 @@ class CachedLLM:
 
 
 def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "read-write",
-             cache_root_dir: str | Path | None = None) -> CachedLLM:
+             cache_root_dir: str | Path | None = None, store: str = "agents") -> CachedLLM:
     """The cached LLM every command opens from its options (``--llm-backend``, ``--llm-model``,
     ``--llm-cache-mode`` / ``--llm-cache``, ``--cache-dir``). For ``hf`` the model is the model
     directory or a ``.gguf`` file in one (in ``replay`` mode it need not exist); for the others
-    it is the model id (default: the backend's own)."""
+    it is the model id (default: the backend's own). ``store``: whose answers (``STORES``):
+    the agents' (replays) or the dataset builder's."""
     from cache.llm.backends import create_backend
 
     if mode not in CACHE_MODES:
@@ -479,7 +491,8 @@ def open_llm(backend: str, model: str | None = None, mode: CacheMode | str = "re
                             **({"gguf_file": gguf} if gguf else {}))
     else:
         be = create_backend(backend, **({"model": model} if model else {}))
-    return CachedLLM(be, default_cache_dir(cache_root_dir), mode=mode)  # type: ignore[arg-type]
+    directory = default_cache_dir(cache_root_dir, store)
+    return CachedLLM(be, directory, mode=mode)  # type: ignore[arg-type]
 
 
 def _with_status(response: LLMResponse, status: CacheStatus) -> LLMResponse:

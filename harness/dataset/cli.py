@@ -25,12 +25,14 @@ VERIFIERS = ("perception", "annotations")
 
 
 def make_llm(backend: str, model: str | None, cache_mode: str, cache_dir: str | None) -> Any:
-    """A ``CachedLLM`` for the options, opened as every command opens it
-    (``cache.llm.open_llm``; ``hf``: ``model`` is the model directory)."""
+    """The dataset builder's ``CachedLLM`` for the options, opened as every command opens it
+    (``cache.llm.open_llm``; ``hf``: ``model`` is the model directory), on the builder's own
+    answer store (``<cache>/llm-dataset``), never the agents' (``<cache>/llm``): its answers
+    name the NOT-FOUND episodes and the objects of their target rooms."""
     from cache.llm import open_llm
 
     try:
-        return open_llm(backend, model, cache_mode, cache_dir)
+        return open_llm(backend, model, cache_mode, cache_dir, store="dataset")
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
 
