@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 from weakref import WeakKeyDictionary
 
 from harness import inputs
@@ -180,8 +180,9 @@ def score_trajectories(world: World, episodes: Sequence[Episode],
 # ---- predictions made elsewhere (REVERIE submission format + decision) -----------------------
 
 def load_predictions(path: Path) -> list[Trajectory]:
-    """Read ``[{"instr_id", "trajectory": [[vp, heading, elevation], ...], "predObjId",
-    "decision"}]``; consecutive repeats of a viewpoint (turning in place) collapse to one."""
+    """Read ``[{"instr_id", "trajectory": [[vp, heading, elevation], ...], "predObjId" (or
+    VLN-DUET's "pred_objid"; see ``prediction_object``), "decision"}]``; consecutive repeats
+    of a viewpoint (turning in place) collapse to one."""
     try:
         data = inputs.read_json(path)
     except InputError as e:
@@ -216,25 +217,43 @@ def load_predictions(path: Path) -> list[Trajectory]:
             continue
         decision = None if dec is None else (Decision.FOUND if dec == "FOUND"
                                              else Decision.NOT_FOUND)
-        pred = item.get("predObjId")
-        # REVERIE's predObjId is an object id: an int, or a string of one. Anything else
-        # (a dict, a bool, a list, a float) would become a str() that never matches.
-        if pred is not None and not _is_obj_id(pred):
-            problems.append(f"{iid}: predObjId must be an integer object id, got "
-                            f"{type(pred).__name__} {str(pred)[:30]}")
+        try:
+            pred = prediction_object(item)
+        except ValueError as e:
+            problems.append(f"{iid}: {e}")
             continue
-        out.append(Trajectory(iid, tuple(vps), decision, None if pred is None else str(pred)))
+        out.append(Trajectory(iid, tuple(vps), decision, pred))
     if problems:
         raise PredictionError(_problem_report(str(path), problems, "bad predictions"))
     return out
 
 
-def _is_obj_id(x: object) -> bool:
-    if isinstance(x, bool):
-        return False
-    if isinstance(x, int):
-        return x >= 0
-    return isinstance(x, str) and x.isascii() and x.isdigit()
+#: The keys a prediction may name its object by: REVERIE's submission format (``predObjId``)
+#: and VLN-DUET's output (``pred_objid``).
+OBJECT_KEYS = ("predObjId", "pred_objid")
+
+
+def prediction_object(item: dict[str, Any]) -> str | None:
+    """The object id a prediction grounds, as REVERIE's evaluation compares it
+    (``str(pred) == str(target)``): an integer >= 0 or a string of digits is that id; -1 or
+    null (or no key) is no object, which is never a grounding success. ValueError for
+    anything else (a float, a bool, a list, another negative number, other text) and for
+    both keys given with different values."""
+    given = [(k, item[k]) for k in OBJECT_KEYS if k in item]
+    if len(given) == 2 and _object_id(*given[0]) != _object_id(*given[1]):
+        raise ValueError(f"predObjId {given[0][1]!r} and pred_objid {given[1][1]!r} differ")
+    return _object_id(*given[0]) if given else None
+
+
+def _object_id(key: str, x: object) -> str | None:
+    if x is None or (type(x) is int and x == -1):
+        return None
+    if type(x) is int and x >= 0:
+        return str(x)
+    if isinstance(x, str) and x.isascii() and x.isdigit():
+        return x
+    raise ValueError(f"{key} must be an object id (an integer >= 0 or a string of digits), -1 "
+                     f"or null; got {type(x).__name__} {str(x)[:30]}")
 
 
 def _problem_report(source: str, problems: list[str], what: str = "problems",

@@ -245,6 +245,44 @@ def test_cli_score_threshold_excludes_partial_references(root: Path, tmp_path: P
     assert got["rev_spl"] == pytest.approx(1 / 18)
 
 
+@pytest.mark.parametrize(("key", "value", "rgs"), [
+    # REVERIE's evaluation grounds 1_2_0 (target 2) when str(pred) == "2": rgs 2/4 as above;
+    # any other object, -1 or null grounds nothing: 1_2_0's RGS is 0 -> rgs 1/4.
+    ("predObjId", 2, 2 / 4), ("predObjId", "2", 2 / 4), ("pred_objid", 2, 2 / 4),
+    ("pred_objid", "2", 2 / 4), ("predObjId", 0, 1 / 4), ("predObjId", "7", 1 / 4),
+    ("predObjId", -1, 1 / 4), ("pred_objid", -1, 1 / 4), ("predObjId", None, 1 / 4),
+    ("pred_objid", None, 1 / 4), (None, None, 1 / 4)])
+def test_each_object_id_form_scores_as_reveries_evaluation(
+        root: Path, tmp_path: Path, key: str | None, value: object, rgs: float) -> None:
+    preds = [dict(p) for p in PREDICTIONS]
+    del preds[0]["predObjId"]
+    if key is not None:
+        preds[0][key] = value
+    w = World(root, "reverie")
+    scored = score_trajectories(w, w.episodes("val_unseen"),
+                                load_predictions(write_preds(tmp_path / "p.json", preds)))
+    assert scored.summary["rgs"] == pytest.approx(rgs)
+
+
+@pytest.mark.parametrize("value", [3.5, 2.0, True, [2], {"id": 2}, -2, "-1", "two", " 2"])
+def test_other_object_ids_are_errors_naming_the_episode(root: Path, tmp_path: Path,
+                                                        value: object) -> None:
+    preds = [dict(p) for p in PREDICTIONS]
+    preds[1]["pred_objid"] = value
+    del preds[1]["predObjId"]
+    with pytest.raises(PredictionError, match=r"1_2_1: pred_objid must be an object id"):
+        load_predictions(write_preds(tmp_path / "p.json", preds))
+
+
+def test_both_object_keys_must_agree(root: Path, tmp_path: Path) -> None:
+    preds = [dict(p) for p in PREDICTIONS]
+    preds[0]["pred_objid"] = "2"  # the same id as predObjId 2: accepted
+    assert load_predictions(write_preds(tmp_path / "a.json", preds))[0].pred_obj_id == "2"
+    preds[0]["pred_objid"] = None
+    with pytest.raises(PredictionError, match=r"1_2_0: predObjId 2 and pred_objid None differ"):
+        load_predictions(write_preds(tmp_path / "b.json", preds))
+
+
 def test_cli_score_found_rule_grounded(root: Path, tmp_path: Path) -> None:
     # 1_2_0 (pred 2) and 2_9_0 (pred 9) name the target: still 2 of 4 correct. Drop 1_2_0's id:
     # grounded makes its FOUND wrong -> 1 of 4; the default rule keeps 2 of 4.
