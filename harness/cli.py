@@ -269,7 +269,8 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
               help="Replay only the first N episodes.")
 @click.option("--all-episodes", is_flag=True,
               help=f"Also replay episodes that fail the {DEFAULT_COVERAGE_THRESHOLD} "
-                   "reference-coverage filter.")
+                   "reference-coverage filter (the default on a VLN-NF dataset; REVERIE's "
+                   "own episodes are all replayed, as REVERIE's evaluation scores them).")
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
               type=click.Path(file_okay=False))
 @click.option("--perception", envvar="HARNESS_PERCEPTION", default=None, metavar="BACKEND",
@@ -309,6 +310,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
         raise click.UsageError("give --agent (or --resume RUN)")
     from harness.agent_api import agent_entry
     from harness.agent_config import config_dict
+    from harness.score import default_threshold
 
     # the helper processes start now, and import what they need while this one loads
     with replay_helpers(eng, agent_name) as helpers:
@@ -321,7 +323,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
                            dataset=str(Path(dataset).resolve()) if dataset else None,
                            max_steps=DEFAULT_MAX_STEPS if max_steps is None else max_steps,
                            seed=seed,
-                           threshold=None if all_episodes else DEFAULT_COVERAGE_THRESHOLD,
+                           threshold=None if all_episodes else default_threshold(w, split),
                            limit=limit,
                            llm_backend=llm_backend, llm_model=llm_model, perception=perception)
         path = do_replay(w, cfg, agent_name, agent_cfg, Path(runs_dir),

@@ -337,3 +337,22 @@ def test_long_problem_lists_are_cut(tmp_path: Path) -> None:
     msg = _problem_report("f.json", [f"e{i}: missing episode" for i in range(25)])
     assert msg.startswith("f.json: 25 problems:")
     assert "e19: missing episode" in msg and "e20:" not in msg and "... and 5 more" in msg
+
+
+def test_replay_and_score_default_to_the_same_set_on_reveries_episodes(root: Path,
+                                                                         tmp_path: Path) -> None:
+    """REVERIE's own episodes: replay replays every one (3_5_0, which has no reference,
+    too), as score and REVERIE's evaluation score them, so the run scores without a gap."""
+    runs = tmp_path / "runs"
+    res = CliRunner().invoke(main, ["replay", "--agent", "random", "--source", "reverie",
+                                    "--root", str(root), "--runs-dir", str(runs)])
+    assert res.exit_code == 0, res.output
+    run = Path(res.output.strip().splitlines()[-1])
+    from harness.records import read_records
+
+    assert sorted(r.instr_id for r in read_records(run)) == [
+        "1_2_0", "1_2_1", "2_9_0", "3_5_0", "4_11_0"]
+    got = CliRunner().invoke(main, ["score", "--run", str(run), "--source", "reverie",
+                                    "--root", str(root), "--json"])
+    assert got.exit_code == 0, got.output
+    assert "warning" not in got.output and json.loads(got.output)["episodes"] == 4
