@@ -564,8 +564,8 @@ LAZY_COMMANDS: dict[str, tuple[str, str, str]] = {
     "cache": ("cache.perception.cli", "cache_group",
               "The on-disk caches: perception (Parquet + DuckDB catalogue) and the others "
               "beside it."),
-    "llm": ("cache.llm.cli", "llm_group", "The LLM answer cache (diskcache under <cache "
-            "dir>/llm)."),
+    "llm": ("cache.llm.cli", "llm_group", "The LLM answer caches (<cache dir>/llm: agents; "
+            "llm-dataset: the dataset builder)."),
     "precompute": ("cache.perception.cli", "precompute_command",
                    "Fill the perception cache for every viewpoint (36 views each) of the "
                    "chosen scans."),

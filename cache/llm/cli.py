@@ -29,9 +29,10 @@ _store = click.option("--store", type=click.Choice(sorted(STORES)), default="age
 
 @click.group("llm")
 def llm_group() -> None:
-    """The LLM answer caches (diskcache under <cache dir>/llm for the agents, <cache
-    dir>/llm-dataset for the dataset builder: kept apart, so no agent can read the builder's
-    answers, which name the NOT-FOUND episodes)."""
+    """The LLM answer caches (<cache dir>/llm: agents; llm-dataset: the dataset builder).
+
+    The two stores are kept apart, so that no agent can read the builder's answers, which
+    name the NOT-FOUND episodes and the objects of their target rooms."""
 
 
 @llm_group.command("info")
