@@ -367,6 +367,22 @@ def view(run_dir: str, instr_id: str, out: str | None, root: str | None) -> None
     click.echo(str(view_episode(Path(run_dir), instr_id, target, root)))
 
 
+@main.command("export")
+@click.argument("run_dir", type=click.Path(file_okay=False, exists=True))
+@click.option("--out", type=click.Path(dir_okay=False), required=True,
+              help="The JSON file to write (REVERIE's submission format, plus the decision).")
+@click.option("--root", type=click.Path(file_okay=False), default=None,
+              help="Read the world from this folder instead of the one the run names.")
+def export_run(run_dir: str, out: str, root: str | None) -> None:
+    """Write a run as REVERIE-format predictions (instr_id, trajectory of [viewpoint,
+    heading, elevation], predObjId) with each episode's decision: what REVERIE's evaluation
+    and leaderboards take, and what `harness score --predictions` reads."""
+    from harness.export import export_predictions
+
+    n = export_predictions(Path(run_dir), Path(out), root)
+    click.echo(f"{out}: {n} predictions")
+
+
 # ---- score -----------------------------------------------------------------------------------
 @main.command()
 @world_options

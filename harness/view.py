@@ -278,18 +278,13 @@ def view_episode(run_dir: Path, instr_id: str, out: Path, root: str | Path | Non
 
     ``root``: the world folder to read the scan from instead of the one the manifest names.
     """
-    from harness.world.world import World
+    from harness.export import run_world
 
     m, r, cache = load_episode(Path(run_dir), instr_id)
-    where = str(root) if root is not None else m.config["root"]
-    if not Path(where).is_dir():
-        raise HarnessError(f"{run_dir}: the run's world folder {where} does not exist; pass "
-                           "--root DIR")
-    w = World(where, m.config["source"],
-              dataset=m.config.get("dataset") if root is None else None)
+    w = run_world(Path(run_dir), m, root)
     eps = {e.instr_id: e for e in w.episodes(m.config["split"])}
     if instr_id not in eps:
-        raise HarnessError(f"{where}: split {m.config['split']} has no episode {instr_id!r} "
+        raise HarnessError(f"{w.root}: split {m.config['split']} has no episode {instr_id!r} "
                            f"(run {m.run_id} holds it: another world?)")
     ep = eps[instr_id]
     page = render(m, r, cache, ep, w.scan(ep.scan))

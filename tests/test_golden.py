@@ -73,3 +73,41 @@ def test_golden_names_and_provenance() -> None:
     stored = {p.name for p in GOLDEN_DIR.iterdir() if p.is_dir()}
     assert stored == {f"{n}-v{GOLDEN_VERSION}" for n in GOLDEN}
     assert all(re.fullmatch(r"[a-z]+-[a-z0-9-]+-v\d+", s) for s in stored)
+
+
+def _one_entry_per_agent() -> list[str]:
+    first: dict[str, str] = {}
+    for name in sorted(GOLDEN):
+        first.setdefault(GOLDEN[name].agent, name)
+    return sorted(first.values())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", _one_entry_per_agent())
+def test_exported_predictions_score_as_the_run(name: str, world_root: Path, cache_dir: Path,
+                                               tmp_path: Path) -> None:
+    """``harness export`` writes the run as REVERIE-format predictions: read back by
+    ``score --predictions``'s reader, every episode is the run's, and so is every number."""
+    from click.testing import CliRunner
+
+    from harness.cli import main
+    from harness.records import read_records
+    from harness.score import from_record, load_predictions, score_trajectories
+    from harness.world import World
+
+    replay_golden(world_root, name, tmp_path / "runs", cache_dir)
+    (run,) = (tmp_path / "runs").iterdir()
+    out = tmp_path / "preds.json"
+    res = CliRunner().invoke(main, ["export", str(run), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    records = read_records(run)
+    assert json.loads(out.read_text())[0]["trajectory"][0][0] == records[0].trajectory[0]
+    from_file = load_predictions(out)
+    from_run = [from_record(r) for r in records]
+    assert from_file == from_run
+    world = World(world_root, "fixture")
+    eps = [e for e in world.episodes("val_unseen") if e.instr_id in {r.instr_id
+                                                                     for r in records}]
+    a = score_trajectories(world, eps, from_file).summary
+    b = score_trajectories(world, eps, from_run).summary
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
