@@ -6,6 +6,7 @@ command), setup errors that stop the run, and labels that change nothing it does
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -242,12 +243,26 @@ def test_the_panorama_memo_changes_no_byte_and_skips_repeated_passes(
 def test_the_map_pair_distances_are_the_known_path_lengths_both_ways(
         ckpt: Path, small_world: Path, small_perception: Path, tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every decision's gmap_pair_dists against each pair's own shortest known path (by
-    networkx, from the row's node), zero on the diagonal and for [stop] and the padding."""
+    """Every decision's gmap_pair_dists against each pair's shortest path through visited
+    nodes only (VLN-DUET's FloydGraph), worked out apart: networkx over the edges seen from
+    the visited nodes, the unvisited nodes but the pair's own taken out; zero on the diagonal
+    and for [stop] and the padding."""
     import networkx as nx
     import torch
 
     from agents.duet.policy import Navigator
+    from harness.world import World
+
+    world = World(small_world, "fixture")
+
+    def reference(scan_id: str, visited: set[str], a: str, b: str) -> float:
+        scan = world.scan(scan_id)
+        known = nx.Graph()
+        for v in visited:
+            for nb in scan.graph.neighbors(v):
+                known.add_edge(v, nb, weight=math.dist(scan.viewpoints[v].position,
+                                                       scan.viewpoints[nb].position))
+        return float(nx.dijkstra_path_length(known.subgraph(visited | {a, b}), a, b))
 
     real = Navigator.step
     checked: list[int] = []
@@ -259,9 +274,9 @@ def test_the_map_pair_distances_are_the_known_path_lengths_both_ways(
             want = torch.zeros(res.inputs.gmap_pair_dists.shape[1:])
             for a in range(1, len(vpids)):
                 for b in range(a + 1, len(vpids)):
-                    d = nx.dijkstra_path_length(s.tmap.graph, vpids[a], vpids[b])
+                    d = reference(s.obs.scan, s.tmap.visited, vpids[a], vpids[b])
                     want[a, b] = want[b, a] = d
-            assert torch.equal(res.inputs.gmap_pair_dists[i], want)
+            assert torch.allclose(res.inputs.gmap_pair_dists[i], want, rtol=0, atol=1e-5)
             checked.append(len(vpids))
         return res
 

@@ -46,7 +46,7 @@ def observe(vp: str, heading: float = 0.0, step: int = 0,
     for nb in EDGES[vp]:
         h, e, d = relative_heading_elevation(POS[vp], POS[nb], heading)
         cands.append(Candidate(nb, h, e, d))
-    return Observation(instr_id="x", instruction="go to the chair", scan="s", viewpoint=vp,
+    return Observation(handle="x", instruction="go to the chair", scan="s", viewpoint=vp,
                        heading=heading, step=step, steps_left=40 - step,
                        candidates=tuple(cands), perception=perception(vp, objects))
 
@@ -313,3 +313,35 @@ def test_reverie_base_sizes_and_parameter_count() -> None:
     assert parameter_count(m) - nf == duet == 181_082_118
     assert nf == 2 * 768 * 768 + 768 + 2 * 768 + 768 + 1
     assert model_config("small", feature_dim=32).obj_feat_size == 32
+
+
+def test_map_paths_run_through_visited_nodes_only_as_in_vln_duet() -> None:
+    """A hand-built map, worked out by VLN-DUET's FloydGraph rules. a (0,0,0) sees u (2,.5,0)
+    and w (2,-3,0); the agent walks a -> w -> b (4,0,0), and b sees u too. Known edges: a-u,
+    a-w, w-b, b-u. Over every known edge a-b would be 2|au| = 2 sqrt(4.25) = 4.1231 through
+    the ghost u; through visited nodes only it is 2|aw| = 2 sqrt(13) = 7.2111 via w. The
+    ghosts' lengths: u-w via a = sqrt(4.25) + sqrt(13) = 5.6671."""
+    from harness.env import Candidate, Observation
+
+    pos = {"a": (0.0, 0.0, 0.0), "u": (2.0, 0.5, 0.0), "w": (2.0, -3.0, 0.0),
+           "b": (4.0, 0.0, 0.0)}
+    seen = {"a": ("u", "w"), "w": ("a", "b"), "b": ("u", "w")}
+
+    def at(vp: str, step: int) -> Observation:
+        cands = tuple(Candidate(c, 0.0, 0.0, math.dist(pos[vp], pos[c])) for c in seen[vp])
+        return Observation("h", "go", "s", vp, 0.0, step, 10 - step, cands)
+
+    tm = TopoMap("a")
+    for k, vp in enumerate(("a", "w", "b")):
+        tm.update(at(vp, k), pos)
+    au, aw = math.sqrt(4.25), math.sqrt(13.0)
+    assert tm.distance("a", "b") == pytest.approx(2 * aw, abs=1e-12)
+    assert tm.path("a", "b") == ["w", "b"]
+    assert tm.path("b", "a") == ["w", "a"]
+    assert tm.distance("u", "w") == pytest.approx(au + aw, abs=1e-12)
+    assert tm.path("u", "w") == ["a", "w"]  # the first path found (via a, before b)
+    assert tm.distance("a", "u") == pytest.approx(au, abs=1e-12)  # the direct edge stays
+    # DUET's position features: [.., line / 30, path length / 30, moves / 10]
+    fts = tm.pos_fts("a", [None, "a", "w", "b", "u"], 0.0, 0.0, 4)
+    assert fts[3, 4:].tolist() == pytest.approx([4 / 30, 2 * aw / 30, 2 / 10], abs=1e-6)
+    assert fts[4, 4:].tolist() == pytest.approx([au / 30, au / 30, 1 / 10], abs=1e-6)

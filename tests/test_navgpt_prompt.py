@@ -147,7 +147,7 @@ def _perception(**kw: object) -> ViewpointPerception:
 
 def _obs(perception: ViewpointPerception | None, heading: float = 0.0) -> Observation:
     return Observation(
-        instr_id="e", instruction="go to the bedroom and find the lamp", scan="s",
+        handle="e", instruction="go to the bedroom and find the lamp", scan="s",
         viewpoint="vp0", heading=heading, step=0, steps_left=40,
         candidates=(Candidate("vp1", math.radians(91.0), 0.0, 2.5),
                     Candidate("vp2", math.radians(-44.0), 0.05, 1.25)),

@@ -327,7 +327,8 @@ class NavInputs:
 
     txt_embeds (N, T, H), txt_masks (N, T).
     gmap_img_embeds (N, G, H): [stop] (zeros) then the map's nodes; gmap_step_ids (N, G);
-    gmap_pos_fts (N, G, angle+3); gmap_masks (N, G); gmap_pair_dists (N, G, G) metres / 30;
+    gmap_pos_fts (N, G, angle+3); gmap_masks (N, G); gmap_pair_dists (N, G, G): path lengths
+    in metres, not normalised (VLN-DUET feeds them so too);
     gmap_visited_masks (N, G) (visited nodes are not actions).
     vp_img_embeds (N, L, H): [stop] then the panorama tokens; vp_pos_fts (N, L, 2*angle+6);
     vp_masks, vp_nav_masks, vp_obj_masks (N, L).

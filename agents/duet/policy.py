@@ -2,7 +2,8 @@
 
 ``TopoMap`` is the online topological map DUET builds (``models/graph_utils.py``'s
 ``GraphMap``): the visited viewpoints and every candidate seen from them (ghost nodes), the
-edges walked or seen with their lengths, shortest paths over those known edges, each node's
+edges walked or seen with their lengths, shortest paths through the visited nodes (DUET's
+``FloydGraph``), each node's
 embedding (a visited node's mean panorama embedding, a ghost node's mean candidate embedding),
 the step at which a node was last stood on, and the stop / grounding / NOT-FOUND scores of each
 visited node. ``Navigator.step`` runs one decision for several episodes at once: the panorama
@@ -20,7 +21,6 @@ import math
 from dataclasses import dataclass, field
 from typing import cast
 
-import networkx as nx
 import numpy as np
 import torch
 from torch import Tensor
@@ -45,8 +45,19 @@ class NodeScore:
     obj_id: str | None
 
 
+#: The length of a path that does not exist (VLN-DUET's ``FloydGraph`` default, kept so that
+#: such a pair reads as DUET reads it; every node of a map is reachable through visited nodes)
+NO_PATH = 95959595.0
+
+
 class TopoMap:
-    """The agent's online map of one episode (see the module docstring)."""
+    """The agent's online map of one episode (see the module docstring).
+
+    Shortest paths are VLN-DUET's ``FloydGraph``'s: an edge is added from the viewpoint stood
+    on to each of its candidates (its length kept only when shorter), and then every pair of
+    known nodes is relaxed through that viewpoint alone (one step of Floyd-Warshall). So paths
+    pass through visited viewpoints only: a path never runs through a ghost node, though two
+    ghosts may be joined by a known edge of neither. Ties keep the first path found."""
 
     def __init__(self, start: str, position: dict[str, tuple[float, float, float]] | None = None
                  ) -> None:
@@ -54,43 +65,74 @@ class TopoMap:
         self.positions: dict[str, tuple[float, float, float]] = dict(position or {})
         self.nodes: list[str] = []  # insertion order: DUET's dict order
         self.visited: set[str] = set()
-        self.graph = nx.Graph()
+        self._dis: dict[str, dict[str, float]] = {}
+        #: (a, b) -> the visited node a shortest a-b path was last relaxed through ("" : the
+        #: direct edge)
+        self._via: dict[str, dict[str, str]] = {}
         self.embeds: dict[str, tuple[Tensor, int]] = {}
         self.step_ids: dict[str, int] = {}
         self.scores: dict[str, NodeScore] = {}
-        self._paths: dict[str, tuple[dict[str, float], dict[str, list[str]]]] = {}
 
     def _add(self, vp: str) -> None:
-        if vp not in self.graph:
-            self.graph.add_node(vp)
+        if vp not in self._dis:
+            self._dis[vp] = {}
+            self._via[vp] = {}
             self.nodes.append(vp)
 
+    def _add_edge(self, a: str, b: str, length: float) -> None:
+        if length < self._dis[a].get(b, NO_PATH):
+            self._dis[a][b] = self._dis[b][a] = length
+            self._via[a][b] = self._via[b][a] = ""
+
+    def _relax(self, k: str) -> None:
+        dk = self._dis[k]
+        for x in self._dis:
+            dx = self._dis[x]
+            xk = dx.get(k, NO_PATH)
+            if x == k or xk >= NO_PATH:
+                continue
+            for y, ky in dk.items():
+                if y == x or y == k:
+                    continue
+                if xk + ky < dx.get(y, NO_PATH):
+                    dx[y] = self._dis[y][x] = xk + ky
+                    self._via[x][y] = self._via[y][x] = k
+
     def update(self, obs: Observation, positions: dict[str, tuple[float, float, float]]) -> None:
-        """Stand on ``obs.viewpoint``: mark it visited, add its candidates and edges."""
+        """Stand on ``obs.viewpoint``: mark it visited, add its candidates and edges, and
+        relax every known path through it."""
         here = obs.viewpoint
         self.positions.update(positions)
         self._add(here)
         for c in obs.candidates:
             self._add(c.viewpoint)
-            self.graph.add_edge(here, c.viewpoint, weight=float(c.distance))
+            self._add_edge(here, c.viewpoint, float(c.distance))
+        self._relax(here)
         self.visited.add(here)
-        self._paths.clear()
 
-    def _sp(self, src: str) -> tuple[dict[str, float], dict[str, list[str]]]:
-        if src not in self._paths:
-            self._paths[src] = nx.single_source_dijkstra(self.graph, src)
-        return self._paths[src]
+    def edges(self) -> list[tuple[str, str, float]]:
+        """The known edges and path lengths, each pair once (a, b in map order)."""
+        order = {v: i for i, v in enumerate(self.nodes)}
+        return [(a, b, d) for a in self.nodes for b, d in self._dis[a].items()
+                if order[a] < order[b]]
 
     def lengths_from(self, src: str) -> dict[str, float]:
-        """The known-path length from ``src`` to every node it reaches."""
-        return self._sp(src)[0]
+        """The known-path length from ``src`` to every node (``NO_PATH`` where none)."""
+        row = self._dis[src]
+        return {v: 0.0 if v == src else row.get(v, NO_PATH) for v in self.nodes}
 
     def distance(self, a: str, b: str) -> float:
-        return 0.0 if a == b else float(self._sp(a)[0][b])
+        return 0.0 if a == b else self._dis[a].get(b, NO_PATH)
 
     def path(self, a: str, b: str) -> list[str]:
-        """The viewpoints after ``a`` up to ``b`` along the shortest known path."""
-        return [] if a == b else list(self._sp(a)[1][b][1:])
+        """The viewpoints after ``a`` up to ``b`` along the shortest known path (through
+        visited viewpoints only)."""
+        if a == b:
+            return []
+        k = self._via[a].get(b)
+        if k is None:
+            raise KeyError(f"no known path from {a} to {b}")
+        return [b] if k == "" else self.path(a, k) + self.path(k, b)
 
     def update_embed(self, vp: str, embed: Tensor, rewrite: bool = False) -> None:
         if rewrite or vp not in self.embeds:
@@ -115,7 +157,8 @@ class TopoMap:
     def pos_fts(self, cur: str, vpids: list[str | None], heading: float, elevation: float,
                 angle_feat_size: int) -> np.ndarray:
         """(len, angle+3): direction of each node from ``cur`` relative to the agent, then
-        straight-line distance / 30, known-path distance / 30, known-path moves / 10."""
+        straight-line distance / 30, known-path distance / 30, known-path moves / 10 (known
+        paths run through visited nodes only)."""
         hs, es, dists = [], [], []
         for vp in vpids:
             if vp is None:
