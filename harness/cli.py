@@ -7,6 +7,7 @@ a world share one decorator. ``harness --help`` and ``harness COMMAND --help`` e
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -459,16 +460,19 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
     if run_dir:
         scored.summary["errors"] = float(sum(1 for r in records if r.outcome == "ERROR"))
     covered = episode_set(threshold, scope)
+    from harness.metrics import shown, undefined_reason
+
     if as_json:
-        click.echo(json.dumps({**scored.summary, "episode_set": covered, "threshold": threshold,
-                               "filter_scope": filter_scope}, sort_keys=True))
+        # JSON has no NaN: an undefined metric is null, and "undefined" says why
+        values = {k: None if math.isnan(v) else v for k, v in scored.summary.items()}
+        why = {k: undefined_reason(k) for k, v in scored.summary.items() if math.isnan(v)}
+        click.echo(json.dumps({**values, "undefined": why, "episode_set": covered,
+                               "threshold": threshold, "filter_scope": filter_scope},
+                              sort_keys=True, allow_nan=False))
         return
     click.echo(f"{'scored':>22}: {covered}")
-    from harness.metrics import RATE_FIELDS
-
     for k, v in scored.summary.items():
-        shown = f"{100 * v:.2f}%" if k in RATE_FIELDS else f"{v:.2f}"
-        click.echo(f"{k:>22}: {shown}")
+        click.echo(f"{k:>22}: {shown(k, v)}")
 
 
 # ---- tables ----------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ Aggregation over episodes is separate (``aggregate``). Formulas follow the paper
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Literal
@@ -202,6 +203,24 @@ RATE_FIELDS = frozenset({"reached", "decision_correct", "rd_success", "reach_spl
 REACHED_ONLY = frozenset({"coverage", "len_explore"})
 REVERIE_FIELDS = frozenset({"sr", "osr", "spl", "rgs", "rgspl", "rgs_strict", "rgspl_strict",
                             "trajectory_length"})
+
+
+def undefined_reason(name: str) -> str:
+    """Why ``aggregate`` gives metric ``name`` no value (NaN): its pool of episodes is
+    empty."""
+    if name in REACHED_ONLY:
+        return "no episode reached the target room"
+    if name in REVERIE_FIELDS:
+        return "no FOUND episode"
+    return "no episode"
+
+
+def shown(name: str, value: float) -> str:
+    """A metric as a reader reads it: a rate in percent, a length in metres, and
+    ``n/a (<why>)`` where it is undefined, never NaN."""
+    if math.isnan(value):
+        return f"n/a ({undefined_reason(name)})"
+    return f"{100 * value:.2f}%" if name in RATE_FIELDS else f"{value:.2f}"
 
 
 def aggregate(scores: Sequence[EpisodeScore]) -> dict[str, float]:

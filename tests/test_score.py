@@ -186,6 +186,7 @@ def test_cli_score_predictions_json(root: Path, tmp_path: Path) -> None:
     # A world without a VLN-NF dataset: every REVERIE episode, as REVERIE's own evaluation.
     assert got.pop("episode_set") == "every episode (no reference-coverage filter)"
     assert (got.pop("threshold"), got.pop("filter_scope")) == (None, "both")
+    assert got.pop("undefined") == {}
     assert got == pytest.approx(EXPECTED)
 
 
@@ -328,6 +329,7 @@ def test_cli_predictions_need_only_the_evaluable_episodes(root: Path, tmp_path: 
     # A world without a VLN-NF dataset: every REVERIE episode, as REVERIE's own evaluation.
     assert got.pop("episode_set") == "every episode (no reference-coverage filter)"
     assert (got.pop("threshold"), got.pop("filter_scope")) == (None, "both")
+    assert got.pop("undefined") == {}
     assert got == pytest.approx(EXPECTED)
 
 
@@ -356,3 +358,22 @@ def test_replay_and_score_default_to_the_same_set_on_reveries_episodes(root: Pat
                                     "--root", str(root), "--json"])
     assert got.exit_code == 0, got.output
     assert "warning" not in got.output and json.loads(got.output)["episodes"] == 4
+
+
+def test_undefined_metrics_say_why_instead_of_nan(root: Path, tmp_path: Path) -> None:
+    """No episode reaches its target room (every walk stays at the start): Coverage and
+    Len(explore), means over the episodes that reached it, have no value; score says so in
+    words, and its JSON holds null (JSON has no NaN) with the reason."""
+    preds = [{**p, "trajectory": steps("h0")} for p in PREDICTIONS]
+    f = write_preds(tmp_path / "p.json", preds)
+    args = ["score", "--predictions", str(f), "--source", "reverie", "--root", str(root)]
+    text = CliRunner().invoke(main, args)
+    assert text.exit_code == 0, text.output
+    assert "nan" not in text.output.lower()
+    assert "coverage: n/a (no episode reached the target room)" in text.output
+    assert "len_explore: n/a (no episode reached the target room)" in text.output
+    got = json.loads(CliRunner().invoke(main, [*args, "--json"]).output)
+    assert got["coverage"] is None and got["len_explore"] is None
+    assert got["undefined"] == {"coverage": "no episode reached the target room",
+                                "len_explore": "no episode reached the target room"}
+    assert got["reached"] == 0.0

@@ -54,7 +54,10 @@ class CacheMissError(LLMError, CacheMiss):
                      "choices"):
             lines.append(f"  {name}: {parts.get(name)!r}")
         lines.append(f"  last message (first 200 chars): {parts.get('last_message')!r}")
-        lines.append("Run once with --llm-cache read-write (or import a cache export) to fill it.")
+        lines.append("Run once with --llm-cache-mode read-write, the default (or `harness llm "
+                     "import` a cache export), to fill it. A replay of a `make tables` row "
+                     "needs the suite's dataset and world: `harness tables --commands` prints "
+                     "each row's command.")
         super().__init__("\n".join(lines))
 
 
