@@ -491,8 +491,13 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Rescore on this world folder instead of the one the runs name (it moved, "
                    "or the runs came from another machine).")
+@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
+              help="The cache root the runs read (named in the --commands it prints).")
+@click.option("--commands", is_flag=True,
+              help="Print each run's table label and the replay command that rebuilds it "
+                   "(with --llm-cache: from the cached answers), instead of the tables.")
 def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
-           out: str | None, root: str | None) -> None:
+           out: str | None, root: str | None, cache_dir: str | None, commands: bool) -> None:
     """Print the paper's tables over the runs present (reads run records only)."""
     from harness import tables as T
 
@@ -510,6 +515,13 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
             click.echo(f"warning: run {r.manifest.run_id} was replayed on other files of "
                        f"{r.manifest.config['root']} (data version {r.manifest.data_version}, "
                        f"now {r.world.version}); replay it again", err=True)
+    if commands:
+        from harness.export import replay_command
+
+        for r, label in zip(runs, T.run_labels(runs), strict=True):
+            click.echo(f"{label} ({r.manifest.run_id}):\n  "
+                       f"{replay_command(r.manifest, r.world, cache_dir)}")
+        return
     chosen = [n for n in (names or tuple(specs)) if n in specs]
     for name in chosen:
         t = T.build_table(specs[name], runs)

@@ -1,4 +1,6 @@
-"""A run as REVERIE-format predictions (``harness export``).
+"""A run written out for others: as REVERIE-format predictions (``harness export``), and as
+the replay command that rebuilds it (``replay_command``: ``harness tables --commands``,
+``harness show``).
 
 REVERIE's evaluation and its leaderboards take one JSON list of ``{"instr_id", "trajectory":
 [[viewpoint, heading, elevation], ...], "predObjId"}``; VLN-NF adds ``"decision"``. This is
@@ -13,6 +15,8 @@ agent error, give-up).
 
 from __future__ import annotations
 
+import json
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -67,3 +71,60 @@ def export_predictions(run_dir: Path, out: Path, root: str | Path | None = None)
     preds = predictions(run_dir, root)
     write_atomic(out, (canonical_json(preds, indent=1) + "\n").encode("utf-8"))
     return len(preds)
+
+
+def _set_text(value: Any) -> str:
+    """A config value as ``--set KEY=VALUE`` text reads it back (harness.agent_config)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "null"
+    if isinstance(value, list | tuple | dict):
+        return json.dumps(value, separators=(",", ":"))
+    return str(value)
+
+
+def replay_command(manifest: RunManifest, world: World, cache_dir: str | None = None) -> str:
+    """The ``harness replay`` command that rebuilds this run under the same run id (with
+    ``--llm-cache``, from the cached answers alone, for an agent with model roles): every
+    replay option that differs from its default, and each agent config value that differs
+    from the agent's default as ``--set``. ``world``: the run's world (for the default
+    episode set). ``cache_dir``: the cache root to name (None: the default one)."""
+    from harness.agent_api import agent_entry
+    from harness.agent_config import config_dict, resolve_config
+    from harness.env import DEFAULT_MAX_STEPS
+    from harness.score import default_threshold
+
+    c = manifest.config
+    args = ["harness", "replay", "--agent", manifest.agent, "--source", c["source"],
+            "--root", c["root"], "--split", c["split"]]
+    if c.get("dataset"):
+        args += ["--dataset", c["dataset"]]
+    if c.get("perception"):
+        args += ["--perception", c["perception"]]
+    if c.get("max_steps", DEFAULT_MAX_STEPS) != DEFAULT_MAX_STEPS:
+        args += ["--max-steps", str(c["max_steps"])]
+    if c.get("seed", 0) != 0:
+        args += ["--seed", str(c["seed"])]
+    threshold, default = c.get("threshold"), default_threshold(world, c["split"])
+    if threshold != default:
+        if threshold is not None:
+            raise HarnessError(f"run {manifest.run_id}: its coverage threshold {threshold} is "
+                               "not one a replay option sets")
+        args.append("--all-episodes")
+    if c.get("limit") is not None:
+        args += ["--limit", str(c["limit"])]
+    if c.get("llm_backend", "mock") != "mock":
+        args += ["--llm-backend", c["llm_backend"]]
+    if c.get("llm_model"):
+        args += ["--llm-model", c["llm_model"]]
+    entry = agent_entry(manifest.agent)
+    defaults = config_dict(resolve_config(entry.config))
+    for key, value in sorted(manifest.agent_config.items()):
+        if defaults.get(key) != value:
+            args += ["--set", f"{key}={_set_text(value)}"]
+    if cache_dir is not None:
+        args += ["--cache-dir", cache_dir]
+    if entry.models:
+        args.append("--llm-cache")
+    return shlex.join(args)

@@ -19,9 +19,15 @@ INPUT_TAIL = 1200
 
 
 def list_episodes(run_dir: Path) -> str:
+    from harness.export import replay_command, run_world
+
     m = read_manifest(run_dir)
     lines = [f"run {m.run_id}: agent {m.agent}, {m.episodes} episodes "
              f"({', '.join(f'{k} {v}' for k, v in m.outcomes.items())})"]
+    try:
+        lines.append(f"replay it with: {replay_command(m, run_world(run_dir, m))}")
+    except HarnessError as e:
+        lines.append(f"(no replay command: {e})")
     for r in read_records(run_dir):
         lines.append(f"  {r.instr_id:<24} {r.outcome:<9} {r.steps:>3} moves")
     lines.append("show one with: harness show RUN --episode ID")
