@@ -434,7 +434,7 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
     if predictions:
         # Complete = every evaluable episode predicted; predictions of filtered-out episodes
         # are allowed and left out of the means, like the episodes themselves.
-        trajs = load_predictions(Path(predictions))
+        trajs = load_predictions(Path(predictions), require_decision=w.has_dataset(split))
         check_trajectories(w, episodes, trajs, predictions, required=evaluable)
     else:
         from harness.records import read_manifest

@@ -179,10 +179,13 @@ def score_trajectories(world: World, episodes: Sequence[Episode],
 
 # ---- predictions made elsewhere (REVERIE submission format + decision) -----------------------
 
-def load_predictions(path: Path) -> list[Trajectory]:
+def load_predictions(path: Path, require_decision: bool = False) -> list[Trajectory]:
     """Read ``[{"instr_id", "trajectory": [[vp, heading, elevation], ...], "predObjId" (or
     VLN-DUET's "pred_objid"; see ``prediction_object``), "decision"}]``; consecutive repeats
-    of a viewpoint (turning in place) collapse to one."""
+    of a viewpoint (turning in place) collapse to one. ``require_decision`` (VLN-NF episodes,
+    whose score needs it): a prediction without the ``decision`` key is an error naming it;
+    ``"decision": null`` is an explicit no-decision, scored as a wrong one. REVERIE's own
+    files carry none, and REVERIE's own episodes need none."""
     try:
         data = inputs.read_json(path)
     except InputError as e:
@@ -211,6 +214,10 @@ def load_predictions(path: Path) -> list[Trajectory]:
         for s in traj:
             if not vps or vps[-1] != s[0]:
                 vps.append(s[0])
+        if require_decision and "decision" not in item:
+            problems.append(f"{iid}: no decision (FOUND, NOT-FOUND, or null for none); "
+                            "VLN-NF episodes are scored on it")
+            continue
         dec = item.get("decision")
         if dec is not None and dec not in ("FOUND", "NOT-FOUND", "NOT_FOUND"):
             problems.append(f"{iid}: decision must be FOUND or NOT-FOUND, got {dec!r}")

@@ -406,6 +406,8 @@ CASES: list[Case] = [
       lambda e: ("preds.json", first_instr(e))),
     C("pred-decision-yes", pred0(lambda p: p.__setitem__("decision", "YES")), score_preds,
       lambda e: ("preds.json", first_instr(e), "'YES'")),
+    C("pred-no-decision", pred0(lambda p: p.pop("decision")), score_preds,
+      lambda e: ("preds.json", first_instr(e), "no decision")),
     C("pred-empty-trajectory", pred0(lambda p: p.__setitem__("trajectory", [])), score_preds,
       lambda e: ("preds.json", first_instr(e), "trajectory")),
     C("pred-fifo", lambda e: os.mkfifo(e.predictions()), score_preds, ("preds.json", "FIFO")),

@@ -377,3 +377,18 @@ def test_undefined_metrics_say_why_instead_of_nan(root: Path, tmp_path: Path) ->
     assert got["undefined"] == {"coverage": "no episode reached the target room",
                                 "len_explore": "no episode reached the target room"}
     assert got["reached"] == 0.0
+
+
+def test_reveries_own_files_need_no_decision(root: Path, tmp_path: Path) -> None:
+    """A REVERIE submission carries no decision; on REVERIE's own episodes it is scored
+    (its REVERIE metrics as the official evaluation's), while VLN-NF episodes need one."""
+    preds = [{k: v for k, v in p.items() if k != "decision"} for p in PREDICTIONS]
+    f = write_preds(tmp_path / "p.json", preds)
+    res = CliRunner().invoke(main, ["score", "--predictions", str(f), "--source", "reverie",
+                                    "--root", str(root), "--json"])
+    assert res.exit_code == 0, res.output
+    got = json.loads(res.output)
+    assert (got["sr"], got["rgs"]) == (pytest.approx(EXPECTED["sr"]),
+                                       pytest.approx(EXPECTED["rgs"]))
+    with pytest.raises(PredictionError, match="1_2_0: no decision"):
+        load_predictions(f, require_decision=True)
