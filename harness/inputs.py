@@ -127,7 +127,7 @@ def read_text(path: Path | str) -> str:
 def parse_json(text: str, path: Path | str) -> Any:
     """Parse JSON text read from ``path``; every failure is an InputError naming it."""
     try:
-        return json.loads(text)
+        return json.loads(text, parse_int=_parse_int)
     except json.JSONDecodeError as e:
         raise InputError(path, f"bad JSON ({e.msg} at line {e.lineno} column {e.colno})"
                          ) from None
@@ -138,6 +138,16 @@ def parse_json(text: str, path: Path | str) -> Any:
     except ValueError as e:
         # int() past sys.get_int_max_str_digits(): "Exceeds the limit (4300 digits) ..."
         raise InputError(path, f"bad JSON number ({str(e).split(';')[0]})") from None
+
+
+def _parse_int(digits: str) -> int | float:
+    """A JSON integer; one past ``sys.get_int_max_str_digits()`` reads as +-inf, as a float
+    past a float's range (``1e400``) does, so the check of the field that holds it names the
+    episode or viewpoint (``is_finite_number``), not only the file."""
+    try:
+        return int(digits)
+    except ValueError:
+        return -math.inf if digits.startswith("-") else math.inf
 
 
 def read_json(path: Path | str) -> Any:

@@ -59,7 +59,9 @@ class Env:
 
 
 def load(path: Path) -> Any:
-    return json.loads(path.read_text())
+    # integers past Python's digit limit read as inf, as the harness reads them
+    return json.loads(path.read_text(),
+                      parse_int=lambda s: int(s) if len(s) <= 4000 else float("inf"))
 
 
 def dump(path: Path, obj: Any) -> None:

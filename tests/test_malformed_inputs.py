@@ -145,6 +145,19 @@ def dataset_episode(fn: Callable[[Env, dict[str, Any]], Any]) -> Callable[[Env],
     return damage
 
 
+#: the episode ``huge_heading`` damaged
+HUGE: dict[str, str] = {}
+
+
+def huge_heading(e: Env) -> None:
+    """The first episode of the damaged scan gets a heading of 5,000 digits (past Python's
+    int-from-text limit): the error must name that episode, not only the file."""
+    marker = 0.1234567
+    dataset_episode(lambda e, x: (x.__setitem__("heading", marker),
+                                  HUGE.__setitem__("id", x["instr_id"])))(e)
+    e.dataset().write_text(e.dataset().read_text().replace(str(marker), "9" * 5000, 1))
+
+
 def bbox_obj(fn: Callable[[dict[str, Any]], Any]) -> Callable[[Env], None]:
     def damage(e: Env) -> None:
         p = e.bbox()
@@ -263,7 +276,7 @@ CASES: list[Case] = [
     C("conn-pose-int-too-big-for-float", pose_value("9" * 400), check,
       lambda e: (conn_name(e), vp0(e), "pose")),
     C("conn-pose-int-too-many-digits", pose_value("9" * 5000), check,
-      lambda e: (conn_name(e), "digits")),
+      lambda e: (conn_name(e), vp0(e), "pose")),
     C("conn-nested-deep", raw_conn("[" * 100_000 + "]" * 100_000), check,
       lambda e: (conn_name(e), "nested")),
     C("conn-asymmetric", conn_entry(lambda v: v["unobstructed"].__setitem__(
@@ -377,6 +390,8 @@ CASES: list[Case] = [
     C("dataset-heading-nan", lambda e: e.dataset().write_text(
         e.dataset().read_text().replace('"heading": ', '"heading": NaN, "h": ', 1)), check,
       ("VLNNF_val_unseen.json", "heading")),
+    C("dataset-heading-5000-digits", huge_heading, check,
+      lambda e: ("VLNNF_val_unseen.json", HUGE["id"], "heading")),
     C("replay-dataset-unknown-viewpoint", dataset_episode(lambda e, x: x["path"].__setitem__(
         -1, "deadbeef")), replay, ("VLNNF_val_unseen.json", "deadbeef", "unknown viewpoint")),
     C("replay-dataset-goal-no-room", lambda e: edit(e.panos(), lambda d: [
@@ -500,8 +515,8 @@ CASES: list[Case] = [
                  "--out", str(e.tmp / "ds"), "--verifier", "annotations"],
       ("region_label.txt", "no region labels")),
     C("score-predictions-int-too-long", lambda e: e.predictions().write_text(
-        '[{"instr_id": "x", "predObjId": ' + "7" * 5000 + "}]"), score_preds,
-      ("preds.json", "digits")),
+        '[{"instr_id": "x", "trajectory": [["a", 0, 0]], "decision": null, "predObjId": ' + "7" * 5000
+        + "}]"), score_preds, ("preds.json", "x: predObjId")),
     C("tables-run-dataset-missing", lambda e: edit(e.run / "manifest.json", lambda d:
                                                    d["config"].__setitem__("dataset",
                                                                            "/no/such/ds")),
