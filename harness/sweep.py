@@ -51,9 +51,8 @@ def sweeps(runs: Sequence[LoadedRun], min_points: int = 1) -> list[Sweep]:
         replay = {k: v for k, v in m.config.items() if k not in MACHINE_FIELDS}
         key = json.dumps([world_label(m), replay, m.models, rest], sort_keys=True)
         groups.setdefault(key, []).append((run_tau(r), r))
-        # The method label without the config changes (tau is the sweep's axis).
-        names.setdefault(key, f"{_label(m)[1].split(' (')[0]} [{world_label(m)} "
-                              f"{m.config['split']}]")
+        # The method and its model (its config, tau the sweep's axis, is not in the label).
+        names.setdefault(key, f"{_label(m)[1]} [{world_label(m)} {m.config['split']}]")
     out = []
     for key, pts in groups.items():
         taus = [t for t, _ in pts]

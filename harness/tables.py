@@ -147,20 +147,17 @@ LLM_MODE_KEYS = frozenset({"constrained", "choice_norm", "max_tokens", "extracto
 
 
 def _label(m: RunManifest) -> tuple[str, str]:
-    from fixtures.real_llm import shipped_label
+    """(setting, short method name): the method and its model, as "NavGPT (mock-llm-v1)" or
+    "ROAM (SmolLM2-135M, replayed)"; its config is a numbered note (``run_labels``)."""
+    from fixtures.real_llm import SHORT_LABEL, shipped_label
 
     setting, method = SETTINGS.get(m.agent, ("other", m.agent))
     models = sorted({str(v.get("model")) for role, v in m.models.items()
                      if role != "artifacts" and isinstance(v, dict)})
-    shipped = shipped_label(m)
-    if shipped:
-        method = f"{method}-{shipped}"
+    if shipped_label(m):
+        method = f"{method} ({SHORT_LABEL})"
     elif models:
-        method = f"{method}-{'+'.join(models)}"
-    changed = _changed_config(m)
-    if changed:
-        args = ", ".join(f"{k}={v}" for k, v in sorted(changed.items()))
-        method = f"{method} ({args})"
+        method = f"{method} ({'+'.join(models)})"
     return setting, method
 
 
@@ -173,15 +170,47 @@ def world_label(m: RunManifest) -> str:
     return label
 
 
+def _config_text(m: RunManifest) -> str:
+    return ", ".join(f"{k}={v}" for k, v in sorted(_changed_config(m).items()))
+
+
+def _config_numbers(runs: Sequence[LoadedRun]) -> dict[str, int]:
+    """Each distinct non-default config of these runs -> its note number (1, 2, ... in the
+    order the runs first show it)."""
+    out: dict[str, int] = {}
+    for r in runs:
+        text = _config_text(r.manifest)
+        if text and text not in out:
+            out[text] = len(out) + 1
+    return out
+
+
 def run_labels(runs: Sequence[LoadedRun]) -> list[str]:
-    """One unique label per run: the method, plus the world when runs come from several
-    worlds or splits, plus the run id when that still leaves two runs alike."""
-    methods = [_label(r.manifest)[1] for r in runs]
+    """One short, unique label per run: the method and its model, "[n]" when its config
+    differs from the agent's defaults (note n says how: ``label_notes``), the world and split
+    when the runs come from several, and the run id when that still leaves two alike."""
+    numbers = _config_numbers(runs)
+    methods = []
+    for r in runs:
+        text = _config_text(r.manifest)
+        method = _label(r.manifest)[1]
+        methods.append(f"{method} [{numbers[text]}]" if text else method)
     worlds = [f"{world_label(r.manifest)} {r.manifest.config['split']}" for r in runs]
     labels = ([f"{m} [{w}]" for m, w in zip(methods, worlds, strict=True)]
               if len(set(worlds)) > 1 else methods)
     return [f"{lab} ({r.manifest.run_id})" if labels.count(lab) > 1 else lab
             for lab, r in zip(labels, runs, strict=True)]
+
+
+def label_notes(runs: Sequence[LoadedRun]) -> list[str]:
+    """The numbered notes of ``run_labels``: "[n] key=value, ..." (the config entries that
+    differ from the agent's defaults), and the runs' world and split when they share one."""
+    out = [f"[{n}] {text}." for text, n in _config_numbers(runs).items()]
+    worlds = sorted({f"{world_label(r.manifest)}, split {r.manifest.config['split']}"
+                     for r in runs})
+    if len(worlds) == 1:
+        out.insert(0, f"Runs on {worlds[0]}.")
+    return out
 
 
 def _pct(x: float) -> float:
@@ -271,9 +300,11 @@ def _dataset_note(r: LoadedRun) -> str:
 
 
 def _notes(runs: Sequence[LoadedRun], *lines: str) -> tuple[str, ...]:
+    """A table's notes: ``lines``, then the runs' world and the numbered configs of their
+    labels (``label_notes``), what was simulated, and the shipped real-LLM runs."""
     from fixtures.real_llm import shipped_note
 
-    return tuple(x for x in (*lines, inputs_note(runs),
+    return tuple(x for x in (*lines, *label_notes(runs), inputs_note(runs),
                              shipped_note([r.manifest for r in runs])) if x)
 
 
@@ -287,8 +318,7 @@ def main_table(runs: Sequence[LoadedRun]) -> Table:
     for r, method in zip(chosen, run_labels(chosen), strict=True):
         s = r.scored.summary
         setting, _ = _label(r.manifest)
-        rows.append({"Setting": setting, "Method": method, "World": world_label(r.manifest),
-                     "Split": r.manifest.config["split"], "Episodes": int(s["episodes"]),
+        rows.append({"Setting": setting, "Method": method, "Episodes": int(s["episodes"]),
                      "Errors": int(r.manifest.outcomes.get("ERROR", 0)),
                      "Coverage": _pct(s["coverage"]),
                      "Len (reach)": round(s["len_reach"], 1),
@@ -362,6 +392,7 @@ def sensitivity_table(runs: Sequence[LoadedRun]) -> Table:
         every = score_trajectories(r.world, eps, [from_record(x) for x in r.records],
                                    threshold=None).scores
         unfiltered[r.manifest.run_id] = (eps, {x.instr_id: x for x in every})
+    cells: list[tuple[dict[str, object], list[str]]] = []  # (row, each run's share)
     for scope in FILTER_SCOPES:
         scored = {}
         for r in chosen:
@@ -382,12 +413,17 @@ def sensitivity_table(runs: Sequence[LoadedRun]) -> Table:
                 rev = sum(x.rev_spl for x in sub) / len(sub) if sub else float("nan")
                 row[f"{label} R&D / REV"] = f"{_cell(_pct(rd))} / {_cell(_pct(rev))}"
                 shares.append(f"{_cell(_pct(len(sub) / base))}%" if base else "n/a")
-            if len(set(shares)) <= 1:
-                row["Retained episodes"] = shares[0] if shares else "n/a"
-            else:
-                for label, share in zip(labels, shares, strict=True):
-                    row[f"{label} retained"] = share
-            rows.append(row)
+            cells.append((row, shares))
+    # One layout for every row: one "Retained" column when every run retains the same share
+    # on every row (the same episodes), else one per run.
+    shared = all(len(set(shares)) <= 1 for _, shares in cells)
+    for row, shares in cells:
+        if shared:
+            row["Retained"] = shares[0] if shares else "n/a"
+        else:
+            for label, share in zip(labels, shares, strict=True):
+                row[f"{label} retained"] = share
+        rows.append(row)
     notes = ["Filter on both protocols: the harness's default (and the 0.85 set of every "
              "other table); coverage protocol: Alg. 3's statement, landmark-cued episodes kept "
              "whatever their coverage. Retained share relative to the 0.85 set of the same "
@@ -412,8 +448,7 @@ def reverie_table(runs: Sequence[LoadedRun]) -> Table:
         def mean(name: str, pool: Sequence = found) -> float:
             return _pct(sum(getattr(s, name) for s in pool) / len(pool))
 
-        rows.append({"Method": method, "World": world_label(r.manifest),
-                     "Episodes": len(found), "Without reference": len(r.scored.excluded),
+        rows.append({"Method": method, "Episodes": len(found), "Without reference": len(r.scored.excluded),
                      "Reach SR": mean("reached"),
                      "Reach SPL": mean("reach_spl"), "SR": mean("sr"), "SPL": mean("spl"),
                      "OSR": mean("osr"), "RGS": mean("rgs"), "RGSPL": mean("rgspl"),
@@ -671,24 +706,59 @@ def to_markdown(df: pl.DataFrame) -> str:
     return "\n".join([head, sep, *body]) + "\n"
 
 
+#: LaTeX for the characters that text mode would print wrong or choke on (OT1 prints ">" as
+#: an inverted question mark; "--" is an en dash).
+_TEX_CHARS = {"\\": "\\textbackslash{}", "&": "\\&", "%": "\\%", "_": "\\_", "#": "\\#",
+              "$": "\\$", "{": "\\{", "}": "\\}", "~": "\\textasciitilde{}",
+              "^": "\\textasciicircum{}", "<": "$<$", ">": "$>$", "|": "$|$",
+              "-": "-{}"}
+
+
 def _tex(s: str) -> str:
-    for a, b in (("\\", "\\textbackslash{}"), ("&", "\\&"), ("%", "\\%"), ("_", "\\_"),
-                 ("#", "\\#")):
-        s = s.replace(a, b)
-    return s
+    """Text escaped for LaTeX: ">=" as $\\geq$, "<=" as $\\leq$, every dash kept a hyphen
+    ("--llm-cache" stays two hyphens), the special characters escaped."""
+    out = []
+    i = 0
+    while i < len(s):
+        two = s[i:i + 2]
+        if two in (">=", "<="):
+            out.append("$\\geq$" if two == ">=" else "$\\leq$")
+            i += 2
+            continue
+        c = s[i]
+        out.append("-" if c == "-" and s[i + 1:i + 2] != "-" else _TEX_CHARS.get(c, c))
+        i += 1
+    return "".join(out)
+
+
+#: A table of more columns than this is set across the text width (``table*``) and scaled
+#: down to fit it.
+WIDE_COLUMNS = 6
 
 
 def to_latex(df: pl.DataFrame, caption: str = "") -> str:
+    """The frame as a booktabs table for a paper (needs ``booktabs`` and, for a wide table,
+    ``graphicx``): a wide one is a ``table*`` scaled to the text width, so it never runs off
+    the page; the caption holds the notes (world, configs, episode set)."""
     cols = "l" * 2 + "r" * max(0, len(df.columns) - 2)
-    lines = ["\\begin{table}[t]", "\\centering", "\\small", f"\\begin{{tabular}}{{@{{}}{cols}@{{}}}}",
-             "\\toprule", " & ".join(_tex(c) for c in df.columns) + " \\\\", "\\midrule"]
-    lines += [" & ".join(_tex(_cell(v)) for v in row) + " \\\\" for row in df.iter_rows()]
-    lines += ["\\bottomrule", "\\end{tabular}"]
+    wide = len(df.columns) > WIDE_COLUMNS
+    env = "table*" if wide else "table"
+    body = [f"\\begin{{tabular}}{{@{{}}{cols}@{{}}}}", "\\toprule",
+            " & ".join(_tex(c) for c in df.columns) + " \\\\", "\\midrule"]
+    body += [" & ".join(_tex(_cell(v)) for v in row) + " \\\\" for row in df.iter_rows()]
+    body += ["\\bottomrule", "\\end{tabular}"]
+    if wide:
+        body = ["\\resizebox{\\textwidth}{!}{%", *body, "}"]
+    lines = [f"\\begin{{{env}}}[t]", "\\centering", "\\small", *body]
     if caption:
         lines.append(f"\\caption{{{_tex(caption)}}}")
-    lines.append("\\end{table}")
+    lines.append(f"\\end{{{env}}}")
     return "\n".join(lines) + "\n"
 
 
 def to_csv(df: pl.DataFrame) -> str:
-    return df.write_csv()
+    """The frame as CSV; an undefined number (NaN) is written "n/a", as in the other
+    formats."""
+    floats = [c for c, t in df.schema.items() if t.is_float()]
+    out = df.with_columns(pl.col(c).fill_nan(None) for c in floats) if floats else df
+    return out.write_csv(null_value="n/a")

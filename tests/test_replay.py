@@ -32,8 +32,7 @@ from harness.replay import ReplayConfig, replay
 from harness.score import from_record, score_trajectories
 from harness.world import World
 
-MAIN_COLUMNS = ["Setting", "Method", "World", "Split", "Episodes", "Errors", "Coverage",
-                "Len (reach)",
+MAIN_COLUMNS = ["Setting", "Method", "Episodes", "Errors", "Coverage", "Len (reach)",
                 "Len (explore)", "Reach SR", "Reach&Decision SR", "Reach SPL", "REV-SPL"]
 
 

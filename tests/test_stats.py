@@ -229,7 +229,7 @@ def test_ci_table_shows_every_main_metric_with_its_interval(tmp_path: Path) -> N
 
     df = ci_table(_hand_runs(tmp_path))
     assert df.columns == ["Method", "Episodes", *[c for _, c in MAIN_METRICS]]
-    roam = next(r for r in df.iter_rows(named=True) if r["Method"] == "ROAM-m1")
+    roam = next(r for r in df.iter_rows(named=True) if r["Method"] == "ROAM (m1)")
     assert roam["Episodes"] == 6
     # ROAM reached 4 of 6 rooms; Reach SR 66.7% with a bootstrap interval inside [0, 100].
     est, rest = roam["Reach SR"].split(" [")
@@ -245,7 +245,7 @@ def test_paired_table_pairs_full_roam_with_each_baseline_under_its_model(tmp_pat
     # The tau=0.6 run belongs to the sweep, the single-stage one to the ablation, the oracle
     # is no baseline, NavGPT under m2 ran another model: ROAM-m1 against NavGPT-m1 and random.
     assert [(r["ROAM"], r["Baseline"]) for r in df.iter_rows(named=True)] == [
-        ("ROAM-m1", "NavGPT-m1"), ("ROAM-m1", "Random walk")]
+        ("ROAM (m1)", "NavGPT (m1)"), ("ROAM (m1)", "Random walk")]
     row = df.row(1, named=True)
     assert row["Shared episodes"] == 6
     # R&D SR: ROAM right on the 4 reached episodes, the baseline's all-FOUND right on the 3
@@ -259,7 +259,7 @@ def test_ci_of_reverie_metrics_is_over_found_episodes(tmp_path: Path) -> None:
     from harness.stats import REVERIE_METRICS, ci_table
 
     df = ci_table(_hand_runs(tmp_path), REVERIE_METRICS)
-    roam = next(r for r in df.iter_rows(named=True) if r["Method"] == "ROAM-m1")
+    roam = next(r for r in df.iter_rows(named=True) if r["Method"] == "ROAM (m1)")
     # The 3 FOUND episodes end at b1 (sees 2), k0 (sees 9), L1 (sees 11): SR 100% on each,
     # whatever the resample; their walks are 9, 4 and 9 m: mean Length 7.3 m.
     assert roam["Episodes"] == 3

@@ -3,6 +3,10 @@ what ``write_outputs`` writes."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import re
+import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -67,7 +71,6 @@ def test_a_name_registered_twice_or_unknown_is_an_error(registry: None, tmp_path
 
 # ---- tables over hand-made runs on the HOUSE world (tests/worldkit.py) -----------------------
 
-import dataclasses  # noqa: E402
 
 import worldkit as wk  # noqa: E402
 
@@ -169,7 +172,7 @@ def test_roam_variants_go_to_the_ablation_table_not_main(house: tuple[Path, Path
     loaded = T.load_runs(runs)
     main = T.main_table(loaded)
     # Main: the oracle and ROAM's full method only (the variants have their own tables).
-    assert main.frame["Method"].to_list() == ["Oracle (reference paths)", "ROAM-mock-llm-v1"]
+    assert main.frame["Method"].to_list() == ["Oracle (reference paths)", "ROAM (mock-llm-v1)"]
     assert main.notes[0] == ("Episodes: episodes with reference coverage >= 0.85 (filter on "
                              "both protocols) of each run's split.")
     abl = T.ablation_table(loaded)
@@ -213,3 +216,80 @@ def test_stats_of_a_dataset_folder_with_one_split(tmp_path: Path) -> None:
     t = T.stats_table(T.load_runs(runs))
     assert t["Split"].to_list() == ["Val-unseen"]
     assert t["#Instr."].to_list() == [len(wk.HOUSE_VLNNF)]
+
+
+def test_every_cell_is_a_number_or_says_n_a_and_configs_are_notes(
+        house: tuple[Path, Path]) -> None:
+    """Runs of several configs and one whose walks never reach a target room (its Coverage
+    is undefined): every registered table's cells are numbers or text without None / nan,
+    method names are short, and each config is a numbered note."""
+    from harness.replay import resolved_agent_config
+
+    _, runs = house
+    recs = read_records(next(runs.iterdir()))
+    stay = [dataclasses.replace(r, trajectory=r.trajectory[:1], steps=0, decision="NOT_FOUND",
+                                outcome="NOT_FOUND", trace=_trace(r.trajectory[0],
+                                                                  last="not_found"))
+            for r in recs]
+    models = {"llm": {"backend": "mock", "model": "mock-llm-v1"}}
+    for i, (values, records) in enumerate([({}, recs), ({"tau": 0.5}, stay),
+                                           ({"use_free": False}, recs)]):
+        _retag(runs, f"roam-val_unseen-{i:010d}", records, agent="roam", models=models,
+               agent_config=resolved_agent_config("roam", values))
+    _retag(runs, "navgpt-val_unseen-0000000001", stay, agent="navgpt", models=models,
+           agent_config=resolved_agent_config("navgpt", {"max_iterations": 7}))
+    loaded = T.load_runs(runs)
+    for spec in T.table_specs():
+        t = T.build_table(spec, loaded)
+        for row in t.frame.iter_rows():
+            for cell in row:
+                assert cell is not None, spec.name  # NaN (a float) is an undefined number
+        tex = T.to_latex(t.frame)
+        cells = [T.to_markdown(t.frame), T.to_csv(t.frame),
+                 tex[tex.find("\\midrule"):tex.find("\\bottomrule")]]  # no notes: cells
+        for text in cells:
+            words = set(re.findall(r"[a-z]+", text.lower()))
+            assert not words & {"none", "nan", "null"}, (spec.name, text)
+    main = T.main_table(loaded)
+    assert "World" not in main.frame.columns and "Split" not in main.frame.columns
+    assert main.frame["Method"].to_list() == [
+        "Oracle (reference paths)", "NavGPT (mock-llm-v1) [1]", "ROAM (mock-llm-v1)"]
+    assert "[1] max_iterations=7." in main.notes
+    assert any(n.startswith("Runs on reverie:world, split val_unseen.") for n in main.notes)
+    nav = main.frame.row(1, named=True)
+    assert math.isnan(nav["Coverage"])  # undefined, printed as n/a
+    assert "| n/a |" in T.to_markdown(main.frame)
+    sens = T.sensitivity_table(loaded)
+    assert sens.frame.null_count().sum_horizontal().item() == 0
+
+
+@pytest.mark.skipif(shutil.which("pdflatex") is None,
+                    reason="pdflatex is not installed (.ci/run installs it where it can)")
+def test_every_latex_table_compiles_without_an_overfull_box(house: tuple[Path, Path],
+                                                            tmp_path: Path) -> None:
+    """Each .tex, \\input into a one-column article with booktabs and graphicx, compiles
+    with pdflatex without an error or an overfull box (a wide table is scaled to fit), and
+    its caption's ">=" is math, not OT1's inverted question mark."""
+    import subprocess
+
+    from harness.replay import resolved_agent_config
+
+    _, runs = house
+    recs = read_records(next(runs.iterdir()))
+    models = {"llm": {"backend": "mock", "model": "mock-llm-v1"}}
+    _retag(runs, "roam-val_unseen-0000000001", recs, agent="roam", models=models,
+           agent_config=resolved_agent_config("roam", {"use_free": False}))
+    out = tmp_path / "tables"
+    T.write_outputs(T.load_runs(runs), out, [s.name for s in T.table_specs()])
+    for tex in sorted(out.glob("*.tex")):
+        assert ">=" not in tex.read_text()
+        doc = tmp_path / f"doc-{tex.stem}.tex"
+        doc.write_text("\\documentclass{article}\\usepackage{booktabs}\\usepackage{graphicx}"
+                       f"\\begin{{document}}\\input{{{tex}}}\\end{{document}}\n")
+        res = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error",
+                              doc.name], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=120)
+        log = (tmp_path / f"doc-{tex.stem}.log").read_text(errors="replace")
+        assert res.returncode == 0, (tex.name, res.stdout[-2000:])
+        assert "Overfull" not in log, (tex.name, [ln for ln in log.splitlines()
+                                                  if "Overfull" in ln])
