@@ -3,7 +3,9 @@
 * ``coverage-vs-length.png``: per run, mean in-room Coverage against mean exploration length
   Len (explore), both over the room-reaching episodes, with 95% bootstrap intervals on both
   axes (``harness.stats``), over that run's room-reaching episodes as faint dots.
-* ``rev-spl.png``: REV-SPL per run with its 95% bootstrap interval.
+* ``rev-spl.png``: REV-SPL per run with its 95% bootstrap interval: the agents as bars, the
+  sanity runs (oracle, random) as reference lines, so that the oracle's near 100 does not
+  squeeze the agents' bars.
 * ``tau-sweep.png``: Reach&Decision SR and REV-SPL of ROAM against the detector threshold tau,
   one line pair per sweep (``harness.sweep``), REV-SPL with its interval band.
 
@@ -31,11 +33,25 @@ DPI = 100
 WIDTH_IN = 7.0
 
 
+#: Agents drawn as reference lines in ``rev-spl.png``, not bars (table settings reference and
+#: sanity).
+REFERENCE_AGENTS = ("oracle", "random")
+#: Characters per line of a wrapped axis label.
+LABEL_WIDTH = 34
+
+
 def _figure(height_in: float) -> tuple[Figure, Axes]:
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(WIDTH_IN, height_in), dpi=DPI)
+    # constrained layout makes room for every label (tight_layout gives up on long ones)
+    fig = Figure(figsize=(WIDTH_IN, height_in), dpi=DPI, layout="constrained")
     return fig, fig.add_subplot(1, 1, 1)
+
+
+def _wrap(label: str) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(label, LABEL_WIDTH)) or label
 
 
 def _render(path: Path, draw: Callable[[], Figure]) -> Path:
@@ -82,7 +98,8 @@ def coverage_vs_length(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
             ax.errorbar([le.estimate], [_pct(cov.estimate)],
                         xerr=[[le.estimate - le.low], [le.high - le.estimate]],
                         yerr=[[_pct(cov.estimate - cov.low)], [_pct(cov.high - cov.estimate)]],
-                        fmt="o", capsize=3, color=f"C{k % 10}", label=f"{label} (n={cov.episodes})")
+                        fmt="o", capsize=3, color=f"C{k % 10}",
+                        label=f"{_wrap(label)} (n={cov.episodes})")
             drawn += 1
         if drawn:
             ax.set_xlabel("Len (explore), m (room-reaching episodes)")
@@ -93,7 +110,6 @@ def coverage_vs_length(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
         else:
             _empty(ax, "no run reached a target room")
         ax.set_title("Coverage vs exploration length (95% bootstrap intervals)")
-        fig.tight_layout()
         return fig
 
     return [_render(Path(out_dir) / "coverage-vs-length.png", draw)]
@@ -104,23 +120,35 @@ def rev_spl_intervals(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
     from harness.stats import metric_intervals
     labels = run_labels(runs)
     cis = [metric_intervals(r.scored.scores, ["rev_spl"])["rev_spl"] for r in runs]
+    bars = [k for k, r in enumerate(runs) if r.manifest.agent not in REFERENCE_AGENTS]
+    lines = [k for k, r in enumerate(runs) if r.manifest.agent in REFERENCE_AGENTS]
 
     def draw() -> Figure:
-        fig, ax = _figure(1.2 + 0.35 * max(1, len(runs)))
+        fig, ax = _figure(1.4 + 0.42 * max(1, len(bars)))
         if not runs:
             _empty(ax, "no runs")
         else:
-            ys = list(range(len(runs)))[::-1]
-            est = [_pct(c.estimate) for c in cis]
-            err = [[_pct(c.estimate - c.low) for c in cis], [_pct(c.high - c.estimate)
-                                                            for c in cis]]
-            ax.barh(ys, est, xerr=err, capsize=3, color="C0", alpha=0.8)
-            ax.set_yticks(ys, labels, fontsize=7)
+            ys = list(range(len(bars)))[::-1]
+            est = [_pct(cis[k].estimate) for k in bars]
+            err = [[_pct(cis[k].estimate - cis[k].low) for k in bars],
+                   [_pct(cis[k].high - cis[k].estimate) for k in bars]]
+            top = max([_pct(cis[k].high) for k in bars] or [0.0])
+            xmax = min(100.0, max(5.0, 1.15 * top))
+            if bars:
+                ax.barh(ys, est, xerr=err, capsize=3, color="C0", alpha=0.8)
+            ax.set_yticks(ys, [_wrap(labels[k]) for k in bars], fontsize=7)
+            for j, k in enumerate(lines):
+                v = _pct(cis[k].estimate)
+                shown = min(v, xmax)
+                where = "" if v <= xmax else " (off scale)"
+                ax.axvline(shown, color=f"C{j + 1}", linestyle="--", linewidth=1,
+                           label=f"{_wrap(labels[k])}: {v:.1f}%{where}")
             ax.set_xlabel("REV-SPL, %")
-            ax.set_xlim(0, 100)
+            ax.set_xlim(0, xmax)
             ax.grid(True, axis="x", alpha=0.3)
+            if lines:
+                ax.legend(fontsize=7, loc="lower right")
         ax.set_title("REV-SPL per run (95% bootstrap intervals)")
-        fig.tight_layout()
         return fig
 
     return [_render(Path(out_dir) / "rev-spl.png", draw)]
@@ -159,7 +187,6 @@ def tau_sweep(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
             ax.grid(True, alpha=0.3)
             ax.legend(fontsize=7)
         ax.set_title("ROAM's grounding-threshold sweep (REV-SPL band: 95% bootstrap)")
-        fig.tight_layout()
         return fig
 
     return [_render(Path(out_dir) / "tau-sweep.png", draw)]

@@ -118,3 +118,50 @@ def test_the_report_is_registered_with_harness_tables(runs: list[LoadedRun],
     assert [p.name for p in written["tau-sweep"]] == ["tau-sweep.png"]
     md = (tmp_path / "tau.md").read_text()
     assert [line.split(" | ")[1] for line in md.splitlines()[2:5]] == ["0.5", "0.75", "0.9"]
+
+
+def test_every_text_fits_inside_its_figure_and_sanity_runs_are_lines(
+        tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch,
+        tmp_path: Path) -> None:
+    """Each plot rendered over runs with long labels (configs, models): no text artist
+    (tick labels, axis labels, title, legend) reaches outside the figure, and in rev-spl the
+    oracle and the random walk are reference lines, not bars beside the agents'."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.text import Text
+
+    root = wk.write_house(tmp_path_factory.mktemp("house-long") / "world")
+    d = tmp_path_factory.mktemp("runs-long")
+    found = {k: "FOUND" for k in WALKS}
+    write_hand_run(d, root, "oracle", _run(found), run_id="oracle1")
+    write_hand_run(d, root, "random", _run({}), run_id="random1")
+    for i, model in enumerate(("mock-careful-" + "with-a-very-long-model-name-" * 4, "mock-hasty")):
+        write_hand_run(d, root, "roam", _run({"1_2_0": "FOUND"}), run_id=f"roam{i}",
+                       agent_config={"tau": 0.5 + i / 10, "max_iterations": 70 + i,
+                                     "explore_budget": 30 + i},
+                       models={"llm": {"backend": "mock", "model": model}})
+    loaded = load_runs(d)
+    figures = {}
+
+    def capture(path: Path, draw: Callable[[], object]) -> Path:
+        figures[path.name] = draw()
+        return path
+
+    monkeypatch.setattr(plots, "_render", capture)
+    for spec in plot_specs():
+        spec.builder(loaded, tmp_path)
+    assert {"rev-spl.png", "coverage-vs-length.png", "tau-sweep.png"} <= set(figures)
+    for name, fig in figures.items():
+        canvas = FigureCanvasAgg(fig)  # type: ignore[arg-type]
+        canvas.draw()
+        renderer = canvas.get_renderer()
+        box = fig.bbox  # type: ignore[attr-defined]
+        # what is drawn: every visible artist, tick labels of the ticks in view only
+        drawn = fig.get_tightbbox(renderer).transformed(  # type: ignore[attr-defined]
+            fig.dpi_scale_trans)  # type: ignore[attr-defined]
+        assert (drawn.x0 >= box.x0 - 1 and drawn.y0 >= box.y0 - 1 and drawn.x1 <= box.x1 + 1
+                and drawn.y1 <= box.y1 + 1), (name, drawn, box)
+        assert fig.findobj(Text)  # type: ignore[attr-defined]
+    ax = figures["rev-spl.png"].axes[0]  # type: ignore[attr-defined]
+    assert len(ax.patches) == 2  # the two ROAM runs' bars
+    assert len(ax.get_lines()) >= 2 and any("Oracle" in t.get_text()
+                                            for t in ax.get_legend().get_texts())
