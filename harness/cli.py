@@ -384,6 +384,23 @@ def export_run(run_dir: str, out: str, root: str | None) -> None:
     click.echo(f"{out}: {n} predictions")
 
 
+@main.command("sql")
+@click.argument("query")
+@click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
+              type=click.Path(file_okay=False))
+@click.option("--format", "fmt", type=click.Choice(["table", "csv", "json", "parquet"]),
+              default="table", show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False), default=None,
+              help="Write the result to this file (needed for --format parquet).")
+def sql_command(query: str, runs_dir: str, fmt: str, out: str | None) -> None:
+    """Run a DuckDB SQL QUERY over every run under --runs-dir, through the views runs,
+    episodes, steps, calls and scores (their columns: harness.sql; worked queries:
+    docs/sql.md). For example: harness sql "SELECT agent, count(*) FROM runs GROUP BY 1"."""
+    from harness.sql import render, run_query
+
+    click.echo(render(run_query(Path(runs_dir), query), fmt, Path(out) if out else None))
+
+
 # ---- score -----------------------------------------------------------------------------------
 @main.command()
 @world_options
