@@ -510,11 +510,15 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
                    "or the runs came from another machine).")
 @click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
               help="The cache root the runs read (named in the --commands it prints).")
+@click.option("--paper", is_flag=True,
+              help="Add the paper's reported numbers (its Table 2) beside each method's row of "
+                   "the main table, labelled as the paper's.")
 @click.option("--commands", is_flag=True,
               help="Print each run's table label and the replay command that rebuilds it "
                    "(with --llm-cache: from the cached answers), instead of the tables.")
 def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
-           out: str | None, root: str | None, cache_dir: str | None, commands: bool) -> None:
+           out: str | None, root: str | None, cache_dir: str | None, paper: bool,
+           commands: bool) -> None:
     """Print the paper's tables over the runs present (reads run records only)."""
     from harness import tables as T
 
@@ -542,6 +546,8 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
     chosen = [n for n in (names or tuple(specs)) if n in specs]
     for name in chosen:
         t = T.build_table(specs[name], runs)
+        if paper and name == "main":
+            t = T.with_paper(t, runs)
         click.echo(f"## {name}\n")
         if fmt == "md":
             click.echo(T.render_markdown(t))

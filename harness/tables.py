@@ -642,6 +642,15 @@ def build_table(spec: TableSpec, runs: Sequence[LoadedRun]) -> Table:
     return out if isinstance(out, Table) else Table(out)
 
 
+def with_paper(t: Table, runs: Sequence[LoadedRun]) -> Table:
+    """The main table with the paper's reported rows beside each method's
+    (``harness.paper``), and the note that says what they are."""
+    from harness.paper import NOTE, with_paper_rows
+
+    agents = [r.manifest.agent for r in main_runs(runs)]
+    return Table(with_paper_rows(t.frame, agents), (*t.notes, NOTE))
+
+
 def render_markdown(t: Table) -> str:
     notes = "".join(f"\n{n}\n" for n in t.notes)
     return to_markdown(t.frame) + notes
@@ -692,6 +701,8 @@ register_table("stats", "Dataset statistics.", stats_table)
 
 
 def _cell(v: object) -> str:
+    if v is None:
+        return "n/a"
     if isinstance(v, float):
         return "n/a" if math.isnan(v) else f"{v:.1f}"
     return str(v)

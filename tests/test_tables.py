@@ -293,3 +293,55 @@ def test_every_latex_table_compiles_without_an_overfull_box(house: tuple[Path, P
         assert res.returncode == 0, (tex.name, res.stdout[-2000:])
         assert "Overfull" not in log, (tex.name, [ln for ln in log.splitlines()
                                                   if "Overfull" in ln])
+
+
+PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "vln-nf.tex"
+
+
+@pytest.mark.skipif(not PAPER.is_file(), reason="the paper's source (../shared/paper) is absent")
+def test_the_papers_rows_are_its_table_as_written() -> None:
+    """harness.paper's figures against the paper's LaTeX, read here apart: each row of
+    table:baseline, \\% and \\textbf stripped."""
+    from harness.paper import MAIN
+
+    tex = PAPER.read_text()
+    table = tex[:tex.index("\\label{table:baseline}")]
+    table = table[table.rindex("\\begin{tabular}"):table.rindex("\\end{tabular}")]
+    rows = {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.rstrip("\\ ").split("&")]
+        if len(cells) != 9 or cells[0] == "Setting":
+            continue
+        nums = [float(re.sub(r"\\textbf\{|\}|\\%|%", "", c)) for c in cells[2:]]
+        name = re.sub(r"\\OurModel\{\} \(Ours\)", "ROAM", cells[1])
+        rows[name] = tuple(nums)
+    want = {name: tuple(values) for agent in MAIN.values() for name, *values in agent}
+    assert rows == want
+
+
+def test_paper_rows_sit_beside_their_methods(house: tuple[Path, Path]) -> None:
+    from click.testing import CliRunner
+
+    from harness.cli import main as cli
+
+    _, runs = house
+    res = CliRunner().invoke(cli, ["tables", "--runs-dir", str(runs), "--table", "main",
+                                   "--paper"])
+    assert res.exit_code == 0, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.startswith("| ")]
+    assert [ln.split("|")[2].strip() for ln in lines[1:]] == ["Oracle (reference paths)"]
+    recs = read_records(next(runs.iterdir()))
+    models = {"llm": {"backend": "mock", "model": "mock-llm-v1"}}
+    from harness.replay import resolved_agent_config
+
+    _retag(runs, "roam-val_unseen-0000000001", recs, agent="roam", models=models,
+           agent_config=resolved_agent_config("roam", {}))
+    res = CliRunner().invoke(cli, ["tables", "--runs-dir", str(runs), "--table", "main",
+                                   "--paper"])
+    lines = [ln for ln in res.output.splitlines() if ln.startswith("| ")]
+    methods = [ln.split("|")[2].strip() for ln in lines[1:]]
+    assert methods == ["Oracle (reference paths)", "ROAM (mock-llm-v1)",
+                       "ROAM-GPT-3.5 (paper, Table 2)", "ROAM-GPT-4o (paper, Table 2)"]
+    gpt35 = [c.strip() for c in lines[3].split("|")[1:-1]]
+    assert gpt35[2:] == ["n/a", "n/a", "82.1", "11.2", "9.9", "58.6", "37.6", "44.1", "6.1"]
+    assert "not computed here" in res.output
