@@ -1,9 +1,10 @@
 """How an LLM/VLM agent grounds its FOUND: the instruction's object among the cached detections.
 
-REVERIE gives an agent the annotated object boxes of each viewpoint as grounding candidates;
-the perception cache's detections carry the id of the box each one matches (``obj_id``, None
-for a false positive). An agent that says FOUND names the best-scoring detection of a label the
-instruction names; its ``obj_id`` is REVERIE's ``predObjId``.
+REVERIE gives an agent the annotated object boxes of each viewpoint as grounding candidates
+(the observation's ``proposals``, without names); a detection says only label, score, box and
+view. An agent that says FOUND names the best-scoring detection of a label the instruction
+names; the proposal its box matches (``cache.perception.proposals.match``, the one matcher of
+every backend) gives REVERIE's ``predObjId`` (``grounded_id``).
 """
 
 from __future__ import annotations
@@ -67,3 +68,16 @@ def ground(perception: ViewpointPerception | None, instruction: str) -> Detectio
         if d.label in wanted and (best is None or d.score > best.score):
             best = d
     return best
+
+
+def object_id(perception: ViewpointPerception | None, detection: Detection | None
+              ) -> str | None:
+    """The id of the proposal ``detection``'s box matches, None without one (or a match)."""
+    if perception is None or detection is None:
+        return None
+    return perception.object_of(detection)
+
+
+def grounded_id(perception: ViewpointPerception | None, instruction: str) -> str | None:
+    """The object FOUND names: the proposal matched by ``ground``'s detection, or None."""
+    return object_id(perception, ground(perception, instruction))

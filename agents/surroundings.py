@@ -15,6 +15,7 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from cache.perception.proposals import Proposal, match_id
 from cache.perception.types import VIEW_HEIGHT, VIEW_WIDTH, Deferred, Detection
 
 #: NavGPT's direction names, clockwise from the agent's heading, 45 degrees apart.
@@ -98,8 +99,8 @@ class SeenObject:
 
     label: the detector's label. score: its confidence. heading_deg: relative heading of its
     floor point (-180..180, positive right). distance_m: horizontal distance of its floor
-    point, None when unknown (box bottom not below the horizon). obj_id: the annotated object
-    the box matches (REVERIE's grounding candidate), None if none. view: the view it was seen in.
+    point, None when unknown (box bottom not below the horizon). obj_id: the proposal (REVERIE's
+    grounding candidate) the box matches, None if none. view: the view it was seen in.
     """
 
     label: str
@@ -110,48 +111,59 @@ class SeenObject:
     view: int
 
 
-def _best_per_box(detections: Sequence[Detection]) -> list[Detection]:
-    """One detection per (view, box): its best-scoring label (ties: the first label)."""
-    best: dict[tuple[int, float, float, float, float], Detection] = {}
+def _best_per_box(detections: Sequence[Detection], proposals: Sequence[Proposal] | None
+                  ) -> list[tuple[Detection, str | None]]:
+    """One detection per object in a view, with the id of the proposal it matches: a box
+    matched to a proposal keeps the best-scoring label among the detections matched to that
+    proposal (a detector scores one object under several labels, each with its own box), an
+    unmatched box the best among the detections of that very box (ties: the first label)."""
+    best: dict[tuple[object, ...], tuple[Detection, str | None]] = {}
     for d in detections:
-        x, y, w, h = d.box
-        key = (d.view, round(x, 1), round(y, 1), round(w, 1), round(h, 1))
-        if key not in best or d.score > best[key].score:
-            best[key] = d
+        oid = match_id(d.view, d.box, proposals)
+        if oid is not None:
+            key: tuple[object, ...] = (d.view, oid)
+        else:
+            x, y, w, h = d.box
+            key = (d.view, round(x, 1), round(y, 1), round(w, 1), round(h, 1))
+        if key not in best or d.score > best[key][0].score:
+            best[key] = (d, oid)
     return list(best.values())
 
 
-#: (detection, absolute heading of its floor point, its distance) of the boxes near enough
-_Sighting = tuple[Detection, float, float | None]
+#: (detection, its proposal's id, absolute heading of its floor point, its distance) of the
+#: boxes near enough
+_Sighting = tuple[Detection, str | None, float, float | None]
 _MEMO_SIZE = 4096
-_memo: OrderedDict[tuple[int, float, float, float], tuple[Sequence[Detection], list[_Sighting]]]
+_memo: OrderedDict[tuple[int, int, float, float, float],
+                   tuple[Sequence[Detection], object, list[_Sighting]]]
 _memo = OrderedDict()
 
 
-def _sightings(detections: Sequence[Detection], camera_height: float, radius_m: float,
-               min_score: float) -> list[_Sighting]:
-    """The best detection of each box, at least ``min_score`` and within ``radius_m`` (or of
-    unknown distance), with where its floor point lies: none of it depends on the agent's
+def _sightings(detections: Sequence[Detection], proposals: Sequence[Proposal] | None,
+               camera_height: float, radius_m: float, min_score: float) -> list[_Sighting]:
+    """The best detection of each object, at least ``min_score`` and within ``radius_m`` (or
+    of unknown distance), with where its floor point lies: none of it depends on the agent's
     heading, so an immutable sequence (a cached observation's detections, seen again at every
-    visit of its viewpoint) is worked out once; the memo keeps the sequence itself, so its id
-    cannot be reused while the entry lives."""
-    memo = isinstance(detections, (tuple, Deferred))
-    key = (id(detections), camera_height, radius_m, min_score)
+    visit of its viewpoint) is worked out once; the memo keeps the sequences themselves, so
+    their ids cannot be reused while the entry lives."""
+    memo = isinstance(detections, (tuple, Deferred)) and (
+        proposals is None or isinstance(proposals, tuple))
+    key = (id(detections), id(proposals), camera_height, radius_m, min_score)
     if memo:
         hit = _memo.get(key)
-        if hit is not None and hit[0] is detections:
+        if hit is not None and hit[0] is detections and hit[1] is proposals:
             _memo.move_to_end(key)
-            return hit[1]
+            return hit[2]
     out: list[_Sighting] = []
-    for d in _best_per_box(detections):
+    for d, oid in _best_per_box(detections, proposals):
         if d.score < min_score:
             continue
         offset, dist = floor_point(d.box, d.view, camera_height)
         if dist is not None and dist > radius_m:
             continue
-        out.append((d, view_angles(d.view)[0] + offset, dist))
+        out.append((d, oid, view_angles(d.view)[0] + offset, dist))
     if memo:
-        _memo[key] = (detections, out)
+        _memo[key] = (detections, proposals, out)
         if len(_memo) > _MEMO_SIZE:
             _memo.popitem(last=False)
     return out
@@ -168,11 +180,14 @@ def _same_object(a: SeenObject, b: SeenObject) -> bool:
 
 
 def nearby_objects(detections: Sequence[Detection], heading_deg: float, camera_height: float,
-                   *, radius_m: float = 3.0, min_score: float = 0.5) -> list[SeenObject]:
+                   *, radius_m: float = 3.0, min_score: float = 0.5,
+                   proposals: Sequence[Proposal] | None = None) -> list[SeenObject]:
     """The objects within ``radius_m`` (and those of unknown distance), one entry per object,
-    nearest first (unknown distances last), each from its highest-scoring sighting."""
-    seen = [SeenObject(d.label, d.score, wrap_deg(at - heading_deg), dist, d.obj_id, d.view)
-            for d, at, dist in _sightings(detections, camera_height, radius_m, min_score)]
+    nearest first (unknown distances last), each from its highest-scoring sighting; a
+    detection's object is the proposal its box matches (``proposals``: the observation's)."""
+    seen = [SeenObject(d.label, d.score, wrap_deg(at - heading_deg), dist, oid, d.view)
+            for d, oid, at, dist in _sightings(detections, proposals, camera_height, radius_m,
+                                               min_score)]
     # Highest score first, so the sighting kept for an object is its best one.
     seen.sort(key=lambda o: (-o.score, o.view, o.label))
     kept: list[SeenObject] = []

@@ -14,12 +14,14 @@
   ``objects`` kind: VLN-DUET's object file through the duet-hdf5 importer, or sim's), DUET's
   own tokens: the file's first ``max_objects`` objects, their feature, the direction of the
   object relative to the agent (angle features) and ``[h/480, w/640, h*w/(480*640)]``
-  (DUET's ``obj_loc``). Otherwise they are built from the detections: the detections with an
-  annotated REVERIE box (``obj_id``) are the grounding candidates, one token per object (its
-  best-scoring detection), the top ``max_objects`` by score, located by the box centre's
-  direction and the same box features; the feature is a fixed embedding of the detected label
-  (a unit vector drawn from a seed that is the label's sha256) in ``obj_feat_size``
-  dimensions, since there is no crop feature to use.
+  (DUET's ``obj_loc``). Otherwise they are built from the observation's object proposals
+  (REVERIE's annotated boxes at the viewpoint, without names: the grounding candidates), one
+  token per object, located by its largest box's centre direction with the same box features;
+  the feature is a fixed embedding (a unit vector drawn from a seed that is the label's sha256)
+  in ``obj_feat_size`` dimensions of the label of the best-scoring detection matched to the
+  object (``proposals.match``; ``object`` when none is), since there is no crop feature to
+  use; detected objects come first, by that score, then the rest by id, the first
+  ``max_objects`` kept.
 """
 
 from __future__ import annotations
@@ -212,19 +214,28 @@ def object_tokens(obs: Observation, *, obj_feat_size: int, angle_feat_size: int,
             loc[i, k:] = _box_fts(float(w), float(h))
         ids = tuple(str(x) for x in cached.ids[:n])
         return (np.array(cached.features[:n], dtype=np.float32), loc, ids, ("object",) * n)
-    best: dict[str, tuple[float, int, str, tuple[float, float, float, float]]] = {}
-    for d in p.detections or ():
-        if d.obj_id is None:
-            continue
-        cur = best.get(d.obj_id)
-        if cur is None or d.score > cur[0]:
-            best[d.obj_id] = (d.score, d.view, d.label, d.box)
+    # one token per proposal (REVERIE's annotated objects here, without names): located by
+    # its largest box, its label the best-scoring detection matched to it (``object`` when
+    # none is), detected objects first by that score
+    largest: dict[str, tuple[int, tuple[float, float, float, float]]] = {}
+    for prop in p.proposals or ():
+        cur = largest.get(prop.obj_id)
+        if cur is None or prop.box[2] * prop.box[3] > cur[1][2] * cur[1][3]:
+            largest[prop.obj_id] = (prop.view, prop.box)
+    seen: dict[str, tuple[float, str]] = {}
+    if largest:
+        for d in p.detections or ():
+            oid = p.object_of(d)
+            if oid is not None and (oid not in seen or d.score > seen[oid][0]):
+                seen[oid] = (d.score, d.label)
+    best = {oid: (*seen.get(oid, (0.0, "object")), view, box)
+            for oid, (view, box) in largest.items()}
     chosen = sorted(best.items(), key=lambda kv: (-kv[1][0], kv[0]))[:max_objects]
     fts = np.zeros((len(chosen), obj_feat_size), np.float32)
     loc = np.zeros((len(chosen), k + 3), np.float32)
-    for i, (_, (_score, view, label, box)) in enumerate(chosen):
+    for i, (_, (_score, label, view, box)) in enumerate(chosen):
         fts[i] = label_embedding(label, obj_feat_size)
         oh, oe = _box_direction(view, box)
         loc[i, :k] = angle_features(np.array([wrap_angle(oh - heading)]), np.array([oe]), k)[0]
         loc[i, k:] = _box_fts(box[2], box[3])
-    return fts, loc, tuple(o for o, _ in chosen), tuple(v[2] for _, v in chosen)
+    return fts, loc, tuple(o for o, _ in chosen), tuple(v[1] for _, v in chosen)

@@ -17,7 +17,7 @@ silent STOP). The model calls of an episode are capped at ``max_iterations``
 
 FOUND grounds the object of the detection with the highest score among the labels the
 instruction names (``agents.grounding``: REVERIE gives agents the annotated boxes as grounding
-candidates, and ``Detection.obj_id`` is the one a detection matches).
+candidates, and the proposal a detection's box matches gives its id).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
-from agents.grounding import ground
+from agents.grounding import ground, object_id
 from agents.mapgpt.parser import AnswerError, InvalidOption, parse_answer
 from agents.mapgpt.prompts import (
     INIT_HISTORY,
@@ -292,7 +292,7 @@ class MapGPTAgent:
             return Action.move(option.viewpoint)
         if option.kind == "found":
             det = ground(obs.perception, obs.instruction)
-            obj = det.obj_id if det is not None else None
+            obj = object_id(obs.perception, det)
             log.event("ok", f"{option.letter}: FOUND, object {obj or 'none'}")
             log.parsed(f'found "{obj}" (option {option.letter})' if obj
                        else f"found (option {option.letter}, no object grounded)")

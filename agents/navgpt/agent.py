@@ -17,8 +17,8 @@ VLN-NF:
 * it ends with ``Final Answer: Not found`` (NOT-FOUND) or ``Final Answer: Found`` (FOUND; the
   prompt allows it only when the target is visible). The agent grounds the object itself
   (``agents.grounding.ground``): the detection of this viewpoint (all 36 views) with the
-  highest score among the labels the instruction names; its ``obj_id`` (REVERIE's candidate
-  box) is the grounded id.
+  highest score among the labels the instruction names; the proposal its box matches
+  (REVERIE's candidate box) is the grounded id.
 
 Failure paths, each an event of its own kind in the step record, never a silent STOP:
 
@@ -44,7 +44,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from agents.grounding import ground
+from agents.grounding import ground, object_id
 from agents.navgpt.observation import ViewpointSummary, summarise
 from agents.navgpt.parser import AnswerError, Decision, parse_answer
 from agents.navgpt.prompts import (
@@ -307,7 +307,7 @@ class NavGPTAgent:
             log.event("ok", "NOT-FOUND")
             return Action.not_found()
         best = ground(obs.perception, self.spec.instruction)
-        obj = best.obj_id if best is not None else None
+        obj = object_id(obs.perception, best)
         log.parsed(f"found {obj or '-'}")
         log.event("ok", "FOUND, no detection of a label the instruction names: no object "
                         "grounded" if best is None else

@@ -15,16 +15,17 @@ Conventions (MP3D's):
   degrees at 640x480 with square pixels, so the focal length is ``240 / tan(30 deg)`` px;
 * **captions**: a direction's description is the caption of the elevation-0 view nearest its
   centre (both, joined, when two are equally near);
-* **objects** come from the detections of all 36 views. Each box keeps its best-scoring label
-  (a detector scores one box under several labels), and only boxes scoring at least
+* **objects** come from the detections of all 36 views. Each object keeps its best-scoring
+  label (a detector scores one object under several labels: the detections whose boxes match
+  the same proposal, or share one box when they match none), and only boxes scoring at least
   ``min_score`` count. The distance is read off the box's bottom edge, assuming the object
   stands on the floor: the ray through the bottom-centre pixel meets the floor plane
   ``camera height`` below the camera. A box whose bottom edge is not below the horizon (a
   picture on a wall, a ceiling lamp) has no such intersection: it is **kept and marked
   "distance unknown"** (``distance_m`` None), so a wall-mounted target can still be seen;
   boxes whose estimated distance exceeds ``radius_m`` (3 m) are left out. One physical object
-  seen in several views is listed once: same ``obj_id``, or -- for detections matched to no
-  annotated box -- same label within 20 degrees and 0.5 m; the highest-scoring sighting stays;
+  seen in several views is listed once: same matched proposal, or -- for detections matched to
+  no proposal -- same label within 20 degrees and 0.5 m; the highest-scoring sighting stays;
 * **navigable viewpoints** are the observation's candidates, with relative heading, distance
   and FREE clearance where the cache has it (``None`` otherwise; ``free_note`` says why).
 """
@@ -115,7 +116,8 @@ def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
     free = p.free if p is not None and p.free is not None and FREE not in p.unavailable \
         else None
     objects = (nearby_objects(detections, heading, camera_height, radius_m=radius_m,
-                              min_score=min_score) if detections is not None else [])
+                              min_score=min_score, proposals=p.proposals if p is not None
+                              else None) if detections is not None else [])
     navigable = [NavigableViewpoint(
         c.viewpoint, math.degrees(c.heading), math.degrees(c.elevation), c.distance,
         free[c.viewpoint].clearance if free is not None and c.viewpoint in free else None)

@@ -4,8 +4,8 @@ explorer prompt, FREE's clearance per candidate and the detector's confidence fo
 Each explorer step, in this order (each end recorded as its own event):
 
 1. **FOUND** as soon as D(v_t, o') >= tau (``tau``, default 0.75): the best detection of the
-   target's label over the 36 views; its ``obj_id`` (REVERIE's candidate box) is the grounded
-   object. No model call. Event ``ok`` ``FOUND: D(...) = ... >= tau ...``.
+   target's label over the 36 views; the proposal its box matches (REVERIE's candidate box)
+   is the grounded object. No model call. Event ``ok`` ``FOUND: D(...) = ... >= tau ...``.
 2. **NOT-FOUND, exploration budget**: the explorer has made ``explore_budget`` moves, or the
    episode's step budget is spent. Event ``budget``.
 3. **NOT-FOUND, frontier exhaustion**: no candidate of this viewpoint is unvisited. Event ``ok``
@@ -226,11 +226,12 @@ class Explorer:
             st.init_observation = current
         log.observation(current)
         if best is not None and best.score >= cfg.tau:
-            log.parsed(f"found {best.obj_id or '-'}")
+            obj = p.object_of(best) if p is not None else None
+            log.parsed(f"found {obj or '-'}")
             log.event("ok", f"FOUND: D({obs.viewpoint}, {st.label!r}) = {best.score:.3f} >= tau "
                             f"{cfg.tau:.2f} (view {best.view}); grounded object "
-                            f"{best.obj_id or '- (the detection matches no annotated box)'}")
-            return Action.found(best.obj_id)
+                            f"{obj or '- (the detection matches no proposal)'}")
+            return Action.found(obj)
         if st.moves >= cfg.explore_budget or obs.steps_left <= 0:
             why = (f"exploration budget of {cfg.explore_budget} explorer moves spent"
                    if st.moves >= cfg.explore_budget else

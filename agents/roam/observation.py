@@ -14,7 +14,7 @@ copied. What is ROAM's own:
   (``target_label``); an object outside it is a miss the explorer handles itself (no D, so no
   FOUND by the detector), never a lookup that would stop the run.
 * **D(v_t, o')** (paper, Sec. 4.2): ``perception.score(label)``, the best confidence over the
-  36 views, and the detection that gives it (its ``obj_id`` grounds FOUND).
+  36 views, and the detection that gives it (the proposal its box matches grounds FOUND).
 """
 
 from __future__ import annotations
@@ -121,7 +121,7 @@ def describe(obs: Observation, camera_height: float, *, free_shown: bool, tau: f
     if p is not None and object_note is None:
         assert p.detections is not None
         seen = nearby_objects(p.detections, heading, camera_height, radius_m=radius_m,
-                              min_score=min_score)
+                              min_score=min_score, proposals=p.proposals)
         objects = tuple(ListedObject(o.label, DIRECTIONS[direction_index(o.heading_deg)],
                                      o.distance_m) for o in seen)
     free = p.free if p is not None and free_shown and free_status(p) is None else None

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from agents.grounding import ground
+from agents.grounding import ground, object_id
 from agents.som.marks import marks_for_view, placements
 from agents.som.parser import AnswerError, SoMAction, parse_answer
 from agents.som.prompts import (
@@ -175,7 +175,7 @@ class SoMAgent:
         assert self.spec is not None
         if action.kind == "found":
             det = ground(obs.perception, self.spec.instruction)
-            return Action.found(det.obj_id if det is not None else None)
+            return Action.found(object_id(obs.perception, det))
         if action.kind == "not_found":
             return Action.not_found()
         assert action.mark is not None

@@ -15,6 +15,7 @@ class CacheMissError(PerceptionError, CacheMiss):
 
     def __init__(self, message: str, *, scan: str, viewpoint: str | None = None,
                  missing: str = "", command: str = "") -> None:
+        self.reason = message
         self.scan = scan
         self.viewpoint = viewpoint
         self.missing = missing

@@ -34,6 +34,7 @@ import pyarrow as pa
 
 from cache.perception import schema
 from cache.perception.errors import BackendError, CacheMissError, CorruptShardError
+from cache.perception.proposals import Proposal, proposals_of
 from cache.perception.store import (
     CATALOG_NAME,
     FIX_PREFIX,
@@ -92,22 +93,22 @@ class _Rows:
         self._det: list[_DetectionColumns] | None = None
         self._masks: list[_MaskColumns] | None = None
 
-    def detections(self, viewpoint: str) -> list[Detection]:
-        """The viewpoint's detections of every shard, in catalogue then row order."""
+    def detections(self, viewpoint: str) -> _DetectionSlices:
+        """The viewpoint's detection rows of every shard, copied out of the scan's columns
+        (catalogue then row order): what an observation's detections are built from."""
         if self._det is None:
             self._det = [_DetectionColumns(t) for t in self.tables]
-        out: list[Detection] = []
-        for cols, r in zip(self._det, self.ranges, strict=True):
-            if viewpoint in r:
-                out += cols.rows(*r[viewpoint])
-        return out
+        return _DetectionSlices(tuple(cols.slice(*r[viewpoint]) for cols, r in
+                                      zip(self._det, self.ranges, strict=True)
+                                      if viewpoint in r))
 
-    def masks(self, viewpoint: str) -> list[list[ViewMasks]]:
-        """The viewpoint's masks, per shard in catalogue order, in row order."""
+    def masks(self, viewpoint: str) -> tuple[_MaskSlice, ...]:
+        """The viewpoint's mask rows, per shard in catalogue order, copied out."""
         if self._masks is None:
             self._masks = [_MaskColumns(t) for t in self.tables]
-        return [cols.rows(*r[viewpoint]) for cols, r in zip(self._masks, self.ranges,
-                                                           strict=True) if viewpoint in r]
+        return tuple(cols.slice(*r[viewpoint]) for cols, r in zip(self._masks, self.ranges,
+                                                                  strict=True)
+                     if viewpoint in r)
 
     def of(self, viewpoint: str) -> list[tuple[ShardRecord, pa.Table]]:
         """(record, rows of ``viewpoint``) of every shard, in catalogue order (empty tables
@@ -120,33 +121,63 @@ class _Rows:
 
 
 class _DetectionColumns:
-    """A detections shard as numpy columns (labels and object ids as codes into their distinct
-    values): a viewpoint's rows become Detections through numpy's ``tolist``, several times
-    cheaper per value than Arrow's ``to_pylist``, and with the same Python values."""
+    """A detections shard as numpy columns (labels as codes into their distinct values): a
+    viewpoint's rows are sliced out (copied) and become Detections through numpy's
+    ``tolist``, several times cheaper per value than Arrow's ``to_pylist``, with the same
+    Python values."""
 
     def __init__(self, t: pa.Table) -> None:
         def np_col(name: str) -> np.ndarray:
             return t.column(name).combine_chunks().to_numpy(zero_copy_only=False)
 
-        def codes(name: str) -> tuple[np.ndarray, list[Any]]:
-            enc = t.column(name).combine_chunks().dictionary_encode()
-            idx = enc.indices.fill_null(-1).to_numpy(zero_copy_only=False)
-            return idx, enc.dictionary.to_pylist() + [None]  # index -1: a null
-
+        enc = t.column("label").combine_chunks().dictionary_encode()
+        self.label = enc.indices.to_numpy(zero_copy_only=False)
+        self.labels: list[str] = enc.dictionary.to_pylist()
         self.view = np_col("view")
-        self.score, self.x, self.y, self.w, self.h = (np_col(c) for c in
-                                                      ("score", "x", "y", "w", "h"))
-        self.label, self.labels = codes("label")
-        self.obj, self.objs = codes("obj_id")
+        self.num = np.stack([np_col(c).astype(np.float32) for c in
+                             ("score", "x", "y", "w", "h")], axis=1).reshape(-1, 5)
 
-    def rows(self, start: int, stop: int) -> list[Detection]:
-        labels, objs = self.labels, self.objs
-        box = zip(self.x[start:stop].tolist(), self.y[start:stop].tolist(),
-                  self.w[start:stop].tolist(), self.h[start:stop].tolist(), strict=True)
-        return list(map(Detection, self.view[start:stop].tolist(),
-                        [labels[i] for i in self.label[start:stop].tolist()],
-                        self.score[start:stop].tolist(), box,
-                        [objs[i] for i in self.obj[start:stop].tolist()]))
+    def slice(self, start: int, stop: int) -> _DetectionSlice:
+        codes = self.label[start:stop]
+        used, inv = np.unique(codes, return_inverse=True)
+        return _DetectionSlice(self.view[start:stop].copy(), inv.reshape(-1).astype(np.int32),
+                               tuple(self.labels[i] for i in used.tolist()),
+                               self.num[start:stop].copy())
+
+
+class _DetectionSlice:
+    """One viewpoint's rows of one detections shard, as owned copies (no view into the scan's
+    columns): the labels it uses, and per row its view, label code and (score, x, y, w, h)."""
+
+    __slots__ = ("view", "code", "labels", "num")
+
+    def __init__(self, view: np.ndarray, code: np.ndarray, labels: tuple[str, ...],
+                 num: np.ndarray) -> None:
+        self.view, self.code, self.labels, self.num = view, code, labels, num
+
+    def rows(self) -> list[Detection]:
+        labels = self.labels
+        score, x, y, w, h = (self.num[:, i].tolist() for i in range(5))
+        return list(map(Detection, self.view.tolist(), [labels[i] for i in self.code.tolist()],
+                        score, zip(x, y, w, h, strict=True)))
+
+
+class _DetectionSlices:
+    """A viewpoint's detection rows of every shard: an observation's detections builder,
+    holding that viewpoint's plain rows and nothing else (it is handed to the agent)."""
+
+    __slots__ = ("parts",)
+
+    def __init__(self, parts: tuple[_DetectionSlice, ...]) -> None:
+        self.parts = parts
+
+    def build(self) -> list[Detection]:
+        """The detections, sorted by (view, label, best score first)."""
+        out: list[Detection] = []
+        for p in self.parts:
+            out += p.rows()
+        out.sort(key=lambda d: (d.view, d.label, -d.score))
+        return out
 
 
 class _MaskColumns:
@@ -175,13 +206,35 @@ class _MaskColumns:
         self.box_offsets = col.offsets.to_numpy().tolist()
         self.box_values = col.values.values.to_numpy(zero_copy_only=False).reshape(-1, 4)
 
-    def rows(self, start: int, stop: int) -> list[ViewMasks]:
+    def slice(self, start: int, stop: int) -> _MaskSlice:
+        def part(offsets: list[int], values: np.ndarray) -> tuple[list[int], np.ndarray]:
+            o = offsets[start:stop + 1]
+            return [x - o[0] for x in o], values[o[0]:o[-1]].copy()
+
+        return _MaskSlice(self.view[start:stop], self.height[start:stop],
+                          self.width[start:stop], part(*self.floor), part(*self.door),
+                          part(*self.scores), part(self.box_offsets, self.box_values))
+
+
+class _MaskSlice:
+    """One viewpoint's rows of one masks shard, as owned copies (offsets rebased to them)."""
+
+    __slots__ = ("view", "height", "width", "floor", "door", "scores", "boxes")
+
+    def __init__(self, view: list[Any], height: list[Any], width: list[Any],
+                 floor: tuple[list[int], np.ndarray], door: tuple[list[int], np.ndarray],
+                 scores: tuple[list[int], np.ndarray], boxes: tuple[list[int], np.ndarray]
+                 ) -> None:
+        self.view, self.height, self.width = view, height, width
+        self.floor, self.door, self.scores, self.boxes = floor, door, scores, boxes
+
+    def rows(self) -> list[ViewMasks]:
         out = []
         fo, fv = self.floor
         do, dv = self.door
         so, sv = self.scores
-        bo, bv = self.box_offsets, self.box_values
-        for i in range(start, stop):
+        bo, bv = self.boxes
+        for i in range(len(self.view)):
             out.append(ViewMasks(
                 self.view[i], self.height[i], self.width[i],
                 tuple(fv[fo[i]:fo[i + 1]].tolist()), tuple(dv[do[i]:do[i + 1]].tolist()),
@@ -216,18 +269,12 @@ def _grouped(t: pa.Table) -> pa.Table:
     return t.take(pa.array(np.argsort(codes.to_numpy(zero_copy_only=False), kind="stable")))
 
 
-def _sorted_detections(rows: _Rows, vp: str) -> list[Detection]:
-    """A viewpoint's detections, sorted by (view, label, best score first)."""
-    dets = rows.detections(vp)
-    dets.sort(key=lambda d: (d.view, d.label, -d.score))
-    return dets
-
-
-def _view_masks(rows: _Rows, scan: str, vp: str, fill: str) -> tuple[ViewMasks, ...]:
+def _view_masks(parts: tuple[_MaskSlice, ...], scan: str, vp: str, fill: str
+                ) -> tuple[ViewMasks, ...]:
     """A viewpoint's 36 view masks, by view; a miss names ``fill``, the repairing command."""
     m: dict[int, ViewMasks] = {}
-    for masks in rows.masks(vp):
-        m.update((x.view, x) for x in masks)
+    for part in parts:
+        m.update((x.view, x) for x in part.rows())
     if len(m) != N_VIEWS:
         raise CacheMissError(f"masks cover {len(m)} of 36 views", scan=scan, viewpoint=vp,
                              missing=MASKS, command=fill)
@@ -258,6 +305,24 @@ def _read_view_images(shards: tuple[LazyShard, ...], why: str | None,
     while len(memory) > IMAGE_MEMORY:
         memory.popitem(last=False)
     return out
+
+
+class _HeldImages:
+    """An observation's image reader: the viewpoint's images already read, or the parts of the
+    miss to raise (plain strings: an exception would hold its traceback's frames)."""
+
+    __slots__ = ("images", "miss")
+
+    def __init__(self, images: tuple[ViewImage, ...] | None,
+                 miss: tuple[str, str, str | None, str, str] | None) -> None:
+        self.images, self.miss = images, miss
+
+    def __call__(self, scan: str, viewpoint: str) -> tuple[ViewImage, ...]:
+        if self.images is None:
+            assert self.miss is not None
+            why, sc, vp, missing, command = self.miss
+            raise CacheMissError(why, scan=sc, viewpoint=vp, missing=missing, command=command)
+        return self.images
 
 
 @dataclass
@@ -387,9 +452,10 @@ class PerceptionCache:
                                  command=self.fill_command(scan))
         rows = data.rows
         # Detections and masks become objects only when the agent reads them. Their builders
-        # hold the scan's rows and nothing else: an observation is handed to the agent, and a
-        # builder bound to this lookup would reach the world (labels included) through it.
-        detections = (Deferred(partial(_sorted_detections, rows[DETECTIONS], viewpoint))
+        # hold this viewpoint's rows, copied out of the scan's columns, and nothing else: an
+        # observation is handed to the agent, and a builder that reached the scan's columns,
+        # this lookup or its world would show it other viewpoints (and the labels).
+        detections = (Deferred(rows[DETECTIONS].detections(viewpoint).build)
                       if DETECTIONS in rows else None)
         free = None
         if FREE in rows:
@@ -417,18 +483,35 @@ class PerceptionCache:
             captions=self._captions(data, scan, viewpoint),
             detections=detections,
             labels=data.labels,
-            masks=Deferred(partial(_view_masks, rows[MASKS], scan, viewpoint, self._fill(scan)))
+            masks=Deferred(partial(_view_masks, rows[MASKS].masks(viewpoint), scan, viewpoint,
+                                   self._fill(scan)))
             if MASKS in rows else None,
             free=free,
             features=features,
             unavailable=MappingProxyType(dict(data.unavailable)),
-            images=ViewImages(scan, viewpoint, self._image_reader(scan, data))
+            images=ViewImages(scan, viewpoint, self._held_images(scan, viewpoint, data))
             if data.images is not None else None,
-            object_features=objects)
+            object_features=objects,
+            proposals=self._proposals(scan, viewpoint))
         if len(self._obs) > 50_000:
             self._obs.clear()
         self._obs[key] = obs
         return obs
+
+    def _proposals(self, scan: str, viewpoint: str) -> tuple[Proposal, ...] | None:
+        """The viewpoint's object proposals (its REVERIE boxes, without names) from the
+        lookup's world; None without a world."""
+        if self.world is None:
+            return None
+        return proposals_of(self.world.scan(scan).sightings.get(viewpoint, {}))
+
+    def _held_images(self, scan: str, viewpoint: str, data: _ScanData) -> _HeldImages:
+        """The viewpoint's 36 images, read now (what the observation hands out holds them,
+        never a reader of the scan's shard), or the miss to raise when they are asked for."""
+        try:
+            return _HeldImages(self._image_reader(scan, data)(scan, viewpoint), None)
+        except CacheMissError as e:
+            return _HeldImages(None, (e.reason, e.scan, e.viewpoint, e.missing, e.command))
 
     def _shard_vps(self, rec: ShardRecord) -> frozenset[str]:
         return self._vps_of[rec.path]

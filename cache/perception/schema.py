@@ -4,7 +4,7 @@ One Parquet file holds one (backend, kind, scan[, label set]) shard; rows are so
 are a pure function of the content (resume and fresh runs give identical files).
 
     captions    viewpoint, view, caption
-    detections  viewpoint, view, label, score, x, y, w, h, obj_id (nullable)
+    detections  viewpoint, view, label, score, x, y, w, h (a detector's output: no annotation id)
     masks       viewpoint, view, height, width, floor (RLE), door (RLE), door_boxes, door_scores
     free        viewpoint, neighbour, clearance, steps, stop, view
     features    viewpoint, view, vector (list<float32>, one length per shard)
@@ -42,7 +42,7 @@ SCHEMAS: dict[str, pa.Schema] = {
     DETECTIONS: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()),
                            ("label", pa.string()), ("score", pa.float32()),
                            ("x", pa.float32()), ("y", pa.float32()), ("w", pa.float32()),
-                           ("h", pa.float32()), ("obj_id", pa.string())]),
+                           ("h", pa.float32())]),
     MASKS: pa.schema([("viewpoint", pa.string()), ("view", pa.int8()), ("height", pa.int16()),
                       ("width", pa.int16()), ("floor", pa.list_(pa.int32())),
                       ("door", pa.list_(pa.int32())),
@@ -70,14 +70,13 @@ def captions_table(rows: Sequence[tuple[str, int, str]]) -> pa.Table:
 
 
 def detections_table(rows: Sequence[tuple[str, Detection]]) -> pa.Table:
-    rows = sorted(rows, key=lambda r: (r[0], r[1].view, r[1].label, -r[1].score, r[1].box,
-                                       r[1].obj_id or ""))
+    rows = sorted(rows, key=lambda r: (r[0], r[1].view, r[1].label, -r[1].score, r[1].box))
     d = [r[1] for r in rows]
     return pa.table({"viewpoint": [r[0] for r in rows], "view": [x.view for x in d],
                      "label": [x.label for x in d], "score": [x.score for x in d],
                      "x": [x.box[0] for x in d], "y": [x.box[1] for x in d],
-                     "w": [x.box[2] for x in d], "h": [x.box[3] for x in d],
-                     "obj_id": [x.obj_id for x in d]}, schema=SCHEMAS[DETECTIONS])
+                     "w": [x.box[2] for x in d], "h": [x.box[3] for x in d]},
+                    schema=SCHEMAS[DETECTIONS])
 
 
 def masks_table(rows: Sequence[tuple[str, ViewMasks]]) -> pa.Table:
@@ -153,12 +152,12 @@ def captions_by_viewpoint(t: pa.Table) -> dict[str, dict[int, str]]:
 
 def detections_by_viewpoint(t: pa.Table) -> dict[str, list[Detection]]:
     out: dict[str, list[Detection]] = {}
-    vps, views, labels, scores, x, y, w, h, oids = (
+    vps, views, labels, scores, x, y, w, h = (
         t.column(c).to_pylist() for c in ("viewpoint", "view", "label", "score", "x", "y", "w",
-                                          "h", "obj_id"))
+                                          "h"))
     # columns to Python in C (float32 -> float), one map over the constructor (a replay turns
     # every visited viewpoint's detections into objects: this is the lookup's hot loop)
-    dets = list(map(Detection, views, labels, scores, zip(x, y, w, h, strict=True), oids))
+    dets = list(map(Detection, views, labels, scores, zip(x, y, w, h, strict=True)))
     if len(set(vps)) == 1:  # one viewpoint's rows (what the lookup asks for)
         return {vps[0]: dets}
     for vp, d in zip(vps, dets, strict=True):

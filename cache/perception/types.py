@@ -13,11 +13,14 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Generic, TypeVar, overload
+from typing import TYPE_CHECKING, Any, Generic, TypeVar, overload
 
 import numpy as np
 
 from cache.perception import rle
+
+if TYPE_CHECKING:
+    from cache.perception.proposals import Proposal
 
 #: The kinds of perception output, one shard family each.
 CAPTIONS = "captions"
@@ -107,15 +110,15 @@ class Detection:
     label: the queried vocabulary label (canonical form, see ``vocab.canonical_label``).
     score: detector confidence in [0, 1].
     box: (x, y, w, h) in 640x480 view pixels.
-    obj_id: the annotated REVERIE object whose box in this view best matches (IoU >= 0.5),
-        None when none does (a false positive, or a world without annotations).
+
+    What a detector outputs, nothing more: which annotated object (if any) the box shows is
+    found by matching it to the viewpoint's proposals (``ViewpointPerception.object_of``).
     """
 
     view: int
     label: str
     score: float
     box: Box
-    obj_id: str | None = None
 
 
 @dataclass(frozen=True)
@@ -313,6 +316,9 @@ class ViewpointPerception:
         opened with the ``images`` kind, or when they are unavailable (see ``unavailable``).
     object_features: the viewpoint's objects with their features (``ObjectFeatures``), None
         when the cache holds none for this backend and scan (they are filled only on request).
+    proposals: the viewpoint's object proposals (REVERIE's annotated boxes seen from here,
+        without names; ``proposals.Proposal``), by (view, id): what FOUND is grounded on. None
+        when the lookup knows no world (no annotations to give).
     """
 
     scan: str
@@ -327,6 +333,14 @@ class ViewpointPerception:
     unavailable: Mapping[str, str] = field(default_factory=lambda: _frozen(None))
     images: ViewImages | None = field(default=None, compare=False, repr=False)
     object_features: ObjectFeatures | None = field(default=None, compare=False, repr=False)
+    proposals: tuple[Proposal, ...] | None = field(default=None, compare=False, repr=False)
+
+    def object_of(self, detection: Detection) -> str | None:
+        """The id of the proposal ``detection``'s box matches (``proposals.match``: best IoU
+        in its view, at least 0.5), None when none does or there are no proposals."""
+        from cache.perception.proposals import match_id
+
+        return match_id(detection.view, detection.box, self.proposals)
 
     def _fill(self) -> str:
         return f"harness precompute --scans {self.scan} --backend {self.backend}"

@@ -58,7 +58,7 @@ from cache.perception.types import (
     ViewMasks,
 )
 
-HF_VERSION = "hf-v1"
+HF_VERSION = "hf-v2"  # v2: detections carry no object id (the schema lost obj_id)
 DEFAULT_CAPTIONER = "Salesforce/blip-image-captioning-base"
 DEFAULT_DETECTOR = "IDEA-Research/grounding-dino-tiny"
 DEFAULT_SEGMENTER = "facebook/sam-vit-huge"
@@ -456,7 +456,7 @@ class HfBackend:
                         box = self._to_view_box(boxes[v, q])
                         if box[2] < 1 or box[3] < 1:
                             continue
-                        out.append(Detection(v, lab, round(float(lab_score[v, q]), 4), box, None))
+                        out.append(Detection(v, lab, round(float(lab_score[v, q]), 4), box))
         return out
 
     def _phrase_boxes(self, pil: list[Any], prompt: str, box_th: float, text_th: float

@@ -71,7 +71,7 @@ from cache.perception.types import (
 )
 from cache.perception.vocab import canonical_label
 
-SIM_VERSION = "sim-v1"
+SIM_VERSION = "sim-v2"  # v2: no object id on detections, per-label boxes and scores
 NO_IMAGES = ("real REVERIE data has no depth, images or segmentation: floor/door-frame masks "
              "(and FREE, which needs them) are not invented")
 BACKGROUND = {0: "the floor", 1: "a wall", 2: "the ceiling"}  # by elevation index
@@ -86,15 +86,21 @@ class SimErrorModel:
     score_base: float = 0.45
     score_size: float = 0.45
     score_noise: float = 0.08
+    score_label_noise: float = 0.10
+    own_miss: float = 0.08
     confusion_floor: float = 0.35
     confusion_gamma: float = 1.5
     confident_rate: float = 0.25
     confident_from: float = 0.5
     confident_span: float = 0.3
-    fp_rate: float = 0.002
+    confident_low: float = 0.85
+    confident_high: float = 1.1
+    taken_miss: float = 0.7
+    fp_rate: float = 0.0005
     fp_max_score: float = 0.35
     box_jitter: float = 0.04
     box_scale: float = 0.06
+    box_label_jitter: float = 0.03
     min_score: float = 0.05
     caption_objects: int = 3
     mask_noise: bool = True
@@ -122,7 +128,8 @@ class SimErrorModel:
 
 
 _KIND_PARAMS: dict[str, tuple[str, ...]] = {
-    DETECTIONS: ("miss_", "score_", "confusion_", "confident_", "fp_", "box_", "min_score"),
+    DETECTIONS: ("miss_", "score_", "own_", "confusion_", "confident_", "taken_", "fp_",
+                 "box_", "min_score"),
     CAPTIONS: ("miss_", "score_", "caption_"),
     MASKS: ("mask_", "door_"),
     FEATURES: ("miss_", "score_", "feature_"),
@@ -307,27 +314,40 @@ class SimBackend:
             row = np.array([names.index(n) for n in inst.name])
             s = sim[row]  # (I, L)
             exact = s >= 0.999
+            k_il = noise.mix(inst.key[:, None], lkeys[None, :])
+            k_ol = noise.mix(inst.obj_key[:, None], lkeys[None, :])
+            base = inst.base[:, None]
+            # the queried label itself: the object's base score, through the prompt's own noise
+            own = base * np.exp(em.score_label_noise * noise.normal(noise.mix(k_il, 5)))
             r = np.clip((s - em.confusion_floor) / (1.0 - em.confusion_floor), 0.0, 1.0)
             r = r ** em.confusion_gamma
-            k_il = noise.mix(inst.key[:, None], lkeys[None, :])
             scale = 0.75 + 0.3 * noise.uniform(noise.mix(k_il, 6))
-            base = inst.base[:, None]
-            score = np.where(exact, base, base * r * scale)
+            score = np.where(exact, own, base * r * scale)
+            # confidently wrong: the detector takes the object for a related label (per
+            # viewpoint, object and label: it keeps its mistake over the views), which then
+            # scores as the object's own would, and its own label scores as a confusion
+            # does: a mistaken box looks like a true one, nothing but the score tells
             p_conf = em.confident_rate * np.clip((s - em.confident_from) / em.confident_span,
                                                  0.0, 1.0)
-            k_ol = noise.mix(inst.obj_key[:, None], lkeys[None, :])
             conf = ~exact & (noise.uniform(noise.mix(k_ol, 7)) < p_conf)
-            score = np.where(conf, base * (0.7 + 0.3 * noise.uniform(noise.mix(k_il, 8))),
+            lo, hi = em.confident_low, em.confident_high
+            score = np.where(conf, base * (lo + (hi - lo) * noise.uniform(noise.mix(k_il, 8))),
                              score)
-            score = np.round(score, 4)
-            keep = (score >= em.min_score) & ~inst.missed[:, None]
+            # ... as the label it was taken for would on it (the ratio of their similarity)
+            taken = conf.any(axis=1, keepdims=True) & exact
+            r_taken = np.where(conf, r, 0.0).max(axis=1, keepdims=True)
+            score = np.where(taken, base * r_taken * scale, score)
+            score = np.round(np.clip(score, 0.0, 0.99), 4)
+            # the prompt of the object's own label sometimes finds nothing on it, more often
+            # when the object was taken for another label
+            u_drop = noise.uniform(noise.mix(k_ol, 4))
+            dropped = exact & ((u_drop < em.own_miss) | (taken & (u_drop < em.taken_miss)))
+            keep = (score >= em.min_score) & ~inst.missed[:, None] & ~dropped
             for i, j in zip(*np.nonzero(keep), strict=True):
-                b = inst.det_box[i]
+                b = _label_box(inst.det_box[i], k_il[i, j], em.box_label_jitter)
                 if b[2] < 1 or b[3] < 1:
                     continue
-                out.append(Detection(int(inst.view[i]), labels[j], float(score[i, j]),
-                                     (float(b[0]), float(b[1]), float(b[2]), float(b[3])),
-                                     inst.obj[i]))
+                out.append(Detection(int(inst.view[i]), labels[j], float(score[i, j]), b))
         # background false positives, per (view, label)
         views = np.arange(N_VIEWS, dtype=np.uint64)
         k_vl = noise.mix(inst.vp_key, views[:, None], lkeys[None, :])
@@ -340,7 +360,7 @@ class SimBackend:
             x = min(max(0.0, u[3] * VIEW_WIDTH - w / 2), VIEW_WIDTH - w)
             y = min(max(0.0, u[4] * VIEW_HEIGHT - h / 2), VIEW_HEIGHT - h)
             out.append(Detection(int(v), labels[j], fp_score,
-                                 (round(x, 1), round(y, 1), round(w, 1), round(h, 1)), None))
+                                 (round(x, 1), round(y, 1), round(w, 1), round(h, 1))))
         return out
 
     def _captions(self, inst: _Instances) -> list[str]:
@@ -463,6 +483,18 @@ class SimBackend:
                                  tuple(rle.encode(floor)), tuple(rle.encode(door)),
                                  tuple(box_list), tuple(scores)))
         return out
+
+
+def _label_box(box: np.ndarray, k: np.uint64, jitter: float) -> tuple[float, float, float, float]:
+    """The instance's detection box as one label's prompt returns it: its own small jitter of
+    each edge (a detector's box differs from query to query), clipped to the view."""
+    x, y, w, h = (float(v) for v in box)
+    j = [float(noise.normal(noise.mix(k, 30 + i))) for i in range(4)]
+    x0 = min(max(0.0, x + jitter * w * j[0]), VIEW_WIDTH)
+    y0 = min(max(0.0, y + jitter * h * j[1]), VIEW_HEIGHT)
+    x1 = min(max(0.0, x + w + jitter * w * j[2]), VIEW_WIDTH)
+    y1 = min(max(0.0, y + h + jitter * h * j[3]), VIEW_HEIGHT)
+    return (round(x0, 1), round(y0, 1), round(x1 - x0, 1), round(y1 - y0, 1))
 
 
 def _matmul(e: np.ndarray, m: np.ndarray) -> np.ndarray:

@@ -1,0 +1,81 @@
+"""Object proposals and the one matcher that gives a detection its object identity.
+
+REVERIE hands an agent, at each viewpoint, the annotated object boxes seen from there as its
+grounding candidates (what DUET's object tokens are built from, and what a REVERIE agent's
+``predObjId`` names). A ``Proposal`` is one of them, without its name: an id, a view and a box.
+A detector says nothing about annotations: its output is label, score, box and view. The
+identity of a detection is found here, by matching its box to the proposals of its view
+(``match``): the same code for every backend (sim, hf), so grounding works wherever the
+proposals are known, and a false detection lying on another object's box gets that object's
+id, as a real detector's would.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from cache.perception.types import Box
+
+#: The IoU a detection's box needs with a proposal's to be matched to it (REVERIE's 0.5).
+MIN_IOU = 0.5
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """One annotated object box at the current viewpoint, without its name.
+
+    obj_id: the object's id (REVERIE's ``objId``, what FOUND answers with).
+    view: view index 0..35 the box is in. box: (x, y, w, h) in 640x480 view pixels.
+    """
+
+    obj_id: str
+    view: int
+    box: Box
+
+
+def iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """Intersection over union of two (x, y, w, h) boxes (0.0 when either is empty)."""
+    ax, ay, aw, ah = (float(v) for v in a)
+    bx, by, bw, bh = (float(v) for v in b)
+    iw = min(ax + aw, bx + bw) - max(ax, bx)
+    ih = min(ay + ah, by + bh) - max(ay, by)
+    if iw <= 0 or ih <= 0:
+        return 0.0
+    inter = iw * ih
+    union = aw * ah + bw * bh - inter
+    return inter / union if union > 0 else 0.0
+
+
+def match(view: int, box: Sequence[float], proposals: Sequence[Proposal] | None,
+          min_iou: float = MIN_IOU) -> tuple[Proposal | None, float]:
+    """The proposal of ``view`` whose box overlaps ``box`` most, with that IoU, if it reaches
+    ``min_iou``; else (None, best IoU seen). Ties go to the first proposal in order."""
+    best: Proposal | None = None
+    best_iou = 0.0
+    for p in proposals or ():
+        if p.view != view:
+            continue
+        v = iou(box, p.box)
+        if v > best_iou:
+            best, best_iou = p, v
+    if best is None or best_iou < min_iou:
+        return None, best_iou
+    return best, best_iou
+
+
+def match_id(view: int, box: Sequence[float], proposals: Sequence[Proposal] | None,
+             min_iou: float = MIN_IOU) -> str | None:
+    """The id of the proposal ``match`` finds, None when none does."""
+    p, _ = match(view, box, proposals, min_iou)
+    return p.obj_id if p is not None else None
+
+
+def proposals_of(sightings: Mapping[str, Any]) -> tuple[Proposal, ...]:
+    """A viewpoint's proposals from its REVERIE sightings (object id -> sighting with
+    ``views`` and ``boxes``), by (view, object id); names are left out."""
+    out = [Proposal(str(oid), int(v), (float(b[0]), float(b[1]), float(b[2]), float(b[3])))
+           for oid, s in sightings.items() for v, b in zip(s.views, s.boxes, strict=True)]
+    out.sort(key=lambda p: (p.view, p.obj_id))
+    return tuple(out)
