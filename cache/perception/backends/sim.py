@@ -90,11 +90,15 @@ class SimErrorModel:
     own_miss: float = 0.08
     confusion_floor: float = 0.35
     confusion_gamma: float = 1.5
-    confident_rate: float = 0.25
+    confident_rate: float = 0.0
+    confident_taken: float = 0.4
     confident_from: float = 0.5
     confident_span: float = 0.3
-    confident_low: float = 0.85
+    confident_low: float = 0.8
     confident_high: float = 1.1
+    taken_rate: float = 0.15
+    taken_low: float = 0.15
+    taken_high: float = 0.5
     taken_miss: float = 0.7
     fp_rate: float = 0.0005
     fp_max_score: float = 0.35
@@ -323,20 +327,24 @@ class SimBackend:
             r = r ** em.confusion_gamma
             scale = 0.75 + 0.3 * noise.uniform(noise.mix(k_il, 6))
             score = np.where(exact, own, base * r * scale)
-            # confidently wrong: the detector takes the object for a related label (per
-            # viewpoint, object and label: it keeps its mistake over the views), which then
-            # scores as the object's own would, and its own label scores as a confusion
-            # does: a mistaken box looks like a true one, nothing but the score tells
-            p_conf = em.confident_rate * np.clip((s - em.confident_from) / em.confident_span,
-                                                 0.0, 1.0)
+            # confidently wrong: now and then (per viewpoint and object, whatever the
+            # vocabulary) the detector takes the object for something else: its related
+            # labels then score as its own would, each with a chance growing with the
+            # similarity, while its own label scores as a confusion does (or is not returned
+            # at all), so a mistaken box looks like a true one and only the score tells;
+            # related labels are confidently wrong on an object not taken too, more rarely.
+            # Every draw is keyed by the object and at most one label: a label's rows never
+            # depend on the rest of the vocabulary.
+            taken = (noise.uniform(noise.mix(inst.obj_key, 11)) < em.taken_rate)[:, None]
+            rate = np.where(taken, em.confident_taken, em.confident_rate)
+            p_conf = rate * np.clip((s - em.confident_from) / em.confident_span, 0.0, 1.0)
             conf = ~exact & (noise.uniform(noise.mix(k_ol, 7)) < p_conf)
             lo, hi = em.confident_low, em.confident_high
             score = np.where(conf, base * (lo + (hi - lo) * noise.uniform(noise.mix(k_il, 8))),
                              score)
-            # ... as the label it was taken for would on it (the ratio of their similarity)
-            taken = conf.any(axis=1, keepdims=True) & exact
-            r_taken = np.where(conf, r, 0.0).max(axis=1, keepdims=True)
-            score = np.where(taken, base * r_taken * scale, score)
+            tlo, thi = em.taken_low, em.taken_high
+            taken_own = base * (tlo + (thi - tlo) * noise.uniform(noise.mix(inst.obj_key, 12)))[:, None]
+            score = np.where(exact & taken, taken_own * scale, score)
             score = np.round(np.clip(score, 0.0, 0.99), 4)
             # the prompt of the object's own label sometimes finds nothing on it, more often
             # when the object was taken for another label
