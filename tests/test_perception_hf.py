@@ -47,7 +47,7 @@ def test_hf_precompute_end_to_end(tmp_path_factory) -> None:  # type: ignore[no-
         assert obs.features.shape == (36, 32)  # the tiny vision encoder's hidden size
         assert obs.labels == {"chair", "bed", "table lamp"}
         for d in obs.detections:
-            assert d.label in obs.labels and 0.25 <= d.score <= 1.0 and d.obj_id is None
+            assert d.label in obs.labels and 0.25 <= d.score <= 1.0
             assert d.box[0] >= 0 and d.box[0] + d.box[2] <= 640.01
         assert {m.floor_mask().shape for m in obs.masks} == {(24, 32)}
         assert all(s >= 0.3 for m in obs.masks for s in m.door_scores)

@@ -29,7 +29,7 @@ def test_lookup_equals_the_schema_conversion(small_perception: Path) -> None:
             for d in obs.detections or ():
                 assert type(d.view) is int and type(d.score) is float
                 assert all(type(v) is float for v in d.box)
-                assert d.obj_id is None or type(d.obj_id) is str
+                assert type(d.label) is str
             assert obs.masks == tuple(masks[vp][i] for i in range(36))
             for m in obs.masks or ():
                 assert all(type(v) is int for v in (m.view, m.height, m.width, *m.floor))

@@ -10,6 +10,7 @@ from test_perception_support import fixture_world, smallest_scans
 
 from cache.perception.backends.sim import SimBackend, SimErrorModel
 from cache.perception.inputs import ScanContext, open_context
+from cache.perception.proposals import match_id, proposals_of
 from cache.perception.types import CAPTIONS, DETECTIONS, FEATURES, MASKS
 from cache.perception.vocab import canonical_label, world_vocabulary
 from harness.world.types import ObjectSighting, Scan
@@ -62,21 +63,20 @@ def test_detections_come_from_visible_objects(tmp_path_factory) -> None:  # type
     for vp in ctx.viewpoints:
         dets = b.perceive(ctx, vp, frozenset({DETECTIONS}), vocab).detections
         seen = ctx.scan.sightings.get(vp, {})
+        props = proposals_of(seen)
         for d in dets:
             assert 0 <= d.box[0] and d.box[0] + d.box[2] <= 640.01
             assert 0 <= d.box[1] and d.box[1] + d.box[3] <= 480.01
-            if d.obj_id is not None:
-                s = seen[d.obj_id]
-                assert d.view in s.views  # only where the annotations say it is visible
         for oid, s in seen.items():
             for v, (_x, _y, w, h) in zip(s.views, s.boxes, strict=True):
                 if w * h >= 0.03 * 640 * 480:  # big boxes: size term >= 0.88
                     total += 1
                     own = canonical_label(s.name)
-                    found += any(d.obj_id == oid and d.view == v and d.label == own
-                                 and d.score >= 0.5 for d in dets)
-    # miss rate <= 0.05 + 0.4 * 0.12^2 ~ 6%; base score >= 0.85 - noise
-    assert total > 20 and found / total >= 0.85
+                    found += any(match_id(d.view, d.box, props) == oid and d.view == v
+                                 and d.label == own and d.score >= 0.5 for d in dets)
+    # miss rate <= 0.05 + 0.4 * 0.12^2 ~ 6%, own label not returned ~8% (more when taken
+    # for another label); base score >= 0.85 - noise
+    assert total > 20 and found / total >= 0.75
 
 
 def test_stool_for_chair_with_minilm() -> None:
@@ -87,11 +87,10 @@ def test_stool_for_chair_with_minilm() -> None:
     b.prepare(["chair", "stool", "bathtub"], ["chair"])
     dets = b.perceive(ctx, "vp", frozenset({DETECTIONS}), ["chair", "stool", "bathtub"]).detections
 
-    def frac(label: str, th: float = 0.5) -> float:
-        return len({d.obj_id for d in dets if d.label == label and d.score >= th
-                    and d.obj_id is not None}) / 600
+    def frac(label: str, th: float = 0.5) -> float:  # each chair is one box: one per label
+        return len([d for d in dets if d.label == label and d.score >= th]) / 600
 
-    assert frac("chair") > 0.8
+    assert frac("chair") > 0.7  # missed, not returned, or taken for something else: ~25%
     assert 0.02 <= frac("stool") <= 0.25  # confidently wrong now and then
     assert frac("bathtub", 0.2) == 0.0  # never for an unrelated label
     assert max(d.score for d in dets if d.label == "stool") > 0.6
@@ -131,3 +130,35 @@ def test_sim_masks_are_noisy_versions_of_the_exact_ones(tmp_path_factory) -> Non
     r = ctx.renders(vp)[0]
     assert np.array_equal(exact[0].floor_mask() & ~r.floor_mask,
                           exact[0].floor_mask() & np.isin(r.object_id, ctx.walkable_ids))
+
+
+def test_false_detections_fall_mostly_on_other_objects(tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
+    """A false detection (a label the object it lies on does not have) is mostly a confusion
+    on another annotated object's box, as an open-vocabulary detector's are, rarely a box on
+    nothing; and a true label does not always score highest on its object."""
+    ctx = _ctx(tmp_path_factory)
+    vocab = world_vocabulary(ctx.world)
+    b = SimBackend(similarity="minilm")
+    on_object = on_nothing = beaten = true_boxes = 0
+    for vp in ctx.viewpoints:
+        seen = ctx.scan.sightings.get(vp, {})
+        props = proposals_of(seen)
+        names = {oid: canonical_label(s.name) for oid, s in seen.items()}
+        dets = b.perceive(ctx, vp, frozenset({DETECTIONS}), vocab).detections
+        best: dict[tuple[int, str], float] = {}
+        for d in dets:
+            oid = match_id(d.view, d.box, props)
+            if oid is None:
+                on_nothing += 1
+                continue
+            if names[oid] != d.label:
+                on_object += 1
+            key = (d.view, oid)
+            best[key] = max(best.get(key, 0.0), d.score)
+        for d in dets:
+            oid = match_id(d.view, d.box, props)
+            if oid is not None and names[oid] == d.label:
+                true_boxes += 1
+                beaten += d.score < best[(d.view, oid)]
+    assert on_object > 50 and on_object / (on_object + on_nothing) >= 0.7
+    assert 0 < beaten < 0.5 * true_boxes

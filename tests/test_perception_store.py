@@ -91,7 +91,7 @@ def test_damaged_shard_is_never_read(tmp_path, damage) -> None:  # type: ignore[
 
 
 def test_shard_of_another_kind_is_rejected(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    dets = schema.detections_table([("vp", Detection(0, "chair", 0.9, (1, 2, 3, 4), "7"))])
+    dets = schema.detections_table([("vp", Detection(0, "chair", 0.9, (1, 2, 3, 4)))])
     w = write_shard(tmp_path, "sim", DETECTIONS, "S", "p", dets, "h", labels=["chair"])
     rec = ShardRecord(**{**_record(w, DETECTIONS).__dict__, "kind": CAPTIONS})
     with pytest.raises(CorruptShardError, match="schema"):

@@ -7,7 +7,8 @@ when asked for, per-object features (``objects``), in Parquet shards hive-partit
 backend, kind and scan, with a DuckDB catalogue of their provenance (``store``). ``precompute``
 fills it resumably from a backend (``sim``, ``hf``, or ``duet-hdf5``: VLN-DUET's released
 feature files imported, ``backends``); ``PerceptionCache`` serves one viewpoint's observation to the replay loop
-(``lookup``); ``free`` is the paper's FREE raycasting; ``images`` renders or projects the views.
+(``lookup``), with the viewpoint's object proposals, which ``proposals.match`` gives each
+detection's box its object by; ``free`` is the paper's FREE raycasting; ``images`` renders or projects the views.
 """
 
 from cache.perception.backends import (
@@ -32,6 +33,7 @@ from cache.perception.free import FreeConfig, free_rays
 from cache.perception.info import CacheInfo, cache_info, format_info
 from cache.perception.lookup import PerceptionCache
 from cache.perception.precompute import PrecomputeConfig, PrecomputeReport, precompute
+from cache.perception.proposals import Proposal, match, match_id
 from cache.perception.store import Catalog, ShardRecord, perception_dir, sql_views
 from cache.perception.types import (
     ALL_KINDS,
@@ -60,9 +62,10 @@ __all__ = [
     "MASKS", "OBJECTS", "BackendError", "CacheInfo", "CacheMissError", "Catalog", "CatalogError",
     "CorruptShardError", "Deferred", "Detection", "FreeConfig", "FreeRay", "ImageSizeError",
     "ModelLoadError", "ObjectFeatures", "PerceptionBackend", "PerceptionCache", "PerceptionError",
-    "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport", "ShardRecord",
+    "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport", "Proposal", "ShardRecord",
     "UnavailableError", "ViewImage", "ViewImages", "ViewMasks", "ViewpointOutput",
     "ViewpointPerception", "backend_names", "cache_info", "canonical_label", "format_info",
-    "free_rays", "make_backend", "perception_dir", "precompute", "register_backend",
+    "free_rays", "make_backend", "match", "match_id", "perception_dir", "precompute",
+    "register_backend",
     "sql_views", "world_vocabulary",
 ]
