@@ -15,6 +15,7 @@ from agents.duet.config import MODEL_CONFIGS, ModelConfig, model_config
 from agents.duet.features import angle_features, encode_instruction, vp_tokens
 from agents.duet.model import DuetModel, parameter_count
 from agents.duet.policy import EpisodeState, Navigator, TopoMap, read_decision
+from cache.perception.proposals import Proposal
 from cache.perception.types import Detection, ViewpointPerception
 from harness.env import Candidate, Observation
 
@@ -30,10 +31,12 @@ EDGES = {"a": ("b",), "b": ("a", "c", "d"), "c": ("b",), "d": ("b",)}
 
 def perception(vp: str, objects: tuple[tuple[str, str, int], ...] = ()) -> ViewpointPerception:
     rng = np.random.default_rng(abs(hash(vp)) % 2 ** 32)
-    dets = tuple(Detection(view=v, label=lab, score=0.9, box=(300.0, 220.0, 40.0, 40.0),
-                           obj_id=oid) for lab, oid, v in objects)
+    box = (300.0, 220.0, 40.0, 40.0)
+    dets = tuple(Detection(view=v, label=lab, score=0.9, box=box) for lab, _, v in objects)
+    props = tuple(Proposal(oid, v, box) for _, oid, v in objects if oid is not None)
     return ViewpointPerception(scan="s", viewpoint=vp, backend="sim", captions=None,
-                               detections=dets, labels=frozenset(d.label for d in dets),
+                               detections=dets, proposals=props,
+                               labels=frozenset(d.label for d in dets),
                                masks=None, free=None,
                                features=rng.standard_normal((36, 8)).astype(np.float32))
 
@@ -46,7 +49,7 @@ def observe(vp: str, heading: float = 0.0, step: int = 0,
     for nb in EDGES[vp]:
         h, e, d = relative_heading_elevation(POS[vp], POS[nb], heading)
         cands.append(Candidate(nb, h, e, d))
-    return Observation(instr_id="x", instruction="go to the chair", scan="s", viewpoint=vp,
+    return Observation(handle="x", instruction="go to the chair", scan="s", viewpoint=vp,
                        heading=heading, step=step, steps_left=40 - step,
                        candidates=tuple(cands), perception=perception(vp, objects))
 
@@ -77,7 +80,7 @@ def test_tokens_candidates_first_then_unused_views_then_objects() -> None:
     c_ahead = t.cand_vpids.index("c")
     np.testing.assert_allclose(t.view_loc[c_ahead, :4], [0.0, 1.0, 0.0, 1.0], atol=1e-6)
     np.testing.assert_array_equal(t.view_fts[c_ahead], obs.perception.features[12])  # type: ignore[union-attr]
-    # one token per object (its best detection), best score first
+    # one token per proposal object (labelled by its best matched detection), best first
     assert t.obj_ids == ("7", "9") and t.obj_labels == ("chair", "lamp")
     np.testing.assert_allclose(t.obj_loc[0, 4:], [40 / 480, 40 / 640, 40 * 40 / (480 * 640)])
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import pytest
 import worldkit as wk
+from detkit import dets, props, row
 
 from agents.mapgpt.agent import MapGPTConfig, make_mapgpt
 from agents.mapgpt.prompts import (
@@ -28,7 +29,7 @@ from agents.mapgpt.prompts import (
 from agents.mock_llm import ScriptedLLM
 from cache.llm import CachedLLM
 from cache.llm.types import ImagePart, TextPart
-from cache.perception.types import Detection, ViewImage, ViewImages, ViewpointPerception
+from cache.perception.types import ViewImage, ViewImages, ViewpointPerception
 from harness.host import Session
 from harness.records import EpisodeRecord
 from harness.replay import run_episode
@@ -63,10 +64,10 @@ def png(tag: str) -> bytes:
 
 # b0 sees the lamp twice and a bed (which the instruction names as a room, not an object).
 DETECTIONS = {
-    "b0": (Detection(4, "bed", 0.99, (0, 0, 9, 9), "1"),
-           Detection(5, "lamp", 0.40, (0, 0, 9, 9), "5"),
-           Detection(6, "lamp", 0.70, (0, 0, 9, 9), "2")),
-    "h1": (Detection(0, "chair", 0.60, (0, 0, 9, 9), "3"),),
+    "b0": (row(4, "bed", 0.99, (0, 0, 9, 9), "1"),
+           row(5, "lamp", 0.40, (0, 0, 9, 9), "5"),
+           row(6, "lamp", 0.70, (0, 0, 9, 9), "2")),
+    "h1": (row(0, "chair", 0.60, (0, 0, 9, 9), "3"),),
 }
 
 
@@ -81,7 +82,8 @@ def observer(images: str = "none", unavailable: dict[str, str] | None = None
         return ViewpointPerception(
             scan=scan, viewpoint=vp, backend="test",
             captions=tuple(f"{vp} view {i}" for i in range(36)),
-            detections=DETECTIONS.get(vp, ()), labels=frozenset({"bed", "lamp", "chair"}),
+            detections=dets(DETECTIONS.get(vp, ())), proposals=props(DETECTIONS.get(vp, ())),
+            labels=frozenset({"bed", "lamp", "chair"}),
             masks=None, free=None, unavailable=MappingProxyType(dict(unavailable or {})),
             images=ViewImages(scan, vp, read) if images == "png" else None)
     return observe

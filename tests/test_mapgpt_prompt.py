@@ -160,10 +160,10 @@ def _perception(detections: tuple[Detection, ...] | None,
 
 
 def test_objects_here() -> None:
-    dets = (Detection(0, "lamp", 0.95, (0, 0, 1, 1), None),
-            Detection(1, "lamp", 0.80, (0, 0, 1, 1), "7"),
-            Detection(2, "table", 0.85, (0, 0, 1, 1), "8"),
-            Detection(3, "bed", 0.99, (0, 0, 1, 1), "9"))
+    dets = (Detection(0, "lamp", 0.95, (0, 0, 1, 1)),
+            Detection(1, "lamp", 0.80, (0, 0, 1, 1)),
+            Detection(2, "table", 0.85, (0, 0, 1, 1)),
+            Detection(3, "bed", 0.99, (0, 0, 1, 1)))
     p = _perception(dets)
     assert objects_here(p, 0.85) == ["bed", "lamp", "table"]  # best first
     assert objects_here(p, 0.9) == ["bed", "lamp"]

@@ -14,12 +14,13 @@ from typing import Any
 
 import pytest
 import worldkit as wk
+from detkit import dets, props, row
 
 from agents.mock_llm import MockLLM, ScriptedLLM
 from agents.navgpt.agent import NavGPTConfig, make_navgpt
 from agents.navgpt.prompts import FOUND_ANSWER, NOT_FOUND_ANSWER, move_answer
 from cache.llm import CachedLLM
-from cache.perception.types import Detection, FreeRay, ViewpointPerception
+from cache.perception.types import FreeRay, ViewpointPerception
 from harness.host import Session
 from harness.records import EpisodeRecord
 from harness.replay import run_episode
@@ -46,11 +47,11 @@ def episode(world: World) -> Episode:
 # h0 sees a lamp (right 90, 2.60 m; obj 2) and a bed (obj 1) whose box is above the horizon;
 # under the lamp's box a "vase" scores lower. h1 sees a chair.
 DETECTIONS = {
-    "h0": (Detection(15, "lamp", 0.80, (300, 380, 40, 100), "2"),
-           Detection(15, "vase", 0.30, (300, 380, 40, 100), "2"),
-           Detection(12, "bed", 0.85, (300, 100, 40, 100), "1"),
-           Detection(13, "lamp", 0.60, (0, 0, 20, 20), None)),
-    "h1": (Detection(12, "chair", 0.70, (300, 380, 40, 100), "3"),),
+    "h0": (row(15, "lamp", 0.80, (300, 380, 40, 100), "2"),
+           row(15, "vase", 0.30, (300, 380, 40, 100), "2"),
+           row(12, "bed", 0.85, (300, 100, 40, 100), "1"),
+           row(13, "lamp", 0.60, (0, 0, 20, 20), None)),
+    "h1": (row(12, "chair", 0.70, (300, 380, 40, 100), "3"),),
 }
 
 
@@ -58,7 +59,8 @@ def observer(scan: str, vp: str) -> ViewpointPerception:
     return ViewpointPerception(
         scan=scan, viewpoint=vp, backend="test",
         captions=tuple(f"{vp} view {i}" for i in range(36)),
-        detections=DETECTIONS.get(vp, ()), labels=frozenset({"lamp", "bed", "vase", "chair"}),
+        detections=dets(DETECTIONS.get(vp, ())), proposals=props(DETECTIONS.get(vp, ())),
+        labels=frozenset({"lamp", "bed", "vase", "chair"}),
         masks=None, free={"h1": FreeRay(2.5, 25, "door", 15)} if vp == "h0" else {})
 
 

@@ -95,10 +95,10 @@ def test_the_answer_depends_only_on_the_prompt_and_a_caption_changes_it() -> Non
 
 
 def test_found_when_the_target_is_listed_and_not_found_when_explored() -> None:
-    oven = Detection(15, "oven", 0.9, (300, 380, 40, 100), "5")
+    oven = Detection(15, "oven", 0.9, (300, 380, 40, 100))
     assert read(prompt_for(perception({}, (oven,)))).endswith(FOUND_ANSWER)
     # A landmark is not the target: "the oven" named after "next to".
-    sofa = Detection(15, "sofa", 0.9, (300, 380, 40, 100), "6")
+    sofa = Detection(15, "sofa", 0.9, (300, 380, 40, 100))
     p = prompt_for(perception({}, (sofa,)))
     assert parse_answer(read(p.replace(INSTRUCTION, "Find the bed next to the sofa"))).kind \
         == "move"

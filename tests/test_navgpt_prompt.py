@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import math
 
+import detkit
 import pytest
+from detkit import row
 
-from agents.grounding import ground, named_labels
+from agents.grounding import ground, grounded_id, named_labels
 from agents.navgpt.agent import NavGPTConfig
 from agents.navgpt.observation import summarise
 from agents.navgpt.parser import AnswerError, Decision, parse_answer
@@ -30,7 +32,7 @@ from agents.surroundings import (
     nearby_objects,
     nearest_level_views,
 )
-from cache.perception.types import Detection, FreeRay, ViewpointPerception
+from cache.perception.types import FreeRay, ViewpointPerception
 from harness.agent_config import ConfigError, resolve_config
 from harness.env import Candidate, Observation
 
@@ -81,23 +83,22 @@ def test_floor_point_by_hand() -> None:
     assert floor_point((300, 100, 40, 200), 24, H)[1] is None  # looking up, below centre
 
 
-def _det(view: int, label: str, score: float, box: tuple[float, float, float, float],
-         obj: str | None) -> Detection:
-    return Detection(view, label, score, box, obj)
+_det = row
 
 
 def test_nearby_objects_best_label_dedup_radius_and_unknown_distance() -> None:
-    dets = [
+    rows = [
         _det(15, "lamp", 0.9, (300, 380, 40, 100), "2"),  # right 90, 2.598 m
         _det(15, "vase", 0.4, (300, 380, 40, 100), "2"),  # same box, lower label: dropped
         _det(14, "lamp", 0.7, (600, 380, 40, 100), "2"),  # the same object, lower score
         _det(12, "picture", 0.8, (300, 100, 40, 100), "5"),  # above the horizon: unknown
         _det(18, "sofa", 0.95, (300, 200, 40, 100), "6"),  # bottom row 300: 10.39 m, too far
-        _det(21, "rug", 0.3, (300, 380, 40, 100), "7"),  # below min_score
+        _det(21, "rug", 0.3, (520, 380, 40, 100), "7"),  # below min_score
         _det(21, "chair", 0.6, (300, 380, 40, 100), None),  # unmatched, left 90
         _det(21, "chair", 0.55, (310, 380, 40, 100), None),  # same chair, 1.4 deg away
     ]
-    objs = nearby_objects(dets, 0.0, H, radius_m=3.0, min_score=0.5)
+    dets, proposals = detkit.dets(rows), detkit.props(rows)
+    objs = nearby_objects(dets, 0.0, H, radius_m=3.0, min_score=0.5, proposals=proposals)
     assert [(o.label, o.obj_id, o.view) for o in objs] == [
         ("chair", None, 21), ("lamp", "2", 15), ("picture", "5", 12)]
     chair, lamp, picture = objs
@@ -105,7 +106,7 @@ def test_nearby_objects_best_label_dedup_radius_and_unknown_distance() -> None:
     assert chair.heading_deg == pytest.approx(-90.0)
     assert picture.distance_m is None and picture.heading_deg == pytest.approx(0.0)
     # Facing 90 deg, the lamp is straight ahead and the chair behind.
-    objs = nearby_objects(dets, 90.0, H)
+    objs = nearby_objects(dets, 90.0, H, proposals=proposals)
     assert {o.label: round(o.heading_deg, 6) for o in objs} == {
         "lamp": 0.0, "chair": -180.0, "picture": -90.0}
 
@@ -115,15 +116,18 @@ def test_nearby_objects_of_a_cached_observation_are_the_same_at_every_visit() ->
     # per sequence; every later visit, under any heading, must give what a fresh list gives.
     from cache.perception.types import Deferred
 
-    rows = [_det(15, "lamp", 0.9, (300, 380, 40, 100), "2"),
+    marked = [_det(15, "lamp", 0.9, (300, 380, 40, 100), "2"),
             _det(21, "chair", 0.6, (300, 380, 40, 100), None),
             _det(12, "picture", 0.8, (300, 100, 40, 100), "5"),
             _det(3, "bed", 0.7, (100, 300, 200, 150), None)]
+    props = detkit.props(marked)
+    rows = list(detkit.dets(marked))
     for seq in (tuple(rows), Deferred(lambda: rows)):
         for heading in (0.0, 90.0, -135.0, 0.0, 271.5):
             for radius in (3.0, 10.0):
-                want = nearby_objects(list(rows), heading, H, radius_m=radius)
-                assert nearby_objects(seq, heading, H, radius_m=radius) == want
+                want = nearby_objects(list(rows), heading, H, radius_m=radius, proposals=props)
+                assert nearby_objects(seq, heading, H, radius_m=radius,
+                                      proposals=props) == want
     # another sequence at the same address after the first is gone is not served its entry
     first = tuple(rows[:1])
     assert [o.label for o in nearby_objects(first, 0.0, H)] == ["lamp"]
@@ -134,11 +138,12 @@ def test_nearby_objects_of_a_cached_observation_are_the_same_at_every_visit() ->
 
 def _perception(**kw: object) -> ViewpointPerception:
     caps = tuple(f"view {v}" for v in range(36))
+    rows = (_det(15, "lamp", 0.9, (300, 380, 40, 100), "2"),
+            _det(12, "bed", 0.95, (300, 100, 40, 100), "1"),
+            _det(13, "lamp", 0.4, (0, 0, 10, 10), "8"))
     base: dict[str, object] = dict(
         scan="s", viewpoint="vp0", backend="test", captions=caps,
-        detections=(_det(15, "lamp", 0.9, (300, 380, 40, 100), "2"),
-                    _det(12, "bed", 0.95, (300, 100, 40, 100), "1"),
-                    _det(13, "lamp", 0.4, (0, 0, 10, 10), "8")),
+        detections=detkit.dets(rows), proposals=detkit.props(rows),
         labels=frozenset({"lamp", "bed", "piano"}), masks=None,
         free={"vp1": FreeRay(4.25, 42, "floor", 15)})
     base.update(kw)
@@ -147,7 +152,7 @@ def _perception(**kw: object) -> ViewpointPerception:
 
 def _obs(perception: ViewpointPerception | None, heading: float = 0.0) -> Observation:
     return Observation(
-        instr_id="e", instruction="go to the bedroom and find the lamp", scan="s",
+        handle="e", instruction="go to the bedroom and find the lamp", scan="s",
         viewpoint="vp0", heading=heading, step=0, steps_left=40,
         candidates=(Candidate("vp1", math.radians(91.0), 0.0, 2.5),
                     Candidate("vp2", math.radians(-44.0), 0.05, 1.25)),
@@ -195,9 +200,10 @@ def test_grounding_is_the_best_detection_of_a_named_label() -> None:
     assert named_labels("go to the bedroom and find the lamps", p.labels) == ["lamp"]
     assert named_labels("the lamp by the bed", p.labels) == ["bed", "lamp"]
     best = ground(p, "the lamp by the bed")
-    assert best is not None and (best.label, best.obj_id) == ("bed", "1")
+    assert best is not None and (best.label, p.object_of(best)) == ("bed", "1")
+    assert grounded_id(p, "the lamp by the bed") == "1"
     best = ground(p, "go to the bedroom and find the lamp")
-    assert best is not None and (best.label, best.obj_id, best.score) == ("lamp", "2", 0.9)
+    assert best is not None and (best.label, p.object_of(best), best.score) == ("lamp", "2", 0.9)
     assert ground(p, "play the piano") is None
     assert ground(None, "find the lamp") is None
 

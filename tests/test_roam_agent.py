@@ -15,6 +15,7 @@ from typing import Any
 
 import pytest
 import worldkit as wk
+from detkit import dets, props, row
 
 from agents.mock_llm import ScriptedLLM
 from agents.roam.agent import ROAMAgent
@@ -22,7 +23,7 @@ from agents.roam.config import ROAMConfig
 from agents.roam.navigator import NavigatorStep
 from agents.roam.prompts import FREE_PARAGRAPHS, NOT_FOUND_ANSWER, move_answer
 from cache.llm import CachedLLM
-from cache.perception.types import Detection, FreeRay, ViewpointPerception
+from cache.perception.types import FreeRay, ViewpointPerception
 from harness.agent_api import EpisodeSpec
 from harness.env import Observation
 from harness.host import Session
@@ -59,15 +60,16 @@ def observer_for(lamp: Mapping[str, float] | None = None, *, free: bool = True,
             "h1": {"L0": FreeRay(3.5, 35, "floor", 15), "b0": FreeRay(0.5, 5, "floor", 12)}}
 
     def observe(scan: str, vp: str) -> ViewpointPerception:
-        dets = [Detection(12, "bed", 0.9, (300, 100, 40, 100), "1")]
+        rows = [row(12, "bed", 0.9, (300, 100, 40, 100), "1")]
         if vp in scores:
-            dets.append(Detection(15, "lamp", scores[vp], (300, 380, 40, 100), "2"))
-            dets.append(Detection(20, "lamp", scores[vp] / 2, (10, 380, 40, 100), None))
+            rows.append(row(15, "lamp", scores[vp], (300, 380, 40, 100), "2"))
+            rows.append(row(20, "lamp", scores[vp] / 2, (10, 380, 40, 100), None))
         missing = dict(unavailable or {})
         return ViewpointPerception(
             scan=scan, viewpoint=vp, backend="test",
             captions=tuple(f"{vp} view {i}" for i in range(36)),
-            detections=tuple(sorted(dets, key=lambda d: (d.view, d.label))), labels=LABELS,
+            detections=tuple(sorted(dets(rows), key=lambda d: (d.view, d.label))),
+            proposals=props(rows), labels=LABELS,
             masks=None, free=(rays.get(vp, {}) if free and "free" not in missing else None),
             unavailable=missing)
 
