@@ -636,6 +636,28 @@ def bench_llm_store(ctx: Context) -> list[Figure]:
                    show(argv).replace(str(runs), "RUNS"), note="every call a hit")]
 
 
+def bench_detector_leak(ctx: Context) -> list[Figure]:
+    """FOUND / NOT-FOUND inside the target room: the score rule D >= 0.75 against the best
+    rule over what an agent sees of the detections (``bench.detector_leak``), small fixture
+    world, val_unseen, on the fixture generator's VLN-NF episodes and on the suite's."""
+    figures = []
+    for dataset in ("fixture", "suite"):
+        argv = [sys.executable, "-m", "bench.detector_leak", "--json", "--dataset", dataset,
+                "--cache-dir", str(ctx.work / "detector-leak")]
+        _, out = run_cmd(argv, ctx)
+        res = json.loads(out)
+        best = res["best_rule"]
+        note = (f"{res['episodes']} episodes; best rule tuned on "
+                f"{'+'.join(best['tuned_on'])}: {best['rule']}")
+        figures += [
+            Figure(f"score rule accuracy, {dataset} episodes", "%",
+                   (100 * res["score_rule"],), show(argv), note="max target score >= 0.75"),
+            Figure(f"best agent-visible rule accuracy, {dataset} episodes", "%",
+                   (100 * best["accuracy"],), show(argv),
+                   goal="within 2 points of the score rule", note=note)]
+    return figures
+
+
 BENCHMARKS = [
     Benchmark("help", "`harness --help` wall time", bench_help),
     Benchmark("replay-fixture", "replay --perception sim against the bare-read loop, fixture",
@@ -652,6 +674,8 @@ BENCHMARKS = [
     Benchmark("llm-memory", "LLM-cache export / import peak memory", bench_llm_memory),
     Benchmark("llm-network", "network calls of a --llm-cache replay", bench_llm_network),
     Benchmark("llm-store", "LLM-cache bytes per answer and hit latency", bench_llm_store),
+    Benchmark("detector-leak", "FOUND decided by the score rule or by any agent-visible rule",
+              bench_detector_leak),
 ]
 
 
