@@ -9,14 +9,22 @@ Error model (every draw is keyed by what it is about, see ``noise``; parameters 
 ``SimErrorModel``, all written into the catalogue):
 * detection: an object in a view is missed with probability ``miss_base + miss_small *
   (1 - size)^2`` (size: log-scaled box area, 0 for a 1e-3.5 image fraction, 1 for the whole
-  image); otherwise its true label scores ``base = score_base + score_size * size + noise``.
-  Any other queried label q scores ``base * r(s) * U(0.75, 1.05)`` where s is the cosine
-  similarity of the two labels (MiniLM) and ``r(s) = clip((s - 0.35) / 0.65)^1.5``; with
-  probability ``confident_rate * clip((s - 0.5) / 0.3)`` (per viewpoint, object, label) the
-  detector is confidently wrong and q scores ``base * U(0.7, 1.0)`` (a stool for a chair).
-  Background false positives: each (view, label) fires with probability ``fp_rate`` at a low
-  score. Boxes are jittered. A label's detections depend only on that label, so a grown
-  vocabulary adds rows without changing old ones;
+  image); otherwise it has a base score ``score_base + score_size * size + noise``. Its own
+  label scores ``base * exp(score_label_noise * N)`` and is not returned with probability
+  ``own_miss``. Any other queried label q scores ``base * r(s) * U(0.75, 1.05)`` where s is
+  the cosine similarity of the two labels (MiniLM) and ``r(s) = clip((s - 0.35) / 0.65)^1.5``.
+  With probability ``taken_rate`` (per viewpoint and object) the detector takes the object for
+  something else: each related label q is then confidently wrong with probability
+  ``confident_taken * clip((s - 0.5) / 0.3)`` (``confident_rate`` when not taken) and scores
+  ``base * U(confident_low, confident_high)``, while the own label scores
+  ``base * U(taken_low, taken_high)`` times the confusion factor, or is not returned
+  (``taken_miss``): a mistaken box looks like a true one, only the score tells. Background
+  false positives: each (view, label) fires with probability ``fp_rate`` at a low score on a
+  random box, so false detections lie mostly on other objects. Boxes are jittered per object
+  and view, then per label (a detector's box differs from prompt to prompt). No detection says
+  which object it lies on: the lookup matches boxes to the viewpoint's proposals. Every draw
+  is keyed by the object and at most one label, so a grown vocabulary adds rows without
+  changing old ones;
 * captions: the ``caption_objects`` largest detected (not missed) objects of the view, in a
   BLIP-like template; a view with none is "a view of the floor / a wall / the ceiling";
 * masks: the exact masks (``masks``) with boundary pixels flipped, an occasional one-pixel
