@@ -96,9 +96,12 @@ def test_precompute_on_real_reverie_data(tmp_path) -> None:  # type: ignore[no-u
     else:
         raise AssertionError("FREE on real data must be unavailable, not invented")
     # detections derive from the BBox visibility files: only where an object is annotated
+    # (every box on an object matches one of the viewpoint's proposals, in that view)
+    assert obs.proposals and any(obs.object_of(d) is not None for d in obs.detections)
     for d in obs.detections:
-        if d.obj_id is not None:
-            assert d.view in s.sightings[vp][d.obj_id].views
+        oid = obs.object_of(d)
+        if oid is not None:
+            assert d.view in s.sightings[vp][oid].views
     names = {o.name.replace("#", " ") for o in s.sightings[vp].values()}
     assert any(any(n in c for n in names) for c in obs.captions)
     r = CliRunner().invoke(precompute_command, ["--source", "reverie", "--root", str(world.root),

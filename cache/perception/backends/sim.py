@@ -10,7 +10,7 @@ Error model (every draw is keyed by what it is about, see ``noise``; parameters 
 * detection: an object in a view is missed with probability ``miss_base + miss_small *
   (1 - size)^2`` (size: log-scaled box area, 0 for a 1e-3.5 image fraction, 1 for the whole
   image); otherwise it has a base score ``score_base + score_size * size + noise``. Its own
-  label scores ``base * exp(score_label_noise * N)`` and is not returned with probability
+  label scores ``base * exp(label_noise * N)`` and is not returned with probability
   ``own_miss``. Any other queried label q scores ``base * r(s) * U(0.75, 1.05)`` where s is
   the cosine similarity of the two labels (MiniLM) and ``r(s) = clip((s - 0.35) / 0.65)^1.5``.
   With probability ``taken_rate`` (per viewpoint and object) the detector takes the object for
@@ -94,7 +94,7 @@ class SimErrorModel:
     score_base: float = 0.45
     score_size: float = 0.45
     score_noise: float = 0.08
-    score_label_noise: float = 0.10
+    label_noise: float = 0.10
     own_miss: float = 0.08
     confusion_floor: float = 0.35
     confusion_gamma: float = 1.5
@@ -140,8 +140,8 @@ class SimErrorModel:
 
 
 _KIND_PARAMS: dict[str, tuple[str, ...]] = {
-    DETECTIONS: ("miss_", "score_", "own_", "confusion_", "confident_", "taken_", "fp_",
-                 "box_", "min_score"),
+    DETECTIONS: ("miss_", "score_", "label_", "own_", "confusion_", "confident_", "taken_",
+                 "fp_", "box_", "min_score"),
     CAPTIONS: ("miss_", "score_", "caption_"),
     MASKS: ("mask_", "door_"),
     FEATURES: ("miss_", "score_", "feature_"),
@@ -330,7 +330,7 @@ class SimBackend:
             k_ol = noise.mix(inst.obj_key[:, None], lkeys[None, :])
             base = inst.base[:, None]
             # the queried label itself: the object's base score, through the prompt's own noise
-            own = base * np.exp(em.score_label_noise * noise.normal(noise.mix(k_il, 5)))
+            own = base * np.exp(em.label_noise * noise.normal(noise.mix(k_il, 5)))
             r = np.clip((s - em.confusion_floor) / (1.0 - em.confusion_floor), 0.0, 1.0)
             r = r ** em.confusion_gamma
             scale = 0.75 + 0.3 * noise.uniform(noise.mix(k_il, 6))
