@@ -9,14 +9,22 @@ Error model (every draw is keyed by what it is about, see ``noise``; parameters 
 ``SimErrorModel``, all written into the catalogue):
 * detection: an object in a view is missed with probability ``miss_base + miss_small *
   (1 - size)^2`` (size: log-scaled box area, 0 for a 1e-3.5 image fraction, 1 for the whole
-  image); otherwise its true label scores ``base = score_base + score_size * size + noise``.
-  Any other queried label q scores ``base * r(s) * U(0.75, 1.05)`` where s is the cosine
-  similarity of the two labels (MiniLM) and ``r(s) = clip((s - 0.35) / 0.65)^1.5``; with
-  probability ``confident_rate * clip((s - 0.5) / 0.3)`` (per viewpoint, object, label) the
-  detector is confidently wrong and q scores ``base * U(0.7, 1.0)`` (a stool for a chair).
-  Background false positives: each (view, label) fires with probability ``fp_rate`` at a low
-  score. Boxes are jittered. A label's detections depend only on that label, so a grown
-  vocabulary adds rows without changing old ones;
+  image); otherwise it has a base score ``score_base + score_size * size + noise``. Its own
+  label scores ``base * exp(label_noise * N)`` and is not returned with probability
+  ``own_miss``. Any other queried label q scores ``base * r(s) * U(0.75, 1.05)`` where s is
+  the cosine similarity of the two labels (MiniLM) and ``r(s) = clip((s - 0.35) / 0.65)^1.5``.
+  With probability ``taken_rate`` (per viewpoint and object) the detector takes the object for
+  something else: each related label q is then confidently wrong with probability
+  ``confident_taken * clip((s - 0.5) / 0.3)`` (``confident_rate`` when not taken) and scores
+  ``base * U(confident_low, confident_high)``, while the own label scores
+  ``base * U(taken_low, taken_high)`` times the confusion factor, or is not returned
+  (``taken_miss``): a mistaken box looks like a true one, only the score tells. Background
+  false positives: each (view, label) fires with probability ``fp_rate`` at a low score on a
+  random box, so false detections lie mostly on other objects. Boxes are jittered per object
+  and view, then per label (a detector's box differs from prompt to prompt). No detection says
+  which object it lies on: the lookup matches boxes to the viewpoint's proposals. Every draw
+  is keyed by the object and at most one label, so a grown vocabulary adds rows without
+  changing old ones;
 * captions: the ``caption_objects`` largest detected (not missed) objects of the view, in a
   BLIP-like template; a view with none is "a view of the floor / a wall / the ceiling";
 * masks: the exact masks (``masks``) with boundary pixels flipped, an occasional one-pixel
@@ -71,7 +79,7 @@ from cache.perception.types import (
 )
 from cache.perception.vocab import canonical_label
 
-SIM_VERSION = "sim-v1"
+SIM_VERSION = "sim-v2"  # v2: no object id on detections, per-label boxes and scores
 NO_IMAGES = ("real REVERIE data has no depth, images or segmentation: floor/door-frame masks "
              "(and FREE, which needs them) are not invented")
 BACKGROUND = {0: "the floor", 1: "a wall", 2: "the ceiling"}  # by elevation index
@@ -86,15 +94,25 @@ class SimErrorModel:
     score_base: float = 0.45
     score_size: float = 0.45
     score_noise: float = 0.08
+    label_noise: float = 0.10
+    own_miss: float = 0.08
     confusion_floor: float = 0.35
     confusion_gamma: float = 1.5
-    confident_rate: float = 0.25
+    confident_rate: float = 0.0
+    confident_taken: float = 0.4
     confident_from: float = 0.5
     confident_span: float = 0.3
-    fp_rate: float = 0.002
+    confident_low: float = 0.8
+    confident_high: float = 1.1
+    taken_rate: float = 0.15
+    taken_low: float = 0.15
+    taken_high: float = 0.5
+    taken_miss: float = 0.7
+    fp_rate: float = 0.0005
     fp_max_score: float = 0.35
     box_jitter: float = 0.04
     box_scale: float = 0.06
+    box_label_jitter: float = 0.03
     min_score: float = 0.05
     caption_objects: int = 3
     mask_noise: bool = True
@@ -122,7 +140,8 @@ class SimErrorModel:
 
 
 _KIND_PARAMS: dict[str, tuple[str, ...]] = {
-    DETECTIONS: ("miss_", "score_", "confusion_", "confident_", "fp_", "box_", "min_score"),
+    DETECTIONS: ("miss_", "score_", "label_", "own_", "confusion_", "confident_", "taken_",
+                 "fp_", "box_", "min_score"),
     CAPTIONS: ("miss_", "score_", "caption_"),
     MASKS: ("mask_", "door_"),
     FEATURES: ("miss_", "score_", "feature_"),
@@ -307,27 +326,44 @@ class SimBackend:
             row = np.array([names.index(n) for n in inst.name])
             s = sim[row]  # (I, L)
             exact = s >= 0.999
+            k_il = noise.mix(inst.key[:, None], lkeys[None, :])
+            k_ol = noise.mix(inst.obj_key[:, None], lkeys[None, :])
+            base = inst.base[:, None]
+            # the queried label itself: the object's base score, through the prompt's own noise
+            own = base * np.exp(em.label_noise * noise.normal(noise.mix(k_il, 5)))
             r = np.clip((s - em.confusion_floor) / (1.0 - em.confusion_floor), 0.0, 1.0)
             r = r ** em.confusion_gamma
-            k_il = noise.mix(inst.key[:, None], lkeys[None, :])
             scale = 0.75 + 0.3 * noise.uniform(noise.mix(k_il, 6))
-            base = inst.base[:, None]
-            score = np.where(exact, base, base * r * scale)
-            p_conf = em.confident_rate * np.clip((s - em.confident_from) / em.confident_span,
-                                                 0.0, 1.0)
-            k_ol = noise.mix(inst.obj_key[:, None], lkeys[None, :])
+            score = np.where(exact, own, base * r * scale)
+            # confidently wrong: now and then (per viewpoint and object, whatever the
+            # vocabulary) the detector takes the object for something else: its related
+            # labels then score as its own would, each with a chance growing with the
+            # similarity, while its own label scores as a confusion does (or is not returned
+            # at all), so a mistaken box looks like a true one and only the score tells;
+            # related labels are confidently wrong on an object not taken too, more rarely.
+            # Every draw is keyed by the object and at most one label: a label's rows never
+            # depend on the rest of the vocabulary.
+            taken = (noise.uniform(noise.mix(inst.obj_key, 11)) < em.taken_rate)[:, None]
+            rate = np.where(taken, em.confident_taken, em.confident_rate)
+            p_conf = rate * np.clip((s - em.confident_from) / em.confident_span, 0.0, 1.0)
             conf = ~exact & (noise.uniform(noise.mix(k_ol, 7)) < p_conf)
-            score = np.where(conf, base * (0.7 + 0.3 * noise.uniform(noise.mix(k_il, 8))),
+            lo, hi = em.confident_low, em.confident_high
+            score = np.where(conf, base * (lo + (hi - lo) * noise.uniform(noise.mix(k_il, 8))),
                              score)
-            score = np.round(score, 4)
-            keep = (score >= em.min_score) & ~inst.missed[:, None]
+            tlo, thi = em.taken_low, em.taken_high
+            taken_own = base * (tlo + (thi - tlo) * noise.uniform(noise.mix(inst.obj_key, 12)))[:, None]
+            score = np.where(exact & taken, taken_own * scale, score)
+            score = np.round(np.clip(score, 0.0, 0.99), 4)
+            # the prompt of the object's own label sometimes finds nothing on it, more often
+            # when the object was taken for another label
+            u_drop = noise.uniform(noise.mix(k_ol, 4))
+            dropped = exact & ((u_drop < em.own_miss) | (taken & (u_drop < em.taken_miss)))
+            keep = (score >= em.min_score) & ~inst.missed[:, None] & ~dropped
             for i, j in zip(*np.nonzero(keep), strict=True):
-                b = inst.det_box[i]
+                b = _label_box(inst.det_box[i], k_il[i, j], em.box_label_jitter)
                 if b[2] < 1 or b[3] < 1:
                     continue
-                out.append(Detection(int(inst.view[i]), labels[j], float(score[i, j]),
-                                     (float(b[0]), float(b[1]), float(b[2]), float(b[3])),
-                                     inst.obj[i]))
+                out.append(Detection(int(inst.view[i]), labels[j], float(score[i, j]), b))
         # background false positives, per (view, label)
         views = np.arange(N_VIEWS, dtype=np.uint64)
         k_vl = noise.mix(inst.vp_key, views[:, None], lkeys[None, :])
@@ -340,7 +376,7 @@ class SimBackend:
             x = min(max(0.0, u[3] * VIEW_WIDTH - w / 2), VIEW_WIDTH - w)
             y = min(max(0.0, u[4] * VIEW_HEIGHT - h / 2), VIEW_HEIGHT - h)
             out.append(Detection(int(v), labels[j], fp_score,
-                                 (round(x, 1), round(y, 1), round(w, 1), round(h, 1)), None))
+                                 (round(x, 1), round(y, 1), round(w, 1), round(h, 1))))
         return out
 
     def _captions(self, inst: _Instances) -> list[str]:
@@ -463,6 +499,18 @@ class SimBackend:
                                  tuple(rle.encode(floor)), tuple(rle.encode(door)),
                                  tuple(box_list), tuple(scores)))
         return out
+
+
+def _label_box(box: np.ndarray, k: np.uint64, jitter: float) -> tuple[float, float, float, float]:
+    """The instance's detection box as one label's prompt returns it: its own small jitter of
+    each edge (a detector's box differs from query to query), clipped to the view."""
+    x, y, w, h = (float(v) for v in box)
+    j = [float(noise.normal(noise.mix(k, 30 + i))) for i in range(4)]
+    x0 = min(max(0.0, x + jitter * w * j[0]), VIEW_WIDTH)
+    y0 = min(max(0.0, y + jitter * h * j[1]), VIEW_HEIGHT)
+    x1 = min(max(0.0, x + w + jitter * w * j[2]), VIEW_WIDTH)
+    y1 = min(max(0.0, y + h + jitter * h * j[3]), VIEW_HEIGHT)
+    return (round(x0, 1), round(y0, 1), round(x1 - x0, 1), round(y1 - y0, 1))
 
 
 def _matmul(e: np.ndarray, m: np.ndarray) -> np.ndarray:
