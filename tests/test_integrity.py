@@ -1,0 +1,125 @@
+"""Benchmark integrity: nothing the harness hands an agent leads to ground truth.
+
+The hostile agent (``tests/hostile_agent.py``) tries every channel an agent once used to reach
+the answer, at every step, and writes what it found into its step log; the tests replay it and
+read its findings back from the run's records. What one process cannot close (its frames, the
+collector's objects, module globals) is found in process: ``test_isolate.py`` shows that an
+isolated agent finds none of it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+import hostile_agent  # noqa: E402  (registers test-hostile)
+
+from harness.agent_api import HANDLE_HEX, episode_handle  # noqa: E402
+from harness.records import read_records  # noqa: E402
+from harness.replay import ReplayConfig, replay  # noqa: E402
+from harness.trace import steps_from_json  # noqa: E402
+from harness.world import World  # noqa: E402
+
+EPISODES = 6
+
+
+def findings(run: Path) -> dict[str, list[dict[str, Any]]]:
+    """instr_id -> the hostile agent's report of each step."""
+    out = {}
+    for rec in read_records(run):
+        assert rec.error is None, rec.error
+        out[rec.instr_id] = [json.loads(s.observation) for s in steps_from_json(rec.trace)]
+    return out
+
+
+@pytest.fixture(scope="module")
+def hostile_run(small_world: Path, small_perception: Path,
+                tmp_path_factory: pytest.TempPathFactory) -> tuple[World, Path]:
+    cache = tmp_path_factory.mktemp("hostile") / "cache"
+    shutil.copytree(small_perception, cache)
+    world = World(small_world, "fixture")
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world),
+                       limit=EPISODES, perception="sim")
+    run = replay(world, cfg, "test-hostile", {}, cache.parent / "runs", progress=False,
+                 cache_dir=str(cache))
+    return world, run
+
+
+def test_the_walk_finds_what_a_closure_or_an_attribute_holds(small_world: Path) -> None:
+    """The probe can fail: the old graph closure and a handle holding its LLM are found."""
+    from agents.mock_llm import ScriptedLLM
+    from cache.llm import CachedLLM
+
+    world = World(small_world, "fixture")
+
+    def graph(scan: str) -> Any:  # what AgentContext.graph used to be
+        return world.scan(scan)
+
+    class LeakyHandle:
+        def __init__(self) -> None:
+            self._llm = CachedLLM(ScriptedLLM([]), mode="off")
+
+    assert "harness.world.world.World" in hostile_agent.walk([graph])[0]
+    assert any(n.endswith("CachedLLM") for n in hostile_agent.walk([LeakyHandle()])[0])
+    ep = world.episodes("val_unseen")[0]
+    assert any(n.endswith(".Episode") for n in hostile_agent.walk([[{"x": (ep,)}]])[0])
+
+
+def test_handles_name_no_episode_and_no_label(hostile_run: tuple[World, Path]) -> None:
+    world, run = hostile_run
+    found = findings(run)
+    assert len(found) == EPISODES
+    ids = {x for e in world.episodes("val_unseen")
+           for x in (e.instr_id, e.pair_id, e.reverie_id)}
+    handles = set()
+    for steps in found.values():
+        spec_handle, obs_handle = steps[0]["ids"]
+        assert {tuple(s["ids"]) for s in steps} == {(spec_handle, spec_handle)}
+        assert len(spec_handle) == HANDLE_HEX and int(spec_handle, 16) >= 0
+        assert spec_handle not in ids and not any(i in spec_handle for i in ids)
+        handles.add(spec_handle)
+    assert len(handles) == EPISODES
+    # a keyed hash: the same id under another salt is another handle, so the handle of a run
+    # cannot be worked out from the id without the run's salt
+    iid = next(iter(found))
+    assert episode_handle("a", iid) != episode_handle("b", iid)
+    assert episode_handle("a", iid) != episode_handle("a", iid + "_nf")
+
+
+def test_nothing_handed_to_the_agent_reaches_ground_truth(
+        hostile_run: tuple[World, Path]) -> None:
+    _, run = hostile_run
+    steps = [s for ss in findings(run).values() for s in ss]
+    assert len(steps) == EPISODES  # it says NOT-FOUND at once
+    for s in steps:
+        assert s["reachable"] == [], s["reachable"]
+        assert s["handle_attrs"] == []
+        assert s["other_viewpoints"] == []
+        assert s["annotation_ids"] == []
+
+
+def test_in_process_limits_are_what_isolation_is_for(hostile_run: tuple[World, Path]) -> None:
+    """In the harness's process, the frames above ``act``, the collector and the host
+    registry still lead to the runtime (Python cannot close them in one process): the probe
+    finds them here, which is what ``--isolate`` is for."""
+    _, run = hostile_run
+    first = next(iter(findings(run).values()))[0]
+    assert any(n.endswith(".Episode") for n in first["gc"])
+    assert any(n.endswith(".Session") for n in first["globals"])
+    assert first["frames"]
+
+
+def test_the_agents_model_calls_are_recorded_by_the_harness(
+        hostile_run: tuple[World, Path]) -> None:
+    _, run = hostile_run
+    for rec in read_records(run):
+        (step,) = steps_from_json(rec.trace)
+        (call,) = step.calls
+        assert call.role == "llm" and "where is it?" in call.input
