@@ -354,8 +354,10 @@ AgentFactory = Callable[[AgentContext], Agent]
 
 @dataclass(frozen=True)
 class AgentEntry:
-    """A registered agent: its factory, config dataclass, model roles, privilege, and whether
-    its observations must carry the view images (``images(config) -> bool``)."""
+    """A registered agent: its factory, config dataclass, model roles, privilege, whether
+    its observations must carry the view images (``images(config) -> bool``), the hashes of
+    the files it loads (``artifacts``) and those files (``artifact_files``: what an isolated
+    agent's private checkpoints folder holds)."""
 
     name: str
     factory: AgentFactory
@@ -365,6 +367,7 @@ class AgentEntry:
     images: Callable[[Any], bool] = lambda config: False
     perception: bool = False
     artifacts: Callable[[Any, Path], dict[str, str]] = lambda config, checkpoints: {}
+    artifact_files: Callable[[Any, Path], list[Path]] = lambda config, checkpoints: []
 
 
 def _discover() -> dict[str, str]:
@@ -380,13 +383,17 @@ def _discover() -> dict[str, str]:
     return out
 
 
-AGENTS: Registry[Any] = Registry("agent", lazy=_discover())
+#: Agents registered outside ``agents/``: the external command (``--agent-cmd``).
+_ELSEWHERE = {"external": "harness.isolate"}
+
+AGENTS: Registry[Any] = Registry("agent", lazy={**_discover(), **_ELSEWHERE})
 
 
 def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = (),
           privileged: bool = False, images: bool | Callable[[Any], bool] = False,
           perception: bool = False,
-          artifacts: Callable[[Any, Path], dict[str, str]] | None = None
+          artifacts: Callable[[Any, Path], dict[str, str]] | None = None,
+          artifact_files: Callable[[Any, Path], list[Path]] | None = None
           ) -> Callable[[AgentFactory], AgentFactory]:
     """Register an agent factory: ``factory(context) -> Agent``.
 
@@ -399,7 +406,8 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
     at all (a replay without ``--perception`` is then refused at once). artifacts:
     ``(config, checkpoints dir) -> {name: content hash}`` of the files the agent loads (a trained
     checkpoint), so that a retrained model is another run: they go into the run id and the
-    manifest.
+    manifest. artifact_files: ``(config, checkpoints dir) -> [path]`` of those files (an
+    isolated agent gets a private copy of them, at the same places relative to the folder).
     """
 
     def needs(cfg: Any, flag: bool | Callable[[Any], bool] = images) -> bool:
@@ -408,7 +416,8 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
     def deco(factory: AgentFactory) -> AgentFactory:
         AGENTS.register(name)(AgentEntry(name, factory, config, tuple(models), privileged,
                                          needs, perception or bool(images),
-                                         artifacts or (lambda cfg, checkpoints: {})))
+                                         artifacts or (lambda cfg, checkpoints: {}),
+                                         artifact_files or (lambda cfg, checkpoints: [])))
         return factory
 
     return deco

@@ -284,14 +284,23 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--overwrite", is_flag=True,
               help="Replace an existing different run of the same id (by default it is kept "
                    "and the replay stops; an identical rerun needs no flag).")
+@click.option("--isolate", is_flag=True, envvar="HARNESS_ISOLATE",
+              help="Run the agent in a process of its own that gets no path to the caches, "
+                   "the world or the runs, and talks to the harness in JSON lines "
+                   "(docs/isolation.md); the run is the same bytes.")
+@click.option("--agent-cmd", default=None, metavar="COMMAND",
+              help="Replay an external agent: COMMAND starts a process that speaks the agent "
+                   "protocol (docs/agent-protocol.md; agents/external/client.py is one). The "
+                   "run's agent is `external`, the command part of its config and run id.")
 @engine_options
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
            max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
            runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
-           overwrite: bool, llm_backend: str, llm_model: str | None, llm_cache_mode: str,
-           llm_replay: bool, engine: str, ray_address: str | None) -> None:
+           overwrite: bool, isolate: bool, agent_cmd: str | None, llm_backend: str,
+           llm_model: str | None, llm_cache_mode: str, llm_replay: bool, engine: str,
+           ray_address: str | None) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode,
     each with its per-step trace). Episodes are kept as they finish, so a killed run continues
     with --resume."""
@@ -305,8 +314,12 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
         click.echo(str(resume_replay(Path(runs_dir), resume_run, progress=sys.stderr.isatty(),
                                      workers=workers, overwrite=overwrite, engine=eng)))
         return
+    if agent_cmd is not None:
+        if agent_name not in (None, "external"):
+            raise click.UsageError("give --agent or --agent-cmd, not both")
+        agent_name = "external"
     if agent_name is None:
-        raise click.UsageError("give --agent (or --resume RUN)")
+        raise click.UsageError("give --agent, --agent-cmd (or --resume RUN)")
     from harness.agent_api import agent_entry
     from harness.agent_config import config_dict
 
@@ -314,6 +327,8 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     with replay_helpers(eng, agent_name) as helpers:
         entry = agent_entry(agent_name)
         values = read_config_file(config_file) if config_file else {}
+        if agent_cmd is not None:
+            values = {**values, "command": agent_cmd}
         agent_cfg = config_dict(resolve_config(entry.config, values, parse_sets(sets),
                                                where=f"agent {agent_name}"))
         w = open_world(source, root, dataset, cache_dir)
@@ -328,7 +343,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
                          progress=sys.stderr.isatty(),
                          llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
                          cache_dir=cache_dir, workers=workers, overwrite=overwrite,
-                         engine=eng, helpers=helpers)
+                         engine=eng, helpers=helpers, isolate=isolate)
     click.echo(str(path))
 
 

@@ -57,6 +57,12 @@ class CacheMiss(HarnessError):
     """
 
 
+class AgentProcessError(HarnessError):
+    """An isolated agent's process died or broke the protocol (``harness.isolate``): the run
+    stops, as on a cache miss, since the agent's state is gone; the message names the agent,
+    the episode's handle and the process's last stderr lines."""
+
+
 class IllegalMoveError(HarnessError):
     """An agent or a prediction moved between two viewpoints that are not joined by an edge."""
 

@@ -58,7 +58,7 @@ from harness.engine import (
 )
 from harness.env import DEFAULT_MAX_STEPS, Action, ActionKind, GraphEnv, Observation, Observer
 from harness.env import Outcome as Outcome
-from harness.errors import CacheMiss, HarnessError
+from harness.errors import AgentProcessError, CacheMiss, HarnessError
 from harness.host import Session, run_salt
 from harness.memo import MEMO_DIR
 from harness.records import (
@@ -180,7 +180,7 @@ def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
             if env.outcome is Outcome.BUDGET:
                 trace.event("budget", f"step budget of {max_steps} moves spent")
             trace.end(_action_text(action))
-    except CacheMiss:
+    except (CacheMiss, AgentProcessError):
         raise
     except Exception as e:  # an agent bug must not kill the run; the record keeps it
         error = f"{type(e).__name__}: {e}"
@@ -206,26 +206,33 @@ def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
 
 @dataclass(frozen=True)
 class RunSpec:
-    """A replay as it can be rebuilt in another process (or after a kill)."""
+    """A replay as it can be rebuilt in another process (or after a kill).
+
+    isolate: run the agent in a process of its own (``harness.isolate``). Like the cache mode
+    and the workers it says how the run is made, not what it is: the same run id, the same
+    records and manifest either way.
+    """
 
     agent: str
     agent_config: dict[str, Any]
     config: ReplayConfig
     llm_cache_mode: str = "read-write"
     cache_dir: str | None = None
+    isolate: bool = False
 
     def to_json(self) -> str:
         return canonical_json({"agent": self.agent, "agent_config": self.agent_config,
                                "config": asdict(self.config),
                                "llm_cache_mode": self.llm_cache_mode,
-                               "cache_dir": self.cache_dir})
+                               "cache_dir": self.cache_dir,
+                               **({"isolate": True} if self.isolate else {})})
 
     @staticmethod
     def from_json(text: str) -> RunSpec:
         d = json.loads(text)
         return RunSpec(agent=d["agent"], agent_config=d["agent_config"],
                        config=ReplayConfig(**d["config"]), llm_cache_mode=d["llm_cache_mode"],
-                       cache_dir=d["cache_dir"])
+                       cache_dir=d["cache_dir"], isolate=bool(d.get("isolate", False)))
 
 
 def model_specs(spec: RunSpec) -> dict[str, dict[str, Any]]:
@@ -272,7 +279,12 @@ class _Runtime:
             context = PrivilegedContext(**{f.name: getattr(context, f.name)
                                            for f in fields(context)},
                                         episode=by_handle.__getitem__, reference=self.refs)
-        self.agent = entry.factory(context)
+        if spec.isolate and entry.name != "external":  # the external agent is a process already
+            from harness.isolate import isolated
+
+            self.agent: Agent = isolated(entry, agent_cfg, spec.agent_config, context)
+        else:
+            self.agent = entry.factory(context)
         if cfg.perception is not None:
             from cache.perception import PerceptionCache
             from cache.perception.types import ALL_KINDS, KINDS
@@ -307,6 +319,13 @@ class _Runtime:
 
         return agent_memo.MemoStore(cache_root(self.spec.cache_dir) / MEMO_DIR
                                     / agent_memo.SUBDIR, inputs, scan_inputs)
+
+    def close(self) -> None:
+        """End what the runtime started: the agent's process when it is isolated."""
+        close = getattr(self.agent, "close", None)
+        if callable(close):
+            close()
+        self.session.close()
 
     def run(self, episodes: Sequence[Episode]) -> Iterator[Finished]:
         for ep in episodes:
@@ -548,7 +567,8 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
            agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool = True,
            llm_cache_mode: str = "read-write", cache_dir: str | None = None,
            workers: int = 1, resume: bool = False, overwrite: bool = False,
-           engine: EngineConfig | None = None, helpers: Helpers | None = None) -> Path:
+           engine: EngineConfig | None = None, helpers: Helpers | None = None,
+           isolate: bool = False) -> Path:
     """Run ``agent_name`` over the selected episodes; returns the run folder.
 
     ``agent_config`` is the agent's config as values (validated and completed with the
@@ -561,24 +581,30 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     and the new episodes stay in the partial folder for ``--resume RUN --overwrite``).
     ``helpers``: this replay's helper processes, started ahead (``replay_helpers``; the CLI
     starts them before it loads the world); without, they are started here. They are ended
-    when the replay ends.
+    when the replay ends. ``isolate``: every runtime's agent runs in a process of its own
+    (``harness.isolate``); the run is the same bytes.
     """
     eng = engine if engine is not None else EngineConfig(workers=workers)
     with helpers if helpers is not None else replay_helpers(eng, agent_name) as early:
-        return _replay(world, config, agent_name, agent_config, Path(runs_dir), progress,
-                       llm_cache_mode, cache_dir, eng, resume, overwrite, early)
+        agent_cfg = resolved_agent_config(agent_name, agent_config)
+        spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate)
+        # locally this process is one of the workers (harness.engine); under Ray it only
+        # collects
+        job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=early.env)
+        early.warm(job)  # the helpers build their runtime while this process builds its own
+        runtime = _Runtime(spec, world) if eng.name == "local" else None
+        try:
+            return _replay(world, spec, job, runtime, Path(runs_dir), progress, eng, resume,
+                           overwrite, early)
+        finally:
+            if runtime is not None:
+                runtime.close()
 
 
-def _replay(world: World, config: ReplayConfig, agent_name: str,
-            agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool,
-            llm_cache_mode: str, cache_dir: str | None, eng: EngineConfig, resume: bool,
-            overwrite: bool, helpers: Helpers) -> Path:
-    agent_cfg = resolved_agent_config(agent_name, agent_config)
-    spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir)
-    job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=helpers.env)
-    helpers.warm(job)  # the helpers build their runtime while this process builds its own
-    # locally this process is one of the workers (harness.engine); under Ray it only collects
-    runtime = _Runtime(spec, world) if eng.name == "local" else None
+def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, runs_dir: Path,
+            progress: bool, eng: EngineConfig, resume: bool, overwrite: bool,
+            helpers: Helpers) -> Path:
+    config, agent_name, agent_cfg = spec.config, spec.agent, spec.agent_config
     refs = runtime.refs if runtime else References(world)
     episodes = select_episodes(world, config, refs)
     if not episodes:
@@ -739,4 +765,5 @@ def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int 
     world = World(cfg.root, cfg.source, dataset=cfg.dataset)
     return replay(world, cfg, spec.agent, spec.agent_config, pdir.parent, progress=progress,
                   llm_cache_mode=spec.llm_cache_mode, cache_dir=spec.cache_dir,
+                  isolate=spec.isolate,
                   workers=workers, resume=True, overwrite=overwrite, engine=engine)

@@ -233,6 +233,12 @@ def checkpoint_artifacts(cfg: DuetConfig, checkpoints: Path) -> dict[str, str]:
     return {"checkpoint": weights_sha256(path)}
 
 
-@agent("duet", config=DuetConfig, perception=True, artifacts=checkpoint_artifacts)
+def checkpoint_files(cfg: DuetConfig, checkpoints: Path) -> list[Path]:
+    """The checkpoint file the agent loads (an isolated DUET gets a copy of it alone)."""
+    return [checkpoint_path(cfg, checkpoints)]
+
+
+@agent("duet", config=DuetConfig, perception=True, artifacts=checkpoint_artifacts,
+       artifact_files=checkpoint_files)
 def make_duet(context: AgentContext) -> DuetAgent:
     return DuetAgent(context)

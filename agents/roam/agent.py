@@ -27,7 +27,12 @@ from typing import Literal
 from agents.roam.config import ROAMConfig
 from agents.roam.explorer import Explorer
 from agents.roam.extractor import Extraction, extract
-from agents.roam.navigator import RoomNavigator, load_navigator, navigator_artifacts
+from agents.roam.navigator import (
+    RoomNavigator,
+    load_navigator,
+    navigator_artifacts,
+    navigator_files,
+)
 from harness.agent_api import AgentContext, EpisodeSpec, agent
 from harness.env import Action, Observation
 
@@ -118,6 +123,6 @@ class ROAMAgent:
 
 
 @agent("roam", config=ROAMConfig, models=("llm",), perception=True,
-       artifacts=navigator_artifacts)
+       artifacts=navigator_artifacts, artifact_files=navigator_files)
 def make_roam(context: AgentContext) -> ROAMAgent:
     return ROAMAgent(context)

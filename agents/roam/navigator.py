@@ -147,6 +147,11 @@ def navigator_artifacts(cfg: ROAMConfig, checkpoints: Path) -> dict[str, str]:
     return {"navigator_checkpoint": weights_sha256(navigator_path(cfg, checkpoints))}
 
 
+def navigator_files(cfg: ROAMConfig, checkpoints: Path) -> list[Path]:
+    """The navigator checkpoint the agent loads (two stages only)."""
+    return [] if cfg.stages == "single" else [navigator_path(cfg, checkpoints)]
+
+
 def load_navigator(context: AgentContext) -> RoomNavigator:
     """ROAM's stage-1 navigator for a run: DUET on ``navigator_path``, behind the run's agent
     memo when it has one (``agents.roam.navigator_memo``: stage 1 computed once for every run
