@@ -415,7 +415,7 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
 
     def deco(factory: AgentFactory) -> AgentFactory:
         AGENTS.register(name)(AgentEntry(name, factory, config, tuple(models), privileged,
-                                         needs, perception or bool(images),
+                                         needs, perception or images is True,
                                          artifacts or (lambda cfg, checkpoints: {}),
                                          artifact_files or (lambda cfg, checkpoints: [])))
         return factory

@@ -1,0 +1,67 @@
+"""Agents for the isolation tests (``tests/test_isolate.py``): a probe that reports, through
+its step log, what its process holds; and agents that fail in each way an agent can. Their
+module is imported by the isolated agent's process as the one that registers them."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+
+from harness.agent_api import AgentContext, EpisodeSpec, agent
+from harness.env import Action, Observation
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """mode: ``report`` (log what the process holds, then NOT-FOUND), ``raise`` (a ValueError
+    at step 1), ``crash`` (write to stderr and leave the process at step 1)."""
+
+    mode: str = "report"
+
+
+class Probe:
+    def __init__(self, context: AgentContext) -> None:
+        self.context = context
+        self.mode = context.config.mode
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        pass
+
+    def act(self, observation: Observation) -> Action:
+        if self.mode == "report":
+            import harness.agent_api as api
+
+            ck = self.context.checkpoints
+            self.context.log.observation(json.dumps({
+                "cwd": os.getcwd(), "cwd_files": sorted(os.listdir(os.getcwd())),
+                "env": dict(os.environ), "modules": sorted(sys.modules),
+                "hosts": [type(h).__name__ for h in api._HOSTS.values()],
+                "checkpoints": str(ck) if ck else None,
+                "checkpoint_files": sorted(str(p.relative_to(ck)) for p in ck.rglob("*")
+                                           if p.is_file()) if ck else []}))
+            return Action.not_found()
+        if observation.step == 1:
+            if self.mode == "raise":
+                raise ValueError(f"bad thing at {observation.viewpoint}")
+            if self.mode == "crash":
+                print("the probe is leaving now", file=sys.stderr, flush=True)
+                os._exit(3)
+        return Action.move(observation.candidates[0].viewpoint)
+
+
+@agent("test-isolate-probe", config=ProbeConfig)
+def make_probe(context: AgentContext) -> Probe:
+    return Probe(context)
+
+
+def _one_checkpoint(config: ProbeConfig, checkpoints: object) -> list:  # type: ignore[type-arg]
+    from pathlib import Path
+
+    return sorted(Path(str(checkpoints)).glob("duet/*/selected.pt"))[:1]
+
+
+@agent("test-isolate-probe-ck", config=ProbeConfig, artifact_files=_one_checkpoint)
+def make_probe_ck(context: AgentContext) -> Probe:
+    return Probe(context)

@@ -1,0 +1,247 @@
+"""Isolated agents (``harness.isolate``): the same run bytes on either side of the process
+boundary, model calls routed back and cached, the child's environment scrubbed, errors and
+crashes reported, and the protocol's reference client replayed end to end."""
+
+from __future__ import annotations
+
+import ast
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+from types import MappingProxyType
+
+import isolate_agents  # noqa: F401 - registers the probes
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from harness.agent_api import agent_folders
+from harness.cli import main
+from harness.env import Action, ActionKind, Candidate, Observation
+from harness.errors import AgentProcessError, CacheMiss
+from harness.records import read_calls, read_records
+from harness.replay import ReplayConfig, replay
+from harness.wire import Decoder, Encoder, WireError
+from harness.world import World
+
+#: Episodes each built-in agent replays on either side.
+EPISODES = 4
+NO_PERCEPTION = {"oracle", "random"}
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(autouse=True)
+def fixed_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("harness.replay.code_version", lambda: "c" * 16)
+
+
+@pytest.fixture(scope="module")
+def cache(small_world: Path, small_perception: Path,
+          tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's sim perception, copied (LLM answers go beside it), with the trained
+    agents' checkpoints."""
+    from fixtures.golden import GOLDEN, run_setup
+
+    out = tmp_path_factory.mktemp("isolate") / "cache"
+    shutil.copytree(small_perception, out)
+    for entry in GOLDEN.values():
+        run_setup(entry, small_world, out)
+    return out
+
+
+def _cfg(root: Path, **kw: object) -> ReplayConfig:
+    base: dict[str, object] = dict(split="val_unseen", source="fixture", root=str(root),
+                                   limit=EPISODES)
+    base.update(kw)
+    return ReplayConfig(**base)  # type: ignore[arg-type]
+
+
+def _files(run: Path) -> dict[str, bytes]:
+    return {n: (run / n).read_bytes() for n in ("episodes.parquet", "manifest.json")}
+
+
+# ---- the codec -------------------------------------------------------------------------------
+
+def test_the_codec_round_trips_exactly() -> None:
+    rng = np.random.default_rng(0)
+    floats = [float(x) for x in rng.standard_normal(200)] + [0.1, -0.0, 1e-310, 2.0 ** 60,
+                                                             math.inf, -math.inf]
+    arr = rng.standard_normal((3, 4)).astype(np.float32)
+    arr.setflags(write=False)
+    value = {"floats": tuple(floats), "arr": arr, "f64": np.float64(0.1), "b": b"\x00\xff",
+             "fs": frozenset({"a", "b"}), "mp": MappingProxyType({"x": (1, 2.5)}),
+             "nonstr": {1: "one", (2, 3): "pair"}, "$odd": [None, True, "s"],
+             "nan": math.nan, "obs": Observation(
+                 handle="h", instruction="go", scan="s", viewpoint="v", heading=0.1 + 0.2,
+                 step=1, steps_left=2, candidates=(Candidate("w", 1 / 3, -0.0, 2.2),)),
+             "action": Action.move("w")}
+    text = Encoder().dumps(value)
+    back = Decoder().loads(text)
+    assert back["floats"] == value["floats"] and type(back["floats"]) is tuple
+    assert back["arr"].dtype == np.float32 and np.array_equal(back["arr"], arr)
+    assert not back["arr"].flags.writeable
+    assert back["f64"] == np.float64(0.1) and type(back["f64"]) is np.float64
+    assert back["b"] == b"\x00\xff" and back["fs"] == frozenset({"a", "b"})
+    assert isinstance(back["mp"], MappingProxyType) and back["mp"]["x"] == (1, 2.5)
+    assert back["nonstr"] == {1: "one", (2, 3): "pair"} and back["$odd"] == [None, True, "s"]
+    assert math.isnan(back["nan"])
+    assert back["obs"] == value["obs"] and back["action"].kind is ActionKind.MOVE
+    assert Encoder().dumps(back) == text
+
+
+def test_the_codec_carries_a_lookups_perception(small_world: Path, small_perception: Path
+                                                ) -> None:
+    from cache.perception import PerceptionCache
+    from cache.perception.types import ALL_KINDS
+    from fixtures.golden import golden_scans
+
+    world = World(small_world, "fixture")
+    scan = golden_scans(small_world)[0]
+    vp = sorted(world.scan(scan).graph.nodes)[0]
+    p = PerceptionCache.open(small_perception, backend="sim", kinds=ALL_KINDS,
+                             world=world)(scan, vp)
+    back = Decoder().loads(Encoder().dumps(p))
+    assert back == p  # Deferred detections and masks arrive as their tuples
+    assert np.array_equal(back.features, p.features) and back.features.dtype == p.features.dtype
+    assert back.images is not None and back.images.all() == p.images.all()  # read now
+    assert back.labels == p.labels and dict(back.free) == dict(p.free)
+
+
+def test_the_decoder_rebuilds_only_the_agent_apis_classes() -> None:
+    evil = json.dumps({"$dc": "subprocess:Popen", "f": {"args": ["true"]}})
+    with pytest.raises(WireError, match="not one the agent protocol carries"):
+        Decoder().loads(evil)
+    with pytest.raises(WireError, match="cannot cross"):
+        Encoder().dumps({"f": open})  # noqa: SIM115
+
+
+# ---- the same bytes on either side ------------------------------------------------------------
+
+@pytest.mark.parametrize("name", sorted(agent_folders()))
+def test_an_isolated_agent_writes_the_same_run(name: str, small_world: Path, cache: Path,
+                                               tmp_path: Path) -> None:
+    cfg = _cfg(small_world, perception=None if name in NO_PERCEPTION else "sim")
+    w = World(small_world, "fixture")
+    a = replay(w, cfg, name, {}, tmp_path / "in", progress=False, cache_dir=str(cache))
+    b = replay(w, cfg, name, {}, tmp_path / "iso", progress=False, cache_dir=str(cache),
+               isolate=True)
+    assert a.name == b.name
+    assert _files(a) == _files(b)
+    assert len(read_records(b)) == EPISODES
+
+
+def test_isolated_model_calls_are_recorded_and_replay_from_the_cache(
+        small_world: Path, cache: Path, tmp_path: Path) -> None:
+    llm = tmp_path / "cache"  # an LLM cache of its own: the first run fills it
+    llm.mkdir()
+    (llm / "perception").symlink_to(cache / "perception")
+    cfg = _cfg(small_world, perception="sim")
+    w = World(small_world, "fixture")
+    first = replay(w, cfg, "navgpt", {}, tmp_path / "a", progress=False, cache_dir=str(llm),
+                   isolate=True)
+    again = replay(w, cfg, "navgpt", {}, tmp_path / "b", progress=False, cache_dir=str(llm),
+                   isolate=True, llm_cache_mode="replay")
+    assert _files(first) == _files(again)
+    calls = read_calls(again)
+    assert calls and set(calls.values()) == {"hit"}
+    assert "miss" in set(read_calls(first).values())
+
+
+def test_a_cache_miss_answering_an_isolated_agent_stops_the_run(
+        small_world: Path, cache: Path, tmp_path: Path) -> None:
+    empty = tmp_path / "cache"
+    empty.mkdir()
+    (empty / "perception").symlink_to(cache / "perception")
+    cfg = _cfg(small_world, perception="sim")
+    w = World(small_world, "fixture")
+    messages = []
+    for isolate in (False, True):
+        with pytest.raises(CacheMiss) as e:
+            replay(w, cfg, "navgpt", {}, tmp_path / f"r{isolate}", progress=False,
+                   cache_dir=str(empty), llm_cache_mode="replay", isolate=isolate)
+        messages.append(str(e.value))
+    assert messages[0] == messages[1]
+
+
+# ---- what the child holds ---------------------------------------------------------------------
+
+def test_the_childs_folder_environment_and_modules_are_scrubbed(
+        small_world: Path, cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+        ) -> None:
+    monkeypatch.setenv("HARNESS_CACHE_DIR", str(cache))
+    monkeypatch.setenv("SECRET_TOKEN", "s3cret")
+    run = replay(World(small_world, "fixture"), _cfg(small_world, limit=1),
+                 "test-isolate-probe-ck", {}, tmp_path / "runs", progress=False,
+                 cache_dir=str(cache), isolate=True)
+    step = json.loads(read_records(run)[0].trace)[0]
+    seen = json.loads(step["observation"])
+    cwd = Path(seen["cwd"])
+    assert seen["cwd_files"] == []
+    assert str(cache) not in seen["cwd"] and str(small_world) not in seen["cwd"]
+    env = seen["env"]
+    assert not [k for k in env if k.startswith("HARNESS_")] and "SECRET_TOKEN" not in env
+    assert Path(env["HOME"]) == cwd.parent
+    assert set(env["PYTHONPATH"].split(":")) == {str(REPO), str(REPO / "tests")}
+    assert not any(str(cache) in v for v in env.values())
+    mods = set(seen["modules"])
+    assert {"harness.agent_api", "harness.wire", "isolate_agents"} <= mods
+    assert not mods & {"harness.replay", "harness.host", "harness.trace", "harness.score",
+                       "cache.llm.cache", "harness.memo"}
+    assert seen["hosts"] == ["Channel"]
+    # only the files the agent loads, in a private folder beside its working one
+    ck = Path(seen["checkpoints"])
+    assert ck.parent == cwd.parent and str(cache) not in str(ck)
+    assert len(seen["checkpoint_files"]) == 1
+    assert seen["checkpoint_files"][0].startswith("duet/") \
+        and seen["checkpoint_files"][0].endswith("/selected.pt")
+    assert not cwd.parent.exists()  # removed when the run ended
+
+
+def test_an_agents_error_is_the_same_record_on_either_side(small_world: Path,
+                                                            tmp_path: Path) -> None:
+    w = World(small_world, "fixture")
+    runs = [replay(w, _cfg(small_world, limit=2), "test-isolate-probe", {"mode": "raise"},
+                   tmp_path / f"r{isolate}", progress=False, isolate=isolate)
+            for isolate in (False, True)]
+    assert _files(runs[0]) == _files(runs[1])
+    errors = [r.error for r in read_records(runs[1])]
+    assert all(e and e.startswith("ValueError: bad thing at ") for e in errors)
+
+
+def test_a_crash_names_the_agent_the_episode_and_shows_stderr(small_world: Path,
+                                                               tmp_path: Path) -> None:
+    with pytest.raises(AgentProcessError) as e:
+        replay(World(small_world, "fixture"), _cfg(small_world, limit=2), "test-isolate-probe",
+               {"mode": "crash"}, tmp_path / "runs", progress=False, isolate=True)
+    text = str(e.value)
+    assert "isolated agent test-isolate-probe" in text and "exit status 3" in text
+    assert "step 1 of episode " in text and "the probe is leaving now" in text
+
+
+# ---- an external command ----------------------------------------------------------------------
+
+def test_the_reference_client_replays_through_agent_cmd(small_world: Path, tmp_path: Path
+                                                        ) -> None:
+    client = REPO / "agents" / "external" / "client.py"
+    tree = ast.parse(client.read_text())
+    imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
+                for a in n.names}
+    imported |= {str(n.module).split(".")[0] for n in ast.walk(tree)
+                 if isinstance(n, ast.ImportFrom)}
+    assert imported <= {"__future__", "hashlib", "json", "random", "sys", "typing"}
+    argv = ["replay", "--agent-cmd", f"{sys.executable} {client}", "--root", str(small_world),
+            "--cache-dir", str(tmp_path / "cache"), "--limit", "3"]
+    first = CliRunner().invoke(main, [*argv, "--runs-dir", str(tmp_path / "a")])
+    assert first.exit_code == 0, first.output
+    again = CliRunner().invoke(main, [*argv, "--runs-dir", str(tmp_path / "b"), "--llm-cache"])
+    assert again.exit_code == 0, again.output
+    a, b = Path(first.output.strip().splitlines()[-1]), Path(again.output.strip().splitlines()[-1])
+    assert a.name.startswith("external-") and _files(a) == _files(b)
+    manifest = json.loads((a / "manifest.json").read_text())
+    assert manifest["agent_config"]["command"] == f"{sys.executable} {client}"
+    records = read_records(a)
+    assert {r.outcome for r in records} == {"NOT_FOUND"}
+    calls = read_calls(b)
+    assert len(calls) == 3 and set(calls.values()) == {"hit"}  # one model call per episode
