@@ -508,6 +508,51 @@ def bench_workers_real(ctx: Context) -> list[Figure]:
                            rounds=max(1, min(ctx.repeat, 2)), warm=False)
 
 
+def bench_isolate(ctx: Context) -> list[Figure]:
+    """The cost of running the agent in a process of its own: a NavGPT replay answered from
+    its LLM cache (filled once, untimed), in-process against ``--isolate``, alternating, with
+    the runs' bytes compared. On real val_unseen when its sim perception is in the bench's
+    cache, else on the pass's fixture world."""
+    try:
+        root, source = real_root(ctx), "reverie"
+        cache = _perception_linked(ctx, "llm-isolate-real")
+        label = f"real {SPLIT}"
+    except Skip:
+        root, cache = _linked_cache(ctx, "llm-isolate")
+        source, label = "fixture", f"{world_size(ctx)} fixture {SPLIT}"
+    limit = quick_limit(ctx) if source == "fixture" else None
+    extra = ["--source", source, *(["--limit", str(limit)] if limit else [])]
+
+    def navgpt(runs: Path, isolate: bool | None) -> list[str]:
+        argv = _navgpt_argv(ctx, root, cache, runs, None if isolate is None else 1, *extra)
+        return [*argv, "--isolate"] if isolate else argv
+
+    if not (cache / "llm").exists():
+        run_cmd(navgpt(_fresh(ctx, "llm-isolate-fill"), None), ctx, timeout=3600)
+    times: dict[bool, list[float]] = {False: [], True: []}
+    files: dict[bool, dict[str, bytes]] = {}
+    for i in range(ctx.repeat + 1):  # the first round warms up, uncounted
+        for iso in (False, True):
+            runs = _fresh(ctx, f"isolate-{iso}")
+            t, out = run_cmd(navgpt(runs, iso), ctx, timeout=3600)
+            if i:
+                times[iso].append(t)
+            run = _run_path(out)
+            files[iso] = {n: (run / n).read_bytes() for n in ("manifest.json",
+                                                              "episodes.parquet")}
+    same = files[False] == files[True]
+    note = f"{label}, mock-llm-v1 answers cached"
+    figs = [Figure(f"replay NavGPT --llm-cache{' --isolate' if iso else ''}", "s",
+                   tuple(times[iso]), show(navgpt(Path("RUNS"), iso)), note=note)
+            for iso in (False, True)]
+    figs.append(Figure("isolated / in-process", "x", tuple(
+        b / a for a, b in zip(times[False], times[True], strict=True)), goal="<= 1.3x",
+        note=f"manifest.json and episodes.parquet identical: {'yes' if same else 'NO'}"))
+    if not same:
+        raise BenchError("replay --isolate wrote another run than the in-process replay")
+    return figs
+
+
 def _llm_cache(ctx: Context) -> tuple[Path, Path]:
     """(world, cache root) whose LLM cache a NavGPT replay filled (``_linked_cache``)."""
     root, cache = _linked_cache(ctx, "llm-cache")
@@ -649,6 +694,8 @@ BENCHMARKS = [
     Benchmark("workers-duet", "replay --workers 2 against 1, DUET on the fixture world",
               bench_workers_duet),
     Benchmark("suite", "every agent, ablation and table from warm caches", bench_suite),
+    Benchmark("isolate", "replay --isolate against in-process, NavGPT --llm-cache",
+              bench_isolate),
     Benchmark("llm-memory", "LLM-cache export / import peak memory", bench_llm_memory),
     Benchmark("llm-network", "network calls of a --llm-cache replay", bench_llm_network),
     Benchmark("llm-store", "LLM-cache bytes per answer and hit latency", bench_llm_store),

@@ -541,8 +541,12 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
                    "them); the outputs are the same bytes for any number.")
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Tables folder (default: <runs dir>/tables).")
+@click.option("--isolate", is_flag=True, envvar="HARNESS_ISOLATE",
+              help="Replay every agent in a process of its own (docs/isolation.md); the runs "
+                   "are the same bytes, so runs already there are reused.")
 def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | None,
-          runs_dir: str, split: str, limit: int | None, workers: int, out: str | None) -> None:
+          runs_dir: str, split: str, limit: int | None, workers: int, out: str | None,
+          isolate: bool) -> None:
     """Build what the paper's tables need (world, perception, VLN-NF dataset, DUET and ROAM
     navigator checkpoints, every run), reusing what is valid-cached, then write every table
     into --out and print the main one and what was built / reused."""
@@ -550,7 +554,8 @@ def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | 
     from harness import tables as T
 
     cfg = S.SuiteConfig(source=source, size=size, seed=seed, root=root, cache_dir=cache_dir,
-                        runs_dir=runs_dir, split=split, limit=limit, workers=workers)
+                        runs_dir=runs_dir, split=split, limit=limit, workers=workers,
+                        isolate=isolate)
     res = S.build_suite(cfg, progress=sys.stderr.isatty())
     dest = Path(out) if out else Path(runs_dir) / "tables"
     import time

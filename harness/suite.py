@@ -145,7 +145,8 @@ class SuiteConfig:
     runs_dir: where runs go. split: the evaluation split. limit: replay only the first N
     episodes of each run (a quick look at real data). workers: processes of the
     precompute and of each replay (this one among them: see ``harness.engine``).
-    profiles: the two mock LLM profiles.
+    profiles: the two mock LLM profiles. isolate: every replay's agent in a process of
+    its own (``harness.isolate``; the runs are the same bytes, so they are reused either way).
     """
 
     source: str = "fixture"
@@ -158,6 +159,7 @@ class SuiteConfig:
     limit: int | None = None
     workers: int = 1
     profiles: tuple[str, ...] = PROFILES
+    isolate: bool = False
 
 
 @dataclass
@@ -383,7 +385,7 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
             pass  # unreadable: replay it again (write_run replaces the folder atomically)
     return replay(world, rcfg, run.agent, agent_cfg, Path(cfg.runs_dir), progress=False,
                   llm_cache_mode=run.llm_cache, cache_dir=str(cache),
-                  workers=cfg.workers), True
+                  workers=cfg.workers, isolate=cfg.isolate), True
 
 
 def _cannot_run(cfg: SuiteConfig, run: SuiteRun) -> str | None:
