@@ -106,8 +106,9 @@ class Encoder:
             if names is None:
                 names = tuple(f.name for f in dataclasses.fields(v) if f.init)
                 self._fields[t] = names
-            return {"$dc": _name(t),
-                    "f": {n: self.encode(getattr(v, n), f"{where}.{n}") for n in names}}
+            # ``where`` is not extended per field: formatting it for every field of every
+            # detection was a third of the encoding
+            return {"$dc": _name(t), "f": {n: self.encode(getattr(v, n), where) for n in names}}
         if isinstance(v, np.ndarray):
             a = np.ascontiguousarray(v)
             if a.dtype.hasobject:
