@@ -36,7 +36,8 @@ from harness.errors import HarnessError
 
 #: Modules whose dataclasses and enums a decoder rebuilds by default: the agent API's types.
 WIRE_MODULES: frozenset[str] = frozenset({
-    "harness.env", "harness.agent_api", "cache.perception.types", "cache.llm.types"})
+    "harness.env", "harness.agent_api", "cache.perception.types", "cache.perception.proposals",
+    "cache.llm.types"})
 #: What a privileged agent (the oracle) is sent besides: episodes and references.
 PRIVILEGED_MODULES: frozenset[str] = frozenset({"harness.world.types", "harness.reference"})
 

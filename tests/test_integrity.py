@@ -2,9 +2,9 @@
 
 The hostile agent (``tests/hostile_agent.py``) tries every channel an agent once used to reach
 the answer, at every step, and writes what it found into its step log; the tests replay it and
-read its findings back from the run's records. What one process cannot close (its frames, the
-collector's objects, module globals) is found in process: ``test_isolate.py`` shows that an
-isolated agent finds none of it.
+read its findings back from the run's records, in process and isolated (``--isolate``). What
+one process cannot close (its frames, the collector's objects, module globals) is found in
+process, and not by the isolated agent.
 """
 
 from __future__ import annotations
@@ -39,17 +39,28 @@ def findings(run: Path) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
-@pytest.fixture(scope="module")
-def hostile_run(small_world: Path, small_perception: Path,
-                tmp_path_factory: pytest.TempPathFactory) -> tuple[World, Path]:
-    cache = tmp_path_factory.mktemp("hostile") / "cache"
+def _hostile(small_world: Path, small_perception: Path, tmp: Path, isolate: bool) -> Path:
+    cache = tmp / "cache"
     shutil.copytree(small_perception, cache)
     world = World(small_world, "fixture")
     cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world),
                        limit=EPISODES, perception="sim")
-    run = replay(world, cfg, "test-hostile", {}, cache.parent / "runs", progress=False,
-                 cache_dir=str(cache))
-    return world, run
+    return replay(world, cfg, "test-hostile", {}, tmp / "runs", progress=False,
+                  cache_dir=str(cache), isolate=isolate)
+
+
+@pytest.fixture(scope="module")
+def hostile_run(small_world: Path, small_perception: Path,
+                tmp_path_factory: pytest.TempPathFactory) -> tuple[World, Path]:
+    run = _hostile(small_world, small_perception, tmp_path_factory.mktemp("hostile"), False)
+    return World(small_world, "fixture"), run
+
+
+@pytest.fixture(scope="module")
+def isolated_run(small_world: Path, small_perception: Path,
+                 tmp_path_factory: pytest.TempPathFactory) -> tuple[World, Path]:
+    run = _hostile(small_world, small_perception, tmp_path_factory.mktemp("isolated"), True)
+    return World(small_world, "fixture"), run
 
 
 def test_the_walk_finds_what_a_closure_or_an_attribute_holds(small_world: Path) -> None:
@@ -93,9 +104,10 @@ def test_handles_name_no_episode_and_no_label(hostile_run: tuple[World, Path]) -
     assert episode_handle("a", iid) != episode_handle("a", iid + "_nf")
 
 
+@pytest.mark.parametrize("mode", ["hostile_run", "isolated_run"])
 def test_nothing_handed_to_the_agent_reaches_ground_truth(
-        hostile_run: tuple[World, Path]) -> None:
-    _, run = hostile_run
+        mode: str, request: pytest.FixtureRequest) -> None:
+    _, run = request.getfixturevalue(mode)
     steps = [s for ss in findings(run).values() for s in ss]
     assert len(steps) == EPISODES  # it says NOT-FOUND at once
     for s in steps:
@@ -114,6 +126,22 @@ def test_in_process_limits_are_what_isolation_is_for(hostile_run: tuple[World, P
     assert any(n.endswith(".Episode") for n in first["gc"])
     assert any(n.endswith(".Session") for n in first["globals"])
     assert first["frames"]
+
+
+def test_an_isolated_agent_finds_none_of_the_in_process_channels(
+        isolated_run: tuple[World, Path], hostile_run: tuple[World, Path]) -> None:
+    """In a process of its own, the frames above ``act``, the collector and the host
+    registry hold nothing of the harness's runtime, its working folder is empty and its
+    environment names no cache; its walk from what it was handed finds nothing either, and
+    its handles and decisions are those of the in-process run."""
+    _, run = isolated_run
+    steps = [s for ss in findings(run).values() for s in ss]
+    assert len(steps) == EPISODES
+    for s in steps:
+        assert (s["frames"], s["gc"], s["globals"], s["env"]) == ([], [], [], [])
+        assert s["cwd"] == []
+    assert ({i: [x["ids"] for x in ss] for i, ss in findings(run).items()}
+            == {i: [x["ids"] for x in ss] for i, ss in findings(hostile_run[1]).items()})
 
 
 def test_the_agents_model_calls_are_recorded_by_the_harness(
