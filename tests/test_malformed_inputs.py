@@ -723,3 +723,26 @@ def test_a_garbled_llm_answer_stops_a_replay_like_a_miss(tmp_path: Path) -> None
             pytest.raises(CorruptCacheError, match=f"corrupt LLM cache entry {key}") as err:
         llm.chat(Message.user("Say hi"))
     assert isinstance(err.value, CacheMiss)
+
+
+def test_a_real_catalogue_cut_short_is_named_not_a_traceback(small_world: Path,
+                                                           small_perception: Path,
+                                                           tmp_path: Path) -> None:
+    """A catalogue of real shards cut in half by a crash opens, then fails its first query:
+    replay names the file and says how to clear it, with no traceback."""
+    from click.testing import CliRunner
+
+    from harness.cli import main
+
+    cache = tmp_path / "cache"
+    shutil.copytree(small_perception, cache)
+    cat = cache / "perception" / "catalog.duckdb"
+    os.truncate(cat, cat.stat().st_size // 2)
+    res = CliRunner().invoke(main, ["replay", "--agent", "navgpt", "--perception", "sim",
+                                    "--root", str(small_world), "--cache-dir", str(cache),
+                                    "--runs-dir", str(tmp_path / "runs"), "--limit", "1"])
+    assert res.exit_code == 1, res.output
+    assert "catalog.duckdb: unreadable catalogue" in res.output
+    assert "harness cache clear" in res.output
+    assert "Traceback" not in res.output and res.exception is None or \
+        isinstance(res.exception, SystemExit)

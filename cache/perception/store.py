@@ -17,6 +17,7 @@ An images shard is laid out one Parquet row group per viewpoint and read through
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import io
@@ -500,6 +501,13 @@ class Catalog:
                                    "`harness cache clear`") from None
         raise CatalogError(f"{self.path}: could not open the catalogue ({last})")
 
+    def _unreadable(self, e: Exception) -> CatalogError:
+        """A catalogue that opened but fails a query (a file cut short by a crash or a copy)
+        as the error that names it."""
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        return CatalogError(f"{self.path}: unreadable catalogue ({first}); clear it with "
+                            "`harness cache clear`")
+
     def exists(self) -> bool:
         # Something at the path that is not a file (a folder, a FIFO) is an error, not an
         # empty cache: the user put it there or a copy went wrong.
@@ -530,6 +538,10 @@ class Catalog:
                 q += " AND scan = ?"
                 args.append(scan)
             rows = con.execute(q + " ORDER BY backend, kind, scan, part", args).fetchall()
+        except Exception as e:
+            if _is_db_error(e):
+                raise self._unreadable(e) from None
+            raise
         finally:
             con.close()
         out = []
@@ -564,8 +576,11 @@ class Catalog:
             for t in timing:
                 con.execute("INSERT INTO scan_timing VALUES (?, ?, ?, ?, ?, ?, ?, ?)", list(t))
             con.execute("COMMIT")
-        except Exception:
-            con.execute("ROLLBACK")
+        except Exception as e:
+            with contextlib.suppress(Exception):  # a damaged file may refuse the rollback too
+                con.execute("ROLLBACK")
+            if _is_db_error(e):
+                raise self._unreadable(e) from None
             raise
         finally:
             con.close()
@@ -578,6 +593,10 @@ class Catalog:
             con.execute("INSERT OR REPLACE INTO runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                         [run_id, backend, scans, views, compute_seconds, wall_seconds, workers,
                          device, started, finished, canonical_json(settings)])
+        except Exception as e:
+            if _is_db_error(e):
+                raise self._unreadable(e) from None
+            raise
         finally:
             con.close()
 
@@ -606,6 +625,10 @@ class Catalog:
                                       float(lw), float(lv) / float(lw) if lw else 0.0, int(lk),
                                       device or ""))
             return out
+        except Exception as e:
+            if _is_db_error(e):
+                raise self._unreadable(e) from None
+            raise
         finally:
             con.close()
 
@@ -616,8 +639,19 @@ class Catalog:
         con = self._connect(read_only=True)
         try:
             return con.execute(sql, list(args)).fetchall()
+        except Exception as e:
+            if _is_db_error(e):
+                raise self._unreadable(e) from None
+            raise
         finally:
             con.close()
+
+
+def _is_db_error(e: Exception) -> bool:
+    """A DuckDB error (duckdb is imported only where a catalogue is opened)."""
+    import duckdb
+
+    return isinstance(e, duckdb.Error)
 
 
 def files_on_disk(pdir: Path) -> list[Path]:
