@@ -563,6 +563,18 @@ def replay_helpers(eng: EngineConfig, agent_name: str) -> Helpers:
                          preload=("harness.replay", *([module] if module else [])))
 
 
+def check_perception_backend(name: str | None) -> None:
+    """Refuse a ``--perception`` backend that does not exist before anything is written (a
+    replay would find it only at its first episode, and name a precompute that cannot run)."""
+    if name is None:
+        return
+    from cache.perception.backends import backend_names
+
+    known = backend_names()
+    if name not in known:
+        raise HarnessError(f"unknown perception backend {name!r}; known: {', '.join(known)}")
+
+
 def replay(world: World, config: ReplayConfig, agent_name: str,
            agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool = True,
            llm_cache_mode: str = "read-write", cache_dir: str | None = None,
@@ -585,6 +597,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     (``harness.isolate``); the run is the same bytes.
     """
     eng = engine if engine is not None else EngineConfig(workers=workers)
+    check_perception_backend(config.perception)
     with helpers if helpers is not None else replay_helpers(eng, agent_name) as early:
         agent_cfg = resolved_agent_config(agent_name, agent_config)
         spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate)

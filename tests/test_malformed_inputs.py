@@ -471,6 +471,9 @@ CASES: list[Case] = [
                                                               str(e.cache)], ("catalog.duckdb",)),
     C("catalog-garbage-replay", garbage(catalog), lambda e: replay(e, "--perception", "sim"),
       ("catalog.duckdb",)),
+    C("replay-unknown-perception-backend", lambda e: None,
+      lambda e: replay(e, "--perception", "simm"),
+      ("unknown perception backend 'simm'", "known: duet-hdf5, hf, sim")),
     C("catalog-is-dir", lambda e: catalog(e).unlink() or catalog(e).mkdir(),
       lambda e: ["cache", "info", "--cache-dir", str(e.cache)], ("catalog.duckdb",)),
     # ---- LLM cache ----
