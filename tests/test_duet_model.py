@@ -142,6 +142,31 @@ def test_branch_masks_and_fusion_on_a_hand_built_map() -> None:
     assert 0.0 < w < 1.0
 
 
+def test_the_fusion_weight_scales_the_global_branch_and_its_complement_the_local() -> None:
+    """VLN-DUET's dynamic fusion: w = sigmoid(fuse([global stop; local stop])) multiplies the
+    global head's scores and 1 - w the local head's, worked out here from the model's own
+    heads and embeddings (a swap of w and 1 - w fails: w is far from 0.5 here)."""
+    nav = navigator()
+    m = nav.model
+    with torch.no_grad():
+        m.sap_fuse_linear.net[-1].bias.fill_(2.0)  # w near 0.88: a swap cannot hide
+    st = EpisodeState("x", encode_instruction("go to the chair"), TopoMap("a"), observe("a"))
+    _step(nav, st, observe("a"))
+    st.t = 1
+    out = _step(nav, st, observe("b", step=1)).outs
+    g, v = out.gmap_embeds, out.vp_embeds
+    with torch.no_grad():
+        w = torch.sigmoid(m.sap_fuse_linear(torch.cat([g[:, 0], v[:, 0]], 1)))
+        glob = m.global_sap_head(g).squeeze(2) * w
+        loc = m.local_sap_head(v).squeeze(2) * (1 - w)
+    assert abs(float(w[0, 0]) - 0.5) > 0.3
+    assert torch.allclose(out.fuse_weights, w)
+    fin_g, fin_l = torch.isfinite(out.global_logits), torch.isfinite(out.local_logits)
+    assert fin_g.any() and fin_l.any()
+    assert torch.allclose(out.global_logits[fin_g], glob[fin_g], atol=1e-6)
+    assert torch.allclose(out.local_logits[fin_l], loc[fin_l], atol=1e-6)
+
+
 def test_far_ghost_gets_the_backtracking_term() -> None:
     nav = navigator()
     st = EpisodeState("x", encode_instruction("go"), TopoMap("a"), observe("a"))

@@ -56,3 +56,37 @@ def test_named_labels_by_hand() -> None:
     assert named_labels("es", labels) == ["es"]
     assert named_labels("the bed side table by the bed", labels) == ["Bed-Side table", "bed"]
     assert named_labels("", labels) == []
+
+
+def test_ground_takes_the_best_score_of_a_named_label_and_the_first_on_a_tie() -> None:
+    """By hand: "the lamp near the vase" names lamp and vase, not bed. The best of them
+    scores 0.8 twice (a lamp in view 3 and a vase in view 9): the first in the cache's
+    (view, label) order, view 3's lamp, wins; its box matches proposal "5"."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from detkit import dets, props, row
+
+    from agents.grounding import ground, object_id
+    from cache.perception.types import ViewpointPerception
+
+    rows = (row(1, "bed", 0.95, (0, 0, 50, 50), "1"),
+            row(3, "lamp", 0.80, (100, 100, 40, 80), "5"),
+            row(3, "vase", 0.40, (100, 100, 40, 80), "5"),
+            row(9, "vase", 0.80, (300, 200, 30, 30), "6"),
+            row(12, "lamp", 0.79, (10, 10, 20, 20), None))
+    p = ViewpointPerception(scan="s", viewpoint="v", backend="test", captions=None,
+                            detections=dets(rows), proposals=props(rows),
+                            labels=frozenset({"bed", "lamp", "vase"}), masks=None, free=None)
+    best = ground(p, "Find the lamp near the vase")
+    assert best is not None and (best.view, best.label, best.score) == (3, "lamp", 0.80)
+    assert object_id(p, best) == "5"
+    assert ground(p, "Find the vase").view == 9  # type: ignore[union-attr]
+    assert ground(p, "Find the piano") is None
+    assert object_id(p, ground(p, "the lamp")) == "5"
+    no_match = row(12, "lamp", 0.99, (10, 10, 20, 20), None)
+    p2 = ViewpointPerception(scan="s", viewpoint="v", backend="test", captions=None,
+                             detections=(*dets(rows), no_match.det), proposals=props(rows),
+                             labels=frozenset({"bed", "lamp", "vase"}), masks=None, free=None)
+    assert object_id(p2, ground(p2, "the lamp")) is None  # the best box lies on no proposal

@@ -345,3 +345,47 @@ def test_paper_rows_sit_beside_their_methods(house: tuple[Path, Path]) -> None:
     gpt35 = [c.strip() for c in lines[3].split("|")[1:-1]]
     assert gpt35[2:] == ["n/a", "n/a", "82.1", "11.2", "9.9", "58.6", "37.6", "44.1", "6.1"]
     assert "not computed here" in res.output
+
+
+def test_each_main_column_holds_its_own_metric(house: tuple[Path, Path]) -> None:
+    """A run whose metrics all differ (the oracle's walks on some episodes, staying at the
+    start on others): each column of its main-table row is the metric it names, worked out
+    from the run's scores, so two swapped columns fail."""
+    _, runs = house
+    recs = read_records(next(runs.iterdir()))
+    def vary(k: int, r: EpisodeRecord) -> EpisodeRecord:
+        t = r.trajectory
+        if k % 3 == 1 or len(t) < 2:  # stays at the start
+            return dataclasses.replace(r, trajectory=t[:1], steps=0, decision="NOT_FOUND",
+                                       outcome="NOT_FOUND", trace=_trace(t[0], last="not_found"))
+        if k % 3 == 0:  # a detour first: longer than the reference
+            walk = (t[0], t[1], t[0], *t[1:])
+            return dataclasses.replace(r, trajectory=walk, steps=len(walk) - 1,
+                                       trace=_trace(*walk, last="found -"))
+        flip = "NOT_FOUND" if r.decision == "FOUND" else "FOUND"  # the wrong decision
+        return dataclasses.replace(r, decision=flip, outcome=flip)
+
+    mixed = [vary(k, r) for k, r in enumerate(recs)]
+    _retag(runs, "random-val_unseen-0000000001", mixed, agent="random")
+    loaded = T.load_runs(runs)
+    run = next(r for r in loaded if r.manifest.agent == "random")
+    scores = run.scored.scores
+
+    def mean(name: str, pool: object = None) -> float:
+        got = [getattr(s, name) for s in (pool if pool is not None else scores)]
+        return sum(got) / len(got)
+
+    reached = [s for s in scores if s.reached]
+    want = {"Coverage": round(100 * mean("coverage", reached), 1),
+            "Len (reach)": round(mean("len_reach"), 1),
+            "Len (explore)": round(mean("len_explore", reached), 1),
+            "Reach SR": round(100 * mean("reached"), 1),
+            "Reach&Decision SR": round(100 * mean("rd_success"), 1),
+            "Reach SPL": round(100 * mean("reach_spl"), 1),
+            "REV-SPL": round(100 * mean("rev_spl"), 1)}
+    rates = ["Coverage", "Reach SR", "Reach&Decision SR", "Reach SPL", "REV-SPL"]
+    assert len({want[c] for c in rates}) == len(rates)  # distinct: a swap would show
+    assert want["Len (reach)"] != want["Len (explore)"]
+    row = next(x for x in T.main_table(loaded).frame.iter_rows(named=True)
+               if x["Method"] == "Random walk")
+    assert {c: row[c] for c in want} == want
