@@ -299,3 +299,14 @@ def test_agent_is_registered_with_its_config() -> None:
     with pytest.raises(ValueError):
         MapGPTConfig(max_iterations=0)
 
+
+
+def test_the_action_cap_ends_the_episode_without_a_decision(world: World,
+                                                            episode: Episode) -> None:
+    """MapGPT's max_action_len: after max_actions decisions the rollout is over; the agent
+    makes no further call and ends without a decision (here 2 moves, then the cap)."""
+    rec, steps, scripted = run(world, episode, [answer("A"), answer("A"), answer("A")],
+                               max_steps=10, max_actions=2)
+    assert rec.outcome != "ERROR" and rec.decision is None and rec.steps == 2
+    assert steps[-1].kind == "budget" and "action cap" in steps[-1].events[0].detail
+    assert len(scripted.calls) == 2 and steps[-1].calls == ()

@@ -13,7 +13,8 @@ Failure paths, all inside one ``act`` and all recorded as step events: an unread
 refused, the agent stays) is re-asked with the reason shown (``retry``), at most
 ``max_retries`` times per step; when those run out the agent gives up (no decision, never a
 silent STOP). The model calls of an episode are capped at ``max_iterations``
-(``iteration_cap``, then give up).
+(``iteration_cap``, then give up), and its decisions at MapGPT's own ``max_action_len`` of 15
+(``max_actions``: the rollout ends there, with no decision).
 
 FOUND grounds the object of the detection with the highest score among the labels the
 instruction names (``agents.grounding``: REVERIE gives agents the annotated boxes as grounding
@@ -61,6 +62,9 @@ class MapGPTConfig:
         (``per_char`` or ``sum`` of log-likelihood; see ``LLMRequest.choice_norm``).
     max_retries: re-asks per step after a refused answer.
     max_iterations: model calls per episode (the iteration cap).
+    max_actions: decisions per episode, MapGPT's ``max_action_len`` (15): MapGPT's rollout
+        runs that many steps and ends, so at step ``max_actions`` the episode ends without a
+        decision (event ``budget``).
     temperature, max_tokens: decoding (free-text mode).
     stop_after: the first step at which STOP / NOT-FOUND are offered (MapGPT's 3).
     object_threshold: minimum detection score of an object listed under Current Place.
@@ -73,6 +77,7 @@ class MapGPTConfig:
     choice_norm: Literal["sum", "per_char"] = "per_char"
     max_retries: int = 2
     max_iterations: int = 80
+    max_actions: int = 15
     temperature: float = 0.0
     max_tokens: int = 1000
     stop_after: int = 3
@@ -86,6 +91,8 @@ class MapGPTConfig:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+        if self.max_actions < 1:
+            raise ValueError(f"max_actions must be >= 1, got {self.max_actions}")
         if self.max_tokens < 1:
             raise ValueError(f"max_tokens must be >= 1, got {self.max_tokens}")
         if self.stop_after < 0:
@@ -239,6 +246,11 @@ class MapGPTAgent:
     # ---- one step --------------------------------------------------------------------------
     def act(self, obs: Observation) -> Action:
         cfg, log = self.config, self.context.log
+        if obs.step >= cfg.max_actions:  # MapGPT's rollout is over: no decision
+            log.event("budget", f"MapGPT's action cap: {cfg.max_actions} decisions made "
+                                f"(max_actions={cfg.max_actions})")
+            log.parsed("give_up: action cap")
+            return Action.give_up()
         options, messages, text = self._observe(obs)
         log.observation(text)
         here = self.map.place(obs.viewpoint)
