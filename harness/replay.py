@@ -563,6 +563,26 @@ def replay_helpers(eng: EngineConfig, agent_name: str) -> Helpers:
                          preload=("harness.replay", *([module] if module else [])))
 
 
+def resolved_replay_config(config: ReplayConfig, world: World, agent_name: str
+                           ) -> ReplayConfig:
+    """The config as resolved values, so that equal runs are one run however their options
+    were spelled: the LLM options of an agent without model roles are the defaults (they
+    change nothing), an LLM agent's model is the backend's default model when none is named
+    (``--llm-model mock-llm-v1`` and no ``--llm-model`` are one run), and a ``--dataset`` that
+    is the world's own dataset folder is no ``--dataset``."""
+    from cache.llm.backends import default_model
+
+    if not agent_entry(agent_name).models:
+        config = replace(config, llm_backend="mock", llm_model=None)
+    elif config.llm_model is None:
+        config = replace(config, llm_model=default_model(config.llm_backend))
+    if config.dataset is not None:
+        own = world.root / "vlnnf"
+        if Path(config.dataset).resolve() == own.resolve():
+            config = replace(config, dataset=None)
+    return config
+
+
 def check_perception_backend(name: str | None) -> None:
     """Refuse a ``--perception`` backend that does not exist before anything is written (a
     replay would find it only at its first episode, and name a precompute that cannot run)."""
@@ -598,6 +618,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     """
     eng = engine if engine is not None else EngineConfig(workers=workers)
     check_perception_backend(config.perception)
+    config = resolved_replay_config(config, world, agent_name)
     with helpers if helpers is not None else replay_helpers(eng, agent_name) as early:
         agent_cfg = resolved_agent_config(agent_name, agent_config)
         spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate)

@@ -471,3 +471,46 @@ def test_work_units_are_whole_scans_but_the_last_few_are_cut_for_the_workers() -
         assert got == [i for u in one for i in u if i.startswith(scan)]
     assert all(len({i.split("_")[0] for i in u}) == 1 for u in two)
     assert _chunks(eps[:2], workers=2) == _chunks(eps[:2])  # no more scans than workers
+
+
+class _Asker:
+    """Asks its model once, then says NOT-FOUND."""
+
+    def __init__(self, context: AgentContext) -> None:
+        self.context = context
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        pass
+
+    def act(self, observation: Observation) -> Action:
+        from cache.llm import Message
+
+        self.context.model("llm").chat([Message.user("where?")])
+        return Action.not_found()
+
+
+@agent("test-asker", models=("llm",))
+def _make_asker(context: AgentContext) -> _Asker:
+    return _Asker(context)
+
+
+def test_equal_runs_are_one_run_however_their_options_are_spelled(root: Path,
+                                                                  tmp_path: Path) -> None:
+    """The default model named or not, LLM options given to an agent without models, the
+    world's own dataset folder named as --dataset: each is the same run, reused, not
+    refused as another run of its id."""
+    runs = tmp_path / "runs"
+
+    def cli(*args: str) -> str:
+        res = CliRunner().invoke(main, ["replay", "--root", str(root), "--runs-dir",
+                                        str(runs), *args])
+        assert res.exit_code == 0, res.output
+        return Path(res.output.strip().splitlines()[-1]).name
+
+    assert cli("--agent", "oracle") == cli("--agent", "oracle", "--llm-model", "mock-hasty") \
+        == cli("--agent", "oracle", "--dataset", str(root / "vlnnf"))
+    a = cli("--agent", "test-asker")
+    assert a == cli("--agent", "test-asker", "--llm-model", "mock-llm-v1")
+    assert a != cli("--agent", "test-asker", "--llm-model", "mock-hasty")
+    m = read_manifest(runs / a)
+    assert m.config["llm_model"] == "mock-llm-v1" and m.config["dataset"] is None

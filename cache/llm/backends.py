@@ -79,6 +79,16 @@ def backend_names() -> list[str]:
     return BACKENDS.names()
 
 
+def default_model(name: str) -> str | None:
+    """The model backend ``name`` answers with when none is named (its factory's ``model``
+    default, e.g. the mock's ``mock-llm-v1``), read without building it; None when the
+    backend needs one named (hf: a model folder)."""
+    import inspect
+
+    param = inspect.signature(BACKENDS.get(name)).parameters.get("model")
+    return param.default if param is not None and isinstance(param.default, str) else None
+
+
 def create_backend(name: str, **options: Any) -> LLMBackend:
     """Build a registered backend by name with the factory's keyword options."""
     return BACKENDS.get(name)(**options)  # type: ignore[no-any-return]
