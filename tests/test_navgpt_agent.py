@@ -64,8 +64,14 @@ def observer(scan: str, vp: str) -> ViewpointPerception:
         masks=None, free={"h1": FreeRay(2.5, 25, "door", 15)} if vp == "h0" else {})
 
 
+#: The settings these tests were written for (a planner call, LLM history, FREE shown, the
+#: house's short ids read); NavGPT's own defaults are tested on their own below.
+LEGACY = {"use_plan": True, "use_history": True, "use_free": True, "strict_ids": False}
+
+
 def agent_for(world: World, answers: Sequence[str] | None = None, backend: Any = None,
               **config: Any) -> tuple[Any, Session, Any]:
+    config = {**LEGACY, **config}
     llm = backend if backend is not None else ScriptedLLM(list(answers or ()))
     session = Session({"llm": CachedLLM(llm, mode="off")})
     ctx = session.context(max_steps=40, seed=0, config=NavGPTConfig(**config))
@@ -258,3 +264,29 @@ def test_without_perception_the_prompt_says_so(world: World, episode: Episode) -
     assert "Scene descriptions are unavailable: no perception is attached to this replay." \
         in text
     assert "Front Navigable Viewpoints: {'k0': 'right 0.00, 4.00m'}" in text
+
+
+def test_navgpts_own_defaults_no_planner_template_history_no_free(world: World,
+                                                                  episode: Episode) -> None:
+    """NavGPT as its code sets it (load_instruction, no history chain) and without FREE,
+    ROAM's contribution: the instruction is the plan (no planner call), the history after a
+    move is the template (no summariser call), and no "free space" anywhere in the prompt.
+    (strict_ids off only because the hand-made house has short ids.)"""
+    from agents.navgpt.agent import NavGPTConfig
+
+    assert (NavGPTConfig().use_plan, NavGPTConfig().use_history, NavGPTConfig().use_free,
+            NavGPTConfig().strict_ids) == (False, False, False, True)
+    llm = ScriptedLLM([move("h1"), "It is not here.\nFinal Answer: Not found!"])
+    session = Session({"llm": CachedLLM(llm, mode="off")})
+    agent = make_navgpt(session.context(max_steps=40, seed=0,
+                                        config=NavGPTConfig(strict_ids=False)))
+    rec, steps = run(world, episode, agent, session)
+    assert (rec.decision, rec.trajectory) == ("NOT_FOUND", ("h0", "h1"))
+    versions = [c.prompt_version for s in steps for c in s.calls]
+    assert versions == ["navgpt-explorer-v1", "navgpt-explorer-v1"]
+    nav = steps[0].calls[0].input
+    assert f"Action plan: {INSTRUCTION}\n" in nav
+    assert "free space" not in nav.lower() and "FREE" not in nav
+    assert "Right Navigable Viewpoints: {'h1': 'right 90.00, 3.00m'}" in nav
+    second = steps[1].calls[0].input
+    assert "free space" not in second.lower()

@@ -254,7 +254,7 @@ def test_scratchpad_keeps_whole_latest_steps() -> None:
     ("Final Answer: 'Found' (the lamp)", Decision("found")),
 ])
 def test_parse_answer(text: str, want: Decision) -> None:
-    assert parse_answer(text) == want
+    assert parse_answer(text, strict=False) == want
 
 
 @pytest.mark.parametrize("text, reason", [
@@ -267,7 +267,7 @@ def test_parse_answer(text: str, want: Decision) -> None:
 ])
 def test_parse_answer_errors(text: str, reason: str) -> None:
     with pytest.raises(AnswerError) as e:
-        parse_answer(text)
+        parse_answer(text, strict=False)
     assert reason in e.value.reason and e.value.text == text
 
 
@@ -285,3 +285,30 @@ def test_config_defaults_and_validation() -> None:
         NavGPTConfig(max_retries=-1)
     with pytest.raises(ConfigError):
         resolve_config(NavGPTConfig, sets={"max_iteration": "4"}, where="agent navgpt")
+
+
+VP = "0123456789abcdef0123456789ABCDEF"
+
+
+@pytest.mark.parametrize(("text", "want"), [
+    (f'Thought: go.\nAction: action_maker\nAction Input: "{VP}"', Decision("move", VP)),
+    (f"Action: action_maker\nAction Input: {VP}\n", Decision("move", VP)),
+    # NavGPT reads the final answer when the action beside it does not parse (no 32-hex id)
+    ('Final Answer: Not found\nAction: action_maker\nAction Input: "vp1"',
+     Decision("not_found")),
+])
+def test_the_strict_parser_reads_as_navgpts(text: str, want: Decision) -> None:
+    assert parse_answer(text) == want
+
+
+@pytest.mark.parametrize(("text", "reason"), [
+    (f'Action: action_maker\nAction Input: "{VP}"\nFinal Answer: Found', "both a Final Answer"),
+    ('Action: action_maker\nAction Input: "vp1"', "32-character hexadecimal"),
+    ("I am thinking.", "Missing 'Action:'"),
+    ("Action: action_maker\n", "Missing 'Action Input:'"),
+    (f'Action: back_tracer\nAction Input: "{VP}"', "'back_tracer' is not a valid tool"),
+])
+def test_the_strict_parser_refuses_as_navgpts(text: str, reason: str) -> None:
+    with pytest.raises(AnswerError) as e:
+        parse_answer(text)
+    assert reason in e.value.reason

@@ -83,8 +83,15 @@ class NavGPTConfig:
         favoured; sum: lm-evaluation-harness acc).
     max_tokens / plan_max_tokens / history_max_tokens: answer lengths of the navigator, the
         planner and the history summariser.
-    use_plan: ask the planner for an action plan (False: the instruction is the plan).
-    use_history: ask the summariser after each move (False: a template history, no call).
+    use_plan: ask the planner for an action plan (off, as NavGPT's ``load_instruction``: the
+        instruction is the plan).
+    use_history: ask the summariser after each move (off, as NavGPT's ``use_history_chain``:
+        a template history, no call).
+    use_free: show FREE's clearance per navigable viewpoint (off: NavGPT has no FREE; it is
+        ROAM's contribution, whose explorer is NavGPT plus FREE).
+    strict_ids: NavGPT's output parser: an action needs a 32-hex viewpoint id, and only a
+        parse-able action beside a final answer is an error (off: any quoted id is read, and
+        any action line beside a final answer is an error; for worlds of other ids).
     object_radius_m: objects farther than this (estimated) are not listed (NavGPT: 3 m).
     object_min_score: detections scoring below this are not listed as objects.
     max_scratchpad_chars: the scratchpad keeps its last this many characters (NavGPT: 7000).
@@ -99,8 +106,10 @@ class NavGPTConfig:
     max_tokens: int = 256
     plan_max_tokens: int = 256
     history_max_tokens: int = 256
-    use_plan: bool = True
-    use_history: bool = True
+    use_plan: bool = False
+    use_history: bool = False
+    use_free: bool = False
+    strict_ids: bool = True
     object_radius_m: float = 3.0
     object_min_score: float = 0.5
     max_scratchpad_chars: int = 7000
@@ -138,9 +147,9 @@ class _Step:
 _SEEN: PerceptionMemo[tuple[ViewpointSummary, str]] = PerceptionMemo()
 
 
-def _summary(obs: Observation, height: float, radius_m: float, min_score: float
-             ) -> tuple[ViewpointSummary, str]:
-    summary = summarise(obs, height, radius_m=radius_m, min_score=min_score)
+def _summary(obs: Observation, height: float, radius_m: float, min_score: float,
+             use_free: bool) -> tuple[ViewpointSummary, str]:
+    summary = summarise(obs, height, radius_m=radius_m, min_score=min_score, use_free=use_free)
     return summary, format_observation(summary)
 
 
@@ -233,8 +242,8 @@ class NavGPTAgent:
             options["choice_norm"] = self.config.choice_norm
         else:
             options["stop"] = STOP
-        answer = self.llm.chat([Message.system(explorer_system()), Message.user(user)],
-                               **options)
+        answer = self.llm.chat([Message.system(explorer_system(self.config.use_free)),
+                                Message.user(user)], **options)
         return answer.text
 
     # ---- the step ------------------------------------------------------------------------
@@ -246,10 +255,12 @@ class NavGPTAgent:
         height = self.context.graph(observation.scan).height(observation.viewpoint)
         radius, min_score = self.config.object_radius_m, self.config.object_min_score
         # what summarise reads besides the perception
+        use_free = self.config.use_free
         args = (observation.viewpoint, observation.heading, observation.candidates, height,
-                radius, min_score)
+                radius, min_score, use_free)
         summary, current = _SEEN.get(observation.perception, args,
-                                     lambda: _summary(observation, height, radius, min_score))
+                                     lambda: _summary(observation, height, radius, min_score,
+                                                      use_free))
         log.observation(current)
         if not self.history:
             self.history.append(initial_history(summary))
@@ -268,7 +279,7 @@ class NavGPTAgent:
             out_of_retries = retries >= self.config.max_retries
             tail = "; no re-ask left, the agent gives up" if out_of_retries else ""
             try:
-                decision: Decision | None = parse_answer(text)
+                decision: Decision | None = parse_answer(text, strict=self.config.strict_ids)
             except AnswerError as e:
                 decision = None
                 log.event("parse_error", e.reason + tail)

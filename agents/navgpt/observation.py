@@ -26,8 +26,9 @@ Conventions (MP3D's):
   boxes whose estimated distance exceeds ``radius_m`` (3 m) are left out. One physical object
   seen in several views is listed once: same matched proposal, or -- for detections matched to
   no proposal -- same label within 20 degrees and 0.5 m; the highest-scoring sighting stays;
-* **navigable viewpoints** are the observation's candidates, with relative heading, distance
-  and FREE clearance where the cache has it (``None`` otherwise; ``free_note`` says why).
+* **navigable viewpoints** are the observation's candidates, with relative heading and
+  distance, and (``use_free``: ROAM's explorer, not NavGPT's own observation) FREE clearance
+  where the cache has it (``None`` otherwise; ``free_note`` says why).
 """
 
 from __future__ import annotations
@@ -88,6 +89,9 @@ class ViewpointSummary:
     caption_note: str | None = None
     object_note: str | None = None
     free_note: str | None = None
+    #: whether the observation speaks of FREE at all (NavGPT's own does not; ROAM's explorer,
+    #: NavGPT plus FREE, does)
+    free_shown: bool = True
 
     @property
     def objects(self) -> tuple[SeenObject, ...]:
@@ -107,14 +111,15 @@ def _unavailable(p: ViewpointPerception | None, kind: str, present: bool) -> str
 
 
 def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
-              min_score: float = 0.5) -> ViewpointSummary:
-    """The eight-direction summary of an observation (see the module docstring)."""
+              min_score: float = 0.5, use_free: bool = True) -> ViewpointSummary:
+    """The eight-direction summary of an observation (see the module docstring); without
+    ``use_free`` it says nothing of FREE (NavGPT's own observation)."""
     p = obs.perception
     heading = math.degrees(obs.heading)
     captions = p.captions if p is not None and p.captions is not None else None
     detections = p.detections if p is not None and p.detections is not None else None
-    free = p.free if p is not None and p.free is not None and FREE not in p.unavailable \
-        else None
+    free = p.free if use_free and p is not None and p.free is not None \
+        and FREE not in p.unavailable else None
     objects = (nearby_objects(detections, heading, camera_height, radius_m=radius_m,
                               min_score=min_score, proposals=p.proposals if p is not None
                               else None) if detections is not None else [])
@@ -122,7 +127,7 @@ def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
         c.viewpoint, math.degrees(c.heading), math.degrees(c.elevation), c.distance,
         free[c.viewpoint].clearance if free is not None and c.viewpoint in free else None)
         for c in obs.candidates]
-    free_note = _unavailable(p, "free", free is not None)
+    free_note = _unavailable(p, "free", free is not None) if use_free else None
     directions = []
     for i, name in enumerate(DIRECTIONS):
         low, high = direction_range(i)
@@ -136,4 +141,4 @@ def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
         obs.viewpoint, tuple(directions),
         caption_note=_unavailable(p, "captions", captions is not None),
         object_note=_unavailable(p, "detections", detections is not None),
-        free_note=free_note)
+        free_note=free_note, free_shown=use_free)

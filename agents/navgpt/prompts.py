@@ -78,7 +78,7 @@ TOOL_DESCRIPTION = (
 
 EXPLORER_SYSTEM_TEXT = """You are an embodied agent that follows a natural-language instruction in an indoor environment (Vision-and-Language Navigation). You move between the fixed viewpoints of a navigation graph. The instruction names a room and an object in it, but the object may not be there: then you must say so.
 
-At the start you get the instruction, its action plan and the initial observation. Then, at each step, you see your past steps (your Thought, Action, Action Input and the Observation that followed, after the "Begin!" line) and the observation of your current viewpoint. {marker} The eight directions are each 45 degrees wide: Front, Front Right, Right, Rear Right, Rear, Rear Left, Left and Front Left. Angles run from -180 to 180 degrees: 0 is straight ahead, "right 90" is to your right, "left 90" to your left, "right 180" or "left 180" behind you. Distances are in meters. "free space" is how far the floor extends towards a viewpoint before a wall or a door frame: more free space means more room left to explore.
+At the start you get the instruction, its action plan and the initial observation. Then, at each step, you see your past steps (your Thought, Action, Action Input and the Observation that followed, after the "Begin!" line) and the observation of your current viewpoint. {marker} The eight directions are each 45 degrees wide: Front, Front Right, Right, Rear Right, Rear, Rear Left, Left and Front Left. Angles run from -180 to 180 degrees: 0 is straight ahead, "right 90" is to your right, "left 90" to your left, "right 180" or "left 180" behind you. Distances are in meters.{free_text}
 
 At each step, decide:
 (1) Is the target object of the instruction visible in the current observation, named in a scene description or listed among the objects? Only then stop with '{found}'.
@@ -120,7 +120,8 @@ EXPLORER_SYSTEM = PromptTemplate("navgpt-explorer-system", "navgpt-explorer-v1",
                                  EXPLORER_SYSTEM_TEXT, {
                                      "marker": "{marker}", "found": "{found}",
                                      "not_found": "{not_found}", "tool": "{tool}",
-                                     "tool_description": "{tool_description}"})
+                                     "tool_description": "{tool_description}",
+                                     "free_text": "{free_text}"})
 EXPLORER_USER = PromptTemplate("navgpt-explorer-user", "navgpt-explorer-v1",
                                EXPLORER_USER_TEXT, {
                                    "instruction": "{instruction}",
@@ -148,10 +149,16 @@ def allowed_answers(candidates: Sequence[str], can_move: bool = True) -> tuple[s
     return (*moves, FOUND_ANSWER, NOT_FOUND_ANSWER)
 
 
-def explorer_system() -> str:
+#: What the navigator is told of FREE when its observation shows it (``use_free``).
+FREE_TEXT = (' "free space" is how far the floor extends towards a viewpoint before a wall or a '
+             'door frame: more free space means more room left to explore.')
+
+
+def explorer_system(use_free: bool = True) -> str:
     return EXPLORER_SYSTEM.render(marker=EXPLORER_MARKER, found=FOUND_ANSWER,
                                   not_found=NOT_FOUND_ANSWER, tool=ACTION_MAKER,
-                                  tool_description=TOOL_DESCRIPTION)
+                                  tool_description=TOOL_DESCRIPTION,
+                                  free_text=FREE_TEXT if use_free else "")
 
 
 def explorer_user(instruction: str, action_plan: str, init_observation: str,
@@ -208,7 +215,7 @@ def format_direction(d: Direction, summary: ViewpointSummary) -> str:
     else:
         body = ", ".join(_object_entry(o) for o in d.objects)
         lines.append(f"{d.name} Objects in 3m: " + ("{" + body + "}" if body else "None"))
-    free_available = summary.free_note is None
+    free_available = summary.free_shown and summary.free_note is None
     body = ", ".join(_navigable_entry(n, free_available) for n in d.navigable)
     lines.append(f"{d.name} Navigable Viewpoints: " + ("{" + body + "}" if body else "None"))
     return "\n".join(lines)
@@ -223,7 +230,7 @@ def format_observation(summary: ViewpointSummary) -> str:
         parts.append(f"Scene descriptions are unavailable: {summary.caption_note}.")
     if summary.object_note is not None:
         parts.append(f"Object detections are unavailable: {summary.object_note}.")
-    if summary.free_note is not None:
+    if summary.free_shown and summary.free_note is not None:
         parts.append(f"Free space (FREE clearance) is unavailable: {summary.free_note}.")
     if not summary.navigable:
         parts.append("There is no navigable viewpoint from here.")
