@@ -7,6 +7,7 @@ frozen dataclasses, so a field added to a perception type crosses without a chan
 
 - JSON's own types stay as they are (a float is written as its ``repr``, which reads back as
   the same float; NaN and the infinities as JSON's common extension);
+- a tuple of one dataclass of scalar fields (a viewpoint's detections) as columns (``$dcs``);
 - a tuple (``$ts`` when its items are all strings and numbers), frozenset, set, bytes, ``MappingProxyType``, a dict with a key that is not a string
   (or starts with ``$``), a numpy array or scalar (dtype, shape and raw bytes: exact), an enum
   member and a dataclass become one-key objects ``{"$t": ...}``, ``{"$dc": ...}``, ...;
@@ -92,12 +93,47 @@ class Encoder:
         if t is tuple:
             if _plain(v):  # a mask's run lengths, a box: no item needs a look of its own
                 return {"$ts": list(v)}
+            cols = self._columns(v)
+            if cols is not None:
+                return cols
             return {"$t": [self.encode(x, where) for x in v]}
         if t is dict:
             if all(type(k) is str and not k.startswith("$") for k in v):
                 return {k: self.encode(x, where) for k, x in v.items()}
             return {"$d": [[self.encode(k, where), self.encode(x, where)] for k, x in v.items()]}
         return self._other(v, t, where)
+
+    def _columns(self, items: tuple[Any, ...]) -> dict[str, Any] | None:
+        """A tuple of one dataclass whose fields are all scalars, None or tuples of scalars
+        (a viewpoint's detections, its proposals) as columns, ``{"$dcs": [class, {field:
+        values}, tuple fields, count]}``: one list per field instead of one tagged object per
+        item, which was most of an isolated replay's encoding and decoding. None when the
+        items are not such."""
+        if len(items) < 2:
+            return None
+        t0 = type(items[0])
+        if not dataclasses.is_dataclass(t0) or isinstance(items[0], type):
+            return None
+        for x in items:
+            if type(x) is not t0:
+                return None
+        names = self._fields.get(t0)
+        if names is None:
+            names = tuple(f.name for f in dataclasses.fields(t0) if f.init)
+            self._fields[t0] = names
+        cols: dict[str, list[Any]] = {}
+        tuples: list[str] = []
+        for n in names:
+            col = [getattr(x, n) for x in items]
+            kinds = {type(c) for c in col}
+            if kinds <= _COLUMN_SCALARS:
+                cols[n] = col
+            elif kinds == {tuple} and all(_plain(c) for c in col):
+                cols[n] = [list(c) for c in col]
+                tuples.append(n)
+            else:
+                return None
+        return {"$dcs": [_name(t0), cols, tuples, len(items)]}
 
     def _other(self, v: Any, t: type, where: str) -> Any:
         if isinstance(v, enum.Enum):
@@ -135,7 +171,7 @@ class Encoder:
         if adapter is not None:
             return {"$m": [_name(t), self.encode(adapter[0](v), where)]}
         if isinstance(v, Sequence):  # a lazily built sequence (Deferred): its tuple
-            return {"$t": [self.encode(x, where) for x in v]}
+            return self.encode(tuple(v), where)
         if isinstance(v, Mapping):
             return self.encode(dict(v), where)
         raise WireError(f"{where}: a {t.__module__}.{t.__qualname__} cannot cross the agent "
@@ -143,6 +179,8 @@ class Encoder:
 
 
 _SCALARS = frozenset({str, int, float})
+#: What a column of ``Encoder._columns`` may hold as it is (JSON gives each back exactly).
+_COLUMN_SCALARS = frozenset({str, int, float, bool, type(None)})
 
 
 def _plain(items: list[Any] | tuple[Any, ...]) -> bool:
@@ -215,6 +253,19 @@ class Decoder:
                 if not dataclasses.is_dataclass(cls):
                     raise WireError(f"{p} is not a dataclass")
                 return cls(**{k: self.decode(x) for k, x in whole["f"].items()})
+            if tag == "$dcs":
+                name, cols, tuples, count = p
+                cls = self._cls(name)
+                if not dataclasses.is_dataclass(cls):
+                    raise WireError(f"{name} is not a dataclass")
+                for n in tuples:
+                    cols[n] = [tuple(x) for x in cols[n]]
+                names = list(cols)
+                if any(len(cols[n]) != count for n in names):
+                    raise WireError(f"malformed $dcs value: columns of another length than "
+                                    f"{count}")
+                return tuple(cls(**dict(zip(names, row, strict=True)))
+                             for row in zip(*(cols[n] for n in names), strict=True))
             if tag == "$d":
                 return {self.decode(k): self.decode(x) for k, x in p}
             if tag == "$e":

@@ -91,6 +91,28 @@ def test_the_codec_round_trips_exactly() -> None:
     assert Encoder().dumps(back) == text
 
 
+def test_a_tuple_of_one_dataclass_crosses_as_columns_and_back_exactly() -> None:
+    """A viewpoint's detections go as one list per field ($dcs), and come back as the same
+    objects with the same types: ints, exact floats, boxes as tuples; a mixed tuple, or one
+    whose field holds another dataclass, goes item by item."""
+    from cache.perception.types import Detection
+
+    dets = (Detection(3, "lamp", 0.1 + 0.2, (1.0, 2.5, 3.0, 4.0)),
+            Detection(12, "vase", 1e-310, (0.0, -0.0, 640.0, 480.0)),
+            Detection(35, "bed", math.nan, (1.5, 2.0, 3.0, 4.0)))
+    enc = Encoder().encode(dets)
+    assert set(enc) == {"$dcs"} and enc["$dcs"][1]["label"] == ["lamp", "vase", "bed"]
+    back = Decoder().loads(Encoder().dumps(dets))
+    assert type(back) is tuple and all(type(d) is Detection for d in back)
+    assert [(d.view, d.label, d.box) for d in back] == [(d.view, d.label, d.box) for d in dets]
+    assert back[0].score == 0.1 + 0.2 and back[1].score == 1e-310 and math.isnan(back[2].score)
+    assert all(type(d.box) is tuple and type(d.view) is int for d in back)
+    mixed = (dets[0], Candidate("w", 1.0, 0.0, 2.0))
+    assert "$t" in Encoder().encode(mixed) and Decoder().loads(Encoder().dumps(mixed)) == mixed
+    nested = (Action.move("a"), Action.move("b"))  # an enum field: item by item
+    assert Decoder().loads(Encoder().dumps(nested)) == nested
+
+
 def test_the_codec_carries_a_lookups_perception(small_world: Path, small_perception: Path
                                                 ) -> None:
     from cache.perception import PerceptionCache

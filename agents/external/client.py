@@ -39,6 +39,9 @@ def plain(v: Any) -> Any:
         (tag, p), = v.items()
         if tag in ("$t", "$ts", "$fs", "$set"):
             return [plain(x) for x in p]
+        if tag == "$dcs":  # a tuple of one dataclass, as columns: one dict per item
+            _, cols, _, count = p
+            return [{k: plain(c[i]) for k, c in cols.items()} for i in range(count)]
         if tag == "$e":
             return plain(p[1])
         if tag in ("$mp",):
