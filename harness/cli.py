@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import click
+from click.core import ParameterSource
 
 # Arrow's allocator in the harness's processes (its helpers inherit it), unless the user chose
 # one: mimalloc (the pyarrow wheels' default). A replay writes its traces in row groups of 256
@@ -422,7 +423,8 @@ def sql_command(query: str, runs_dir: str, fmt: str, out: str | None) -> None:
 @click.option("--predictions", type=click.Path(dir_okay=False), default=None,
               help="REVERIE-format predictions with a decision field, from any codebase.")
 @click.option("--run", "run_dir", type=click.Path(file_okay=False), default=None,
-              help="A run folder written by `harness replay`.")
+              help="A run folder written by `harness replay`, scored on the world and split "
+                   "it names (unless --source, --root, --dataset or --split say otherwise).")
 @click.option("--split", default="val_unseen", show_default=True)
 @click.option("--threshold", type=FRACTION, default=None,
               help="Minimum reference coverage of the scored set (default: 0.85 on a VLN-NF "
@@ -454,7 +456,22 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 
     if (predictions is None) == (run_dir is None):
         raise click.UsageError("give exactly one of --predictions and --run")
-    w = open_world(source, root, dataset, cache_dir)
+    ctx = click.get_current_context()
+    named = any(ctx.get_parameter_source(p) not in (ParameterSource.DEFAULT, None)
+                for p in ("source", "root", "dataset"))
+    if run_dir is not None and not named:
+        # a run knows its world and split: score it there (read first, so that a missing run
+        # is named before any world is opened)
+        from harness.export import run_world
+        from harness.records import read_manifest as _manifest
+
+        read_records(Path(run_dir))
+        m = _manifest(Path(run_dir))
+        w = run_world(Path(run_dir), m)
+        if ctx.get_parameter_source("split") in (ParameterSource.DEFAULT, None):
+            split = m.config["split"]
+    else:
+        w = open_world(source, root, dataset, cache_dir)
     episodes = w.episodes(split)
     refs = References(w)
     if no_filter and threshold is not None:

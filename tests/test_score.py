@@ -358,6 +358,10 @@ def test_replay_and_score_default_to_the_same_set_on_reveries_episodes(root: Pat
                                     "--root", str(root), "--json"])
     assert got.exit_code == 0, got.output
     assert "warning" not in got.output and json.loads(got.output)["episodes"] == 4
+    # the run names its world: no world option needed
+    again = CliRunner().invoke(main, ["score", "--run", str(run), "--json"])
+    assert again.exit_code == 0, again.output
+    assert json.loads(again.output) == json.loads(got.output)
 
 
 def test_undefined_metrics_say_why_instead_of_nan(root: Path, tmp_path: Path) -> None:
