@@ -224,10 +224,16 @@ def on_vlnnf(r: LoadedRun) -> bool:
     return r.world.has_dataset(r.manifest.config["split"])
 
 
+#: ROAM options that keep a departure from the paper as a labelled switch (off by default):
+#: a run that sets one is still the method's row in the main table, its note says which.
+DEVIATION_KEYS = frozenset({"navigator_budget_handoff", "show_confidence"})
+
+
 def is_roam_variant(r: LoadedRun) -> bool:
     """A ROAM run with a config other than the full method's defaults (an ablation row or a
     tau-sweep point): it belongs to those tables, not to the main comparison."""
-    return r.manifest.agent == "roam" and bool(set(_changed_config(r.manifest)) - LLM_MODE_KEYS)
+    return r.manifest.agent == "roam" and bool(set(_changed_config(r.manifest)) - LLM_MODE_KEYS
+                                               - DEVIATION_KEYS)
 
 
 def ordered(runs: Sequence[LoadedRun]) -> list[LoadedRun]:

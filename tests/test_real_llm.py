@@ -106,9 +106,10 @@ def test_tables_name_the_shipped_runs_and_nothing_else() -> None:
         assert R.shipped_label(mock) is None
         # Only LLM-call settings differ from the agent's defaults: the ROAM row stays the full
         # method (main table), not an ablation variant.
-        legacy = {k for k, _ in R.NAVGPT_LEGACY}
-        assert set(run["sets"]) <= LLM_MODE_KEYS | ({"max_iterations", *legacy}
-                                                    if run["agent"] == "navgpt" else set())
+        legacy = {k for k, _ in (*R.NAVGPT_LEGACY, *R.ROAM_LEGACY)}
+        assert set(run["sets"]) <= LLM_MODE_KEYS | legacy | ({"max_iterations"}
+                                                             if run["agent"] == "navgpt"
+                                                             else set())
 
 
 def test_the_suite_replays_the_real_rows_on_their_world_only() -> None:

@@ -97,8 +97,14 @@ class ScriptedNavigator:
         pass
 
 
+#: The settings these tests were written for (the detector's confidence in the prompt, the
+#: hand-off on a spent navigator budget); the paper's defaults are tested on their own.
+LEGACY = {"show_confidence": True, "navigator_budget_handoff": True}
+
+
 def agent_for(world: World, answers: Sequence[str], navigator: Any = None,
               **config: Any) -> tuple[ROAMAgent, Session, ScriptedLLM]:
+    config = {**LEGACY, **config}
     llm = ScriptedLLM(list(answers))
     session = Session({"llm": CachedLLM(llm, mode="off")})
     config.setdefault("stages", "single" if navigator is None else "two")
@@ -424,3 +430,23 @@ def test_the_episode_budget_during_navigation_hands_off(world: World, episode: E
     assert details(steps[1])[0] == ("hand-off to the in-room explorer at step 1 (h1): the "
                                     "episode's step budget ended during navigation (1 moves)")
     assert steps[1].kind == "budget"
+
+
+def test_the_papers_defaults_show_no_confidence_and_end_on_a_spent_navigator(
+        world: World, episode: Episode) -> None:
+    """ROAM as the appendix states it: the explorer prompt shows neither D nor tau (the
+    detector still decides FOUND at D >= tau), and a navigator that spends its budget ends
+    the episode (no hand-off)."""
+    from agents.roam.config import ROAMConfig
+
+    assert (ROAMConfig().show_confidence, ROAMConfig().navigator_budget_handoff) == (False,
+                                                                                    False)
+    agent, log, _ = agent_for(world, [EXTRACTED, NOT_FOUND_ANSWER], show_confidence=False)
+    rec, (step,) = run(world, episode, agent, log, obs=observer_for({"h0": 0.5}))
+    assert rec.outcome == "NOT_FOUND" and len(step.calls) == 2
+    assert "confidence" not in step.observation and "FOUND needs" not in step.observation
+    prompt = step.calls[1].input
+    assert "detector confidence" not in prompt and "FOUND needs" not in prompt
+    agent, log, _ = agent_for(world, [EXTRACTED, NOT_FOUND_ANSWER], show_confidence=False)
+    rec, (step,) = run(world, episode, agent, log, obs=observer_for({"h0": 0.8}))
+    assert rec.outcome == "FOUND"  # D 0.8 >= tau 0.75, shown or not

@@ -10,11 +10,16 @@ A two-stage hybrid:
   hand-off: the agent never knows whether it is in the target room. The hand-off is an ``ok``
   event of that step, ``hand-off to the in-room explorer at step k (<viewpoint>): <cause>``,
   cause ``the room navigator stopped`` or ``the room navigator's budget ... ended``
-  (``navigator_budget_handoff=false`` ends the episode there instead, without a decision);
+  (by default a spent budget ends the episode there, without a decision, as the appendix
+  says; ``navigator_budget_handoff=true`` hands off anyway).
+  **The hand-off rule.** The paper hands off when the agent reaches the target room, "r(v_t)
+  = r*", which a non-oracle agent cannot test. The navigator was trained to stop at the room
+  entry, so its STOP is read as its claim that r(v_t) = r*: the explorer takes over at the
+  viewpoint where the navigator stops. This reading is the project's, stated here.
 * **stage 2, the in-room explorer** (``explorer``): NavGPT's loop with the paper's explorer
-  prompt, FREE's clearance per candidate and the detector's confidence for the target: FOUND
-  once D >= tau; NOT-FOUND on the explorer's evidence-backed stop, frontier exhaustion or the
-  exploration budget.
+  prompt and FREE's clearance per candidate: FOUND once the detector's D >= tau (the prompt
+  does not show D unless ``show_confidence``); NOT-FOUND on the explorer's evidence-backed
+  stop, frontier exhaustion or the exploration budget.
 
 ``stages="single"`` runs the explorer from the start (the paper's ablation (1)); ``use_free``
 switches FREE (ablation (2)). The shipped ablation configs are ``agents/roam/configs/``.
@@ -111,6 +116,7 @@ class ROAMAgent:
             cause = "the room navigator stopped" + (f" ({step.detail})" if step.detail else "")
         budget = not cause.startswith("the room navigator stopped")
         if budget and not cfg.navigator_budget_handoff:
+            self.navigator.finish()  # stage 1 is over either way: its memo entry is written
             log.parsed("give_up")
             log.event("budget", f"{cause}; navigator_budget_handoff=false: the episode ends "
                                 "without a decision")

@@ -33,9 +33,12 @@ class ROAMConfig:
         roam-navigator --config <navigator_train_config>`` selected under the cache root.
     navigator_train_config: the DUET train config whose selected navigator checkpoint is used.
     navigator_budget_handoff: what happens when the navigator's budget ends before it stops:
-        True hands off to the explorer anyway (the hand-off's cause is recorded); False ends
-        the episode without a decision (``give_up``), the appendix's reading ("otherwise, the
-        episode terminates when the navigation step budget is exhausted").
+        False (the appendix: "otherwise, the episode terminates when the navigation step
+        budget is exhausted") ends the episode without a decision (``give_up``); True hands
+        off to the explorer anyway (the hand-off's cause is recorded).
+    show_confidence: state the detector's confidence D for the target and tau in each
+        observation, and in the note on a refused FOUND (off: the paper's explorer prompt
+        shows neither; the detector still decides FOUND at D >= tau).
     explore_budget: the explorer's moves before it must stop with NOT-FOUND (the hard
         exploration budget; the episode's own step budget also ends it).
     max_iterations: explorer LLM calls per episode, re-asks included; at the cap the agent
@@ -62,7 +65,8 @@ class ROAMConfig:
     navigator_steps: int = 15
     navigator_checkpoint: str | None = None
     navigator_train_config: str = "small"
-    navigator_budget_handoff: bool = True
+    navigator_budget_handoff: bool = False
+    show_confidence: bool = False
     explore_budget: int = 15
     max_iterations: int = 30
     max_retries: int = 3

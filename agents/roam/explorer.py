@@ -172,7 +172,8 @@ class Explorer:
         # describe reads the perception and these (agents.perception_memo)
         shown = dict(free_shown=st.free_shown, tau=cfg.tau, target=st.label, score=score,
                      target_note=st.label_note, free_note=free_note,
-                     radius_m=cfg.object_radius_m, min_score=cfg.object_min_score)
+                     radius_m=cfg.object_radius_m, min_score=cfg.object_min_score,
+                     confidence_shown=cfg.show_confidence)
         args = (obs.viewpoint, obs.heading, obs.candidates, height, *sorted(shown.items()))
         text, rendered = _SEEN.get(obs.perception, args, lambda: _described(obs, height, shown))
         objects = None if text.objects is None else [o.label for o in text.objects]
@@ -271,9 +272,11 @@ class Explorer:
                 st.steps.append(_Step(text, move=False, note=e.reason))
             if decision is not None and decision.kind == "found":
                 conf = "unavailable" if score is None else f"{score:.2f}"
+                why = (f" (confidence {conf}, FOUND needs {cfg.tau:.2f})"
+                       if cfg.show_confidence else "")
                 note = (f"FOUND is the detector's decision and it does not confirm the target "
-                        f"here (confidence {conf}, FOUND needs {cfg.tau:.2f}). Move on with "
-                        "action_maker or answer 'Final Answer: Not found!'.")
+                        f"here{why}. Move on with action_maker or answer 'Final Answer: Not "
+                        "found!'.")
                 log.event("parse_error", f"Final Answer: Found without the detector's "
                                          f"confirmation (D {conf} < tau {cfg.tau:.2f}){tail}")
                 st.steps.append(_Step(text, move=False, note=note))

@@ -103,7 +103,8 @@ def detections_status(perception: ViewpointPerception | None) -> str | None:
 
 def describe(obs: Observation, camera_height: float, *, free_shown: bool, tau: float,
              target: str | None, score: float | None, target_note: str | None,
-             free_note: str | None, radius_m: float, min_score: float) -> ObservationText:
+             free_note: str | None, radius_m: float, min_score: float,
+             confidence_shown: bool = True) -> ObservationText:
     """The observation as the explorer shows it (``prompts.format_observation``)."""
     p = obs.perception
     heading = math.degrees(obs.heading)
@@ -133,4 +134,4 @@ def describe(obs: Observation, camera_height: float, *, free_shown: bool, tau: f
         viewpoint=obs.viewpoint, captions=captions, objects=objects, navigable=navigable,
         free_shown=free_shown, tau=tau, target=target, score=score,
         caption_note=caption_note, object_note=object_note, free_note=free_note,
-        target_note=target_note)
+        target_note=target_note, confidence_shown=confidence_shown)

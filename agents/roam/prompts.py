@@ -174,6 +174,8 @@ class ObservationText:
     column is shown (the full prompt with FREE available); free_note: why FREE is not shown
     although the config asks for it. target: the detection label the extracted object maps
     to and its confidence D here (None, None when it maps to none; ``target_note`` says why).
+    confidence_shown: whether the observation states D and tau (``show_confidence``; the
+    paper's prompt does not).
     """
 
     viewpoint: str
@@ -188,6 +190,7 @@ class ObservationText:
     object_note: str | None = None
     free_note: str | None = None
     target_note: str | None = None
+    confidence_shown: bool = True
 
 
 def _scene(o: ObservationText) -> str:
@@ -219,7 +222,9 @@ def format_observation(o: ObservationText) -> str:
         lines.append(entry)
     if o.free_note is not None:
         lines.append(f"Free space (FREE clearance) is unavailable: {o.free_note}.")
-    if o.target is not None and o.score is not None:
+    if not o.confidence_shown:
+        pass
+    elif o.target is not None and o.score is not None:
         lines.append(f'Target object "{o.target}": detector confidence {o.score:.2f} at this '
                      f"viewpoint (FOUND needs {o.tau:.2f})")
     elif o.target_note is not None:
