@@ -28,7 +28,7 @@ def test_each_runs_command_rebuilds_it(small_world: Path, small_perception: Path
     made = [_cli(*base, "--agent", "random", "--set", "stop_prob=0.3", "--limit", "3",
                  "--seed", "2", "--all-episodes"),
             _cli(*base, "--agent", "navgpt", "--perception", "sim", "--llm-model",
-                 "mock-careful", "--limit", "2", "--set", "use_plan=false",
+                 "mock-careful", "--limit", "2", "--set", "use_plan=true",
                  "--max-steps", "12")]
     made_dirs = sorted(Path(m.strip().splitlines()[-1]) for m in made)
     listing = _cli("tables", "--runs-dir", str(runs), "--cache-dir", str(cache), "--commands")
@@ -36,7 +36,7 @@ def test_each_runs_command_rebuilds_it(small_world: Path, small_perception: Path
     assert len(commands) == 2
     assert any("--set stop_prob=0.3" in c and "--all-episodes" in c and "--seed 2" in c
                for c in commands)
-    assert any("--set use_plan=false" in c and c.endswith("--llm-cache") for c in commands)
+    assert any("--set use_plan=true" in c and c.endswith("--llm-cache") for c in commands)
     again = tmp_path / "again"
     rebuilt = []
     for c in commands:
