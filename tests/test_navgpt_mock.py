@@ -4,6 +4,7 @@ end-to-end replays of the agent on the small fixture world with every mock profi
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -86,10 +87,10 @@ def test_the_answer_depends_only_on_the_prompt_and_a_caption_changes_it() -> Non
     kitchen_left = prompt_for(perception({21: "a kitchen with an oven door"}))
     llm = MockLLM("mock-careful")
     assert llm.answer(kitchen_right) == llm.answer(kitchen_right)
-    assert parse_answer(read(kitchen_right)).viewpoint == "vp1"
-    assert parse_answer(read(kitchen_left)).viewpoint == "vp2"
+    assert parse_answer(read(kitchen_right), strict=False).viewpoint == "vp1"
+    assert parse_answer(read(kitchen_left), strict=False).viewpoint == "vp2"
     # No caption names the instruction: the most free space (vp1, 2.0 m) wins.
-    assert parse_answer(read(prompt_for(perception({})))).viewpoint == "vp1"
+    assert parse_answer(read(prompt_for(perception({}))), strict=False).viewpoint == "vp1"
     # The first call continues the template's open thought.
     assert read(kitchen_right).startswith("the target object is not in view.")
 
@@ -100,7 +101,8 @@ def test_found_when_the_target_is_listed_and_not_found_when_explored() -> None:
     # A landmark is not the target: "the oven" named after "next to".
     sofa = Detection(15, "sofa", 0.9, (300, 380, 40, 100))
     p = prompt_for(perception({}, (sofa,)))
-    assert parse_answer(read(p.replace(INSTRUCTION, "Find the bed next to the sofa"))).kind \
+    assert parse_answer(read(p.replace(INSTRUCTION, "Find the bed next to the sofa")),
+                        strict=False).kind \
         == "move"
     # Both candidates already visited (named in the history): thoroughness 0 -> Not found.
     seen = 'Navigation started at viewpoint "vp1". Then viewpoint "vp2".'
@@ -113,7 +115,7 @@ def test_failures_and_constrained_answers() -> None:
         prompt = prompt_for(perception({15: f"a room {k}"}))
         answer = read(prompt, BROKEN)
         try:
-            d = parse_answer(answer)
+            d = parse_answer(answer, strict=False)
             assert d.kind == "move" and d.viewpoint not in ("vp1", "vp2")
             kinds["invented"] += 1
         except AnswerError:
@@ -138,9 +140,15 @@ def fixture_world(small_world: Path, small_perception: Path) -> tuple[World, Pat
     return World(small_world, "fixture"), small_perception
 
 
+#: The settings these replays were written for (a planner call, LLM history, FREE); NavGPT's
+#: own defaults are replayed in test_defaults_replay_without_planner_or_history_calls.
+LEGACY = {"use_plan": True, "use_history": True, "use_free": True}
+
+
 def _replay(fixture_world: tuple[World, Path], runs: Path, model: str,
             **agent_config: object) -> Path:
     world, cache = fixture_world
+    agent_config = {**LEGACY, **agent_config}
     cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(world.root), limit=LIMIT,
                        perception="sim", llm_backend="mock", llm_model=model)
     return replay(world, cfg, "navgpt", dict(agent_config), runs, progress=False,
@@ -170,6 +178,31 @@ def test_every_profile_replays_without_errors(fixture_world: tuple[World, Path],
         assert events["parse_error"] and events["invalid_viewpoint"] and events["retry"]
     if model == "mock-llm-v1":
         assert not events["parse_error"] and not events["invalid_viewpoint"]
+
+
+def test_defaults_replay_without_planner_or_history_calls(fixture_world: tuple[World, Path],
+                                                          tmp_path: Path) -> None:
+    """NavGPT's own defaults on the fixture world (its ids are 32-hex, as MP3D's): only
+    navigator calls, no "free space" in any prompt, and NavGPT's strict parser reads the
+    error-free mock's every answer."""
+    world, cache = fixture_world
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(world.root), limit=LIMIT,
+                       perception="sim", llm_backend="mock", llm_model="mock-llm-v1")
+    run = replay(world, cfg, "navgpt", {}, tmp_path / "runs", progress=False,
+                 cache_dir=str(cache))
+    records = read_records(run)
+    assert len(records) == LIMIT and all(r.outcome != "ERROR" for r in records)
+    calls = [c for r in records for s in steps_from_json(r.trace) for c in s.calls]
+    assert calls and {c.prompt_version for c in calls} == {"navgpt-explorer-v1"}
+    # no clearance in any observation, no FREE paragraph in the system prompt (the mock's own
+    # thoughts may still speak of room to explore)
+    from agents.navgpt.prompts import FREE_TEXT
+
+    assert not any(re.search(r"free space (\d|unknown)", c.input) or FREE_TEXT.strip() in c.input
+                   for c in calls)
+    events = Counter(e.kind for r in records for s in steps_from_json(r.trace)
+                     for e in s.events)
+    assert not events["parse_error"] and not events["invalid_viewpoint"]
 
 
 def test_replay_is_reproducible_and_constrained_mode_never_fails(

@@ -33,6 +33,9 @@ def runs(small_world: Path, small_perception: Path,
     tmp = tmp_path_factory.mktemp("sql")
     cache = tmp / "cache"
     shutil.copytree(small_perception, cache)
+    # the session's perception cache may hold other tests' answers: this copy starts without
+    # any, so that the first NavGPT replay computes (misses) every call
+    shutil.rmtree(cache / "llm", ignore_errors=True)
     runs = tmp / "runs"
     base = ["replay", "--source", "fixture", "--root", str(small_world), "--cache-dir",
             str(cache), "--limit", "4"]
