@@ -103,6 +103,14 @@ class Encoder:
             return {"$d": [[self.encode(k, where), self.encode(x, where)] for k, x in v.items()]}
         return self._other(v, t, where)
 
+    def _init_fields(self, t: type) -> tuple[str, ...]:
+        """A dataclass's init fields, in order (what its constructor takes back)."""
+        names = self._fields.get(t)
+        if names is None:
+            names = tuple(f.name for f in dataclasses.fields(t) if f.init)
+            self._fields[t] = names
+        return names
+
     def _columns(self, items: tuple[Any, ...]) -> dict[str, Any] | None:
         """A tuple of one dataclass whose fields are all scalars, None or tuples of scalars
         (a viewpoint's detections, its proposals) as columns, ``{"$dcs": [class, {field:
@@ -117,10 +125,7 @@ class Encoder:
         for x in items:
             if type(x) is not t0:
                 return None
-        names = self._fields.get(t0)
-        if names is None:
-            names = tuple(f.name for f in dataclasses.fields(t0) if f.init)
-            self._fields[t0] = names
+        names = self._init_fields(t0)
         cols: dict[str, list[Any]] = {}
         tuples: list[str] = []
         for n in names:
@@ -139,10 +144,7 @@ class Encoder:
         if isinstance(v, enum.Enum):
             return {"$e": [_name(t), self.encode(v.value, where)]}
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
-            names = self._fields.get(t)
-            if names is None:
-                names = tuple(f.name for f in dataclasses.fields(v) if f.init)
-                self._fields[t] = names
+            names = self._init_fields(t)
             # ``where`` is not extended per field: formatting it for every field of every
             # detection was a third of the encoding
             return {"$dc": _name(t), "f": {n: self.encode(getattr(v, n), where) for n in names}}

@@ -56,11 +56,7 @@ def parse_answer(text: str, strict: bool = True) -> Decision:
     if final and action:
         raise AnswerError(text, BOTH)
     if final:
-        decision = react.read_verdict(final.group("v"))
-        if decision is None:
-            raise AnswerError(text, f"Invalid Format: the Final Answer must be 'Found' or "
-                                    f"'Not found', not {react.verdict_text(final.group('v'))}")
-        return decision
+        return _verdict(text, final)
     if not action:
         raise AnswerError(text, MISSING_ACTION)
     tool = action.group("tool").strip().strip("'\"`*").strip()
