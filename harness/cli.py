@@ -459,14 +459,17 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
     ctx = click.get_current_context()
     named = any(ctx.get_parameter_source(p) not in (ParameterSource.DEFAULT, None)
                 for p in ("source", "root", "dataset"))
-    if run_dir is not None and not named:
-        # a run knows its world and split: score it there (read first, so that a missing run
-        # is named before any world is opened)
-        from harness.export import run_world
-        from harness.records import read_manifest as _manifest
+    records: list[Any] = []
+    if run_dir is not None:
+        # the run is read first, so that a missing run is named before any world is opened
+        from harness.records import read_manifest
 
-        read_records(Path(run_dir))
-        m = _manifest(Path(run_dir))
+        records = read_records(Path(run_dir))
+        m = read_manifest(Path(run_dir))
+    if run_dir is not None and not named:
+        # a run knows its world and split: score it there
+        from harness.export import run_world
+
         w = run_world(Path(run_dir), m)
         if ctx.get_parameter_source("split") in (ParameterSource.DEFAULT, None):
             split = m.config["split"]
@@ -486,15 +489,11 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
         trajs = load_predictions(Path(predictions), require_decision=w.has_dataset(split))
         check_trajectories(w, episodes, trajs, predictions, required=evaluable)
     else:
-        from harness.records import read_manifest
-
-        records = read_records(Path(run_dir))  # type: ignore[arg-type]
         errors = [r.instr_id for r in records if r.outcome == "ERROR"]
         if errors:
             click.echo(f"warning: {len(errors)} episode(s) ended in an agent ERROR and score as "
                        f"failures: {', '.join(errors[:5])}{' ...' if len(errors) > 5 else ''}"
                        f" (see `harness show {run_dir} --episode ID`)", err=True)
-        read_manifest(Path(run_dir))  # type: ignore[arg-type]
         trajs = [from_record(r) for r in records]
         have = {t.instr_id for t in trajs}
         held = sum(1 for i in evaluable if i in have)
