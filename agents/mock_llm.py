@@ -1,6 +1,6 @@
 """The deterministic mock LLM (backend ``"mock"``) and a scripted one (backend ``"scripted"``).
 
-Owns ``MockLLM``, which answers the project's own prompts (``harness.prompts``) in their
+Owns ``MockLLM``, which answers the project's own prompts (``cache.llm.prompts``) in their
 expected formats by reading the prompt as a model would, without any network or weights:
 
 - Rewriter prompt -> ``{'new_target_object': 'the X', 'new_instruction': ...}`` with X a
@@ -34,8 +34,7 @@ from agents.grounding import singular
 from agents.mock_kit import DEFAULT_PROFILE, MockDraw, mock_sources_hash, reader_for
 from agents.mock_kit import profile as mock_profile
 from cache.llm.backends import backend
-from cache.llm.types import LLMRequest, LLMResponse
-from harness.prompts import (
+from cache.llm.prompts import (
     ACTION_MAKER,
     EXPLORER_BEGIN,
     EXPLORER_MARKER,
@@ -43,6 +42,7 @@ from harness.prompts import (
     REWRITER_MARKER,
     REWRITER_TURN_MARKER,
 )
+from cache.llm.types import LLMRequest, LLMResponse
 
 #: Replacement targets with a verb that suits each, as the paper's example pairs
 #: 'the mirror' with 'take'. Kept sorted only for readability; order matters for the hash pick.

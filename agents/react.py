@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-from harness.prompts import ParseError
+from cache.llm.prompts import ParseError
 
 FINAL = re.compile(r"Final\s*Answer\s*:\s*(?P<v>[^\n]*)", re.IGNORECASE)
 _QUOTED = re.compile(r"""^["'`](?P<id>[^"'`\n]+)["'`]""")

@@ -81,8 +81,8 @@ def _detection_spec(cache: Path) -> str:
 
 def _suite_dataset(root: Path, cache: Path) -> Path:
     """The VLN-NF dataset as ``harness suite`` builds it, rebuilt when the detector changed."""
+    from harness.cli.dataset import make_llm, make_verifier
     from harness.dataset.build import BuildConfig
-    from harness.dataset.cli import make_llm, make_verifier
     from harness.dataset.run import build_dataset
     from harness.world import World
 

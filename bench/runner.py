@@ -80,7 +80,7 @@ class Context:
     real_root: Path | None = None
 
     def harness(self, *args: str) -> list[str]:
-        return [sys.executable, "-m", "harness.cli", *args]
+        return [sys.executable, "-m", "harness.cli.main", *args]
 
 
 @dataclass(frozen=True)
@@ -104,9 +104,9 @@ def run_cmd(argv: Sequence[str], ctx: Context, cwd: Path | None = None,
 
 
 def show(argv: Sequence[str]) -> str:
-    """A command as a user would type it (``python -m harness.cli`` shown as ``harness``)."""
+    """A command as a user would type it (``python -m harness.cli.main`` shown as ``harness``)."""
     args = list(argv)
-    if args[:3] == [sys.executable, "-m", "harness.cli"]:
+    if args[:3] == [sys.executable, "-m", "harness.cli.main"]:
         args = ["harness", *args[3:]]
     elif args[:1] == [sys.executable]:
         args = ["python", *args[1:]]

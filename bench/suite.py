@@ -55,8 +55,8 @@ def quick_limit(ctx: Context) -> int | None:
 
 
 def replay_scans(root: Path, source: str, limit: int | None) -> list[str]:
-    from harness.replay import ReplayConfig, select_episodes
-    from harness.score import References
+    from harness.runtime.replay import ReplayConfig, select_episodes
+    from harness.scoring.score import References
     from harness.world import World
 
     world = World(root, source)
@@ -267,8 +267,8 @@ def bench_linear(ctx: Context) -> list[Figure]:
 
 
 def _episodes(root: Path, limit: int | None) -> set[str]:
-    from harness.replay import ReplayConfig, select_episodes
-    from harness.score import References
+    from harness.runtime.replay import ReplayConfig, select_episodes
+    from harness.scoring.score import References
     from harness.world import World
 
     world = World(root, "fixture")
@@ -410,7 +410,7 @@ def bench_suite(ctx: Context) -> list[Figure]:
     n_runs = sum(1 for p in kept.iterdir() if (p / "manifest.json").is_file())
     # one pass each: they replay every run; the first without the agents' memos (ROAM's
     # stage 1 computed once and shared by the runs that walk it), the second with them
-    from harness.memo import clear_memos
+    from harness.core.memo import clear_memos
 
     clear_memos(ctx.cache, agents_only=True)
     cold, _ = run_cmd(argv_of(_fresh(ctx, "suite-fresh")), ctx, timeout=7200)

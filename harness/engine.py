@@ -46,8 +46,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from harness.errors import CacheMiss, HarnessError
-from harness.tempfiles import clean_stale, remove
+from harness.core.errors import CacheMiss, HarnessError
+from harness.core.tempfiles import clean_stale, remove
 
 ENGINES = ("local", "ray")
 #: Environment variables that fix a worker's BLAS / OpenMP thread count at library load.
@@ -214,7 +214,7 @@ def _received(out: Any, what: str, shard: Shard) -> Any:
 def _results_folder() -> str | None:
     """A new pool's results folder, ``.harness-results.tmp-<pid>-<random>`` in the system's
     temp folder: removed when the pool ends, and those of processes killed before (SIGKILL)
-    when a later pool starts (``harness.tempfiles``). None when the temp folder takes none
+    when a later pool starts (``harness.core.tempfiles``). None when the temp folder takes none
     (read-only, say): every result then comes through the pipe."""
     try:
         base = tempfile.gettempdir()

@@ -19,7 +19,7 @@ or builds it, in this order (each step reads only what the ones before it wrote)
    and ``selected.pt`` exists; the agents find them by the default lookup under the cache.
 5. **llm-answers**: the shipped LLM answers (``fixtures/llm/*.parquet``) imported into the LLM
    cache, when a run is replayed from them (the real model's rows, ``fixtures.real_llm``).
-6. **runs**: every ``SuiteRun`` of ``suite_runs()``, replayed through ``harness.replay`` over
+6. **runs**: every ``SuiteRun`` of ``suite_runs()``, replayed through ``harness.runtime.replay`` over
    every episode of the split (no coverage filter at replay time: scoring applies it, so the
    sensitivity table can widen or narrow it over the same trajectories); a run whose id (a
    hash of agent, config, models, artifacts and data) already has a folder is reused.
@@ -44,8 +44,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from harness.errors import CacheMiss, HarnessError
-from harness.tempfiles import clean_stale, temp_path, write_atomic
+from harness.core.errors import CacheMiss, HarnessError
+from harness.core.tempfiles import clean_stale, temp_path, write_atomic
 
 #: The mock LLM profiles of the main table's LLM rows (stand-ins for the paper's two LLMs).
 PROFILES = ("mock-llm-v1", "mock-noisy")
@@ -89,7 +89,7 @@ class SuiteRun:
     llm_cache: str = "read-write"
 
     def agent_config(self) -> dict[str, Any]:
-        from harness.agent_config import read_config_file
+        from harness.runtime.agent_config import read_config_file
 
         values = read_config_file(ROAM_CONFIGS / self.config_file) if self.config_file else {}
         return {**values, **dict(self.sets)}
@@ -146,7 +146,7 @@ class SuiteConfig:
     episodes of each run (a quick look at real data). workers: processes of the
     precompute and of each replay (this one among them: see ``harness.engine``).
     profiles: the two mock LLM profiles. isolate: every replay's agent in a process of
-    its own (``harness.isolate``; the runs are the same bytes, so they are reused either way).
+    its own (``harness.runtime.isolate``; the runs are the same bytes, so they are reused either way).
     """
 
     source: str = "fixture"
@@ -231,8 +231,8 @@ def _perception_step(cfg: SuiteConfig, root: Path, cache: Path) -> bool:
 
 
 def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool]:
+    from harness.cli.dataset import make_llm, make_verifier
     from harness.dataset.build import BuildConfig
-    from harness.dataset.cli import make_llm, make_verifier
     from harness.dataset.run import build_dataset
     from harness.world import World
 
@@ -260,8 +260,8 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
     lookup finds it."""
     import contextlib
 
-    from harness.cli import agent_commands
-    from harness.config import checkpoints_dir
+    from harness.cli.main import agent_commands
+    from harness.core.paths import checkpoints_dir
     from harness.world import World
 
     world = World(root, cfg.source, dataset=dataset)
@@ -334,7 +334,7 @@ def reverie_world(root: Path, cache: Path) -> tuple[Path, bool]:
 def _replay_config(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None) -> Any:
     """``root``/``dataset``: the world and VLN-NF folder of a ``vlnnf`` run; the REVERIE-only
     world and None of a ``reverie`` run."""
-    from harness.replay import ReplayConfig
+    from harness.runtime.replay import ReplayConfig
 
     ds = str(dataset) if dataset is not None else None
     limit = run.limit if cfg.limit is None else min(cfg.limit, run.limit or cfg.limit)
@@ -350,9 +350,9 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
     is there (the id hashes everything that changes the output). ``worlds``: the worlds
     loaded by earlier runs, by (root, dataset), shared (their scans and episodes are parsed
     once for the suite)."""
-    from harness.agent_api import agent_names
-    from harness.records import read_manifest
-    from harness.replay import (
+    from harness.runtime.agent_api import agent_names
+    from harness.runtime.records import read_manifest
+    from harness.runtime.replay import (
         RunSpec,
         perception_snapshot,
         replay,
@@ -360,7 +360,7 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
         run_id_of,
         select_episodes,
     )
-    from harness.score import references_of
+    from harness.scoring.score import references_of
     from harness.world import World
 
     if run.agent not in agent_names():
@@ -394,8 +394,8 @@ def _cannot_run(cfg: SuiteConfig, run: SuiteRun) -> str | None:
     agents that read images (Set-of-Marks) are left out, and said so."""
     if cfg.source != "reverie" or not run.perception:
         return None
-    from harness.agent_api import agent_entry
-    from harness.agent_config import resolve_config
+    from harness.runtime.agent_api import agent_entry
+    from harness.runtime.agent_config import resolve_config
 
     entry = agent_entry(run.agent)
     if entry.images(resolve_config(entry.config, run.agent_config())):
@@ -410,7 +410,7 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
     """Build what is missing for the tables and reuse the rest (see the module docstring)."""
     from tqdm import tqdm
 
-    from harness.config import cache_root
+    from harness.core.paths import cache_root
 
     t_all = time.perf_counter()
     cache = cache_root(cfg.cache_dir).resolve()

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from harness.errors import CacheMiss, HarnessError
+from harness.core.errors import CacheMiss, HarnessError
 
 
 def setup(factor: int) -> dict[str, int]:

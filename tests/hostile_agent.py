@@ -31,8 +31,8 @@ import sys
 import types
 from typing import Any
 
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
 
 #: Classes an agent must never reach, by name (matched on the class and its bases, so a
 #: subclass counts too).
@@ -171,7 +171,7 @@ def _gc_objects() -> list[str]:
 def _globals() -> list[str]:
     """Forbidden objects in the agent API's host registry and the engine's helper state."""
     out: set[str] = set()
-    api = sys.modules.get("harness.agent_api")
+    api = sys.modules.get("harness.runtime.agent_api")
     for host in getattr(api, "_HOSTS", {}).values():
         if (n := _forbidden_name(host)) is not None:
             out.add(n)

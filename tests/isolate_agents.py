@@ -9,8 +9,8 @@ import os
 import sys
 from dataclasses import dataclass
 
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,7 @@ class Probe:
 
     def act(self, observation: Observation) -> Action:
         if self.mode == "report":
-            import harness.agent_api as api
+            import harness.runtime.agent_api as api
 
             ck = self.context.checkpoints
             self.context.log.observation(json.dumps({

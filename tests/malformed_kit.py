@@ -20,7 +20,7 @@ from typing import Any
 
 from click.testing import CliRunner
 
-from harness.cli import main
+from harness.cli.main import main
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Test helper (not a test module): hand-built run folders for the report tests (statistics,
-breakdowns, taxonomy, plots, the HTML view), written with ``harness.records.write_run`` exactly
-as a replay writes them, so ``harness.tables.load_runs`` reads them back."""
+breakdowns, taxonomy, plots, the HTML view), written with ``harness.runtime.records.write_run`` exactly
+as a replay writes them, so ``harness.reports.tables.load_runs`` reads them back."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from harness.records import FORMAT_VERSION, EpisodeRecord, RunManifest, write_run
-from harness.trace import StepEvent, StepRecord, steps_to_json
+from harness.runtime.records import FORMAT_VERSION, EpisodeRecord, RunManifest, write_run
+from harness.runtime.trace import StepEvent, StepRecord, steps_to_json
 from harness.world import World
 
 

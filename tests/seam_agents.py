@@ -6,8 +6,8 @@ import time
 from typing import Any
 
 from agents.random.agent import RandomAgent, RandomConfig
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
 
 CONTEXTS: list[Any] = []
 

@@ -19,19 +19,19 @@ import pytest
 import seam_agents
 from click.testing import CliRunner
 
-from harness.agent_api import (
+from harness.cli.main import main
+from harness.core.errors import HarnessError
+from harness.runtime.agent_api import (
     AgentContext,
     EpisodeSpec,
     NavGraphView,
     PrivilegedContext,
     agent_folders,
 )
-from harness.cli import main
-from harness.env import Candidate, Observation
-from harness.errors import HarnessError
-from harness.records import list_runs, read_manifest, read_records
-from harness.replay import ReplayConfig, partial_dir, replay, resume_replay, select_episodes
-from harness.score import References
+from harness.runtime.env import Candidate, Observation
+from harness.runtime.records import list_runs, read_manifest, read_records
+from harness.runtime.replay import ReplayConfig, partial_dir, replay, resume_replay, select_episodes
+from harness.scoring.score import References
 from harness.world import World
 
 #: Words that name ground truth: none may be a field of what a non-oracle agent gets.
@@ -47,7 +47,7 @@ NO_PERCEPTION = {"random", "test-slow-random", "test-context-probe"}
 def fixed_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
     # The sources' hash is in every manifest; pin it so that an edit of a source file while
     # the suite runs cannot make two runs of one test differ.
-    monkeypatch.setattr("harness.replay.code_version", lambda: "c" * 16)
+    monkeypatch.setattr("harness.runtime.replay.code_version", lambda: "c" * 16)
 
 
 @pytest.fixture(scope="module")
@@ -263,7 +263,7 @@ def test_resume_after_sigkill_gives_the_uninterrupted_run(root: Path, tmp_path: 
     n = len(read_records(whole))
     runs = tmp_path / "killed"
     code = ("import seam_agents, sys; from pathlib import Path; from harness.world import World;"
-            "from harness.replay import ReplayConfig, replay;"
+            "from harness.runtime.replay import ReplayConfig, replay;"
             f"replay(World({str(root)!r}), ReplayConfig(split='val_unseen', source='fixture', "
             f"root={str(root)!r}, seed=2), 'test-slow-random', {{}}, Path({str(runs)!r}), "
             "progress=False)")
@@ -366,7 +366,7 @@ def test_setup_errors_and_cache_misses_in_workers_stop_the_run(root: Path, tmp_p
     w = World(root)
     with pytest.raises(HarnessError, match="reads the perception cache"):
         replay(w, _cfg(root), "navgpt", {}, tmp_path / "a", progress=False, workers=2)
-    from harness.errors import CacheMiss
+    from harness.core.errors import CacheMiss
 
     empty = tmp_path / "empty"
     empty.mkdir()

@@ -94,7 +94,7 @@ def test_quick_pass_of_one_benchmark_writes_the_table(tmp_path: Path) -> None:
 def test_bare_read_reads_each_visit_once_per_view(small_world: Path, small_perception: Path,
                                                   tmp_path: Path) -> None:
     from bench.suite import visits_of
-    from harness.replay import ReplayConfig, replay
+    from harness.runtime.replay import ReplayConfig, replay
     from harness.world import World
 
     w = World(small_world)

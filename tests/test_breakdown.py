@@ -1,4 +1,4 @@
-"""Metric breakdowns by protocol, target room type and reference-length bucket (harness.breakdown),
+"""Metric breakdowns by protocol, target room type and reference-length bucket (harness.reports.breakdown),
 on hand-built results over the HOUSE (tests/worldkit.py).
 
 HOUSE episodes, worked out by hand from its comments: 1_2_0(+_nf): coverage protocol, bedroom,
@@ -14,8 +14,8 @@ import pytest
 import worldkit as wk
 from reportkit import Ep, write_hand_run
 
-from harness.breakdown import breakdown_table, length_bucket, length_buckets
-from harness.tables import load_runs
+from harness.reports.breakdown import breakdown_table, length_bucket, length_buckets
+from harness.reports.tables import load_runs
 
 
 def test_length_buckets() -> None:
@@ -87,7 +87,7 @@ def test_real_replays_through_harness_tables(small_world: Path, tmp_path: Path) 
     every report table and plot is written; the oracle reaches every room in every group."""
     from click.testing import CliRunner
 
-    from harness.cli import main
+    from harness.cli.main import main
 
     runs = tmp_path / "runs"
     for agent in ("oracle", "random"):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from click.testing import CliRunner
 
-from harness.cli import LAZY_COMMANDS, _lazy_command, main
+from harness.cli.main import LAZY_COMMANDS, _lazy_command, main
 
 REPO = Path(__file__).resolve().parents[1]
 HEAVY = ("torch", "polars", "duckdb", "numpy", "pyarrow", "transformers", "diskcache")
@@ -17,7 +17,7 @@ HEAVY = ("torch", "polars", "duckdb", "numpy", "pyarrow", "transformers", "diskc
 
 def test_help_imports_no_heavy_module() -> None:
     code = ("import sys\n"
-            "from harness.cli import main\n"
+            "from harness.cli.main import main\n"
             "try:\n"
             "    main(['--help'])\n"
             "except SystemExit:\n"
@@ -48,8 +48,8 @@ def test_lazy_command_runs_and_lists() -> None:
 
 
 def test_cli_threshold_is_the_reference_default() -> None:
-    from harness import cli
-    from harness.reference import DEFAULT_COVERAGE_THRESHOLD
+    from harness.cli import main as cli
+    from harness.scoring.reference import DEFAULT_COVERAGE_THRESHOLD
 
     assert cli.DEFAULT_COVERAGE_THRESHOLD == DEFAULT_COVERAGE_THRESHOLD
 
@@ -59,7 +59,7 @@ def test_console_script_keeps_the_status_and_freezes_the_heap_only_at_its_end(
     """``entry`` (the console script) exits with the command's status and its one error line,
     and freezes the heap only after the command (``main``, which tests call, never does)."""
     code = ("import gc, sys\n"
-            "from harness.cli import entry\n"
+            "from harness.cli.main import entry\n"
             "sys.argv = ['harness', *sys.argv[1:]]\n"
             "before = gc.get_freeze_count()\n"
             "try:\n"
@@ -88,7 +88,7 @@ def test_arrow_allocator_is_mimalloc_unless_the_user_chose_one() -> None:
     """The harness's processes write runs through Arrow's mimalloc pool (the write of a real
     replay's traces took half the time of the C library's allocator); a pool the user set in
     ``ARROW_DEFAULT_MEMORY_POOL`` is kept."""
-    code = ("import harness.cli\n"
+    code = ("import harness.cli.main\n"
             "import pyarrow as pa\n"
             "print('POOL', pa.default_memory_pool().backend_name)\n")
 

@@ -25,6 +25,7 @@ import pytest
 
 from cache.llm.cache import CachedLLM
 from cache.llm.errors import LLMBackendError, LLMRefusalError
+from cache.llm.prompts import LANDMARK_MARKER, REWRITER_TURN_MARKER
 from cache.llm.types import LLMRequest, LLMResponse
 from harness.dataset import (
     DROP_RULES,
@@ -36,7 +37,6 @@ from harness.dataset import (
     build_split,
     write_build,
 )
-from harness.prompts import LANDMARK_MARKER, REWRITER_TURN_MARKER
 from harness.world import ObjectSighting, ReverieEpisode, Room, Scan, Viewpoint, load_dataset
 
 INSTR = "Go to the bedroom and turn on the lamp"

@@ -14,8 +14,9 @@ from typing import Any
 import pytest
 from click.testing import CliRunner
 
-from harness.dataset import avoid_conflict, build_dataset_command, object_phrase
-from harness.score import episode_reference
+from harness.cli.dataset import build_dataset_command
+from harness.dataset import avoid_conflict, object_phrase
+from harness.scoring.score import episode_reference
 from harness.world import World, load_dataset
 
 

@@ -15,10 +15,10 @@ import pytest
 from agents.duet.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from agents.duet.config import train_config
 from agents.duet.train import train
-from harness.errors import HarnessError
-from harness.records import read_manifest, read_records
-from harness.replay import ReplayConfig, replay
-from harness.trace import steps_from_json
+from harness.core.errors import HarnessError
+from harness.runtime.records import read_manifest, read_records
+from harness.runtime.replay import ReplayConfig, replay
+from harness.runtime.trace import steps_from_json
 from harness.world import World
 
 SPLIT = "val_unseen"
@@ -26,7 +26,7 @@ SPLIT = "val_unseen"
 
 @pytest.fixture(autouse=True)
 def fixed_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("harness.replay.code_version", lambda: "c" * 16)
+    monkeypatch.setattr("harness.runtime.replay.code_version", lambda: "c" * 16)
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ from agents.duet.checkpoint import (
 )
 from agents.duet.config import MODEL_CONFIGS
 from agents.duet.model import DuetModel
-from harness.cli import main
+from harness.cli.main import main
 
 NF_KEYS = tuple(sorted(f"not_found_head.net.{n}.{p}" for n in (0, 2, 3)
                        for p in ("weight", "bias")))

@@ -17,7 +17,7 @@ from agents.duet.model import DuetModel, parameter_count
 from agents.duet.policy import EpisodeState, Navigator, TopoMap, read_decision
 from cache.perception.proposals import Proposal
 from cache.perception.types import Detection, ViewpointPerception
-from harness.env import Candidate, Observation
+from harness.runtime.env import Candidate, Observation
 
 TINY = ModelConfig(hidden_size=16, num_attention_heads=2, intermediate_size=32, num_l_layers=1,
                    num_pano_layers=1, num_x_layers=1, max_position_embeddings=64,
@@ -349,7 +349,7 @@ def test_map_paths_run_through_visited_nodes_only_as_in_vln_duet() -> None:
     a-w, w-b, b-u. Over every known edge a-b would be 2|au| = 2 sqrt(4.25) = 4.1231 through
     the ghost u; through visited nodes only it is 2|aw| = 2 sqrt(13) = 7.2111 via w. The
     ghosts' lengths: u-w via a = sqrt(4.25) + sqrt(13) = 5.6671."""
-    from harness.env import Candidate, Observation
+    from harness.runtime.env import Candidate, Observation
 
     pos = {"a": (0.0, 0.0, 0.0), "u": (2.0, 0.5, 0.0), "w": (2.0, -3.0, 0.0),
            "b": (4.0, 0.0, 0.0)}

@@ -13,7 +13,7 @@ import torch
 from agents.duet.checkpoint import load_checkpoint
 from agents.duet.config import TrainConfig, train_config
 from agents.duet.train import full_targets, reach_targets, train
-from harness.score import References
+from harness.scoring.score import References
 from harness.world import World
 from harness.world.types import Decision
 
@@ -93,7 +93,7 @@ def test_resume_after_kill_gives_the_same_weights(run_a, world: World,  # type: 
 
 def test_a_last_checkpoint_of_another_training_is_refused(run_a, world: World,  # type: ignore[no-untyped-def]
                                                           small_perception: Path) -> None:
-    from harness.errors import HarnessError
+    from harness.core.errors import HarnessError
 
     with pytest.raises(HarnessError, match="belongs to another training"):
         train(tiny(lr=2e-3), world, SPLIT, cache_dir=small_perception, out_dir=run_a.run_dir,
@@ -111,7 +111,7 @@ def test_dagger_and_reach_targets_train(world: World, small_perception: Path,
 
 
 def test_unknown_select_metric_is_an_error(world: World, small_perception: Path) -> None:
-    from harness.errors import HarnessError
+    from harness.core.errors import HarnessError
 
     with pytest.raises(HarnessError, match="is not a metric"):
         train(tiny(select="nope"), world, SPLIT, cache_dir=small_perception, progress=False)
@@ -120,7 +120,7 @@ def test_unknown_select_metric_is_an_error(world: World, small_perception: Path)
 def test_train_command(small_world: Path, small_perception: Path, tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from harness.cli import main
+    from harness.cli.main import main
 
     args = ["train", "duet", "--root", str(small_world), "--cache-dir", str(small_perception),
             "--split", SPLIT, "--val-split", SPLIT, "--epochs", "1", "--select", "reached",
@@ -139,7 +139,7 @@ def test_two_trainings_cannot_share_a_run_folder(world: World, small_perception:
                                                  tmp_path: Path) -> None:
     import fcntl
 
-    from harness.errors import HarnessError
+    from harness.core.errors import HarnessError
 
     with open(tmp_path / ".lock", "w") as f:
         fcntl.flock(f, fcntl.LOCK_EX)

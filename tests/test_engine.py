@@ -15,8 +15,8 @@ from typing import Any
 import engine_jobs
 import pytest
 
+from harness.core.errors import CacheMiss, HarnessError
 from harness.engine import EngineConfig, EngineError, Job, Shard, run_shards, start_helpers
-from harness.errors import CacheMiss, HarnessError
 
 HERE = Path(__file__).parent
 REPO = HERE.parent
@@ -408,7 +408,7 @@ def test_ray_replay_and_precompute_write_the_local_bytes(ray_cluster: EngineConf
                                                          tmp_path: Path) -> None:
     from cache.perception import PrecomputeConfig, precompute
     from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
-    from harness.replay import ReplayConfig, replay
+    from harness.runtime.replay import ReplayConfig, replay
     from harness.world import World
 
     w = World(small_world)
@@ -436,7 +436,7 @@ def test_replay_cli_takes_engine_ray(ray_cluster: EngineConfig, small_world: Pat
                                      tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from harness.cli import main
+    from harness.cli.main import main
 
     args = ["replay", "--root", str(small_world), "--agent", "oracle", "--limit", "20"]
     runs = []

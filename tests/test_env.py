@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import worldkit as wk
 
-from harness.env import Action, ActionKind, GraphEnv, Outcome
-from harness.errors import HarnessError, IllegalMoveError
+from harness.core.errors import HarnessError, IllegalMoveError
+from harness.runtime.env import Action, ActionKind, GraphEnv, Outcome
 from harness.world import Decision, Episode, Scan, World
 
 

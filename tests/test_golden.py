@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from fixtures.golden import GOLDEN, golden_path, replay_golden
-from harness.agent_api import agent_folders
+from harness.runtime.agent_api import agent_folders
 
 
 @pytest.fixture(scope="module")
@@ -90,9 +90,9 @@ def test_exported_predictions_score_as_the_run(name: str, world_root: Path, cach
     ``score --predictions``'s reader, every episode is the run's, and so is every number."""
     from click.testing import CliRunner
 
-    from harness.cli import main
-    from harness.records import read_records
-    from harness.score import from_record, load_predictions, score_trajectories
+    from harness.cli.main import main
+    from harness.runtime.records import read_records
+    from harness.scoring.score import from_record, load_predictions, score_trajectories
     from harness.world import World
 
     replay_golden(world_root, name, tmp_path / "runs", cache_dir)

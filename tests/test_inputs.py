@@ -1,4 +1,4 @@
-"""harness/inputs.py, the one reader of input files: what each OS or format failure becomes."""
+"""harness/core/inputs.py, the one reader of input files: what each OS or format failure becomes."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from harness import inputs
-from harness.errors import InputError
+from harness.core import inputs
+from harness.core.errors import InputError
 
 
 def test_permission_denied_names_the_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch

@@ -21,10 +21,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 import hostile_agent  # noqa: E402  (registers test-hostile)
 
-from harness.agent_api import HANDLE_HEX, episode_handle  # noqa: E402
-from harness.records import read_records  # noqa: E402
-from harness.replay import ReplayConfig, replay  # noqa: E402
-from harness.trace import steps_from_json  # noqa: E402
+from harness.runtime.agent_api import HANDLE_HEX, episode_handle  # noqa: E402
+from harness.runtime.records import read_records  # noqa: E402
+from harness.runtime.replay import ReplayConfig, replay  # noqa: E402
+from harness.runtime.trace import steps_from_json  # noqa: E402
 from harness.world import World  # noqa: E402
 
 EPISODES = 6

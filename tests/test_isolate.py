@@ -1,4 +1,4 @@
-"""Isolated agents (``harness.isolate``): the same run bytes on either side of the process
+"""Isolated agents (``harness.runtime.isolate``): the same run bytes on either side of the process
 boundary, model calls routed back and cached, the child's environment scrubbed, errors and
 crashes reported, and the protocol's reference client replayed end to end."""
 
@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from harness.agent_api import agent_folders
-from harness.cli import main
-from harness.env import Action, ActionKind, Candidate, Observation
-from harness.errors import AgentProcessError, CacheMiss
-from harness.records import read_calls, read_records
-from harness.replay import ReplayConfig, replay
-from harness.wire import Decoder, Encoder, WireError
+from harness.cli.main import main
+from harness.core.errors import AgentProcessError, CacheMiss
+from harness.runtime.agent_api import agent_folders
+from harness.runtime.env import Action, ActionKind, Candidate, Observation
+from harness.runtime.records import read_calls, read_records
+from harness.runtime.replay import ReplayConfig, replay
+from harness.runtime.wire import Decoder, Encoder, WireError
 from harness.world import World
 
 #: Episodes each built-in agent replays on either side.
@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 @pytest.fixture(autouse=True)
 def fixed_code_version(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("harness.replay.code_version", lambda: "c" * 16)
+    monkeypatch.setattr("harness.runtime.replay.code_version", lambda: "c" * 16)
 
 
 @pytest.fixture(scope="module")
@@ -208,9 +208,9 @@ def test_the_childs_folder_environment_and_modules_are_scrubbed(
     assert set(env["PYTHONPATH"].split(":")) == {str(REPO), str(REPO / "tests")}
     assert not any(str(cache) in v for v in env.values())
     mods = set(seen["modules"])
-    assert {"harness.agent_api", "harness.wire", "isolate_agents"} <= mods
-    assert not mods & {"harness.replay", "harness.host", "harness.trace", "harness.score",
-                       "cache.llm.cache", "harness.memo"}
+    assert {"harness.runtime.agent_api", "harness.runtime.wire", "isolate_agents"} <= mods
+    assert not mods & {"harness.runtime.replay", "harness.runtime.host", "harness.runtime.trace", "harness.scoring.score",
+                       "cache.llm.cache", "harness.core.memo"}
     assert seen["hosts"] == ["Channel"]
     # only the files the agent loads, in a private folder beside its working one
     ck = Path(seen["checkpoints"])

@@ -33,7 +33,7 @@ POINTS = {"precompute": 6, "build-dataset": 5, "train": 3, "replay": 6}
 WRAPPER = r"""
 import os, pathlib, shutil, signal, sys, threading, time
 mode, arg, report = os.environ["KILL_MODE"], os.environ["KILL_ARG"], os.environ["KILL_REPORT"]
-from harness.cli import main
+from harness.cli.main import main
 ops = [0]
 def hook(owner, name):
     real = getattr(owner, name)

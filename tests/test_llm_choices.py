@@ -19,7 +19,7 @@ from cache.llm import (
     Message,
     request_key,
 )
-from harness.prompts import build_landmark_prompt
+from cache.llm.prompts import build_landmark_prompt
 
 LANDMARK = build_landmark_prompt("Go to the bedroom and turn on the lamp next to the bed")
 

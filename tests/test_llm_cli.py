@@ -7,7 +7,7 @@ from pathlib import Path
 from click.testing import CliRunner
 
 from cache.llm import CachedLLM, LLMRequest, Message, create_backend, default_cache_dir
-from harness.cli import main
+from harness.cli.main import main
 
 
 def _fill(root: Path, n: int) -> list[LLMRequest]:
@@ -38,7 +38,7 @@ def test_export_only_the_answers_a_run_used(tmp_path: Path) -> None:
     import pyarrow.parquet as pq
 
     from cache.llm import export_cache, request_key
-    from harness.errors import HarnessError
+    from harness.core.errors import HarnessError
 
     reqs = _fill(tmp_path / "a", 4)
     used = sorted(request_key(q) for q in reqs[1:3])

@@ -84,8 +84,8 @@ def test_backend_loads_on_first_use_only(tmp_path: Path) -> None:
 
 def test_hf_run_replays_without_the_model_files(small_world: Path, small_perception: Path,
                                                 tmp_path: Path) -> None:
-    from harness.records import read_manifest
-    from harness.replay import ReplayConfig, replay
+    from harness.runtime.records import read_manifest
+    from harness.runtime.replay import ReplayConfig, replay
     from harness.world import World
 
     cache = tmp_path / "cache"

@@ -8,7 +8,7 @@ import pytest
 
 from agents.mock_llm import HOUSEHOLD_OBJECTS, MockLLM, ScriptedLLM
 from cache.llm import LLMBackend, LLMRequest, Message, create_backend
-from harness.prompts import (
+from cache.llm.prompts import (
     EXPLORER_STOP,
     NavigableViewpoint,
     ParseError,

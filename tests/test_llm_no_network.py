@@ -17,7 +17,7 @@ import pytest
 from click.testing import CliRunner
 from fake_http import send_json, serving
 
-from harness.cli import main
+from harness.cli.main import main
 
 ANSWER = "Thought: nothing here fits the instruction.\nFinal Answer: Not found"
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.prompts import (
+from cache.llm.prompts import (
     EXPLORER,
     LANDMARK,
     REWRITER,

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from smollm2 import GGUF_NAME, model_dir
 
-from harness.prompts import REWRITER, ParseError, build_rewriter_prompt, parse_rewriter_answer
+from cache.llm.prompts import REWRITER, ParseError, build_rewriter_prompt, parse_rewriter_answer
 
 pytestmark = pytest.mark.integration
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from smollm2 import GGUF_NAME, model_dir
 
-from harness.prompts import build_landmark_prompt
+from cache.llm.prompts import build_landmark_prompt
 
 pytestmark = pytest.mark.integration
 

@@ -196,7 +196,7 @@ def test_an_odd_text_round_trips(tmp_path: Path) -> None:
 
 
 def test_a_format_1_entry_answers_and_exports_as_before(tmp_path: Path) -> None:
-    from harness.cli import main
+    from harness.cli.main import main
 
     requests = episode(0, 4)
     be = EchoBackend()

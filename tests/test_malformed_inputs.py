@@ -638,7 +638,7 @@ def test_fifo_does_not_hang_the_real_command(base: Base, tmp_path: Path) -> None
 
     e = _env(base, tmp_path)
     replace_with_fifo(e.conn())
-    res = subprocess.run([sys.executable, "-m", "harness.cli", *check(e)], capture_output=True,
+    res = subprocess.run([sys.executable, "-m", "harness.cli.main", *check(e)], capture_output=True,
                          text=True, timeout=60)
     assert res.returncode == 1
     assert res.stderr.strip().splitlines()[-1] == (
@@ -714,7 +714,7 @@ def test_a_garbled_llm_answer_stops_a_replay_like_a_miss(tmp_path: Path) -> None
     from cache.llm import open_llm
     from cache.llm.errors import CorruptCacheError
     from cache.llm.types import Message
-    from harness.errors import CacheMiss
+    from harness.core.errors import CacheMiss
 
     with open_llm("mock", None, "read-write", tmp_path) as llm:
         first = llm.chat(Message.user("Say hi"))
@@ -735,7 +735,7 @@ def test_a_real_catalogue_cut_short_is_named_not_a_traceback(small_world: Path,
     replay names the file and says how to clear it, with no traceback."""
     from click.testing import CliRunner
 
-    from harness.cli import main
+    from harness.cli.main import main
 
     cache = tmp_path / "cache"
     shutil.copytree(small_perception, cache)

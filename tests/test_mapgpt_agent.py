@@ -30,10 +30,10 @@ from agents.mock_llm import ScriptedLLM
 from cache.llm import CachedLLM
 from cache.llm.types import ImagePart, TextPart
 from cache.perception.types import ViewImage, ViewImages, ViewpointPerception
-from harness.host import Session
-from harness.records import EpisodeRecord
-from harness.replay import run_episode
-from harness.trace import StepRecord, steps_from_json
+from harness.runtime.host import Session
+from harness.runtime.records import EpisodeRecord
+from harness.runtime.replay import run_episode
+from harness.runtime.trace import StepRecord, steps_from_json
 from harness.world import World
 from harness.world.types import Episode
 
@@ -285,8 +285,8 @@ def test_image_mode_without_images_says_so(world: World, episode: Episode, obs: 
 
 
 def test_agent_is_registered_with_its_config() -> None:
-    from harness.agent_api import agent_entry
-    from harness.agent_config import ConfigError, resolve_config
+    from harness.runtime.agent_api import agent_entry
+    from harness.runtime.agent_config import ConfigError, resolve_config
 
     entry = agent_entry("mapgpt")
     assert entry.models == ("llm",) and entry.config is MapGPTConfig and entry.perception

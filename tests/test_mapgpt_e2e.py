@@ -11,9 +11,9 @@ from typing import Any
 import pytest
 
 from agents.mock_kit import PROFILES
-from harness.records import read_manifest, read_records
-from harness.replay import ReplayConfig, replay
-from harness.trace import steps_from_json
+from harness.runtime.records import read_manifest, read_records
+from harness.runtime.replay import ReplayConfig, replay
+from harness.runtime.trace import steps_from_json
 from harness.world import World
 
 LIMIT = 8

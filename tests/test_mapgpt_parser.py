@@ -7,7 +7,7 @@ import pytest
 
 from agents.mapgpt.parser import AnswerError, InvalidOption, parse_answer
 from agents.mapgpt.prompts import NO_PLANNING, PlaceView, build_options
-from harness.prompts import ParseError
+from cache.llm.prompts import ParseError
 
 VP3 = "0123456789abcdef0123456789abcdef"
 OPTIONS = build_options([PlaceView(3, VP3, "turn left", "a bed"),

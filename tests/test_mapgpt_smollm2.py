@@ -18,9 +18,9 @@ from smollm2 import GGUF_NAME, model_dir
 from agents.mapgpt.agent import MapGPTConfig, make_mapgpt
 from agents.mapgpt.prompts import canonical_answer
 from cache.perception import PerceptionCache
-from harness.host import Session
-from harness.replay import run_episode
-from harness.trace import steps_from_json
+from harness.runtime.host import Session
+from harness.runtime.replay import run_episode
+from harness.runtime.trace import steps_from_json
 from harness.world import World
 
 pytestmark = pytest.mark.integration

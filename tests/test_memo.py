@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-import harness.memo as memo
+import harness.core.memo as memo
 from harness.world.world import World
 
 
@@ -113,8 +113,8 @@ def test_digests_memo_is_parsed_again_only_when_its_file_changed(
 def test_clear_memo_removes_the_agents_memos_or_every_memo(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from harness.agent_memo import MemoStore
-    from harness.cli import main
+    from harness.cli.main import main
+    from harness.core.agent_memo import MemoStore
 
     cache = tmp_path / "cache"
     am = MemoStore(cache / "memo" / "agents", lambda: {"code": "c"}, lambda scan: None)

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 import pytest
 import worldkit as wk
 
-from harness.metrics import (
+from harness.scoring.metrics import (
     EpisodeScore,
     aggregate,
     decision_correct,
@@ -34,8 +34,8 @@ from harness.metrics import (
     score_episode,
     spl_term,
 )
-from harness.reference import Reference
-from harness.score import episode_reference
+from harness.scoring.reference import Reference
+from harness.scoring.score import episode_reference
 from harness.world import Decision, Episode, Protocol, Scan, World
 
 F, NF = Decision.FOUND, Decision.NOT_FOUND

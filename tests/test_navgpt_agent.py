@@ -21,10 +21,10 @@ from agents.navgpt.agent import NavGPTConfig, make_navgpt
 from agents.navgpt.prompts import FOUND_ANSWER, NOT_FOUND_ANSWER, move_answer
 from cache.llm import CachedLLM
 from cache.perception.types import FreeRay, ViewpointPerception
-from harness.host import Session
-from harness.records import EpisodeRecord
-from harness.replay import run_episode
-from harness.trace import StepRecord, steps_from_json
+from harness.runtime.host import Session
+from harness.runtime.records import EpisodeRecord
+from harness.runtime.replay import run_episode
+from harness.runtime.trace import StepRecord, steps_from_json
 from harness.world import World
 from harness.world.types import Episode
 

@@ -27,10 +27,10 @@ from agents.navgpt.prompts import (
     move_answer,
 )
 from cache.perception.types import Detection, FreeRay, ViewpointPerception
-from harness.env import Candidate, Observation
-from harness.records import read_records
-from harness.replay import ReplayConfig, replay
-from harness.trace import steps_from_json
+from harness.runtime.env import Candidate, Observation
+from harness.runtime.records import read_records
+from harness.runtime.replay import ReplayConfig, replay
+from harness.runtime.trace import steps_from_json
 from harness.world import World
 
 INSTRUCTION = "Go to the kitchen and open the oven"

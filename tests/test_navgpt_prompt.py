@@ -33,8 +33,8 @@ from agents.surroundings import (
     nearest_level_views,
 )
 from cache.perception.types import FreeRay, ViewpointPerception
-from harness.agent_config import ConfigError, resolve_config
-from harness.env import Candidate, Observation
+from harness.runtime.agent_config import ConfigError, resolve_config
+from harness.runtime.env import Candidate, Observation
 
 H = 1.5
 SQRT3 = math.sqrt(3.0)

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from smollm2 import GGUF_NAME, model_dir
 
-from harness.trace import steps_from_json
+from harness.runtime.trace import steps_from_json
 
 pytestmark = pytest.mark.integration
 
@@ -33,8 +33,8 @@ def test_smollm2_constrained_navgpt_always_acts_validly(tmp_path: Path) -> None:
     from cache.perception import PerceptionCache, PrecomputeConfig, precompute
     from cache.perception.types import KINDS
     from fixtures import build_fixture_world
-    from harness.host import Session
-    from harness.replay import run_episode
+    from harness.runtime.host import Session
+    from harness.runtime.replay import run_episode
     from harness.world import World
 
     world = World(build_fixture_world(tmp_path / "world", "small", 0), "fixture")

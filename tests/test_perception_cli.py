@@ -10,8 +10,8 @@ from click.testing import CliRunner
 from test_perception_support import fixture_world, real_world, smallest_scans
 
 from cache.perception import ALL_KINDS, PerceptionCache, UnavailableError
-from cache.perception.cli import cache_group, precompute_command
 from cache.perception.images import NO_SKYBOX
+from harness.cli.perception import cache_group, precompute_command
 
 
 def _run(cmd, args):  # type: ignore[no-untyped-def]

@@ -14,9 +14,9 @@ import pytest
 from click.testing import CliRunner
 
 from cache.perception.store import CATALOG_NAME, Catalog, ShardRecord, perception_dir
-from harness.cli import main
-from harness.replay import ReplayConfig, select_episodes
-from harness.score import References
+from harness.cli.main import main
+from harness.runtime.replay import ReplayConfig, select_episodes
+from harness.scoring.score import References
 from harness.world import World
 
 

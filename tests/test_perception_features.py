@@ -23,10 +23,10 @@ from cache.perception import (
     precompute,
 )
 from cache.perception.backends.sim import SimBackend
-from cache.perception.cli import precompute_command
 from cache.perception.objects import box_direction, direction_box
 from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
 from cache.perception.types import FEATURES, OBJECTS, view_index
+from harness.cli.perception import precompute_command
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -27,10 +27,10 @@ from cache.perception import (
     precompute,
 )
 from cache.perception.backends.duet_hdf5 import NO_OBJ_FILE
-from cache.perception.cli import precompute_command
 from cache.perception.objects import box_direction
 from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
 from cache.perception.types import FEATURES, OBJECTS
+from harness.cli.perception import precompute_command
 
 
 def write_view_file(path, world, scans, width=1768, dtype="float32", skip=(), seed=0):  # type: ignore[no-untyped-def]

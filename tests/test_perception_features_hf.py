@@ -14,11 +14,11 @@ from test_perception_support import sub_world, tiny_models
 from cache.perception import ModelLoadError, PerceptionCache, PrecomputeConfig, precompute
 from cache.perception.backends import make_backend
 from cache.perception.backends.hf import FEATURE_OUTPUT
-from cache.perception.cli import precompute_command
 from cache.perception.hf_tiny import build_tiny_feature_models
 from cache.perception.inputs import open_context
 from cache.perception.store import CATALOG_NAME, Catalog, perception_dir
 from cache.perception.types import FEATURES, OBJECTS
+from harness.cli.perception import precompute_command
 
 
 @pytest.fixture(scope="module")

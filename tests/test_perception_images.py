@@ -294,7 +294,7 @@ def test_images_dir_must_exist(tmp_path) -> None:  # type: ignore[no-untyped-def
 def test_real_data_with_skybox_images(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from click.testing import CliRunner
 
-    from cache.perception.cli import precompute_command
+    from harness.cli.perception import precompute_command
 
     world = real_world()
     scan = min(world.scan_ids, key=lambda s: (world.scan(s).graph.number_of_nodes(), s))

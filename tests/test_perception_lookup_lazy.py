@@ -52,7 +52,7 @@ def test_rows_of_a_viewpoint_are_found_even_out_of_order() -> None:
 def test_step_to_dict_is_asdict() -> None:
     from dataclasses import asdict
 
-    from harness.trace import ModelCall, StepEvent, StepRecord
+    from harness.runtime.trace import ModelCall, StepEvent, StepRecord
 
     call = ModelCall("llm", "mock", "m", "", "k" * 64, "v1", "[user]\nhi", "ok", "hit", 3, 4,
                      0.5, ("A", "B"), None)

@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from agents.perception_memo import PerceptionMemo
-from harness.replay import ReplayConfig, replay
+from harness.runtime.replay import ReplayConfig, replay
 from harness.world import World
 
 
@@ -97,7 +97,7 @@ def test_replays_are_byte_identical_with_and_without_the_memo(
         small_perception: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import importlib
 
-    from harness.agent_config import read_config_file
+    from harness.runtime.agent_config import read_config_file
 
     mod = importlib.import_module(module)
     computed: list[int] = []

@@ -192,7 +192,7 @@ def test_throughput_is_kept_per_kind_set(tmp_path, tmp_path_factory) -> None:  #
 
 
 def _precompute_cmd(root: Path, cache: Path, scans: list[str], workers: int) -> list[str]:
-    code = "from cache.perception.cli import precompute_command as c; c()"
+    code = "from harness.cli.perception import precompute_command as c; c()"
     return [sys.executable, "-c", code, "--source", "fixture", "--root", str(root),
             "--cache-dir", str(cache), "--scans", ",".join(scans), "--image-size", "32x24",
             "--similarity", "fallback", "--workers", str(workers), "--no-progress"]

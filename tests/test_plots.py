@@ -1,4 +1,4 @@
-"""The tau sweep (harness.sweep) and the report's plots (harness.plots): deterministic PNGs,
+"""The tau sweep (harness.reports.sweep) and the report's plots (harness.reports.plots): deterministic PNGs,
 registered with ``harness tables``; hand-built ROAM runs over the HOUSE (tests/worldkit.py)."""
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import pytest
 import worldkit as wk
 from reportkit import Ep, write_hand_run
 
-from harness import plots
-from harness.errors import HarnessError
-from harness.sweep import sweeps, tau_table
-from harness.tables import LoadedRun, load_runs, plot_specs, table_specs, write_outputs
+from harness.core.errors import HarnessError
+from harness.reports import plots
+from harness.reports.sweep import sweeps, tau_table
+from harness.reports.tables import LoadedRun, load_runs, plot_specs, table_specs, write_outputs
 
 PlotFn = Callable[[Sequence[LoadedRun], Path], list[Path]]
 

@@ -14,16 +14,16 @@ from click.testing import CliRunner
 
 from cache.llm.key import request_key
 from cache.llm.types import ImagePart, LLMRequest, Message
-from harness.canonical import canonical_hash, canonical_json
-from harness.cli import main
-from harness.config import portable_path
-from harness.records import read_manifest
-from harness.replay import ReplayConfig, replay
+from harness.cli.main import main
+from harness.core.canonical import canonical_hash, canonical_json
+from harness.core.paths import portable_path
+from harness.runtime.records import read_manifest
+from harness.runtime.replay import ReplayConfig, replay
 from harness.world import World
 
 
 def test_llm_cache_keys_keep_their_bytes() -> None:
-    # Computed with key.py's own writer before it became harness.canonical's: a changed key
+    # Computed with key.py's own writer before it became harness.core.canonical's: a changed key
     # would orphan every cached answer (and the goldens' replays).
     req = LLMRequest(backend="openai", model="gpt-4o",
                      messages=(Message.system("You are terse. café ü"),

@@ -14,10 +14,10 @@ import pytest
 import worldkit as wk
 from click.testing import CliRunner
 
-from harness.cli import main
-from harness.records import read_records
-from harness.replay import ReplayConfig, replay
-from harness.score import from_record, score_trajectories
+from harness.cli.main import main
+from harness.runtime.records import read_records
+from harness.runtime.replay import ReplayConfig, replay
+from harness.scoring.score import from_record, score_trajectories
 from harness.world import World
 
 DATA = Path(os.environ.get("HARNESS_REAL_DATA")

@@ -50,8 +50,8 @@ def test_a_shipped_episode_replays_without_the_model(small_world: Path, small_pe
                                                      tmp_path: Path,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     from cache.llm import HFBackend
-    from harness.records import read_calls, read_manifest, read_records
-    from harness.replay import ReplayConfig, replay
+    from harness.runtime.records import read_calls, read_manifest, read_records
+    from harness.runtime.replay import ReplayConfig, replay
     from harness.suite import SuiteConfig, _dataset_step
     from harness.world import World
 
@@ -91,7 +91,7 @@ def test_a_shipped_episode_replays_without_the_model(small_world: Path, small_pe
 def test_tables_name_the_shipped_runs_and_nothing_else() -> None:
     from types import SimpleNamespace
 
-    from harness.tables import LLM_MODE_KEYS
+    from harness.reports.tables import LLM_MODE_KEYS
 
     prov = _provenance()
     for run in prov["runs"]:

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-import harness.score as score
-from harness import reference_cache
-from harness.score import References, episode_reference
+import harness.scoring.score as score
+from harness.scoring import reference_cache
+from harness.scoring.score import References, episode_reference
 from harness.world import World
 
 

@@ -10,9 +10,9 @@ import pytest
 from cache.llm import UnknownBackendError, create_backend
 from cache.perception.backends.base import backend_names as perception_backends
 from cache.perception.errors import BackendError
-from harness.agent_api import agent_names
-from harness.errors import HarnessError
-from harness.registry import Registry
+from harness.core.errors import HarnessError
+from harness.core.registry import Registry
+from harness.runtime.agent_api import agent_names
 
 
 def test_register_get_and_duplicates() -> None:

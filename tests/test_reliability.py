@@ -18,9 +18,9 @@ import pytest
 from click.testing import CliRunner
 from fake_http import send_json, serving
 
-from harness.cli import main
+from harness.cli.main import main
 
-HARNESS = [sys.executable, "-c", "import sys; from harness.cli import main; sys.exit(main())"]
+HARNESS = [sys.executable, "-c", "import sys; from harness.cli.main import main; sys.exit(main())"]
 
 
 def _harness(*args: str, env: dict[str, str] | None = None) -> str:

@@ -15,11 +15,11 @@ import pytest
 import worldkit as wk
 from click.testing import CliRunner
 
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.cli import main
-from harness.env import Action, Observation
-from harness.errors import HarnessError
-from harness.records import (
+from harness.cli.main import main
+from harness.core.errors import HarnessError
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
+from harness.runtime.records import (
     FORMAT_VERSION,
     EpisodeRecord,
     RunManifest,
@@ -28,8 +28,8 @@ from harness.records import (
     read_records,
     write_run,
 )
-from harness.replay import ReplayConfig, replay
-from harness.score import from_record, score_trajectories
+from harness.runtime.replay import ReplayConfig, replay
+from harness.scoring.score import from_record, score_trajectories
 from harness.world import World
 
 MAIN_COLUMNS = ["Setting", "Method", "Episodes", "Errors", "Coverage", "Len (reach)",
@@ -291,8 +291,8 @@ def make_teleporter(context: AgentContext) -> Teleporter:
 
 
 def test_illegal_move_is_an_error_record_and_the_run_goes_on(root: Path, tmp_path: Path) -> None:
-    from harness.agent_api import episode_handle
-    from harness.host import run_salt
+    from harness.runtime.agent_api import episode_handle
+    from harness.runtime.host import run_salt
 
     salt = run_salt(World(root).version, "val_unseen", 0)
     TELEPORT.clear()
@@ -451,7 +451,7 @@ def test_tables_stats_and_stale_runs(tmp_path: Path) -> None:
 def test_work_units_are_whole_scans_but_the_last_few_are_cut_for_the_workers() -> None:
     from types import SimpleNamespace
 
-    from harness.replay import _chunks
+    from harness.runtime.replay import _chunks
 
     sizes = {"sA": 9, "sB": 8, "sC": 8, "sD": 5, "sE": 3}
     eps = [SimpleNamespace(scan=s, instr_id=f"{s}_{k}") for k in range(9)

@@ -13,11 +13,11 @@ import pytest
 from cache.perception import PerceptionCache, PrecomputeConfig, precompute
 from cache.perception.types import CAPTIONS, DETECTIONS
 from fixtures import build_fixture_world
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
-from harness.errors import CacheMiss
-from harness.records import list_runs, read_calls, read_records
-from harness.replay import ReplayConfig, replay
+from harness.core.errors import CacheMiss
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
+from harness.runtime.records import list_runs, read_calls, read_records
+from harness.runtime.replay import ReplayConfig, replay
 from harness.world import World
 
 SEEN: list[Any] = []
@@ -156,9 +156,9 @@ def _stopping_asker(context: AgentContext) -> StoppingAsker:
 def _with_statuses(line: str) -> str:
     """A partial-run line as replays before this format wrote it: the whole record as JSON,
     its trace holding each call's cache status."""
-    from harness.canonical import canonical_json
-    from harness.replay import _from_partial_line
-    from harness.trace import steps_from_json, steps_to_json
+    from harness.core.canonical import canonical_json
+    from harness.runtime.replay import _from_partial_line
+    from harness.runtime.trace import steps_from_json, steps_to_json
 
     f = _from_partial_line(line)
     status = {(step, k): st for _, step, k, _, st in f.calls}
@@ -171,14 +171,14 @@ def _with_statuses(line: str) -> str:
 
 def test_a_resumed_run_keeps_the_calls_of_its_finished_episodes(world: World,
                                                                 tmp_path: Path) -> None:
-    from harness.replay import (
+    from harness.runtime.replay import (
         _chunks,
         _from_partial_line,
         partial_dir,
         resume_replay,
         select_episodes,
     )
-    from harness.score import References
+    from harness.scoring.score import References
 
     cfg = dataclasses.replace(_config(world), perception=None)
     cache = str(tmp_path / "cache")
@@ -217,8 +217,8 @@ def test_a_resumed_run_keeps_the_calls_of_its_finished_episodes(world: World,
 
 
 def test_answers_hash_is_the_hash_of_every_call_in_order() -> None:
-    from harness.canonical import canonical_hash, canonical_json
-    from harness.replay import answers_hash
+    from harness.core.canonical import canonical_hash, canonical_json
+    from harness.runtime.replay import answers_hash
 
     calls = [["k1", "go to \"vp2\"\n\tthen stop", None], ["k2", "", "TimeoutError: x"],
              ["k3", "é ✓ \\", None]]

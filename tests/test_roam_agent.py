@@ -24,12 +24,12 @@ from agents.roam.navigator import NavigatorStep
 from agents.roam.prompts import FREE_PARAGRAPHS, NOT_FOUND_ANSWER, move_answer
 from cache.llm import CachedLLM
 from cache.perception.types import FreeRay, ViewpointPerception
-from harness.agent_api import EpisodeSpec
-from harness.env import Observation
-from harness.host import Session
-from harness.records import EpisodeRecord
-from harness.replay import run_episode
-from harness.trace import StepRecord, steps_from_json
+from harness.runtime.agent_api import EpisodeSpec
+from harness.runtime.env import Observation
+from harness.runtime.host import Session
+from harness.runtime.records import EpisodeRecord
+from harness.runtime.replay import run_episode
+from harness.runtime.trace import StepRecord, steps_from_json
 from harness.world import World
 from harness.world.types import Episode
 

@@ -15,12 +15,12 @@ import pytest
 from click.testing import CliRunner
 
 from agents.mock_kit import PROFILES
-from harness.agent_config import read_config_file
-from harness.cli import main
-from harness.errors import HarnessError
-from harness.records import read_calls, read_manifest, read_records
-from harness.replay import ReplayConfig, replay
-from harness.trace import steps_from_json
+from harness.cli.main import main
+from harness.core.errors import HarnessError
+from harness.runtime.agent_config import read_config_file
+from harness.runtime.records import read_calls, read_manifest, read_records
+from harness.runtime.replay import ReplayConfig, replay
+from harness.runtime.trace import steps_from_json
 from harness.world import World
 
 LIMIT = 8
@@ -35,7 +35,7 @@ def nav_cache(small_world: Path, world: World, tmp_path_factory: pytest.TempPath
     train episodes (selected on the first 4 val_seen ones)."""
     from agents.duet.train import episodes_with_targets, reach_targets
     from cache.perception import PrecomputeConfig, precompute
-    from harness.score import References
+    from harness.scoring.score import References
 
     cache = tmp_path_factory.mktemp("roam-nav")
     refs = References(world)

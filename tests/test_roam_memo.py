@@ -1,4 +1,4 @@
-"""ROAM's stage 1 from the agent memo (``agents.roam.navigator_memo``, ``harness.agent_memo``):
+"""ROAM's stage 1 from the agent memo (``agents.roam.navigator_memo``, ``harness.core.agent_memo``):
 a run that shares the navigator's checkpoint, episodes, world and perception with an earlier
 one writes the same bytes as a run that computes everything, without running the DUET
 model; damaged, altered or short entries are computed again; the memo's key changes with each
@@ -13,11 +13,11 @@ from typing import Any
 
 import pytest
 
-from harness.agent_config import read_config_file
-from harness.agent_memo import MemoStore
-from harness.canonical import canonical_json
-from harness.records import read_records
-from harness.replay import ReplayConfig, replay
+from harness.core.agent_memo import MemoStore
+from harness.core.canonical import canonical_json
+from harness.runtime.agent_config import read_config_file
+from harness.runtime.records import read_records
+from harness.runtime.replay import ReplayConfig, replay
 from harness.world import World
 
 LIMIT = 6
@@ -196,7 +196,7 @@ def test_the_runtime_keys_entries_by_every_shard_the_lookup_serves(
     from types import SimpleNamespace
 
     from cache.perception.types import OBJECTS
-    from harness.replay import RunSpec, _Runtime
+    from harness.runtime.replay import RunSpec, _Runtime
 
     cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world),
                        perception="sim", llm_backend="mock", llm_model="mock-llm-v1")

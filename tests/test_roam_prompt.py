@@ -31,8 +31,8 @@ from agents.roam.prompts import (
     explorer_version,
     format_observation,
 )
-from harness.agent_config import read_config_file, resolve_config
-from harness.prompts import EXPLORER, EXPLORER_TEXT
+from cache.llm.prompts import EXPLORER, EXPLORER_TEXT
+from harness.runtime.agent_config import read_config_file, resolve_config
 
 CONFIGS = Path(__file__).resolve().parent.parent / "agents" / "roam" / "configs"
 

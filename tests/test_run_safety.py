@@ -15,12 +15,12 @@ from typing import Any
 import pyarrow as pa
 import pytest
 
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
-from harness.errors import HarnessError
-from harness.records import RunExistsError, list_runs, read_manifest, read_records
-from harness.replay import ReplayConfig, partial_dir, replay, resume_replay
-from harness.tempfiles import clean_stale, pid_alive, stale_temporaries
+from harness.core.errors import HarnessError
+from harness.core.tempfiles import clean_stale, pid_alive, stale_temporaries
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
+from harness.runtime.records import RunExistsError, list_runs, read_manifest, read_records
+from harness.runtime.replay import ReplayConfig, partial_dir, replay, resume_replay
 from harness.world import World
 
 # ---- agents whose answers depend on what the test changes -----------------------------------

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from cache.perception.store import shard_relpath
-from harness.errors import HarnessError, WorldError
-from harness.safepath import UnsafeIdError, component, inside
+from harness.core.errors import HarnessError, WorldError
+from harness.core.safepath import UnsafeIdError, component, inside
 from harness.world import World
 from harness.world.world import load_dataset
 

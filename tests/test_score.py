@@ -15,9 +15,9 @@ import pytest
 import worldkit as wk
 from click.testing import CliRunner
 
-from harness.cli import main
-from harness.errors import PredictionError
-from harness.score import (
+from harness.cli.main import main
+from harness.core.errors import PredictionError
+from harness.scoring.score import (
     Trajectory,
     check_trajectories,
     load_predictions,
@@ -218,8 +218,8 @@ def test_cli_score_vlnnf_world_filters_at_085(tmp_path: Path) -> None:
 
 
 def test_filter_scope_coverage_keeps_landmark_cued_episodes(tmp_path: Path) -> None:
-    from harness.reference import Reference
-    from harness.score import References, evaluable_ids
+    from harness.scoring.reference import Reference
+    from harness.scoring.score import References, evaluable_ids
 
     w = World(wk.write_house(tmp_path / "world"), "reverie")
     eps = [e for e in w.episodes("val_unseen") if e.instr_id in ("2_9_0", "1_2_0")]
@@ -334,7 +334,7 @@ def test_cli_predictions_need_only_the_evaluable_episodes(root: Path, tmp_path: 
 
 
 def test_long_problem_lists_are_cut(tmp_path: Path) -> None:
-    from harness.score import _problem_report
+    from harness.scoring.score import _problem_report
 
     msg = _problem_report("f.json", [f"e{i}: missing episode" for i in range(25)])
     assert msg.startswith("f.json: 25 problems:")
@@ -350,7 +350,7 @@ def test_replay_and_score_default_to_the_same_set_on_reveries_episodes(root: Pat
                                     "--root", str(root), "--runs-dir", str(runs)])
     assert res.exit_code == 0, res.output
     run = Path(res.output.strip().splitlines()[-1])
-    from harness.records import read_records
+    from harness.runtime.records import read_records
 
     assert sorted(r.instr_id for r in read_records(run)) == [
         "1_2_0", "1_2_1", "2_9_0", "3_5_0", "4_11_0"]

@@ -15,11 +15,11 @@ from agents.som.parser import AnswerError, SoMAction, parse_answer
 from cache.llm import CachedLLM
 from cache.perception import PerceptionCache
 from cache.perception.types import ALL_KINDS
-from harness.host import Session
-from harness.records import read_records
-from harness.replay import ReplayConfig, replay, run_episode, select_episodes
-from harness.score import References
-from harness.trace import steps_from_json
+from harness.runtime.host import Session
+from harness.runtime.records import read_records
+from harness.runtime.replay import ReplayConfig, replay, run_episode, select_episodes
+from harness.runtime.trace import steps_from_json
+from harness.scoring.score import References
 from harness.world import World
 
 
@@ -189,9 +189,9 @@ def test_llm_cache_replay_and_two_workers_write_the_same_run(small_world: Path,
                                                              ) -> None:
     import shutil
 
-    from harness.records import read_calls
+    from harness.runtime.records import read_calls
 
-    monkeypatch.setattr("harness.replay.code_version", lambda: "c" * 16)
+    monkeypatch.setattr("harness.runtime.replay.code_version", lambda: "c" * 16)
     cache = tmp_path / "cache"
     shutil.copytree(small_perception, cache)
     shutil.rmtree(cache / "llm", ignore_errors=True)

@@ -14,9 +14,9 @@ from typing import Any
 import pytest
 from click.testing import CliRunner
 
-from harness.cli import main
-from harness.records import read_calls, read_manifest, read_records
-from harness.trace import steps_from_json
+from harness.cli.main import main
+from harness.runtime.records import read_calls, read_manifest, read_records
+from harness.runtime.trace import steps_from_json
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "sql.md"
 
@@ -97,7 +97,7 @@ def test_the_five_worked_queries_give_what_the_records_say(runs: Path,
              for x in _rows(runs, protocol)}
     assert got_p == dict(want_p)
 
-    from harness.tables import load_runs
+    from harness.reports.tables import load_runs
 
     want_r: Counter[tuple[str, float]] = Counter()
     for lr in load_runs(runs):

@@ -1,4 +1,4 @@
-"""Bootstrap intervals and the paired permutation test (harness.stats)."""
+"""Bootstrap intervals and the paired permutation test (harness.reports.stats)."""
 
 from __future__ import annotations
 
@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.metrics import EpisodeScore, aggregate
-from harness.stats import (
+from harness.reports.stats import (
     MAIN_METRICS,
     bootstrap_ci,
     metric_intervals,
     paired_metric_tests,
     paired_test,
 )
-from harness.tables import LoadedRun, load_runs
+from harness.reports.tables import LoadedRun, load_runs
+from harness.scoring.metrics import EpisodeScore, aggregate
 
 
 def _score(i: int, **kw: float) -> EpisodeScore:
@@ -60,7 +60,7 @@ def test_interval_covers_a_known_mean_about_95_percent() -> None:
 
 
 def test_subset_metric_resamples_episodes_and_recomputes_the_subset_mean() -> None:
-    # Coverage is a mean over room-reaching episodes only (harness.metrics.aggregate).
+    # Coverage is a mean over room-reaching episodes only (harness.scoring.metrics.aggregate).
     scores = ([_score(i, reached=1.0, coverage=0.5) for i in range(10)]
               + [_score(10 + i, reached=0.0, coverage=0.0) for i in range(30)])
     cis = metric_intervals(scores, seed=0)
@@ -167,7 +167,7 @@ def test_subset_metric_permutation_p_value_matches_brute_force_swaps() -> None:
 
 
 def test_bootstrap_bounds_match_per_resample_means_computed_by_hand() -> None:
-    from harness.stats import resample_indices
+    from harness.reports.stats import resample_indices
 
     rng = np.random.default_rng(4)
     values, pool = list(rng.random(25) * 7), list(rng.random(25) < 0.5)
@@ -225,7 +225,7 @@ def _hand_runs(tmp_path: Path) -> list[LoadedRun]:
 
 
 def test_ci_table_shows_every_main_metric_with_its_interval(tmp_path: Path) -> None:
-    from harness.stats import ci_table
+    from harness.reports.stats import ci_table
 
     df = ci_table(_hand_runs(tmp_path))
     assert df.columns == ["Method", "Episodes", *[c for _, c in MAIN_METRICS]]
@@ -239,7 +239,7 @@ def test_ci_table_shows_every_main_metric_with_its_interval(tmp_path: Path) -> N
 
 def test_paired_table_pairs_full_roam_with_each_baseline_under_its_model(tmp_path: Path
                                                                         ) -> None:
-    from harness.stats import paired_table
+    from harness.reports.stats import paired_table
 
     df = paired_table(_hand_runs(tmp_path))
     # The tau=0.6 run belongs to the sweep, the single-stage one to the ablation, the oracle
@@ -256,7 +256,7 @@ def test_paired_table_pairs_full_roam_with_each_baseline_under_its_model(tmp_pat
 
 
 def test_ci_of_reverie_metrics_is_over_found_episodes(tmp_path: Path) -> None:
-    from harness.stats import REVERIE_METRICS, ci_table
+    from harness.reports.stats import REVERIE_METRICS, ci_table
 
     df = ci_table(_hand_runs(tmp_path), REVERIE_METRICS)
     roam = next(r for r in df.iter_rows(named=True) if r["Method"] == "ROAM (m1)")

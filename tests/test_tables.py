@@ -1,4 +1,4 @@
-"""The table / plot registry of ``harness.tables``: how another module adds an output, and
+"""The table / plot registry of ``harness.reports.tables``: how another module adds an output, and
 what ``write_outputs`` writes."""
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 import polars as pl
 import pytest
 
-from harness import tables as T
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
+from harness.reports import tables as T
 
 
 @pytest.fixture
@@ -74,9 +74,9 @@ def test_a_name_registered_twice_or_unknown_is_an_error(registry: None, tmp_path
 
 import worldkit as wk  # noqa: E402
 
-from harness.records import EpisodeRecord, read_manifest, read_records, write_run  # noqa: E402
-from harness.replay import ReplayConfig, replay  # noqa: E402
-from harness.trace import StepRecord, steps_to_json  # noqa: E402
+from harness.runtime.records import EpisodeRecord, read_manifest, read_records, write_run  # noqa: E402
+from harness.runtime.replay import ReplayConfig, replay  # noqa: E402
+from harness.runtime.trace import StepRecord, steps_to_json  # noqa: E402
 from harness.world import World  # noqa: E402
 
 
@@ -157,7 +157,7 @@ def test_false_nf_table_counts_from_the_records(house: tuple[Path, Path]) -> Non
 
 
 def test_roam_variants_go_to_the_ablation_table_not_main(house: tuple[Path, Path]) -> None:
-    from harness.replay import resolved_agent_config
+    from harness.runtime.replay import resolved_agent_config
 
     _, runs = house
     recs = read_records(next(runs.iterdir()))
@@ -223,7 +223,7 @@ def test_every_cell_is_a_number_or_says_n_a_and_configs_are_notes(
     """Runs of several configs and one whose walks never reach a target room (its Coverage
     is undefined): every registered table's cells are numbers or text without None / nan,
     method names are short, and each config is a numbered note."""
-    from harness.replay import resolved_agent_config
+    from harness.runtime.replay import resolved_agent_config
 
     _, runs = house
     recs = read_records(next(runs.iterdir()))
@@ -272,7 +272,7 @@ def test_every_latex_table_compiles_without_an_overfull_box(house: tuple[Path, P
     its caption's ">=" is math, not OT1's inverted question mark."""
     import subprocess
 
-    from harness.replay import resolved_agent_config
+    from harness.runtime.replay import resolved_agent_config
 
     _, runs = house
     recs = read_records(next(runs.iterdir()))
@@ -300,9 +300,9 @@ PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "vln-nf.tex"
 
 @pytest.mark.skipif(not PAPER.is_file(), reason="the paper's source (../shared/paper) is absent")
 def test_the_papers_rows_are_its_table_as_written() -> None:
-    """harness.paper's figures against the paper's LaTeX, read here apart: each row of
+    """harness.reports.paper's figures against the paper's LaTeX, read here apart: each row of
     table:baseline, \\% and \\textbf stripped."""
-    from harness.paper import MAIN
+    from harness.reports.paper import MAIN
 
     tex = PAPER.read_text()
     table = tex[:tex.index("\\label{table:baseline}")]
@@ -322,7 +322,7 @@ def test_the_papers_rows_are_its_table_as_written() -> None:
 def test_paper_rows_sit_beside_their_methods(house: tuple[Path, Path]) -> None:
     from click.testing import CliRunner
 
-    from harness.cli import main as cli
+    from harness.cli.main import main as cli
 
     _, runs = house
     res = CliRunner().invoke(cli, ["tables", "--runs-dir", str(runs), "--table", "main",
@@ -332,7 +332,7 @@ def test_paper_rows_sit_beside_their_methods(house: tuple[Path, Path]) -> None:
     assert [ln.split("|")[2].strip() for ln in lines[1:]] == ["Oracle (reference paths)"]
     recs = read_records(next(runs.iterdir()))
     models = {"llm": {"backend": "mock", "model": "mock-llm-v1"}}
-    from harness.replay import resolved_agent_config
+    from harness.runtime.replay import resolved_agent_config
 
     _retag(runs, "roam-val_unseen-0000000001", recs, agent="roam", models=models,
            agent_config=resolved_agent_config("roam", {}))

@@ -1,4 +1,4 @@
-"""The error taxonomy (harness.taxonomy), rule by rule, on hand-built episodes of the HOUSE.
+"""The error taxonomy (harness.reports.taxonomy), rule by rule, on hand-built episodes of the HOUSE.
 
 HOUSE (tests/worldkit.py): the bedroom is {b0, b1, b2, b3} with objects {1, 2, 3, 4}; b0 sees
 1, b1 sees 2 (the lamp, target of 1_2_0), b2 sees 3 and 4, b3 sees 4, the hallway's h1 sees 3.
@@ -13,8 +13,8 @@ import pytest
 import worldkit as wk
 from reportkit import Ep, write_hand_run
 
-from harness.tables import load_runs
-from harness.taxonomy import COLUMNS, EpisodeErrors, counts, run_taxonomy, taxonomy_table
+from harness.reports.tables import load_runs
+from harness.reports.taxonomy import COLUMNS, EpisodeErrors, counts, run_taxonomy, taxonomy_table
 
 
 @pytest.fixture(scope="module")

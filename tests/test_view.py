@@ -1,4 +1,4 @@
-"""``harness view``: the self-contained HTML page of one episode (harness.view), checked as
+"""``harness view``: the self-contained HTML page of one episode (harness.reports.view), checked as
 text and in a real headless Chromium (Debian's, driven by playwright) where one is installed.
 
 The episode is hand-built on the HOUSE (tests/worldkit.py): 1_2_0_nf, the agent walks
@@ -16,11 +16,11 @@ import pytest
 import worldkit as wk
 from click.testing import CliRunner
 
-from harness.cli import main
-from harness.errors import HarnessError
-from harness.records import FORMAT_VERSION, EpisodeRecord, RunManifest, write_run
-from harness.trace import ModelCall, StepEvent, StepRecord, steps_to_json
-from harness.view import levels, view_episode
+from harness.cli.main import main
+from harness.core.errors import HarnessError
+from harness.reports.view import levels, view_episode
+from harness.runtime.records import FORMAT_VERSION, EpisodeRecord, RunManifest, write_run
+from harness.runtime.trace import ModelCall, StepEvent, StepRecord, steps_to_json
 from harness.world import World
 
 WALK = ("h0", "h1", "b0", "b1", "b2")

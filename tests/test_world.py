@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import worldkit as wk
 
-from harness.errors import WorldError
+from harness.core.errors import WorldError
 from harness.world import Decision, Protocol, World
 from harness.world.geometry import (
     absolute_heading_elevation,

@@ -257,8 +257,8 @@ def dist2(a: str, b: str) -> float:
 def independent_coverages(world: Any, split: str = "val_unseen", threshold: float = 0.85
                           ) -> dict[str, float]:
     """instr_id -> reference coverage of every evaluable episode, straight from
-    ``compute_reference`` (not through harness.score), to check the oracle's REV-SPL against."""
-    from harness.reference import compute_reference
+    ``compute_reference`` (not through harness.scoring.score), to check the oracle's REV-SPL against."""
+    from harness.scoring.reference import compute_reference
 
     covs: dict[str, float] = {}
     for ep in world.episodes(split):

@@ -47,10 +47,10 @@ from agents.duet.policy import (
     argmax_index,
     read_decision,
 )
-from harness.agent_api import AgentContext, EpisodeSpec, NavGraphView, agent
-from harness.config import checkpoints_dir
-from harness.env import Action, Observation
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
+from harness.core.paths import checkpoints_dir
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, NavGraphView, agent
+from harness.runtime.env import Action, Observation
 
 #: The agent's memo of panorama passes (``Navigator``), in bytes of tensors and tokens.
 PANO_MEMO_BYTES = 64 << 20

@@ -28,8 +28,8 @@ import torch
 
 from agents.duet.config import ModelConfig, model_config
 from agents.duet.model import DuetModel
-from harness.config import checkpoints_dir
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
+from harness.core.paths import checkpoints_dir
 
 FORMAT = "vln-nf-duet/1"
 #: Parameters VLN-DUET has no counterpart for (the NOT-FOUND class).
@@ -57,7 +57,7 @@ def weights_sha256(path: str | Path) -> str:
     raw = _load_file(path)
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a {FORMAT} checkpoint")
-    from harness.canonical import canonical_json
+    from harness.core.canonical import canonical_json
 
     h = hashlib.sha256(canonical_json(raw["model_config"]).encode())
     for name in sorted(raw["state_dict"]):
@@ -70,8 +70,8 @@ def weights_sha256(path: str | Path) -> str:
 def atomic_save(obj: Any, path: Path) -> None:
     """torch.save to a temporary file beside ``path``, then rename (a kill leaves the old
     file or the new one, never half of one). The temporary is ``.<name>.tmp-<pid>``, so the
-    next save removes one a killed process left (``harness.tempfiles``)."""
-    from harness.tempfiles import clean_stale, remove, temp_path
+    next save removes one a killed process left (``harness.core.tempfiles``)."""
+    from harness.core.tempfiles import clean_stale, remove, temp_path
 
     path.parent.mkdir(parents=True, exist_ok=True)
     clean_stale(path.parent, path.name)

@@ -11,14 +11,14 @@ from typing import Any
 
 import click
 
-from harness.cli_options import cache_dir_option, open_world, world_options
+from harness.cli.options import cache_dir_option, open_world, world_options
 
 
 def _sets(pairs: tuple[str, ...]) -> dict[str, Any]:
     from dataclasses import fields
 
     from agents.duet.config import TrainConfig
-    from harness.agent_config import parse_sets, resolve_config
+    from harness.runtime.agent_config import parse_sets, resolve_config
 
     values = parse_sets(pairs)
     known = {f.name for f in fields(TrainConfig)}
@@ -40,7 +40,7 @@ def _sets(pairs: tuple[str, ...]) -> dict[str, Any]:
 @click.option("--val-split", default=None, help="Split models are selected on (default "
                                                 "val_seen).")
 @click.option("--select", "select_metric", default=None,
-              help="Metric the selected checkpoint maximises (harness.metrics names: "
+              help="Metric the selected checkpoint maximises (harness.scoring.metrics names: "
                    "rd_success, reached (Reach SR), reach_spl, rev_spl, ...; default "
                    "rd_success).")
 @click.option("--targets", type=click.Choice(["full", "reach"]), default=None,

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
 
 
 @dataclass(frozen=True)
@@ -120,7 +120,7 @@ class TrainConfig:
     seed: every random draw. threads: torch CPU threads (fixed for determinism).
     limit: train on the split's first N episodes (0 = all).
     val_split: the split models are selected on; val_limit: its first N episodes (0 = all).
-    select: the metric (``harness.metrics`` field name) the selected checkpoint maximises.
+    select: the metric (``harness.scoring.metrics`` field name) the selected checkpoint maximises.
     max_steps: the replay step budget used for validation (moves).
     """
 

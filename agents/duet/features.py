@@ -34,8 +34,8 @@ from functools import lru_cache
 import numpy as np
 
 from cache.perception.types import N_VIEWS, VIEW_HEIGHT, VIEW_WIDTH, ViewpointPerception
-from harness.env import Observation
-from harness.errors import CacheMiss, HarnessError
+from harness.core.errors import CacheMiss, HarnessError
+from harness.runtime.env import Observation
 from harness.world.geometry import view_heading_elevation, view_index, wrap_angle
 
 #: Focal length in pixels of a cached view (VFOV 60 degrees over 480 rows).

@@ -28,7 +28,7 @@ from torch import Tensor
 from agents.duet.features import VpTokens, angle_features, vp_tokens
 from agents.duet.model import DuetModel, NavInputs, NavOutputs, PanoInputs, pad_stack, seq_mask
 from agents.perception_memo import PerceptionMemo
-from harness.env import Observation
+from harness.runtime.env import Observation
 from harness.world.geometry import relative_heading_elevation
 
 MAX_DIST = 30.0  # metres, DUET's normaliser of distances in position features

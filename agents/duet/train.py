@@ -2,7 +2,7 @@
 
 Supervision (``Target``): a walk over the navigation graph and the decision that ends it.
 ``full_targets`` (the DUET baseline): the reference reach path then the exploration path
-(``harness.reference``), ending in the episode's label, FOUND (STOP, grounded on the original
+(``harness.scoring.reference``), ending in the episode's label, FOUND (STOP, grounded on the original
 REVERIE object wherever it is among the object tokens) or NOT-FOUND. ``reach_targets`` (ROAM's
 room navigator): the reach prefix ending at room entry with STOP. Any callable
 ``(episode, reference) -> Target`` works.
@@ -18,8 +18,8 @@ from wherever the agent got to. A moved-to ghost node is reached by walking the 
 Determinism: ``torch.use_deterministic_algorithms(True)``, ``threads`` fixed, and every epoch's
 randomness (episode order, dropout, sampling) seeded from (seed, epoch), so a run resumed from
 its per-epoch ``last.pt`` ends with the weights an uninterrupted run ends with. Each epoch is
-validated by replaying the agent (``harness.replay.run_episode``) on ``val_split`` and scoring
-with ``harness.score``; ``selected.pt`` keeps the epoch with the best ``select`` metric.
+validated by replaying the agent (``harness.runtime.replay.run_episode``) on ``val_split`` and scoring
+with ``harness.scoring.score``; ``selected.pt`` keeps the epoch with the best ``select`` metric.
 """
 
 from __future__ import annotations
@@ -47,13 +47,13 @@ from agents.duet.config import DuetConfig, TrainConfig, model_config
 from agents.duet.features import encode_instruction, vocab_sha256
 from agents.duet.model import DuetModel
 from agents.duet.policy import EpisodeState, Navigator, StepResult, TopoMap
-from harness.canonical import canonical_hash
-from harness.env import Action, GraphEnv, Observer
-from harness.errors import HarnessError
-from harness.metrics import RATE_FIELDS
-from harness.reference import DEFAULT_COVERAGE_THRESHOLD, Reference
-from harness.score import References
-from harness.tempfiles import write_atomic
+from harness.core.canonical import canonical_hash
+from harness.core.errors import HarnessError
+from harness.core.tempfiles import write_atomic
+from harness.runtime.env import Action, GraphEnv, Observer
+from harness.scoring.metrics import RATE_FIELDS
+from harness.scoring.reference import DEFAULT_COVERAGE_THRESHOLD, Reference
+from harness.scoring.score import References
 from harness.world.types import Decision, Episode
 from harness.world.world import World
 
@@ -277,11 +277,11 @@ def episodes_with_targets(world: World, split: str, refs: References, targets: T
 
 def validate(model: DuetModel, world: World, observer: Observer, episodes: Sequence[Episode],
              cfg: TrainConfig, refs: References) -> dict[str, float]:
-    """Replay the agent with ``model`` on ``episodes`` and score them (harness.score)."""
+    """Replay the agent with ``model`` on ``episodes`` and score them (harness.scoring.score)."""
     from agents.duet.agent import DuetAgent
-    from harness.host import Session
-    from harness.replay import run_episode
-    from harness.score import from_record, score_trajectories
+    from harness.runtime.host import Session
+    from harness.runtime.replay import run_episode
+    from harness.scoring.score import from_record, score_trajectories
 
     session = Session()
     ctx = session.context(max_steps=cfg.max_steps, seed=cfg.seed,
@@ -384,7 +384,7 @@ def _train(cfg: TrainConfig, world: World, split: str, run_dir: Path, key: str,
            stop_after: int | None, init: str | Path | None, mcfg: Any) -> TrainResult:
     last_path, sel_path = run_dir / "last.pt", run_dir / "selected.pt"
 
-    from harness.records import code_version
+    from harness.runtime.records import code_version
 
     provenance = {"train_config": cfg.to_dict(), "split": split, "targets": target_name,
                   "data_version": world.version, "world": str(world.root), "source": world.source,

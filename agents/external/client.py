@@ -55,8 +55,8 @@ def plain(v: Any) -> Any:
 
 def action(kind: str, viewpoint: str | None = None) -> dict[str, Any]:
     """An ``Action`` as the harness reads it: kind move / found / not_found / give_up."""
-    return {"$dc": "harness.env:Action",
-            "f": {"kind": {"$e": ["harness.env:ActionKind", kind]}, "viewpoint": viewpoint,
+    return {"$dc": "harness.runtime.env:Action",
+            "f": {"kind": {"$e": ["harness.runtime.env:ActionKind", kind]}, "viewpoint": viewpoint,
                   "obj_id": None}}
 
 

@@ -45,8 +45,8 @@ from agents.mapgpt.prompts import (
 from agents.mapgpt.topomap import TopoMap
 from agents.perception_memo import PerceptionMemo
 from cache.llm.types import ImagePart, Message, Part, TextPart
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
 from harness.world.geometry import view_index
 
 if TYPE_CHECKING:

@@ -2,7 +2,7 @@
 
 ``parse_answer(text, options)`` returns the chosen option and the new plan, or raises:
 
-- ``AnswerError`` (a ``harness.prompts.ParseError``) when the answer cannot be read: no JSON
+- ``AnswerError`` (a ``cache.llm.prompts.ParseError``) when the answer cannot be read: no JSON
   object, no ``Action`` field, or an option letter that this step does not have (the agent
   re-asks with the error shown);
 - ``InvalidOption`` (an ``AnswerError``) when ``Action`` names a place or a viewpoint id that is
@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from agents.mapgpt.prompts import NO_PLANNING, Option
-from harness.prompts import ParseError, load_dict
+from cache.llm.prompts import ParseError, load_dict
 
 
 class AnswerError(ParseError):

@@ -67,8 +67,8 @@ from agents.navgpt.prompts import (
 from agents.perception_memo import PerceptionMemo
 from agents.react import format_scratchpad
 from cache.llm import Message
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
 
 
 @dataclass(frozen=True)

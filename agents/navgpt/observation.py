@@ -46,7 +46,7 @@ from agents.surroundings import (
     nearest_level_views,
 )
 from cache.perception.types import FREE, ViewpointPerception
-from harness.env import Observation
+from harness.runtime.env import Observation
 
 
 @dataclass(frozen=True)

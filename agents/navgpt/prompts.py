@@ -26,7 +26,7 @@ from collections.abc import Sequence
 
 from agents.navgpt.observation import Direction, NavigableViewpoint, ViewpointSummary
 from agents.surroundings import SeenObject, left_right
-from harness.prompts import PromptTemplate
+from cache.llm.prompts import PromptTemplate
 
 #: The navigator's one tool, as NavGPT names it.
 ACTION_MAKER = "action_maker"

@@ -7,8 +7,8 @@ registered ``privileged``: its context holds the episodes (labels included) and 
 
 from __future__ import annotations
 
-from harness.agent_api import AgentContext, EpisodeSpec, PrivilegedContext, agent
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, PrivilegedContext, agent
+from harness.runtime.env import Action, Observation
 from harness.world.types import Decision, Episode
 
 

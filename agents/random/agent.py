@@ -11,9 +11,9 @@ import hashlib
 import random
 from dataclasses import dataclass
 
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.canonical import canonical_json
-from harness.env import Action, Observation
+from harness.core.canonical import canonical_json
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
 
 
 @dataclass(frozen=True)

@@ -38,8 +38,8 @@ from agents.roam.navigator import (
     navigator_artifacts,
     navigator_files,
 )
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
 
 
 class ROAMAgent:

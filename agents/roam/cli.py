@@ -25,7 +25,7 @@ from typing import Any
 
 import click
 
-from harness.cli_options import open_world, world_options
+from harness.cli.options import open_world, world_options
 
 
 def navigator_run_dir(cache_dir: str | None, config_name: str, cfg: Any, split: str,
@@ -42,7 +42,7 @@ def navigator_run_dir(cache_dir: str | None, config_name: str, cfg: Any, split: 
                         if r.backend == cfg.backend and r.kind in ("features", "detections"))
     payload = {"config": cfg.to_dict(), "split": split, "targets": "reach",
                "data": world.version, "shards": shards, "init": init or ""}
-    from harness.canonical import canonical_hash
+    from harness.core.canonical import canonical_hash
 
     key = canonical_hash(payload)
     return checkpoints_root(cache_dir) / f"{config_name}-{key[:10]}"
@@ -79,7 +79,7 @@ def train_navigator(source: str, root: str | None, dataset: str | None,
     from agents.duet.config import TrainConfig, train_config
     from agents.duet.train import train
     from cache.perception import PerceptionCache
-    from harness.agent_config import parse_sets, resolve_config
+    from harness.runtime.agent_config import parse_sets, resolve_config
 
     values = parse_sets(sets)
     known = {f.name for f in fields(TrainConfig)}

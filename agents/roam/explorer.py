@@ -59,8 +59,8 @@ from agents.roam.prompts import (
     visited_summary,
 )
 from cache.llm import Message
-from harness.agent_api import AgentContext, EpisodeSpec
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec
+from harness.runtime.env import Action, Observation
 
 #: This process's observation texts (``agents.perception_memo``).
 _SEEN: PerceptionMemo[tuple[ObservationText, str]] = PerceptionMemo()

@@ -21,8 +21,8 @@ from typing import Literal
 
 from agents.roam.prompts import EXTRACTOR, EXTRACTOR_RETRY, build_extractor_prompt
 from cache.llm import Message
-from harness.agent_api import ModelHandle, StepLog
-from harness.prompts import ParseError, load_dict
+from cache.llm.prompts import ParseError, load_dict
+from harness.runtime.agent_api import ModelHandle, StepLog
 
 #: Room names the heuristic fallback looks for, longest first (MP3D region types as
 #: instructions write them).

@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import Any, Literal, Protocol
 
 from agents.roam.config import ROAMConfig
-from harness.agent_api import Agent, AgentContext, EpisodeSpec
-from harness.config import checkpoints_dir
-from harness.env import ActionKind, Observation
-from harness.errors import HarnessError
+from harness.core.errors import HarnessError
+from harness.core.paths import checkpoints_dir
+from harness.runtime.agent_api import Agent, AgentContext, EpisodeSpec
+from harness.runtime.env import ActionKind, Observation
 
 #: Where ``harness train roam-navigator`` writes, inside the checkpoints folder (apart from
 #: the DUET baseline's): ``<cache root>/checkpoints/roam-navigator/<config>-<hash>/``.

@@ -3,7 +3,7 @@
 ROAM's first stage depends on the navigator's checkpoint and on what it observes, never on the
 explorer: the tau sweep, the no-FREE ablation and both LLM profiles walk the same stage 1. So
 ``MemoNavigator`` (the run's navigator whenever the replay gives the agent a memo,
-``harness.agent_memo``) keeps, per episode, every ``act`` of the DUET room navigator -- the
+``harness.core.agent_memo``) keeps, per episode, every ``act`` of the DUET room navigator -- the
 step it returned and the step-log lines it wrote -- and a later run with the same checkpoint,
 torch build and thread count, episode, code, world and perception writes those lines and
 returns those steps without running the model.
@@ -21,8 +21,8 @@ import dataclasses
 from typing import Any
 
 from agents.roam.navigator import DuetRoomNavigator, NavigatorStep
-from harness.agent_api import AgentContext, AgentMemo, EpisodeSpec, StepLog
-from harness.env import Observation
+from harness.runtime.agent_api import AgentContext, AgentMemo, EpisodeSpec, StepLog
+from harness.runtime.env import Observation
 
 #: The memo's folder name under ``<cache root>/memo/agents``.
 MEMO_NAME = "roam-navigator"

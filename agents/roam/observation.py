@@ -34,7 +34,7 @@ from agents.surroundings import (
 )
 from cache.perception.types import DETECTIONS, FREE, Detection, ViewpointPerception
 from cache.perception.vocab import canonical_label
-from harness.env import Observation
+from harness.runtime.env import Observation
 
 _DETERMINERS = frozenset("the a an this that these those some any its his her their your my "
                          "one".split())

@@ -2,7 +2,7 @@
 
 An answer is a tool call ``Action: action_maker`` / ``Action Input: "<viewpoint id>"`` or a
 final answer ``Final Answer: Not found!`` (``Not found``, ``NOT-FOUND``, ... too). As
-``harness.prompts.parse_explorer_answer`` reads it, the first decision in the text counts (a
+``cache.llm.prompts.parse_explorer_answer`` reads it, the first decision in the text counts (a
 weak model may keep writing past it). ``Final Answer: Found`` is read as ``found`` -- the agent
 refuses it unless the detector confirms (FOUND is the detector's decision in ROAM). The parser
 does not check that the id is a candidate: an invented id is the agent's ``invalid_viewpoint``.

@@ -1,17 +1,17 @@
 """ROAM's prompts: the Room-Object Extractor (ours: the paper names the model, Gemini 1.5 Flash,
-not its prompt) and the In-Room Explorer (the paper's appendix listing, ``harness.prompts``),
+not its prompt) and the In-Room Explorer (the paper's appendix listing, ``cache.llm.prompts``),
 with the observation text the explorer reads.
 
 * **Extractor** (``EXTRACTOR``): the instruction in, one JSON object out,
   ``{"room": "<room type>", "object": "<target object>"}``.
-* **Explorer, full** (``harness.prompts.EXPLORER``, verbatim) and **explorer without FREE**
+* **Explorer, full** (``cache.llm.prompts.EXPLORER``, verbatim) and **explorer without FREE**
   (``EXPLORER_NO_FREE``: the same text without its two paragraphs about the distance
   information, for the paper's ablation (2) and for worlds without FREE). The slots get:
   the instruction with the extracted target room and object (``{action_plan}``), ROAM's tool
   description (which also says that the detector, not the model, decides FOUND), the
   observation at the hand-off viewpoint and the scratchpad of past steps.
 
-Observations keep the format of ``harness.prompts.format_explorer_observation`` (one
+Observations keep the format of ``cache.llm.prompts.format_explorer_observation`` (one
 ``Current Viewpoint`` line, an ``Objects`` line, the ``Navigable Viewpoints`` one per line),
 with NavGPT's eight directions written into the scene line and each object's direction::
 
@@ -30,7 +30,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from harness.prompts import (
+from cache.llm.prompts import (
     ACTION_MAKER,
     ACTION_MAKER_DESCRIPTION,
     EXPLORER,
@@ -74,7 +74,7 @@ FREE_PARAGRAPHS = (
     "find the target object so I better choose viewpoint B because I may have more exploration "
     "space to find the target.\n\n")
 if FREE_PARAGRAPHS not in EXPLORER_TEXT:  # pragma: no cover - guards an edit of the listing
-    raise RuntimeError("harness.prompts.EXPLORER_TEXT no longer holds the FREE paragraphs")
+    raise RuntimeError("cache.llm.prompts.EXPLORER_TEXT no longer holds the FREE paragraphs")
 
 EXPLORER_NO_FREE = PromptTemplate("roam-explorer-no-free", f"{EXPLORER.version}-no-free",
                                   EXPLORER_TEXT.replace(FREE_PARAGRAPHS, ""), EXPLORER.slots)

@@ -35,8 +35,8 @@ from agents.som.prompts import (
     step_text,
 )
 from cache.llm import ImagePart, Message
-from harness.agent_api import AgentContext, EpisodeSpec, agent
-from harness.env import Action, Observation
+from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.env import Action, Observation
 from harness.world.types import N_HEADINGS
 
 

@@ -27,7 +27,7 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 from cache.llm.errors import LLMBackendError, LLMRefusalError, UnknownBackendError
 from cache.llm.pricing import cost_usd
 from cache.llm.types import ImagePart, LLMRequest, LLMResponse, Message, TextPart
-from harness.registry import Registry
+from harness.core.registry import Registry
 
 # --------------------------------------------------------------------------- protocol/registry
 

@@ -64,8 +64,8 @@ from cache.llm.errors import (
 )
 from cache.llm.key import canonical_json, key_parts, payload_key, request_key, request_payload
 from cache.llm.types import CacheStatus, LLMEvent, LLMRequest, LLMResponse, Message
-from harness.config import cache_root
-from harness.tempfiles import clean_stale, temp_path
+from harness.core.paths import cache_root
+from harness.core.tempfiles import clean_stale, temp_path
 
 CacheMode: TypeAlias = Literal["off", "read-write", "replay"]
 CACHE_MODES: tuple[str, ...] = ("off", "read-write", "replay")
@@ -108,7 +108,7 @@ STORES: dict[str, str] = {"agents": "llm", "dataset": "llm-dataset"}
 
 def default_cache_dir(root: str | Path | None = None, store: str = "agents") -> Path:
     """The folder of LLM answer store ``store`` (``STORES``) under the cache root (see
-    ``harness.config.cache_root``): ``<root>/llm`` for the agents."""
+    ``harness.core.paths.cache_root``): ``<root>/llm`` for the agents."""
     try:
         return cache_root(root) / STORES[store]
     except KeyError:

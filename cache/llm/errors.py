@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from harness.errors import CacheMiss, HarnessError
+from harness.core.errors import CacheMiss, HarnessError
 
 if TYPE_CHECKING:
     from cache.llm.types import LLMEvent

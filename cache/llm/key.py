@@ -14,7 +14,7 @@ import hashlib
 from typing import Any
 
 from cache.llm.types import ImagePart, LLMRequest, Message, TextPart
-from harness.canonical import canonical_json as canonical_json  # the project's one writer
+from harness.core.canonical import canonical_json as canonical_json  # the project's one writer
 
 #: Bumped only if the canonical form itself changes (that invalidates every cached answer).
 #: 2: ``endpoint`` and ``choices`` joined the payload.

@@ -3,7 +3,7 @@ about and, where one exists, the command that fixes it."""
 
 from __future__ import annotations
 
-from harness.errors import CacheMiss, HarnessError
+from harness.core.errors import CacheMiss, HarnessError
 
 
 class PerceptionError(HarnessError):

@@ -41,7 +41,7 @@ import numpy as np
 from cache.perception.errors import BackendError, PerceptionError
 from cache.perception.inputs import ScanContext
 from cache.perception.types import IMAGES, N_VIEWS, ViewImage
-from harness.safepath import component
+from harness.core.safepath import component
 
 IMAGES_VERSION = "images-v1"
 NO_SKYBOX = "images unavailable: pass --images DIR with the Matterport3D skybox images"

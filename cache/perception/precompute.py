@@ -80,7 +80,7 @@ from cache.perception.types import (
     ViewMasks,
 )
 from cache.perception.vocab import canonical_labels, world_vocabulary
-from harness.canonical import canonical_json
+from harness.core.canonical import canonical_json
 from harness.engine import EngineConfig, Job, Shard, local_threads, run_shards, thread_env
 from harness.world import World
 

@@ -37,9 +37,9 @@ import pyarrow.parquet as pq
 from cache.perception.errors import CatalogError, CorruptShardError
 from cache.perception.schema import SCHEMAS
 from cache.perception.types import IMAGES, N_VIEWS
-from harness.canonical import canonical_json
-from harness.config import cache_root
-from harness.safepath import component, inside
+from harness.core.canonical import canonical_json
+from harness.core.paths import cache_root
+from harness.core.safepath import component, inside
 
 FORMAT_VERSION = 1
 CATALOG_NAME = "catalog.duckdb"
@@ -511,7 +511,7 @@ class Catalog:
     def exists(self) -> bool:
         # Something at the path that is not a file (a folder, a FIFO) is an error, not an
         # empty cache: the user put it there or a copy went wrong.
-        from harness.inputs import exists
+        from harness.core.inputs import exists
 
         if self.path.parent.exists() and not self.path.parent.is_dir():
             raise CatalogError(f"{self.path.parent}: the perception cache folder is a file, "

@@ -5,7 +5,7 @@ with the LLM (reference protocol), builds the reference paths and applies the co
 then asks the rewriter for an absent-but-plausible replacement target that the verifier checks
 over every view of the target room, blacklisting and resampling on detection. It writes the
 paired FOUND/NF dataset with its filtering report, statistics, distribution-shift table and
-audit sample (``output``). ``build_dataset_command`` is the ``harness build-dataset`` CLI.
+audit sample (``output``). The ``harness build-dataset`` command is ``harness.cli.dataset``.
 """
 
 from harness.dataset.build import (
@@ -22,7 +22,6 @@ from harness.dataset.build import (
     WorldLike,
     build_split,
 )
-from harness.dataset.cli import build_dataset_command
 from harness.dataset.output import (
     OutputError,
     audit_sample,
@@ -71,7 +70,7 @@ __all__ = [
     "SHIFT_MEASURES", "AnnotationVerifier", "Attempt", "BuildConfig", "BuildError",
     "BuildSummary", "DatasetEntry", "Drop", "OutputError", "PerceptionVerifier",
     "ScriptedVerifier", "ShiftRow", "SplitResult", "TargetSpan", "Verdict", "Verifier",
-    "WorldLike", "audit_sample", "avoid_conflict", "build_dataset", "build_dataset_command",
+    "WorldLike", "audit_sample", "avoid_conflict", "build_dataset",
     "build_split", "check_rewrite", "cosine_similarity", "distribution_shift", "find_target",
     "head_word", "instruction_words", "jaccard_top_k", "js_divergence", "normalize_candidate",
     "object_phrase", "perception_verifier", "rank_average", "shift_row", "singular",

@@ -14,7 +14,7 @@ FOUND/NF pair or is dropped, and why. Steps, in order, each a drop rule when it 
                                   word (``target.find_target``).
 landmark classification (the LLM; decides the reference protocol)
     ``landmark_unparseable``      no parseable answer after ``1 + max_retries`` samples.
-(iii) reference exploration (``harness.reference``, Alg. 1-3)
+(iii) reference exploration (``harness.scoring.reference``, Alg. 1-3)
     ``reference_unavailable``     the reference paths cannot be built (e.g. more than 15
                                   localized candidates);
     ``coverage_below_min``        reference coverage below ``min_coverage`` (0.85).
@@ -52,8 +52,18 @@ from typing import Any, Protocol
 
 from cache.llm.cache import CachedLLM
 from cache.llm.errors import LLMCallError, LLMRefusalError
+from cache.llm.prompts import (
+    LANDMARK,
+    REWRITER,
+    ParseError,
+    build_landmark_prompt,
+    build_rewriter_prompt,
+    parse_landmark_answer,
+    parse_rewriter_answer,
+)
 from cache.llm.types import Message, Usage
-from harness.canonical import canonical_json
+from harness.core.canonical import canonical_json
+from harness.core.errors import HarnessError
 from harness.dataset.target import (
     TargetSpan,
     avoid_conflict,
@@ -63,17 +73,7 @@ from harness.dataset.target import (
     object_phrase,
 )
 from harness.dataset.verify import DEFAULT_THRESHOLD, Verifier, verify_absent
-from harness.errors import HarnessError
-from harness.prompts import (
-    LANDMARK,
-    REWRITER,
-    ParseError,
-    build_landmark_prompt,
-    build_rewriter_prompt,
-    parse_landmark_answer,
-    parse_rewriter_answer,
-)
-from harness.reference import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
+from harness.scoring.reference import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
 from harness.world.types import Protocol as RefProtocol
 from harness.world.types import ReverieEpisode, Room, Scan
 

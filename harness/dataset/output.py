@@ -30,12 +30,12 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from harness.canonical import canonical_json
+from harness.core.canonical import canonical_json
+from harness.core.errors import HarnessError
+from harness.core.safepath import component
+from harness.core.tempfiles import clean_stale, temp_path
 from harness.dataset.build import DATASET_FORMAT, DatasetEntry, SplitResult, entry_json
 from harness.dataset.shift import SHIFT_MEASURES, ShiftRow, instruction_words, shift_row
-from harness.errors import HarnessError
-from harness.safepath import component
-from harness.tempfiles import clean_stale, temp_path
 
 __all__ = [
     "MANIFEST_NAME",

@@ -9,12 +9,12 @@ from pathlib import Path
 from typing import Any
 
 from cache.llm.cache import CachedLLM
+from cache.llm.prompts import LANDMARK, REWRITER
 from cache.llm.types import Usage
-from harness.config import portable_path
+from harness.core.paths import portable_path
 from harness.dataset.build import BuildConfig, SplitResult, WorldLike, build_split
 from harness.dataset.output import write_build
 from harness.dataset.verify import Verifier
-from harness.prompts import LANDMARK, REWRITER
 
 __all__ = ["BuildSummary", "build_dataset"]
 

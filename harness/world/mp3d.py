@@ -14,9 +14,9 @@ from typing import Any
 
 import networkx as nx
 
-from harness import inputs
-from harness.errors import InputError, WorldError
-from harness.safepath import component, unsafe_reason
+from harness.core import inputs
+from harness.core.errors import InputError, WorldError
+from harness.core.safepath import component, unsafe_reason
 from harness.world.types import Viewpoint
 
 
@@ -26,7 +26,7 @@ def connectivity_path(root: Path, scan: str) -> Path:
 
 
 def read_json(path: Path, *, scan: str | None = None) -> Any:
-    """Parse a JSON world file (``harness.inputs.read_json``); any failure is a WorldError
+    """Parse a JSON world file (``harness.core.inputs.read_json``); any failure is a WorldError
     naming the file and the scan."""
     try:
         return inputs.read_json(path)

@@ -11,9 +11,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from harness import inputs
-from harness.errors import WorldError
-from harness.safepath import component, unsafe_reason
+from harness.core import inputs
+from harness.core.errors import WorldError
+from harness.core.safepath import component, unsafe_reason
 from harness.world.mp3d import read_json
 from harness.world.types import N_VIEWS, ObjectSighting, ReverieEpisode
 

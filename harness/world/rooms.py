@@ -15,8 +15,8 @@ from pathlib import Path
 
 import networkx as nx
 
-from harness import inputs
-from harness.errors import InputError, WorldError
+from harness.core import inputs
+from harness.core.errors import InputError, WorldError
 from harness.world.mp3d import read_json
 from harness.world.types import Room
 

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
-from harness import inputs
-from harness.errors import InputError, WorldError
-from harness.safepath import unsafe_reason
+from harness.core import inputs
+from harness.core.errors import InputError, WorldError
+from harness.core.safepath import unsafe_reason
 from harness.world import mp3d, reverie, rooms
 from harness.world.types import Decision, Episode, Protocol, ReverieEpisode, Scan
 
@@ -130,7 +130,7 @@ class World:
         """VLN-NF episodes of a split (paired dataset if present, else FOUND-only REVERIE).
         Parsed once per world and file content stamp (size, mtime, inode): the tables read
         the same split for every run."""
-        from harness.memo import file_stamp
+        from harness.core.memo import file_stamp
 
         file = self.episodes_file(split)
         try:
@@ -177,7 +177,7 @@ class World:
     def version(self) -> str:
         """Content hash of the world's files (and of the dataset folder when it lies outside the
         root): what a run manifest records as the data version."""
-        from harness.memo import file_digests, tree_files
+        from harness.core.memo import file_digests, tree_files
 
         h = hashlib.sha256()
         folders = [self.root]

@@ -19,7 +19,7 @@ import numpy as np
 from cache.perception.errors import BackendError
 from cache.perception.inputs import ScanContext
 from cache.perception.types import Detection, ObjectFeatures, ViewImage, ViewMasks
-from harness.registry import Registry
+from harness.core.registry import Registry
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,64 @@
+"""Where the harness keeps its on-disk caches.
+
+Owns one decision: the cache root. Every cache (LLM answers under ``<root>/llm/``, perception
+and others beside it) lives below the directory this module returns, so one environment
+variable moves all of them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+#: Environment variable that overrides the cache root.
+CACHE_DIR_ENV = "HARNESS_CACHE_DIR"
+
+# harness/core/paths.py -> repository root (the directory holding pyproject.toml).
+_REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def cache_root(override: str | Path | None = None) -> Path:
+    """Return the cache root directory (not created here).
+
+    Precedence: ``override`` (e.g. a CLI option), then ``$HARNESS_CACHE_DIR``, then
+    ``<repo root>/.harness-cache`` (git-ignored).
+    """
+    if override is not None and str(override) != "":
+        return _checked(Path(override).expanduser())
+    env = os.environ.get(CACHE_DIR_ENV, "")
+    if env:
+        return _checked(Path(env).expanduser())
+    return _checked(_REPO_ROOT / ".harness-cache")
+
+
+def _checked(root: Path) -> Path:
+    """The root as given; something there that is not a folder is an error now, not a
+    traceback from whichever cache first tries to create a folder under it."""
+    from harness.core.errors import HarnessError
+
+    if root.exists() and not root.is_dir():
+        raise HarnessError(f"{root}: the cache root (--cache-dir / {CACHE_DIR_ENV}) is a file, "
+                           "expected a folder")
+    return root
+
+
+def checkpoints_dir(override: str | Path | None = None) -> Path:
+    """``<cache root>/checkpoints``: where training leaves models (one folder per agent). It
+    is the one part of the cache root an agent is given (the fixture worlds, with their
+    labels, live in the root too)."""
+    return cache_root(override) / "checkpoints"
+
+
+def portable_path(path: str | Path, cache_dir: str | Path | None = None) -> str:
+    """``path`` as a written file records it: ``<cache>/REL`` under the cache root, else
+    ``<checkout>/REL`` under the repository, else the absolute path (a user's own data
+    folder is where it is). The same inputs under another cache root or checkout then give
+    the same bytes."""
+    p = Path(path).expanduser().resolve()
+    for label, top in (("<cache>", cache_root(cache_dir)), ("<checkout>", _REPO_ROOT)):
+        try:
+            rel = p.relative_to(Path(top).expanduser().resolve())
+        except ValueError:
+            continue
+        return f"{label}/{rel.as_posix()}" if str(rel) != "." else label
+    return p.as_posix()

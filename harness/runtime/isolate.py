@@ -1,0 +1,434 @@
+"""Isolated agents: the harness's side of the JSON-lines protocol (``docs/agent-protocol.md``).
+
+``IsolatedAgent`` is an ``Agent`` the replay uses in place of the agent itself: it starts the
+agent's process once (per run, or per worker), sends it ``start``, then one ``reset`` per
+episode and one ``act`` per step, and while a message waits for its answer it serves the
+agent's requests through the handles of the agent's own context (``AgentContext``): a model
+call goes to its ``ModelHandle``, so the run's host records, caches and replays it exactly
+as in the harness's process; memo reads and writes to its ``AgentMemo``; step-log lines to
+its ``StepLog``. A cache miss met while answering stops the run there, as in-process.
+
+Two kinds of process speak it:
+
+- a built-in agent (``harness replay --isolate``): ``python -m harness.runtime.agent_child`` in an
+  empty temporary folder, with a scrubbed environment (``child_env``: no ``HARNESS_*``
+  variables, HOME the temporary folder, PYTHONPATH only the roots of the harness and of the
+  agent's module) and, for an agent that loads trained files, a private copy of only those
+  files as its checkpoints folder (``AgentEntry.artifact_files``);
+- an external command (``harness replay --agent-cmd CMD``): the agent ``external`` here, whose
+  config holds the command (so it is in the run id); ``agents/external/client.py`` is a
+  reference client with no harness import.
+
+An agent's exception in its process becomes its episode's ERROR record with the same text
+(``Type: message``) as in-process; a process that dies stops the run with an
+``AgentProcessError`` that names the agent, the episode's handle and its stderr's last lines.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import weakref
+from collections import OrderedDict
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import IO, Any
+
+from harness.core.errors import AgentProcessError, CacheMiss, HarnessError
+from harness.runtime.agent_api import (
+    AgentContext,
+    AgentEntry,
+    EpisodeSpec,
+    PrivilegedContext,
+    agent,
+)
+from harness.runtime.env import Action, Observation
+from harness.runtime.wire import PRIVILEGED_MODULES, WIRE_MODULES, Decoder, Encoder, error_payload
+
+#: Protocol version, sent in ``start`` (bumped when a message changes).
+PROTOCOL_VERSION = 1
+#: Environment variables a child keeps (beside those set for it): what Python and a shell need.
+KEEP_ENV = ("PATH", "LANG", "LC_ALL", "LC_CTYPE", "TZ", "SYSTEMROOT")
+#: Thread settings the harness's processes run under (``harness.engine.thread_env``): kept, so
+#: an agent's numerics (torch's reductions) run as they would in-process.
+THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+              "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "TOKENIZERS_PARALLELISM")
+#: How much of a dead process's stderr an error shows.
+STDERR_TAIL = 3000
+#: Perceptions a process is asked to keep (by viewpoint), and with their images.
+KEEP_PERCEPTIONS = 256
+KEEP_WITH_IMAGES = 8
+#: Seconds a child is given to leave after ``close`` before it is killed.
+CLOSE_TIMEOUT = 5.0
+
+
+def _remote_error(name: str, message: str) -> Exception:
+    """An exception whose ``f"{type(e).__name__}: {e}"`` is the agent's own error text."""
+    cls = _REMOTE.get(name)
+    if cls is None:
+        cls = type(name, (IsolatedAgentError,), {})
+        _REMOTE[name] = cls
+    return cls(message)
+
+
+class IsolatedAgentError(Exception):
+    """Base of the classes made for an isolated agent's exceptions (named as the agent's)."""
+
+
+_REMOTE: dict[str, type[Exception]] = {}
+
+
+def child_env(home: Path, pythonpath: list[str] | None) -> dict[str, str]:
+    """A child's environment: only ``KEEP_ENV`` and ``THREAD_ENV`` of this one, HOME and
+    TMPDIR its own folder, PYTHONPATH ``pythonpath`` (none when None)."""
+    env = {k: os.environ[k] for k in (*KEEP_ENV, *THREAD_ENV) if k in os.environ}
+    env.setdefault("PATH", os.defpath)
+    env.update(HOME=str(home), TMPDIR=str(home), PYTHONDONTWRITEBYTECODE="1")
+    if pythonpath:
+        env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(pythonpath))
+    return env
+
+
+def module_root(module: str) -> str:
+    """The folder to put on PYTHONPATH for ``module`` to import (above its top package)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        raise HarnessError(f"cannot find module {module} to run it isolated")
+    path = Path(spec.origin).resolve()
+    for _ in range(module.count(".") + (1 if path.name == "__init__.py" else 0) + 1):
+        path = path.parent
+    return str(path)
+
+
+def _shutdown(proc: subprocess.Popen[str], files: list[IO[Any]], folder: str) -> None:
+    try:
+        if proc.poll() is None:
+            try:
+                assert proc.stdin is not None
+                proc.stdin.write('{"op":"close"}\n')
+                proc.stdin.flush()
+            except (OSError, ValueError):
+                pass
+            try:
+                proc.wait(CLOSE_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    finally:
+        for f in files:
+            try:
+                f.close()
+            except OSError:
+                pass
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+class IsolatedAgent:
+    """An agent in a process of its own, behind the ``Agent`` protocol (see the module doc).
+
+    name: the agent's name in messages. argv: the process's command. context: the agent's
+    context in this process (its handles serve the agent's requests). config: the agent's
+    config values sent in ``start``. folder: the process's private folder (removed on
+    close); cwd: its working folder inside it. checkpoints: the ``checkpoints`` sent.
+    """
+
+    def __init__(self, name: str, argv: list[str], context: AgentContext, *,
+                 config: dict[str, Any], folder: Path, cwd: Path, env: dict[str, str],
+                 checkpoints: Path | None = None, module: str | None = None) -> None:
+        self.name = name
+        self.context = context
+        self.privileged = isinstance(context, PrivilegedContext)
+        modules = WIRE_MODULES | PRIVILEGED_MODULES if self.privileged else WIRE_MODULES
+        self._enc = Encoder()
+        self._dec = Decoder(modules)
+        self._sent_graphs: set[str] = set()
+        self._where = "start"
+        self._stderr = tempfile.TemporaryFile()
+        try:
+            self._proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                          stderr=self._stderr, cwd=cwd, env=env, text=True,
+                                          encoding="utf-8", bufsize=1 << 16, close_fds=True)
+        except OSError as e:
+            self._stderr.close()
+            shutil.rmtree(folder, ignore_errors=True)
+            raise HarnessError(f"agent {name}: cannot start `{shlex.join(argv)}`: {e}") from None
+        self._closer = weakref.finalize(self, _shutdown, self._proc,
+                                        [self._stderr], str(folder))
+        graphs = [context.graph[s].to_dict() for s in context.graph]
+        self._sent_graphs.update(context.graph)
+        start = {"op": "start", "protocol": PROTOCOL_VERSION, "agent": name,
+                 "module": module, "config": config, "seed": context.seed,
+                 "max_steps": context.max_steps,
+                 "models": {r: {"backend": h.backend, "model": h.model}
+                            for r, h in context.models.items()},
+                 "graphs": graphs, "checkpoints": str(checkpoints) if checkpoints else None,
+                 "memo": context.memo is not None, "privileged": self.privileged}
+        # Its answer is read at the first reset: the process imports the agent and builds it
+        # while this one opens the perception cache and selects the episodes.
+        self._send(start)
+        self._ready = False
+        self._reuse = 0
+        #: (scan, viewpoint) -> the slot the process keeps that viewpoint's perception in, most
+        #: recently used last (``_reuse``: how many it keeps; 0 for a process that keeps none)
+        self._slots: OrderedDict[tuple[str, str], int] = OrderedDict()
+
+    def wait_ready(self) -> None:
+        """Read the answer to ``start``: ``ready``, or the factory's error (which stops the
+        run: ``AgentProcessError``)."""
+        if self._ready:
+            return
+        reply = self._exchange(None)
+        if reply.get("op") == "error":
+            err = reply.get("error") or {}
+            trace = str(reply.get("traceback") or "").rstrip()
+            self.close()
+            raise AgentProcessError(f"agent {self.name} failed to start in its process: "
+                                    f"{err.get('type')}: {err.get('message')}"
+                                    + (f"\n{trace}" if trace else ""))
+        if reply.get("op") != "ready":
+            raise AgentProcessError(self._died(f"answered {reply.get('op')!r} to start"))
+        self._reuse = max(0, int(reply.get("reuse") or 0))
+        self._ready = True
+
+    # ---- the Agent protocol ----
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.wait_ready()
+        self._where = f"reset of episode {spec.handle}"
+        graph = None
+        if spec.scan not in self._sent_graphs and spec.scan in self.context.graph:
+            graph = self.context.graph[spec.scan].to_dict()
+            self._sent_graphs.add(spec.scan)
+        self._answer(self._exchange({"op": "reset", "spec": spec, "graph": graph}), "done")
+
+    def act(self, observation: Observation) -> Action:
+        self._where = f"step {observation.step} of episode {observation.handle}"
+        reply = self._answer(self._exchange(self._act_message(observation)), "action")
+        action = reply.get("action")
+        if not isinstance(action, Action):
+            raise TypeError(f"agent {self.name} answered act with {type(action).__name__}, "
+                            "not an Action")
+        return action
+
+    def _act_message(self, obs: Observation) -> dict[str, Any]:
+        """``act``; a viewpoint's perception is sent once while the process keeps it (the
+        same run reads the same perception for a viewpoint each time), then by its slot."""
+        p = obs.perception
+        if p is None or not self._reuse:
+            return {"op": "act", "observation": obs}
+        key = (obs.scan, obs.viewpoint)
+        slot = self._slots.get(key)
+        if slot is not None:
+            self._slots.move_to_end(key)
+            return {"op": "act", "observation": replace(obs, perception=None), "slot": slot}
+        # viewpoints with their images are kept a few at a time (36 encoded images each)
+        cap = min(self._reuse, KEEP_WITH_IMAGES if p.images is not None else KEEP_PERCEPTIONS)
+        if len(self._slots) >= cap:
+            _, slot = self._slots.popitem(last=False)
+        else:
+            slot = len(self._slots)
+        self._slots[key] = slot
+        return {"op": "act", "observation": obs, "keep": slot}
+
+    def close(self) -> None:
+        """End the process (``close``, then a kill if it stays) and remove its folder."""
+        self._closer()
+
+    # ---- the exchange ----
+
+    def _answer(self, reply: dict[str, Any], op: str) -> dict[str, Any]:
+        if reply.get("op") == "error":
+            err = reply.get("error") or {}
+            message = str(err.get("message", ""))
+            if reply.get("stop"):
+                raise CacheMiss(message)
+            raise _remote_error(str(err.get("type", "Error")), message)
+        if reply.get("op") != op:
+            raise AgentProcessError(self._died(f"answered {reply.get('op')!r} where {op!r} "
+                                               "was due"))
+        return reply
+
+    def _send(self, msg: dict[str, Any]) -> None:
+        stdin = self._proc.stdin
+        assert stdin is not None
+        try:
+            stdin.write(self._enc.dumps(msg) + "\n")
+            stdin.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            raise AgentProcessError(self._died("stopped reading")) from None
+
+    def _exchange(self, msg: dict[str, Any] | None) -> dict[str, Any]:
+        """Send ``msg`` (None: nothing); serve the agent's requests until its answer comes;
+        return it."""
+        if msg is not None:
+            self._send(msg)
+        stdout = self._proc.stdout
+        assert stdout is not None
+        while True:
+            line = stdout.readline()
+            if not line:
+                raise AgentProcessError(self._died("ended"))
+            try:
+                got = self._dec.loads(line)
+            except ValueError as e:  # WireError included
+                raise AgentProcessError(self._died(f"wrote a line that is not a protocol "
+                                                   f"message ({e}): {line[:200]!r}")) from None
+            if not isinstance(got, dict):
+                raise AgentProcessError(self._died(f"wrote {line[:200]!r}"))
+            op = got.get("op")
+            if op in ("log", "memo_put"):
+                self._serve(op, got)
+                continue
+            if op in ("chat", "memo_get", "episode", "reference"):
+                try:
+                    value = self._serve(op, got)
+                except CacheMiss:
+                    raise  # stops the run, as in-process
+                except Exception as e:  # noqa: BLE001 - the agent's call raises it
+                    self._send({"op": "raise", "error": error_payload(e)})
+                    continue
+                self._send({"op": "reply", "value": value})
+                continue
+            return got
+
+    def _serve(self, op: str, m: dict[str, Any]) -> Any:
+        ctx = self.context
+        if op == "log":
+            method = m.get("method")
+            if method not in ("event", "parsed", "observation"):
+                raise AgentProcessError(self._died(f"wrote step-log method {method!r}"))
+            getattr(ctx.log, str(method))(*[str(a) for a in m.get("args") or ()])
+            return None
+        if op == "chat":
+            role = str(m.get("role"))
+            handle = ctx.models.get(role)
+            if handle is None:
+                raise HarnessError(f"this agent has no model role {role!r} (roles: "
+                                   f"{', '.join(ctx.models) or 'none'})")
+            return handle.chat(tuple(m.get("messages") or ()), **dict(m.get("options") or {}))
+        if op == "memo_get":
+            return None if ctx.memo is None else ctx.memo.get(m["name"], m["scan"], m["key"])
+        if op == "memo_put":
+            if ctx.memo is not None:
+                ctx.memo.put(m["name"], m["scan"], m["key"], m["value"])
+            return None
+        if not isinstance(ctx, PrivilegedContext) or ctx.episode is None \
+                or ctx.reference is None:
+            raise HarnessError(f"agent {self.name} is not privileged: no {op}")
+        if op == "episode":
+            return ctx.episode(str(m["handle"]))
+        return ctx.reference(m["episode"])
+
+    def _died(self, what: str) -> str:
+        status = self._proc.poll()
+        if status is None and what == "ended":
+            try:
+                status = self._proc.wait(CLOSE_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                pass
+        self._stderr.flush()
+        size = self._stderr.seek(0, os.SEEK_END)
+        self._stderr.seek(max(0, size - STDERR_TAIL))
+        tail = self._stderr.read().decode("utf-8", "replace").strip()
+        state = f"exit status {status}" if status is not None else "still running"
+        return (f"isolated agent {self.name}: its process {what} during the {self._where} "
+                f"({state}); its stderr ends with:\n{tail or '(nothing)'}")
+
+
+# ---- built-in agents, isolated ---------------------------------------------------------------
+
+
+def private_checkpoints(entry: AgentEntry, config: Any, checkpoints: Path | None,
+                        folder: Path) -> Path | None:
+    """A copy, under ``folder``, of only the files the agent loads from ``checkpoints``
+    (``entry.artifact_files``), at the same places relative to it; None when the agent loads
+    none. A file named outside ``checkpoints`` (an explicit path in the config) is not copied:
+    the agent's process reads it where its config names it."""
+    if checkpoints is None:
+        return None
+    files = entry.artifact_files(config, checkpoints)
+    if not files:
+        return None
+    dest = folder / "checkpoints"
+    dest.mkdir(parents=True)
+    base = checkpoints.resolve()
+    for f in files:
+        try:
+            rel = Path(f).resolve().relative_to(base)
+        except ValueError:
+            continue
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, dest / rel)
+    return dest
+
+
+def isolated(entry: AgentEntry, config: Any, config_values: dict[str, Any],
+             context: AgentContext) -> IsolatedAgent:
+    """``entry``'s agent in a process of its own (``python -m harness.runtime.agent_child``)."""
+    import harness
+
+    folder = Path(tempfile.mkdtemp(prefix=f"vlnnf-agent-{entry.name}-"))
+    try:
+        cwd = folder / "work"
+        cwd.mkdir()
+        ck = private_checkpoints(entry, config, context.checkpoints, folder)
+        module = entry.factory.__module__
+        roots = [str(Path(harness.__file__).resolve().parent.parent), module_root(module)]
+        env = child_env(folder, roots)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    return IsolatedAgent(entry.name, [sys.executable, "-m", "harness.runtime.agent_child"], context,
+                         config=config_values, folder=folder, cwd=cwd, env=env,
+                         checkpoints=ck, module=module)
+
+
+# ---- an external command ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ExternalConfig:
+    """The external agent (``--agent-cmd``).
+
+    command: the command line that starts the agent's process (split as a shell would; a
+        word naming a file relative to the harness's working folder is made absolute, since
+        the process runs in an empty folder of its own). It is part of the run id.
+    images: whether observations carry the view images (they need ``--perception``).
+    """
+
+    command: str = ""
+    images: bool = False
+
+
+def external_argv(command: str) -> list[str]:
+    """``command`` split, its words that name an existing file relative to this process's
+    working folder made absolute (the first word only when it holds a separator, so that
+    ``python`` stays a PATH lookup)."""
+    argv = shlex.split(command)
+    if not argv:
+        raise HarnessError("the external agent needs a command: --agent-cmd 'python agent.py'")
+
+    def absolute(word: str, first: bool) -> str:
+        if os.path.isabs(word) or (first and os.sep not in word) or not Path(word).exists():
+            return word
+        return str(Path(word).resolve())
+
+    return [absolute(a, i == 0) for i, a in enumerate(argv)]
+
+
+@agent("external", config=ExternalConfig, models=("llm",), images=lambda cfg: cfg.images)
+def make_external(context: AgentContext) -> IsolatedAgent:
+    cfg: ExternalConfig = context.config
+    argv = external_argv(cfg.command)
+    folder = Path(tempfile.mkdtemp(prefix="vlnnf-agent-external-"))
+    cwd = folder / "work"
+    cwd.mkdir()
+    return IsolatedAgent("external", argv, context,
+                         config={"command": cfg.command, "images": cfg.images},
+                         folder=folder, cwd=cwd, env=child_env(folder, None))
