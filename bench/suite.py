@@ -55,8 +55,8 @@ def quick_limit(ctx: Context) -> int | None:
 
 
 def replay_scans(root: Path, source: str, limit: int | None) -> list[str]:
+    from harness.references.episodes import References
     from harness.runtime.replay import ReplayConfig, select_episodes
-    from harness.scoring.score import References
     from harness.world import World
 
     world = World(root, source)
@@ -267,8 +267,8 @@ def bench_linear(ctx: Context) -> list[Figure]:
 
 
 def _episodes(root: Path, limit: int | None) -> set[str]:
+    from harness.references.episodes import References
     from harness.runtime.replay import ReplayConfig, select_episodes
-    from harness.scoring.score import References
     from harness.world import World
 
     world = World(root, "fixture")

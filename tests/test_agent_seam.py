@@ -21,6 +21,7 @@ from click.testing import CliRunner
 
 from harness.cli.main import main
 from harness.core.errors import HarnessError
+from harness.references.episodes import References
 from harness.runtime.agent_api import (
     AgentContext,
     EpisodeSpec,
@@ -31,7 +32,6 @@ from harness.runtime.agent_api import (
 from harness.runtime.env import Candidate, Observation
 from harness.runtime.records import list_runs, read_manifest, read_records
 from harness.runtime.replay import ReplayConfig, partial_dir, replay, resume_replay, select_episodes
-from harness.scoring.score import References
 from harness.world import World
 
 #: Words that name ground truth: none may be a field of what a non-oracle agent gets.

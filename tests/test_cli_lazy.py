@@ -49,7 +49,7 @@ def test_lazy_command_runs_and_lists() -> None:
 
 def test_cli_threshold_is_the_reference_default() -> None:
     from harness.cli import main as cli
-    from harness.scoring.reference import DEFAULT_COVERAGE_THRESHOLD
+    from harness.references.paths import DEFAULT_COVERAGE_THRESHOLD
 
     assert cli.DEFAULT_COVERAGE_THRESHOLD == DEFAULT_COVERAGE_THRESHOLD
 

@@ -16,7 +16,7 @@ from click.testing import CliRunner
 
 from harness.cli.dataset import build_dataset_command
 from harness.dataset import avoid_conflict, object_phrase
-from harness.scoring.score import episode_reference
+from harness.references.episodes import episode_reference
 from harness.world import World, load_dataset
 
 

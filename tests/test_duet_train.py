@@ -13,7 +13,7 @@ import torch
 from agents.duet.checkpoint import load_checkpoint
 from agents.duet.config import TrainConfig, train_config
 from agents.duet.train import full_targets, reach_targets, train
-from harness.scoring.score import References
+from harness.references.episodes import References
 from harness.world import World
 from harness.world.types import Decision
 

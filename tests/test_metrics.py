@@ -22,6 +22,8 @@ from collections.abc import Sequence
 import pytest
 import worldkit as wk
 
+from harness.references.episodes import episode_reference
+from harness.references.paths import Reference
 from harness.scoring.metrics import (
     EpisodeScore,
     aggregate,
@@ -34,8 +36,6 @@ from harness.scoring.metrics import (
     score_episode,
     spl_term,
 )
-from harness.scoring.reference import Reference
-from harness.scoring.score import episode_reference
 from harness.world import Decision, Episode, Protocol, Scan, World
 
 F, NF = Decision.FOUND, Decision.NOT_FOUND

@@ -15,8 +15,8 @@ from click.testing import CliRunner
 
 from cache.perception.store import CATALOG_NAME, Catalog, ShardRecord, perception_dir
 from harness.cli.main import main
+from harness.references.episodes import References
 from harness.runtime.replay import ReplayConfig, select_episodes
-from harness.scoring.score import References
 from harness.world import World
 
 

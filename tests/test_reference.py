@@ -1,4 +1,4 @@
-"""Tests of harness.scoring.reference: reach path (Alg. 1), exact TSP (Alg. 2), greedy explorer (Alg. 3)."""
+"""Tests of harness.references.paths: reach path (Alg. 1), exact TSP (Alg. 2), greedy explorer (Alg. 3)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from harness.scoring.reference import (
+from harness.references.paths import (
     DEFAULT_COVERAGE_THRESHOLD,
     Reference,
     _solve_open_tsp,

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-import harness.scoring.score as score
-from harness.scoring import reference_cache
-from harness.scoring.score import References, episode_reference
+import harness.references.episodes as episodes_module
+from harness.references import cache as reference_cache
+from harness.references.episodes import References, episode_reference
 from harness.world import World
 
 
@@ -23,12 +23,12 @@ def fresh(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
 
 def _count_calls(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     calls = [0]
-    real = score.episode_reference
+    real = episodes_module.episode_reference
 
     def counted(*a, **k):  # type: ignore[no-untyped-def]
         calls[0] += 1
         return real(*a, **k)
-    monkeypatch.setattr(score, "episode_reference", counted)
+    monkeypatch.setattr(episodes_module, "episode_reference", counted)
     return calls
 
 

@@ -171,6 +171,7 @@ def _with_statuses(line: str) -> str:
 
 def test_a_resumed_run_keeps_the_calls_of_its_finished_episodes(world: World,
                                                                 tmp_path: Path) -> None:
+    from harness.references.episodes import References
     from harness.runtime.replay import (
         _chunks,
         _from_partial_line,
@@ -178,7 +179,6 @@ def test_a_resumed_run_keeps_the_calls_of_its_finished_episodes(world: World,
         resume_replay,
         select_episodes,
     )
-    from harness.scoring.score import References
 
     cfg = dataclasses.replace(_config(world), perception=None)
     cache = str(tmp_path / "cache")

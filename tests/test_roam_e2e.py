@@ -35,7 +35,7 @@ def nav_cache(small_world: Path, world: World, tmp_path_factory: pytest.TempPath
     train episodes (selected on the first 4 val_seen ones)."""
     from agents.duet.train import episodes_with_targets, reach_targets
     from cache.perception import PrecomputeConfig, precompute
-    from harness.scoring.score import References
+    from harness.references.episodes import References
 
     cache = tmp_path_factory.mktemp("roam-nav")
     refs = References(world)

@@ -218,8 +218,8 @@ def test_cli_score_vlnnf_world_filters_at_085(tmp_path: Path) -> None:
 
 
 def test_filter_scope_coverage_keeps_landmark_cued_episodes(tmp_path: Path) -> None:
-    from harness.scoring.reference import Reference
-    from harness.scoring.score import References, evaluable_ids
+    from harness.references.episodes import References, evaluable_ids
+    from harness.references.paths import Reference
 
     w = World(wk.write_house(tmp_path / "world"), "reverie")
     eps = [e for e in w.episodes("val_unseen") if e.instr_id in ("2_9_0", "1_2_0")]

@@ -15,11 +15,11 @@ from agents.som.parser import AnswerError, SoMAction, parse_answer
 from cache.llm import CachedLLM
 from cache.perception import PerceptionCache
 from cache.perception.types import ALL_KINDS
+from harness.references.episodes import References
 from harness.runtime.host import Session
 from harness.runtime.records import read_records
 from harness.runtime.replay import ReplayConfig, replay, run_episode, select_episodes
 from harness.runtime.trace import steps_from_json
-from harness.scoring.score import References
 from harness.world import World
 
 

@@ -258,7 +258,7 @@ def independent_coverages(world: Any, split: str = "val_unseen", threshold: floa
                           ) -> dict[str, float]:
     """instr_id -> reference coverage of every evaluable episode, straight from
     ``compute_reference`` (not through harness.scoring.score), to check the oracle's REV-SPL against."""
-    from harness.scoring.reference import compute_reference
+    from harness.references.paths import compute_reference
 
     covs: dict[str, float] = {}
     for ep in world.episodes(split):

@@ -2,7 +2,7 @@
 
 Supervision (``Target``): a walk over the navigation graph and the decision that ends it.
 ``full_targets`` (the DUET baseline): the reference reach path then the exploration path
-(``harness.scoring.reference``), ending in the episode's label, FOUND (STOP, grounded on the original
+(``harness.references.paths``), ending in the episode's label, FOUND (STOP, grounded on the original
 REVERIE object wherever it is among the object tokens) or NOT-FOUND. ``reach_targets`` (ROAM's
 room navigator): the reach prefix ending at room entry with STOP. Any callable
 ``(episode, reference) -> Target`` works.
@@ -50,10 +50,10 @@ from agents.duet.policy import EpisodeState, Navigator, StepResult, TopoMap
 from harness.core.canonical import canonical_hash
 from harness.core.errors import HarnessError
 from harness.core.tempfiles import write_atomic
+from harness.references.episodes import References
+from harness.references.paths import DEFAULT_COVERAGE_THRESHOLD, Reference
 from harness.runtime.env import Action, GraphEnv, Observer
 from harness.scoring.metrics import RATE_FIELDS
-from harness.scoring.reference import DEFAULT_COVERAGE_THRESHOLD, Reference
-from harness.scoring.score import References
 from harness.world.types import Decision, Episode
 from harness.world.world import World
 

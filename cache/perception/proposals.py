@@ -16,7 +16,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from cache.perception.types import Box
+#: A box in view pixels: (x, y, w, h) in REVERIE's 640x480 frame.
+Box = tuple[float, float, float, float]
 
 #: The IoU a detection's box needs with a proposal's to be matched to it (REVERIE's 0.5).
 MIN_IOU = 0.5

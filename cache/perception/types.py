@@ -13,14 +13,13 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any, Generic, TypeVar, overload
+from typing import Any, Generic, TypeVar, overload
 
 import numpy as np
 
 from cache.perception import rle
-
-if TYPE_CHECKING:
-    from cache.perception.proposals import Proposal
+from cache.perception.proposals import Box as Box
+from cache.perception.proposals import Proposal, match_id
 
 #: The kinds of perception output, one shard family each.
 CAPTIONS = "captions"
@@ -46,7 +45,6 @@ EVERY_KIND: tuple[str, ...] = (*ALL_KINDS, *OPTIONAL_KINDS)
 VIEW_WIDTH, VIEW_HEIGHT = 640, 480
 N_VIEWS = 36
 
-Box = tuple[float, float, float, float]
 
 _T = TypeVar("_T")
 
@@ -338,8 +336,6 @@ class ViewpointPerception:
     def object_of(self, detection: Detection) -> str | None:
         """The id of the proposal ``detection``'s box matches (``proposals.match``: best IoU
         in its view, at least 0.5), None when none does or there are no proposals."""
-        from cache.perception.proposals import match_id
-
         return match_id(detection.view, detection.box, self.proposals)
 
     def _fill(self) -> str:

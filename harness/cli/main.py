@@ -41,7 +41,7 @@ from harness.cli.options import llm_cache_mode as llm_cache_mode_of
 from harness.core.errors import HarnessError
 from harness.core.paths import cache_root
 
-#: harness.scoring.reference's minimum coverage, spelled here so ``harness --help`` does not import
+#: harness.references.paths's minimum coverage, spelled here so ``harness --help`` does not import
 #: numpy and networkx with it (tests/test_cli_lazy.py checks that the two agree).
 DEFAULT_COVERAGE_THRESHOLD = 0.85
 
@@ -323,9 +323,9 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
         agent_name = "external"
     if agent_name is None:
         raise click.UsageError("give --agent, --agent-cmd (or --resume RUN)")
+    from harness.references.episodes import default_threshold
     from harness.runtime.agent_api import agent_entry
     from harness.runtime.agent_config import config_dict
-    from harness.scoring.score import default_threshold
 
     # the helper processes start now, and import what they need while this one loads
     with replay_helpers(eng, agent_name) as helpers:
@@ -442,13 +442,15 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
           predictions: str | None, run_dir: str | None, split: str, threshold: float | None,
           no_filter: bool, filter_scope: str, found_rule: str, as_json: bool) -> None:
     """Score predictions (or a run) with the VLN-NF and REVERIE metrics."""
-    from harness.runtime.records import read_records
-    from harness.scoring.score import (
+    from harness.references.episodes import (
         References,
-        check_trajectories,
         default_threshold,
         episode_set,
         evaluable_ids,
+    )
+    from harness.runtime.records import read_records
+    from harness.scoring.score import (
+        check_trajectories,
         from_record,
         load_predictions,
         score_trajectories,

@@ -14,7 +14,7 @@ FOUND/NF pair or is dropped, and why. Steps, in order, each a drop rule when it 
                                   word (``target.find_target``).
 landmark classification (the LLM; decides the reference protocol)
     ``landmark_unparseable``      no parseable answer after ``1 + max_retries`` samples.
-(iii) reference exploration (``harness.scoring.reference``, Alg. 1-3)
+(iii) reference exploration (``harness.references.paths``, Alg. 1-3)
     ``reference_unavailable``     the reference paths cannot be built (e.g. more than 15
                                   localized candidates);
     ``coverage_below_min``        reference coverage below ``min_coverage`` (0.85).
@@ -73,7 +73,7 @@ from harness.dataset.target import (
     object_phrase,
 )
 from harness.dataset.verify import DEFAULT_THRESHOLD, Verifier, verify_absent
-from harness.scoring.reference import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
+from harness.references.paths import DEFAULT_COVERAGE_THRESHOLD, Reference, compute_reference
 from harness.world.types import Protocol as RefProtocol
 from harness.world.types import ReverieEpisode, Room, Scan
 

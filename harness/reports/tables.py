@@ -40,6 +40,7 @@ import polars as pl
 
 from harness.core.errors import HarnessError
 from harness.core.tempfiles import write_atomic
+from harness.references.episodes import FILTER_SCOPES, default_threshold, episode_set
 from harness.runtime.records import (
     EpisodeRecord,
     RunManifest,
@@ -48,11 +49,8 @@ from harness.runtime.records import (
     read_records,
 )
 from harness.scoring.score import (
-    FILTER_SCOPES,
     Scored,
     check_trajectories,
-    default_threshold,
-    episode_set,
     from_record,
     references_of,
     score_trajectories,
@@ -96,7 +94,7 @@ def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None 
     was moved, or the runs were made on another machine); its content hash must still match
     the run's data version, else the run is marked stale. Runs on a VLN-NF dataset are scored
     on the 0.85 set; runs on REVERIE's own episodes on every episode
-    (``harness.scoring.score.default_threshold``).
+    (``harness.references.episodes.default_threshold``).
     """
     worlds: dict[tuple[str, str, str | None], World] = {}
     out = []

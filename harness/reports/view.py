@@ -6,7 +6,7 @@ from a file:// URL) and shows:
 * the floor plan of the episode's scan: every viewpoint at its (x, y) position and every
   navigation edge, one panel per level; the target room's viewpoints filled, the viewpoints that
   see the REVERIE target ringed, the start marked;
-* the reference path (reach, then exploration; ``harness.scoring.reference``) and the agent's path,
+* the reference path (reach, then exploration; ``harness.references.paths``) and the agent's path,
   numbered by step; a move between levels is drawn as a dashed stub in both panels;
 * per step: where the agent stood, the step's event kind, the observation text, each model
   call's answer (its input folded), the parsed action, the events and the executed action.
@@ -206,8 +206,8 @@ def _step_html(step: StepRecord, instr_id: str, cache: dict[tuple[str, int, int]
 def render(manifest: RunManifest, record: EpisodeRecord, cache: dict[tuple[str, int, int], str],
            episode: Episode, scan: Scan) -> str:
     """The page of one episode (module docstring)."""
+    from harness.references.episodes import episode_reference
     from harness.scoring.metrics import score_episode
-    from harness.scoring.score import episode_reference
     from harness.world.types import Decision
 
     try:

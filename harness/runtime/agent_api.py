@@ -49,7 +49,7 @@ from harness.runtime.env import Action, Observation
 
 if TYPE_CHECKING:
     from cache.llm.types import LLMResponse, Message
-    from harness.scoring.reference import Reference
+    from harness.references.paths import Reference
     from harness.world.types import Episode, Scan
 
 

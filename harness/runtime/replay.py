@@ -49,6 +49,8 @@ from harness.engine import (
     start_helpers,
     thread_env,
 )
+from harness.references.episodes import References
+from harness.references.paths import DEFAULT_COVERAGE_THRESHOLD
 from harness.runtime.agent_api import (
     Agent,
     AgentContext,
@@ -86,8 +88,6 @@ from harness.runtime.trace import (
     steps_from_json,
     steps_to_json,
 )
-from harness.scoring.reference import DEFAULT_COVERAGE_THRESHOLD
-from harness.scoring.score import References
 from harness.world.types import Episode
 from harness.world.world import World
 

@@ -40,7 +40,7 @@ WIRE_MODULES: frozenset[str] = frozenset({
     "harness.runtime.env", "harness.runtime.agent_api", "cache.perception.types", "cache.perception.proposals",
     "cache.llm.types"})
 #: What a privileged agent (the oracle) is sent besides: episodes and references.
-PRIVILEGED_MODULES: frozenset[str] = frozenset({"harness.world.types", "harness.scoring.reference"})
+PRIVILEGED_MODULES: frozenset[str] = frozenset({"harness.world.types", "harness.references.paths"})
 
 
 class WireError(HarnessError):

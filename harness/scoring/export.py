@@ -90,10 +90,10 @@ def replay_command(manifest: RunManifest, world: World, cache_dir: str | None = 
     replay option that differs from its default, and each agent config value that differs
     from the agent's default as ``--set``. ``world``: the run's world (for the default
     episode set). ``cache_dir``: the cache root to name (None: the default one)."""
+    from harness.references.episodes import default_threshold
     from harness.runtime.agent_api import agent_entry
     from harness.runtime.agent_config import config_dict, resolve_config
     from harness.runtime.env import DEFAULT_MAX_STEPS
-    from harness.scoring.score import default_threshold
 
     c = manifest.config
     args = ["harness", "replay", "--agent", manifest.agent, "--source", c["source"],

@@ -11,7 +11,7 @@ Aggregation over episodes is separate (``aggregate``). Formulas follow the paper
   visible from the suffix's viewpoints *that lie in the target room* (P_i of the paper).
   A trajectory that never enters the room has S_reach = 0; its whole length is p_reach and p = 0.
 * **Room objects** O_i: the objects visible (per the visibility files) from any viewpoint of the
-  target room (``harness.scoring.reference.room_objects``).
+  target room (``harness.references.paths.room_objects``).
 * **Correct decision** S_d: the final decision equals the episode's label (FOUND on a feasible
   episode, NOT-FOUND on an infeasible one); an episode that ends without a decision (step budget
   spent, or an error) is never correct. Grounding is scored apart, by REVERIE's RGS, so that
@@ -37,7 +37,7 @@ from weakref import WeakKeyDictionary
 
 import networkx as nx
 
-from harness.scoring.reference import Reference, coverage, path_length, room_objects
+from harness.references.paths import Reference, coverage, path_length, room_objects
 from harness.world.types import Decision, Episode, Scan
 
 FoundRule = Literal["decision", "visible", "grounded"]

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from harness.core.tempfiles import clean_stale, remove, temp_path
-from harness.scoring.score import episode_reference
+from harness.references.episodes import episode_reference
 from harness.world.types import Protocol
 from harness.world.world import World
 

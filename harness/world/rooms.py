@@ -20,18 +20,6 @@ from harness.core.errors import InputError, WorldError
 from harness.world.mp3d import read_json
 from harness.world.types import Room
 
-# MP3D region codes (Chang et al. 2017, region categories), in region_label.txt's order.
-REGION_NAMES: dict[str, str] = {
-    "a": "bathroom", "b": "bedroom", "c": "closet", "d": "dining room",
-    "e": "entryway/foyer/lobby", "f": "familyroom/family room", "g": "garage", "h": "hallway",
-    "i": "library", "j": "laundryroom/mudroom/laundry room", "k": "kitchen", "l": "living room",
-    "m": "meetingroom/conferenceroom/meeting room/conference room", "n": "lounge", "o": "office",
-    "p": "porch/terrace/deck/driveway", "r": "rec/game", "s": "stairs", "t": "toilet",
-    "u": "utilityroom/toolroom/utility room/tool room", "v": "tv", "w": "workout/gym/exercise",
-    "x": "outdoor", "y": "balcony", "z": "other room", "B": "bar", "C": "classroom",
-    "D": "dining booth", "S": "spa/sauna", "Z": "junk", "-": "no-label",
-}
-
 
 def labels_path(root: Path) -> Path:
     return root / "orist" / "region_label.txt"

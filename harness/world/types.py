@@ -36,6 +36,19 @@ class Protocol(StrEnum):
     COVERAGE = "coverage"  # no landmark: greedy object-coverage explorer (Alg. 3)
 
 
+# MP3D region codes (Chang et al. 2017, region categories), in region_label.txt's order.
+REGION_NAMES: dict[str, str] = {
+    "a": "bathroom", "b": "bedroom", "c": "closet", "d": "dining room",
+    "e": "entryway/foyer/lobby", "f": "familyroom/family room", "g": "garage", "h": "hallway",
+    "i": "library", "j": "laundryroom/mudroom/laundry room", "k": "kitchen", "l": "living room",
+    "m": "meetingroom/conferenceroom/meeting room/conference room", "n": "lounge", "o": "office",
+    "p": "porch/terrace/deck/driveway", "r": "rec/game", "s": "stairs", "t": "toilet",
+    "u": "utilityroom/toolroom/utility room/tool room", "v": "tv", "w": "workout/gym/exercise",
+    "x": "outdoor", "y": "balcony", "z": "other room", "B": "bar", "C": "classroom",
+    "D": "dining booth", "S": "spa/sauna", "Z": "junk", "-": "no-label",
+}
+
+
 @dataclass(frozen=True)
 class Viewpoint:
     """One navigable MP3D viewpoint.
@@ -76,7 +89,7 @@ class Room:
 
     id: ``f"{scan}/{region_code}{k}"``, k numbering components of that type in order of their
         smallest viewpoint id (stable across runs).
-    region: MP3D region code (``b`` bedroom, ``k`` kitchen, ...; see ``rooms.REGION_NAMES``).
+    region: MP3D region code (``b`` bedroom, ``k`` kitchen, ...; see ``REGION_NAMES``).
     viewpoints: the room's viewpoints.
     """
 
@@ -86,8 +99,6 @@ class Room:
 
     @property
     def region_name(self) -> str:
-        from harness.world.rooms import REGION_NAMES
-
         return REGION_NAMES.get(self.region, self.region)
 
 

@@ -4,10 +4,10 @@ world, kept on disk between commands.
 A reference (paper, Sec. 3.2) is a pure function of the world's files, the episode's scan,
 ground-truth path, protocol and original object, and the code that computes it. So the memo is
 keyed by the world's content version (``World.version``), a hash of that code's source files
-(``harness/scoring/reference.py``, ``harness/scoring/score.py`` and the world loaders: a change to any of them
-starts a new memo) and each episode's inputs; ``harness.scoring.reference`` itself is untouched. ``tables`` scoring
-four runs of one world computes each episode's reference once instead of four times, and a
-replay reads them from ``<cache root>/memo/references-<version>-<code>.json`` (canonical JSON,
+(``harness/references/paths.py``, ``episodes.py`` and the world loaders: a change to any of
+them starts a new memo) and each episode's inputs; ``harness.references.paths`` itself is
+untouched. ``tables`` scoring four runs of one world computes each episode's reference once
+instead of four times, and a replay reads them from ``<cache root>/memo/references-<version>-<code>.json`` (canonical JSON,
 written atomically at exit) instead of recomputing. Floats go through JSON's shortest
 round-trip form, so a reference read back is equal, bit for bit, to the one computed.
 """
@@ -26,11 +26,11 @@ from typing import Any
 from harness.core.canonical import canonical_json
 from harness.core.memo import memo_path, read_memo, write_memo
 from harness.core.paths import CACHE_DIR_ENV
-from harness.scoring.reference import Reference
+from harness.references.paths import Reference
 from harness.world.types import Episode
 
 #: The code a reference depends on, besides the world's files.
-_SOURCES = ("scoring/reference.py", "scoring/score.py", "world/world.py", "world/mp3d.py",
+_SOURCES = ("references/paths.py", "references/episodes.py", "world/world.py", "world/mp3d.py",
             "world/reverie.py", "world/rooms.py", "world/types.py", "world/geometry.py")
 
 
