@@ -22,7 +22,7 @@ _EXPORTS = {
     "ModelConfig": "config", "TrainConfig": "config", "model_config": "config",
     "train_config": "config",
     "DuetModel": "model", "parameter_count": "model",
-    "Navigator": "policy", "TopoMap": "policy",
+    "Navigator": "policy", "TopoMap": "policy", "Pose": "features", "view_pose": "features",
     "Target": "train", "TrainResult": "train", "full_targets": "train",
     "reach_targets": "train", "train": "train",
 }

@@ -12,6 +12,11 @@ DUET's global one plus NOT-FOUND:
   highest, as DUET's rollout does, when the step budget allows;
 * NOT-FOUND: when that class is the argmax.
 
+After a move the agent faces VLN-DUET's pose (the centre of the view the new viewpoint was
+seen in: heading rounded to 30 degrees, elevation -30, 0 or +30), and every angle and position
+feature of the next decision is relative to it; ``exact_pose`` keeps the exact direction of
+the move at elevation 0 instead.
+
 DUET ends after ``max_action_len`` decisions or when no ghost node is left; there, without a
 STOP or NOT-FOUND argmax, it decides by the larger of the two probabilities. Moves that do not
 fit the env's step budget end the episode the same way. The agent sees only the seam's context
@@ -35,7 +40,7 @@ from agents.duet.checkpoint import (
     weights_sha256,
 )
 from agents.duet.config import DuetConfig
-from agents.duet.features import encode_instruction
+from agents.duet.features import encode_instruction, view_pose
 from agents.duet.model import DuetModel
 from agents.duet.policy import (
     Decision,
@@ -128,7 +133,7 @@ class DuetAgent:
                             "more move(s) after this one")
             log.parsed(f'move "{nxt}" (walking)')
             log.event("ok", "walk step")
-            return Action.move(nxt)
+            return self._face(obs, Action.move(nxt))
         if ep.final is not None:
             final, ep.final = ep.final, None
             log.observation(f"at {obs.viewpoint}: back at the best stop node")
@@ -155,6 +160,14 @@ class DuetAgent:
         log.parsed(text)
         log.event("ok", f"decision {st.t}: {dec.kind} p_stop={dec.stop_prob:.3f} "
                         f"p_nf={dec.not_found_prob:.3f}")
+        return self._face(obs, action)
+
+    def _face(self, obs: Observation, action: Action) -> Action:
+        """Set the pose the agent will face after ``action`` (a move: VLN-DUET's, the view
+        the next viewpoint is seen in from here; unchanged with ``exact_pose``)."""
+        assert self.ep is not None
+        if action.viewpoint is not None and not self.cfg.exact_pose:
+            self.ep.state.pose = view_pose(obs, action.viewpoint)
         return action
 
     def _decide(self, dec: Decision, obs: Observation, st: EpisodeState) -> Action:

@@ -122,6 +122,8 @@ class TrainConfig:
     val_split: the split models are selected on; val_limit: its first N episodes (0 = all).
     select: the metric (``harness.metrics`` field name) the selected checkpoint maximises.
     max_steps: the replay step budget used for validation (moves).
+    exact_pose: the rollouts' pose after a move (see ``DuetConfig.exact_pose``); a model
+        replays best under the pose it was trained with.
     """
 
     model: str = "small"
@@ -146,6 +148,7 @@ class TrainConfig:
     val_limit: int = 0
     select: str = "rd_success"
     max_steps: int = 40
+    exact_pose: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -191,6 +194,11 @@ class DuetConfig:
     return_to_best: at a FOUND (STOP) decision, walk back to the visited node with the highest
         stop probability and ground there, as DUET's rollout does (when the step budget allows).
     threads: torch CPU threads.
+    exact_pose: after a move, face the exact direction of the move at elevation 0 (this
+        project's pose before issue 22). Off: VLN-DUET's pose, the centre of the view the new
+        viewpoint was seen in (heading rounded to the view's 30-degree step, the view's
+        elevation, -30, 0 or +30 degrees; ``features.view_pose``). Every angle and position
+        feature is relative to the pose.
     """
 
     train_config: str = "small"
@@ -201,3 +209,4 @@ class DuetConfig:
     max_action_len: int = 15
     return_to_best: bool = True
     threads: int = 1
+    exact_pose: bool = False

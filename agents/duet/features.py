@@ -6,7 +6,7 @@
   [SEP]=102), so no tokenizer is downloaded.
 * Views (DUET's ``_panorama_feature_variable``): one token per navigable candidate first (the
   feature of the view the candidate is seen in, the candidate's own direction relative to the
-  agent), then every view no candidate uses (its centre direction); angle features are
+  agent's pose), then every view no candidate uses (its centre direction); angle features are
   ``[sin h, cos h, sin e, cos e]`` repeated to ``angle_feat_size``, followed by DUET's box
   features ``[1, 1, 1]`` for views. View features come from the perception cache
   (``obs.perception.features``, (36, D)); a missing kind or another dimension is a setup error.
@@ -22,6 +22,9 @@
   object (``proposals.match``; ``object`` when none is), since there is no crop feature to
   use; detected objects come first, by that score, then the rest by id, the first
   ``max_objects`` kept.
+
+Every direction is relative to the agent's ``Pose`` (heading and elevation): after a move,
+VLN-DUET's faces the centre of the view the new viewpoint was seen in (``view_pose``).
 """
 
 from __future__ import annotations
@@ -41,6 +44,27 @@ from harness.world.geometry import view_heading_elevation, view_index, wrap_angl
 #: Focal length in pixels of a cached view (VFOV 60 degrees over 480 rows).
 FOCAL_PX = (VIEW_HEIGHT / 2) / math.tan(math.radians(30.0))
 CLS_ID, SEP_ID = 101, 102
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Where the agent faces: absolute heading (MP3D's, from +y towards +x) and elevation,
+    radians. The angle features of every token and map node are relative to it."""
+
+    heading: float
+    elevation: float = 0.0
+
+
+def view_pose(obs: Observation, to: str) -> Pose:
+    """VLN-DUET's pose after moving from ``obs.viewpoint`` to its candidate ``to``: the centre
+    of the view (of the 36) that ``to`` is seen in from here, i.e. the candidate's heading
+    rounded to that view's 30-degree step and the view's elevation (-30, 0 or +30 degrees).
+    VLN-DUET's ``make_equiv_action`` restarts the simulator at the candidate's ``pointId`` so."""
+    for c in obs.candidates:
+        if c.viewpoint == to:
+            return Pose(*view_heading_elevation(view_index(obs.heading + c.heading,
+                                                           c.elevation)))
+    raise HarnessError(f"{to} is not a candidate of {obs.viewpoint}")
 
 
 class FeatureError(CacheMiss):
@@ -153,31 +177,37 @@ def _box_direction(view: int, box: tuple[float, float, float, float]) -> tuple[f
 
 
 def vp_tokens(obs: Observation, *, image_feat_size: int, obj_feat_size: int,
-              angle_feat_size: int, max_objects: int, backend: str | None = None) -> VpTokens:
-    """The tokens of ``obs`` (see the module docstring)."""
+              angle_feat_size: int, max_objects: int, backend: str | None = None,
+              pose: Pose | None = None) -> VpTokens:
+    """The tokens of ``obs`` seen from ``pose`` (None: the observation's heading, elevation
+    0); see the module docstring."""
     feats = view_features(obs.perception, image_feat_size, backend)
     heading = obs.heading
+    pose = pose or Pose(heading)
+    # the candidates' headings are relative to the observation's heading: shift them to the
+    # pose's (exactly 0 when the pose is the observation's)
+    shift = heading - pose.heading
     used: set[int] = set()
     rows, hs, es = [], [], []
     for c in obs.candidates:
         v = view_index(heading + c.heading, c.elevation)
         used.add(v)
         rows.append(v)
-        hs.append(c.heading)
-        es.append(c.elevation)
+        hs.append(c.heading + shift)
+        es.append(c.elevation - pose.elevation)
     for v in range(N_VIEWS):
         if v not in used:
             vh, ve = view_heading_elevation(v)
             rows.append(v)
-            hs.append(wrap_angle(vh - heading))
-            es.append(ve)
+            hs.append(wrap_angle(vh - pose.heading))
+            es.append(ve - pose.elevation)
     view_fts = feats[rows]
     view_loc = np.concatenate([angle_features(np.array(hs), np.array(es), angle_feat_size),
                                np.ones((len(rows), 3), np.float32)], 1)
 
     obj_fts, obj_loc, obj_ids, obj_labels = object_tokens(
         obs, obj_feat_size=obj_feat_size, angle_feat_size=angle_feat_size,
-        max_objects=max_objects)
+        max_objects=max_objects, pose=pose)
     return VpTokens(view_fts=view_fts, view_loc=view_loc,
                     cand_vpids=tuple(c.viewpoint for c in obs.candidates),
                     obj_fts=obj_fts, obj_loc=obj_loc, obj_ids=obj_ids, obj_labels=obj_labels)
@@ -189,18 +219,20 @@ def _box_fts(w: float, h: float) -> tuple[float, float, float]:
 
 
 def object_tokens(obs: Observation, *, obj_feat_size: int, angle_feat_size: int,
-                  max_objects: int) -> tuple[np.ndarray, np.ndarray, tuple[str, ...],
-                                             tuple[str, ...]]:
+                  max_objects: int, pose: Pose | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], tuple[str, ...]]:
     """(features (O, Do), loc (O, angle+3), obj_ids, labels) of the object tokens: the cache's
     object features when it has them in ``obj_feat_size`` dimensions (DUET's file order, the
-    first ``max_objects``), else built from the detections (module docstring)."""
+    first ``max_objects``), else built from the detections (module docstring); directions
+    relative to ``pose`` (None: the observation's heading, elevation 0)."""
     k = angle_feat_size
     empty = (np.zeros((0, max(obj_feat_size, 0)), np.float32), np.zeros((0, k + 3), np.float32),
              (), ())
     p = obs.perception
     if obj_feat_size <= 0 or p is None:
         return empty
-    heading = obs.heading
+    pose = pose or Pose(obs.heading)
+    heading, elevation = pose.heading, pose.elevation
     cached = getattr(p, "object_features", None)
     if cached is not None:
         if cached.dim != obj_feat_size and len(cached):
@@ -209,7 +241,7 @@ def object_tokens(obs: Observation, *, obj_feat_size: int, angle_feat_size: int,
         n = min(len(cached), max_objects)
         loc = np.zeros((n, k + 3), np.float32)
         dirs = np.asarray(cached.directions[:n], dtype=np.float64)
-        loc[:, :k] = angle_features(dirs[:, 0] - heading, dirs[:, 1], k)
+        loc[:, :k] = angle_features(dirs[:, 0] - heading, dirs[:, 1] - elevation, k)
         for i, (w, h) in enumerate(np.asarray(cached.boxes[:n, 2:4], dtype=np.float64)):
             loc[i, k:] = _box_fts(float(w), float(h))
         ids = tuple(str(x) for x in cached.ids[:n])
@@ -236,6 +268,7 @@ def object_tokens(obs: Observation, *, obj_feat_size: int, angle_feat_size: int,
     for i, (_, (_score, label, view, box)) in enumerate(chosen):
         fts[i] = label_embedding(label, obj_feat_size)
         oh, oe = _box_direction(view, box)
-        loc[i, :k] = angle_features(np.array([wrap_angle(oh - heading)]), np.array([oe]), k)[0]
+        loc[i, :k] = angle_features(np.array([wrap_angle(oh - heading)]),
+                                    np.array([oe - elevation]), k)[0]
         loc[i, k:] = _box_fts(box[2], box[3])
     return fts, loc, tuple(o for o, _ in chosen), tuple(v[1] for _, v in chosen)

@@ -13,6 +13,10 @@ The action space of one decision is DUET's global one plus NOT-FOUND: index 0 is
 grounded by the object head), 1.. the map's nodes ([stop] + visited + ghost nodes, visited ones
 masked), and the last index NOT-FOUND. Choosing a ghost node far away means walking the
 shortest known path to it, one move per step.
+
+Every angle feature (view and object tokens, map nodes, the start and the candidates) is
+relative to the state's ``pose``: after a move, VLN-DUET's (``features.view_pose``: the
+centre of the view the new viewpoint was seen in from the one before it).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from agents.duet.features import VpTokens, angle_features, vp_tokens
+from agents.duet.features import Pose, VpTokens, angle_features, vp_tokens
 from agents.duet.model import DuetModel, NavInputs, NavOutputs, PanoInputs, pad_stack, seq_mask
 from agents.perception_memo import PerceptionMemo
 from harness.env import Observation
@@ -156,7 +160,8 @@ class TopoMap:
 
     def pos_fts(self, cur: str, vpids: list[str | None], heading: float, elevation: float,
                 angle_feat_size: int) -> np.ndarray:
-        """(len, angle+3): direction of each node from ``cur`` relative to the agent, then
+        """(len, angle+3): direction of each node from ``cur`` relative to the agent's pose
+        (``heading``, ``elevation``: absolute, radians), then
         straight-line distance / 30, known-path distance / 30, known-path moves / 10 (known
         paths run through visited nodes only)."""
         hs, es, dists = [], [], []
@@ -180,7 +185,9 @@ class TopoMap:
 
 @dataclass
 class EpisodeState:
-    """One episode as the navigator sees it: its map, current observation, decision count."""
+    """One episode as the navigator sees it: its map, current observation, decision count, and
+    the pose it faces (None: the observation's heading at elevation 0, as at the start and
+    with ``exact_pose``)."""
 
     instr_id: str
     txt_ids: list[int]
@@ -188,6 +195,10 @@ class EpisodeState:
     obs: Observation
     t: int = 0
     path: list[str] = field(default_factory=list)
+    pose: Pose | None = None
+
+    def facing(self) -> Pose:
+        return self.pose or Pose(self.obs.heading)
 
 
 @dataclass
@@ -251,11 +262,11 @@ class Navigator:
         ids, mask = ids.to(self.device), mask.to(self.device)
         return self.model.forward_text(ids, mask), mask
 
-    def tokens(self, obs: Observation) -> VpTokens:
+    def tokens(self, obs: Observation, pose: Pose | None = None) -> VpTokens:
         c = self.model.config
         return vp_tokens(obs, image_feat_size=c.image_feat_size, obj_feat_size=c.obj_feat_size,
                          angle_feat_size=c.angle_feat_size, max_objects=self.max_objects,
-                         backend=self.backend)
+                         backend=self.backend, pose=pose)
 
     def _pano_inputs(self, toks: list[VpTokens]) -> PanoInputs:
         c = self.model.config
@@ -284,7 +295,7 @@ class Navigator:
         """The tokens of each state's observation and the panorama pass over them (from the
         memo for a single episode that stood here facing this way before)."""
         def run() -> _Pano:
-            toks = [self.tokens(s.obs) for s in states]
+            toks = [self.tokens(s.obs, s.facing()) for s in states]
             pano = self._pano_inputs(toks)
             embeds, masks = self.model.forward_panorama(pano)
             return _Pano(toks, pano, embeds, masks)
@@ -292,8 +303,9 @@ class Navigator:
         if self._pano_memo is None or len(states) != 1:
             done = run()
         else:
-            obs = states[0].obs  # the tokens read its perception, heading and candidates
-            done = self._pano_memo.get(obs.perception, (obs.viewpoint, obs.heading,
+            # the tokens read its perception, heading, candidates and the pose
+            obs, pose = states[0].obs, states[0].facing()
+            done = self._pano_memo.get(obs.perception, (obs.viewpoint, obs.heading, pose,
                                                         obs.candidates), run)
         return done.tokens, done.inputs, done.embeds, done.masks
 
@@ -326,8 +338,9 @@ class Navigator:
             nodes = [tm.embed(v) for v in vpids[1:] if v is not None]
             g_embeds.append(torch.stack([torch.zeros_like(nodes[0]), *nodes], 0))
             g_steps.append(torch.tensor([tm.step_ids.get(v, 0) if v else 0 for v in vpids]))
-            g_pos.append(torch.from_numpy(tm.pos_fts(s.obs.viewpoint, vpids, s.obs.heading, 0.0,
-                                                     c.angle_feat_size)))
+            pose = s.facing()
+            g_pos.append(torch.from_numpy(tm.pos_fts(s.obs.viewpoint, vpids, pose.heading,
+                                                     pose.elevation, c.angle_feat_size)))
             g_visited.append(torch.tensor([v is not None and v in tm.visited for v in vpids]))
             named = cast(list[str], vpids[1:])  # every node after [stop] has an id
             for a in range(1, len(vpids) - 1):
@@ -347,10 +360,12 @@ class Navigator:
         for i, (s, t) in enumerate(zip(states, toks, strict=True)):
             tm, here = s.tmap, s.obs.viewpoint
             k = c.angle_feat_size + 3
-            start = tm.pos_fts(here, [tm.start], s.obs.heading, 0.0, c.angle_feat_size)
+            pose = s.facing()
+            start = tm.pos_fts(here, [tm.start], pose.heading, pose.elevation,
+                               c.angle_feat_size)
             vp_pos[i, :, :k] = torch.from_numpy(start)
             if t.cand_vpids:
-                cand = tm.pos_fts(here, list(t.cand_vpids), s.obs.heading, 0.0,
+                cand = tm.pos_fts(here, list(t.cand_vpids), pose.heading, pose.elevation,
                                   c.angle_feat_size)
                 vp_pos[i, 1:len(t.cand_vpids) + 1, k:] = torch.from_numpy(cand)
             where = {vp: j + 1 for j, vp in enumerate(t.cand_vpids)}

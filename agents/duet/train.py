@@ -13,7 +13,8 @@ ghost node minimising d(here, g) + d(g, waypoint) over the true graph (training 
 every waypoint visited, the decision class. Teacher forcing follows the expert; DAgger
 (``train_alg="dagger"``, DUET's REVERIE default) adds ``ml_weight`` x that loss to the loss of a
 rollout whose actions are sampled from the policy (``dagger_sample``), supervised by the expert
-from wherever the agent got to. A moved-to ghost node is reached by walking the known graph.
+from wherever the agent got to. A moved-to ghost node is reached by walking the known graph;
+after the walk the rollout faces the pose the replay faces (``exact_pose``).
 
 Determinism: ``torch.use_deterministic_algorithms(True)``, ``threads`` fixed, and every epoch's
 randomness (episode order, dropout, sampling) seeded from (seed, epoch), so a run resumed from
@@ -44,7 +45,7 @@ from agents.duet.checkpoint import (
     save_checkpoint,
 )
 from agents.duet.config import DuetConfig, TrainConfig, model_config
-from agents.duet.features import encode_instruction, vocab_sha256
+from agents.duet.features import encode_instruction, view_pose, vocab_sha256
 from agents.duet.model import DuetModel
 from agents.duet.policy import EpisodeState, Navigator, StepResult, TopoMap
 from harness.canonical import canonical_hash
@@ -214,6 +215,8 @@ class Trainer:
                 assert goal is not None
                 obs = r.state.obs
                 for vp in r.state.tmap.path(obs.viewpoint, goal):
+                    if not self.cfg.exact_pose:  # the pose the replay will face
+                        r.state.pose = view_pose(obs, vp)
                     nxt = r.env.step(Action.move(vp))
                     assert nxt is not None
                     obs = nxt
@@ -287,7 +290,7 @@ def validate(model: DuetModel, world: World, observer: Observer, episodes: Seque
     ctx = session.context(max_steps=cfg.max_steps, seed=cfg.seed,
                           config=DuetConfig(features=cfg.backend, max_objects=cfg.max_objects,
                                             max_action_len=cfg.max_action_len,
-                                            threads=cfg.threads))
+                                            threads=cfg.threads, exact_pose=cfg.exact_pose))
     agent = DuetAgent(ctx, model=model)
     was = model.training
     model.eval()
