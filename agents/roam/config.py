@@ -32,6 +32,10 @@ class ROAMConfig:
     navigator_checkpoint: the navigator's checkpoint file; None: the one ``harness train
         roam-navigator --config <navigator_train_config>`` selected under the cache root.
     navigator_train_config: the DUET train config whose selected navigator checkpoint is used.
+    navigator_exact_pose: the navigator's pose after a move (DUET's ``exact_pose``): False,
+        VLN-DUET's (the centre of the view the viewpoint was seen in); True, the exact
+        direction of the move at elevation 0 (the pose before issue 22, which the shipped
+        SmolLM2 run keeps: ``fixtures/real_llm.py``).
     navigator_budget_handoff: what happens when the navigator's budget ends before it stops:
         False (the appendix: "otherwise, the episode terminates when the navigation step
         budget is exhausted") ends the episode without a decision (``give_up``); True hands
@@ -65,6 +69,7 @@ class ROAMConfig:
     navigator_steps: int = 15
     navigator_checkpoint: str | None = None
     navigator_train_config: str = "small"
+    navigator_exact_pose: bool = False
     navigator_budget_handoff: bool = False
     show_confidence: bool = False
     explore_budget: int = 15

@@ -104,7 +104,8 @@ class DuetRoomNavigator:
                 f"navigator is DUET trained on reach paths only (`{TRAIN_COMMAND}`)")
         self.targets = targets
         self.checkpoint = loaded
-        duet_cfg = DuetConfig(checkpoint=str(checkpoint))
+        self.exact_pose = bool(getattr(context.config, "navigator_exact_pose", False))
+        duet_cfg = DuetConfig(checkpoint=str(checkpoint), exact_pose=self.exact_pose)
         self.agent: Agent = DuetAgent(dataclasses.replace(context, config=duet_cfg, models={}),
                                       checkpoint=loaded)
 

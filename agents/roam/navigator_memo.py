@@ -96,11 +96,12 @@ class MemoNavigator:
         self.tap = _Tap(context.log)
         self.inner = DuetRoomNavigator(dataclasses.replace(context, log=self.tap), checkpoint)
         # what decides the navigator's numbers and lines besides its observations: the
-        # checkpoint's content, and its name as the agent's first line shows it
+        # checkpoint's content, its name as the agent's first line shows it, and the pose
         describe = getattr(self.inner.agent, "describe", None)
         self.model_key = {"checkpoint": self.inner.checkpoint.sha256,
                           "shown": describe() if describe is not None else None,
-                          "torch": torch.__version__, "threads": torch.get_num_threads()}
+                          "torch": torch.__version__, "threads": torch.get_num_threads(),
+                          "exact_pose": self.inner.exact_pose}
         self.spec: EpisodeSpec | None = None
         self.key: dict[str, Any] = {}
         self.recording: dict[str, Any] | None = None  # replayed, or being recorded
