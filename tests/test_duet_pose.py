@@ -35,8 +35,8 @@ from agents.duet.model import DuetModel
 from agents.duet.policy import EpisodeState, Navigator, StepResult, TopoMap
 from cache.perception.proposals import Proposal
 from cache.perception.types import Detection, ViewpointPerception
-from harness.agent_api import EpisodeSpec
-from harness.env import Candidate, Observation
+from harness.runtime.agent_api import EpisodeSpec
+from harness.runtime.env import Candidate, Observation
 
 TINY = ModelConfig(hidden_size=16, num_attention_heads=2, intermediate_size=32, num_l_layers=1,
                    num_pano_layers=1, num_x_layers=1, max_position_embeddings=64,
