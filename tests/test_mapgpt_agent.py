@@ -296,6 +296,12 @@ def test_agent_is_registered_with_its_config() -> None:
     assert (cfg.mode, cfg.constrained) == ("image", True)
     with pytest.raises(ConfigError):
         resolve_config(MapGPTConfig, {"mode": "video"})
+    # MapGPT's direction words by default; the former rule by name.
+    assert MapGPTConfig().direction_words == "views"
+    assert resolve_config(MapGPTConfig, sets={"direction_words": "angles"}).direction_words \
+        == "angles"
+    with pytest.raises(ConfigError):
+        resolve_config(MapGPTConfig, {"direction_words": "compass"})
     with pytest.raises(ValueError):
         MapGPTConfig(max_iterations=0)
 

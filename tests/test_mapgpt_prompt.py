@@ -24,12 +24,54 @@ from agents.mapgpt.prompts import (
     option_letter,
     render_user,
     system_prompt,
+    view_direction,
 )
 from agents.mapgpt.topomap import TopoMap
 from cache.llm.types import ImagePart
 from cache.perception.types import Detection, ViewpointPerception
 
 D = math.radians
+
+
+@pytest.mark.parametrize("view, facing, want", [
+    # MapGPT: up / down by the view's row alone; else the view's heading less the agent's
+    # (both multiples of 30 degrees), unwrapped: [-90, 0) left, (0, 90] right, 0 forward,
+    # (90, 270) and (-270, -90) around, 270 and more left, -270 and less right.
+    (12, 0, "go forward"), (18, 6, "go forward"),
+    (13, 0, "turn right"), (15, 0, "turn right"),      # 30, 90
+    (16, 0, "turn around"), (20, 0, "turn around"),    # 120, 240
+    (21, 0, "turn left"), (23, 0, "turn left"),        # 270, 330
+    (12, 3, "turn left"), (12, 1, "turn left"),        # -90, -30
+    (12, 4, "turn around"), (12, 8, "turn around"),    # -120, -240
+    (12, 9, "turn right"), (12, 11, "turn right"),     # -270, -330
+    (24, 0, "go up"), (30, 5, "go up"), (0, 0, "go down"), (6, 0, "go down"),
+])
+def test_view_direction(view: int, facing: int, want: str) -> None:
+    assert view_direction(view, facing) == want
+
+
+def test_view_direction_range() -> None:
+    with pytest.raises(ValueError):
+        view_direction(36, 0)
+    with pytest.raises(ValueError):
+        view_direction(12, 12)
+
+
+@pytest.mark.parametrize("heading, elevation, facing, want", [
+    # The neighbour's absolute heading (facing + heading) to the nearest 30 degrees is its
+    # view's column, the agent's heading to the nearest 30 degrees its own.
+    (D(14), 0.0, 0.0, "go forward"),
+    (D(100), 0.0, 0.0, "turn right"),     # column 3 (90), where the angles say around
+    (D(110), 0.0, 0.0, "turn around"),    # column 4 (120)
+    (D(-100), 0.0, 0.0, "turn left"),     # 260: column 9, -90 from the agent's 0
+    (D(10), 0.0, D(10), "turn right"),    # 20: column 1; the agent faces column 0
+    (D(-10), 0.0, D(20), "turn left"),    # 10: column 0; the agent faces column 1
+    (D(20), 0.0, D(350), "go forward"),   # 10 and 350 are both column 0
+    (0.0, D(16), 0.0, "go up"), (0.0, D(15), 0.0, "go forward"), (D(90), D(-20), 0.0, "go down"),
+])
+def test_direction_by_views(heading: float, elevation: float, facing: float,
+                            want: str) -> None:
+    assert direction(heading, elevation, facing) == want
 
 
 @pytest.mark.parametrize("heading, elevation, want", [
@@ -40,8 +82,9 @@ D = math.radians
     (D(270), 0.0, "turn left"),  # wrapped to -90
     (D(90), D(20), "go up"), (0.0, D(-16), "go down"), (0.0, D(15), "go forward"),
 ])
-def test_direction(heading: float, elevation: float, want: str) -> None:
-    assert direction(heading, elevation) == want
+def test_direction_by_angles(heading: float, elevation: float, want: str) -> None:
+    # The former rule (direction_words="angles"): the agent's own heading does not enter.
+    assert direction(heading, elevation, D(77), "angles") == want
 
 
 def test_option_letters() -> None:

@@ -32,6 +32,7 @@ from agents.mapgpt.prompts import (
     INIT_HISTORY,
     INIT_PLANNING,
     PROMPT_VERSION,
+    DirectionWords,
     Option,
     PlaceView,
     StepPrompt,
@@ -57,6 +58,9 @@ if TYPE_CHECKING:
 class MapGPTConfig:
     """mode: ``text`` (places described by captions, for a text LLM) or ``image`` (the views
         sent as images, for a VLM).
+    direction_words: how a move is named: ``views`` (MapGPT's: by the view the neighbour is
+        seen in, ``prompts.view_direction``) or ``angles`` (by the neighbour's own heading and
+        elevation, ``prompts.angle_direction``: this project's former rule).
     constrained: choice-constrained calls: the allowed answers are one canonical JSON answer
         per option letter (``prompts.canonical_answer``), compared by ``choice_norm``
         (``per_char`` or ``sum`` of log-likelihood; see ``LLMRequest.choice_norm``).
@@ -73,6 +77,7 @@ class MapGPTConfig:
     """
 
     mode: Literal["text", "image"] = "text"
+    direction_words: DirectionWords = "views"
     constrained: bool = False
     choice_norm: Literal["sum", "per_char"] = "per_char"
     max_retries: int = 2
@@ -213,7 +218,7 @@ class MapGPTAgent:
                 if cfg.mode == "image" else [])
         moves = [] if obs.steps_left <= 0 else [
             PlaceView(self.map.place(c.viewpoint), c.viewpoint,
-                      direction(c.heading, c.elevation),
+                      direction(c.heading, c.elevation, obs.heading, cfg.direction_words),
                       self.map.info[c.viewpoint].caption, c.viewpoint in sent)
             for c in obs.candidates]
         if obs.steps_left <= 0:

@@ -9,7 +9,8 @@ JSON object holding ``Thought``, ``New Planning`` and ``Action`` (one option let
 wording is ours. VLN-NF adds two terminal options (STOP = FOUND, and NOT-FOUND) and a
 ``Current Place`` line with the objects detected around the agent, which the FOUND /
 NOT-FOUND decision needs; the ``Distance`` part of MapGPT's string format is left out, as in
-its JSON format.
+its JSON format. A move is named as MapGPT names it, by the view the neighbour is seen in
+(``view_direction``); ``angle_direction`` is the former rule, by the neighbour's own angles.
 
 Two modes: ``text`` describes every place by the caption of the view it was seen in; ``image``
 sends those views as images (``Image k:`` before each, MapGPT's GPT-4V layout) and writes
@@ -27,12 +28,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, TypeAlias
 
-from harness.world.geometry import wrap_angle
+from harness.world.geometry import view_index, wrap_angle
 
 PROMPT_VERSION = "mapgpt-nf-v1"
 
 Mode: TypeAlias = Literal["text", "image"]
 OptionKind: TypeAlias = Literal["found", "not_found", "move"]
+#: How a move is named: by the view the neighbour is seen in (MapGPT) or by its own angles.
+DirectionWords: TypeAlias = Literal["views", "angles"]
 
 #: A sentence only this agent's prompt contains (the mock LLM's reader looks for it).
 MARKER = "NOT-FOUND means that the instructed object is not in the room the instruction names."
@@ -130,10 +133,36 @@ FOUND_TEXT = "stop: the instructed object is here (FOUND)"
 NOT_FOUND_TEXT = "not found: the instructed object is not in the target room (NOT-FOUND)"
 
 
-def direction(heading: float, elevation: float) -> str:
-    """MapGPT's action concept of a neighbour seen at relative ``heading`` / ``elevation``
-    (radians): ``go up`` / ``go down`` when it lies in the view above / below, else ``go
-    forward`` inside the view straight ahead (within 15 degrees), ``turn left`` / ``turn
+def view_direction(view: int, facing: int) -> str:
+    """MapGPT's action concept of a neighbour seen in MP3D view ``view`` (0..35) by an agent
+    facing heading column ``facing`` (0..11: its heading to the nearest 30 degrees, as the
+    simulator's discretised heading is). As MapGPT's prompt manager names it: ``go up`` /
+    ``go down`` for a view in the row above / below the horizon, whatever its heading; else
+    by the view's heading against the agent's: ``go forward`` in the same column, ``turn
+    right`` / ``turn left`` one to three columns (up to 90 degrees) clockwise / anticlockwise,
+    ``turn around`` four to eight columns."""
+    if not 0 <= view < 36 or not 0 <= facing < 12:
+        raise ValueError(f"view must be in 0..35 and facing in 0..11, got {view}, {facing}")
+    if view // 12 == 2:
+        return "go up"
+    if view // 12 == 0:
+        return "go down"
+    # MapGPT compares the two headings unwrapped, 90 and 270 degrees included on the turn
+    # side; in columns that is the clockwise difference modulo 12.
+    d = (view % 12 - facing) % 12
+    if d == 0:
+        return "go forward"
+    if d <= 3:
+        return "turn right"
+    if d >= 9:
+        return "turn left"
+    return "turn around"
+
+
+def angle_direction(heading: float, elevation: float) -> str:
+    """The project's former action concept of a neighbour at relative ``heading`` /
+    ``elevation`` (radians), from its own angles: ``go up`` / ``go down`` beyond 15 degrees of
+    elevation, else ``go forward`` within 15 degrees of heading, ``turn left`` / ``turn
     right`` up to 90 degrees, ``turn around`` beyond."""
     if math.degrees(elevation) > 15.0:
         return "go up"
@@ -145,6 +174,16 @@ def direction(heading: float, elevation: float) -> str:
     if abs(h) > 90.0:
         return "turn around"
     return "turn right" if h > 0 else "turn left"
+
+
+def direction(heading: float, elevation: float, facing: float,
+              words: DirectionWords = "views") -> str:
+    """The action concept of a neighbour at relative ``heading`` / ``elevation`` (radians)
+    for an agent facing absolute heading ``facing``: by the view it is seen in
+    (``view_direction``, MapGPT's rule) or by its own angles (``angle_direction``)."""
+    if words == "angles":
+        return angle_direction(heading, elevation)
+    return view_direction(view_index(facing + heading, elevation), view_index(facing, 0.0) % 12)
 
 
 @dataclass(frozen=True)
