@@ -68,6 +68,26 @@ def test_reads_the_prompt() -> None:
     assert read_prompt("no options here") is None
 
 
+def test_reads_an_image_mode_prompt() -> None:
+    # Image mode: the images' "Image k:" labels come first and join the prompt's first line
+    # in the text the mock reads (the images themselves are left out of it).
+    moves = [PlaceView(3, "vp3", "turn left", None, image=True),
+             PlaceView(4, "vp4", "turn right", None, image=True)]
+    options = build_options(moves, decide=True, mode="image")
+    user = render_user(StepPrompt(INSTR, "step 0: go forward to Place 1", "Place 0 1",
+                                  ("Place 0 is connected with Places 1, 3, 4",), (),
+                                  "Place 1. Objects detected around you: sofa.", "plan", 4,
+                                  tuple(options)))
+    p = system_prompt("image") + "\n\n" + "Image 3:Image 4:" + user
+    r = read_prompt(p)
+    assert r is not None
+    assert (r.instruction, r.trajectory, r.step) == (INSTR, (0, 1), 4)
+    assert [(o.letter, o.kind, o.place, o.caption) for o in r.options] == [
+        ("A", "found", None, ""), ("B", "not_found", None, ""),
+        ("C", "move", 3, ""), ("D", "move", 4, "")]
+    assert ask(p, options, NAIVE) == ("move", "turn left to Place 3")
+
+
 def test_same_prompt_same_answer_and_a_caption_changes_the_choice() -> None:
     p, options = prompt(MOVES)
     for profile in PROFILES.values():

@@ -1,6 +1,7 @@
 """How the mock LLM answers MapGPT's prompt: it reads the prompt text only.
 
-From the prompt it reads the instruction, the trajectory, the map, the supplementary (seen but
+From the prompt's text (in image mode the images' labels, then the text) it reads the
+instruction, the trajectory, the map, the supplementary (seen but
 unvisited) places, the objects detected at the current place, the step and the lettered
 options with their captions. Then, under the model id's profile (``agents.mock_kit``), with
 every choice drawn from a hash of the prompt:
@@ -68,7 +69,9 @@ def _section(prompt: str, start: str, end: str) -> str:
 
 def read_prompt(prompt: str) -> _Read | None:
     """The parts of a MapGPT prompt the mock uses (None when it has no options)."""
-    instr = re.search(r"^Instruction: (.*)$", prompt, flags=re.MULTILINE)
+    # In image mode the "Image k:" labels of the images come first, on the same line once
+    # the parts' text is joined (MapGPT's layout: label, image, ..., then the prompt text).
+    instr = re.search(r"^(?:Image \d+:)*Instruction: (.*)$", prompt, flags=re.MULTILINE)
     traj = re.search(r"^Trajectory: Place ([\d ]+)$", prompt, flags=re.MULTILINE)
     head = re.search(r"^Action options \(step (\d+)\):$", prompt, flags=re.MULTILINE)
     if not (instr and traj and head):
