@@ -94,7 +94,10 @@ def run(world: World, episode: Episode, answers: Sequence[str], obs: Any = None,
                                                   ScriptedLLM]:
     scripted = ScriptedLLM(answers)
     log = Session({"llm": CachedLLM(scripted, mode="off")})
-    ctx = log.context(max_steps=max_steps, seed=0, config=MapGPTConfig(**cfg))
+    # text mode unless a test says otherwise: the hand-worked prompts describe places by
+    # their captions
+    ctx = log.context(max_steps=max_steps, seed=0,
+                      config=MapGPTConfig(**{"mode": "text", **cfg}))
     record = run_episode(world, make_mapgpt(ctx), episode, max_steps,
                          obs if obs is not None else observer(), log)
     assert record.error is None, record.error
@@ -290,10 +293,11 @@ def test_agent_is_registered_with_its_config() -> None:
 
     entry = agent_entry("mapgpt")
     assert entry.models == ("llm",) and entry.config is MapGPTConfig and entry.perception
-    # Only image mode asks the replay to load the view images.
-    assert entry.images(MapGPTConfig(mode="image")) and not entry.images(MapGPTConfig())
-    cfg = resolve_config(MapGPTConfig, sets={"mode": "image", "constrained": "true"})
-    assert (cfg.mode, cfg.constrained) == ("image", True)
+    # Image mode, the default, asks the replay to load the view images; text mode does not.
+    assert MapGPTConfig().mode == "image"
+    assert entry.images(MapGPTConfig()) and not entry.images(MapGPTConfig(mode="text"))
+    cfg = resolve_config(MapGPTConfig, sets={"mode": "text", "constrained": "true"})
+    assert (cfg.mode, cfg.constrained) == ("text", True)
     with pytest.raises(ConfigError):
         resolve_config(MapGPTConfig, {"mode": "video"})
     # MapGPT's direction words by default; the former rule by name.

@@ -1,6 +1,6 @@
 """End to end: MapGPT replayed on the small fixture world with sim perception (the session's
-shared cache, tests/conftest.py) and every mock profile, in text, image and choice-constrained
-modes; no ERROR outcome, every step a legal action with its events, and a replay from the LLM
+shared cache, tests/conftest.py) and every mock profile, in image (the default), text and
+choice-constrained modes; no ERROR outcome, every step a legal action with its events, and a replay from the LLM
 cache writes the same run."""
 
 from __future__ import annotations
@@ -77,13 +77,16 @@ def test_replay_from_the_llm_cache_is_identical(setup: tuple[World, Path],
     assert (first / "episodes.parquet").read_bytes() == (again / "episodes.parquet").read_bytes()
 
 
-@pytest.mark.parametrize("args", [{"constrained": True}, {"mode": "image"}])
+@pytest.mark.parametrize("args", [{"constrained": True}, {"mode": "text"}, {}])
 def test_other_modes(setup: tuple[World, Path], tmp_path: Path, args: dict[str, Any]) -> None:
     run = _replay(setup, tmp_path / "runs", "mock-llm-v1", args)
     records = _check(run, setup[0])
     steps = [s for r in records for s in steps_from_json(r.trace)]
     if args.get("constrained"):
         assert all(c.choices and c.output in c.choices for s in steps for c in s.calls)
+    elif args.get("mode") == "text":
+        assert not any("<image sha256=" in c.input for s in steps for c in s.calls)
+        assert not any("which is corresponding to Image" in s.observation for s in steps)
     else:
         # The replay loads the view images for image mode: every call carries them.
         assert all("<image sha256=" in c.input for s in steps for c in s.calls)

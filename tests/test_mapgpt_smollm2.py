@@ -47,7 +47,8 @@ def test_smollm2_drives_mapgpt_constrained(request: pytest.FixtureRequest,
         log = Session({"llm": llm})
         # stop_after=1: the decision options are offered from the second step on.
         ctx = log.context(max_steps=MAX_STEPS, seed=0,
-                          config=MapGPTConfig(constrained=True, stop_after=1))
+                          config=MapGPTConfig(mode="text", constrained=True,
+                                             stop_after=1))
         agent = make_mapgpt(ctx)
         for ep in episodes:
             start = time.perf_counter()

@@ -4,8 +4,8 @@ Each step the agent adds the current viewpoint and its neighbours to its online 
 map (``topomap``), writes MapGPT's prompt (``prompts``: instruction, history, trajectory, map,
 supplementary info, the objects detected here, the previous plan, lettered options with STOP =
 FOUND and NOT-FOUND added) and asks its ``llm`` for a JSON answer, whose ``New Planning`` is
-carried to the next step. ``text`` mode describes places by captions; ``image`` mode sends the
-views themselves (MapGPT's GPT-4V mode). As in MapGPT, the decision options are offered only
+carried to the next step. ``image`` mode (the default) sends the views themselves (MapGPT's
+GPT-4V / GPT-4o mode); ``text`` mode describes places by captions. As in MapGPT, the decision options are offered only
 from step ``stop_after`` on (and always when no move is left).
 
 Failure paths, all inside one ``act`` and all recorded as step events: an unreadable answer
@@ -56,8 +56,10 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class MapGPTConfig:
-    """mode: ``text`` (places described by captions, for a text LLM) or ``image`` (the views
-        sent as images, for a VLM).
+    """mode: ``image`` (the views sent as images: MapGPT's GPT-4V / GPT-4o mode, the paper's
+        MapGPT) or ``text`` (places described by captions, for a text LLM). Where the cache
+        marks the images unavailable, image mode describes those places by their captions and
+        says so in the prompt; a cache without the images kind needs ``mode=text``.
     direction_words: how a move is named: ``views`` (MapGPT's: by the view the neighbour is
         seen in, ``prompts.view_direction``) or ``angles`` (by the neighbour's own heading and
         elevation, ``prompts.angle_direction``: this project's former rule).
@@ -76,7 +78,7 @@ class MapGPTConfig:
     llm_backend, llm_model: override the run's LLM for role ``llm``.
     """
 
-    mode: Literal["text", "image"] = "text"
+    mode: Literal["text", "image"] = "image"
     direction_words: DirectionWords = "views"
     constrained: bool = False
     choice_norm: Literal["sum", "per_char"] = "per_char"
