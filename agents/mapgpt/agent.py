@@ -4,8 +4,8 @@ Each step the agent adds the current viewpoint and its neighbours to its online 
 map (``topomap``), writes MapGPT's prompt (``prompts``: instruction, history, trajectory, map,
 supplementary info, the objects detected here, the previous plan, lettered options with STOP =
 FOUND and NOT-FOUND added) and asks its ``llm`` for a JSON answer, whose ``New Planning`` is
-carried to the next step. ``text`` mode describes places by captions; ``image`` mode sends the
-views themselves (MapGPT's GPT-4V mode). As in MapGPT, the decision options are offered only
+carried to the next step. ``image`` mode (the default) sends the views themselves (MapGPT's
+GPT-4V / GPT-4o mode); ``text`` mode describes places by captions. As in MapGPT, the decision options are offered only
 from step ``stop_after`` on (and always when no move is left).
 
 Failure paths, all inside one ``act`` and all recorded as step events: an unreadable answer
@@ -32,6 +32,7 @@ from agents.mapgpt.prompts import (
     INIT_HISTORY,
     INIT_PLANNING,
     PROMPT_VERSION,
+    DirectionWords,
     Option,
     PlaceView,
     StepPrompt,
@@ -55,8 +56,13 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class MapGPTConfig:
-    """mode: ``text`` (places described by captions, for a text LLM) or ``image`` (the views
-        sent as images, for a VLM).
+    """mode: ``image`` (the views sent as images: MapGPT's GPT-4V / GPT-4o mode, the paper's
+        MapGPT) or ``text`` (places described by captions, for a text LLM). Where the cache
+        marks the images unavailable, image mode describes those places by their captions and
+        says so in the prompt; a cache without the images kind needs ``mode=text``.
+    direction_words: how a move is named: ``views`` (MapGPT's: by the view the neighbour is
+        seen in, ``prompts.view_direction``) or ``angles`` (by the neighbour's own heading and
+        elevation, ``prompts.angle_direction``: this project's former rule).
     constrained: choice-constrained calls: the allowed answers are one canonical JSON answer
         per option letter (``prompts.canonical_answer``), compared by ``choice_norm``
         (``per_char`` or ``sum`` of log-likelihood; see ``LLMRequest.choice_norm``).
@@ -72,7 +78,8 @@ class MapGPTConfig:
     llm_backend, llm_model: override the run's LLM for role ``llm``.
     """
 
-    mode: Literal["text", "image"] = "text"
+    mode: Literal["text", "image"] = "image"
+    direction_words: DirectionWords = "views"
     constrained: bool = False
     choice_norm: Literal["sum", "per_char"] = "per_char"
     max_retries: int = 2
@@ -213,7 +220,7 @@ class MapGPTAgent:
                 if cfg.mode == "image" else [])
         moves = [] if obs.steps_left <= 0 else [
             PlaceView(self.map.place(c.viewpoint), c.viewpoint,
-                      direction(c.heading, c.elevation),
+                      direction(c.heading, c.elevation, obs.heading, cfg.direction_words),
                       self.map.info[c.viewpoint].caption, c.viewpoint in sent)
             for c in obs.candidates]
         if obs.steps_left <= 0:
