@@ -155,12 +155,9 @@ def prompt_reader(name: str, marker: str) -> Callable[[Reader], Reader]:
 
 
 def _discover() -> Iterable[str]:
-    spec = importlib.util.find_spec("agents")
-    if spec is None or not spec.submodule_search_locations:
-        return []
-    return [f"agents.{p.name}.mock" for loc in spec.submodule_search_locations
-            for p in sorted(Path(loc).iterdir())
-            if p.is_dir() and (p / "mock.py").is_file() and not p.name.startswith("_")]
+    from harness.core.plugins import role_modules
+
+    return list(role_modules("mock").values())
 
 
 _SOURCES_HASH: str | None = None
@@ -172,9 +169,12 @@ def mock_sources_hash() -> str:
     if _SOURCES_HASH is None:
         here = Path(__file__).resolve().parent
         h = hashlib.sha256()
-        files = [here / "mock_kit.py", here / "mock_llm.py", *sorted(here.glob("*/mock.py"))]
-        for p in files:
-            h.update(p.relative_to(here).as_posix().encode() + b"\0" + p.read_bytes())
+        from harness.core.plugins import role_files
+
+        named = [(f"{p.parent.name}/{p.name}", p) for p in role_files("mock")]
+        for name, p in [("mock_kit.py", here / "mock_kit.py"), ("mock_llm.py", here / "mock_llm.py"),
+                        *sorted(named)]:
+            h.update(name.encode() + b"\0" + p.read_bytes())
         _SOURCES_HASH = h.hexdigest()[:12]
     return _SOURCES_HASH
 

@@ -81,9 +81,10 @@ def _detection_spec(cache: Path) -> str:
 
 def _suite_dataset(root: Path, cache: Path) -> Path:
     """The VLN-NF dataset as ``harness suite`` builds it, rebuilt when the detector changed."""
-    from harness.cli.dataset import make_llm, make_verifier
+    from cache.llm import open_llm
     from harness.dataset.build import BuildConfig
     from harness.dataset.run import build_dataset
+    from harness.dataset.verify import make_verifier
     from harness.world import World
 
     world = World(root, "fixture")
@@ -94,7 +95,7 @@ def _suite_dataset(root: Path, cache: Path) -> Path:
                       "detections": _detection_spec(cache)}, sort_keys=True)
     if (out / "manifest.json").is_file() and stamp.is_file() and stamp.read_text() == key:
         return out
-    llm = make_llm("mock", None, "read-write", str(cache))
+    llm = open_llm("mock", None, "read-write", str(cache), store="dataset")
     verifier = make_verifier("perception", world, str(cache), "sim")
     with llm:
         build_dataset(world, world.splits(), llm, verifier, out, build)

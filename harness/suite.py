@@ -121,16 +121,27 @@ def suite_runs(profiles: Sequence[str] = PROFILES, real_llm: bool = False) -> li
                       model=profiles[0], episodes="reverie")
              for c in ("ablation-single", "ablation-no-free", "full")]
     if real_llm:
-        from fixtures.real_llm import real_runs
-
         runs += real_runs()
     return runs
+
+
+def real_runs(model: str | None = None, llm_cache: str = "replay") -> list[SuiteRun]:
+    """The two real-model runs of the main table, replayed from the cache (``llm_cache``
+    ``read-write`` with the real ``model`` path regenerates the answers)."""
+    from fixtures.shipped import LIMITS, NAVGPT_SETS, NOMINAL_MODEL, ROAM_SETS, provenance
+
+    m = model or NOMINAL_MODEL
+    limits = {**LIMITS, **provenance().get("limits", {})}  # what the shipped answers cover
+    return [SuiteRun("main/navgpt-smollm2-135m", "main", "navgpt", sets=NAVGPT_SETS, model=m,
+                     backend="hf", limit=int(limits["navgpt"]), llm_cache=llm_cache),
+            SuiteRun("main/roam-full-smollm2-135m", "main", "roam", "full.toml", sets=ROAM_SETS,
+                     model=m, backend="hf", limit=int(limits["roam"]), llm_cache=llm_cache)]
 
 
 def real_llm_applies(cfg: SuiteConfig) -> bool:
     """The shipped real-model answers were made on one world (``fixtures.real_llm``): its
     rows join the suite only there, and only while the file is shipped."""
-    from fixtures import real_llm as R
+    from fixtures import shipped as R
 
     return (cfg.source, cfg.size, cfg.seed, cfg.split) == ("fixture", R.SIZE, R.SEED, R.SPLIT) \
         and R.PARQUET.is_file()
@@ -231,9 +242,10 @@ def _perception_step(cfg: SuiteConfig, root: Path, cache: Path) -> bool:
 
 
 def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool]:
-    from harness.cli.dataset import make_llm, make_verifier
+    from cache.llm import open_llm
     from harness.dataset.build import BuildConfig
     from harness.dataset.run import build_dataset
+    from harness.dataset.verify import make_verifier
     from harness.world import World
 
     world = World(root, cfg.source)
@@ -243,7 +255,8 @@ def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool
            "verifier": "perception/sim", "splits": world.splits()}
     if _stamp_ok(cache, f"dataset-{root.name}", key) and (out / "manifest.json").is_file():
         return out, False
-    llm = make_llm("mock", None, "read-write", str(cache))
+    # the builder's own answer store, never the agents' (its answers name the NF episodes)
+    llm = open_llm("mock", None, "read-write", str(cache), store="dataset")
     verifier = make_verifier("perception", world, str(cache), "sim")
     with llm:
         build_dataset(world, world.splits(), llm, verifier, out, build)
@@ -254,14 +267,14 @@ def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool
 def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: Path
                 ) -> bool:
     """Train DUET (``duet``) or ROAM's navigator (``roam-navigator``) with the size's recipe,
-    through the agent's own ``harness train STEP`` command (found by name, as the CLI finds
-    it: the suite trains exactly what a user's command would), into
-    ``<checkpoints>/STEP/`` + ``suite_checkpoint_name(cfg)``, where the agent's default
-    lookup finds it."""
+    through the agent's own trainer (``TRAINERS`` of its ``train.py``, the function its
+    ``harness train STEP`` command calls, so the suite trains exactly what a user's command
+    would), into ``<checkpoints>/STEP/`` + ``suite_checkpoint_name(cfg)``, where the agent's
+    default lookup finds it."""
     import contextlib
 
-    from harness.cli.main import agent_commands
     from harness.core.paths import checkpoints_dir
+    from harness.core.plugins import collect
     from harness.world import World
 
     world = World(root, cfg.source, dataset=dataset)
@@ -271,20 +284,16 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
     out = checkpoints_dir(cache) / step / suite_checkpoint_name(cfg)
     if _stamp_ok(cache, step, key) and (out / "selected.pt").is_file():
         return False
-    commands = agent_commands("TRAIN")
-    if step not in commands:
-        raise HarnessError(f"suite: no agent ships the train command {step!r} "
-                           f"(found: {', '.join(sorted(commands)) or 'none'})")
-    args = ["--source", cfg.source, "--root", str(root), "--dataset", str(dataset),
-            "--cache-dir", str(cache), "--config", TRAIN_CONFIG, "--out", str(out)]
-    for k, v in sorted(recipe.items()):
-        args += ["--set", f"{k}={v}"]
-    # The trainer prints one line per epoch; they go to a log beside the stamp, not the table.
+    trainers = collect("train", "TRAINERS")
+    if step not in trainers:
+        raise HarnessError(f"suite: no agent ships the trainer {step!r} "
+                           f"(found: {', '.join(sorted(trainers)) or 'none'})")
+    # A trainer may print one line per epoch: they go to a log beside the stamp.
     logf = _stamp_path(cache, step).with_suffix(".log")
     logf.parent.mkdir(parents=True, exist_ok=True)
     with open(logf, "w") as fh, contextlib.redirect_stdout(fh):
-        commands[step].main(args=args, prog_name=f"harness train {step}",
-                            standalone_mode=False)
+        trainers[step](world, config_name=TRAIN_CONFIG, settings=recipe, cache_dir=str(cache),
+                       out_dir=out, progress=False)
     _write_stamp(cache, step, key)
     return True
 
@@ -458,7 +467,7 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
                      for r in todo)
         done(step, needed and _train_step(step, cfg, root, dataset, cache), t0)
     if replayed:  # the answers of runs replayed from the cache: the shipped Parquet file
-        from fixtures.real_llm import import_shipped
+        from fixtures.shipped import import_shipped
 
         t0 = time.perf_counter()
         bar.set_description("suite: llm-answers")

@@ -225,7 +225,8 @@ def test_flipping_every_label_changes_nothing(small_world: Path, small_perceptio
 def test_tiny_navigator_is_deterministic_and_found_by_the_default_lookup(
         world: World, small_perception: Path, tmp_path: Path) -> None:
     from agents.duet.checkpoint import file_sha256, load_checkpoint
-    from agents.roam.navigator import find_selected, tiny_navigator
+    from agents.roam.navigator import find_selected
+    from agents.roam.train import tiny_navigator
 
     caches = []
     for name in ("a", "b"):

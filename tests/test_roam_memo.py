@@ -29,7 +29,7 @@ RUN_FILES = ("manifest.json", "episodes.parquet")  # calls.parquet: the LLM cach
 def cache(world: World, small_perception: Path, tmp_path_factory: pytest.TempPathFactory
           ) -> Path:
     """A cache root of its own (the memo is written under it) with the tiny navigator."""
-    from agents.roam.navigator import tiny_navigator
+    from agents.roam.train import tiny_navigator
 
     root = tmp_path_factory.mktemp("roam-memo")
     shutil.copytree(small_perception / "perception", root / "perception")

@@ -63,20 +63,21 @@ def train_command(source: str, root: str | None, dataset: str | None, cache_dir:
     """Train DUET (+NOT-FOUND) by imitation of the reference paths (DAgger per config),
     deterministic on CPU, resumable: run the same command again after a kill."""
     from agents.duet.config import train_config
-    from agents.duet.train import train
+    from agents.duet.train import run_training
 
     over = _sets(sets)
     for k, v in (("val_split", val_split), ("select", select_metric), ("epochs", epochs),
                  ("seed", seed), ("targets", targets)):
         if v is not None:
             over[k] = v
-    cfg = train_config(config_name, **over)
+    select = train_config(config_name, **over).select  # checks the settings up front
     w = open_world(source, root, dataset, cache_dir)
-    result = train(cfg, w, split, cache_dir=cache_dir, out_dir=out_dir,
-                   progress=sys.stderr.isatty(), init=init_ckpt)
+    result = run_training(w, config_name=config_name, settings=over, split=split,
+                          cache_dir=cache_dir, out_dir=out_dir, init=init_ckpt,
+                          progress=sys.stderr.isatty())
     if result.resumed_from:
         click.echo(f"resumed after epoch {result.resumed_from}")
-    click.echo(f"selected: {result.selected} (epoch {result.selected_epoch}, {cfg.select} "
+    click.echo(f"selected: {result.selected} (epoch {result.selected_epoch}, {select} "
                f"{result.selected_metric:.4f})")
     click.echo(f"last: {result.last}")
 

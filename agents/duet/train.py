@@ -44,7 +44,7 @@ from agents.duet.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from agents.duet.config import DuetConfig, TrainConfig, model_config
+from agents.duet.config import DuetConfig, TrainConfig, model_config, train_config
 from agents.duet.features import encode_instruction, view_pose, vocab_sha256
 from agents.duet.model import DuetModel
 from agents.duet.policy import EpisodeState, Navigator, StepResult, TopoMap
@@ -491,8 +491,22 @@ def tiny_checkpoint(world: World, cache_dir: str | Path, split: str = "val_unsee
     tests that need *a* trained model), left where the agent's default lookup finds it:
     ``<cache_dir>/checkpoints/duet/small-tiny/selected.pt``. Training is deterministic, so
     calling it again finds the finished run and returns the same file."""
-    from agents.duet.config import train_config
-
     out = checkpoints_root(cache_dir) / "small-tiny"
     return train(train_config("small", **TINY_RECIPE), world, split, cache_dir=cache_dir,
                  out_dir=out, progress=False).selected
+
+
+def run_training(world: World, *, config_name: str = "small",
+                 settings: dict[str, Any] | None = None, split: str = "train",
+                 cache_dir: str | Path | None = None, out_dir: str | Path | None = None,
+                 init: str | Path | None = None, progress: bool = False) -> TrainResult:
+    """``harness train duet`` as a function: the train config ``config_name`` with
+    ``settings`` (TrainConfig fields) on top, trained (or resumed) into ``out_dir`` (default
+    ``<cache root>/checkpoints/duet/<model>-<hash>``)."""
+    cfg = train_config(config_name, **(settings or {}))
+    return train(cfg, world, split, cache_dir=cache_dir, out_dir=out_dir, progress=progress,
+                 init=init)
+
+
+#: The trainers the suite calls by name (``harness.core.plugins``, role ``train``).
+TRAINERS = {"duet": run_training}

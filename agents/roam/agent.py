@@ -32,12 +32,8 @@ from typing import Literal
 from agents.roam.config import ROAMConfig
 from agents.roam.explorer import Explorer
 from agents.roam.extractor import Extraction, extract
-from agents.roam.navigator import (
-    RoomNavigator,
-    load_navigator,
-    navigator_artifacts,
-    navigator_files,
-)
+from agents.roam.navigator import RoomNavigator, navigator_artifacts, navigator_files
+from agents.roam.navigator_memo import load_navigator
 from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
 from harness.runtime.env import Action, Observation
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Literal, Protocol
 
 from agents.roam.config import ROAMConfig
 from harness.core.errors import HarnessError
@@ -151,29 +151,3 @@ def navigator_artifacts(cfg: ROAMConfig, checkpoints: Path) -> dict[str, str]:
 def navigator_files(cfg: ROAMConfig, checkpoints: Path) -> list[Path]:
     """The navigator checkpoint the agent loads (two stages only)."""
     return [] if cfg.stages == "single" else [navigator_path(cfg, checkpoints)]
-
-
-def load_navigator(context: AgentContext) -> RoomNavigator:
-    """ROAM's stage-1 navigator for a run: DUET on ``navigator_path``, behind the run's agent
-    memo when it has one (``agents.roam.navigator_memo``: stage 1 computed once for every run
-    that shares it)."""
-    path = navigator_path(context.config, context.checkpoints)
-    if context.memo is not None:
-        from agents.roam.navigator_memo import MemoNavigator
-
-        return MemoNavigator(context, path, context.memo)
-    return DuetRoomNavigator(context, path)
-
-
-def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen") -> Path:
-    """A small room navigator trained by DUET's fixed tiny recipe (``agents.duet.train.
-    TINY_RECIPE``) on reach paths, selected by Reach SR, for golden replays and tests that need
-    *a* trained navigator: ``<cache_dir>/checkpoints/roam-navigator/small-tiny/selected.pt``,
-    where the default lookup of a replay with ``--cache-dir <cache_dir>`` finds it. Training is
-    deterministic, so calling it again finds the finished run and returns the same file."""
-    from agents.duet.config import train_config
-    from agents.duet.train import TINY_RECIPE, train
-
-    cfg = train_config("small", **{**TINY_RECIPE, "targets": "reach", "select": "reached"})
-    return train(cfg, world, split, cache_dir=cache_dir,
-                 out_dir=checkpoints_root(cache_dir) / "small-tiny", progress=False).selected

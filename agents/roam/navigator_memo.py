@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from agents.roam.navigator import DuetRoomNavigator, NavigatorStep
+from agents.roam.navigator import DuetRoomNavigator, NavigatorStep, RoomNavigator, navigator_path
 from harness.runtime.agent_api import AgentContext, AgentMemo, EpisodeSpec, StepLog
 from harness.runtime.env import Observation
 
@@ -180,3 +180,13 @@ class MemoNavigator:
         finally:
             self.tap.muted, self.tap.calls = False, None
         self.live, self.dirty = True, True
+
+
+def load_navigator(context: AgentContext) -> RoomNavigator:
+    """ROAM's stage-1 navigator for a run: DUET on ``navigator_path``, behind the run's agent
+    memo when it has one (``MemoNavigator``: stage 1 computed once for every run that shares
+    it)."""
+    path = navigator_path(context.config, context.checkpoints)
+    if context.memo is not None:
+        return MemoNavigator(context, path, context.memo)
+    return DuetRoomNavigator(context, path)

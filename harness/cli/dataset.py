@@ -17,9 +17,9 @@ import click
 from harness.cli.options import FRACTION, llm_options
 from harness.cli.options import llm_cache_mode as llm_cache_mode_of
 from harness.dataset.build import BuildConfig
-from harness.dataset.verify import DEFAULT_THRESHOLD, AnnotationVerifier, Verifier
+from harness.dataset.verify import DEFAULT_THRESHOLD, make_verifier
 
-__all__ = ["build_dataset_command", "make_llm", "make_verifier"]
+__all__ = ["build_dataset_command", "make_llm"]
 
 VERIFIERS = ("perception", "annotations")
 
@@ -35,15 +35,6 @@ def make_llm(backend: str, model: str | None, cache_mode: str, cache_dir: str | 
         return open_llm(backend, model, cache_mode, cache_dir, store="dataset")
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
-
-
-def make_verifier(name: str, world: Any, cache_dir: str | None, detector: str) -> Verifier:
-    """The verifier for ``--verifier``: the perception cache's detector or the annotations."""
-    if name == "annotations":
-        return AnnotationVerifier(world)
-    from harness.dataset.verify import perception_verifier
-
-    return perception_verifier(world, cache_dir, detector)
 
 
 def _splits(requested: Sequence[str], available: Sequence[str]) -> list[str]:

@@ -18,6 +18,7 @@ from cache.llm.cache import (
     export_cache,
     import_cache,
 )
+from harness.runtime.records import run_call_keys
 
 _cache_dir = click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
                           help="Root of every cache of the project (LLM answers in <root>/llm).")
@@ -55,23 +56,6 @@ def llm_export(out: str, runs: tuple[str, ...], cache_dir: str | None, store: st
     keys = run_call_keys([Path(r) for r in runs]) if runs else None
     n = export_cache(Path(out), default_cache_dir(cache_dir, store), keys=keys)
     click.echo(f"{out}: {n} answers")
-
-
-def run_call_keys(run_dirs: list[Path]) -> set[str]:
-    """The cache keys of every model call of these run folders (their calls.parquet)."""
-    import pyarrow.parquet as pq
-
-    from harness.core.errors import HarnessError
-
-    keys: set[str] = set()
-    for d in run_dirs:
-        path = d / "calls.parquet"
-        try:
-            keys.update(str(k) for k in pq.read_table(path, columns=["key"]).column("key")
-                        .to_pylist())
-        except (OSError, ValueError, KeyError) as e:
-            raise HarnessError(f"{path}: cannot read the run's call keys ({e})") from None
-    return keys
 
 
 @llm_group.command("import")

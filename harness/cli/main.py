@@ -46,32 +46,13 @@ from harness.core.paths import cache_root
 DEFAULT_COVERAGE_THRESHOLD = 0.85
 
 
-def _agent_cli_modules() -> list[str]:
-    """``agents.<name>.cli`` for every agent folder that ships one (found without importing
-    any agent: harness reaches agents by name only)."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("agents")
-    if spec is None or not spec.submodule_search_locations:
-        return []
-    return [f"agents.{p.name}.cli" for loc in spec.submodule_search_locations
-            for p in sorted(Path(loc).iterdir())
-            if p.is_dir() and (p / "cli.py").is_file() and not p.name.startswith("_")]
-
-
 def agent_commands(attr: str) -> dict[str, click.Command]:
     """The commands agents contribute under ``attr`` (``COMMANDS``: top level, ``TRAIN``:
     ``harness train ...``): each agent's ``cli.py`` maps names to click commands and keeps
     its heavy imports (torch) inside them, so ``harness --help`` stays light."""
-    import importlib
+    from harness.core.plugins import collect
 
-    out: dict[str, click.Command] = {}
-    for mod in _agent_cli_modules():
-        for name, cmd in getattr(importlib.import_module(mod), attr, {}).items():
-            if name in out:
-                raise HarnessError(f"command {name!r} is defined by two agents ({mod})")
-            out[name] = cmd
-    return out
+    return collect("cli", attr)
 
 
 def _debug(ctx: click.Context) -> bool:

@@ -252,3 +252,10 @@ def perception_verifier(world: Any, cache_dir: str | None, detector: str = "sim"
                         options: Mapping[str, Any] | None = None) -> Verifier:
     """The ``PerceptionVerifier`` over the project's perception cache for ``world``."""
     return PerceptionVerifier(world, cache_dir, detector, options)
+
+
+def make_verifier(name: str, world: Any, cache_dir: str | None, detector: str) -> Verifier:
+    """The verifier for ``--verifier``: the perception cache's detector or the annotations."""
+    if name == "annotations":
+        return AnnotationVerifier(world)
+    return perception_verifier(world, cache_dir, detector)

@@ -147,7 +147,7 @@ LLM_MODE_KEYS = frozenset({"constrained", "choice_norm", "max_tokens", "extracto
 def _label(m: RunManifest) -> tuple[str, str]:
     """(setting, short method name): the method and its model, as "NavGPT (mock-llm-v1)" or
     "ROAM (SmolLM2-135M, replayed)"; its config is a numbered note (``run_labels``)."""
-    from fixtures.real_llm import SHORT_LABEL, shipped_label
+    from fixtures.shipped import SHORT_LABEL, shipped_label
 
     setting, method = SETTINGS.get(m.agent, ("other", m.agent))
     models = sorted({str(v.get("model")) for role, v in m.models.items()
@@ -306,7 +306,7 @@ def _dataset_note(r: LoadedRun) -> str:
 def _notes(runs: Sequence[LoadedRun], *lines: str) -> tuple[str, ...]:
     """A table's notes: ``lines``, then the runs' world and the numbered configs of their
     labels (``label_notes``), what was simulated, and the shipped real-LLM runs."""
-    from fixtures.real_llm import shipped_note
+    from fixtures.shipped import shipped_note
 
     return tuple(x for x in (*lines, *label_notes(runs), inputs_note(runs),
                              shipped_note([r.manifest for r in runs])) if x)

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import importlib.util
 import itertools
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -43,6 +42,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import networkx as nx
 
 from harness.core.errors import HarnessError
+from harness.core.plugins import role_modules
 from harness.core.registry import Registry
 from harness.runtime.agent_config import EmptyConfig
 from harness.runtime.env import Action, Observation
@@ -370,23 +370,10 @@ class AgentEntry:
     artifact_files: Callable[[Any, Path], list[Path]] = lambda config, checkpoints: []
 
 
-def _discover() -> dict[str, str]:
-    """agent name -> module, from the folders ``agents/<name>/agent.py``, without importing."""
-    spec = importlib.util.find_spec("agents")
-    if spec is None or not spec.submodule_search_locations:
-        return {}
-    out: dict[str, str] = {}
-    for loc in spec.submodule_search_locations:
-        for p in sorted(Path(loc).iterdir()):
-            if p.is_dir() and (p / "agent.py").is_file() and not p.name.startswith("_"):
-                out[p.name] = f"agents.{p.name}.agent"
-    return out
-
-
-#: Agents registered outside ``agents/``: the external command (``--agent-cmd``).
+#: Agents registered outside the plugin packages: the external command (``--agent-cmd``).
 _ELSEWHERE = {"external": "harness.runtime.isolate"}
 
-AGENTS: Registry[Any] = Registry("agent", lazy={**_discover(), **_ELSEWHERE})
+AGENTS: Registry[Any] = Registry("agent", lazy={**role_modules("agent"), **_ELSEWHERE})
 
 
 def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = (),
@@ -440,6 +427,6 @@ def agent_names() -> list[str]:
 
 
 def agent_folders() -> list[str]:
-    """The agents shipped as folders ``agents/<name>/`` (not ones registered elsewhere, such
-    as a test's)."""
-    return sorted(_discover())
+    """The agents of the plugin packages, one folder each (``harness.core.plugins``; not ones
+    registered elsewhere, such as a test's)."""
+    return sorted(role_modules("agent"))

@@ -363,3 +363,16 @@ def list_runs(runs_dir: Path) -> list[Path]:
         return []
     return sorted(p for p in runs_dir.iterdir()
                   if p.is_dir() and not p.name.startswith(".") and (p / "manifest.json").exists())
+
+
+def run_call_keys(run_dirs: list[Path]) -> set[str]:
+    """The cache keys of every model call of these run folders (their calls.parquet)."""
+    keys: set[str] = set()
+    for d in run_dirs:
+        path = d / "calls.parquet"
+        try:
+            keys.update(str(k) for k in pq.read_table(path, columns=["key"]).column("key")
+                        .to_pylist())
+        except (OSError, ValueError, KeyError) as e:
+            raise HarnessError(f"{path}: cannot read the run's call keys ({e})") from None
+    return keys
