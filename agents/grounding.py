@@ -20,18 +20,6 @@ _WORD = re.compile(r"[a-z0-9]+")
 _ENDINGS = ("", "s", "es")
 
 
-def singular(word: str) -> str:
-    """An English plural's singular, by the common suffix rules (``lamps`` -> ``lamp``,
-    ``shelves`` stays): enough to match instruction words to detection labels."""
-    if len(word) > 3 and word.endswith("ies"):
-        return word[:-3] + "y"
-    if len(word) > 3 and word.endswith(("ses", "xes", "ches", "shes")):
-        return word[:-2]
-    if len(word) > 2 and word.endswith("s") and not word.endswith("ss"):
-        return word[:-1]
-    return word
-
-
 @functools.lru_cache(maxsize=1 << 16)
 def _phrase(label: str) -> str:
     """A label's words, each after a space ("" for a label without any)."""

@@ -65,8 +65,8 @@ def isolated_run(small_world: Path, small_perception: Path,
 
 def test_the_walk_finds_what_a_closure_or_an_attribute_holds(small_world: Path) -> None:
     """The probe can fail: the old graph closure and a handle holding its LLM are found."""
-    from agents.mock_llm import ScriptedLLM
     from cache.llm import CachedLLM
+    from cache.llm.mock import ScriptedLLM
 
     world = World(small_world, "fixture")
 

@@ -8,7 +8,6 @@ from typing import Any
 
 import pytest
 
-from agents.mock_llm import MockLLM, ScriptedLLM
 from cache.llm import (
     CachedLLM,
     CacheMissError,
@@ -19,6 +18,7 @@ from cache.llm import (
     Message,
     request_key,
 )
+from cache.llm.mock import MockLLM, ScriptedLLM
 from cache.llm.prompts import build_landmark_prompt
 
 LANDMARK = build_landmark_prompt("Go to the bedroom and turn on the lamp next to the bed")
@@ -99,8 +99,8 @@ def test_requests_carry_the_backend_endpoint_and_mismatches_are_refused(tmp_path
     assert a.backend.calls == 0 and len(a) == 0  # type: ignore[attr-defined]
     # The mock names the hash of its own sources (an edited prompt reader is another model);
     # backends without an endpoint (scripted) give "".
-    from agents.mock_kit import mock_sources_hash
-    from agents.mock_llm import ScriptedLLM
+    from cache.llm.mock import ScriptedLLM
+    from cache.llm.mock_kit import mock_sources_hash
 
     assert CachedLLM(MockLLM(), mode="off").request(Message.user("q")).endpoint == \
         f"mock-sources-{mock_sources_hash()}"

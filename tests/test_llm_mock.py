@@ -6,8 +6,8 @@ import random
 
 import pytest
 
-from agents.mock_llm import HOUSEHOLD_OBJECTS, MockLLM, ScriptedLLM
 from cache.llm import LLMBackend, LLMRequest, Message, create_backend
+from cache.llm.mock import HOUSEHOLD_OBJECTS, MockLLM, ScriptedLLM
 from cache.llm.prompts import (
     EXPLORER_STOP,
     NavigableViewpoint,
@@ -206,6 +206,6 @@ def test_generic_answer_token_counts_stop_and_max_tokens() -> None:
 ])
 def test_rewrite_replaces_the_whole_noun_phrase(instruction: str, target: str,
                                                  want: str) -> None:
-    from agents.mock_llm import _rewrite_instruction
+    from cache.llm.mock import _rewrite_instruction
 
     assert _rewrite_instruction(instruction, target, "mirror", "take") == want

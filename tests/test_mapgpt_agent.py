@@ -26,8 +26,8 @@ from agents.mapgpt.prompts import (
     RETRY_MARKER,
     canonical_answer,
 )
-from agents.mock_llm import ScriptedLLM
 from cache.llm import CachedLLM
+from cache.llm.mock import ScriptedLLM
 from cache.llm.types import ImagePart, TextPart
 from cache.perception.types import ViewImage, ViewImages, ViewpointPerception
 from harness.runtime.host import Session

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from agents.mock_kit import PROFILES
+from cache.llm.mock_kit import PROFILES
 from harness.runtime.records import read_manifest, read_records
 from harness.runtime.replay import ReplayConfig, replay
 from harness.runtime.trace import steps_from_json

@@ -18,9 +18,9 @@ from agents.mapgpt.prompts import (
     render_user,
     system_prompt,
 )
-from agents.mock_kit import PROFILES, MockDraw, MockProfile
-from agents.mock_llm import MockLLM
 from cache.llm import CachedLLM, Message
+from cache.llm.mock import MockLLM
+from cache.llm.mock_kit import PROFILES, MockDraw, MockProfile
 
 INSTR = "Go to the bedroom and turn on the lamp beside the bed"
 CLEAN = MockProfile("test-clean", thoroughness=0.9, commonsense=1.0, stop_bias=0.0,

@@ -16,10 +16,10 @@ import pytest
 import worldkit as wk
 from detkit import dets, props, row
 
-from agents.mock_llm import MockLLM, ScriptedLLM
 from agents.navgpt.agent import NavGPTConfig, make_navgpt
 from agents.navgpt.prompts import FOUND_ANSWER, NOT_FOUND_ANSWER, move_answer
 from cache.llm import CachedLLM
+from cache.llm.mock import MockLLM, ScriptedLLM
 from cache.perception.types import FreeRay, ViewpointPerception
 from harness.runtime.host import Session
 from harness.runtime.records import EpisodeRecord

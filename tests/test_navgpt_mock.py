@@ -10,8 +10,6 @@ from pathlib import Path
 
 import pytest
 
-from agents.mock_kit import PROFILES, MockDraw, MockProfile
-from agents.mock_llm import MockLLM
 from agents.navgpt.mock import answer_history, answer_navigator, answer_plan
 from agents.navgpt.observation import summarise
 from agents.navgpt.parser import AnswerError, parse_answer
@@ -26,6 +24,8 @@ from agents.navgpt.prompts import (
     format_observation,
     move_answer,
 )
+from cache.llm.mock import MockLLM
+from cache.llm.mock_kit import PROFILES, MockDraw, MockProfile
 from cache.perception.types import Detection, FreeRay, ViewpointPerception
 from harness.runtime.env import Candidate, Observation
 from harness.runtime.records import read_records

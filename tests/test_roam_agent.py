@@ -17,12 +17,12 @@ import pytest
 import worldkit as wk
 from detkit import dets, props, row
 
-from agents.mock_llm import ScriptedLLM
 from agents.roam.agent import ROAMAgent
 from agents.roam.config import ROAMConfig
 from agents.roam.navigator import NavigatorStep
 from agents.roam.prompts import FREE_PARAGRAPHS, NOT_FOUND_ANSWER, move_answer
 from cache.llm import CachedLLM
+from cache.llm.mock import ScriptedLLM
 from cache.perception.types import FreeRay, ViewpointPerception
 from harness.runtime.agent_api import EpisodeSpec
 from harness.runtime.env import Observation

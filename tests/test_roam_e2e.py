@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 from click.testing import CliRunner
 
-from agents.mock_kit import PROFILES
+from cache.llm.mock_kit import PROFILES
 from harness.cli.main import main
 from harness.core.errors import HarnessError
 from harness.runtime.agent_config import read_config_file

@@ -8,8 +8,6 @@ import json
 
 import pytest
 
-from agents.mock_kit import PROFILES, MockDraw
-from agents.mock_llm import MockLLM
 from agents.react import format_scratchpad
 from agents.roam.mock import answer_extractor, read_target
 from agents.roam.parser import parse_answer
@@ -23,6 +21,8 @@ from agents.roam.prompts import (
     format_observation,
     move_answer,
 )
+from cache.llm.mock import MockLLM
+from cache.llm.mock_kit import PROFILES, MockDraw
 
 
 @pytest.mark.parametrize(("instruction", "room", "target"), [

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import pytest
 
-from agents.mock_kit import MockDraw, profile
-from agents.mock_llm import MockLLM, ScriptedLLM
 from agents.som.agent import SoMAgent, SoMConfig
 from agents.som.mock import answer as mock_answer
 from agents.som.parser import AnswerError, SoMAction, parse_answer
 from cache.llm import CachedLLM
+from cache.llm.mock import MockLLM, ScriptedLLM
+from cache.llm.mock_kit import MockDraw, profile
 from cache.perception import PerceptionCache
 from cache.perception.types import ALL_KINDS
 from harness.references.episodes import References
@@ -175,7 +175,7 @@ def test_replay_som_with_mock_profiles(small_world: Path, small_perception: Path
     recs = read_records(run)
     assert len(recs) == 8 and not any(r.outcome == "ERROR" for r in recs)
     m = json.loads((run / "manifest.json").read_text())
-    from agents.mock_kit import mock_sources_hash
+    from cache.llm.mock_kit import mock_sources_hash
 
     assert m["models"] == {"vlm": {"backend": "mock", "model": "mock-noisy",
                                    "endpoint": f"mock-sources-{mock_sources_hash()}"}}

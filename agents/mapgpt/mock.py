@@ -3,7 +3,7 @@
 From the prompt's text (in image mode the images' labels, then the text) it reads the
 instruction, the trajectory, the map, the supplementary (seen but
 unvisited) places, the objects detected at the current place, the step and the lettered
-options with their captions. Then, under the model id's profile (``agents.mock_kit``), with
+options with their captions. Then, under the model id's profile (``cache.llm.mock_kit``), with
 every choice drawn from a hash of the prompt:
 
 1. With the profile's ``error_rate`` it answers badly: malformed (no JSON, a JSON without
@@ -34,8 +34,8 @@ from collections import deque
 from dataclasses import dataclass
 
 from agents.mapgpt.prompts import CANONICAL_MARKER, MARKER, canonical_answer
-from agents.mock_kit import MockDraw, MockProfile, invented_id, prompt_reader, relevance
-from agents.mock_llm import instruction_targets
+from cache.llm.mock import instruction_targets
+from cache.llm.mock_kit import MockDraw, MockProfile, invented_id, prompt_reader, relevance
 
 
 @dataclass(frozen=True)

@@ -29,14 +29,6 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from agents.mock_kit import (
-    MockDraw,
-    MockProfile,
-    invented_id,
-    listed_choices,
-    prompt_reader,
-    relevance,
-)
 from agents.navgpt.prompts import (
     CONSTRAINED_MARKER,
     EXPLORER_MARKER,
@@ -48,6 +40,14 @@ from agents.navgpt.prompts import (
     move_answer,
 )
 from agents.surroundings import DIRECTIONS
+from cache.llm.mock_kit import (
+    MockDraw,
+    MockProfile,
+    invented_id,
+    listed_choices,
+    prompt_reader,
+    relevance,
+)
 
 # ------------------------------------------------------------------------------ planner
 
@@ -141,7 +141,7 @@ def _say(thought: str, answer: str, constrained: bool, episode: str) -> str:
 
 @prompt_reader("navgpt", EXPLORER_MARKER)
 def answer_navigator(prompt: str, profile: MockProfile, draw: MockDraw) -> str:
-    from agents.mock_llm import instruction_targets
+    from cache.llm.mock import instruction_targets
 
     episode = prompt.rsplit("Begin!", 1)[-1]
     constrained = CONSTRAINED_MARKER in episode

@@ -31,14 +31,6 @@ import json
 import re
 from dataclasses import dataclass
 
-from agents.mock_kit import (
-    MockDraw,
-    MockProfile,
-    invented_id,
-    listed_choices,
-    prompt_reader,
-    relevance,
-)
 from agents.roam.extractor import ROOM_NAMES
 from agents.roam.prompts import (
     CONSTRAINED_MARKER,
@@ -48,6 +40,14 @@ from agents.roam.prompts import (
     ROAM_MARKER,
     VISITED_BEFORE,
     move_answer,
+)
+from cache.llm.mock_kit import (
+    MockDraw,
+    MockProfile,
+    invented_id,
+    listed_choices,
+    prompt_reader,
+    relevance,
 )
 
 # ------------------------------------------------------------------------------ extractor
@@ -61,7 +61,7 @@ _PHRASE_END = frozenset("of in on at by near next beside to from with and then o
 
 def read_target(instruction: str) -> tuple[str | None, str | None]:
     """(room, object) as the mock reads an instruction (see the module docstring)."""
-    from agents.mock_llm import has_spatial_cue
+    from cache.llm.mock import has_spatial_cue
 
     text = " ".join(re.findall(r"[a-z']+", instruction.lower()))
     rooms = [(m.start(), r) for r in ROOM_NAMES

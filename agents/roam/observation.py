@@ -23,7 +23,6 @@ import math
 import re
 from collections.abc import Iterable
 
-from agents.grounding import singular
 from agents.roam.prompts import ListedObject, ListedViewpoint, ObservationText
 from agents.surroundings import (
     DIRECTIONS,
@@ -33,7 +32,7 @@ from agents.surroundings import (
     nearest_level_views,
 )
 from cache.perception.types import DETECTIONS, FREE, Detection, ViewpointPerception
-from cache.perception.vocab import canonical_label
+from cache.perception.vocab import canonical_label, singular
 from harness.runtime.env import Observation
 
 _DETERMINERS = frozenset("the a an this that these those some any its his her their your my "

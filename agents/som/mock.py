@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import re
 
-from agents.mock_kit import MockDraw, MockProfile, prompt_reader
 from agents.som.prompts import MARKER
+from cache.llm.mock_kit import MockDraw, MockProfile, prompt_reader
 
 _MARK = re.compile(r"^Mark (\d+): [^\n]*?([0-9.]+) m away( \(visited\))?$", re.MULTILINE)
 

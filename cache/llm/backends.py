@@ -8,7 +8,7 @@ and two backends:
 - ``hf``: a local ``transformers`` causal LM loaded from a directory (optionally a GGUF file),
   which also answers choice-constrained requests by log-likelihood.
 
-The deterministic ``mock`` backend lives in ``agents/mock_llm.py`` and is imported the first
+The deterministic ``mock`` backend lives in ``cache/llm/mock.py`` and is imported the first
 time it is asked for. Backends never cache; ``cache.llm.cache.CachedLLM`` does.
 """
 
@@ -65,8 +65,8 @@ _F = TypeVar("_F", bound=Callable[..., Any])
 
 # Backends registered by modules outside cache/ are imported on first use (light imports).
 BACKENDS: Registry[Any] = Registry("LLM backend", UnknownBackendError,
-                                   lazy={"mock": "agents.mock_llm",
-                                         "scripted": "agents.mock_llm"})
+                                   lazy={"mock": "cache.llm.mock",
+                                         "scripted": "cache.llm.mock"})
 
 
 def backend(name: str) -> Callable[[_F], _F]:

@@ -51,3 +51,15 @@ def world_vocabulary(world: World, scans: Iterable[str] | None = None,
         names.update(world.scan(sid).object_names().values())
     names |= _episode_labels(world)
     return canonical_labels(names)
+
+
+def singular(word: str) -> str:
+    """An English plural's singular, by the common suffix rules (``lamps`` -> ``lamp``,
+    ``shelves`` stays): enough to match instruction words to detection labels."""
+    if len(word) > 3 and word.endswith("ies"):
+        return word[:-3] + "y"
+    if len(word) > 3 and word.endswith(("ses", "xes", "ches", "shes")):
+        return word[:-2]
+    if len(word) > 2 and word.endswith("s") and not word.endswith("ss"):
+        return word[:-1]
+    return word

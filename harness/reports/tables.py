@@ -224,7 +224,7 @@ def on_vlnnf(r: LoadedRun) -> bool:
 
 #: ROAM options that keep a departure from the paper as a labelled switch (off by default):
 #: a run that sets one is still the method's row in the main table, its note says which.
-DEVIATION_KEYS = frozenset({"navigator_budget_handoff", "show_confidence"})
+DEVIATION_KEYS = frozenset({"navigator_budget_handoff", "show_confidence", "navigator_exact_pose"})
 
 
 def is_roam_variant(r: LoadedRun) -> bool:

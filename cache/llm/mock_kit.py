@@ -172,7 +172,7 @@ def mock_sources_hash() -> str:
         from harness.core.plugins import role_files
 
         named = [(f"{p.parent.name}/{p.name}", p) for p in role_files("mock")]
-        for name, p in [("mock_kit.py", here / "mock_kit.py"), ("mock_llm.py", here / "mock_llm.py"),
+        for name, p in [("mock_kit.py", here / "mock_kit.py"), ("mock.py", here / "mock.py"),
                         *sorted(named)]:
             h.update(name.encode() + b"\0" + p.read_bytes())
         _SOURCES_HASH = h.hexdigest()[:12]

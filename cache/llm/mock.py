@@ -12,7 +12,7 @@ expected formats by reading the prompt as a model would, without any network or 
   observation lists the target, else a move to the unvisited navigable viewpoint with the most
   free space, else ``Final Answer: Not found!``.
 - An agent's prompt (NavGPT, MapGPT, Set-of-Marks, ...) -> that agent's reader in
-  ``agents/<name>/mock.py`` (``agents.mock_kit``), under the model id's profile
+  ``agents/<name>/mock.py`` (``cache.llm.mock_kit``), under the model id's profile
   (``mock-llm-v1``, ``mock-careful``, ``mock-hasty``, ``mock-noisy``).
 - Anything else -> a clearly marked, deterministic generic answer.
 
@@ -30,10 +30,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from agents.grounding import singular
-from agents.mock_kit import DEFAULT_PROFILE, MockDraw, mock_sources_hash, reader_for
-from agents.mock_kit import profile as mock_profile
 from cache.llm.backends import backend
+from cache.llm.mock_kit import DEFAULT_PROFILE, MockDraw, mock_sources_hash, reader_for
+from cache.llm.mock_kit import profile as mock_profile
 from cache.llm.prompts import (
     ACTION_MAKER,
     EXPLORER_BEGIN,
@@ -43,6 +42,7 @@ from cache.llm.prompts import (
     REWRITER_TURN_MARKER,
 )
 from cache.llm.types import LLMRequest, LLMResponse
+from cache.perception.vocab import singular
 
 #: Replacement targets with a verb that suits each, as the paper's example pairs
 #: 'the mirror' with 'take'. Kept sorted only for readability; order matters for the hash pick.
