@@ -365,7 +365,7 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
         RunSpec,
         perception_snapshot,
         replay,
-        resolved_agent_config,
+        run_agent_config,
         run_id_of,
         select_episodes,
     )
@@ -380,8 +380,8 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
     if key not in worlds:
         worlds[key] = World(root, cfg.source, dataset=rcfg.dataset)
     world = worlds[key]
-    agent_cfg = resolved_agent_config(run.agent, run.agent_config())
-    spec = RunSpec(run.agent, agent_cfg, rcfg, run.llm_cache, str(cache))
+    agent_cfg, settled = run_agent_config(run.agent, run.agent_config(), rcfg, world, str(cache))
+    spec = RunSpec(run.agent, agent_cfg, rcfg, run.llm_cache, str(cache), settled=settled)
     # The id replay gives this run: it hashes the perception shards of the scans it reads.
     scans = sorted({e.scan for e in select_episodes(world, rcfg, references_of(world))})
     run_id, _, _ = run_id_of(spec, world, perception_snapshot(spec, scans))
@@ -392,7 +392,7 @@ def run_step(cfg: SuiteConfig, run: SuiteRun, root: Path, dataset: Path | None, 
             return path, False
         except HarnessError:
             pass  # unreadable: replay it again (write_run replaces the folder atomically)
-    return replay(world, rcfg, run.agent, agent_cfg, Path(cfg.runs_dir), progress=False,
+    return replay(world, rcfg, run.agent, run.agent_config(), Path(cfg.runs_dir), progress=False,
                   llm_cache_mode=run.llm_cache, cache_dir=str(cache),
                   workers=cfg.workers, isolate=cfg.isolate), True
 

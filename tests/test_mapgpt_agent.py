@@ -293,9 +293,14 @@ def test_agent_is_registered_with_its_config() -> None:
 
     entry = agent_entry("mapgpt")
     assert entry.models == ("llm",) and entry.config is MapGPTConfig and entry.perception
-    # Image mode, the default, asks the replay to load the view images; text mode does not.
-    assert MapGPTConfig().mode == "image"
-    assert entry.images(MapGPTConfig()) and not entry.images(MapGPTConfig(mode="text"))
+    # Image mode asks the replay to load the view images; text mode does not. The default,
+    # auto, is settled by what the run's perception caches: images where they are.
+    assert MapGPTConfig().mode == "auto"
+    assert entry.images(MapGPTConfig(mode="image")) and not entry.images(MapGPTConfig(mode="text"))
+    assert entry.settle(MapGPTConfig(), frozenset({"captions", "images"})).mode == "image"
+    assert entry.settle(MapGPTConfig(), frozenset({"captions", "detections"})).mode == "text"
+    # an explicit mode is the user's, whatever is cached
+    assert entry.settle(MapGPTConfig(mode="text"), frozenset({"images"})).mode == "text"
     cfg = resolve_config(MapGPTConfig, sets={"mode": "text", "constrained": "true"})
     assert (cfg.mode, cfg.constrained) == ("text", True)
     with pytest.raises(ConfigError):

@@ -1,7 +1,7 @@
 """End to end: MapGPT replayed on the small fixture world with sim perception (the session's
-shared cache, tests/conftest.py) and every mock profile, in image (the default), text and
-choice-constrained modes; no ERROR outcome, every step a legal action with its events, and a replay from the LLM
-cache writes the same run."""
+shared cache, tests/conftest.py) and every mock profile, in image (the default here, where the
+images are cached), text and choice-constrained modes; no ERROR outcome, every step a legal
+action with its events, and a replay from the LLM cache writes the same run."""
 
 from __future__ import annotations
 
@@ -92,3 +92,31 @@ def test_other_modes(setup: tuple[World, Path], tmp_path: Path, args: dict[str, 
         assert all("<image sha256=" in c.input for s in steps for c in s.calls)
         assert all("which is corresponding to Image" in s.observation for s in steps)
         assert not any("instead of images" in s.observation for s in steps)
+
+
+def test_auto_mode_is_settled_by_the_cached_images(setup: tuple[World, Path],
+                                                   tmp_path: Path) -> None:
+    """The default mode (auto) runs in image mode where the images are cached for the scans
+    replayed, in text mode where they are not, and the manifest says the data chose it; an
+    explicit mode is the user's and is not marked settled."""
+    from harness.reports.tables import _changed_config
+    from harness.runtime.replay import run_agent_config
+
+    world, cache = setup
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(world.root), limit=LIMIT,
+                       perception="sim", llm_backend="mock", llm_model="mock-llm-v1")
+    assert run_agent_config("mapgpt", None, cfg, world, str(cache))[1] == {"mode": "image"}
+    # Scans beyond the cached ones: not every scan has images, so captions.
+    wide = ReplayConfig(split="val_unseen", source="fixture", root=str(world.root),
+                        perception="sim", llm_backend="mock", llm_model="mock-llm-v1")
+    empty = tmp_path / "empty-cache"
+    assert run_agent_config("mapgpt", None, wide, world, str(empty))[1] == {"mode": "text"}
+    assert run_agent_config("mapgpt", {"mode": "text"}, cfg, world, str(cache))[1] == {}
+    run = _replay(setup, tmp_path / "runs", "mock-llm-v1")
+    m = read_manifest(run)
+    assert m.agent_config["mode"] == "image" and m.inputs["settled"] == {"mode": "image"}
+    assert "mode" not in _changed_config(m)  # the default's own choice: no config note
+    text = _replay(setup, tmp_path / "runs", "mock-llm-v1", {"mode": "text"})
+    mt = read_manifest(text)
+    assert "settled" not in mt.inputs and _changed_config(mt) == {"mode": "text"}
+    assert mt.run_id != m.run_id

@@ -93,11 +93,9 @@ def test_image_agents_are_skipped_on_real_data_and_said_so() -> None:
     light = [r for r in S.suite_runs() if r.agent in ("oracle", "random", "navgpt", "mapgpt",
                                                       "som")]
     skipped = [r.name for r in light if S._cannot_run(real, r)]
-    # MapGPT's default is image mode, as the paper's MapGPT: skipped too, until the suite can
-    # resolve its mode from what is cached.
-    assert skipped == ["main/mapgpt-mock-llm-v1", "main/mapgpt-mock-noisy",
-                       "main/som-mock-llm-v1", "main/som-mock-noisy",
-                       "reverie/mapgpt-mock-llm-v1", "reverie/som-mock-llm-v1"]
+    # MapGPT's default (auto) settles to text mode where no images are cached: it runs.
+    assert skipped == ["main/som-mock-llm-v1", "main/som-mock-noisy",
+                       "reverie/som-mock-llm-v1"]
     assert not [r for r in light if S._cannot_run(S.SuiteConfig(), r)]
     res = S.SuiteResult(reused=["world"], skipped=[("main/som-mock-llm-v1", "no images")])
     assert "skipped: main/som-mock-llm-v1 (no images)\n" in res.summary()

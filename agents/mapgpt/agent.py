@@ -23,6 +23,7 @@ candidates, and the proposal a detection's box matches gives its id).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -47,6 +48,7 @@ from agents.mapgpt.topomap import TopoMap
 from agents.perception_memo import PerceptionMemo
 from cache.llm.types import ImagePart, Message, Part, TextPart
 from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.agent_config import ConfigError
 from harness.runtime.env import Action, Observation
 from harness.world.geometry import view_index
 
@@ -57,9 +59,12 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class MapGPTConfig:
     """mode: ``image`` (the views sent as images: MapGPT's GPT-4V / GPT-4o mode, the paper's
-        MapGPT) or ``text`` (places described by captions, for a text LLM). Where the cache
-        marks the images unavailable, image mode describes those places by their captions and
-        says so in the prompt; a cache without the images kind needs ``mode=text``.
+        MapGPT), ``text`` (places described by captions, for a text LLM), or ``auto`` (the
+        default: ``image`` where the run's perception caches the view images for every scan
+        it replays, else ``text``; the replay settles it before the run id, so the manifest
+        records the mode that ran and, under ``inputs.settled``, that the data chose it).
+        Where the cache marks some views' images unavailable, image mode describes those
+        places by their captions and says so in the prompt.
     direction_words: how a move is named: ``views`` (MapGPT's: by the view the neighbour is
         seen in, ``prompts.view_direction``) or ``angles`` (by the neighbour's own heading and
         elevation, ``prompts.angle_direction``: this project's former rule).
@@ -78,7 +83,7 @@ class MapGPTConfig:
     llm_backend, llm_model: override the run's LLM for role ``llm``.
     """
 
-    mode: Literal["text", "image"] = "image"
+    mode: Literal["auto", "text", "image"] = "auto"
     direction_words: DirectionWords = "views"
     constrained: bool = False
     choice_norm: Literal["sum", "per_char"] = "per_char"
@@ -186,6 +191,11 @@ class MapGPTAgent:
     def __init__(self, context: AgentContext) -> None:
         self.context = context
         self.config: MapGPTConfig = context.config
+        if self.config.mode == "auto":
+            raise ConfigError("mapgpt: mode=auto is settled by the replay from the cached "
+                              "perception; an agent built outside a replay needs mode=image "
+                              "or mode=text")
+        self.mode: Literal["text", "image"] = "image" if self.config.mode == "image" else "text"
         self.spec: EpisodeSpec | None = None
         self.map = TopoMap()
         self.history: list[str] = []
@@ -205,11 +215,11 @@ class MapGPTAgent:
         cfg, p = self.config, obs.perception
         self.map.visit(obs.viewpoint, [c.viewpoint for c in obs.candidates])
         cap_missing = _unavailable(p, "captions")
-        img_missing = _unavailable(p, "images") if cfg.mode == "image" else None
+        img_missing = _unavailable(p, "images") if self.mode == "image" else None
         for c in obs.candidates:
             view = view_index(obs.heading + c.heading, c.elevation)
             caption = p.captions[view] if cap_missing is None and p and p.captions else None
-            image = view_image(p, view) if cfg.mode == "image" else None
+            image = view_image(p, view) if self.mode == "image" else None
             self.map.saw(c.viewpoint, obs.step, caption, image)
         notes = perception_notes(p)
         if img_missing is not None:
@@ -217,7 +227,7 @@ class MapGPTAgent:
                          + ("" if p is not None and "images" in p.unavailable
                             else f" ({img_missing})"))
         sent = (self.map.images(cfg.max_images, keep=[c.viewpoint for c in obs.candidates])
-                if cfg.mode == "image" else [])
+                if self.mode == "image" else [])
         moves = [] if obs.steps_left <= 0 else [
             PlaceView(self.map.place(c.viewpoint), c.viewpoint,
                       direction(c.heading, c.elevation, obs.heading, cfg.direction_words),
@@ -226,7 +236,7 @@ class MapGPTAgent:
         if obs.steps_left <= 0:
             notes.append("no moves are left in the step budget: decide now")
         decide = obs.step >= cfg.stop_after or not moves
-        options = build_options(moves, decide=decide, mode=cfg.mode)
+        options = build_options(moves, decide=decide, mode=self.mode)
 
         here = self.map.place(obs.viewpoint)
         objs = _OBJECTS.get(p, cfg.object_threshold, lambda: _objects(p, cfg.object_threshold))
@@ -236,7 +246,7 @@ class MapGPTAgent:
         text = render_user(StepPrompt(
             instruction=obs.instruction, history=", ".join(self.history) or INIT_HISTORY,
             trajectory=self.map.trajectory_text(), map_lines=tuple(self.map.map_lines()),
-            supplementary=tuple(self.map.supplementary_lines(cfg.mode, set(sent))),
+            supplementary=tuple(self.map.supplementary_lines(self.mode, set(sent))),
             current=current, planning=self.planning, step=obs.step, options=tuple(options),
             notes=tuple(notes), constrained=cfg.constrained))
         parts: list[Part] = []
@@ -247,7 +257,7 @@ class MapGPTAgent:
             parts += [TextPart(f"Image {self.map.place(v)}:"), image]
             logged.append(f"Image {self.map.place(v)}: <image sha256={image.sha256}>")
         parts.append(TextPart(text))
-        messages = [Message.system(system_prompt(cfg.mode)), Message.user(*parts)]
+        messages = [Message.system(system_prompt(self.mode)), Message.user(*parts)]
         return options, messages, "\n".join([*logged, text])
 
     # ---- one step --------------------------------------------------------------------------
@@ -325,6 +335,14 @@ def _needs_images(config: MapGPTConfig) -> bool:
     return config.mode == "image"
 
 
-@agent("mapgpt", config=MapGPTConfig, models=("llm",), images=_needs_images, perception=True)
+def _settle(config: MapGPTConfig, cached: frozenset[str]) -> MapGPTConfig:
+    """``mode=auto``: image mode where the view images are cached, else text mode."""
+    if config.mode != "auto":
+        return config
+    return dataclasses.replace(config, mode="image" if "images" in cached else "text")
+
+
+@agent("mapgpt", config=MapGPTConfig, models=("llm",), images=_needs_images, perception=True,
+       settle=_settle)
 def make_mapgpt(context: AgentContext) -> MapGPTAgent:
     return MapGPTAgent(context)

@@ -126,7 +126,8 @@ def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None 
 
 def _changed_config(m: RunManifest) -> dict[str, object]:
     """The run's config entries that differ from the agent's defaults (all when the agent is
-    not registered here)."""
+    not registered here); an option the cached perception settled (``inputs.settled``) is the
+    default's own choice."""
     try:
         from harness.runtime.agent_api import agent_entry
         from harness.runtime.agent_config import config_dict, resolve_config
@@ -134,7 +135,9 @@ def _changed_config(m: RunManifest) -> dict[str, object]:
         defaults = config_dict(resolve_config(agent_entry(m.agent).config))
     except HarnessError:
         defaults = {}
-    return {k: v for k, v in m.agent_config.items() if defaults.get(k, object()) != v}
+    settled = (m.inputs or {}).get("settled") or {}  # the data's choice, not the user's
+    return {k: v for k, v in m.agent_config.items()
+            if k not in settled and defaults.get(k, object()) != v}
 
 
 #: Config keys that only fit the LLM calls to a model (a weak local one answers choice-

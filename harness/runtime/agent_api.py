@@ -356,8 +356,9 @@ AgentFactory = Callable[[AgentContext], Agent]
 class AgentEntry:
     """A registered agent: its factory, config dataclass, model roles, privilege, whether
     its observations must carry the view images (``images(config) -> bool``), the hashes of
-    the files it loads (``artifacts``) and those files (``artifact_files``: what an isolated
-    agent's private checkpoints folder holds)."""
+    the files it loads (``artifacts``), those files (``artifact_files``: what an isolated
+    agent's private checkpoints folder holds) and how it settles the options it leaves to the
+    data (``settle``)."""
 
     name: str
     factory: AgentFactory
@@ -368,6 +369,7 @@ class AgentEntry:
     perception: bool = False
     artifacts: Callable[[Any, Path], dict[str, str]] = lambda config, checkpoints: {}
     artifact_files: Callable[[Any, Path], list[Path]] = lambda config, checkpoints: []
+    settle: Callable[[Any, frozenset[str]], Any] = lambda config, cached: config
 
 
 #: Agents registered outside the plugin packages: the external command (``--agent-cmd``).
@@ -380,7 +382,8 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
           privileged: bool = False, images: bool | Callable[[Any], bool] = False,
           perception: bool = False,
           artifacts: Callable[[Any, Path], dict[str, str]] | None = None,
-          artifact_files: Callable[[Any, Path], list[Path]] | None = None
+          artifact_files: Callable[[Any, Path], list[Path]] | None = None,
+          settle: Callable[[Any, frozenset[str]], Any] | None = None
           ) -> Callable[[AgentFactory], AgentFactory]:
     """Register an agent factory: ``factory(context) -> Agent``.
 
@@ -395,6 +398,10 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
     checkpoint), so that a retrained model is another run: they go into the run id and the
     manifest. artifact_files: ``(config, checkpoints dir) -> [path]`` of those files (an
     isolated agent gets a private copy of them, at the same places relative to the folder).
+    settle: ``(config, cached kinds) -> config`` for options whose default depends on the
+    data (MapGPT's ``mode=auto``: images where the run's perception caches them, else
+    captions), given the perception kinds cached for every scan the run replays; the
+    manifest records the settled config and which options were settled.
     """
 
     def needs(cfg: Any, flag: bool | Callable[[Any], bool] = images) -> bool:
@@ -404,7 +411,8 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
         AGENTS.register(name)(AgentEntry(name, factory, config, tuple(models), privileged,
                                          needs, perception or images is True,
                                          artifacts or (lambda cfg, checkpoints: {}),
-                                         artifact_files or (lambda cfg, checkpoints: [])))
+                                         artifact_files or (lambda cfg, checkpoints: []),
+                                         settle or (lambda cfg, cached: cfg)))
         return factory
 
     return deco

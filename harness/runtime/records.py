@@ -80,6 +80,8 @@ class RunManifest:
     inputs: content hashes of the caches the run read: ``perception`` (backend and the hash of
         its catalogued shards for the run's scans, also in config_hash) and ``llm_answers``
         (the hash of every model call's key and answer, in order); None where none was read.
+        ``settled`` (only where there are some): the agent options the cached perception
+        settled (``AgentEntry.settle``), with the values they took.
     """
 
     format_version: int

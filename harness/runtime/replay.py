@@ -24,7 +24,7 @@ import json
 import os
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -215,9 +215,10 @@ def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
 class RunSpec:
     """A replay as it can be rebuilt in another process (or after a kill).
 
-    isolate: run the agent in a process of its own (``harness.runtime.isolate``). Like the cache mode
-    and the workers it says how the run is made, not what it is: the same run id, the same
-    records and manifest either way.
+    isolate: run the agent in a process of its own (``harness.runtime.isolate``). Like the
+    cache mode and the workers it says how the run is made, not what it is: the same run id,
+    the same records and manifest either way. settled: the options of ``agent_config`` the
+    data settled (``AgentEntry.settle``), with their values.
     """
 
     agent: str
@@ -226,20 +227,23 @@ class RunSpec:
     llm_cache_mode: str = "read-write"
     cache_dir: str | None = None
     isolate: bool = False
+    settled: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> str:
         return canonical_json({"agent": self.agent, "agent_config": self.agent_config,
                                "config": asdict(self.config),
                                "llm_cache_mode": self.llm_cache_mode,
                                "cache_dir": self.cache_dir,
-                               **({"isolate": True} if self.isolate else {})})
+                               **({"isolate": True} if self.isolate else {}),
+                               **({"settled": self.settled} if self.settled else {})})
 
     @staticmethod
     def from_json(text: str) -> RunSpec:
         d = json.loads(text)
         return RunSpec(agent=d["agent"], agent_config=d["agent_config"],
                        config=ReplayConfig(**d["config"]), llm_cache_mode=d["llm_cache_mode"],
-                       cache_dir=d["cache_dir"], isolate=bool(d.get("isolate", False)))
+                       cache_dir=d["cache_dir"], isolate=bool(d.get("isolate", False)),
+                       settled=dict(d.get("settled", {})))
 
 
 def model_specs(spec: RunSpec) -> dict[str, dict[str, Any]]:
@@ -524,10 +528,48 @@ def run_id_of(spec: RunSpec, world: World, perception: dict[str, Any] | None = N
 
 
 def resolved_agent_config(agent_name: str, values: dict[str, Any] | None = None,
-                          sets: dict[str, str] | None = None) -> dict[str, Any]:
-    """The agent's config, defaults included, as the manifest records it."""
+                          sets: dict[str, str] | None = None,
+                          cached: frozenset[str] | None = None) -> dict[str, Any]:
+    """The agent's config, defaults included, as the manifest records it; with ``cached``
+    (the perception kinds cached for the run, ``cached_kinds``) the options it leaves to the
+    data are settled (``AgentEntry.settle``)."""
     entry = agent_entry(agent_name)
-    return config_dict(resolve_config(entry.config, values, sets, where=f"agent {agent_name}"))
+    cfg: Any = resolve_config(entry.config, values, sets, where=f"agent {agent_name}")
+    return config_dict(entry.settle(cfg, cached) if cached is not None else cfg)
+
+
+def settled_keys(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """The options the data settled (their values after), for the manifest."""
+    return {k: v for k, v in sorted(after.items()) if before.get(k) != v}
+
+
+def run_agent_config(agent_name: str, values: dict[str, Any] | None, config: ReplayConfig,
+                     world: World, cache_dir: str | None
+                     ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the config a run of ``agent_name`` records, the options the data settled in it): the
+    values resolved with the defaults, then settled by the kinds the run's perception caches
+    (``cached_kinds``)."""
+    given = resolved_agent_config(agent_name, values)
+    scans = {e.scan for e in select_episodes(world, config, References(world))}
+    settled = resolved_agent_config(agent_name, values,
+                                    cached=cached_kinds(config, scans, cache_dir))
+    return settled, settled_keys(given, settled)
+
+
+def cached_kinds(config: ReplayConfig, scans: set[str], cache_dir: str | None
+                 ) -> frozenset[str]:
+    """The perception kinds cached (status ok) under the run's backend for every one of
+    ``scans`` (those of the episodes the run replays); empty without perception."""
+    if config.perception is None:
+        return frozenset()
+    from cache.perception.store import CATALOG_NAME, OK, Catalog, perception_dir
+
+    have: dict[str, set[str]] = {}
+    for r in Catalog(perception_dir(cache_dir) / CATALOG_NAME).records(
+            backend=config.perception):
+        if r.status == OK:
+            have.setdefault(r.kind, set()).add(r.scan)
+    return frozenset(k for k, s in have.items() if scans <= s)
 
 
 @contextmanager
@@ -627,8 +669,10 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     check_perception_backend(config.perception)
     config = resolved_replay_config(config, world, agent_name)
     with helpers if helpers is not None else replay_helpers(eng, agent_name) as early:
-        agent_cfg = resolved_agent_config(agent_name, agent_config)
-        spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate)
+        agent_cfg, settled = run_agent_config(agent_name, agent_config, config, world,
+                                              cache_dir)
+        spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate,
+                       settled)
         # locally this process is one of the workers (harness.engine); under Ray it only
         # collects
         job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=early.env)
@@ -718,7 +762,8 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
                                data_version=world.version, code_version=code_version(),
                                episodes=len(records), outcomes=dict(sorted(outcomes.items())),
                                models=model_info or models,
-                               inputs={"perception": perception, "llm_answers": answers})
+                               inputs={"perception": perception, "llm_answers": answers,
+                                       **({"settled": spec.settled} if spec.settled else {})})
         try:
             path = write_run(runs_dir / run_id, manifest, records, calls, overwrite=overwrite)
         except RunExistsError as e:
@@ -804,7 +849,9 @@ def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int 
         raise HarnessError(f"{pdir / 'spec.json'}: unreadable ({e})") from None
     cfg = spec.config
     world = World(cfg.root, cfg.source, dataset=cfg.dataset)
-    return replay(world, cfg, spec.agent, spec.agent_config, pdir.parent, progress=progress,
+    # the options the data settled are left to it again (the same data settles them alike)
+    given = {k: v for k, v in spec.agent_config.items() if k not in spec.settled}
+    return replay(world, cfg, spec.agent, given, pdir.parent, progress=progress,
                   llm_cache_mode=spec.llm_cache_mode, cache_dir=spec.cache_dir,
                   isolate=spec.isolate,
                   workers=workers, resume=True, overwrite=overwrite, engine=engine)
