@@ -50,7 +50,6 @@ from harness.core.tempfiles import clean_stale, temp_path, write_atomic
 #: The mock LLM profiles of the main table's LLM rows (stand-ins for the paper's two LLMs).
 PROFILES = ("mock-llm-v1", "mock-noisy")
 #: ROAM's detector thresholds of the tau sweep (ROAM's default tau is 0.75).
-TAU_SWEEP = (0.5, 0.6, 0.7, 0.8, 0.9)
 #: DUET train-config overrides per fixture size: the small world trains a few epochs (CI
 #: minutes on 2 cores); the paper-scale world and real data use the config's own schedule.
 TRAIN_RECIPES: dict[str, dict[str, Any]] = {"small": {"epochs": 3, "threads": 1},
@@ -58,7 +57,6 @@ TRAIN_RECIPES: dict[str, dict[str, Any]] = {"small": {"epochs": 3, "threads": 1}
 REVERIE_ONLY = "reverie-only"
 #: The train config (of DUET and of ROAM's navigator) the suite trains, with TRAIN_RECIPES.
 TRAIN_CONFIG = "small"
-ROAM_CONFIGS = Path(__file__).resolve().parent.parent / "agents" / "roam" / "configs"
 
 
 @dataclass(frozen=True)
@@ -67,13 +65,14 @@ class SuiteRun:
 
     name: stable label (``<table>/<agent>-<config>-<model>``), for the summary.
     table: the table it is made for: ``main``, ``ablation``, ``tau`` or ``reverie``.
-    agent: registered agent. config_file: a config file under ``agents/roam/configs`` (or
+    agent: registered agent. config_file: a config file relative to the agent's folder (or
     None). sets: config values on top of it (``tau``). model: mock LLM profile, None for agents
     without an LLM. perception: whether the agent reads the sim perception cache.
     episodes: ``vlnnf`` (the built VLN-NF dataset) or ``reverie`` (REVERIE's own episodes).
     backend: the LLM backend (``hf`` for the real model's row). limit: replay only the first N
     episodes (None: the suite's own limit). llm_cache: the LLM cache mode (``replay``: every
     answer from the cache, as the real model's row is replayed from ``fixtures/llm``).
+    trains: the agent's trainer this run's checkpoint comes from (``TRAINERS``), or None.
     """
 
     name: str
@@ -87,39 +86,46 @@ class SuiteRun:
     backend: str = "mock"
     limit: int | None = None
     llm_cache: str = "read-write"
+    trains: str | None = None
 
     def agent_config(self) -> dict[str, Any]:
+        from harness.runtime.agent_api import agent_folder
         from harness.runtime.agent_config import read_config_file
 
-        values = read_config_file(ROAM_CONFIGS / self.config_file) if self.config_file else {}
+        values = (read_config_file(agent_folder(self.agent) / self.config_file)
+                  if self.config_file else {})
         return {**values, **dict(self.sets)}
 
 
+#: The suite's tables, in the order their runs are made.
+TABLES = ("main", "ablation", "tau", "reverie")
+
+
 def suite_runs(profiles: Sequence[str] = PROFILES, real_llm: bool = False) -> list[SuiteRun]:
-    """Every run of the tables, in table order (duplicates across tables appear once: the
-    main table's ROAM row is the ablation's full row and the tau sweep's default point).
-    ``real_llm``: also the main table's real-model rows (``fixtures.real_llm``: NavGPT and
-    ROAM with SmolLM2-135M, replayed from the answers shipped in ``fixtures/llm``)."""
-    runs = [SuiteRun("main/oracle", "main", "oracle", perception=False),
-            SuiteRun("main/random", "main", "random", perception=False),
-            SuiteRun("main/duet", "main", "duet")]
-    for agent in ("navgpt", "mapgpt", "som"):
-        runs += [SuiteRun(f"main/{agent}-{p}", "main", agent, model=p) for p in profiles]
-    runs += [SuiteRun(f"main/roam-full-{p}", "main", "roam", "full.toml", model=p)
-             for p in profiles]
-    for cfg in ("ablation-single", "ablation-no-free"):
-        runs += [SuiteRun(f"ablation/roam-{cfg}-{p}", "ablation", "roam", f"{cfg}.toml", model=p)
-                 for p in profiles]
-    runs += [SuiteRun(f"tau/roam-full-tau{t}-{profiles[0]}", "tau", "roam", "full.toml",
-                      sets=(("tau", t),), model=profiles[0]) for t in TAU_SWEEP]
-    runs += [SuiteRun("reverie/oracle", "reverie", "oracle", perception=False,
-                      episodes="reverie"),
-             SuiteRun("reverie/duet", "reverie", "duet", episodes="reverie")]
-    runs += [SuiteRun(f"reverie/{a}-{profiles[0]}", "reverie", a, model=profiles[0],
-                      episodes="reverie") for a in ("navgpt", "mapgpt", "som")]
-    runs += [SuiteRun(f"reverie/roam-{c}-{profiles[0]}", "reverie", "roam", f"{c}.toml",
-                      model=profiles[0], episodes="reverie")
-             for c in ("ablation-single", "ablation-no-free", "full")]
+    """Every run of the tables, from the agents' cards (``SuiteRow``s of
+    ``agents/<name>/card.py``), table by table, in the tables' setting order (duplicates
+    across tables appear once: the main table's ROAM row is the ablation's full row and the
+    tau sweep's default point). ``real_llm``: also the main table's real-model rows (NavGPT
+    and ROAM with SmolLM2-135M, replayed from the answers shipped in ``fixtures/llm``)."""
+    from harness.runtime.agent_api import SETTINGS_ORDER, agent_cards
+
+    cards = agent_cards()
+    rank = {s: i for i, s in enumerate(SETTINGS_ORDER)}
+    agents = sorted(cards, key=lambda a: (rank.get(cards[a].setting, len(rank)), a))
+    runs: list[SuiteRun] = []
+    for table in TABLES:
+        for agent in agents:
+            for row in cards[agent].suite:
+                if row.table != table:
+                    continue
+                models: list[str | None] = (
+                    [None] if row.profiles == "none" else
+                    list(profiles) if row.profiles == "each" else list(profiles[:1]))
+                for m in models:
+                    runs.append(SuiteRun(f"{table}/{agent}{row.label}" + (f"-{m}" if m else ""),
+                                         table, agent, row.config_file, row.sets, model=m,
+                                         perception=row.perception, episodes=row.episodes,
+                                         trains=row.trains))
     if real_llm:
         runs += real_runs()
     return runs
@@ -134,7 +140,8 @@ def real_runs(model: str | None = None, llm_cache: str = "replay") -> list[Suite
     limits = {**LIMITS, **provenance().get("limits", {})}  # what the shipped answers cover
     return [SuiteRun("main/navgpt-smollm2-135m", "main", "navgpt", sets=NAVGPT_SETS, model=m,
                      backend="hf", limit=int(limits["navgpt"]), llm_cache=llm_cache),
-            SuiteRun("main/roam-full-smollm2-135m", "main", "roam", "full.toml", sets=ROAM_SETS,
+            SuiteRun("main/roam-full-smollm2-135m", "main", "roam", "configs/full.toml",
+                     sets=ROAM_SETS, trains="roam-navigator",
                      model=m, backend="hf", limit=int(limits["roam"]), llm_cache=llm_cache)]
 
 
@@ -459,13 +466,10 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
         bar.set_description("suite: reverie-world")
         rev_root, built = reverie_world(root, cache)
         done("reverie-world", built, t0)
-    for step in ("duet", "roam-navigator"):
+    for step in dict.fromkeys(r.trains for r in todo if r.trains):
         t0 = time.perf_counter()
         bar.set_description(f"suite: {step}")
-        needed = any(r.agent == "duet" if step == "duet" else
-                     (r.agent == "roam" and "single" not in (r.config_file or ""))
-                     for r in todo)
-        done(step, needed and _train_step(step, cfg, root, dataset, cache), t0)
+        done(step, _train_step(step, cfg, root, dataset, cache), t0)
     if replayed:  # the answers of runs replayed from the cache: the shipped Parquet file
         from fixtures.shipped import import_shipped
 

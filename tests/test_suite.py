@@ -21,8 +21,8 @@ def test_suite_runs_cover_every_table() -> None:
     main = {(r.agent, r.model) for r in by_table["main"]}
     assert main == {("oracle", None), ("random", None), ("duet", None)} | {
         (a, p) for a in ("navgpt", "mapgpt", "som", "roam") for p in S.PROFILES}
-    assert {r.config_file for r in by_table["ablation"]} == {"ablation-single.toml",
-                                                            "ablation-no-free.toml"}
+    assert {r.config_file for r in by_table["ablation"]} == {"configs/ablation-single.toml",
+                                                            "configs/ablation-no-free.toml"}
     # The tau sweep: ROAM's full config with tau set, found by agent_config["tau"].
     assert sorted(r.agent_config()["tau"] for r in by_table["tau"]) == [0.5, 0.6, 0.7, 0.8, 0.9]
     assert all(r.agent_config()["stages"] == "two" and r.agent_config()["use_free"]

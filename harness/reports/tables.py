@@ -58,16 +58,17 @@ from harness.scoring.score import (
 from harness.world.types import Decision, Episode, Scan
 from harness.world.world import World
 
+
 # Agent name -> (setting, method label) as the paper's first two columns name them.
-SETTINGS: dict[str, tuple[str, str]] = {
-    "oracle": ("reference", "Oracle (reference paths)"),
-    "random": ("sanity", "Random walk"),
-    "duet": ("supervised", "DUET"),
-    "navgpt": ("unsupervised", "NavGPT"),
-    "mapgpt": ("unsupervised", "MapGPT"),
-    "som": ("unsupervised", "SoM"),
-    "roam": ("hybrid", "ROAM"),
-}
+def setting_of(agent: str) -> tuple[str, str]:
+    """(setting, method name) of an agent, from its card (``agents/<name>/card.py``);
+    ``("other", agent)`` for an agent without one."""
+    from harness.runtime.agent_api import agent_cards
+
+    card = agent_cards().get(agent)
+    return (card.setting, card.method) if card is not None else ("other", agent)
+
+
 THRESHOLDS = (0.85, 0.90, 0.95)
 
 
@@ -152,7 +153,7 @@ def _label(m: RunManifest) -> tuple[str, str]:
     "ROAM (SmolLM2-135M, replayed)"; its config is a numbered note (``run_labels``)."""
     from fixtures.shipped import SHORT_LABEL, shipped_label
 
-    setting, method = SETTINGS.get(m.agent, ("other", m.agent))
+    setting, method = setting_of(m.agent)
     models = sorted({str(v.get("model")) for role, v in m.models.items()
                      if role != "artifacts" and isinstance(v, dict)})
     if shipped_label(m):
@@ -240,7 +241,9 @@ def is_roam_variant(r: LoadedRun) -> bool:
 def ordered(runs: Sequence[LoadedRun]) -> list[LoadedRun]:
     """Runs in the paper's row order: by setting (reference, sanity, supervised, unsupervised,
     hybrid), then method label, then run id."""
-    order = list(dict.fromkeys(s for s, _ in SETTINGS.values()))
+    from harness.runtime.agent_api import SETTINGS_ORDER
+
+    order = list(SETTINGS_ORDER)
 
     def key(r: LoadedRun) -> tuple[int, str, str]:
         setting, method = _label(r.manifest)

@@ -33,11 +33,12 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import importlib.util
 import itertools
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import networkx as nx
 
@@ -438,3 +439,94 @@ def agent_folders() -> list[str]:
     """The agents of the plugin packages, one folder each (``harness.core.plugins``; not ones
     registered elsewhere, such as a test's)."""
     return sorted(role_modules("agent"))
+
+
+# ---- what an agent's folder declares besides the agent: its card ---------------------------
+
+@dataclass(frozen=True)
+class GoldenCase:
+    """One golden replay of an agent (``fixtures/golden``: entry ``<agent>-<name>``).
+
+    config: config values (on top of ``config_file``, a TOML file relative to the agent's
+    folder). model: the mock LLM profile. perception: the replay reads the sim perception.
+    episodes: the first N episodes of the golden split (None: all). setup: a
+    ``"module:function"`` called as ``function(world, cache_dir)`` first, which leaves what the
+    agent loads (a trained checkpoint) under the cache root, deterministically.
+    """
+
+    name: str
+    config: tuple[tuple[str, Any], ...] = ()
+    config_file: str | None = None
+    model: str | None = None
+    perception: bool = False
+    episodes: int | None = None
+    setup: str | None = None
+
+
+@dataclass(frozen=True)
+class SuiteRow:
+    """Runs an agent adds to ``harness suite`` (the tables' runs).
+
+    table: ``main``, ``ablation``, ``tau`` or ``reverie``. label: what follows the agent in
+    the run's name (``<table>/<agent><label>[-<profile>]``). profiles: ``none`` (no LLM),
+    ``each`` (one run per mock profile of the suite) or ``first`` (its first profile only).
+    config_file: a TOML config relative to the agent's folder; sets: values on top of it.
+    perception: the run reads the sim perception. episodes: ``vlnnf`` (the built VLN-NF
+    dataset) or ``reverie`` (REVERIE's own episodes). trains: the trainer (``TRAINERS`` of an
+    agent's ``train.py``) whose checkpoint the run loads; the suite trains it first.
+    """
+
+    table: str
+    label: str = ""
+    profiles: Literal["none", "each", "first"] = "none"
+    config_file: str | None = None
+    sets: tuple[tuple[str, Any], ...] = ()
+    perception: bool = True
+    episodes: Literal["vlnnf", "reverie"] = "vlnnf"
+    trains: str | None = None
+
+
+@dataclass(frozen=True)
+class AgentCard:
+    """What an agent's folder says of it besides the agent itself (``card.py``: ``CARD``):
+    its method name and setting in the tables (``reference``, ``sanity``, ``supervised``,
+    ``unsupervised``, ``hybrid``), its golden replays, and its rows in the suite. Light: no
+    model or torch import, so tables read it cheaply."""
+
+    method: str
+    setting: str
+    golden: tuple[GoldenCase, ...] = ()
+    suite: tuple[SuiteRow, ...] = ()
+
+
+#: The tables' settings, in the paper's row order.
+SETTINGS_ORDER = ("reference", "sanity", "supervised", "unsupervised", "hybrid")
+
+
+def agent_cards() -> dict[str, AgentCard]:
+    """Agent name -> its card, for every agent folder of the plugin packages that has one."""
+    import importlib
+
+    out: dict[str, AgentCard] = {}
+    for name, mod in role_modules("card").items():
+        card = getattr(importlib.import_module(mod), "CARD", None)
+        if not isinstance(card, AgentCard):
+            raise HarnessError(f"{mod}: CARD must be an AgentCard, got {type(card).__name__}")
+        out[name] = card
+    return out
+
+
+def agent_folder(name: str) -> Path:
+    """The folder of agent ``name`` in its plugin package (config files are relative to it)."""
+    mod = role_modules("agent").get(name) or role_modules("card").get(name)
+    spec = importlib.util.find_spec(mod) if mod else None
+    if spec is None or spec.origin is None:
+        raise HarnessError(f"agent {name!r} has no folder in the plugin packages")
+    return Path(spec.origin).parent
+
+
+def agent_relpath(name: str, rel: str) -> str:
+    """``rel`` (relative to agent ``name``'s folder) as a path inside its package:
+    ``agents/roam/configs/full.toml``, the same on every machine."""
+    mod = role_modules("agent").get(name) or role_modules("card").get(name) or ""
+    return "/".join([*mod.split(".")[:-1], rel])
