@@ -105,12 +105,10 @@ def test_tables_name_the_shipped_runs_and_nothing_else() -> None:
         mock: Any = SimpleNamespace(models={"llm": {"backend": "mock", "model": "mock-llm-v1"}},
                                     inputs=m.inputs)
         assert S.shipped_label(mock) is None
-        # Only LLM-call settings differ from the agent's defaults: the ROAM row stays the full
-        # method (main table), not an ablation variant.
-        legacy = {k for k, _ in (*S.NAVGPT_LEGACY, *S.ROAM_LEGACY)}
-        assert set(run["sets"]) <= LLM_MODE_KEYS | legacy | ({"max_iterations"}
-                                                             if run["agent"] == "navgpt"
-                                                             else set())
+        # Only LLM-call settings differ from the agent's defaults: the rows run each agent's
+        # own defaults otherwise, and the ROAM row stays the full method (main table).
+        assert set(run["sets"]) <= LLM_MODE_KEYS | ({"max_iterations"}
+                                                    if run["agent"] == "navgpt" else set())
 
 
 def test_the_suite_replays_the_real_rows_on_their_world_only() -> None:
