@@ -34,8 +34,7 @@ class ROAMConfig:
     navigator_train_config: the DUET train config whose selected navigator checkpoint is used.
     navigator_exact_pose: the navigator's pose after a move (DUET's ``exact_pose``): False,
         VLN-DUET's (the centre of the view the viewpoint was seen in); True, the exact
-        direction of the move at elevation 0 (the pose before issue 22, which the shipped
-        SmolLM2 run keeps: ``fixtures/real_llm.py``).
+        direction of the move at elevation 0 (the pose before issue 22).
     navigator_budget_handoff: what happens when the navigator's budget ends before it stops:
         False (the appendix: "otherwise, the episode terminates when the navigation step
         budget is exhausted") ends the episode without a decision (``give_up``); True hands
