@@ -400,7 +400,7 @@ class PerceptionCache:
              kinds: Iterable[str] = KINDS, world: Any = None,
              max_scans: int | None = None, max_bytes: int = MAX_BYTES) -> PerceptionCache:
         """Open the perception cache under cache root ``cache_dir`` (``--cache-dir``;
-        default ``$HARNESS_CACHE_DIR`` or ``<repo>/.harness-cache``)."""
+        default ``$HARNESS_CACHE_DIR`` or ``./.harness-cache``)."""
         pdir = perception_dir(cache_dir)
         records = Catalog(pdir / CATALOG_NAME).records()
         return cls(pdir, records, backend=backend, kinds=kinds, world=world,

@@ -59,7 +59,7 @@ def _splits(requested: Sequence[str], available: Sequence[str]) -> list[str]:
               help="World folder laid out like ../shared/data (default for fixture: the built "
                    "small fixture world under the cache dir).")
 @click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-              help="Root of every cache of the project (default: <repo>/.harness-cache).")
+              help="Root of every cache of the project (default: ./.harness-cache).")
 @llm_options
 @click.option("--verifier", envvar="HARNESS_VERIFIER", default="perception", show_default=True,
               type=click.Choice(VERIFIERS),

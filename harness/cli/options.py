@@ -28,7 +28,7 @@ def default_fixture_root(cache_dir: str | None) -> Path:
 def cache_dir_option(f: Callable[..., Any]) -> Callable[..., Any]:
     return click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
                         help="Root of every cache of the project (default: "
-                             "<repo>/.harness-cache): perception in <root>/perception, LLM "
+                             "./.harness-cache): perception in <root>/perception, LLM "
                              "answers in <root>/llm, fixture worlds in <root>/worlds.")(f)
 
 

@@ -13,22 +13,26 @@ from pathlib import Path
 #: Environment variable that overrides the cache root.
 CACHE_DIR_ENV = "HARNESS_CACHE_DIR"
 
-# harness/core/paths.py -> repository root (the directory holding pyproject.toml).
+# harness/core/paths.py -> the checkout (the directory holding pyproject.toml): where the
+# project's own files lie, never where caches go (an installed package is read-only).
 _REPO_ROOT = Path(__file__).resolve().parents[2]
+#: The default cache root, relative to the working directory.
+DEFAULT_CACHE_DIR = ".harness-cache"
 
 
 def cache_root(override: str | Path | None = None) -> Path:
     """Return the cache root directory (not created here).
 
     Precedence: ``override`` (e.g. a CLI option), then ``$HARNESS_CACHE_DIR``, then
-    ``<repo root>/.harness-cache`` (git-ignored).
+    ``.harness-cache`` in the working directory (git-ignored in the checkout), never inside
+    the installed package.
     """
     if override is not None and str(override) != "":
         return _checked(Path(override).expanduser())
     env = os.environ.get(CACHE_DIR_ENV, "")
     if env:
         return _checked(Path(env).expanduser())
-    return _checked(_REPO_ROOT / ".harness-cache")
+    return _checked(Path.cwd() / DEFAULT_CACHE_DIR)
 
 
 def _checked(root: Path) -> Path:
