@@ -1,0 +1,88 @@
+"""The guide's code works and its site builds.
+
+Every fenced block of ``docs/extending.md`` is run, in order, in one empty folder: a block whose
+first line is ``# file: PATH`` is written to ``PATH`` (a ``pyproject.toml`` among them is
+"installed" as an installer would leave it: a ``*.dist-info`` folder with its entry points on
+the Python path), every other ``python`` block runs as a script and every ``sh`` block as
+shell commands. Every page's fenced code that a reader would run is run by some test: ``sql`` blocks by
+``tests/test_sql.py``, the rest here.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+TOP = Path(__file__).resolve().parents[1]
+DOCS = TOP / "docs"
+#: Pages whose every fenced block this module runs.
+RUN_HERE = ("extending.md",)
+#: Other tests that run a page's fenced blocks of one language.
+RUN_ELSEWHERE = {("sql.md", "sql"): "tests/test_sql.py"}
+#: Languages a reader would run; other fenced blocks (the protocol's JSON messages) are shapes.
+RUNNABLE = frozenset({"python", "sh", "bash", "console", "shell", "sql", ""})
+FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.M | re.S)
+FILE_MARK = re.compile(r"\A# file: (\S+)\n")
+
+
+def blocks(page: str) -> list[tuple[str, str]]:
+    return FENCE.findall((DOCS / page).read_text())
+
+
+def test_every_fenced_block_of_the_guide_is_run_by_a_test() -> None:
+    for page in sorted(p.name for p in DOCS.glob("*.md")):
+        for lang, _ in blocks(page):
+            if lang not in RUNNABLE:
+                continue
+            assert page in RUN_HERE or (page, lang) in RUN_ELSEWHERE, (
+                f"docs/{page}: a ```{lang} block that no test runs (indent a command "
+                "listing by four spaces instead, or run the block in a test)")
+
+
+def _install(site: Path, pyproject: str) -> None:
+    meta = tomllib.loads(pyproject)
+    name, version = meta["project"]["name"], meta["project"]["version"]
+    info = site / f"{name.replace('-', '_')}-{version}.dist-info"
+    info.mkdir(parents=True)
+    info.joinpath("METADATA").write_text(
+        f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n")
+    lines = []
+    for group, eps in meta["project"]["entry-points"].items():
+        lines += [f"[{group}]", *(f"{k} = {v}" for k, v in eps.items())]
+    info.joinpath("entry_points.txt").write_text("\n".join(lines) + "\n")
+
+
+def test_the_code_of_extending_md_runs(tmp_path: Path) -> None:
+    bin_dir = Path(sys.executable).parent
+    site = tmp_path / "site"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(tmp_path), str(TOP)]),
+           "PATH": os.pathsep.join([str(bin_dir), os.environ.get("PATH", "")]),
+           "HARNESS_CACHE_DIR": str(tmp_path / ".harness-cache")}
+    ran = 0
+    for i, (lang, body) in enumerate(blocks("extending.md")):
+        mark = FILE_MARK.match(body)
+        if mark:
+            path = tmp_path / mark.group(1)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(body)
+            if path.name == "pyproject.toml":
+                _install(site, body)
+            continue
+        if lang == "python":
+            cmd = [sys.executable, "-c", body]
+        elif lang == "sh":
+            cmd = ["bash", "-euo", "pipefail", "-c", body]
+        else:
+            raise AssertionError(f"docs/extending.md block {i}: ```{lang} is neither a file "
+                                 "nor python nor sh")
+        res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
+                             timeout=120)
+        assert res.returncode == 0, (f"docs/extending.md block {i} ({lang}) failed:\n{body}\n"
+                                     f"{res.stdout[-2000:]}\n{res.stderr[-3000:]}")
+        ran += 1
+    assert ran >= 3
+
