@@ -4,18 +4,22 @@ Every fenced block of ``docs/extending.md`` is run, in order, in one empty folde
 first line is ``# file: PATH`` is written to ``PATH`` (a ``pyproject.toml`` among them is
 "installed" as an installer would leave it: a ``*.dist-info`` folder with its entry points on
 the Python path), every other ``python`` block runs as a script and every ``sh`` block as
-shell commands. Every page's fenced code that a reader would run is run by some test: ``sql`` blocks by
-``tests/test_sql.py``, the rest here.
+shell commands. Every page's fenced code that a reader would run is run by some test:
+``sql`` blocks by ``tests/test_sql.py``, the rest here. ``mkdocs build --strict`` fails on a
+page missing from the nav, a broken link between pages or a missing anchor.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
+
+import pytest
 
 TOP = Path(__file__).resolve().parents[1]
 DOCS = TOP / "docs"
@@ -86,3 +90,22 @@ def test_the_code_of_extending_md_runs(tmp_path: Path) -> None:
         ran += 1
     assert ran >= 3
 
+
+def test_the_guide_builds_with_mkdocs_strict(tmp_path: Path) -> None:
+    if shutil.which("mkdocs", path=str(Path(sys.executable).parent)) is None:
+        pytest.skip("mkdocs is not installed (the docs extra: pip install -e '.[docs]')")
+    mkdocs = str(Path(sys.executable).parent / "mkdocs")
+    res = subprocess.run([mkdocs, "build", "--strict", "--site-dir", str(tmp_path / "site")],
+                         cwd=TOP, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    pages = {p.stem for p in DOCS.glob("*.md")}
+    built = {p.parent.name if p.parent != tmp_path / "site" else "index"
+             for p in (tmp_path / "site").rglob("index.html")}
+    assert pages <= built, f"pages not built: {sorted(pages - built)}"
+
+
+def test_links_from_the_repository_root_name_files_that_exist() -> None:
+    # mkdocs leaves such links alone (they leave the guide), so this is their check.
+    for page in sorted(DOCS.glob("*.md")):
+        for target in re.findall(r"\]\((/[^)#\s]+)", page.read_text()):
+            assert (TOP / target.lstrip("/")).is_file(), f"docs/{page.name}: {target}"
