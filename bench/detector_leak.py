@@ -23,7 +23,7 @@ fixture generator's own VLN-NF files. Everything is computed in ``--cache-dir`` 
 world, the sim detections and the dataset, each reused when still valid.
 
     .venv/bin/python -m bench.detector_leak [--dataset suite|fixture|DIR] [--split val_unseen]
-                                            [--cache-dir DIR] [--json]
+                                            [--each-split] [--cache-dir DIR] [--json]
 """
 
 from __future__ import annotations
@@ -335,6 +335,31 @@ def measure(cache: Path, dataset: str, split: str, workers: int = 1) -> dict[str
     }
 
 
+def measure_all(cache: Path, dataset: str, workers: int = 1) -> dict[str, Any]:
+    """Each of the three splits held out in turn, its rule tuned on the other two: one
+    92-episode split moves by a point per episode, so the three gaps say more than one."""
+    from harness.world import World
+
+    root = _world_root(cache, "small", 0)
+    _precompute(root, cache, workers)
+    ds = _suite_dataset(root, cache) if dataset == "suite" else (
+        None if dataset == "fixture" else Path(dataset))
+    world = World(root, "fixture", dataset=str(ds) if ds is not None else None)
+    splits = ["train", "val_seen", "val_unseen"]
+    rows = collect(world, cache, splits)
+    out = {}
+    for split in splits:
+        test = [r for r in rows if r.split == split]
+        tune = [r for r in rows if r.split != split]
+        best = search(tune, test)
+        out[split] = {"episodes": len(test), "score_rule": score_rule(test),
+                      "best_rule": best.accuracy, "rule": best.rule,
+                      "gap": best.accuracy - score_rule(test)}
+    gaps = [v["gap"] for v in out.values()]
+    return {"dataset": str(ds) if ds is not None else "fixture", "splits": out,
+            "mean_gap": sum(gaps) / len(gaps)}
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:.1f}%"
 
@@ -349,7 +374,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--split", default="val_unseen")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    ap.add_argument("--each-split", action="store_true",
+                    help="hold out each split in turn (rule tuned on the other two)")
     args = ap.parse_args(argv)
+    if args.each_split:
+        res = measure_all(args.cache_dir.resolve(), args.dataset, args.workers)
+        if args.json:
+            print(json.dumps(res, indent=2, sort_keys=True))
+            return 0
+        print(f"dataset {res['dataset']}: each split held out, its rule tuned on the others")
+        for split, v in res["splits"].items():
+            print(f"  {split}: {v['episodes']} episodes, score rule {_pct(v['score_rule'])}, "
+                  f"best rule {_pct(v['best_rule'])} ({100 * v['gap']:+.1f} points)  "
+                  f"[{v['rule']}]")
+        print(f"  mean gap {100 * res['mean_gap']:+.1f} points")
+        return 0
     res = measure(args.cache_dir.resolve(), args.dataset, args.split, args.workers)
     if args.json:
         print(json.dumps(res, indent=2, sort_keys=True))
