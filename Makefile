@@ -13,7 +13,7 @@ REAL_ROOT ?= ../shared/data
 LIMIT ?= 20
 WORKERS ?= 1
 
-.PHONY: setup fixtures tables tables-real test check golden clean bench real-llm-cache
+.PHONY: setup fixtures tables tables-real test test-fast check golden clean bench real-llm-cache
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +40,9 @@ tables-real: $(STAMP)  ## the same tables on real REVERIE (REAL_ROOT) with sim p
 
 test: $(STAMP) check  ## the test suite CI runs: lint and type-check first, then pytest
 	$(PY) -m pytest -q
+
+test-fast: $(STAMP)  ## the edit loop: leaves out the slow tests and those needing the perception cache
+	$(PY) -m pytest -q -m "not slow and not integration and not heavy"
 
 check: $(STAMP)  ## lint and type-check
 	$(VENV)/bin/ruff check harness cache agents fixtures tests bench

@@ -38,3 +38,16 @@ def small_perception(small_world: Path, tmp_path_factory: pytest.TempPathFactory
     precompute(World(small_world, "fixture"), cache,
                PrecomputeConfig(scans=golden_scans(small_world), progress=False))
     return cache
+
+
+#: Fixtures that build what a unit test does not need: the sim perception of the golden scans
+#: (tens of seconds once a session). A test using one is in the ``heavy`` tier.
+HEAVY_FIXTURES = frozenset({"small_perception"})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Tiers: ``make test`` runs everything; ``make test-fast`` (the edit loop) leaves out the
+    ``slow`` tests and the ``heavy`` ones, those that need the session's perception cache."""
+    for item in items:
+        if HEAVY_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.heavy)
