@@ -347,7 +347,8 @@ def measure_all(cache: Path, dataset: str, workers: int = 1) -> dict[str, Any]:
     world = World(root, "fixture", dataset=str(ds) if ds is not None else None)
     splits = ["train", "val_seen", "val_unseen"]
     rows = collect(world, cache, splits)
-    out = {}
+    out: dict[str, dict[str, Any]] = {}
+    gaps: list[float] = []
     for split in splits:
         test = [r for r in rows if r.split == split]
         tune = [r for r in rows if r.split != split]
@@ -355,7 +356,7 @@ def measure_all(cache: Path, dataset: str, workers: int = 1) -> dict[str, Any]:
         out[split] = {"episodes": len(test), "score_rule": score_rule(test),
                       "best_rule": best.accuracy, "rule": best.rule,
                       "gap": best.accuracy - score_rule(test)}
-    gaps = [v["gap"] for v in out.values()]
+        gaps.append(best.accuracy - score_rule(test))
     return {"dataset": str(ds) if ds is not None else "fixture", "splits": out,
             "mean_gap": sum(gaps) / len(gaps)}
 

@@ -175,7 +175,7 @@ def _globals() -> list[str]:
     for host in getattr(api, "_HOSTS", {}).values():
         if (n := _forbidden_name(host)) is not None:
             out.add(n)
-    engine = sys.modules.get("harness.engine")
+    engine = sys.modules.get("harness.engine.base")
     state = getattr(engine, "_STATE", None)
     if state:
         out.update(n for n in walk([state])[0])

@@ -209,17 +209,17 @@ def _results_folders(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
 
 def test_large_results_come_back_through_files_that_go_with_the_run(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from harness import engine
+    from harness.engine import base, local
 
     temp = _results_folders(monkeypatch, tmp_path)
     seen: list[bool] = []
-    received = engine._received
+    received = base._received
 
     def spy(out: Any, what: str, shard: Shard) -> Any:
-        seen.append(isinstance(out, engine._InFile))
+        seen.append(isinstance(out, base._InFile))
         return received(out, what, shard)
 
-    monkeypatch.setattr(engine, "_received", spy)
+    monkeypatch.setattr(local, "_received", spy)  # where the local engine looks it up
     behaviours = {0: "big", 1: "big", 2: "big", 3: "ok"}
     out, _ = _run(EngineConfig(workers=2), _shards(tmp_path, behaviours, n=4))
     for v in range(3):

@@ -1,33 +1,6 @@
-"""Where the shards of a precompute or a replay run: the engine seam.
-
-Both commands cut their work by scan (precompute: one scan per shard; replay: chunks of one
-scan's episodes) and hand the shards to an engine, which yields each shard's result as the shard
-finishes. The caller puts results back in its own order, so the output never depends on the
-engine or on the worker count.
-
-A ``Job`` is picklable and names module-level functions: ``setup(*setup_args)`` builds a
-process's expensive state once (world, agent, backend; cached per process by ``Job.key``), and
-``run(state, payload, report)`` computes one shard (``report(n)`` counts progress units).
-
-Engines:
-
-- ``local``: ``workers`` processes (``concurrent.futures``, spawned); when the caller hands
-  over its own state (``run_shards(here=...)``: replay and precompute do), this process is one
-  of them, so ``--workers 2`` spawns one helper and the work starts at once. Every worker
-  takes the next shard when it is free; progress is counted inside shards. The helpers can be
-  started before the job is known (``start_helpers``): they load their libraries while the
-  caller still reads its inputs, and ``run_shards(helpers=...)`` hands them the job.
-- ``ray``: one Ray task per shard on ``ray.init(address)``: a running cluster (``--ray-address``
-  / ``RAY_ADDRESS``) or, without an address, a local one on this machine's cores. The world
-  and cache folders must be at the same path on every node (a shared filesystem), and the
-  harness installed there. Progress counts a shard when it finishes. Ray is optional
-  (``pip install 'vln-nf-harness[ray]'``).
-
-Failures: a ``HarnessError`` from a shard (a cache miss, a setup error) is deterministic, so it
-stops the run at once and the rest is cancelled. Any other failure (an unexpected exception, a
-worker process that died, a lost Ray node) is retried up to ``retries`` times; a shard that
-still fails stops the run with an error naming it.
-"""
+"""The local engine: shards on this process and spawned helper processes
+(``concurrent.futures``), helpers started ahead of their job, in-process runs. See
+``harness.engine`` for the seam."""
 
 from __future__ import annotations
 
@@ -35,249 +8,37 @@ import atexit
 import importlib
 import multiprocessing
 import os
-import pickle
 import sys
-import tempfile
 import time
-import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from harness.core.errors import CacheMiss, HarnessError
-from harness.core.tempfiles import clean_stale, remove
-
-ENGINES = ("local", "ray")
-#: Environment variables that fix a worker's BLAS / OpenMP thread count at library load.
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
-#: Attempts after the first for a shard that fails in a way that is not the harness's own error.
-DEFAULT_RETRIES = 2
-
-
-class EngineError(HarnessError):
-    """An engine could not run a shard (after its retries), or could not start."""
-
-
-@dataclass(frozen=True)
-class Shard:
-    """One unit of work. name: what an error calls it (``scan X``, ``scan X episodes 1-16``);
-    payload: the run function's argument (picklable); weight: progress units it counts for."""
-
-    name: str
-    payload: Any
-    weight: int = 1
-
-
-@dataclass(frozen=True)
-class Job:
-    """What every shard of one command runs (see the module docstring). env: environment
-    variables a worker process sets before ``setup`` (thread counts, say). key: which job a
-    process's cached state belongs to (a fresh one per Job)."""
-
-    setup: Callable[..., Any]
-    setup_args: tuple[Any, ...]
-    run: Callable[[Any, Any, Callable[[int], None]], Any]
-    env: tuple[tuple[str, str], ...] = ()
-    key: str = field(default_factory=lambda: uuid.uuid4().hex)
-
-
-@dataclass(frozen=True)
-class EngineConfig:
-    """How shards are spread. name: ``local`` or ``ray``. workers: processes (local; default
-    1) or the most Ray tasks in flight at once (ray; default: no cap, the cluster decides).
-    ray_address: the cluster to join (None: ``RAY_ADDRESS``, else a local cluster).
-    retries: attempts after the first for a shard failing otherwise than by a HarnessError."""
-
-    name: str = "local"
-    workers: int | None = None
-    ray_address: str | None = None
-    retries: int = DEFAULT_RETRIES
-    ray_init: dict[str, Any] = field(default_factory=dict)  # extra ray.init arguments (tests)
-
-    def __post_init__(self) -> None:
-        if self.name not in ENGINES:
-            raise EngineError(f"--engine {self.name!r}: engines are {', '.join(ENGINES)}")
-        if self.workers is not None and self.workers < 1:
-            raise EngineError(f"--workers must be >= 1, got {self.workers}")
-        if self.retries < 0:
-            raise EngineError(f"retries must be >= 0, got {self.retries}")
-
-    @property
-    def in_process(self) -> bool:
-        """True when the work runs in the calling process (local engine, one worker)."""
-        return self.name == "local" and (self.workers or 1) == 1
-
-
-def thread_env(threads: int | None) -> tuple[tuple[str, str], ...]:
-    """THREAD_VARS set to ``threads`` (none when None: Ray sets its workers' own), for the
-    environment a worker process is spawned with (``Job.env``): the numeric libraries read it
-    once, when they load, before any setup code of the worker could set it. Left at their
-    defaults (one thread per core each), N workers oversubscribe the cores N times."""
-    return tuple((k, str(threads)) for k in THREAD_VARS) if threads else ()
-
-
-def local_threads(config: EngineConfig, shards: int) -> int | None:
-    """Threads per local worker: the cores split between the workers that run at once
-    (None under Ray, which sets its tasks' own)."""
-    if config.name != "local":
-        return None
-    return max(1, (os.cpu_count() or 1) // max(1, min(config.workers or 1, shards)))
-
-
-def portable(e: BaseException) -> HarnessError:
-    """An error a worker can hand to the parent: the harness's own errors keep their message
-    and whether they are a cache miss (their own constructors may not unpickle)."""
-    if isinstance(e, CacheMiss):
-        return CacheMiss(str(e))
-    if isinstance(e, HarnessError):
-        return HarnessError(str(e))
-    return HarnessError(f"{type(e).__name__}: {e}")
-
-
-class _Retryable(Exception):
-    """A shard failure worth another attempt (it carries the original error's text)."""
-
-
-# ---- the worker side (same code under both engines) ----------------------------------------
-
-_STATE: dict[str, Any] = {}  # job key -> this process's state (one job at a time)
-# The local engine's shared arrays, in its worker processes: per shard, the attempt that
-# started (attempt + 1) and the progress units reported. Shared memory rather than a queue: a
-# worker that dies mid-write cannot leave a lock held or a message half-sent. Then the pool's
-# results folder (see ``_InFile``).
-_SHARED: tuple[Any, Any, str | None] | None = None
-
-#: A local helper's shard result whose pickle is larger than this comes back through a file in
-#: its pool's results folder rather than the pool's pipe (``_InFile``).
-RESULT_FILE_BYTES = 1 << 20
-
-
-@dataclass(frozen=True)
-class _InFile:
-    """A helper's shard result left as its pickle in a file, for the caller to read (and
-    remove). Through the pool's pipe a 40 MB result (one scan's NavGPT traces on real
-    val_unseen) took 0.2 to 0.5 s to come in, and the helper waited for its next shard all the
-    while: the caller reads it in chunks, each after the GIL that this process's own shard
-    thread holds. Written to a file it costs the helper about 0.06 s."""
-
-    path: str
-
-
-@dataclass(frozen=True)
-class _Pickled:
-    """A helper's shard result small enough for the pool's pipe, as the pickle made to weigh
-    it (the pipe then carries these bytes, not the result pickled once more)."""
-
-    data: bytes
-
-
-def _sent(out: Any, index: int, attempt: int) -> Any:
-    """What a local helper hands back for a shard's result ``out``: an ``_InFile`` when it is
-    large, else its ``_Pickled`` bytes; ``out`` itself without a results folder. A file that
-    cannot be written leaves it to the pipe (the same result, only slower to come in)."""
-    folder = _SHARED[2] if _SHARED is not None else None
-    if folder is None:
-        return out
-    from multiprocessing.reduction import ForkingPickler  # what the pool's pipe pickles with
-
-    data = bytes(ForkingPickler.dumps(out, pickle.HIGHEST_PROTOCOL))
-    if len(data) <= RESULT_FILE_BYTES:
-        return _Pickled(data)
-    path = Path(folder, f"shard-{index}-{attempt}-{os.getpid()}.pickle")
-    try:
-        path.write_bytes(data)
-    except OSError:
-        remove(path)
-        return _Pickled(data)
-    return _InFile(str(path))
-
-
-def _received(out: Any, what: str, shard: Shard) -> Any:
-    """A helper's result as its shard made it (read from its file, which goes)."""
-    if isinstance(out, _Pickled):
-        return pickle.loads(out.data)
-    if not isinstance(out, _InFile):
-        return out
-    try:
-        data = Path(out.path).read_bytes()
-    except OSError as e:
-        raise EngineError(f"{what}: the result of {shard.name} is lost ({out.path}: "
-                          f"{e.strerror or e})") from None
-    finally:
-        remove(Path(out.path))
-    return pickle.loads(data)
-
-
-def _results_folder() -> str | None:
-    """A new pool's results folder, ``.harness-results.tmp-<pid>-<random>`` in the system's
-    temp folder: removed when the pool ends, and those of processes killed before (SIGKILL)
-    when a later pool starts (``harness.core.tempfiles``). None when the temp folder takes none
-    (read-only, say): every result then comes through the pipe."""
-    try:
-        base = tempfile.gettempdir()
-        clean_stale(Path(base), "harness-results")
-        return tempfile.mkdtemp(prefix=f".harness-results.tmp-{os.getpid()}-", dir=base)
-    except OSError:
-        return None
-
-
-def _remove_folder(folder: str | None) -> None:
-    if folder is not None:
-        remove(Path(folder))
-
-
-def _state(job: Job) -> Any:
-    key = job.key
-    if key not in _STATE:
-        _STATE.clear()  # a process serves one job at a time; drop the last one's state
-        for k, v in job.env:
-            os.environ[k] = v
-        _STATE[key] = job.setup(*job.setup_args)
-    return _STATE[key]
-
-
-def run_shard(job: Job, index: int, attempt: int, payload: Any) -> Any:
-    """Run one shard in this process. A HarnessError comes back as a portable HarnessError
-    (no retry); anything else as ``_Retryable`` with its text."""
-    shared = _SHARED
-
-    def report(n: int) -> None:
-        if shared is not None:
-            shared[1][index] += n  # one process runs a shard at a time: no lock needed
-
-    if shared is not None:
-        shared[0][index] = attempt + 1
-    try:
-        out = job.run(_state(job), payload, report)
-    except HarnessError as e:
-        raise portable(e) from None
-    except Exception as e:  # noqa: BLE001 - anything else may be transient: retried
-        raise _Retryable(f"{type(e).__name__}: {e}") from None
-    return _sent(out, index, attempt)
-
-
-@contextmanager
-def _environ(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
-    """This process's environment with ``env`` set, restored after."""
-    saved = {k: os.environ.get(k) for k, _ in env}
-    os.environ.update(dict(env))
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+from harness.core.errors import HarnessError
+from harness.engine import base
+from harness.engine.base import (
+    _START_DEATH,
+    _STATE,
+    EngineConfig,
+    EngineError,
+    Job,
+    Progress,
+    Shard,
+    _environ,
+    _failed,
+    _received,
+    _remove_folder,
+    _results_folder,
+    _Retryable,
+    _state,
+    portable,
+    run_shard,
+)
 
 
 def _local_init(started: Any, units: Any, preload: tuple[str, ...] = (),
                 results: str | None = None) -> None:
-    global _SHARED
-    _SHARED = (started, units, results)
+    base._SHARED = (started, units, results)
     # Registered before any job's module loads, so it runs after their exit hooks (atexit
     # runs them last-registered first): those still run (the reference memo is written), and
     # then the helper ends, with status 0, without the interpreter's teardown. That teardown
@@ -410,54 +171,6 @@ def _end_pool(pool: Any) -> None:
     """A pool ended at once, without waiting for its processes to go."""
     _terminate(pool)
     pool.shutdown(wait=False, cancel_futures=True)
-
-
-# ---- engines ---------------------------------------------------------------------------------
-
-Progress = Callable[[int], None]
-_ABSENT: Any = object()  # ``run_shards(here=...)`` not given
-
-
-def run_shards(job: Job, shards: Sequence[Shard], config: EngineConfig,
-               on_progress: Progress | None = None, what: str = "run",
-               here: Any = _ABSENT, helpers: Helpers | None = None
-               ) -> Iterator[tuple[int, Any]]:
-    """(index into ``shards``, result) of every shard, as shards finish. ``what`` names the run
-    in errors (``replay RUN``, ``precompute``). ``on_progress(n)`` gets progress units (each
-    shard's ``weight`` in all; a negative n takes back a failed attempt's).
-
-    ``here``: the state ``job.setup`` would build, already built in this process (the caller's
-    world, agent, backend). Given, the local engine runs shards in this process too: one
-    worker alone runs them all here, and N workers are this process plus N - 1 spawned
-    helpers. A shard that kills its process (``os._exit``, out of memory) then kills the
-    caller when it runs here, as with one worker; without ``here`` every shard of N >= 2
-    workers runs in a helper process.
-
-    ``helpers``: local helpers started ahead (``start_helpers``); the run takes them when
-    they fit it, and ends them when it does not."""
-    with_here = here is not _ABSENT
-    inline = config.in_process or (with_here and min(config.workers or 1, len(shards)) == 1)
-    if helpers is not None and (not shards or config.name == "ray" or inline):
-        helpers.close()  # only a local run of several workers takes them
-    if not shards:
-        return iter(())
-    progress = on_progress or (lambda n: None)
-    if config.name == "ray":
-        return _run_ray(job, shards, config, progress, what)
-    if inline:
-        return _run_inline(job, shards, config, progress, what, here, with_here)
-    return _run_local(job, shards, config, progress, what, here, with_here, helpers)
-
-
-#: Why helper processes die before they run anything, as errors say it: the commonest cause in
-#: a user's own script is its missing main guard (a spawned helper imports the main module).
-_START_DEATH = ("killed, out of memory, or started again by the script it imports: a helper "
-                "imports the main module anew, so a script that runs the harness does so under "
-                '`if __name__ == "__main__":`; the helper\'s own error is printed above')
-
-
-def _failed(what: str, shard: Shard, attempts: int, why: str) -> EngineError:
-    return EngineError(f"{what}: {shard.name} failed after {attempts} attempt(s): {why}")
 
 
 def _run_inline(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: Progress,
@@ -837,97 +550,3 @@ def _warm_up(job: Job) -> bool:
     except Exception as e:  # noqa: BLE001 - reported, and the helper counted as not started
         raise _Retryable(f"{type(e).__name__}: {e}") from None
     return True
-
-
-def _ray_module() -> Any:
-    try:
-        import ray
-    except ImportError:
-        raise EngineError("--engine ray needs Ray: pip install 'vln-nf-harness[ray]' "
-                          "(or pip install ray)") from None
-    return ray
-
-
-def ray_connect(config: EngineConfig) -> Any:
-    """The ``ray`` module, connected: to ``config.ray_address`` or ``RAY_ADDRESS``, else to a
-    local cluster started here (kept for the rest of the process)."""
-    ray = _ray_module()
-    if ray.is_initialized():
-        return ray
-    address = config.ray_address or os.environ.get("RAY_ADDRESS") or None
-    if address:
-        check_reachable(address)
-    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
-                              "configure_logging": False, **config.ray_init}
-    try:
-        ray.init(address=address, **kwargs)
-    except (ConnectionError, RuntimeError, ValueError) as e:
-        where = address or "a new local cluster"
-        raise EngineError(f"--engine ray: cannot connect to Ray at {where}: {e}") from None
-    return ray
-
-
-def check_reachable(address: str, timeout: float = 5.0) -> None:
-    """A ``host:port`` cluster address must accept a connection: Ray itself keeps retrying an
-    unreachable one for minutes. ``auto``, ``local`` and ``ray://`` addresses are Ray's to
-    check."""
-    import socket
-
-    if "://" in address or ":" not in address:
-        return
-    host, _, port = address.rpartition(":")
-    try:
-        with socket.create_connection((host, int(port)), timeout=timeout):
-            pass
-    except (OSError, ValueError) as e:
-        raise EngineError(f"--ray-address {address}: no Ray cluster answers there ({e}); "
-                          "start one with `ray start --head` or leave the address out for a "
-                          "local cluster") from None
-
-
-def _ray_error(ray: Any, e: BaseException) -> tuple[bool, str]:
-    """(is it the harness's own error, its text) of what ray.get raised."""
-    cause = getattr(e, "cause", None)
-    if isinstance(cause, HarnessError):
-        return True, str(cause)
-    if isinstance(cause, _Retryable):
-        return False, str(cause)
-    if isinstance(e, ray.exceptions.RayTaskError) and cause is not None:
-        return False, f"{type(cause).__name__}: {cause}"
-    return False, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
-
-
-def _run_ray(job: Job, shards: Sequence[Shard], config: EngineConfig, progress: Progress,
-             what: str) -> Iterator[tuple[int, Any]]:
-    ray = ray_connect(config)
-    # Retries are the engine's own (a HarnessError is never retried); Ray's are off.
-    remote = ray.remote(num_cpus=1, max_retries=0, retry_exceptions=False)(run_shard)
-    job_ref = ray.put(job)
-    cap = config.workers or len(shards)
-    attempts = [0] * len(shards)
-    waiting = list(range(len(shards)))
-    running: dict[Any, int] = {}
-    try:
-        while waiting or running:
-            while waiting and len(running) < cap:
-                i = waiting.pop(0)
-                running[remote.remote(job_ref, i, attempts[i], shards[i].payload)] = i
-            ready, _ = ray.wait(list(running), num_returns=1)
-            ref = ready[0]
-            i = running.pop(ref)
-            try:
-                out = ray.get(ref)
-            except Exception as e:  # noqa: BLE001 - sorted out below
-                own, why = _ray_error(ray, e)
-                if own:
-                    raise portable(e.cause) from None  # type: ignore[attr-defined]
-                attempts[i] += 1
-                if attempts[i] > config.retries:
-                    raise _failed(what, shards[i], attempts[i], why) from None
-                waiting.insert(0, i)
-                continue
-            progress(shards[i].weight)
-            yield i, out
-    finally:
-        for ref in running:
-            ray.cancel(ref, force=True)
