@@ -15,7 +15,7 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from cache.perception.proposals import Proposal, match_id
+from cache.perception.proposals import Proposal, ProposalIndex
 from cache.perception.types import VIEW_HEIGHT, VIEW_WIDTH, Deferred, Detection
 
 #: NavGPT's direction names, clockwise from the agent's heading, 45 degrees apart.
@@ -118,8 +118,9 @@ def _best_per_box(detections: Sequence[Detection], proposals: Sequence[Proposal]
     proposal (a detector scores one object under several labels, each with its own box), an
     unmatched box the best among the detections of that very box (ties: the first label)."""
     best: dict[tuple[object, ...], tuple[Detection, str | None]] = {}
+    index = ProposalIndex(proposals)  # match_id's answers, for hundreds of boxes
     for d in detections:
-        oid = match_id(d.view, d.box, proposals)
+        oid = index.match_id(d.view, d.box)
         if oid is not None:
             key: tuple[object, ...] = (d.view, oid)
         else:

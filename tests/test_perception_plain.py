@@ -20,7 +20,15 @@ from test_perception_support import sub_world, tiny_models
 
 from cache.perception import PerceptionCache, PrecomputeConfig, precompute, proposals
 from cache.perception.lookup import _DetectionColumns, _MaskColumns, _Rows, _ScanData
-from cache.perception.proposals import Proposal, iou, match, match_id, proposals_of
+from cache.perception.proposals import (
+    MIN_IOU,
+    Proposal,
+    ProposalIndex,
+    iou,
+    match,
+    match_id,
+    proposals_of,
+)
 from cache.perception.store import LazyShard
 from cache.perception.types import ALL_KINDS, Detection, ViewpointPerception
 from harness.world import World
@@ -102,6 +110,28 @@ def test_iou_and_the_matcher_on_hand_worked_boxes() -> None:
     # a tie goes to the first proposal in order
     tie = (Proposal("a", 0, (0.0, 0.0, 10.0, 10.0)), Proposal("b", 0, (0.0, 0.0, 10.0, 10.0)))
     assert match_id(0, (0.0, 0.0, 10.0, 10.0), tie) == "a"
+
+
+def test_the_proposal_index_answers_as_match_id() -> None:
+    # random boxes on a coarse grid, so ties, touching edges, empty boxes and exact overlaps
+    # all occur; the index must pick what match_id picks, proposal for proposal
+    import random
+
+    rng = random.Random(0)
+
+    def box() -> tuple[float, float, float, float]:
+        return (rng.randrange(0, 8) * 40.0, rng.randrange(0, 6) * 40.0,
+                rng.randrange(0, 5) * 40.0, rng.randrange(0, 5) * 40.0)
+
+    for _ in range(40):
+        props = tuple(Proposal(str(i), rng.randrange(0, 4), box())
+                      for i in range(rng.randrange(0, 12)))
+        index = ProposalIndex(props)
+        for _ in range(60):
+            view, b = rng.randrange(0, 5), box()
+            for min_iou in (MIN_IOU, 0.0, 0.3):
+                assert index.match_id(view, b, min_iou) == match_id(view, b, props, min_iou)
+    assert ProposalIndex(None).match_id(0, (0.0, 0.0, 1.0, 1.0)) is None
 
 
 def test_an_observation_reaches_only_its_viewpoint(sim_cache) -> None:  # type: ignore[no-untyped-def]

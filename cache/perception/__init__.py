@@ -33,7 +33,7 @@ from cache.perception.free import FreeConfig, free_rays
 from cache.perception.info import CacheInfo, cache_info, format_info
 from cache.perception.lookup import PerceptionCache
 from cache.perception.precompute import PrecomputeConfig, PrecomputeReport, precompute
-from cache.perception.proposals import Proposal, match, match_id
+from cache.perception.proposals import Proposal, ProposalIndex, match, match_id
 from cache.perception.store import Catalog, ShardRecord, perception_dir, sql_views
 from cache.perception.types import (
     ALL_KINDS,
@@ -62,8 +62,8 @@ __all__ = [
     "MASKS", "OBJECTS", "BackendError", "CacheInfo", "CacheMissError", "Catalog", "CatalogError",
     "CorruptShardError", "Deferred", "Detection", "FreeConfig", "FreeRay", "ImageSizeError",
     "ModelLoadError", "ObjectFeatures", "PerceptionBackend", "PerceptionCache", "PerceptionError",
-    "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport", "Proposal", "ShardRecord",
-    "UnavailableError", "ViewImage", "ViewImages", "ViewMasks", "ViewpointOutput",
+    "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport", "Proposal", "ProposalIndex",
+    "ShardRecord", "UnavailableError", "ViewImage", "ViewImages", "ViewMasks", "ViewpointOutput",
     "ViewpointPerception", "backend_names", "cache_info", "canonical_label", "format_info",
     "free_rays", "make_backend", "match", "match_id", "perception_dir", "precompute",
     "register_backend",
