@@ -63,6 +63,29 @@ def test_render_is_single_pass_and_strict() -> None:
         t.render(a="1", b="2", c="3")
 
 
+def _render_by_substitution(t: PromptTemplate, **values: str) -> str:
+    """What render did before it cut the text once: one regular-expression pass per call."""
+    by_token = {t.slots[name]: str(value) for name, value in values.items()}
+    pattern = re.compile("|".join(re.escape(k) for k in sorted(by_token, key=len,
+                                                                 reverse=True)))
+    return pattern.sub(lambda m: by_token[m.group(0)], t.text)
+
+
+def test_render_from_the_cut_text_is_the_substitution() -> None:
+    # a token that begins another (the longer wins), repeated tokens, tokens at both ends,
+    # two slots sharing a token, and values quoting tokens
+    t = PromptTemplate("t", "t-v1", "$a$ab-$a$a [$ab]$b", {"a": "$a", "ab": "$ab", "b": "$b",
+                                                            "c": "$b"})
+    for values in ({"a": "1", "ab": "2", "b": "3", "c": "4"},
+                   {"a": "$ab", "ab": "$a", "b": "", "c": "$b"}):
+        assert t.render(**values) == _render_by_substitution(t, **values)
+    from agents.navgpt.prompts import EXPLORER_SYSTEM, EXPLORER_USER
+    for template in (REWRITER, LANDMARK, EXPLORER, EXPLORER_SYSTEM, EXPLORER_USER):
+        values = {name: f"<{name} {{agent_scratchpad}} {t}>"
+                  for name, t in template.slots.items()}
+        assert template.render(**values) == _render_by_substitution(template, **values)
+
+
 def test_rewriter_prompt_inputs_are_python_literals() -> None:
     prompt = build_rewriter_prompt("Go to the kid's bedroom and make the bed", "bed",
                                    ["bed", "lamp"])

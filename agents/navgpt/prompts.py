@@ -22,6 +22,7 @@ The observation is NavGPT's relative-angle format (``observation.summarise``)::
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 from agents.navgpt.observation import Direction, NavigableViewpoint, ViewpointSummary
@@ -154,6 +155,7 @@ FREE_TEXT = (' "free space" is how far the floor extends towards a viewpoint bef
              'door frame: more free space means more room left to explore.')
 
 
+@functools.cache  # one text per use_free, the same for every call of a run
 def explorer_system(use_free: bool = True) -> str:
     return EXPLORER_SYSTEM.render(marker=EXPLORER_MARKER, found=FOUND_ANSWER,
                                   not_found=NOT_FOUND_ANSWER, tool=ACTION_MAKER,

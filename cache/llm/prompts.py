@@ -24,7 +24,7 @@ import ast
 import json
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, TypeAlias
 
 from harness.core.errors import HarnessError
@@ -53,11 +53,24 @@ class PromptTemplate:
     version: str
     text: str
     slots: Mapping[str, str]
+    #: ``text`` cut at its slot tokens: (literal, token, literal, ..., literal)
+    _pieces: tuple[str, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for slot, token in self.slots.items():
             if token not in self.text:
                 raise ValueError(f"template {self.name}: slot {slot} token {token!r} not found")
+        # Where the tokens are depends on the text alone, so it is found once, here, not at
+        # every render (NavGPT renders twice per model call): the longest token first where
+        # two start at one place, as one regular-expression pass over the text finds them.
+        tokens = sorted(dict.fromkeys(self.slots.values()), key=len, reverse=True)
+        pattern = re.compile("|".join(re.escape(t) for t in tokens))
+        pieces, pos = [], 0
+        for m in pattern.finditer(self.text):
+            pieces += [self.text[pos:m.start()], m.group(0)]
+            pos = m.end()
+        pieces.append(self.text[pos:])
+        object.__setattr__(self, "_pieces", tuple(pieces))
 
     def render(self, **values: str) -> str:
         """Fill every slot. Done in one pass, so a value that happens to contain another slot's
@@ -67,9 +80,9 @@ class PromptTemplate:
         if missing or extra:
             raise ValueError(f"template {self.name}: missing slots {missing}, unknown {extra}")
         by_token = {self.slots[name]: str(value) for name, value in values.items()}
-        pattern = re.compile("|".join(re.escape(t) for t in sorted(by_token, key=len,
-                                                                       reverse=True)))
-        return pattern.sub(lambda m: by_token[m.group(0)], self.text)
+        pieces = list(self._pieces)
+        pieces[1::2] = [by_token[t] for t in pieces[1::2]]
+        return "".join(pieces)
 
 
 # --------------------------------------------------------------------------------- rewriter
