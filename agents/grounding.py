@@ -26,6 +26,57 @@ def _phrase(label: str) -> str:
     return "".join(" " + w for w in _WORD.findall(label.lower()))
 
 
+@functools.lru_cache(maxsize=1 << 16)
+def _words(label: str) -> tuple[str, ...]:
+    return tuple(_WORD.findall(label.lower()))
+
+
+class _LabelIndex:
+    """A vocabulary's labels by their words (labels without any left out), and the most
+    words a label has."""
+
+    __slots__ = ("labels", "by_words", "longest")
+
+    def __init__(self, labels: frozenset[str]) -> None:
+        self.labels = labels  # held, so its id is not reused while the index lives
+        self.by_words: dict[tuple[str, ...], list[str]] = {}
+        for lab in labels:
+            words = _words(lab)
+            if words:
+                self.by_words.setdefault(words, []).append(lab)
+        self.longest = max(map(len, self.by_words), default=0)
+
+
+#: the last vocabularies indexed (a scan's viewpoints share theirs), by id
+_INDEXES: dict[int, _LabelIndex] = {}
+_INDEXES_KEPT = 64
+
+
+def _index(labels: frozenset[str]) -> _LabelIndex:
+    hit = _INDEXES.get(id(labels))
+    if hit is not None and hit.labels is labels:
+        return hit
+    index = _LabelIndex(labels)
+    if len(_INDEXES) >= _INDEXES_KEPT:
+        del _INDEXES[next(iter(_INDEXES))]
+    _INDEXES[id(labels)] = index
+    return index
+
+
+def _named_by_index(words: list[str], index: _LabelIndex) -> list[str]:
+    """``named_labels`` of a vocabulary: a label is named exactly when its words are a run
+    of the instruction's words, the last one perhaps followed by "s" or "es" there, so the
+    runs of the instruction (at most ``longest`` words) are looked up, not the labels."""
+    out: set[str] = set()
+    for i in range(len(words)):
+        for j in range(i, min(len(words), i + index.longest)):
+            head, last = tuple(words[i:j]), words[j]
+            for end in _ENDINGS:
+                if last.endswith(end) and len(last) > len(end):
+                    out.update(index.by_words.get((*head, last[:len(last) - len(end)]), ()))
+    return sorted(out)
+
+
 def named_labels(instruction: str, labels: Iterable[str]) -> list[str]:
     """The detection labels an instruction names, sorted: the label's words, in order, as
     whole words of the instruction, the last one also with an "s" or "es" (``lamps`` names
@@ -35,6 +86,8 @@ def named_labels(instruction: str, labels: Iterable[str]) -> list[str]:
     with spaces holds " <label words><ending> " exactly when it names the label. (A regular
     expression per label did the same and was recompiled on most calls: real REVERIE has more
     labels than the ``re`` module keeps compiled, and that was most of a NavGPT replay.)"""
+    if isinstance(labels, frozenset):  # an observation's vocabulary: indexed once
+        return _named_by_index(_WORD.findall(instruction.lower()), _index(labels))
     text = " " + " ".join(_WORD.findall(instruction.lower())) + " "
     out = []
     for lab in labels:

@@ -44,6 +44,8 @@ def test_named_labels_agree_with_the_regular_expression_on_random_text() -> None
                       | {"", "!!", "tv stand", "lamp", "es"})
         want = _by_regex(instruction, labels)
         assert named_labels(instruction, labels) == want, (instruction, labels)
+        # a vocabulary (an observation's labels) takes the indexed path: the same answer
+        assert named_labels(instruction, frozenset(labels)) == want, (instruction, labels)
         named += len(want)
     assert named > 3000  # the draws do name labels, not only the empty answer
 
@@ -56,6 +58,10 @@ def test_named_labels_by_hand() -> None:
     assert named_labels("es", labels) == ["es"]
     assert named_labels("the bed side table by the bed", labels) == ["Bed-Side table", "bed"]
     assert named_labels("", labels) == []
+    vocabulary = frozenset(labels)
+    assert named_labels("Find the LAMPS near the tv-stands.", vocabulary) == ["lamp", "tv stand"]
+    assert named_labels("the bed side table by the bed", vocabulary) == ["Bed-Side table", "bed"]
+    assert named_labels("es", vocabulary) == named_labels("", frozenset()) + ["es"]
 
 
 def test_ground_takes_the_best_score_of_a_named_label_and_the_first_on_a_tie() -> None:
