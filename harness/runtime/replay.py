@@ -771,13 +771,17 @@ def _finished(rec: EpisodeRecord, steps: Sequence[StepRecord]) -> Finished:
     answers: list[str] = []
     clean = []
     for step in steps:
+        d = step.to_dict()
         if step.calls:
             for k, call in enumerate(step.calls):
                 rows.append((rec.instr_id, step.index, k, call.key, call.cache))
                 answers.append(canonical_json([call.key, call.output, call.error]))
-            step = replace(step, calls=tuple(replace(c, cache="") for c in step.calls))
-        clean.append(step)
-    return Finished(replace(rec, trace=steps_to_json(clean)), tuple(rows), ",".join(answers))
+            # steps_to_json of the step with its calls' cache status blanked: the dicts
+            # themselves, without copying every call and step to blank one field
+            for c in d["calls"]:
+                c["cache"] = ""
+        clean.append(d)
+    return Finished(replace(rec, trace=canonical_json(clean)), tuple(rows), ",".join(answers))
 
 
 def answers_hash(parts: Iterable[str]) -> str | None:
