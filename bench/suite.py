@@ -508,6 +508,48 @@ def bench_workers_real(ctx: Context) -> list[Figure]:
                            rounds=max(1, min(ctx.repeat, 2)), warm=False)
 
 
+def bench_llm_replay(ctx: Context) -> list[Figure]:
+    """Issue 24: a NavGPT replay answered from its LLM cache (mock-llm-v1, filled once,
+    untimed) against the oracle's replay of the same episodes, one worker, alternating, on
+    real val_unseen when its sim perception is in the bench's cache, else on the pass's
+    fixture world. The oracle makes no model call, so the ratio is what an LLM agent's
+    steps cost beyond the lookups every replay makes."""
+    try:
+        root, source = real_root(ctx), "reverie"
+        cache = _perception_linked(ctx, "llm-workers-real")  # the answers workers-real fills
+        label = f"real {SPLIT}"
+    except Skip:
+        root, cache = _linked_cache(ctx, "llm-workers")
+        source, label = "fixture", f"{world_size(ctx)} fixture {SPLIT}"
+    limit = quick_limit(ctx) if source == "fixture" else None
+    extra = ["--source", source, *(["--limit", str(limit)] if limit else [])]
+
+    def navgpt(runs: Path, workers: int | None = 1) -> list[str]:
+        return _navgpt_argv(ctx, root, cache, runs, workers, *extra)
+
+    def oracle(runs: Path) -> list[str]:
+        return ctx.harness("replay", "--agent", AGENT, "--perception", "sim", *extra, "--root",
+                           str(root), "--split", SPLIT, "--cache-dir", str(cache),
+                           "--runs-dir", str(runs), "--workers", "1")
+
+    if not (cache / "llm").exists():
+        run_cmd(navgpt(_fresh(ctx, "llm-replay-fill"), None), ctx, timeout=3600)
+    times: dict[str, list[float]] = {"navgpt": [], "oracle": []}
+    for i in range(ctx.repeat + 1):  # the first round warms up, uncounted
+        for name, argv_of in (("navgpt", navgpt), ("oracle", oracle)):
+            t, _ = run_cmd(argv_of(_fresh(ctx, f"llm-replay-{name}")), ctx, timeout=3600)
+            if i:
+                times[name].append(t)
+    note = f"{label}, mock-llm-v1 answers cached"
+    return [Figure("replay NavGPT --llm-cache --workers 1", "s", tuple(times["navgpt"]),
+                   show(navgpt(Path("RUNS"))), note=note),
+            Figure("replay oracle --workers 1", "s", tuple(times["oracle"]),
+                   show(oracle(Path("RUNS"))), note=f"{label}, the same episodes"),
+            Figure("NavGPT --llm-cache / oracle", "x", tuple(
+                a / b for a, b in zip(times["navgpt"], times["oracle"], strict=True)),
+                goal="<= 4x", note="per round, the two run one after the other")]
+
+
 def bench_isolate(ctx: Context) -> list[Figure]:
     """The cost of running the agent in a process of its own: a NavGPT replay answered from
     its LLM cache (filled once, untimed), in-process against ``--isolate``, alternating, with
@@ -716,6 +758,8 @@ BENCHMARKS = [
     Benchmark("workers-duet", "replay --workers 2 against 1, DUET on the fixture world",
               bench_workers_duet),
     Benchmark("suite", "every agent, ablation and table from warm caches", bench_suite),
+    Benchmark("llm-replay", "NavGPT --llm-cache replay against the oracle's (issue 24)",
+              bench_llm_replay),
     Benchmark("isolate", "replay --isolate against in-process, NavGPT --llm-cache",
               bench_isolate),
     Benchmark("llm-memory", "LLM-cache export / import peak memory", bench_llm_memory),
