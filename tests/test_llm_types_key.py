@@ -104,6 +104,44 @@ def test_key_changes_with_every_output_relevant_field(field: str, value: object)
     assert request_key(make_request(**{field: value})) != request_key(make_request())
 
 
+def test_the_key_written_piece_by_piece_is_the_payloads_hash() -> None:
+    # request_key writes the canonical JSON itself (messages by hand, a long text's JSON
+    # kept): on random requests -- quotes, backslashes, control characters, non-ASCII,
+    # characters beyond the BMP, lone surrogates, images, long and repeated texts, seeds
+    # None, float and int temperatures -- it must hash exactly what the payload's does
+    import random
+
+    rng = random.Random(3)
+    alphabet = ['a', 'Z', '0', ' ', '"', "\\", '\n', '\t', '\x00', '\x1f', '\x7f', 'é',
+                '\u2028', '中', '\U0001f600', '\ud800', '\udfff', '{', '}', ':', ',',
+                '"messages":0', '\\"']
+    long_text = "".join(rng.choice(alphabet) for _ in range(600))  # one object, reused
+
+    def text() -> str:
+        if rng.random() < 0.3:
+            return long_text
+        return "".join(rng.choice(alphabet) for _ in range(rng.choice([0, 1, 5, 300])))
+
+    def part() -> TextPart | ImagePart:
+        if rng.random() < 0.2:
+            return ImagePart(text().encode("utf-8", "surrogatepass"),
+                             rng.choice(["image/png", "image/jpeg"]))
+        return TextPart(text())
+
+    for _ in range(300):
+        messages = tuple(Message(rng.choice(["system", "user", "assistant"]),
+                                 tuple(part() for _ in range(rng.randint(1, 3))))
+                         for _ in range(rng.randint(1, 3)))
+        request = make_request(
+            messages=messages, temperature=rng.choice([0, 0.0, 0.7, 1e-7, 2]),
+            max_tokens=rng.randint(1, 4096), stop=tuple(text() for _ in range(rng.randint(0, 2))),
+            seed=rng.choice([None, 0, 7]), prompt_version=text(), sample_index=rng.randint(0, 3),
+            endpoint=rng.choice(["", "http://127.0.0.1:8000/v1", text()]),
+            choices=tuple(dict.fromkeys("c" + text() for _ in range(rng.randint(0, 3)))),
+            choice_norm=rng.choice(["sum", "per_char"]), backend="x" + text(), model="m" + text())
+        assert request_key(request) == payload_key(request_payload(request))
+
+
 def test_key_uses_image_hash_not_bytes() -> None:
     text = canonical_json(request_payload(make_request()))
     assert hashlib.sha256(PNG_BYTES).hexdigest() in text

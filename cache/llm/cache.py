@@ -419,8 +419,7 @@ class CachedLLM:
             raise ValueError(f"request is for "
                              f"{request_target(request.backend, request.model, request.endpoint)}"
                              f", this CachedLLM wraps {request_target(*mine)}")
-        payload = request_payload(request)
-        key = payload_key(payload)
+        key = request_key(request)
         if self._store is None:
             response = self._call_backend(request, key, "off")
             response = _with_status(response, "off")
@@ -440,7 +439,7 @@ class CachedLLM:
             raise CacheMissError(key_parts(request))
 
         response = self._call_backend(request, key, "miss")
-        if not _put(self._store, key, payload, response):
+        if not _put(self._store, key, request_payload(request), response):
             # Another process stored this key first: use its answer, the one that will replay.
             raw = self._store.get(key, default=None, retry=True)
             if raw is not None:

@@ -11,6 +11,7 @@ field of ``LLMRequest``, so none can leak in.
 from __future__ import annotations
 
 import hashlib
+from json.encoder import encode_basestring_ascii
 from typing import Any
 
 from cache.llm.types import ImagePart, LLMRequest, Message, TextPart
@@ -56,8 +57,63 @@ def payload_key(payload: Any) -> str:
 
 
 def request_key(request: LLMRequest) -> str:
-    """The cache key of a request."""
-    return payload_key(request_payload(request))
+    """The cache key of a request: ``payload_key(request_payload(request))``, the same
+    text hashed, written without building and re-encoding the payload (``_key_text``)."""
+    text = _key_text(request)
+    if text is None:
+        return payload_key(request_payload(request))
+    return hashlib.sha256(text.encode("ascii")).hexdigest()
+
+
+#: The last long texts' JSON, by id (each entry holds its text, so an id is not reused while
+#: it is here): an agent's system prompt is one string for a whole run, encoded once.
+_ENCODED: dict[int, tuple[str, str]] = {}
+_ENCODED_KEPT = 8
+_ENCODE_MEMO_MIN = 256
+_MESSAGES_AT = '"messages":0'
+
+
+def _encoded(text: str) -> str:
+    if len(text) < _ENCODE_MEMO_MIN:
+        return encode_basestring_ascii(text)
+    hit = _ENCODED.get(id(text))
+    if hit is not None and hit[0] is text:
+        return hit[1]
+    out = encode_basestring_ascii(text)
+    if len(_ENCODED) >= _ENCODED_KEPT:
+        del _ENCODED[next(iter(_ENCODED))]
+    _ENCODED[id(text)] = (text, out)
+    return out
+
+
+def _key_text(request: LLMRequest) -> str | None:
+    """``canonical_json(request_payload(request))`` built piece by piece: the payload without
+    its messages through ``canonical_json`` (``"messages":0`` in their place: in canonical
+    JSON a quote inside a string is escaped, so only the key itself reads so), and each
+    message as that encoder writes it (keys sorted, compact, ``ensure_ascii``'s escaping);
+    None for a part of a type this does not know (the caller then takes the general way)."""
+    messages: list[str] = []
+    for m in request.messages:
+        parts: list[str] = []
+        for part in m.content:
+            if type(part) is TextPart and type(part.text) is str:
+                parts.append(f'{{"text":{_encoded(part.text)},"type":"text"}}')
+            elif (type(part) is ImagePart and type(part.sha256) is str
+                  and type(part.mime_type) is str):
+                parts.append(f'{{"mime_type":{encode_basestring_ascii(part.mime_type)},'
+                             f'"sha256":{encode_basestring_ascii(part.sha256)},'
+                             '"type":"image"}')
+            else:
+                return None
+        if type(m.role) is not str:
+            return None
+        messages.append(f'{{"content":[{",".join(parts)}],"role":'
+                        f'{encode_basestring_ascii(m.role)}}}')
+    payload = request_payload(request)
+    payload["messages"] = 0
+    rest = canonical_json(payload)
+    at = rest.index(_MESSAGES_AT) + len(_MESSAGES_AT) - 1
+    return f"{rest[:at]}[{','.join(messages)}]{rest[at + 1:]}"
 
 
 def key_parts(request: LLMRequest, *, max_chars: int = 200) -> dict[str, Any]:
