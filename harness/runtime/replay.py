@@ -339,33 +339,9 @@ class _Runtime:
         self.session.close()
 
     def run(self, episodes: Sequence[Episode]) -> Iterator[Finished]:
-        with _few_collections():
-            for ep in episodes:
-                yield _finished(*_play(self.world, self.agent, ep, self.spec.config.max_steps,
-                                       self.observer, self.session, self.handles[ep.instr_id]))
-
-
-#: The collector's thresholds while episodes run (Python's default: 700, 10, 10).
-_REPLAY_GC_THRESHOLDS = (100_000, 50, 100)
-
-
-@contextmanager
-def _few_collections() -> Iterator[None]:
-    """Run with the cyclic collector's thresholds raised. A replay keeps what it reads (a
-    scan's detections, hundreds of thousands of objects on real REVERIE, stay in the
-    perception cache and the agents' memos) and makes objects at every step, so under the
-    default thresholds full collections walked that whole heap again and again (about a
-    tenth of a NavGPT replay). Nothing a replay makes is kept alive by a cycle alone for
-    long, so collecting less often costs little memory; reference counting frees the rest
-    as before. The previous thresholds come back afterwards."""
-    import gc
-
-    before = gc.get_threshold()
-    gc.set_threshold(*_REPLAY_GC_THRESHOLDS)
-    try:
-        yield
-    finally:
-        gc.set_threshold(*before)
+        for ep in episodes:
+            yield _finished(*_play(self.world, self.agent, ep, self.spec.config.max_steps,
+                                   self.observer, self.session, self.handles[ep.instr_id]))
 
 
 # ---- the engine's job: chunks of one scan's episodes ------------------------------------------
