@@ -248,6 +248,12 @@ def _perception_step(cfg: SuiteConfig, root: Path, cache: Path) -> bool:
     return report.computed > 0
 
 
+def suite_dataset(root: Path, cache: Path) -> Path:
+    """Where the suite builds the VLN-NF dataset of world ``root`` under cache root ``cache``
+    (a bare ``harness replay`` on that world takes it by default)."""
+    return cache / "datasets" / f"vlnnf-{root.name}"
+
+
 def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool]:
     from cache.llm import open_llm
     from harness.dataset.build import BuildConfig
@@ -256,7 +262,7 @@ def _dataset_step(cfg: SuiteConfig, root: Path, cache: Path) -> tuple[Path, bool
     from harness.world import World
 
     world = World(root, cfg.source)
-    out = cache / "datasets" / f"vlnnf-{root.name}"
+    out = suite_dataset(root, cache)
     build = BuildConfig()
     key = {"world": world.version, "build": build.to_dict(), "llm": "mock",
            "verifier": "perception/sim", "splits": world.splits()}

@@ -257,7 +257,8 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
 @click.option("--runs-dir", envvar="HARNESS_RUNS_DIR", default="runs", show_default=True,
               type=click.Path(file_okay=False))
 @click.option("--perception", envvar="HARNESS_PERCEPTION", default=None, metavar="BACKEND",
-              help="Attach the perception cache of BACKEND (sim, hf) to every observation; a "
+              help="Attach the perception cache of BACKEND (sim, hf) to every observation "
+                   "(default: sim for an agent that reads perception, none otherwise); a "
                    "viewpoint not cached stops the run with the precompute command to run.")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="Processes running chunks of one scan's episodes each; the output does not "
@@ -317,6 +318,14 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
         agent_cfg = config_dict(resolve_config(entry.config, values, parse_sets(sets),
                                                where=f"agent {agent_name}"))
         w = open_world(source, root, dataset, cache_dir)
+        suites = dataset is None and w.dataset_dir != w.root / "vlnnf"
+        if suites:  # the suite's dataset, by default: replayed as the suite replays it
+            dataset = str(w.dataset_dir)
+            all_episodes = True
+        if perception is None and entry.perception:
+            perception = "sim"
+            click.echo(f"perception: sim ({agent_name} reads perception; --perception BACKEND "
+                       "for another)", err=True)
         cfg = ReplayConfig(split=split, source=source, root=str(w.root.resolve()),
                            dataset=str(Path(dataset).resolve()) if dataset else None,
                            max_steps=DEFAULT_MAX_STEPS if max_steps is None else max_steps,

@@ -49,9 +49,30 @@ def world_options(f: Callable[..., Any]) -> Callable[..., Any]:
     return f
 
 
+def default_dataset(source: str, root: str | Path, dataset: str | None,
+                    cache_dir: str | None) -> str | None:
+    """``dataset`` as given; else, on the default fixture world, the dataset the suite built
+    for it when there is one (so a replay after ``make tables`` replays the tables' runs),
+    said on stderr; else None (the world's own ``vlnnf/``)."""
+    if dataset is not None or source != "fixture":
+        return dataset
+    if Path(root).resolve() != default_fixture_root(cache_dir).resolve():
+        return None
+    from harness.suite import suite_dataset
+
+    built = suite_dataset(Path(root), cache_root(cache_dir))
+    if not (built / "manifest.json").is_file():
+        return None
+    click.echo(f"dataset: {built} (the suite's: a replay takes every episode, as `make "
+               f"tables` does; --dataset {Path(root) / 'vlnnf'} for the generator's own "
+               "pairs)", err=True)
+    return str(built)
+
+
 def open_world(source: str, root: str | None, dataset: str | None, cache_dir: str | None
                ) -> Any:
-    """The World the options name; a missing default fixture world says how to build it."""
+    """The World the options name (``dataset``: ``default_dataset``); a missing default
+    fixture world says how to build it."""
     from harness.world import World
 
     if root is None:
@@ -62,7 +83,7 @@ def open_world(source: str, root: str | None, dataset: str | None, cache_dir: st
             raise click.UsageError(f"no fixture world at {path}; build it with "
                                    "`harness fixtures build` (or `make setup`)")
         root = str(path)
-    return World(root, source, dataset=dataset)
+    return World(root, source, dataset=default_dataset(source, root, dataset, cache_dir))
 
 
 def llm_options(f: Callable[..., Any]) -> Callable[..., Any]:

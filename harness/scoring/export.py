@@ -120,8 +120,9 @@ def replay_command(manifest: RunManifest, world: World, cache_dir: str | None = 
         args += ["--llm-model", c["llm_model"]]
     entry = agent_entry(manifest.agent)
     defaults = config_dict(resolve_config(entry.config))
+    settled = (manifest.inputs or {}).get("settled") or {}  # the data chose them: left to it
     for key, value in sorted(manifest.agent_config.items()):
-        if defaults.get(key) != value:
+        if key not in settled and defaults.get(key) != value:
             args += ["--set", f"{key}={_set_text(value)}"]
     if cache_dir is not None:
         args += ["--cache-dir", cache_dir]
