@@ -52,9 +52,13 @@ def marked_setup(factor: int, marker: str) -> dict[str, int]:
 
 
 def _attempt(marker: Path, value: int) -> int:
+    """This attempt's number for shard ``value``, counted in a file written atomically: a
+    worker the engine terminates mid-write (its pool broke) must not leave it empty."""
     path = marker / f"shard-{value}"
     n = int(path.read_text()) + 1 if path.exists() else 1
-    path.write_text(str(n))
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(str(n))
+    os.replace(tmp, path)
     return n
 
 
