@@ -508,21 +508,29 @@ def bench_workers_real(ctx: Context) -> list[Figure]:
                            rounds=max(1, min(ctx.repeat, 2)), warm=False)
 
 
+def _llm_world(ctx: Context, name: str) -> tuple[Path, Path, str, list[str]]:
+    """(world root, cache, label, replay options) of an LLM-agent benchmark: real val_unseen
+    when its sim perception is in the bench's cache (cache ``<name>-real``), else the pass's
+    fixture world (cache ``<name>``, a quick pass's episode limit)."""
+    try:
+        root, source = real_root(ctx), "reverie"
+        cache = _perception_linked(ctx, f"{name}-real")
+        label = f"real {SPLIT}"
+    except Skip:
+        root, cache = _linked_cache(ctx, name)
+        source, label = "fixture", f"{world_size(ctx)} fixture {SPLIT}"
+    limit = quick_limit(ctx) if source == "fixture" else None
+    return root, cache, label, ["--source", source, *(["--limit", str(limit)] if limit else [])]
+
+
 def bench_llm_replay(ctx: Context) -> list[Figure]:
     """Issue 24: a NavGPT replay answered from its LLM cache (mock-llm-v1, filled once,
     untimed) against the oracle's replay of the same episodes, one worker, alternating, on
     real val_unseen when its sim perception is in the bench's cache, else on the pass's
     fixture world. The oracle makes no model call, so the ratio is what an LLM agent's
     steps cost beyond the lookups every replay makes."""
-    try:
-        root, source = real_root(ctx), "reverie"
-        cache = _perception_linked(ctx, "llm-workers-real")  # the answers workers-real fills
-        label = f"real {SPLIT}"
-    except Skip:
-        root, cache = _linked_cache(ctx, "llm-workers")
-        source, label = "fixture", f"{world_size(ctx)} fixture {SPLIT}"
-    limit = quick_limit(ctx) if source == "fixture" else None
-    extra = ["--source", source, *(["--limit", str(limit)] if limit else [])]
+    # the answers workers-real (or workers, on the fixture world) fills
+    root, cache, label, extra = _llm_world(ctx, "llm-workers")
 
     def navgpt(runs: Path, workers: int | None = 1) -> list[str]:
         return _navgpt_argv(ctx, root, cache, runs, workers, *extra)
@@ -555,15 +563,7 @@ def bench_isolate(ctx: Context) -> list[Figure]:
     its LLM cache (filled once, untimed), in-process against ``--isolate``, alternating, with
     the runs' bytes compared. On real val_unseen when its sim perception is in the bench's
     cache, else on the pass's fixture world."""
-    try:
-        root, source = real_root(ctx), "reverie"
-        cache = _perception_linked(ctx, "llm-isolate-real")
-        label = f"real {SPLIT}"
-    except Skip:
-        root, cache = _linked_cache(ctx, "llm-isolate")
-        source, label = "fixture", f"{world_size(ctx)} fixture {SPLIT}"
-    limit = quick_limit(ctx) if source == "fixture" else None
-    extra = ["--source", source, *(["--limit", str(limit)] if limit else [])]
+    root, cache, label, extra = _llm_world(ctx, "llm-isolate")
 
     def navgpt(runs: Path, isolate: bool | None) -> list[str]:
         argv = _navgpt_argv(ctx, root, cache, runs, None if isolate is None else 1, *extra)
