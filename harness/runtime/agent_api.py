@@ -359,7 +359,7 @@ class AgentEntry:
     its observations must carry the view images (``images(config) -> bool``), the hashes of
     the files it loads (``artifacts``), those files (``artifact_files``: what an isolated
     agent's private checkpoints folder holds) and how it settles the options it leaves to the
-    data (``settle``)."""
+    data (``settle``; None: it leaves none)."""
 
     name: str
     factory: AgentFactory
@@ -370,7 +370,7 @@ class AgentEntry:
     perception: bool = False
     artifacts: Callable[[Any, Path], dict[str, str]] = lambda config, checkpoints: {}
     artifact_files: Callable[[Any, Path], list[Path]] = lambda config, checkpoints: []
-    settle: Callable[[Any, frozenset[str]], Any] = lambda config, cached: config
+    settle: Callable[[Any, frozenset[str]], Any] | None = None
 
 
 #: Agents registered outside the plugin packages: the external command (``--agent-cmd``).
@@ -413,7 +413,7 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
                                          needs, perception or images is True,
                                          artifacts or (lambda cfg, checkpoints: {}),
                                          artifact_files or (lambda cfg, checkpoints: []),
-                                         settle or (lambda cfg, cached: cfg)))
+                                         settle))
         return factory
 
     return deco

@@ -535,7 +535,9 @@ def resolved_agent_config(agent_name: str, values: dict[str, Any] | None = None,
     data are settled (``AgentEntry.settle``)."""
     entry = agent_entry(agent_name)
     cfg: Any = resolve_config(entry.config, values, sets, where=f"agent {agent_name}")
-    return config_dict(entry.settle(cfg, cached) if cached is not None else cfg)
+    if cached is not None and entry.settle is not None:
+        cfg = entry.settle(cfg, cached)
+    return config_dict(cfg)
 
 
 def settled_keys(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
@@ -548,8 +550,10 @@ def run_agent_config(agent_name: str, values: dict[str, Any] | None, config: Rep
                      ) -> tuple[dict[str, Any], dict[str, Any]]:
     """(the config a run of ``agent_name`` records, the options the data settled in it): the
     values resolved with the defaults, then settled by the kinds the run's perception caches
-    (``cached_kinds``)."""
+    (``cached_kinds``; read only for an agent that settles options)."""
     given = resolved_agent_config(agent_name, values)
+    if agent_entry(agent_name).settle is None:
+        return given, {}
     scans = {e.scan for e in select_episodes(world, config, References(world))}
     settled = resolved_agent_config(agent_name, values,
                                     cached=cached_kinds(config, scans, cache_dir))
