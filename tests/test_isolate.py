@@ -131,6 +131,44 @@ def test_the_codec_carries_a_lookups_perception(small_world: Path, small_percept
     assert back.labels == p.labels and dict(back.free) == dict(p.free)
 
 
+def test_a_lookups_detections_and_masks_cross_unbuilt_and_build_equal(
+        small_world: Path, small_perception: Path) -> None:
+    from cache.perception import Deferred, PerceptionCache
+
+    world = World(small_world, "fixture")
+    pc = PerceptionCache.open(small_perception, backend="sim", world=world)
+    scan = pc.scans()[0]
+    vp = sorted(world.scan(scan).graph.nodes)[0]
+    text = Encoder().dumps(pc(scan, vp))
+    assert text.count('"$lz"') == 2  # the rows, not 36 masks and every detection as objects
+    assert str(small_perception) not in text  # no repairing command (it names the cache)
+    back = Decoder().loads(text)
+    for got in (back.detections, back.masks):
+        assert isinstance(got, Deferred) and got._items is None  # built only when read
+    fresh = pc(scan, vp)
+    assert tuple(back.detections) == tuple(fresh.detections) and len(back.detections) > 0
+    assert tuple(back.masks) == tuple(fresh.masks) and len(back.masks) == 36
+    # and it packs again as it came (an agent's process that hands it on)
+    assert Decoder().loads(Encoder().dumps(back)) == fresh
+
+
+def test_packed_masks_that_miss_views_are_the_lookups_miss_before_sending() -> None:
+    from cache.perception import Deferred
+    from cache.perception.errors import CacheMissError
+    from cache.perception.lookup import _MaskSlice, _ViewMasks
+    from cache.perception.packed import build_masks
+
+    n = 35  # one view short
+    empty: tuple[list[int], np.ndarray] = ([0] * (n + 1), np.zeros(0, np.int64))
+    boxes: tuple[list[int], np.ndarray] = ([0] * (n + 1), np.zeros((0, 4), np.float32))
+    vm = _ViewMasks((_MaskSlice(list(range(n)), [4] * n, [4] * n, empty, empty, empty, boxes),),
+                    "s1", "vp1", "harness precompute --scans s1")
+    with pytest.raises(CacheMissError, match="masks cover 35 of 36 views"):
+        Encoder().dumps({"masks": Deferred(vm.build, pack=vm.pack)})
+    with pytest.raises(ValueError, match="cover 35 of 36"):
+        build_masks(vm.parts)
+
+
 def test_the_decoder_rebuilds_only_the_agent_apis_classes() -> None:
     evil = json.dumps({"$dc": "subprocess:Popen", "f": {"args": ["true"]}})
     with pytest.raises(WireError, match="not one the agent protocol carries"):

@@ -34,6 +34,15 @@ import pyarrow as pa
 
 from cache.perception import schema
 from cache.perception.errors import BackendError, CacheMissError, CorruptShardError
+from cache.perception.packed import (
+    DETECTIONS_PACKED,
+    MASKS_PACKED,
+    DetectionPart,
+    MaskPart,
+    build_detections,
+    mask_views,
+    masks_by_view,
+)
 from cache.perception.proposals import Proposal, proposals_of
 from cache.perception.store import (
     CATALOG_NAME,
@@ -155,11 +164,8 @@ class _DetectionSlice:
                  num: np.ndarray) -> None:
         self.view, self.code, self.labels, self.num = view, code, labels, num
 
-    def rows(self) -> list[Detection]:
-        labels = self.labels
-        score, x, y, w, h = (self.num[:, i].tolist() for i in range(5))
-        return list(map(Detection, self.view.tolist(), [labels[i] for i in self.code.tolist()],
-                        score, zip(x, y, w, h, strict=True)))
+    def part(self) -> DetectionPart:
+        return (self.view, self.code, self.labels, self.num)
 
 
 class _DetectionSlices:
@@ -173,11 +179,10 @@ class _DetectionSlices:
 
     def build(self) -> list[Detection]:
         """The detections, sorted by (view, label, best score first)."""
-        out: list[Detection] = []
-        for p in self.parts:
-            out += p.rows()
-        out.sort(key=lambda d: (d.view, d.label, -d.score))
-        return out
+        return build_detections([p.part() for p in self.parts])
+
+    def pack(self) -> tuple[str, tuple[DetectionPart, ...]]:
+        return DETECTIONS_PACKED, tuple(p.part() for p in self.parts)
 
 
 class _MaskColumns:
@@ -228,19 +233,9 @@ class _MaskSlice:
         self.view, self.height, self.width = view, height, width
         self.floor, self.door, self.scores, self.boxes = floor, door, scores, boxes
 
-    def rows(self) -> list[ViewMasks]:
-        out = []
-        fo, fv = self.floor
-        do, dv = self.door
-        so, sv = self.scores
-        bo, bv = self.boxes
-        for i in range(len(self.view)):
-            out.append(ViewMasks(
-                self.view[i], self.height[i], self.width[i],
-                tuple(fv[fo[i]:fo[i + 1]].tolist()), tuple(dv[do[i]:do[i + 1]].tolist()),
-                tuple(map(tuple, bv[bo[i]:bo[i + 1]].tolist())),
-                tuple(sv[so[i]:so[i + 1]].tolist())))
-        return out
+    def part(self) -> MaskPart:
+        return (self.view, self.height, self.width, self.floor, self.door, self.scores,
+                self.boxes)
 
 
 def _ranges(t: pa.Table) -> dict[str, tuple[int, int]]:
@@ -269,16 +264,33 @@ def _grouped(t: pa.Table) -> pa.Table:
     return t.take(pa.array(np.argsort(codes.to_numpy(zero_copy_only=False), kind="stable")))
 
 
-def _view_masks(parts: tuple[_MaskSlice, ...], scan: str, vp: str, fill: str
-                ) -> tuple[ViewMasks, ...]:
-    """A viewpoint's 36 view masks, by view; a miss names ``fill``, the repairing command."""
-    m: dict[int, ViewMasks] = {}
-    for part in parts:
-        m.update((x.view, x) for x in part.rows())
-    if len(m) != N_VIEWS:
-        raise CacheMissError(f"masks cover {len(m)} of 36 views", scan=scan, viewpoint=vp,
-                             missing=MASKS, command=fill)
-    return tuple(m[i] for i in range(N_VIEWS))
+class _ViewMasks:
+    """A viewpoint's mask rows: an observation's masks builder (and their packed form, checked
+    for coverage first, so that a miss is raised here, naming the repairing command)."""
+
+    __slots__ = ("parts", "scan", "viewpoint", "fill")
+
+    def __init__(self, parts: tuple[_MaskSlice, ...], scan: str, viewpoint: str,
+                 fill: str) -> None:
+        self.parts = tuple(p.part() for p in parts)
+        self.scan, self.viewpoint, self.fill = scan, viewpoint, fill
+
+    def _miss(self, covered: int) -> CacheMissError:
+        return CacheMissError(f"masks cover {covered} of 36 views", scan=self.scan,
+                              viewpoint=self.viewpoint, missing=MASKS, command=self.fill)
+
+    def build(self) -> tuple[ViewMasks, ...]:
+        """The 36 view masks, by view."""
+        m = masks_by_view(self.parts)
+        if len(m) != N_VIEWS:
+            raise self._miss(len(m))
+        return tuple(m[i] for i in range(N_VIEWS))
+
+    def pack(self) -> tuple[str, tuple[MaskPart, ...]]:
+        covered = mask_views(self.parts)
+        if covered != N_VIEWS:
+            raise self._miss(covered)
+        return MASKS_PACKED, self.parts
 
 
 def _read_view_images(shards: tuple[LazyShard, ...], why: str | None,
@@ -455,8 +467,10 @@ class PerceptionCache:
         # hold this viewpoint's rows, copied out of the scan's columns, and nothing else: an
         # observation is handed to the agent, and a builder that reached the scan's columns,
         # this lookup or its world would show it other viewpoints (and the labels).
-        detections = (Deferred(rows[DETECTIONS].detections(viewpoint).build)
-                      if DETECTIONS in rows else None)
+        det = rows[DETECTIONS].detections(viewpoint) if DETECTIONS in rows else None
+        detections = Deferred(det.build, pack=det.pack) if det is not None else None
+        vm = (_ViewMasks(rows[MASKS].masks(viewpoint), scan, viewpoint, self._fill(scan))
+              if MASKS in rows else None)
         free = None
         if FREE in rows:
             rays: dict[str, FreeRay] = {}
@@ -483,9 +497,7 @@ class PerceptionCache:
             captions=self._captions(data, scan, viewpoint),
             detections=detections,
             labels=data.labels,
-            masks=Deferred(partial(_view_masks, rows[MASKS].masks(viewpoint), scan, viewpoint,
-                                   self._fill(scan)))
-            if MASKS in rows else None,
+            masks=Deferred(vm.build, pack=vm.pack) if vm is not None else None,
             free=free,
             features=features,
             unavailable=MappingProxyType(dict(data.unavailable)),

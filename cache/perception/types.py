@@ -54,13 +54,24 @@ class Deferred(Sequence[_T], Generic[_T]):
     observation's detections and masks out this way, so an agent that never reads a kind
     never pays for turning its rows into objects (a random walk reads none). It behaves as
     the tuple it stands for: length, indexing, iteration, and equality with that tuple.
-    ``make`` raises what reading the rows raises (a cache miss names the viewpoint)."""
+    ``make`` raises what reading the rows raises (a cache miss names the viewpoint).
 
-    __slots__ = ("_make", "_items")
+    ``pack``, when given, returns the rows the items are built from as ``(kind, parts)``
+    (``cache.perception.packed``): what the agent protocol carries to an isolated agent,
+    which builds the items there only if it reads them."""
 
-    def __init__(self, make: Callable[[], Sequence[_T]]) -> None:
+    __slots__ = ("_make", "_items", "_pack")
+
+    def __init__(self, make: Callable[[], Sequence[_T]],
+                 pack: Callable[[], tuple[str, Any]] | None = None) -> None:
         self._make: Callable[[], Sequence[_T]] | None = make
         self._items: tuple[_T, ...] | None = None
+        self._pack = pack
+
+    def packed(self) -> tuple[str, Any] | None:
+        """(kind, parts) the items are built from, None without a packed form; raises what
+        ``make`` would raise for rows that cannot be built (a cache miss)."""
+        return None if self._pack is None else self._pack()
 
     def items(self) -> tuple[_T, ...]:
         """The items as a tuple (built now if not yet)."""

@@ -14,8 +14,10 @@ frozen dataclasses, so a field added to a perception type crosses without a chan
 - a dataclass or enum is named ``module:qualname`` and is rebuilt only when its module is in
   the decoder's allowlist (the agent API's types: ``WIRE_MODULES``), through its constructor
   (init fields only; what ``__post_init__`` derives, it derives again);
-- a lazily built value of a perception type is materialised: a ``Deferred`` sequence goes as
-  the tuple it stands for, ``ViewImages`` as its 36 images (read now, for this viewpoint).
+- a lazily built value of a perception type: a lookup's ``Deferred`` detections and masks go
+  as the rows they are built from (``$lz``: numpy columns, ``cache.perception.packed``) and
+  are built on the other side only when read; any other ``Deferred`` goes as the tuple it
+  stands for, ``ViewImages`` as its 36 images (read now, for this viewpoint).
 
 Anything else is a ``WireError`` naming the type and where it was met.
 """
@@ -65,6 +67,10 @@ def _images_in(payload: Any) -> Any:
     fixed = tuple(images)
     return ViewImages(scan, viewpoint, lambda s, vp: fixed)
 
+
+#: A lookup's lazily built sequence: it crosses as the rows it is built from when it has them
+#: (``Deferred.packed``), and is a ``Deferred`` on the other side too.
+_DEFERRED = "cache.perception.types:Deferred"
 
 _MATERIALISED: dict[str, tuple[Callable[[Any], Any], Callable[[Any], Any]]] = {
     "cache.perception.types:ViewImages": (_images_out, _images_in),
@@ -169,7 +175,12 @@ class Encoder:
             return int(v)
         if isinstance(v, float):
             return float(v)
-        adapter = _MATERIALISED.get(_name(t))
+        name = _name(t)
+        if name == _DEFERRED:
+            packed = v.packed()
+            if packed is not None:  # its rows, built on the other side if read there
+                return {"$lz": [packed[0], self.encode(packed[1], where)]}
+        adapter = _MATERIALISED.get(name)
         if adapter is not None:
             return {"$m": [_name(t), self.encode(adapter[0](v), where)]}
         if isinstance(v, Sequence):  # a lazily built sequence (Deferred): its tuple
@@ -286,6 +297,15 @@ class Decoder:
                 return {self.decode(x) for x in p}
             if tag == "$mp":
                 return MappingProxyType(self.decode(p))
+            if tag == "$lz":
+                kind, parts = p
+                if _DEFERRED.split(":", 1)[0] not in self.modules:
+                    raise WireError(f"no packed sequences here ({kind!r})")
+                from cache.perception.packed import BUILDERS, unpack
+
+                if kind not in BUILDERS:
+                    raise WireError(f"unknown packed sequence {kind!r}")
+                return unpack(kind, self.decode(parts))
             if tag == "$m":
                 name, payload = p
                 adapter = _MATERIALISED.get(name)
