@@ -305,3 +305,24 @@ def test_the_reference_client_replays_through_agent_cmd(small_world: Path, tmp_p
     assert {r.outcome for r in records} == {"NOT_FOUND"}
     calls = read_calls(b)
     assert len(calls) == 3 and set(calls.values()) == {"hit"}  # one model call per episode
+
+
+def test_only_messages_without_an_answer_may_go_before_another(small_world: Path,
+                                                               tmp_path: Path) -> None:
+    # an external agent that slips a request into 'before', where only log and memo_put go
+    script = tmp_path / "bad_agent.py"
+    script.write_text(
+        "import json, sys\n"
+        "for line in sys.stdin:\n"
+        "    op = json.loads(line)['op']\n"
+        "    if op == 'start':\n"
+        "        print(json.dumps({'op': 'ready'}), flush=True)\n"
+        "    elif op == 'reset':\n"
+        "        print(json.dumps({'op': 'done', 'before': [{'op': 'chat', 'role': 'llm',\n"
+        "              'messages': [], 'options': {}}]}), flush=True)\n")
+    argv = ["replay", "--agent-cmd", f"{sys.executable} {script}", "--root", str(small_world),
+            "--cache-dir", str(tmp_path / "cache"), "--limit", "1",
+            "--runs-dir", str(tmp_path / "runs")]
+    got = CliRunner().invoke(main, argv)
+    assert got.exit_code != 0
+    assert "sent 'chat' inside 'before' (only log and memo_put go there)" in got.output

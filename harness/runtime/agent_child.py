@@ -6,8 +6,8 @@ input and output with the harness (``harness.runtime.isolate``), which starts it
 temporary folder with a scrubbed environment. Its agent gets the same context as in the
 harness's process, but the handles (``ModelHandle``, ``StepLog``, ``AgentMemo``) are attached
 to a ``Channel``: each model call and memo read is a request to the harness, answered before
-the agent goes on; memo writes and step-log lines go without an answer, in order, and are
-flushed with the next message that waits for one.
+the agent goes on; memo writes and step-log lines need no answer: they go, in order, inside
+the next message sent (its ``before``).
 
 The protocol's stdout is kept to itself: the process's file descriptor 1 is pointed at
 stderr (an agent's ``print`` lands there), and 0 at /dev/null.
@@ -92,11 +92,20 @@ class Channel:
         self._enc = Encoder()
         self._dec = decoder
         self.in_episode = False
+        self._pending: list[dict[str, Any]] = []
 
-    def send(self, msg: dict[str, Any], flush: bool = True) -> None:
+    def send(self, msg: dict[str, Any]) -> None:
+        """Write ``msg``, the messages that need no answer since the last one going with it
+        (``before``: one line, one parse, in their order), and flush."""
+        if self._pending:
+            msg = {**msg, "before": self._pending}
+            self._pending = []
         self._out.write(self._enc.dumps(msg) + "\n")
-        if flush:
-            self._out.flush()
+        self._out.flush()
+
+    def later(self, msg: dict[str, Any]) -> None:
+        """Keep ``msg`` (it needs no answer) to go with the next message that is sent."""
+        self._pending.append(msg)
 
     def receive(self) -> dict[str, Any] | None:
         line = self._in.readline()
@@ -128,8 +137,7 @@ class Channel:
         return self.request({"op": "memo_get", "name": name, "scan": scan, "key": key})
 
     def memo_put(self, name: str, scan: str, key: Any, value: Any) -> None:
-        self.send({"op": "memo_put", "name": name, "scan": scan, "key": key, "value": value},
-                  flush=False)
+        self.later({"op": "memo_put", "name": name, "scan": scan, "key": key, "value": value})
 
     def log(self, method: str, args: tuple[str, ...]) -> None:
         if method not in LOG_METHODS:
@@ -139,7 +147,7 @@ class Channel:
         if method == "event" and args[0] not in EVENT_KINDS:
             raise HarnessError(f"unknown step event kind {args[0]!r}; kinds: "
                                f"{', '.join(EVENT_KINDS)}")
-        self.send({"op": "log", "method": method, "args": [str(a) for a in args]}, flush=False)
+        self.later({"op": "log", "method": method, "args": [str(a) for a in args]})
 
 
 def _context(start: dict[str, Any], channel: Channel, token: int) -> AgentContext:

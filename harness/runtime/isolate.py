@@ -281,6 +281,9 @@ class IsolatedAgent:
                                                    f"message ({e}): {line[:200]!r}")) from None
             if not isinstance(got, dict):
                 raise AgentProcessError(self._died(f"wrote {line[:200]!r}"))
+            before = got.get("before")
+            if before is not None:
+                self._serve_before(before)
             op = got.get("op")
             if op in ("log", "memo_put"):
                 self._serve(op, got)
@@ -296,6 +299,18 @@ class IsolatedAgent:
                 self._send({"op": "reply", "value": value})
                 continue
             return got
+
+    def _serve_before(self, before: Any) -> None:
+        """The messages that need no answer, sent inside the next one (``before``), in order."""
+        if not isinstance(before, list):
+            raise AgentProcessError(self._died(f"sent a 'before' that is not a list: "
+                                               f"{str(before)[:200]!r}"))
+        for m in before:
+            op = m.get("op") if isinstance(m, dict) else None
+            if op not in ("log", "memo_put"):
+                raise AgentProcessError(self._died(f"sent {op!r} inside 'before' (only log "
+                                                   "and memo_put go there)"))
+            self._serve(op, m)
 
     def _serve(self, op: str, m: dict[str, Any]) -> Any:
         ctx = self.context
