@@ -80,6 +80,10 @@ class MapGPTConfig:
     stop_after: the first step at which STOP / NOT-FOUND are offered (MapGPT's 3).
     object_threshold: minimum detection score of an object listed under Current Place.
     max_images: images per prompt in image mode (MapGPT's GPT-4o limit of 20).
+    image_limit: what image mode does when the map holds more than ``max_images`` images:
+        ``drop`` sends this step's options and the places seen most recently, ``max_images``
+        in all; ``stop`` is MapGPT's code for GPT-4o, which then asks nothing and stops
+        (option 0): here STOP, a FOUND at the current place, grounded as a chosen STOP is.
     llm_backend, llm_model: override the run's LLM for role ``llm``.
     """
 
@@ -95,6 +99,7 @@ class MapGPTConfig:
     stop_after: int = 3
     object_threshold: float = 0.5
     max_images: int = 20
+    image_limit: Literal["drop", "stop"] = "drop"
     llm_backend: str | None = None
     llm_model: str | None = None
 
@@ -270,6 +275,10 @@ class MapGPTAgent:
             return Action.give_up()
         options, messages, text = self._observe(obs)
         log.observation(text)
+        if self._over_image_limit():  # MapGPT's GPT-4o rule: no query, STOP
+            log.event("budget", f"MapGPT's image limit: {self._map_images()} images on the "
+                                f"map, over {cfg.max_images} (image_limit=stop)")
+            return self._stop(obs)
         here = self.map.place(obs.viewpoint)
         choices = tuple(canonical_answer(o.letter) for o in options) if cfg.constrained else ()
         retries = 0
@@ -320,8 +329,7 @@ class MapGPTAgent:
                        f"{option.place})")
             return Action.move(option.viewpoint)
         if option.kind == "found":
-            det = ground(obs.perception, obs.instruction)
-            obj = object_id(obs.perception, det)
+            obj = self._grounded(obs)
             log.event("ok", f"{option.letter}: FOUND, object {obj or 'none'}")
             log.parsed(f'found "{obj}" (option {option.letter})' if obj
                        else f"found (option {option.letter}, no object grounded)")
@@ -329,6 +337,25 @@ class MapGPTAgent:
         log.event("ok", f"{option.letter}: NOT-FOUND")
         log.parsed(f"not_found (option {option.letter})")
         return Action.not_found()
+
+
+    @staticmethod
+    def _grounded(obs: Observation) -> str | None:
+        """The object a STOP here is grounded on (the instruction's, by the detections)."""
+        return object_id(obs.perception, ground(obs.perception, obs.instruction))
+
+    def _map_images(self) -> int:
+        return sum(1 for v in self.map.nodes if self.map.info[v].image is not None)
+
+    def _over_image_limit(self) -> bool:
+        return (self.mode == "image" and self.config.image_limit == "stop"
+                and self._map_images() > self.config.max_images)
+
+    def _stop(self, obs: Observation) -> Action:
+        obj = self._grounded(obs)
+        self.context.log.parsed(f'found "{obj}" (image limit)' if obj
+                                else "found (image limit, no object grounded)")
+        return Action.found(obj)
 
 
 def _needs_images(config: MapGPTConfig) -> bool:
