@@ -13,7 +13,7 @@ REAL_ROOT ?= ../shared/data
 LIMIT ?= 20
 WORKERS ?= 1
 
-.PHONY: setup fixtures tables tables-real test test-fast check golden clean bench real-llm-cache
+.PHONY: setup bytecode fixtures tables tables-real test test-fast check golden clean bench real-llm-cache
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -24,7 +24,10 @@ $(STAMP): pyproject.toml | $(PY)  ## install the package with its test tools (on
 	touch $(STAMP)
 
 setup: $(STAMP)  ## install, then build the fixture world
-	$(MAKE) fixtures
+	$(MAKE) bytecode fixtures
+
+bytecode: $(STAMP)  ## compile the project's modules once (a Python run with PYTHONDONTWRITEBYTECODE compiles them in every process otherwise)
+	$(PY) -m compileall -q -j 0 harness cache agents fixtures bench
 
 fixtures: $(STAMP)  ## build the embedded fixture world (deterministic for SIZE/SEED)
 	$(HARNESS) fixtures build --size $(SIZE) --seed $(SEED)

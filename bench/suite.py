@@ -11,12 +11,14 @@ from __future__ import annotations
 import json
 import random
 import shutil
+import subprocess
 import sys
 import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from bench.runner import (
+    REPO,
     BenchError,
     Benchmark,
     Context,
@@ -179,6 +181,56 @@ def real_root(ctx: Context) -> Path:
 
 def bench_replay_real(ctx: Context) -> list[Figure]:
     return _replay_vs_bare(ctx, real_root(ctx), "reverie", f"real {SPLIT}")
+
+
+def parse_timings(stderr: str) -> dict[str, float]:
+    """The parts of ``harness replay --timings``'s line (``timings: name 0.123 s, ...;
+    serial part ...``), by name, with ``serial part`` and ``total``."""
+    line = next((ln for ln in reversed(stderr.splitlines()) if ln.startswith("timings: ")),
+                None)
+    if line is None:
+        raise BenchError(f"no timings line in the replay's stderr: {stderr[-300:]!r}")
+    body, tail = line[len("timings: "):].split("; serial part ")
+    parts = {}
+    for item in body.split(", "):
+        name, secs, _unit = item.rsplit(" ", 2)
+        parts[name] = float(secs)
+    serial, total = tail.split(" s of ")
+    parts["serial part"] = float(serial)
+    parts["total"] = float(total.split(" s ")[0])
+    return parts
+
+
+def bench_serial(ctx: Context) -> list[Figure]:
+    """Issue 24: the serial part of an oracle replay (everything but the episodes: start-up,
+    imports, config, world, runtime, selection, run id, the write), from its ``--timings``
+    line, on real val_unseen when its sim perception is in the bench's cache, else on the
+    pass's fixture world."""
+    try:
+        root, source, label = real_root(ctx), "reverie", f"real {SPLIT}"
+    except Skip:
+        root = fixture_world(ctx)
+        fixture_perception(ctx, root)
+        source, label = "fixture", f"{world_size(ctx)} fixture {SPLIT}"
+    argv = replay_argv(ctx, root, Path("RUNS"), source, ["--timings", "--workers", "1"])
+    samples: dict[str, list[float]] = {}
+    for i in range(ctx.repeat + 1):  # the first warms the OS file cache, uncounted
+        runs = _fresh(ctx, "serial")
+        cmd = [runs.as_posix() if a == "RUNS" else a for a in argv]
+        proc = subprocess.run(cmd, cwd=REPO, env=ctx.env, text=True, capture_output=True,
+                              timeout=1800)
+        if proc.returncode != 0:
+            raise BenchError(f"`{show(cmd)}` exited {proc.returncode}: {proc.stderr[-300:]}")
+        if i:
+            for name, secs in parse_timings(proc.stderr).items():
+                samples.setdefault(name, []).append(secs)
+    order = [n for n in samples if n not in ("serial part", "total")]
+    figs = [Figure(f"replay part: {n}", "s", tuple(samples[n]), note=label) for n in order]
+    figs.append(Figure("serial part of the replay (all but the episodes)", "s",
+                       tuple(samples["serial part"]), show(argv), goal="<= 1.0 s", note=label))
+    figs.append(Figure("whole replay, as its timings add up", "s", tuple(samples["total"]),
+                       note=f"{label}; the process's own start-up included, its exit not"))
+    return figs
 
 
 def _reordered_dataset(root: Path, out: Path, order: str, keep: set[str]) -> Path:
@@ -760,6 +812,8 @@ BENCHMARKS = [
     Benchmark("suite", "every agent, ablation and table from warm caches", bench_suite),
     Benchmark("llm-replay", "NavGPT --llm-cache replay against the oracle's (issue 24)",
               bench_llm_replay),
+    Benchmark("serial", "the serial part of a replay, piece by piece (issue 24)",
+              bench_serial),
     Benchmark("isolate", "replay --isolate against in-process, NavGPT --llm-cache",
               bench_isolate),
     Benchmark("llm-memory", "LLM-cache export / import peak memory", bench_llm_memory),

@@ -112,3 +112,29 @@ def test_bare_read_reads_each_visit_once_per_view(small_world: Path, small_perce
     neighbours = sum(w.scan(s).graph.degree(vp) for s, vps in visits for vp in vps)
     assert got == {"episodes": 3, "visits": n, "rows": 36 * n + neighbours,
                    "scans": len({s for s, _ in visits})}
+
+
+def test_a_replays_timings_line_adds_up_and_the_bench_reads_it_back(
+        small_world: Path, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from bench.suite import parse_timings
+    from harness.cli.main import main
+    from harness.core.timings import TIMINGS
+
+    got = CliRunner().invoke(main, ["replay", "--agent", "oracle", "--root", str(small_world),
+                                    "--limit", "3", "--runs-dir", str(tmp_path / "runs"),
+                                    "--cache-dir", str(tmp_path / "cache"), "--timings"])
+    assert got.exit_code == 0, got.output
+    line = next(ln for ln in got.output.splitlines() if ln.startswith("timings: "))
+    parts = parse_timings(line)
+    named = {k: v for k, v in parts.items() if k not in ("serial part", "total")}
+    # in the order they ran (a part under 0.5 ms, an import already made, is left out)
+    order = ["startup", "imports", "config", "world", "agent config", "runtime", "selection",
+             "run id", "claim", "episodes", "write", "helpers"]
+    assert [n for n in order if n in named] == list(named)
+    assert {"startup", "episodes", "write"} <= set(named) and min(named.values()) >= 0
+    # the parts are laps of one clock: they add up to the total (each printed to 1 ms)
+    assert sum(named.values()) == pytest.approx(parts["total"], abs=0.0005 * len(TIMINGS.parts))
+    assert parts["serial part"] == pytest.approx(parts["total"] - named["episodes"], abs=0.002)
+    assert not TIMINGS.on  # off again once the command ended

@@ -277,22 +277,33 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
               help="Replay an external agent: COMMAND starts a process that speaks the agent "
                    "protocol (docs/agent-protocol.md; agents/external/client.py is one). The "
                    "run's agent is `external`, the command part of its config and run id.")
+@click.option("--timings", is_flag=True,
+              help="Print to stderr where the replay's wall time went: start-up, config, "
+                   "world, runtime, selection, the episodes, the write.")
 @engine_options
 @llm_options
 def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | None,
            agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
            max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
            runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
-           overwrite: bool, isolate: bool, agent_cmd: str | None, llm_backend: str,
+           overwrite: bool, isolate: bool, agent_cmd: str | None, timings: bool,
+           llm_backend: str,
            llm_model: str | None, llm_cache_mode: str, llm_replay: bool, engine: str,
            ray_address: str | None) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode,
     each with its per-step trace). Episodes are kept as they finish, so a killed run continues
     with --resume."""
+    from harness.core.timings import TIMINGS
+
+    if timings:
+        TIMINGS.start()
+        click.get_current_context().call_on_close(TIMINGS.stop)
     from harness.runtime.agent_config import parse_sets, read_config_file, resolve_config
     from harness.runtime.env import DEFAULT_MAX_STEPS
     from harness.runtime.replay import ReplayConfig, replay_helpers, resume_replay
     from harness.runtime.replay import replay as do_replay
+
+    TIMINGS.lap("imports")
 
     eng = engine_config(engine, workers, ray_address)
     if resume_run is not None:
@@ -317,7 +328,9 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
             values = {**values, "command": agent_cmd}
         agent_cfg = config_dict(resolve_config(entry.config, values, parse_sets(sets),
                                                where=f"agent {agent_name}"))
+        TIMINGS.lap("config")
         w = open_world(source, root, dataset, cache_dir)
+        TIMINGS.lap("world")
         suites = dataset is None and w.dataset_dir != w.root / "vlnnf"
         if suites:  # the suite's dataset, by default: replayed as the suite replays it
             dataset = str(w.dataset_dir)
@@ -338,7 +351,10 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
                          llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
                          cache_dir=cache_dir, workers=workers, overwrite=overwrite,
                          engine=eng, helpers=helpers, isolate=isolate)
+    TIMINGS.lap("helpers")
     click.echo(str(path))
+    if timings:
+        click.echo(TIMINGS.report(), err=True)
 
 
 @main.command()

@@ -37,6 +37,7 @@ from harness.core.memo import MEMO_DIR
 from harness.core.paths import cache_root, checkpoints_dir
 from harness.core.safepath import component
 from harness.core.tempfiles import clean_stale, remove, write_atomic
+from harness.core.timings import TIMINGS
 from harness.engine import (
     EngineConfig,
     EngineError,
@@ -675,6 +676,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     with helpers if helpers is not None else replay_helpers(eng, agent_name) as early:
         agent_cfg, settled = run_agent_config(agent_name, agent_config, config, world,
                                               cache_dir)
+        TIMINGS.lap("agent config")
         spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate,
                        settled)
         # locally this process is one of the workers (harness.engine); under Ray it only
@@ -682,6 +684,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
         job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=early.env)
         early.warm(job)  # the helpers build their runtime while this process builds its own
         runtime = _Runtime(spec, world) if eng.name == "local" else None
+        TIMINGS.lap("runtime")
         try:
             return _replay(world, spec, job, runtime, Path(runs_dir), progress, eng, resume,
                            overwrite, early)
@@ -698,8 +701,10 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
     episodes = select_episodes(world, config, refs)
     if not episodes:
         raise HarnessError(f"split {config.split}: no episodes to replay in {world.root}")
+    TIMINGS.lap("selection")
     perception = perception_snapshot(spec, sorted({e.scan for e in episodes}))
     run_id, chash, models = run_id_of(spec, world, perception)
+    TIMINGS.lap("run id")
     pdir = partial_dir(runs_dir, run_id)
     if resume and not pdir.is_dir():
         raise HarnessError(f"{pdir}: no partial run {run_id} to resume")
@@ -721,6 +726,7 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
                       key=lambda e: order[e.instr_id])
         bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
                    desc=f"replay {agent_name}", disable=not progress)
+        TIMINGS.lap("claim")
         with open(pdir / "episodes.jsonl", "a", encoding="utf-8") as out:
             def keep(finished: Sequence[Finished]) -> None:
                 out.write("".join(_partial_line(f) for f in finished))
@@ -750,6 +756,7 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
                     raise EngineError(f"{e}; the finished episodes are kept: continue with "
                                       f"`harness replay --resume {run_id}`") from None
         bar.close()
+        TIMINGS.lap("episodes")
         kept = [done[e.instr_id] for e in episodes]
         records = [f.record for f in kept]
         model_info = dict(runtime.model_info if runtime else _describe_models(spec))
@@ -774,6 +781,7 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
             raise RunExistsError(f"{e}; this replay's episodes are kept: `harness replay "
                                  f"--resume {run_id} --overwrite` writes them") from None
         remove(pdir)
+    TIMINGS.lap("write")
     return path
 
 
