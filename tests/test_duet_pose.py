@@ -184,3 +184,45 @@ def test_the_agent_faces_the_pose_after_each_move(exact: bool,
     assert agent.ep.state.pose == (None if exact else Pose(R30, R30))
     assert agent.act(_observe("b", HEADING_AB, 1)).viewpoint == "c"
     assert agent.ep.state.pose == (None if exact else Pose(0.0, 0.0))
+
+
+@pytest.mark.parametrize("degrees, snapped", [
+    (0.0, 0.0), (14.9, 0.0), (15.0, 30.0), (44.0, 30.0), (200.0, 210.0),
+    (345.0, 0.0),  # step 11.5 rounds up to 12, which is step 0
+    (-10.0, 0.0),  # 350 degrees: step 11.67 -> 12 -> 0
+    (-20.0, 330.0),  # 340 degrees: step 11.33 -> 11
+    (725.0, 0.0),  # 5 degrees once taken in [0, 360)
+])
+def test_the_start_pose_is_mattersims_discretised_heading(degrees: float,
+                                                         snapped: float) -> None:
+    from agents.duet.features import start_pose
+
+    pose = start_pose(math.radians(degrees))
+    assert pose.heading == pytest.approx(math.radians(snapped), abs=1e-12)
+    assert pose.elevation == 0.0
+
+
+@pytest.mark.parametrize("exact_start", [False, True])
+def test_the_first_decision_faces_the_start_pose(exact_start: bool,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    from agents.duet import agent as A
+
+    start = math.radians(20.0)  # VLN-DUET's simulator faces 30 degrees here
+    graph = SimpleNamespace(position=lambda v: POS[v])
+    ctx: Any = SimpleNamespace(config=DuetConfig(exact_start=exact_start), log=_Log(),
+                               graph=lambda scan: graph, checkpoints=None)
+    torch.manual_seed(0)
+    agent = A.DuetAgent(ctx, model=DuetModel(TINY))
+    faced: list[Pose] = []
+    step = agent.nav.step
+
+    def spy(states: Any, *args: Any) -> Any:
+        faced.append(states[0].facing())
+        return step(states, *args)
+
+    monkeypatch.setattr(agent.nav, "step", spy)
+    monkeypatch.setattr(A, "argmax_index", lambda res, i: next(
+        j for j, v in enumerate(res.gmap_vpids[i]) if j and v not in agent.ep.state.tmap.visited))
+    agent.reset(EpisodeSpec(handle="x", scan="s", start="a", heading=start, instruction="go"))
+    assert agent.act(_observe("a", start)).viewpoint == "b"
+    assert faced == [Pose(start) if exact_start else Pose(R30, 0.0)]

@@ -12,6 +12,8 @@ DUET's global one plus NOT-FOUND:
   highest, as DUET's rollout does, when the step budget allows;
 * NOT-FOUND: when that class is the argmax.
 
+An episode starts facing VLN-DUET's start pose (the start heading on its nearest 30-degree
+step, as MatterSim's discretised views put it; ``exact_start`` keeps the exact heading).
 After a move the agent faces VLN-DUET's pose (the centre of the view the new viewpoint was
 seen in: heading rounded to 30 degrees, elevation -30, 0 or +30), and every angle and position
 feature of the next decision is relative to it; ``exact_pose`` keeps the exact direction of
@@ -40,7 +42,7 @@ from agents.duet.checkpoint import (
     weights_sha256,
 )
 from agents.duet.config import DuetConfig
-from agents.duet.features import encode_instruction, view_pose
+from agents.duet.features import encode_instruction, start_pose, view_pose
 from agents.duet.model import DuetModel
 from agents.duet.policy import (
     Decision,
@@ -143,6 +145,8 @@ class DuetAgent:
 
         st = ep.state
         st.obs = obs
+        if st.t == 0 and not self.cfg.exact_start:  # the first decision: the start pose
+            st.pose = start_pose(obs.heading)
         with torch.no_grad():
             res = self.nav.step([st], ep.txt, ep.txt_mask, [self._positions(obs, ep.graph)])
         best = argmax_index(res, 0)
@@ -166,8 +170,8 @@ class DuetAgent:
         """Set the pose the agent will face after ``action`` (a move: VLN-DUET's, the view
         the next viewpoint is seen in from here; unchanged with ``exact_pose``)."""
         assert self.ep is not None
-        if action.viewpoint is not None and not self.cfg.exact_pose:
-            self.ep.state.pose = view_pose(obs, action.viewpoint)
+        if action.viewpoint is not None:
+            self.ep.state.pose = None if self.cfg.exact_pose else view_pose(obs, action.viewpoint)
         return action
 
     def _decide(self, dec: Decision, obs: Observation, st: EpisodeState) -> Action:

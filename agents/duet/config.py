@@ -124,6 +124,7 @@ class TrainConfig:
     max_steps: the replay step budget used for validation (moves).
     exact_pose: the rollouts' pose after a move (see ``DuetConfig.exact_pose``); a model
         replays best under the pose it was trained with.
+    exact_start: the rollouts' pose at the start (see ``DuetConfig.exact_start``).
     """
 
     model: str = "small"
@@ -149,6 +150,7 @@ class TrainConfig:
     select: str = "rd_success"
     max_steps: int = 40
     exact_pose: bool = False
+    exact_start: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -199,6 +201,9 @@ class DuetConfig:
         viewpoint was seen in (heading rounded to the view's 30-degree step, the view's
         elevation, -30, 0 or +30 degrees; ``features.view_pose``). Every angle and position
         feature is relative to the pose.
+    exact_start: start at the episode's exact heading (this project's start before issue 22).
+        Off: VLN-DUET's start, MatterSim's discretised heading, the nearest 30-degree step
+        (``features.start_pose``).
     """
 
     train_config: str = "small"
@@ -210,3 +215,4 @@ class DuetConfig:
     return_to_best: bool = True
     threads: int = 1
     exact_pose: bool = False
+    exact_start: bool = False

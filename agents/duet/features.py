@@ -55,6 +55,15 @@ class Pose:
     elevation: float = 0.0
 
 
+def start_pose(heading: float) -> Pose:
+    """VLN-DUET's pose at an episode's start: MatterSim with discretised views
+    (``setHeadingElevation``) puts the heading, taken in [0, 2 pi), on the nearest 30-degree
+    step (``std::lround``: a half goes up; step 12 is step 0), at elevation 0."""
+    inc = 2.0 * math.pi / 12
+    step = math.floor((heading % (2.0 * math.pi)) / inc + 0.5)
+    return Pose(0.0 if step >= 12 else step * inc, 0.0)
+
+
 def view_pose(obs: Observation, to: str) -> Pose:
     """VLN-DUET's pose after moving from ``obs.viewpoint`` to its candidate ``to``: the centre
     of the view (of the 36) that ``to`` is seen in from here, i.e. the candidate's heading

@@ -186,8 +186,8 @@ class TopoMap:
 @dataclass
 class EpisodeState:
     """One episode as the navigator sees it: its map, current observation, decision count, and
-    the pose it faces (None: the observation's heading at elevation 0, as at the start and
-    with ``exact_pose``)."""
+    the pose it faces (None: the observation's heading at elevation 0, as with ``exact_start``
+    at the start and with ``exact_pose`` after a move)."""
 
     instr_id: str
     txt_ids: list[int]

@@ -45,7 +45,7 @@ from agents.duet.checkpoint import (
     save_checkpoint,
 )
 from agents.duet.config import DuetConfig, TrainConfig, model_config, train_config
-from agents.duet.features import encode_instruction, view_pose, vocab_sha256
+from agents.duet.features import encode_instruction, start_pose, view_pose, vocab_sha256
 from agents.duet.model import DuetModel
 from agents.duet.policy import EpisodeState, Navigator, StepResult, TopoMap
 from harness.core.canonical import canonical_hash
@@ -171,7 +171,8 @@ class Trainer:
             obs = env.reset()
             st = EpisodeState(ep.instr_id, encode_instruction(ep.instruction,
                                                               self.cfg.max_instr_len),
-                              TopoMap(ep.start), obs)
+                              TopoMap(ep.start), obs,
+                              pose=None if self.cfg.exact_start else start_pose(obs.heading))
             runs.append(_Run(ep, tgt, env, st, _first_visits(tgt.walk)))
         txt, txt_mask = self.nav.encode_text([r.state for r in runs])
         nav_loss = txt.new_zeros(())
@@ -215,8 +216,8 @@ class Trainer:
                 assert goal is not None
                 obs = r.state.obs
                 for vp in r.state.tmap.path(obs.viewpoint, goal):
-                    if not self.cfg.exact_pose:  # the pose the replay will face
-                        r.state.pose = view_pose(obs, vp)
+                    # the pose the replay will face
+                    r.state.pose = None if self.cfg.exact_pose else view_pose(obs, vp)
                     nxt = r.env.step(Action.move(vp))
                     assert nxt is not None
                     obs = nxt
@@ -290,7 +291,8 @@ def validate(model: DuetModel, world: World, observer: Observer, episodes: Seque
     ctx = session.context(max_steps=cfg.max_steps, seed=cfg.seed,
                           config=DuetConfig(features=cfg.backend, max_objects=cfg.max_objects,
                                             max_action_len=cfg.max_action_len,
-                                            threads=cfg.threads, exact_pose=cfg.exact_pose))
+                                            threads=cfg.threads, exact_pose=cfg.exact_pose,
+                                            exact_start=cfg.exact_start))
     agent = DuetAgent(ctx, model=model)
     was = model.training
     model.eval()

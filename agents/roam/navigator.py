@@ -105,7 +105,9 @@ class DuetRoomNavigator:
         self.targets = targets
         self.checkpoint = loaded
         self.exact_pose = bool(getattr(context.config, "navigator_exact_pose", False))
-        duet_cfg = DuetConfig(checkpoint=str(checkpoint), exact_pose=self.exact_pose)
+        self.exact_start = bool(getattr(context.config, "navigator_exact_start", True))
+        duet_cfg = DuetConfig(checkpoint=str(checkpoint), exact_pose=self.exact_pose,
+                              exact_start=self.exact_start)
         self.agent: Agent = DuetAgent(dataclasses.replace(context, config=duet_cfg, models={}),
                                       checkpoint=loaded)
 

@@ -101,7 +101,8 @@ class MemoNavigator:
         self.model_key = {"checkpoint": self.inner.checkpoint.sha256,
                           "shown": describe() if describe is not None else None,
                           "torch": torch.__version__, "threads": torch.get_num_threads(),
-                          "exact_pose": self.inner.exact_pose}
+                          "exact_pose": self.inner.exact_pose,
+                          "exact_start": self.inner.exact_start}
         self.spec: EpisodeSpec | None = None
         self.key: dict[str, Any] = {}
         self.recording: dict[str, Any] | None = None  # replayed, or being recorded

@@ -46,7 +46,7 @@ def train_navigator(world: Any, *, config_name: str = "small",
                     init: str | Path | None = None, progress: bool = False) -> Any:
     """Train (or resume) ROAM's room navigator: DUET's train config ``config_name`` with
     ``settings`` on top (any TrainConfig field but ``targets``, always reach here; ``select``
-    defaults to ``reached``, Reach SR), into ``out_dir`` (default ``navigator_run_dir``).
+    defaults to ``reached``, Reach SR; ``exact_start`` to True), into ``out_dir`` (default ``navigator_run_dir``).
     Returns DUET's ``TrainResult``."""
     from agents.duet.config import train_config
     from agents.duet.train import train
@@ -57,6 +57,8 @@ def train_navigator(world: Any, *, config_name: str = "small",
         raise HarnessError("roam-navigator training: targets is always reach (the navigator "
                            "stops at room entry)")
     over.setdefault("select", "reached")
+    # the exact start heading, as ROAM's navigator replays by default (navigator_exact_start)
+    over.setdefault("exact_start", True)
     over["targets"] = "reach"
     cfg = train_config(config_name, **over)
     observer = PerceptionCache.open(cache_dir, backend=cfg.backend, world=world)
@@ -76,7 +78,8 @@ def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen")
     from agents.duet.train import TINY_RECIPE, train
     from agents.roam.navigator import checkpoints_root
 
-    cfg = train_config("small", **{**TINY_RECIPE, "targets": "reach", "select": "reached"})
+    cfg = train_config("small", **{**TINY_RECIPE, "targets": "reach", "select": "reached",
+                                   "exact_start": True})
     return Path(train(cfg, world, split, cache_dir=cache_dir,
                       out_dir=checkpoints_root(cache_dir) / "small-tiny",
                       progress=False).selected)
