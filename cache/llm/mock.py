@@ -11,6 +11,9 @@ expected formats by reading the prompt as a model would, without any network or 
 - In-Room Explorer prompt (NavGPT format) -> ``Final Answer: Found`` when the latest
   observation lists the target, else a move to the unvisited navigable viewpoint with the most
   free space, else ``Final Answer: Not found!``.
+- Scene-summary prompt (NavGPT's observation summariser) -> one sentence built from the
+  three captions alone: the middle (level) one, then the top one "above" and the down one
+  "below", each left out when it repeats one before it.
 - An agent's prompt (NavGPT, MapGPT, Set-of-Marks, ...) -> that agent's reader in
   ``agents/<name>/mock.py`` (``cache.llm.mock_kit``), under the model id's profile
   (``mock-llm-v1``, ``mock-careful``, ``mock-hasty``, ``mock-noisy``).
@@ -40,6 +43,8 @@ from cache.llm.prompts import (
     LANDMARK_MARKER,
     REWRITER_MARKER,
     REWRITER_TURN_MARKER,
+    SCENE_SUMMARY_MARKER,
+    SCENE_VIEWS,
 )
 from cache.llm.types import LLMRequest, LLMResponse
 from cache.perception.vocab import singular
@@ -221,6 +226,32 @@ def answer_landmark(prompt: str) -> str:
     return "with landmark" if has_spatial_cue(instruction) else "without landmark"
 
 
+# ---------------------------------------------------------------------------- scene summary
+
+
+def answer_scene_summary(prompt: str) -> str:
+    """The mock's answer to a scene-summary prompt: a function of its three captions."""
+    body = prompt.split(SCENE_SUMMARY_MARKER, 1)[-1]
+    caps = {}
+    for name in SCENE_VIEWS:
+        m = re.search(rf"^{name}: (.*)$", body, flags=re.MULTILINE)
+        caps[name] = m.group(1).strip().rstrip(".").strip() if m else ""
+    top, down, middle = (caps[n] for n in SCENE_VIEWS)
+    seen: list[str] = []
+    parts: list[tuple[str, str]] = []
+    for text, where in ((middle, ""), (top, "above"), (down, "below")):
+        if text and text.lower() not in seen:
+            seen.append(text.lower())
+            parts.append((text, where))
+    if not parts:
+        return "A scene with nothing described."
+    head, *rest = parts
+    sentence = head[0][:1].upper() + head[0][1:]
+    if rest:
+        sentence += ", with " + " and ".join(f"{t} {w}" for t, w in rest)
+    return sentence + "."
+
+
 # --------------------------------------------------------------------------------- explorer
 
 
@@ -373,6 +404,8 @@ class MockLLM:
             return answer_rewriter(prompt, seed, sample_index)
         if LANDMARK_MARKER in prompt:
             return answer_landmark(prompt)
+        if SCENE_SUMMARY_MARKER in prompt:
+            return answer_scene_summary(prompt)
         return generic_answer(prompt)
 
     def complete(self, request: LLMRequest) -> LLMResponse:

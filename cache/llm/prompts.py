@@ -1,6 +1,6 @@
 """The project's LLM prompts, their versions, and the parsers of their answers.
 
-Owns three templates and the formats around them:
+Owns four templates and the formats around them:
 
 - ``REWRITER``: the paper's Rewriter prompt (appendix, "Prompt for the Rewriter"), verbatim,
   with its ``___inputs___`` slot; ``parse_rewriter_answer`` reads the new target and
@@ -11,6 +11,10 @@ Owns three templates and the formats around them:
   Explorer", NavGPT format) with its five slots; ``format_explorer_observation`` and
   ``format_scratchpad`` write the observations it expects, ``parse_explorer_answer`` reads the
   move / FOUND / NOT-FOUND decision.
+- ``SCENE_SUMMARY``: NavGPT's observation summariser (``nav_src/scripts/obs_summarizer.py``),
+  its template verbatim: one heading column's three captions (top, down, middle) in, one
+  sentence out; what the perception cache's ``summaries`` kind is made of
+  (``build_scene_summary_prompt``, ``clean_scene_summary``).
 
 Each template has a ``version`` that goes into the LLM cache key: edit a template's text and
 you must bump its version, or cached answers of the old text would be replayed for the new one.
@@ -407,3 +411,40 @@ def parse_explorer_answer(text: str, valid_viewpoints: Sequence[str] | None = No
             raise ParseError("explorer", text, f"viewpoint {viewpoint!r} is not navigable here")
         return ("move", viewpoint)
     raise ParseError("explorer", text, "no 'Action Input:' and no 'Final Answer:'")
+
+
+# ---------------------------------------------------------------------------- scene summary
+
+# Verbatim from NavGPT's nav_src/scripts/obs_summarizer.py (its default ``--sum_type list``),
+# kept identical for fidelity; NavGPT ran it with gpt-3.5-turbo at temperature 0.
+SCENE_SUMMARY_TEXT = """Here is a single scene view from top, down and middle:
+{description}
+Summarize the scene in one sentence:"""
+
+SCENE_SUMMARY = PromptTemplate("scene-summary", "scene-summary-v1", SCENE_SUMMARY_TEXT,
+                               {"description": "{description}"})
+
+#: Marker that tells the scene-summary prompt apart (the mock LLM reads it).
+SCENE_SUMMARY_MARKER = "Here is a single scene view from top, down and middle:"
+#: How each caption is named in the description, in the template's order. The layout of the
+#: description is ours: the caption lists NavGPT summarised are not in its repository.
+SCENE_VIEWS: tuple[str, str, str] = ("Top", "Down", "Middle")
+
+
+def format_scene_description(top: str, down: str, middle: str) -> str:
+    """The ``{description}`` of one heading column: one named line per caption (whitespace
+    folded, so a caption is one line)."""
+    return "\n".join(f"{name}: {' '.join(text.split())}"
+                     for name, text in zip(SCENE_VIEWS, (top, down, middle), strict=True))
+
+
+def build_scene_summary_prompt(top: str, down: str, middle: str) -> str:
+    """The scene-summary prompt for one heading column: its captions looking up (elevation
+    +30), down (-30) and level (0); use ``SCENE_SUMMARY.version`` in the request."""
+    return SCENE_SUMMARY.render(description=format_scene_description(top, down, middle))
+
+
+def clean_scene_summary(text: str) -> str:
+    """An answer as the cache stores it: whitespace folded to single spaces, so a summary is
+    one line of an observation (a model may break its sentence)."""
+    return " ".join(text.split())
