@@ -3,9 +3,10 @@
 For each viewpoint and its 36 views: captions, open-vocabulary detections over a growing
 vocabulary, floor and door-frame masks (RLE), FREE clearance per (viewpoint, neighbour),
 per-view feature vectors, view images (encoded PNG/JPEG, ``images``; opt-in at lookup) and,
-when asked for, per-object features (``objects``), in Parquet shards hive-partitioned by
-backend, kind and scan, with a DuckDB catalogue of their provenance (``store``). ``precompute``
-fills it resumably from a backend (``sim``, ``hf``, or ``duet-hdf5``: VLN-DUET's released
+when asked for, per-object features (``objects``) and an LLM's one-sentence summary of each
+heading column's captions (``summaries``: NavGPT's observation summariser), in Parquet
+shards hive-partitioned by backend, kind and scan, with a DuckDB catalogue of their
+provenance (``store``). ``precompute`` fills it resumably from a backend (``sim``, ``hf``, or ``duet-hdf5``: VLN-DUET's released
 feature files imported, ``backends``); ``PerceptionCache`` serves one viewpoint's observation to the replay loop
 (``lookup``), with the viewpoint's object proposals, which ``proposals.match`` gives each
 detection's box its object by; ``free`` is the paper's FREE raycasting; ``images`` renders or projects the views.
@@ -46,6 +47,7 @@ from cache.perception.types import (
     KINDS,
     MASKS,
     OBJECTS,
+    SUMMARIES,
     Deferred,
     Detection,
     FreeRay,
@@ -59,7 +61,8 @@ from cache.perception.vocab import canonical_label, world_vocabulary
 
 __all__ = [
     "ALL_KINDS", "CAPTIONS", "DETECTIONS", "EVERY_KIND", "FEATURES", "FREE", "IMAGES", "KINDS",
-    "MASKS", "OBJECTS", "BackendError", "CacheInfo", "CacheMissError", "Catalog", "CatalogError",
+    "MASKS", "OBJECTS", "SUMMARIES", "BackendError", "CacheInfo", "CacheMissError", "Catalog",
+    "CatalogError",
     "CorruptShardError", "Deferred", "Detection", "FreeConfig", "FreeRay", "ImageSizeError",
     "ModelLoadError", "ObjectFeatures", "PerceptionBackend", "PerceptionCache", "PerceptionError",
     "PrecomputeConfig", "PrecomputeLockedError", "PrecomputeReport", "Proposal", "ProposalIndex",

@@ -8,9 +8,10 @@ the command that fills it; a damaged shard raises ``CorruptShardError``; a kind 
 for the scan (FREE on real REVERIE data) is None in the observation with the reason in
 ``unavailable``, and asking for it raises ``UnavailableError``.
 
-Object features (kind ``objects``) are served whenever the cache holds them for the scan
-(``object_features``; None where it does not, never a miss), so every lookup gets them without
-asking; a lookup opened with kinds naming ``objects`` requires them (a miss otherwise).
+The optional kinds (``OPTIONAL_KINDS``: object features, ``objects``, and the captions'
+summaries, ``summaries``) are served whenever the cache holds them for the scan
+(``object_features``, ``summaries``; None where it does not, never a miss), so every lookup
+gets them without asking; a lookup opened with kinds naming one requires it (a miss otherwise).
 
 Images are opt-in (``kinds=ALL_KINDS``, or any kinds naming ``images``): a lookup opened with
 the default kinds never touches them. With them, loading a scan checks its images shard whole
@@ -56,8 +57,11 @@ from cache.perception.types import (
     IMAGES,
     KINDS,
     MASKS,
+    N_HEADINGS,
     N_VIEWS,
     OBJECTS,
+    OPTIONAL_KINDS,
+    SUMMARIES,
     Deferred,
     Detection,
     FreeRay,
@@ -355,8 +359,9 @@ class PerceptionCache:
 
     backend: which backend's shards to serve (default: the only one present).
     kinds: the kinds a lookup needs (default ``KINDS``: every kind but images; pass
-        ``ALL_KINDS`` for images too); a missing one is a CacheMissError. Object features are
-        served when cached whatever the kinds; naming ``objects`` makes them required.
+        ``ALL_KINDS`` for images too); a missing one is a CacheMissError. The optional kinds
+        (object features, summaries) are served when cached whatever the kinds; naming one
+        makes it required.
     world: if given, each shard's input hash is checked against the world's files, so a cache
         computed from other world files is reported stale instead of being used.
     max_scans: loaded scans kept in memory at most (None: as many as ``max_bytes`` allows);
@@ -492,6 +497,7 @@ class PerceptionCache:
             images=ViewImages(scan, viewpoint, self._held_images(scan, viewpoint, data))
             if data.images is not None else None,
             object_features=objects,
+            summaries=self._summaries(data, scan, viewpoint),
             proposals=self._proposals(scan, viewpoint))
         if len(self._obs) > 50_000:
             self._obs.clear()
@@ -526,6 +532,18 @@ class PerceptionCache:
             raise CacheMissError(f"captions cover {len(caps)} of 36 views", scan=scan,
                                  viewpoint=vp, missing=CAPTIONS, command=self.fill_command(scan))
         return tuple(caps[i] for i in range(N_VIEWS))
+
+    def _summaries(self, data: _ScanData, scan: str, vp: str) -> tuple[str, ...] | None:
+        if SUMMARIES not in data.rows:
+            return None
+        got: dict[int, str] = {}
+        for _, t in data.rows[SUMMARIES].of(vp):
+            got.update(schema.summaries_by_viewpoint(t).get(vp, {}))
+        if len(got) != N_HEADINGS:
+            raise CacheMissError(f"summaries cover {len(got)} of {N_HEADINGS} heading columns",
+                                 scan=scan, viewpoint=vp, missing=SUMMARIES,
+                                 command=self.fill_command(scan) + " --kinds summaries")
+        return tuple(got[h] for h in range(N_HEADINGS))
 
     def images(self, scan: str, viewpoint: str) -> tuple[ViewImage, ...]:
         """The 36 view images of a viewpoint (what an observation's ``images`` reads)."""
@@ -587,9 +605,9 @@ class PerceptionCache:
         data = _ScanData({}, frozenset(), {}, {}, set())
         labels: set[str] = set()
         kinds = list(self.kinds)
-        optional = OBJECTS not in kinds  # served when cached, never a miss
-        if optional:
-            kinds.append(OBJECTS)
+        # served when cached, never a miss
+        optional = {k for k in OPTIONAL_KINDS if k not in kinds}
+        kinds += sorted(optional)
         # images last: the only kind that holds files open, so nothing after it can fail
         for kind in sorted(kinds, key=lambda k: k == IMAGES):
             rows = [r for r in recs if r.kind == kind]
@@ -599,13 +617,13 @@ class PerceptionCache:
                 data.unavailable[kind] = unavailable[0].reason
                 continue
             if not ok:
-                if not (kind == OBJECTS and optional):
+                if kind not in optional:
                     data.missing[kind] = f"no {kind} cached for backend {self.backend}"
                 continue
             if expected is not None:
                 stale = [r for r in ok if r.input_hash != expected]
                 if stale:
-                    if not (kind == OBJECTS and optional):
+                    if kind not in optional:
                         data.missing[kind] = (f"{kind} was computed from other world files "
                                               f"(input hash {stale[0].input_hash}, the world "
                                               f"has {expected}): stale")

@@ -7,6 +7,10 @@ grown vocabulary computes a new part for the new labels only. FREE is computed f
 (fresh, or read back from a valid masks shard); asking for FREE computes missing masks too.
 Images whose source is not given this time (real scans without ``--images``) are recorded
 unavailable only where no valid images shard exists: one computed earlier is kept.
+Summaries (``summaries``: an LLM's sentence per heading column, ``cache.perception.summaries``)
+are made after the scan tasks, in this process, from each scan's catalogued captions (asking
+for them computes missing captions too); a summaries shard made from other captions than
+those catalogued is removed, asked for or not.
 
 A task renders/perceives each included viewpoint of its scan, then writes its shards (temporary
 file, fsync, rename) and hands their hashes to the parent, which alone writes the catalogue,
@@ -58,9 +62,16 @@ from cache.perception.store import (
     labels_part,
     perception_dir,
     read_shard,
+    shard_viewpoints,
     spec_hash,
     verify_file,
     write_shard,
+)
+from cache.perception.summaries import (
+    SummaryLLM,
+    captions_of,
+    summarise_shard,
+    summary_spec,
 )
 from cache.perception.types import (
     ALL_KINDS,
@@ -73,6 +84,7 @@ from cache.perception.types import (
     MASKS,
     N_VIEWS,
     OBJECTS,
+    SUMMARIES,
     Detection,
     FreeRay,
     ObjectFeatures,
@@ -92,13 +104,14 @@ class PrecomputeConfig:
     """What ``harness precompute`` does.
 
     backend/options: registry name and factory options of the backend.
-    kinds: kinds to fill (default: the six of ``ALL_KINDS``; FREE pulls in MASKS; ``objects``
-    only when named). scans/split: which scans
+    kinds: kinds to fill (default: the six of ``ALL_KINDS``; FREE pulls in MASKS, summaries
+    pull in CAPTIONS; ``objects`` and ``summaries`` only when named). scans/split: which scans
     (default: all scans of the world; ``split``: the scans of that split's episodes; both: their
     intersection).
     labels: labels added to the world vocabulary. vocabulary: replaces the world vocabulary.
     workers: local processes (1: in this process). free: FREE settings. progress: tqdm bar.
     engine: where the scan tasks run (``harness.engine``; None: ``workers`` local processes).
+    summary_llm: the LLM that writes the summaries kind (the deterministic mock by default).
     """
 
     backend: str = "sim"
@@ -112,12 +125,14 @@ class PrecomputeConfig:
     free: FreeConfig = FreeConfig()
     progress: bool = True
     engine: EngineConfig | None = None
+    summary_llm: SummaryLLM = SummaryLLM()
 
 
 @dataclass(frozen=True)
 class PrecomputeReport:
     """What a precompute did. computed/skipped/unavailable: shard counts; views: views
-    perceived; seconds: wall time; views_per_s: views / compute seconds."""
+    perceived; seconds: wall time; views_per_s: views / compute seconds; llm_calls/llm_hits:
+    the summaries' LLM calls, and how many of them the LLM cache answered."""
 
     run_id: str
     backend: str
@@ -129,6 +144,8 @@ class PrecomputeReport:
     views: int
     seconds: float
     compute_seconds: float
+    llm_calls: int = 0
+    llm_hits: int = 0
 
     @property
     def views_per_s(self) -> float:
@@ -387,6 +404,8 @@ def plan_scan(backend: PerceptionBackend, world: World, pdir: Path, scan: str,
     want = set(kinds)
     if FREE in want:
         want.add(MASKS)  # FREE needs masks: valid ones are reused, missing ones computed
+    if SUMMARIES in want:
+        want.add(CAPTIONS)  # likewise summaries and captions
     unavailable: list[ShardRecord] = []
     stale: list[ShardRecord] = []
     todo: list[str] = []
@@ -394,7 +413,7 @@ def plan_scan(backend: PerceptionBackend, world: World, pdir: Path, scan: str,
     masks_record: ShardRecord | None = None
     kept = 0
     for kind in EVERY_KIND:
-        if kind not in want:
+        if kind not in want or kind == SUMMARIES:  # summaries: after the tasks (_summaries)
             continue
         sh = spec_hash(specs[kind])
         rows = [r for r in records if r.kind == kind]
@@ -443,7 +462,7 @@ def plan_scan(backend: PerceptionBackend, world: World, pdir: Path, scan: str,
     if todo:
         task = ScanTask(scan, tuple(k for k in EVERY_KIND if k in todo), labels,
                         masks_record if MASKS not in todo else None,
-                        {k: spec_hash(specs[k]) for k in EVERY_KIND},
+                        {k: spec_hash(v) for k, v in specs.items()},
                         len(ctx.viewpoints))
     return task, unavailable, stale, kept
 
@@ -518,6 +537,11 @@ def precompute(world: World, cache_dir: str | Path | None = None,
                 views += res.views
         finally:
             bar.close()
+        sums = _summaries(world, pdir, catalog, backend, scans, config, cache_dir)
+        computed += sums.computed
+        skipped += sums.kept
+        unavailable_n += sums.unavailable
+        stale_n += sums.stale
         wall = time.perf_counter() - t_wall
         catalog.record_run(run_id, backend.name, len(scans), views, compute_s, wall,
                            config.workers, backend.device, started.strftime("%Y-%m-%d %H:%M:%S"),
@@ -527,7 +551,115 @@ def precompute(world: World, cache_dir: str | Path | None = None,
                             **({"images": str(config.options["images"])}
                                if config.options.get("images") else {})})
     return PrecomputeReport(run_id, backend.name, len(scans), computed, skipped, unavailable_n,
-                            stale_n, views, wall, compute_s)
+                            stale_n, views, wall, compute_s, sums.calls, sums.hits)
+
+
+@dataclass
+class _SummaryCounts:
+    computed: int = 0
+    kept: int = 0
+    unavailable: int = 0
+    stale: int = 0
+    calls: int = 0
+    hits: int = 0
+
+
+def _summaries(world: World, pdir: Path, catalog: Catalog, backend: PerceptionBackend,
+               scans: Sequence[str], config: PrecomputeConfig,
+               cache_dir: str | Path | None) -> _SummaryCounts:
+    """The summaries phase (the module docstring): per scan, from its catalogued captions."""
+    want = SUMMARIES in config.kinds
+    counts = _SummaryCounts()
+    llm: Any = None
+    rows = catalog.records(backend=backend.name)
+    try:
+        for scan in scans:
+            recs = [r for r in rows if r.scan == scan]
+            have = [r for r in recs if r.kind == SUMMARIES]
+            if not want and not have:
+                continue
+            in_hash = input_hash(world, scan)
+            caps = [r for r in recs if r.kind == CAPTIONS and r.input_hash == in_hash]
+            ok = [r for r in caps if r.status == OK]
+            source = ({"spec_hash": ok[0].spec_hash, "sha256": ok[0].sha256}
+                      if len(ok) == 1 else None)
+            if not want:
+                # made from captions that are no longer those catalogued: stale
+                gone = [r for r in have if r.status != OK or r.input_hash != in_hash
+                        or source is None or captions_of(r.spec) != source]
+                _drop(catalog, pdir, gone)
+                counts.stale += len(gone)
+                continue
+            if source is None:
+                why = next((r.reason for r in caps if r.status == UNAVAILABLE), None)
+                if why is None:
+                    raise PerceptionError(f"scan {scan}: summaries need the captions, and "
+                                          f"{len(ok)} captions shards are catalogued")
+                spec = summary_spec(backend.name, None, config.summary_llm, None)
+                reason = f"made from the captions, which are unavailable: {why}"
+                cur = [r for r in have if r.status == UNAVAILABLE and r.reason == reason
+                       and r.spec_hash == spec_hash(spec) and r.input_hash == in_hash]
+                if cur:
+                    counts.kept += 1
+                    continue
+                _drop(catalog, pdir, have)
+                counts.stale += len(have)
+                catalog.apply(upserts=[_record(spec, backend=backend.name, kind=SUMMARIES,
+                                               scan=scan, part=ALL_PART, status=UNAVAILABLE,
+                                               reason=reason, input_hash=in_hash)])
+                counts.unavailable += 1
+                continue
+            if llm is None:
+                from cache.llm.cache import open_llm
+
+                s = config.summary_llm
+                llm = open_llm(s.backend, s.model, s.cache_mode, cache_dir)
+            spec = summary_spec(backend.name, llm, config.summary_llm, source)
+            sh = spec_hash(spec)
+            valid = [r for r in have if r.status == OK and r.spec_hash == sh
+                     and r.input_hash == in_hash and verify_file(pdir, r) is None]
+            if valid:
+                counts.kept += len(valid)
+                gone = [r for r in have if r not in valid]
+                _drop(catalog, pdir, gone)
+                counts.stale += len(gone)
+                continue
+            _drop(catalog, pdir, have)  # invalid rows first: nothing stale is ever served
+            counts.stale += len(have)
+            counts.computed += 1
+            _summarise_scan(pdir, catalog, backend, scan, ok[0], llm, config, spec, in_hash,
+                            counts)
+    finally:
+        if llm is not None:
+            llm.close()
+    return counts
+
+
+def _summarise_scan(pdir: Path, catalog: Catalog, backend: PerceptionBackend, scan: str,
+                    captions: ShardRecord, llm: Any, config: PrecomputeConfig,
+                    spec: dict[str, Any], in_hash: str, counts: _SummaryCounts) -> None:
+    t0 = time.perf_counter()
+    table = read_shard(pdir, captions)
+    vps = shard_viewpoints(table)
+    rows, calls, hits = summarise_shard(llm, config.summary_llm,
+                                        schema.captions_by_viewpoint(table), vps, scan)
+    counts.calls += calls
+    counts.hits += hits
+    w = write_shard(pdir, backend.name, SUMMARIES, scan, ALL_PART,
+                    schema.summaries_table(rows), spec_hash(spec), viewpoints=vps)
+    catalog.apply(upserts=[_record(spec, backend=w.backend, kind=w.kind, scan=w.scan,
+                                   part=w.part, status=OK, path=w.path, input_hash=in_hash,
+                                   rows=w.rows, bytes=w.bytes, sha256=w.sha256,
+                                   viewpoints=len(vps), views=len(vps) * N_VIEWS,
+                                   seconds=time.perf_counter() - t0,
+                                   device=f"llm {llm.name}/{llm.model}")])
+
+
+def _drop(catalog: Catalog, pdir: Path, rows: Sequence[ShardRecord]) -> None:
+    """Remove catalogue rows, then their files."""
+    if rows:
+        catalog.apply(deletes=[(r.backend, r.kind, r.scan, r.part) for r in rows])
+        _remove_files(pdir, rows)
 
 
 def _remove_files(pdir: Path, rows: Sequence[ShardRecord]) -> None:

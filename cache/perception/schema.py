@@ -1,4 +1,4 @@
-"""Arrow schemas of the seven shard kinds, and conversions between rows and data types.
+"""Arrow schemas of the eight shard kinds, and conversions between rows and data types.
 
 One Parquet file holds one (backend, kind, scan[, label set]) shard; rows are sorted so the bytes
 are a pure function of the content (resume and fresh runs give identical files).
@@ -12,6 +12,7 @@ are a pure function of the content (resume and fresh runs give identical files).
                 group per viewpoint so a lookup reads one viewpoint's images alone
     objects     viewpoint, index (the object's place in the viewpoint's list), obj_id, view,
                 x, y, w, h, heading, elevation, vector (list<float32>, one length per shard)
+    summaries   viewpoint, heading (the column's index 0..11), summary
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from cache.perception.types import (
     IMAGES,
     MASKS,
     OBJECTS,
+    SUMMARIES,
     Detection,
     FreeRay,
     ObjectFeatures,
@@ -60,6 +62,8 @@ SCHEMAS: dict[str, pa.Schema] = {
                         ("y", pa.float32()), ("w", pa.float32()), ("h", pa.float32()),
                         ("heading", pa.float32()), ("elevation", pa.float32()),
                         ("vector", pa.list_(pa.float32()))]),
+    SUMMARIES: pa.schema([("viewpoint", pa.string()), ("heading", pa.int8()),
+                          ("summary", pa.string())]),
 }
 
 
@@ -140,6 +144,13 @@ def objects_table(rows: Sequence[tuple[str, ObjectFeatures]]) -> pa.Table:
                     schema=SCHEMAS[OBJECTS])
 
 
+def summaries_table(rows: Sequence[tuple[str, int, str]]) -> pa.Table:
+    """(viewpoint, heading column, summary) rows."""
+    rows = sorted(rows)
+    return pa.table({"viewpoint": [r[0] for r in rows], "heading": [r[1] for r in rows],
+                     "summary": [r[2] for r in rows]}, schema=SCHEMAS[SUMMARIES])
+
+
 # ---- back to data types (used by the lookup) ---------------------------------------------------
 
 def captions_by_viewpoint(t: pa.Table) -> dict[str, dict[int, str]]:
@@ -147,6 +158,14 @@ def captions_by_viewpoint(t: pa.Table) -> dict[str, dict[int, str]]:
     for vp, view, cap in zip(t.column("viewpoint").to_pylist(), t.column("view").to_pylist(),
                              t.column("caption").to_pylist(), strict=True):
         out.setdefault(vp, {})[view] = cap
+    return out
+
+
+def summaries_by_viewpoint(t: pa.Table) -> dict[str, dict[int, str]]:
+    out: dict[str, dict[int, str]] = {}
+    for vp, h, text in zip(t.column("viewpoint").to_pylist(), t.column("heading").to_pylist(),
+                           t.column("summary").to_pylist(), strict=True):
+        out.setdefault(vp, {})[h] = text
     return out
 
 

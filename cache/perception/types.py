@@ -37,13 +37,20 @@ ALL_KINDS: tuple[str, ...] = (*KINDS, IMAGES)
 #: objects``, or ``--obj-features FILE`` with the duet-hdf5 backend), so caches made before it
 #: are unchanged; a lookup serves them whenever they are cached (``object_features``).
 OBJECTS = "objects"
-OPTIONAL_KINDS: tuple[str, ...] = (OBJECTS,)
+#: One sentence per heading column of the 36 views (12 per viewpoint), written by an LLM from
+#: the column's three captions (NavGPT's observation summariser); made from the cached
+#: captions, only when asked for (``--kinds summaries``), served whenever cached.
+SUMMARIES = "summaries"
+OPTIONAL_KINDS: tuple[str, ...] = (OBJECTS, SUMMARIES)
 #: Every kind a precompute can fill.
 EVERY_KIND: tuple[str, ...] = (*ALL_KINDS, *OPTIONAL_KINDS)
 
 #: REVERIE's view size: the frame every stored box is expressed in.
 VIEW_WIDTH, VIEW_HEIGHT = 640, 480
 N_VIEWS = 36
+#: Heading columns of the 36 views (30 degrees apart): column h holds views h (looking down),
+#: 12 + h (level) and 24 + h (looking up).
+N_HEADINGS = 12
 
 
 _T = TypeVar("_T")
@@ -314,6 +321,9 @@ class ViewpointPerception:
         opened with the ``images`` kind, or when they are unavailable (see ``unavailable``).
     object_features: the viewpoint's objects with their features (``ObjectFeatures``), None
         when the cache holds none for this backend and scan (they are filled only on request).
+    summaries: one sentence per heading column (12, by heading index h: views h, 12 + h and
+        24 + h), an LLM's summary of the column's three captions (kind ``summaries``); None
+        when the cache holds none for this backend and scan (filled only on request).
     proposals: the viewpoint's object proposals (REVERIE's annotated boxes seen from here,
         without names; ``proposals.Proposal``), by (view, id): what FOUND is grounded on. None
         when the lookup knows no world (no annotations to give).
@@ -331,6 +341,7 @@ class ViewpointPerception:
     unavailable: Mapping[str, str] = field(default_factory=lambda: _frozen(None))
     images: ViewImages | None = field(default=None, compare=False, repr=False)
     object_features: ObjectFeatures | None = field(default=None, compare=False, repr=False)
+    summaries: tuple[str, ...] | None = field(default=None, repr=False)
     proposals: tuple[Proposal, ...] | None = field(default=None, compare=False, repr=False)
 
     def object_of(self, detection: Detection) -> str | None:
