@@ -458,13 +458,14 @@ def artifacts_of(spec: RunSpec) -> dict[str, str]:
 
 
 def perception_kinds(spec: RunSpec) -> tuple[str, ...]:
-    """The perception kinds a replay's lookup loads (objects too: served whenever cached)."""
-    from cache.perception.types import ALL_KINDS, KINDS, OBJECTS
+    """The perception kinds a replay's lookup loads (the optional ones too: objects and
+    summaries are served whenever cached)."""
+    from cache.perception.types import ALL_KINDS, KINDS, OPTIONAL_KINDS
 
     entry = agent_entry(spec.agent)
     cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
     kinds = ALL_KINDS if entry.images(cfg) else KINDS
-    return tuple(sorted({*kinds, OBJECTS}))
+    return tuple(sorted({*kinds, *OPTIONAL_KINDS}))
 
 
 def perception_snapshot(spec: RunSpec, scans: Sequence[str]) -> dict[str, Any] | None:
