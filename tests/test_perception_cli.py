@@ -48,6 +48,30 @@ def test_precompute_info_clear_on_the_fixture_world(tmp_path, tmp_path_factory) 
     assert "empty" in _run(cache_group, ["info", "--cache-dir", tmp_path]).output
 
 
+def test_precompute_summaries_through_the_llm_options(tmp_path, tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
+    world = fixture_world(tmp_path_factory)
+    scan = smallest_scans(world, 1)[0]
+    args = ["--root", world.root, "--cache-dir", tmp_path, "--scans", scan, "--kinds",
+            "summaries", "--llm-backend", "mock", "--llm-model", "mock-llm-v1"]
+    r = _run(precompute_command, args)
+    assert r.exit_code == 0, r.output
+    assert "2 shard(s) computed" in r.output and "LLM calls" in r.output
+    # its shard lost, it is made again from the LLM cache alone
+    for f in (tmp_path / "perception").rglob("kind=summaries/*/*.parquet"):
+        f.unlink()
+    r = _run(precompute_command, [*args, "--llm-cache"])
+    assert r.exit_code == 0, r.output
+    calls = r.output.split("summaries: ")[1].split()[0]
+    assert f"{calls} LLM calls, {calls} from the LLM cache" in r.output
+    info = _run(cache_group, ["info", "--cache-dir", tmp_path]).output
+    assert "summaries" in info and "scene_summary=scene-summary-v1" in info
+    # another model: the summaries it did not write are stale, and made again
+    r = _run(precompute_command, [*args[:-1], "mock-careful"])
+    assert r.exit_code == 0, r.output
+    assert "1 shard(s) computed, 1 already there and valid" in r.output
+    assert "1 stale removed" in r.output
+
+
 def test_bad_options_are_clear_errors(tmp_path, tmp_path_factory) -> None:  # type: ignore[no-untyped-def]
     world = fixture_world(tmp_path_factory)
     base = ["--root", world.root, "--cache-dir", tmp_path]

@@ -21,9 +21,11 @@ from harness.cli.options import (
     POSITIVE_LENGTH,
     engine_config,
     engine_options,
+    llm_options,
     open_world,
     world_options,
 )
+from harness.cli.options import llm_cache_mode as llm_cache_mode_of
 from harness.core.errors import HarnessError
 from harness.core.paths import cache_root
 
@@ -193,7 +195,9 @@ def _only(backend: str, owner: str, *opts: tuple[str, str | None]) -> None:
 @click.option("--kinds", multiple=True, envvar="HARNESS_PERCEPTION_KINDS",
               help="Kinds to fill (default: captions, detections, masks, free, features, "
                    "images). objects (per-object features) is filled only when named here, "
-                   "or with --obj-features.")
+                   "or with --obj-features; so is summaries (NavGPT's one sentence per "
+                   "heading column, written from the cached captions by the LLM of "
+                   "--llm-backend / --llm-model, the mock by default).")
 @click.option("--labels", multiple=True, envvar="HARNESS_PERCEPTION_LABELS",
               help="Labels to add to the detection vocabulary (repeat or comma-list).")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
@@ -252,6 +256,7 @@ def _only(backend: str, owner: str, *opts: tuple[str, str | None]) -> None:
 @click.option("--max-distance", type=POSITIVE_LENGTH, default=20.0, show_default=True,
               envvar="HARNESS_FREE_MAX_DISTANCE", help="FREE: cap on a ray, metres.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
+@llm_options
 @engine_options
 @_harness_errors
 def precompute_command(source: str, root: str | None, dataset: str | None,
@@ -263,12 +268,14 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
                        obj_features_file: str | None, feature_model: str | None, seed: int,
                        similarity: str, captioner: str | None,
                        detector: str | None, segmenter: str | None, device: str,
-                       batch_size: int, max_distance: float, no_progress: bool, engine: str,
-                       ray_address: str | None) -> None:
+                       batch_size: int, max_distance: float, no_progress: bool,
+                       llm_backend: str, llm_model: str | None, llm_cache_mode: str,
+                       llm_replay: bool, engine: str, ray_address: str | None) -> None:
     """Fill the perception cache for every viewpoint (36 views each) of the chosen scans.
     Resumable: stop it at any moment and run it again to finish."""
     from cache.perception.free import FreeConfig
     from cache.perception.precompute import PrecomputeConfig, precompute
+    from cache.perception.summaries import SummaryLLM
     from cache.perception.types import ALL_KINDS, EVERY_KIND, OBJECTS
 
     w, h = _image_size(image_size)
@@ -327,9 +334,13 @@ def precompute_command(source: str, root: str | None, dataset: str | None,
                            labels=_split_list(labels), workers=workers,
                            free=FreeConfig(max_distance=max_distance),
                            progress=not no_progress and sys.stderr.isatty(),
-                           engine=engine_config(engine, workers, ray_address))
+                           engine=engine_config(engine, workers, ray_address),
+                           summary_llm=SummaryLLM(llm_backend, llm_model,
+                                                  llm_cache_mode_of(llm_replay, llm_cache_mode)))
     rep = precompute(world, cache_dir, cfg)
     click.echo(f"precompute {rep.backend}: {rep.scans} scan(s); {rep.computed} shard(s) "
                f"computed, {rep.skipped} already there and valid, {rep.unavailable} "
                f"unavailable, {rep.stale_removed} stale removed; {rep.views} views in "
-               f"{rep.seconds:.1f} s ({rep.views_per_s:.1f} views/s per worker)")
+               f"{rep.seconds:.1f} s ({rep.views_per_s:.1f} views/s per worker)"
+               + (f"; summaries: {rep.llm_calls} LLM calls, {rep.llm_hits} from the LLM cache"
+                  if rep.llm_calls else ""))
