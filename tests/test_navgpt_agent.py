@@ -117,6 +117,33 @@ def test_plan_then_not_found(world: World, episode: Episode) -> None:
     assert kinds(step) == ["ok"] and llm.calls[1].stop == ("\nObservation:",)
 
 
+def summaries_observer(scan: str, vp: str) -> ViewpointPerception:
+    return dataclasses.replace(observer(scan, vp),
+                               summaries=tuple(f"{vp} column {h}" for h in range(12)))
+
+
+@pytest.mark.parametrize("observation", ["auto", "summaries"])
+def test_the_navigator_reads_the_summary_of_a_candidates_direction(
+        world: World, episode: Episode, observation: str) -> None:
+    agent, log, _ = agent_for(world, ["Final Answer: Not found"], use_plan=False,
+                              observation=observation)
+    _, (step,) = run(world, episode, agent, log, obs=summaries_observer)
+    nav = step.calls[0].input
+    # h1 is right 90 of h0 facing 0: the Right direction, heading column 3 (90 deg)
+    right = nav.split("Right, range (right 67.50 to right 112.50):\n", 1)[1].splitlines()
+    assert right[0] == "'h0 column 3'"
+    assert right[2].startswith("Right Navigable Viewpoints: {'h1': ")
+    assert "'h0 column 0'" in nav and "view 12" not in nav and "view 15" not in nav
+
+
+def test_nearest_caption_keeps_the_captions(world: World, episode: Episode) -> None:
+    agent, log, _ = agent_for(world, ["Final Answer: Not found"], use_plan=False,
+                              observation="nearest-caption")
+    _, (step,) = run(world, episode, agent, log, obs=summaries_observer)
+    nav = step.calls[0].input
+    assert "'h0 view 15'" in nav and "column" not in nav
+
+
 def test_history_summary_after_each_move_is_carried(world: World, episode: Episode) -> None:
     answers = [PLAN, move("h1"), "SUMMARY ONE", move("b0"), "SUMMARY TWO",
                "Thought: enough.\nFinal Answer: Not found"]

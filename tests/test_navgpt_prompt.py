@@ -194,6 +194,74 @@ def test_format_observation_says_what_is_unavailable() -> None:
     assert "Free space (FREE clearance) is unavailable: no perception is attached" in text
 
 
+SUMS = tuple(f"summary of column {h}" for h in range(12))
+
+
+def test_the_summaries_describe_each_direction_by_its_nearest_heading_column() -> None:
+    """observation=summaries (NavGPT's): a direction shows the summary of its nearest level
+    view's heading column (view 12 + h: column h), not a caption."""
+    text = format_observation(summarise(_obs(_perception(summaries=SUMS)), H,
+                                        scene="summaries"))
+    lines = text.splitlines()
+    # Facing 0 deg: Front is view 12 (column 0); Front Right (45) is equally near columns
+    # 1 and 2 (30 and 60 deg); Right (90) is column 3, where the candidate vp1 (91 deg) is.
+    assert lines[1:3] == ["Front, range (left 22.50 to right 22.50):",
+                          "'summary of column 0'"]
+    assert lines[5:7] == ["Front Right, range (right 22.50 to right 67.50):",
+                          "'summary of column 1'; 'summary of column 2'"]
+    right = lines.index("Right, range (right 67.50 to right 112.50):")
+    assert lines[right + 1] == "'summary of column 3'"
+    assert lines[right + 3].startswith("Right Navigable Viewpoints: {'vp1': ")
+    # vp2 at -44 deg is in Front Left, centred on 315 deg: columns 10 and 11 (300, 330)
+    left = lines.index("Front Left, range (left 67.50 to left 22.50):")
+    assert lines[left + 1] == "'summary of column 10'; 'summary of column 11'"
+    assert lines[left + 3].startswith("Front Left Navigable Viewpoints: {'vp2': ")
+    assert "view " not in text and "unavailable" not in text
+    # Facing 100 deg: Front (100) is column 3 (90 deg); Left (10) is column 0.
+    turned = format_observation(summarise(_obs(_perception(summaries=SUMS), math.radians(100)),
+                                          H, scene="summaries")).splitlines()
+    assert turned[2] == "'summary of column 3'"
+    left = turned.index("Left, range (left 112.50 to left 67.50):")
+    assert turned[left + 1] == "'summary of column 0'"
+
+
+def test_summaries_asked_for_and_not_there_are_said_to_be_unavailable() -> None:
+    text = format_observation(summarise(_obs(_perception()), H, scene="summaries"))
+    assert "'view" not in text and "(scene description unavailable)" in text
+    assert "Scene descriptions are unavailable: summaries are not in the perception cache." \
+        in text
+    why = "made from the captions, which are unavailable: no images"
+    text = format_observation(summarise(_obs(_perception(unavailable={"summaries": why})), H,
+                                        scene="summaries"))
+    assert f"Scene descriptions are unavailable: {why}." in text
+    # nearest-caption (the former rule) ignores the summaries
+    text = format_observation(summarise(_obs(_perception(summaries=SUMS)), H))
+    assert "'view 12'" in text and "summary of column" not in text
+    with pytest.raises(ValueError):
+        summarise(_obs(_perception()), H, scene="both")
+
+
+def test_observation_auto_is_settled_by_the_cached_kinds() -> None:
+    from agents.navgpt.agent import _scene
+    from harness.runtime.agent_api import agent_entry
+
+    settle = agent_entry("navgpt").settle
+    assert settle is not None and NavGPTConfig().observation == "auto"
+    assert settle(NavGPTConfig(), frozenset({"captions", "summaries"})).observation == \
+        "summaries"
+    assert settle(NavGPTConfig(), frozenset({"captions", "detections"})).observation == \
+        "nearest-caption"
+    keep = NavGPTConfig(observation="nearest-caption")
+    assert settle(keep, frozenset({"summaries"})) == keep
+    with pytest.raises(ConfigError, match="precompute --kinds summaries"):
+        settle(NavGPTConfig(observation="summaries"), frozenset({"captions"}))
+    # outside a replay, auto takes the summaries an observation carries
+    assert _scene(NavGPTConfig(), _obs(_perception(summaries=SUMS))) == "summaries"
+    assert _scene(NavGPTConfig(), _obs(_perception())) == "nearest-caption"
+    assert _scene(NavGPTConfig(), _obs(None)) == "nearest-caption"
+    assert _scene(keep, _obs(_perception(summaries=SUMS))) == "nearest-caption"
+
+
 def test_grounding_is_the_best_detection_of_a_named_label() -> None:
     p = _perception()
     # The instruction names bed and lamp (not "bedroom" as "bed"); the best of those is bed.

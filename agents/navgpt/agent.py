@@ -6,8 +6,10 @@ VLN-NF:
 * at ``reset`` the ACTION PLANNER turns the instruction into a numbered plan (one LLM call;
   ``use_plan=False`` gives the instruction itself, NavGPT's ``load_instruction``);
 * every observation is summarised per direction (``observation.summarise``): eight 45-degree
-  directions relative to the agent's heading, each with the caption of its nearest level view,
-  the objects within 3 m (from the detections, distance from the box's bottom edge) and the
+  directions relative to the agent's heading, each with a scene description (``observation``:
+  NavGPT's one-sentence LLM summary of its nearest heading column's three captions, the
+  perception cache's ``summaries`` kind, or the caption of its nearest level view), the
+  objects within 3 m (from the detections, distance from the box's bottom edge) and the
   navigable viewpoints with heading, distance and FREE clearance where the cache has it;
 * the navigator is NavGPT's ReAct loop, ``Thought / Action: action_maker / Action Input:
   "<viewpoint id>"``, with the past steps as a scratchpad (NavGPT's 7,000-character cap): the
@@ -40,6 +42,7 @@ is left), listed in the prompt too, so a weak local model always gives a valid a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -67,7 +70,9 @@ from agents.navgpt.prompts import (
 from agents.perception_memo import PerceptionMemo
 from agents.react import format_scratchpad
 from cache.llm import Message
+from cache.perception.types import SUMMARIES
 from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
+from harness.runtime.agent_config import ConfigError
 from harness.runtime.env import Action, Observation
 
 
@@ -95,6 +100,14 @@ class NavGPTConfig:
     object_radius_m: objects farther than this (estimated) are not listed (NavGPT: 3 m).
     object_min_score: detections scoring below this are not listed as objects.
     max_scratchpad_chars: the scratchpad keeps its last this many characters (NavGPT: 7000).
+    observation: a direction's scene description: ``summaries`` (NavGPT's: the one-sentence
+        LLM summary of its nearest heading column's captions looking up, down and level, made
+        once by ``harness precompute --kinds summaries``), ``nearest-caption`` (the caption of
+        its nearest level view: this project's former rule), or ``auto`` (the default:
+        ``summaries`` where the run's perception caches them for every scan it replays, else
+        ``nearest-caption``; the replay settles it before the run id, so the manifest records
+        the value that ran and, under ``inputs.settled``, that the data chose it; an agent
+        built outside a replay takes the summaries an observation carries, else its captions).
     llm_backend / llm_model: override the run's --llm-backend / --llm-model for role "llm".
     """
 
@@ -113,6 +126,7 @@ class NavGPTConfig:
     object_radius_m: float = 3.0
     object_min_score: float = 0.5
     max_scratchpad_chars: int = 7000
+    observation: Literal["auto", "summaries", "nearest-caption"] = "auto"
     llm_backend: str | None = None
     llm_model: str | None = None
 
@@ -148,9 +162,19 @@ _SEEN: PerceptionMemo[tuple[ViewpointSummary, str]] = PerceptionMemo()
 
 
 def _summary(obs: Observation, height: float, radius_m: float, min_score: float,
-             use_free: bool) -> tuple[ViewpointSummary, str]:
-    summary = summarise(obs, height, radius_m=radius_m, min_score=min_score, use_free=use_free)
+             use_free: bool, scene: str) -> tuple[ViewpointSummary, str]:
+    summary = summarise(obs, height, radius_m=radius_m, min_score=min_score, use_free=use_free,
+                        scene=scene)
     return summary, format_observation(summary)
+
+
+def _scene(config: NavGPTConfig, obs: Observation) -> str:
+    """Where this observation's scene descriptions come from (``observation``; ``auto`` is
+    settled by a replay, and by what the observation carries elsewhere)."""
+    if config.observation != "auto":
+        return config.observation
+    p = obs.perception
+    return "summaries" if p is not None and p.summaries is not None else "nearest-caption"
 
 
 def _strip_plan(text: str) -> str:
@@ -255,12 +279,12 @@ class NavGPTAgent:
         height = self.context.graph(observation.scan).height(observation.viewpoint)
         radius, min_score = self.config.object_radius_m, self.config.object_min_score
         # what summarise reads besides the perception
-        use_free = self.config.use_free
+        use_free, scene = self.config.use_free, _scene(self.config, observation)
         args = (observation.viewpoint, observation.heading, observation.candidates, height,
-                radius, min_score, use_free)
+                radius, min_score, use_free, scene)
         summary, current = _SEEN.get(observation.perception, args,
                                      lambda: _summary(observation, height, radius, min_score,
-                                                      use_free))
+                                                      use_free, scene))
         log.observation(current)
         if not self.history:
             self.history.append(initial_history(summary))
@@ -327,6 +351,21 @@ class NavGPTAgent:
         return Action.found(obj)
 
 
-@agent("navgpt", config=NavGPTConfig, models=("llm",), perception=True)
+def _settle(config: NavGPTConfig, cached: frozenset[str]) -> NavGPTConfig:
+    """``observation=auto``: the summaries where the run's perception caches them for every
+    scan it replays, else the nearest caption; ``observation=summaries`` without them cached
+    is refused before the run."""
+    if config.observation == "summaries" and SUMMARIES not in cached:
+        raise ConfigError("navgpt: observation=summaries needs the summaries kind cached for "
+                          "every scan the run replays: harness precompute --kinds summaries "
+                          "(same --backend, world and --cache-dir), or observation="
+                          "nearest-caption")
+    if config.observation != "auto":
+        return config
+    return dataclasses.replace(config, observation="summaries" if SUMMARIES in cached
+                               else "nearest-caption")
+
+
+@agent("navgpt", config=NavGPTConfig, models=("llm",), perception=True, settle=_settle)
 def make_navgpt(context: AgentContext) -> NavGPTAgent:
     return NavGPTAgent(context)

@@ -13,8 +13,11 @@ Conventions (MP3D's):
 * view ``v`` of the 36 has absolute heading ``(v % 12) * 30`` degrees and elevation
   ``(v // 12 - 1) * 30`` degrees (index 12..23 look straight ahead, elevation 0); VFOV 60
   degrees at 640x480 with square pixels, so the focal length is ``240 / tan(30 deg)`` px;
-* **captions**: a direction's description is the caption of the elevation-0 view nearest its
-  centre (both, joined, when two are equally near);
+* **scene descriptions** (``scene``): ``nearest-caption``, the caption of the elevation-0
+  view nearest the direction's centre; ``summaries`` (NavGPT's own), the one-sentence LLM
+  summary of that view's heading column (its captions looking up, down and level: the
+  perception cache's ``summaries`` kind, ``cache.perception.summaries``). Both views' texts,
+  joined, when two are equally near;
 * **objects** come from the detections of all 36 views. Each object keeps its best-scoring
   label (a detector scores one object under several labels: the detections whose boxes match
   the same proposal, or share one box when they match none), and only boxes scoring at least
@@ -45,8 +48,11 @@ from agents.surroundings import (
     nearby_objects,
     nearest_level_views,
 )
-from cache.perception.types import FREE, ViewpointPerception
+from cache.perception.types import FREE, N_HEADINGS, SUMMARIES, ViewpointPerception
 from harness.runtime.env import Observation
+
+#: Where a direction's scene description comes from (NavGPT's ``observation`` option).
+SCENES: tuple[str, ...] = ("nearest-caption", "summaries")
 
 
 @dataclass(frozen=True)
@@ -63,9 +69,10 @@ class NavigableViewpoint:
 
 @dataclass(frozen=True)
 class Direction:
-    """One of the eight directions: its name, its relative heading range (degrees), the
-    captions of its nearest elevation-0 views (None when captions are unavailable), its
-    objects (nearest first) and its navigable viewpoints (by viewpoint id)."""
+    """One of the eight directions: its name, its relative heading range (degrees), its scene
+    descriptions (``captions``: the captions of its nearest elevation-0 views, or the
+    summaries of their heading columns; None when unavailable), its objects (nearest first)
+    and its navigable viewpoints (by viewpoint id)."""
 
     name: str
     low_deg: float
@@ -82,6 +89,7 @@ class ViewpointSummary:
     caption_note / object_note / free_note: None when that kind was available, else the
     reason it is not (said in the prompt rather than invented). With FREE available, a
     neighbour the cache has no ray for has ``free_m`` None ("free space unknown").
+    scene: where the scene descriptions come from (``SCENES``).
     """
 
     viewpoint: str
@@ -92,6 +100,7 @@ class ViewpointSummary:
     #: whether the observation speaks of FREE at all (NavGPT's own does not; ROAM's explorer,
     #: NavGPT plus FREE, does)
     free_shown: bool = True
+    scene: str = "nearest-caption"
 
     @property
     def objects(self) -> tuple[SeenObject, ...]:
@@ -111,12 +120,23 @@ def _unavailable(p: ViewpointPerception | None, kind: str, present: bool) -> str
 
 
 def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
-              min_score: float = 0.5, use_free: bool = True) -> ViewpointSummary:
+              min_score: float = 0.5, use_free: bool = True,
+              scene: str = "nearest-caption") -> ViewpointSummary:
     """The eight-direction summary of an observation (see the module docstring); without
-    ``use_free`` it says nothing of FREE (NavGPT's own observation)."""
+    ``use_free`` it says nothing of FREE (NavGPT's own observation); ``scene`` is where the
+    directions' scene descriptions come from (``SCENES``)."""
+    if scene not in SCENES:
+        raise ValueError(f"scene must be one of {SCENES}, got {scene!r}")
     p = obs.perception
     heading = math.degrees(obs.heading)
-    captions = p.captions if p is not None and p.captions is not None else None
+    # The texts by level view: a caption per view, or heading column h's summary for its
+    # level view 12 + h.
+    if scene == "summaries":
+        scene_kind, offset = SUMMARIES, N_HEADINGS
+        texts = p.summaries if p is not None else None
+    else:
+        scene_kind, offset = "captions", 0
+        texts = p.captions if p is not None else None
     detections = p.detections if p is not None and p.detections is not None else None
     free = p.free if use_free and p is not None and p.free is not None \
         and FREE not in p.unavailable else None
@@ -131,14 +151,14 @@ def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
     directions = []
     for i, name in enumerate(DIRECTIONS):
         low, high = direction_range(i)
-        caps = None if captions is None else tuple(
-            captions[v] for v in nearest_level_views(i * SECTOR_DEG, heading))
+        caps = None if texts is None else tuple(
+            texts[v - offset] for v in nearest_level_views(i * SECTOR_DEG, heading))
         directions.append(Direction(
             name, low, high, caps,
             tuple(o for o in objects if direction_index(o.heading_deg) == i),
             tuple(n for n in navigable if direction_index(n.heading_deg) == i)))
     return ViewpointSummary(
         obs.viewpoint, tuple(directions),
-        caption_note=_unavailable(p, "captions", captions is not None),
+        caption_note=_unavailable(p, scene_kind, texts is not None),
         object_note=_unavailable(p, "detections", detections is not None),
-        free_note=free_note, free_shown=use_free)
+        free_note=free_note, free_shown=use_free, scene=scene)
