@@ -7,7 +7,9 @@ or builds it, in this order (each step reads only what the ones before it wrote)
    ``fixture.json`` names the same size, seed and generator version; on real data
    (``source="reverie"``) the user's folder, never written.
 2. **perception**: the sim perception cache of every scan (``harness precompute``); it is
-   resumable and a no-op when valid, so "reused" means it computed nothing.
+   resumable and a no-op when valid, so "reused" means it computed nothing. Only the default
+   kinds: without the optional ``summaries``, NavGPT's ``observation=auto`` settles to
+   ``nearest-caption``, the prompts the shipped SmolLM2 answers are for.
 3. **dataset**: VLN-NF built by rewrite-and-verify (``harness build-dataset``, mock LLM,
    perception verifier) into ``<cache>/datasets/vlnnf-<world>``, reused when its stamp (world
    content hash, build settings, LLM) matches. The transfer runs read the world's own
