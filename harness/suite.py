@@ -294,7 +294,10 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
 
     world = World(root, cfg.source, dataset=dataset)
     recipe = train_recipe(cfg)
-    key = {"world": world.version, "recipe": recipe, "step": step, "via": "train command"}
+    # the config the trainer resolves (where its agent says): a changed default trains again
+    resolved = collect("train", "TRAIN_CONFIGS").get(step)
+    key = {"world": world.version, "recipe": recipe, "step": step, "via": "train command",
+           **({"trains": resolved(TRAIN_CONFIG, recipe)} if resolved is not None else {})}
     # Each trainer writes under <checkpoints>/<its train command>, where its lookup searches.
     out = checkpoints_dir(cache) / step / suite_checkpoint_name(cfg)
     if _stamp_ok(cache, step, key) and (out / "selected.pt").is_file():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import worldkit as wk
 
 from harness import suite as S
@@ -119,3 +120,28 @@ def test_suite_checkpoints_are_where_the_agents_look(tmp_path: Path) -> None:
         assert duet_find(DuetConfig().train_config, cache).parent.name == name
         assert roam_find(ROAMConfig().navigator_train_config, cache).parent.name == name
     assert len({S.suite_checkpoint_name(S.SuiteConfig(size=s)) for s in ("small", "paper")}) == 2
+
+
+def test_a_changed_train_config_default_trains_again(tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    import harness.core.plugins as plugins
+
+    root = wk.write_house(tmp_path / "world")
+    trained: list[dict[str, object]] = []
+    default = {"exact_start": False}
+
+    def trainer(world: object, *, config_name: str, settings: dict[str, object],
+                cache_dir: str, out_dir: Path, progress: bool) -> None:
+        trained.append(dict(default))
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "selected.pt").write_bytes(b"weights")
+
+    roles = {"TRAINERS": {"t": trainer},
+             "TRAIN_CONFIGS": {"t": lambda name, settings: {**settings, **default}}}
+    monkeypatch.setattr(plugins, "collect", lambda role, attr: roles[attr])
+    cfg = S.SuiteConfig(source="fixture", root=str(root))
+    assert S._train_step("t", cfg, root, root / "vlnnf", tmp_path / "cache")
+    assert not S._train_step("t", cfg, root, root / "vlnnf", tmp_path / "cache")  # reused
+    default["exact_start"] = True  # the trainer's default changed: the stamp does not hold
+    assert S._train_step("t", cfg, root, root / "vlnnf", tmp_path / "cache")
+    assert trained == [{"exact_start": False}, {"exact_start": True}]

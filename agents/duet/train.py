@@ -510,5 +510,13 @@ def run_training(world: World, *, config_name: str = "small",
                  init=init)
 
 
-#: The trainers the suite calls by name (``harness.core.plugins``, role ``train``).
+def resolved_training(config_name: str = "small",
+                      settings: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The train config ``run_training`` trains with these arguments, as values."""
+    return train_config(config_name, **(settings or {})).to_dict()
+
+
+#: The trainers the suite calls by name (``harness.core.plugins``, role ``train``), and the
+#: train config each trains (the suite's stamp: a changed default trains again).
 TRAINERS = {"duet": run_training}
+TRAIN_CONFIGS = {"duet": resolved_training}

@@ -40,17 +40,11 @@ def navigator_run_dir(cache_dir: str | Path | None, config_name: str, cfg: Any, 
     return checkpoints_root(cache_dir) / f"{config_name}-{canonical_hash(payload)[:10]}"
 
 
-def train_navigator(world: Any, *, config_name: str = "small",
-                    settings: dict[str, Any] | None = None, split: str = "train",
-                    cache_dir: str | Path | None = None, out_dir: str | Path | None = None,
-                    init: str | Path | None = None, progress: bool = False) -> Any:
-    """Train (or resume) ROAM's room navigator: DUET's train config ``config_name`` with
-    ``settings`` on top (any TrainConfig field but ``targets``, always reach here; ``select``
-    defaults to ``reached``, Reach SR; ``exact_start`` to True), into ``out_dir`` (default ``navigator_run_dir``).
-    Returns DUET's ``TrainResult``."""
+def navigator_train_config(config_name: str = "small",
+                           settings: dict[str, Any] | None = None) -> Any:
+    """DUET's train config ``config_name`` with ``settings`` on top, as the navigator trains:
+    reach targets always, ``select`` ``reached`` and ``exact_start`` True unless given."""
     from agents.duet.config import train_config
-    from agents.duet.train import train
-    from cache.perception import PerceptionCache
 
     over = dict(settings or {})
     if "targets" in over:
@@ -60,7 +54,21 @@ def train_navigator(world: Any, *, config_name: str = "small",
     # the exact start heading, as ROAM's navigator replays by default (navigator_exact_start)
     over.setdefault("exact_start", True)
     over["targets"] = "reach"
-    cfg = train_config(config_name, **over)
+    return train_config(config_name, **over)
+
+
+def train_navigator(world: Any, *, config_name: str = "small",
+                    settings: dict[str, Any] | None = None, split: str = "train",
+                    cache_dir: str | Path | None = None, out_dir: str | Path | None = None,
+                    init: str | Path | None = None, progress: bool = False) -> Any:
+    """Train (or resume) ROAM's room navigator: DUET's train config ``config_name`` with
+    ``settings`` on top (any TrainConfig field but ``targets``, always reach here; ``select``
+    defaults to ``reached``, Reach SR; ``exact_start`` to True), into ``out_dir`` (default ``navigator_run_dir``).
+    Returns DUET's ``TrainResult``."""
+    from agents.duet.train import train
+    from cache.perception import PerceptionCache
+
+    cfg = navigator_train_config(config_name, settings)
     observer = PerceptionCache.open(cache_dir, backend=cfg.backend, world=world)
     run_dir = Path(out_dir) if out_dir else navigator_run_dir(cache_dir, config_name, cfg, split,
                                                               world, observer, init)
@@ -85,5 +93,8 @@ def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen")
                       progress=False).selected)
 
 
-#: The trainers the suite calls by name (``harness.core.plugins``, role ``train``).
+#: The trainers the suite calls by name (``harness.core.plugins``, role ``train``), and the
+#: train config each trains (the suite's stamp: a changed default trains again).
 TRAINERS = {"roam-navigator": train_navigator}
+TRAIN_CONFIGS = {"roam-navigator": lambda config_name="small", settings=None:
+                 navigator_train_config(config_name, settings).to_dict()}
