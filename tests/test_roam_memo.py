@@ -217,3 +217,36 @@ def test_the_runtime_keys_entries_by_every_shard_the_lookup_serves(
     assert entry(lambda rs, s: [replace(rs[0], sha256="0" * 64), *rs[1:]] if rs else rs) != base
     other = SimpleNamespace(kind=OBJECTS, scan="elsewhere", part="all", status="ok", sha256="ab")
     assert entry(lambda rs, s: [*rs, other]) == base
+
+
+def test_a_run_read_from_the_memo_loads_no_model_nor_torch(
+        world: World, cache: Path, tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    # two fresh processes replay the same episodes: the first records stage 1 in the memo,
+    # the second replays it all, so it never loads the navigator (nor imports torch)
+    code = ("import sys\n"
+            "from harness.cli.main import main\n"
+            "try:\n"
+            "    main(sys.argv[1:])\n"
+            "except SystemExit as e:\n"
+            "    assert not e.code, e.code\n"
+            "print('torch loaded' if 'torch' in sys.modules else 'no torch')\n")
+    memo = tmp_path / "cache"
+    shutil.copytree(cache, memo)
+    shutil.rmtree(memo / "memo", ignore_errors=True)
+    env = {**os.environ, "HARNESS_AGENT_MEMO": "on", "HARNESS_CACHE_DIR": str(memo)}
+    out = []
+    for name in ("first", "again"):
+        argv = ["replay", "--agent", "roam", "--config", str(CONFIGS / "full.toml"),
+                "--root", str(world.root), "--perception", "sim", "--llm-model",
+                "mock-llm-v1", "--limit", str(LIMIT), "--cache-dir", str(memo),
+                "--runs-dir", str(tmp_path / name)]
+        got = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True,
+                             text=True, env=env, cwd=CONFIGS.parents[2], timeout=600)
+        assert got.returncode == 0, got.stderr[-2000:]
+        out.append(got.stdout.strip().splitlines())
+    assert [o[-1] for o in out] == ["torch loaded", "no torch"]
+    _same_run(Path(out[0][-2]), Path(out[1][-2]))

@@ -39,9 +39,9 @@ from agents.duet.checkpoint import (
     LoadedCheckpoint,
     find_selected,
     load_checkpoint,
-    weights_sha256,
 )
 from agents.duet.config import DuetConfig
+from agents.duet.digest import weights_digest
 from agents.duet.features import encode_instruction, start_pose, view_pose
 from agents.duet.model import DuetModel
 from agents.duet.policy import (
@@ -242,12 +242,12 @@ def checkpoint_path(cfg: DuetConfig, checkpoints: Path | None) -> Path:
 
 
 def checkpoint_artifacts(cfg: DuetConfig, checkpoints: Path) -> dict[str, str]:
-    """The checkpoint's model hash (``weights_sha256``) for the run id: a retrained model is
-    another run, the same model copied elsewhere is the same one."""
+    """The checkpoint's model hash (``weights_sha256``, memoised: ``digest``) for the run id: a
+    retrained model is another run, the same model copied elsewhere is the same one."""
     path = checkpoint_path(cfg, checkpoints)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
-    return {"checkpoint": weights_sha256(path)}
+    return {"checkpoint": weights_digest(path)}
 
 
 def checkpoint_files(cfg: DuetConfig, checkpoints: Path) -> list[Path]:

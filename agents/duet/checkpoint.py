@@ -54,6 +54,21 @@ def weights_sha256(path: str | Path) -> str:
     not the file, whose provenance names the machine's paths and the code version. Two files
     of the same model give the same hash; a retrained model gives another."""
 
+    return checkpoint_facts(path)["weights"]
+
+
+def trained_targets(provenance: Mapping[str, Any]) -> str | None:
+    """The targets a checkpoint was trained on, as its provenance says (None: not said, an
+    imported VLN-DUET model)."""
+    train = provenance.get("train_config")
+    targets = provenance.get("targets", train.get("targets") if isinstance(train, dict)
+                             else None)
+    return None if targets is None else str(targets)
+
+
+def checkpoint_facts(path: str | Path) -> dict[str, Any]:
+    """What a run needs to know of a checkpoint before it runs: ``weights``
+    (``weights_sha256``) and ``targets`` (``trained_targets``), from one read of the file."""
     raw = _load_file(path)
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a {FORMAT} checkpoint")
@@ -64,7 +79,7 @@ def weights_sha256(path: str | Path) -> str:
         t = raw["state_dict"][name].detach().cpu().contiguous()
         h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
         h.update((t.float() if t.dtype == torch.bfloat16 else t).numpy().tobytes())
-    return h.hexdigest()
+    return {"weights": h.hexdigest(), "targets": trained_targets(raw.get("provenance") or {})}
 
 
 def atomic_save(obj: Any, path: Path) -> None:

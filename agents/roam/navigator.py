@@ -91,18 +91,11 @@ class DuetRoomNavigator:
 
     def __init__(self, context: AgentContext, checkpoint: Path) -> None:
         from agents.duet.agent import DuetAgent
-        from agents.duet.checkpoint import load_checkpoint
+        from agents.duet.checkpoint import load_checkpoint, trained_targets
         from agents.duet.config import DuetConfig
 
         loaded = load_checkpoint(checkpoint)
-        prov = loaded.provenance
-        train = prov.get("train_config")
-        targets = prov.get("targets", train.get("targets") if isinstance(train, dict) else None)
-        if targets is not None and targets != "reach":
-            raise HarnessError(
-                f"{checkpoint}: a DUET checkpoint trained on {targets!r} targets; ROAM's room "
-                f"navigator is DUET trained on reach paths only (`{TRAIN_COMMAND}`)")
-        self.targets = targets
+        self.targets = check_navigator_targets(checkpoint, trained_targets(loaded.provenance))
         self.checkpoint = loaded
         self.exact_pose = bool(getattr(context.config, "navigator_exact_pose", False))
         self.exact_start = bool(getattr(context.config, "navigator_exact_start", True))
@@ -127,6 +120,16 @@ class DuetRoomNavigator:
         pass  # nothing kept
 
 
+def check_navigator_targets(checkpoint: Path, targets: str | None) -> str | None:
+    """``targets``, when a navigator may have been trained on them (reach, or not said);
+    else the HarnessError that refuses the checkpoint."""
+    if targets is not None and targets != "reach":
+        raise HarnessError(
+            f"{checkpoint}: a DUET checkpoint trained on {targets!r} targets; ROAM's room "
+            f"navigator is DUET trained on reach paths only (`{TRAIN_COMMAND}`)")
+    return targets
+
+
 def navigator_path(cfg: ROAMConfig, checkpoints: Path | None) -> Path:
     """The stage-1 checkpoint of a run: ``navigator_checkpoint``, else the one
     ``harness train roam-navigator`` selected under the run's cache root."""
@@ -145,9 +148,9 @@ def navigator_artifacts(cfg: ROAMConfig, checkpoints: Path) -> dict[str, str]:
     another run."""
     if cfg.stages == "single":
         return {}
-    from agents.duet.checkpoint import weights_sha256
+    from agents.duet.digest import weights_digest
 
-    return {"navigator_checkpoint": weights_sha256(navigator_path(cfg, checkpoints))}
+    return {"navigator_checkpoint": weights_digest(navigator_path(cfg, checkpoints))}
 
 
 def navigator_files(cfg: ROAMConfig, checkpoints: Path) -> list[Path]:

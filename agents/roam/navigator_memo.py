@@ -6,7 +6,8 @@ explorer: the tau sweep, the no-FREE ablation and both LLM profiles walk the sam
 ``harness.core.agent_memo``) keeps, per episode, every ``act`` of the DUET room navigator -- the
 step it returned and the step-log lines it wrote -- and a later run with the same checkpoint,
 torch build and thread count, episode, code, world and perception writes those lines and
-returns those steps without running the model.
+returns those steps without running the model: it loads the model (and imports torch) only at
+the first step it cannot replay.
 
 Every replayed step is checked against the observation it was recorded at (viewpoint, step,
 steps left); a step past the recording (a larger navigator budget) or one that does not match
@@ -18,6 +19,7 @@ bytes are the same with or without the memo (tests/test_roam_memo.py).
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 from agents.roam.navigator import DuetRoomNavigator, NavigatorStep, RoomNavigator, navigator_path
@@ -89,26 +91,46 @@ class MemoNavigator:
     """The DUET room navigator (``DuetRoomNavigator`` on ``checkpoint``) behind the run's
     agent memo (see the module docstring)."""
 
-    def __init__(self, context: AgentContext, checkpoint: Any, memo: AgentMemo) -> None:
-        import torch
+    def __init__(self, context: AgentContext, checkpoint: Path, memo: AgentMemo) -> None:
+        from importlib.metadata import version
 
+        from agents.duet.config import DuetConfig
+        from agents.duet.digest import checkpoint_facts
+        from agents.roam.navigator import check_navigator_targets
+        from harness.core.memo import file_digests
+
+        # a checkpoint of other targets is refused now, as the navigator itself would
+        check_navigator_targets(Path(checkpoint), checkpoint_facts(checkpoint)["targets"])
         self.memo = memo
         self.tap = _Tap(context.log)
-        self.inner = DuetRoomNavigator(dataclasses.replace(context, log=self.tap), checkpoint)
-        # what decides the navigator's numbers and lines besides its observations: the
-        # checkpoint's content, its name as the agent's first line shows it, and the pose
-        describe = getattr(self.inner.agent, "describe", None)
-        self.model_key = {"checkpoint": self.inner.checkpoint.sha256,
-                          "shown": describe() if describe is not None else None,
-                          "torch": torch.__version__, "threads": torch.get_num_threads(),
-                          "exact_pose": self.inner.exact_pose,
-                          "exact_start": self.inner.exact_start}
+        self._context, self._checkpoint = context, Path(checkpoint)
+        self._inner: DuetRoomNavigator | None = None  # built at the first step not replayed
+        exact_pose = bool(getattr(context.config, "navigator_exact_pose", False))
+        exact_start = bool(getattr(context.config, "navigator_exact_start", True))
+        # What decides the navigator's numbers and lines besides its observations, known
+        # without loading the model (nor importing torch): the checkpoint file's content (its
+        # provenance, which the navigator's first line shows, included), its name as that line
+        # shows it, the torch build and the threads the DUET agent runs on, and the pose.
+        path = self._checkpoint
+        self.model_key = {"checkpoint": file_digests([path])[str(path)],
+                          "name": f"{path.parent.name}/{path.name}",
+                          "torch": version("torch"), "threads": max(1, DuetConfig().threads),
+                          "exact_pose": exact_pose, "exact_start": exact_start}
         self.spec: EpisodeSpec | None = None
         self.key: dict[str, Any] = {}
         self.recording: dict[str, Any] | None = None  # replayed, or being recorded
         self.live = False
         self.dirty = False
         self.seen: list[Observation] = []
+
+    @property
+    def inner(self) -> DuetRoomNavigator:
+        """The DUET room navigator itself, loaded on first use (a fully replayed run never
+        loads it)."""
+        if self._inner is None:
+            self._inner = DuetRoomNavigator(dataclasses.replace(self._context, log=self.tap),
+                                            self._checkpoint)
+        return self._inner
 
     def reset(self, spec: EpisodeSpec) -> None:
         self.finish()
