@@ -139,7 +139,9 @@ def test_a_lookups_detections_and_masks_cross_unbuilt_and_build_equal(
     pc = PerceptionCache.open(small_perception, backend="sim", world=world)
     scan = pc.scans()[0]
     vp = sorted(world.scan(scan).graph.nodes)[0]
-    text = Encoder().dumps(pc(scan, vp))
+    plain = Encoder().dumps(pc(scan, vp))  # what an external command is sent: documented
+    assert '"$lz"' not in plain and '"cache.perception.types:Detection"' in plain
+    text = Encoder(packed=True).dumps(pc(scan, vp))  # to a built-in agent's process
     assert text.count('"$lz"') == 2  # the rows, not 36 masks and every detection as objects
     assert str(small_perception) not in text  # no repairing command (it names the cache)
     back = Decoder().loads(text)
@@ -149,7 +151,8 @@ def test_a_lookups_detections_and_masks_cross_unbuilt_and_build_equal(
     assert tuple(back.detections) == tuple(fresh.detections) and len(back.detections) > 0
     assert tuple(back.masks) == tuple(fresh.masks) and len(back.masks) == 36
     # and it packs again as it came (an agent's process that hands it on)
-    assert Decoder().loads(Encoder().dumps(back)) == fresh
+    assert Decoder().loads(Encoder(packed=True).dumps(back)) == fresh
+    assert Decoder().loads(plain) == fresh
 
 
 def test_packed_masks_that_miss_views_are_the_lookups_miss_before_sending() -> None:
@@ -164,7 +167,7 @@ def test_packed_masks_that_miss_views_are_the_lookups_miss_before_sending() -> N
     vm = _ViewMasks((_MaskSlice(list(range(n)), [4] * n, [4] * n, empty, empty, empty, boxes),),
                     "s1", "vp1", "harness precompute --scans s1")
     with pytest.raises(CacheMissError, match="masks cover 35 of 36 views"):
-        Encoder().dumps({"masks": Deferred(vm.build, pack=vm.pack)})
+        Encoder(packed=True).dumps({"masks": Deferred(vm.build, pack=vm.pack)})
     with pytest.raises(ValueError, match="cover 35 of 36"):
         build_masks(vm.parts)
 
@@ -326,3 +329,34 @@ def test_only_messages_without_an_answer_may_go_before_another(small_world: Path
     got = CliRunner().invoke(main, argv)
     assert got.exit_code != 0
     assert "sent 'chat' inside 'before' (only log and memo_put go there)" in got.output
+
+
+def test_an_external_command_gets_detections_as_the_protocol_documents_them(
+        small_world: Path, small_perception: Path, tmp_path: Path) -> None:
+    # the packed rows ($lz) are the harness's own codec's: an external agent never sees them
+    seen = tmp_path / "seen.jsonl"
+    script = tmp_path / "reader.py"
+    script.write_text(
+        "import json, sys\n"
+        f"out = open({str(seen)!r}, 'a')\n"
+        "for line in sys.stdin:\n"
+        "    op = json.loads(line)['op']\n"
+        "    if op == 'start':\n"
+        "        print(json.dumps({'op': 'ready'}), flush=True)\n"
+        "    elif op == 'reset':\n"
+        "        print(json.dumps({'op': 'done'}), flush=True)\n"
+        "    elif op == 'act':\n"
+        "        out.write(json.dumps({'lz': '\"$lz\"' in line, 'detections':\n"
+        "                  '\"cache.perception.types:Detection\"' in line}) + '\\n')\n"
+        "        out.flush()\n"
+        "        print(json.dumps({'op': 'action', 'action': {'$dc':\n"
+        "              'harness.runtime.env:Action', 'f': {'kind': {'$e':\n"
+        "              ['harness.runtime.env:ActionKind', 'give_up']}, 'viewpoint': None,\n"
+        "              'obj_id': None}}}), flush=True)\n")
+    argv = ["replay", "--agent-cmd", f"{sys.executable} {script}", "--root", str(small_world),
+            "--cache-dir", str(small_perception), "--perception", "sim", "--limit", "2",
+            "--runs-dir", str(tmp_path / "runs")]
+    got = CliRunner().invoke(main, argv)
+    assert got.exit_code == 0, got.output
+    lines = [json.loads(x) for x in seen.read_text().splitlines()]
+    assert len(lines) == 2 and all(not x["lz"] and x["detections"] for x in lines)

@@ -145,7 +145,9 @@ class IsolatedAgent:
         self.context = context
         self.privileged = isinstance(context, PrivilegedContext)
         modules = WIRE_MODULES | PRIVILEGED_MODULES if self.privileged else WIRE_MODULES
-        self._enc = Encoder()
+        # a built-in agent's process decodes with this codec, so a lookup's detections and
+        # masks go to it as their packed rows; an external command gets them as documented
+        self._enc = Encoder(packed=module is not None)
         self._dec = Decoder(modules)
         self._sent_graphs: set[str] = set()
         self._where = "start"

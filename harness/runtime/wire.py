@@ -14,10 +14,11 @@ frozen dataclasses, so a field added to a perception type crosses without a chan
 - a dataclass or enum is named ``module:qualname`` and is rebuilt only when its module is in
   the decoder's allowlist (the agent API's types: ``WIRE_MODULES``), through its constructor
   (init fields only; what ``__post_init__`` derives, it derives again);
-- a lazily built value of a perception type: a lookup's ``Deferred`` detections and masks go
-  as the rows they are built from (``$lz``: numpy columns, ``cache.perception.packed``) and
-  are built on the other side only when read; any other ``Deferred`` goes as the tuple it
-  stands for, ``ViewImages`` as its 36 images (read now, for this viewpoint).
+- a lazily built value of a perception type: a ``Deferred`` sequence goes as the tuple it
+  stands for, or, from an ``Encoder(packed=True)`` (to a built-in agent's process), a lookup's
+  detections and masks as the rows they are built from (``$lz``: numpy columns,
+  ``cache.perception.packed``), built on the other side only when read; ``ViewImages`` as its
+  36 images (read now, for this viewpoint).
 
 Anything else is a ``WireError`` naming the type and where it was met.
 """
@@ -78,10 +79,15 @@ _MATERIALISED: dict[str, tuple[Callable[[Any], Any], Callable[[Any], Any]]] = {
 
 
 class Encoder:
-    """Values -> JSON-able values (``encode``) and JSON text (``dumps``)."""
+    """Values -> JSON-able values (``encode``) and JSON text (``dumps``).
 
-    def __init__(self) -> None:
+    packed: a lookup's ``Deferred`` detections and masks go as the rows they are built from
+    (``$lz``), for a process that decodes with this module (a built-in agent's); without it
+    they go as the tuples they stand for (``$dcs``), as the protocol documents them."""
+
+    def __init__(self, packed: bool = False) -> None:
         self._fields: dict[type, tuple[str, ...]] = {}
+        self.packed = packed
 
     def dumps(self, value: Any) -> str:
         return json.dumps(self.encode(value), separators=(",", ":"), ensure_ascii=False)
@@ -176,7 +182,7 @@ class Encoder:
         if isinstance(v, float):
             return float(v)
         name = _name(t)
-        if name == _DEFERRED:
+        if name == _DEFERRED and self.packed:
             packed = v.packed()
             if packed is not None:  # its rows, built on the other side if read there
                 return {"$lz": [packed[0], self.encode(packed[1], where)]}
