@@ -65,3 +65,53 @@ def _one_checkpoint(config: ProbeConfig, checkpoints: object) -> list:  # type: 
 @agent("test-isolate-probe-ck", config=ProbeConfig, artifact_files=_one_checkpoint)
 def make_probe_ck(context: AgentContext) -> Probe:
     return Probe(context)
+
+
+@dataclass(frozen=True)
+class LockstepConfig:
+    """batch_size: episodes played in lockstep. mode: ``ok`` (each step logs the round its
+    ``prepare`` saw), ``quiet`` (logs nothing), ``prepare-raises``, ``prepare-logs`` (writes
+    the step log from ``prepare``), ``act-raises`` (a ValueError at step 1 of the episodes
+    that would make two moves)."""
+
+    batch_size: int = 3
+    mode: str = "ok"
+
+
+class Lockstep:
+    """A batch agent (``harness.runtime.agent_api.BatchAgent``) without a model: each episode
+    makes 1 to 3 moves (by its handle), so episodes of one batch end at different rounds."""
+
+    def __init__(self, context: AgentContext) -> None:
+        self.context = context
+        self.batch_size = context.config.batch_size
+        self.mode = context.config.mode
+        self.moves: dict[str, int] = {}
+        self.rounds: dict[str, str] = {}  # handle -> the round its last prepare saw
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.moves[spec.handle] = 1 + int(spec.handle[:2], 16) % 3
+
+    def prepare(self, observations: list[Observation]) -> None:
+        if self.mode == "prepare-raises":
+            raise RuntimeError("the batched pass failed")
+        if self.mode == "prepare-logs":
+            self.context.log.event("ok", "from prepare")
+        seen = " ".join(f"{o.handle}@{o.step}" for o in observations)
+        for o in observations:
+            self.rounds[o.handle] = seen
+
+    def act(self, observation: Observation) -> Action:
+        h = observation.handle
+        if self.mode == "act-raises" and observation.step == 1 and self.moves[h] == 2:
+            raise ValueError(f"bad thing at {observation.viewpoint}")
+        if self.mode == "ok":
+            self.context.log.observation(self.rounds.pop(h, "alone"))
+        if observation.step >= self.moves[h] or not observation.candidates:
+            return Action.not_found()
+        return Action.move(observation.candidates[0].viewpoint)
+
+
+@agent("test-lockstep", config=LockstepConfig)
+def make_lockstep(context: AgentContext) -> Lockstep:
+    return Lockstep(context)

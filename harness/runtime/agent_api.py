@@ -297,11 +297,36 @@ class AgentMemo:
         _host(self._token, "the memo was written").memo_put(name, scan, key, value)
 
 
+#: What runs during a lockstep round's ``prepare`` (named in the error of a model call or
+#: step-log line made there, in the harness's process and in an isolated agent's alike).
+PREPARE_WHERE = "the agent's prepare (a batch's shared work)"
+
+
 @runtime_checkable
 class Agent(Protocol):
+    """What the replay calls: ``reset`` once per episode, then ``act`` once per step.
+
+    An agent may also play several episodes in lockstep, as VLN-DUET's environment runs a
+    batch: it then has a ``batch_size`` (an int above 1) and a ``prepare(observations)``
+    method (``BatchAgent``). The replay resets up to ``batch_size`` episodes (each with its
+    own handle, so the agent keeps one state per handle); then every round it calls
+    ``prepare`` with the observations of those still going, in order, where the agent does
+    what their decisions share (one batched model pass), and then ``act`` on each of them in
+    turn, each in its own episode's step log. ``prepare`` neither logs nor calls a model (it
+    is in no episode); when it raises, every episode of the round ends with that error.
+    """
+
     def reset(self, spec: EpisodeSpec) -> None: ...
 
     def act(self, observation: Observation) -> Action: ...
+
+
+class BatchAgent(Agent, Protocol):
+    """An agent that plays ``batch_size`` episodes in lockstep (see ``Agent``)."""
+
+    batch_size: int
+
+    def prepare(self, observations: Sequence[Observation]) -> None: ...
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from typing import IO, Any
 
 from harness.core.errors import CacheMiss, HarnessError
 from harness.runtime.agent_api import (
+    PREPARE_WHERE,
     AgentContext,
     AgentMemo,
     ModelHandle,
@@ -92,6 +93,8 @@ class Channel:
         self._enc = Encoder()
         self._dec = decoder
         self.in_episode = False
+        #: what runs while no episode does (the error of a step-log line written there)
+        self.where = "the agent factory"
         self._pending: list[dict[str, Any]] = []
 
     def send(self, msg: dict[str, Any]) -> None:
@@ -143,7 +146,8 @@ class Channel:
         if method not in LOG_METHODS:
             raise HarnessError(f"unknown step-log method {method!r}")
         if not self.in_episode:
-            raise HarnessError("a model was called outside an episode (in the agent factory?)")
+            raise HarnessError(f"a model was called or the step log written outside an "
+                               f"episode (in {self.where}?)")
         if method == "event" and args[0] not in EVENT_KINDS:
             raise HarnessError(f"unknown step event kind {args[0]!r}; kinds: "
                                f"{', '.join(EVENT_KINDS)}")
@@ -192,8 +196,19 @@ def serve(inp: IO[str], out: IO[str]) -> int:
         channel.send({"op": "error", "error": error_payload(e),
                       "traceback": traceback.format_exc()[-4000:]})
         return 1
-    channel.send({"op": "ready", "reuse": KEEP})
+    batch = getattr(agent, "batch_size", 1)
+    prepare = getattr(agent, "prepare", None)
+    channel.send({"op": "ready", "reuse": KEEP, "batch": batch,
+                  "prepare": callable(prepare) and batch != 1})
     kept: dict[int, Any] = {}  # slot -> a viewpoint's perception the harness sent
+
+    def observation(m: dict[str, Any]) -> Any:
+        obs = m["observation"]
+        if "slot" in m:
+            return dataclasses.replace(obs, perception=kept[int(m["slot"])])
+        if "keep" in m:
+            kept[int(m["keep"])] = obs.perception
+        return obs
     while True:
         msg = channel.receive()
         if msg is None or msg.get("op") == "close":
@@ -207,12 +222,16 @@ def serve(inp: IO[str], out: IO[str]) -> int:
                 agent.reset(msg["spec"])
                 channel.send({"op": "done"})
             elif op == "act":
-                obs = msg["observation"]
-                if "slot" in msg:
-                    obs = dataclasses.replace(obs, perception=kept[int(msg["slot"])])
-                elif "keep" in msg:
-                    kept[int(msg["keep"])] = obs.perception
-                channel.send({"op": "action", "action": agent.act(obs)})
+                channel.send({"op": "action", "action": agent.act(observation(msg))})
+            elif op == "prepare" and callable(prepare):
+                # it neither logs nor calls a model
+                channel.in_episode, channel.where = False, PREPARE_WHERE
+                observations = [observation(m) for m in msg["observations"]]
+                try:
+                    prepare(observations)
+                finally:
+                    channel.in_episode = True
+                channel.send({"op": "done"})
             else:
                 raise HarnessError(f"protocol: unknown message {op!r}")
         except SystemExit:

@@ -34,6 +34,7 @@ import sys
 import tempfile
 import weakref
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
@@ -176,6 +177,8 @@ class IsolatedAgent:
         self._send(start)
         self._ready = False
         self._reuse = 0
+        self._batch = 1
+        self._prepares = False
         #: (scan, viewpoint) -> the slot the process keeps that viewpoint's perception in, most
         #: recently used last (``_reuse``: how many it keeps; 0 for a process that keeps none)
         self._slots: OrderedDict[tuple[str, str], int] = OrderedDict()
@@ -196,7 +199,19 @@ class IsolatedAgent:
         if reply.get("op") != "ready":
             raise AgentProcessError(self._died(f"answered {reply.get('op')!r} to start"))
         self._reuse = max(0, int(reply.get("reuse") or 0))
+        batch = reply.get("batch", 1)
+        if not isinstance(batch, int) or isinstance(batch, bool) or batch < 1:
+            raise AgentProcessError(self._died(f"said batch {batch!r} in ready (a positive "
+                                               "integer)"))
+        self._batch = batch
+        self._prepares = bool(reply.get("prepare"))
         self._ready = True
+
+    @property
+    def batch_size(self) -> int:
+        """How many episodes the agent plays in lockstep (its process says so in ``ready``)."""
+        self.wait_ready()
+        return self._batch
 
     # ---- the Agent protocol ----
 
@@ -208,6 +223,19 @@ class IsolatedAgent:
             graph = self.context.graph[spec.scan].to_dict()
             self._sent_graphs.add(spec.scan)
         self._answer(self._exchange({"op": "reset", "spec": spec, "graph": graph}), "done")
+
+    def prepare(self, observations: Sequence[Observation]) -> None:
+        """A lockstep round's observations (``Agent``), each with its perception kept or
+        named by slot as ``act`` sends it."""
+        if not self._prepares:
+            return
+        self._where = f"prepare of {len(observations)} episodes"
+        entries = []
+        for obs in observations:
+            m = self._act_message(obs)
+            del m["op"]
+            entries.append(m)
+        self._answer(self._exchange({"op": "prepare", "observations": entries}), "done")
 
     def act(self, observation: Observation) -> Action:
         self._where = f"step {observation.step} of episode {observation.handle}"

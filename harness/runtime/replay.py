@@ -22,11 +22,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from tqdm import tqdm
 
@@ -53,6 +53,7 @@ from harness.engine import (
 from harness.references.episodes import References
 from harness.references.paths import DEFAULT_COVERAGE_THRESHOLD
 from harness.runtime.agent_api import (
+    PREPARE_WHERE,
     Agent,
     AgentContext,
     EpisodeSpec,
@@ -159,54 +160,144 @@ def run_episode(world: World, agent: Agent, episode: Episode, max_steps: int,
     return replace(rec, trace=steps_to_json(steps))
 
 
-def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
-          observer: Observer | None, session: Session, handle: str | None = None
-          ) -> tuple[EpisodeRecord, list[StepRecord]]:
-    """``run_episode``'s record without its trace, and the trace's steps. The agent knows the
-    episode only by ``handle`` (the session's keyed hash of its id when None)."""
-    if handle is None:
-        handle = episode_handles(session.salt, [episode.instr_id])[episode.instr_id]
-    scan = world.scan(episode.scan)
-    if episode.scan not in session.graphs:
-        session.graphs.add(NavGraphView.of(scan))
-    env = GraphEnv(scan, episode, max_steps=max_steps, observer=observer, handle=handle)
-    trace = EpisodeTrace()
-    ref = session.trace
-    ref.set(trace)
-    error = None
-    try:
-        obs: Observation | None = env.reset()
-        agent.reset(EpisodeSpec.of(episode, handle))
-        while obs is not None:
+class _Lane:
+    """One episode as the replay loop plays it: its env, its trace and the agent's error.
+    ``_play`` plays one lane alone; ``_play_lockstep`` plays several a step at a time."""
+
+    __slots__ = ("episode", "handle", "env", "trace", "obs", "error")
+
+    def __init__(self, world: World, episode: Episode, max_steps: int,
+                 observer: Observer | None, session: Session, handle: str | None) -> None:
+        if handle is None:
+            handle = episode_handles(session.salt, [episode.instr_id])[episode.instr_id]
+        scan = world.scan(episode.scan)
+        if episode.scan not in session.graphs:
+            session.graphs.add(NavGraphView.of(scan))
+        self.episode = episode
+        self.handle = handle
+        self.env = GraphEnv(scan, episode, max_steps=max_steps, observer=observer, handle=handle)
+        self.trace = EpisodeTrace()
+        self.obs: Observation | None = None
+        self.error: str | None = None
+
+    @property
+    def live(self) -> bool:
+        return self.obs is not None and self.error is None
+
+    def start(self, agent: Agent, session: Session) -> None:
+        """The env's first observation and the agent's reset."""
+        session.trace.set(self.trace)
+        try:
+            self.obs = self.env.reset()
+            agent.reset(EpisodeSpec.of(self.episode, self.handle))
+        except (CacheMiss, AgentProcessError):
+            raise
+        except Exception as e:  # an agent bug must not kill the run; the record keeps it
+            self.fail(e)
+        finally:
+            session.trace.set(None)
+
+    def step(self, agent: Agent, session: Session) -> None:
+        """One step: the agent acts on the current observation, the env moves on."""
+        obs = self.obs
+        assert obs is not None
+        trace = self.trace
+        session.trace.set(trace)
+        try:
             trace.begin(obs.step, obs.viewpoint)
             try:
                 action = agent.act(obs)
             except Exception:
                 trace.end("-")
                 raise
-            obs = env.step(action)
-            if env.outcome is Outcome.BUDGET:
-                trace.event("budget", f"step budget of {max_steps} moves spent")
+            self.obs = self.env.step(action)
+            if self.env.outcome is Outcome.BUDGET:
+                trace.event("budget", f"step budget of {self.env.max_steps} moves spent")
             trace.end(_action_text(action))
-    except (CacheMiss, AgentProcessError):
-        raise
-    except Exception as e:  # an agent bug must not kill the run; the record keeps it
-        error = f"{type(e).__name__}: {e}"
-        if trace.steps:
-            last = trace.steps[-1]
-            trace.steps[-1] = replace(last, kind="error",
-                                      events=(*last.events, StepEvent("error", error[:500])))
-    finally:
-        ref.set(None)
-    calls = trace.calls
-    outcome = Outcome.ERROR if error else env.outcome
-    decision = env.decision if not error else None
-    return EpisodeRecord(
-        instr_id=episode.instr_id, trajectory=tuple(env.trajectory), outcome=str(outcome),
-        decision=str(decision) if decision else None, pred_obj_id=env.pred_obj_id,
-        steps=env.steps, error=error, prompt_tokens=sum(c.prompt_tokens for c in calls),
-        completion_tokens=sum(c.completion_tokens for c in calls),
-        cost_usd=sum(c.cost_usd or 0.0 for c in calls)), trace.steps
+        except (CacheMiss, AgentProcessError):
+            raise
+        except Exception as e:  # an agent bug must not kill the run; the record keeps it
+            self.fail(e)
+        finally:
+            session.trace.set(None)
+
+    def fail(self, e: Exception, step: bool = False) -> None:
+        """End the episode with the agent's error ``e`` (``step``: met before the current
+        step began, as a batch's ``prepare`` is: the step is recorded with it)."""
+        self.error = f"{type(e).__name__}: {e}"
+        if step and self.obs is not None:
+            self.trace.begin(self.obs.step, self.obs.viewpoint)
+            self.trace.end("-")
+        if self.trace.steps:
+            last = self.trace.steps[-1]
+            self.trace.steps[-1] = replace(last, kind="error", events=(
+                *last.events, StepEvent("error", self.error[:500])))
+
+    def record(self) -> tuple[EpisodeRecord, list[StepRecord]]:
+        env, error, episode = self.env, self.error, self.episode
+        calls = self.trace.calls
+        outcome = Outcome.ERROR if error else env.outcome
+        decision = env.decision if not error else None
+        return EpisodeRecord(
+            instr_id=episode.instr_id, trajectory=tuple(env.trajectory), outcome=str(outcome),
+            decision=str(decision) if decision else None, pred_obj_id=env.pred_obj_id,
+            steps=env.steps, error=error, prompt_tokens=sum(c.prompt_tokens for c in calls),
+            completion_tokens=sum(c.completion_tokens for c in calls),
+            cost_usd=sum(c.cost_usd or 0.0 for c in calls)), self.trace.steps
+
+
+def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
+          observer: Observer | None, session: Session, handle: str | None = None
+          ) -> tuple[EpisodeRecord, list[StepRecord]]:
+    """``run_episode``'s record without its trace, and the trace's steps. The agent knows the
+    episode only by ``handle`` (the session's keyed hash of its id when None)."""
+    lane = _Lane(world, episode, max_steps, observer, session, handle)
+    lane.start(agent, session)
+    while lane.live:
+        lane.step(agent, session)
+    return lane.record()
+
+
+
+
+def batch_size(agent: Agent) -> int:
+    """How many episodes ``agent`` plays in lockstep (its ``batch_size``; 1 when it has none)."""
+    n = getattr(agent, "batch_size", 1)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise HarnessError(f"agent {type(agent).__name__}: batch_size must be a positive "
+                           f"integer, not {n!r}")
+    return n
+
+
+def _play_lockstep(world: World, agent: Agent, episodes: Sequence[Episode], max_steps: int,
+                   observer: Observer | None, session: Session,
+                   handles: Mapping[str, str]) -> list[tuple[EpisodeRecord, list[StepRecord]]]:
+    """``episodes`` played together, a step at a time, as VLN-DUET's environment runs a batch:
+    each is reset, then every round the agent's ``prepare`` gets the observations of the
+    episodes still going (in their order; it computes what their decisions share, a batched
+    model pass) and each of them acts in turn, with its own trace; an episode that has ended
+    drops out. The records are each episode's, in the order given, as ``_play`` makes them."""
+    lanes = [_Lane(world, e, max_steps, observer, session, handles[e.instr_id])
+             for e in episodes]
+    for lane in lanes:
+        lane.start(agent, session)
+    prepare = getattr(agent, "prepare", None)
+    while live := [lane for lane in lanes if lane.live]:
+        if prepare is not None:
+            session.trace.set(None, where=PREPARE_WHERE)
+            try:
+                prepare([cast(Observation, lane.obs) for lane in live])
+            except (CacheMiss, AgentProcessError):
+                raise
+            except Exception as e:  # the batch's shared work failed: each episode has it
+                for lane in live:
+                    lane.fail(e, step=True)
+                continue
+            finally:
+                session.trace.set(None)
+        for lane in live:
+            lane.step(agent, session)
+    return [lane.record() for lane in lanes]
 
 
 # ---- building the agent ----------------------------------------------------------------------
@@ -340,9 +431,20 @@ class _Runtime:
         self.session.close()
 
     def run(self, episodes: Sequence[Episode]) -> Iterator[Finished]:
-        for ep in episodes:
-            yield _finished(*_play(self.world, self.agent, ep, self.spec.config.max_steps,
-                                   self.observer, self.session, self.handles[ep.instr_id]))
+        """Each episode's record, in order: one at a time, or ``batch_size`` at a time in
+        lockstep for an agent that plays a batch (``_play_lockstep``)."""
+        lanes = batch_size(self.agent)
+        max_steps = self.spec.config.max_steps
+        if lanes == 1:
+            for ep in episodes:
+                yield _finished(*_play(self.world, self.agent, ep, max_steps, self.observer,
+                                       self.session, self.handles[ep.instr_id]))
+            return
+        for k in range(0, len(episodes), lanes):
+            for rec, steps in _play_lockstep(self.world, self.agent, episodes[k:k + lanes],
+                                             max_steps, self.observer, self.session,
+                                             self.handles):
+                yield _finished(rec, steps)
 
 
 # ---- the engine's job: chunks of one scan's episodes ------------------------------------------

@@ -262,13 +262,18 @@ class TraceRef:
 
     def __init__(self) -> None:
         self._trace: EpisodeTrace | None = None
+        self._where = "the agent factory"
 
-    def set(self, trace: EpisodeTrace | None) -> None:
+    def set(self, trace: EpisodeTrace | None, where: str = "the agent factory") -> None:
+        """Point at ``trace``; None between episodes (``where``: what runs then, for the
+        error of a model call or step-log line made there)."""
         self._trace = trace
+        self._where = where
 
     def get(self) -> EpisodeTrace:
         if self._trace is None:
-            raise HarnessError("a model was called outside an episode (in the agent factory?)")
+            raise HarnessError(f"a model was called or the step log written outside an "
+                               f"episode (in {self._where}?)")
         return self._trace
 
     # The step log's methods: each writes into the current step of the current episode.
