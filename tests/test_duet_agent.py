@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
@@ -283,3 +284,60 @@ def test_the_map_pair_distances_are_the_known_path_lengths_both_ways(
     monkeypatch.setattr(Navigator, "step", checking)
     _replay(small_world, small_perception, tmp_path, {"checkpoint": str(ckpt)}, limit=6)
     assert checked and max(checked) >= 4  # maps of several nodes were checked
+
+
+def _decision_probs(records: list) -> list[tuple[float, float]]:  # type: ignore[type-arg]
+    out = []
+    for r in records:
+        for s in steps_from_json(r.trace):
+            for ev in s.events:
+                m = re.search(r"p_stop=([0-9.]+) p_nf=([0-9.]+)", ev.detail)
+                if m:
+                    out.append((float(m.group(1)), float(m.group(2))))
+    return out
+
+
+def test_a_batch_decides_as_its_episodes_alone_with_fewer_passes(
+        ckpt: Path, small_world: Path, small_perception: Path, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from agents.duet.model import DuetModel
+
+    passes: list[int] = []
+    real = DuetModel.forward_navigation
+
+    def counted(self: DuetModel, inputs: object) -> object:
+        passes.append(1)
+        return real(self, inputs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(DuetModel, "forward_navigation", counted)
+    got = {}
+    for size in (1, 8):
+        passes.clear()
+        run = _replay(small_world, small_perception, tmp_path / str(size),
+                      {"checkpoint": str(ckpt), "batch_size": size}, limit=24)
+        assert read_manifest(run).agent_config["batch_size"] == size
+        got[size] = (read_records(run), len(passes), run.name)
+    (alone, n_alone, id1), (batched, n_batched, id8) = got[1], got[8]
+    assert id1 != id8  # the batch size is in the run id
+
+    def decided(rs: list) -> list:  # type: ignore[type-arg]
+        return [(r.instr_id, r.trajectory, r.outcome, r.decision, r.pred_obj_id) for r in rs]
+
+    assert decided(alone) == decided(batched)
+    pa, pb = _decision_probs(alone), _decision_probs(batched)
+    assert len(pa) == len(pb) == n_alone  # one navigation pass per decision alone
+    assert all(abs(a - b) <= 0.0011 for x, y in zip(pa, pb, strict=True)
+               for a, b in zip(x, y, strict=True))
+    assert n_batched < n_alone / 3  # decisions of a round share one pass
+
+
+def test_an_isolated_batch_writes_the_same_run(ckpt: Path, small_world: Path,
+                                               small_perception: Path, tmp_path: Path) -> None:
+    cfg = ReplayConfig(split=SPLIT, source="fixture", root=str(small_world), limit=12,
+                       perception="sim")
+    runs = [replay(World(small_world, "fixture"), cfg, "duet",
+                   {"checkpoint": str(ckpt), "batch_size": 4}, tmp_path / str(iso),
+                   progress=False, cache_dir=str(small_perception), isolate=iso)
+            for iso in (False, True)]
+    for n in ("episodes.parquet", "manifest.json"):
+        assert (runs[0] / n).read_bytes() == (runs[1] / n).read_bytes()

@@ -28,6 +28,8 @@ cache root unless ``--set checkpoint=PATH`` names one.
 
 from __future__ import annotations
 
+from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,7 +98,14 @@ class DuetAgent:
                                f"reads {mc.image_feat_size}-d view features")
         self.nav = Navigator(model, max_objects=cfg.max_objects, backend=cfg.features or None,
                              pano_memo_bytes=PANO_MEMO_BYTES)
-        self.ep: _Episode | None = None
+        #: episodes played in lockstep (``prepare``): the replay resets this many at a time
+        if cfg.batch_size < 1:
+            raise HarnessError(f"duet: batch_size={cfg.batch_size}: it must be at least 1")
+        self.batch_size = cfg.batch_size
+        #: handle -> its episode, the latest ``batch_size`` reset (a batch's, or the one)
+        self._eps: OrderedDict[str, _Episode] = OrderedDict()
+        #: handle -> the batched pass of its current decision and its row there (``prepare``)
+        self._prepared: dict[str, tuple[StepResult, int]] = {}
 
     def describe(self) -> str:
         if self.checkpoint is None:
@@ -117,17 +126,50 @@ class DuetAgent:
                              tmap=TopoMap(spec.start), obs=None)  # type: ignore[arg-type]
         with torch.no_grad():
             txt, mask = self.nav.encode_text([state])
-        self.ep = _Episode(state=state, graph=graph, txt=txt, txt_mask=mask)
+        self._eps.pop(spec.handle, None)
+        self._eps[spec.handle] = _Episode(state=state, graph=graph, txt=txt, txt_mask=mask)
+        while len(self._eps) > self.batch_size:
+            old, _ = self._eps.popitem(last=False)
+            self._prepared.pop(old, None)
+        self._prepared.pop(spec.handle, None)
         self.context.log.event("ok", self.describe())
+
+    def _episode(self, obs: Observation) -> _Episode:
+        ep = self._eps.get(obs.handle)
+        if ep is None:
+            raise HarnessError("duet: act() before reset()")
+        return ep
+
+    def _begin(self, ep: _Episode, obs: Observation) -> EpisodeState:
+        """The state of a decision on ``obs`` (the first decision faces the start pose)."""
+        st = ep.state
+        st.obs = obs
+        if st.t == 0 and not self.cfg.exact_start:
+            st.pose = start_pose(obs.heading)
+        return st
+
+    def prepare(self, observations: Sequence[Observation]) -> None:
+        """A lockstep round (``batch_size`` > 1): one navigation pass over every episode
+        that decides now (not walking a known path), its row kept for its ``act``. A round
+        with one such episode leaves it to ``act``, as an episode played alone."""
+        deciding = [(obs, ep) for obs in observations
+                    if not (ep := self._episode(obs)).pending and ep.final is None]
+        if len(deciding) < 2:
+            return
+        states = [self._begin(ep, obs) for obs, ep in deciding]
+        txt, mask = _stack_text([ep for _, ep in deciding])
+        with torch.no_grad():
+            res = self.nav.step(states, txt, mask,
+                                [self._positions(obs, ep.graph) for obs, ep in deciding])
+        for i, (obs, _) in enumerate(deciding):
+            self._prepared[obs.handle] = (res, i)
 
     def _positions(self, obs: Observation, graph: NavGraphView) -> dict[str, Any]:
         vps = [obs.viewpoint, *(c.viewpoint for c in obs.candidates)]
         return {v: graph.position(v) for v in vps}
 
     def act(self, obs: Observation) -> Action:
-        ep = self.ep
-        if ep is None:
-            raise HarnessError("duet: act() before reset()")
+        ep = self._episode(obs)
         log = self.context.log
         if ep.pending:
             nxt = ep.pending.pop(0)
@@ -135,7 +177,7 @@ class DuetAgent:
                             "more move(s) after this one")
             log.parsed(f'move "{nxt}" (walking)')
             log.event("ok", "walk step")
-            return self._face(obs, Action.move(nxt))
+            return self._face(ep, obs, Action.move(nxt))
         if ep.final is not None:
             final, ep.final = ep.final, None
             log.observation(f"at {obs.viewpoint}: back at the best stop node")
@@ -143,20 +185,22 @@ class DuetAgent:
             log.event("ok", "decision after walking back")
             return final
 
-        st = ep.state
-        st.obs = obs
-        if st.t == 0 and not self.cfg.exact_start:  # the first decision: the start pose
-            st.pose = start_pose(obs.heading)
-        with torch.no_grad():
-            res = self.nav.step([st], ep.txt, ep.txt_mask, [self._positions(obs, ep.graph)])
-        best = argmax_index(res, 0)
-        dec = read_decision(res, 0, best)
+        prepared = self._prepared.pop(obs.handle, None)
+        if prepared is not None:
+            st = ep.state
+            res, i = prepared
+        else:
+            st = self._begin(ep, obs)
+            with torch.no_grad():
+                res = self.nav.step([st], ep.txt, ep.txt_mask, [self._positions(obs, ep.graph)])
+            i = 0
+        dec = read_decision(res, i, argmax_index(res, i))
         st.tmap.scores[obs.viewpoint] = NodeScore(stop=dec.stop_prob,
                                                   not_found=dec.not_found_prob,
                                                   obj_id=dec.obj_id)
         st.t += 1
-        log.observation(_summary(obs, res, dec))
-        action = self._decide(dec, obs, st)
+        log.observation(_summary(obs, res, dec, i))
+        action = self._decide(ep, dec, obs, st)
         text = _action_text(action)
         if ep.pending:
             goal = ep.pending[-1]
@@ -164,19 +208,17 @@ class DuetAgent:
         log.parsed(text)
         log.event("ok", f"decision {st.t}: {dec.kind} p_stop={dec.stop_prob:.3f} "
                         f"p_nf={dec.not_found_prob:.3f}")
-        return self._face(obs, action)
+        return self._face(ep, obs, action)
 
-    def _face(self, obs: Observation, action: Action) -> Action:
+    def _face(self, ep: _Episode, obs: Observation, action: Action) -> Action:
         """Set the pose the agent will face after ``action`` (a move: VLN-DUET's, the view
         the next viewpoint is seen in from here; unchanged with ``exact_pose``)."""
-        assert self.ep is not None
         if action.viewpoint is not None:
-            self.ep.state.pose = None if self.cfg.exact_pose else view_pose(obs, action.viewpoint)
+            ep.state.pose = None if self.cfg.exact_pose else view_pose(obs, action.viewpoint)
         return action
 
-    def _decide(self, dec: Decision, obs: Observation, st: EpisodeState) -> Action:
-        ep = self.ep
-        assert ep is not None
+    def _decide(self, ep: _Episode, dec: Decision, obs: Observation, st: EpisodeState
+                ) -> Action:
         forced = st.t >= self.cfg.max_action_len or not st.tmap.ghosts()
         if dec.kind == "move" and dec.target is not None and not forced:
             path = st.tmap.path(obs.viewpoint, dec.target)
@@ -185,11 +227,9 @@ class DuetAgent:
                 return Action.move(path[0])
         if dec.kind == "not_found" or (dec.kind == "move" and dec.not_found_prob > dec.stop_prob):
             return Action.not_found()
-        return self._found(obs, st)
+        return self._found(ep, obs, st)
 
-    def _found(self, obs: Observation, st: EpisodeState) -> Action:
-        ep = self.ep
-        assert ep is not None
+    def _found(self, ep: _Episode, obs: Observation, st: EpisodeState) -> Action:
         here = obs.viewpoint
         node, score = max(st.tmap.scores.items(), key=lambda kv: (kv[1].stop, kv[0] == here))
         if self.cfg.return_to_best and node != here:
@@ -209,12 +249,27 @@ def _action_text(a: Action) -> str:
     return str(a.kind.value)
 
 
-def _summary(obs: Observation, res: StepResult, dec: Decision) -> str:
-    """One line per decision: where, what the model saw, what it scored highest."""
-    toks = res.tokens[0]
-    probs = res.probs()[0]
-    vpids = res.gmap_vpids[0]
-    visited = res_visited(res)
+def _stack_text(eps: Sequence[_Episode]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The episodes' instruction encodings (each made alone, at ``reset``) as one padded
+    batch, with its mask: padding is masked out of every attention over the text."""
+    length = max(ep.txt.size(1) for ep in eps)
+    first = eps[0].txt
+    txt = first.new_zeros((len(eps), length, first.size(2)))
+    mask = eps[0].txt_mask.new_zeros((len(eps), length))
+    for i, ep in enumerate(eps):
+        n = ep.txt.size(1)
+        txt[i, :n] = ep.txt[0]
+        mask[i, :n] = ep.txt_mask[0]
+    return txt, mask
+
+
+def _summary(obs: Observation, res: StepResult, dec: Decision, i: int = 0) -> str:
+    """One line per decision: where, what the model saw, what it scored highest (``i``: the
+    episode's row of ``res``)."""
+    toks = res.tokens[i]
+    probs = res.probs()[i]
+    vpids = res.gmap_vpids[i]
+    visited = res_visited(res, i)
     ranked = sorted(((float(probs[j]), vp) for j, vp in enumerate(vpids) if j > 0
                      and vp is not None and vp not in visited), reverse=True)[:3]
     tops = ", ".join(f"{vp} {p:.3f}" for p, vp in ranked)
@@ -228,9 +283,9 @@ def _summary(obs: Observation, res: StepResult, dec: Decision) -> str:
             f"best nodes: {tops or 'none'}; grounding: {dec.obj_id or 'none'}")
 
 
-def res_visited(res: StepResult) -> set[str]:
-    vis = res.inputs.gmap_visited_masks[0]
-    return {vp for j, vp in enumerate(res.gmap_vpids[0]) if vp is not None and bool(vis[j])}
+def res_visited(res: StepResult, i: int = 0) -> set[str]:
+    vis = res.inputs.gmap_visited_masks[i]
+    return {vp for j, vp in enumerate(res.gmap_vpids[i]) if vp is not None and bool(vis[j])}
 
 
 def checkpoint_path(cfg: DuetConfig, checkpoints: Path | None) -> Path:

@@ -204,6 +204,11 @@ class DuetConfig:
     exact_start: start at the episode's exact heading (this project's start before issue 22).
         Off: VLN-DUET's start, MatterSim's discretised heading, the nearest 30-degree step
         (``features.start_pose``).
+    batch_size: episodes played in lockstep, as VLN-DUET's environment runs a batch: each
+        round one navigation pass over every episode that decides then (padded and masked;
+        episodes that have ended drop out). 1: one episode at a time. The decisions are the
+        same but for float rounding in the padded pass (``docs/batching.md`` counts how many
+        episodes a near-tie flips).
     """
 
     train_config: str = "small"
@@ -216,3 +221,4 @@ class DuetConfig:
     threads: int = 1
     exact_pose: bool = False
     exact_start: bool = False
+    batch_size: int = 1

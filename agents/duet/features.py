@@ -36,6 +36,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from cache.perception.proposals import ProposalIndex
 from cache.perception.types import N_VIEWS, VIEW_HEIGHT, VIEW_WIDTH, ViewpointPerception
 from harness.core.errors import CacheMiss, HarnessError
 from harness.runtime.env import Observation
@@ -265,8 +266,9 @@ def object_tokens(obs: Observation, *, obj_feat_size: int, angle_feat_size: int,
             largest[prop.obj_id] = (prop.view, prop.box)
     seen: dict[str, tuple[float, str]] = {}
     if largest:
+        index = ProposalIndex(p.proposals)  # ``p.object_of`` for every detection, at once
         for d in p.detections or ():
-            oid = p.object_of(d)
+            oid = index.match_id(d.view, d.box)
             if oid is not None and (oid not in seen or d.score > seen[oid][0]):
                 seen[oid] = (d.score, d.label)
     best = {oid: (*seen.get(oid, (0.0, "object")), view, box)

@@ -244,8 +244,9 @@ class Navigator:
         self.backend = backend
         # One episode's decision at a time (the agent): the tokens and panorama pass of each
         # (perception object, heading, candidates) seen, up to this many bytes of embeddings;
-        # episodes that stand where others stood facing the same way repeat both. Never for
-        # batches (training): padding to a batch's longest panorama is another computation.
+        # episodes that stand where others stood facing the same way repeat both. A replay's
+        # batch takes each episode's pass from it too; training's batches (a navigator without
+        # the memo) pad their panoramas into one pass.
         self._pano_memo: PerceptionMemo[_Pano] | None = (
             PerceptionMemo(pano_memo_bytes, size=_Pano.nbytes) if pano_memo_bytes > 0 else None)
 
@@ -300,14 +301,28 @@ class Navigator:
             embeds, masks = self.model.forward_panorama(pano)
             return _Pano(toks, pano, embeds, masks)
 
-        if self._pano_memo is None or len(states) != 1:
+        if self._pano_memo is None:
             done = run()
-        else:
+        elif len(states) == 1:
             # the tokens read its perception, heading, candidates and the pose
             obs, pose = states[0].obs, states[0].facing()
             done = self._pano_memo.get(obs.perception, (obs.viewpoint, obs.heading, pose,
                                                         obs.candidates), run)
+        else:
+            # a replay's batch (the agent's ``prepare``): each episode's pass as it is alone
+            # (from the memo, or made alone and kept there), so only the navigation pass is
+            # shared; the passes are cheap next to the tokens they read
+            return self._stack_panoramas([self._panorama([s]) for s in states])
         return done.tokens, done.inputs, done.embeds, done.masks
+
+    def _stack_panoramas(self, done: list[tuple[list[VpTokens], PanoInputs, Tensor, Tensor]]
+                         ) -> tuple[list[VpTokens], PanoInputs, Tensor, Tensor]:
+        """Single-episode panorama passes as one padded batch (padding masked out)."""
+        toks = [d[0][0] for d in done]
+        length = max(d[2].size(1) for d in done)
+        embeds = pad_stack([d[2][0] for d in done], length)
+        masks = pad_stack([d[3][0] for d in done], length)
+        return toks, self._pano_inputs(toks), embeds, masks
 
     def step(self, states: list[EpisodeState], txt_embeds: Tensor, txt_masks: Tensor,
              positions: list[dict[str, tuple[float, float, float]]]) -> StepResult:
