@@ -16,6 +16,7 @@ import sys
 import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from bench.runner import (
     REPO,
@@ -527,6 +528,71 @@ def bench_workers_duet(ctx: Context) -> list[Figure]:
                            note="the suite's DUET checkpoint, val_unseen, sim perception")
 
 
+def _duet_decisions(run: Path) -> tuple[int, list[tuple[Any, ...]]]:
+    """(DUET decisions made, each episode's (id, trajectory, outcome, decision, object)) of
+    a run: a decision is a step whose observation is the decision line (``at VP (step``)."""
+    from harness.runtime.records import read_records
+    from harness.runtime.trace import steps_from_json
+
+    recs = read_records(run)
+    n = sum(s.observation.startswith(f"at {s.viewpoint} (step")
+            for r in recs for s in steps_from_json(r.trace))
+    return n, [(r.instr_id, r.trajectory, r.outcome, r.decision, r.pred_obj_id) for r in recs]
+
+
+def bench_duet_batch(ctx: Context) -> list[Figure]:
+    """Issue 24: DUET's decisions per second with ``batch_size=32`` (episodes in lockstep, one
+    navigation pass a round) against 1, from the replays' ``episodes`` timing (the agent's
+    and env's work, not the serial part), alternating; and how many episodes decide
+    otherwise. On the fixture world of the bench's size, with the DUET checkpoint
+    ``harness suite`` trained under the cache root, and on real val_unseen with the same
+    checkpoint when its sim perception is in the bench's cache."""
+    ckpts = sorted((ctx.cache / "checkpoints" / "duet").glob("small-*/selected.pt"))
+    if not ckpts:
+        raise Skip(f"no DUET checkpoint under {ctx.cache}/checkpoints/duet; train it once with "
+                   f"`harness suite --size {world_size(ctx)} --cache-dir {ctx.cache}`")
+    worlds = []
+    root = fixture_world(ctx)
+    fixture_perception(ctx, root)
+    worlds.append((root, "fixture", f"{world_size(ctx)} fixture {SPLIT}"))
+    try:
+        worlds.append((real_root(ctx), "reverie", f"real {SPLIT}"))
+    except Skip:
+        pass
+    limit = quick_limit(ctx)
+    figs: list[Figure] = []
+    for root, source, label in worlds:
+        def duet(runs: Path, batch: int, root: Path = root, source: str = source) -> list[str]:
+            return ctx.harness("replay", "--agent", "duet", "--perception", "sim", "--source",
+                               source, "--root", str(root), "--split", SPLIT, "--cache-dir",
+                               str(ctx.cache), "--runs-dir", str(runs), "--workers", "1",
+                               "--set", f"checkpoint={ckpts[0]}", "--set",
+                               f"batch_size={batch}", "--timings",
+                               *(["--limit", str(limit)] if limit else []))
+
+        rate: dict[int, list[float]] = {1: [], 32: []}
+        decided: dict[int, list[tuple[Any, ...]]] = {}
+        for _ in range(max(1, min(ctx.repeat, 2))):
+            for batch in (1, 32):
+                runs = _fresh(ctx, f"duet-batch-{batch}")
+                cmd = duet(runs, batch)
+                proc = subprocess.run(cmd, cwd=REPO, env=ctx.env, text=True,
+                                      capture_output=True, timeout=3600)
+                if proc.returncode != 0:
+                    raise BenchError(f"`{show(cmd)}` exited {proc.returncode}: "
+                                     f"{proc.stderr[-300:]}")
+                n, decided[batch] = _duet_decisions(_run_path(proc.stdout))
+                rate[batch].append(n / parse_timings(proc.stderr)["episodes"])
+        changed = sum(a != b for a, b in zip(decided[1], decided[32], strict=True))
+        for batch in (1, 32):
+            figs.append(Figure(f"DUET decisions/s, batch_size={batch}", "1/s",
+                               tuple(rate[batch]), show(duet(Path("RUNS"), batch)), note=label))
+        figs.append(Figure("DUET decisions/s, batch 32 / batch 1", "x", tuple(
+            b / a for a, b in zip(rate[1], rate[32], strict=True)), goal=">= 5x",
+            note=f"{label}; episodes deciding otherwise: {changed} of {len(decided[1])}"))
+    return figs
+
+
 def _linked_cache(ctx: Context, name: str) -> tuple[Path, Path]:
     """(the pass's world, a cache root ``<work>/name`` of its own for LLM answers) whose
     perception is a link to the bench's, so a replay there finds it."""
@@ -809,6 +875,8 @@ BENCHMARKS = [
               bench_workers_real),
     Benchmark("workers-duet", "replay --workers 2 against 1, DUET on the fixture world",
               bench_workers_duet),
+    Benchmark("duet-batch", "DUET decisions/s, batch_size 32 against 1 (issue 24)",
+              bench_duet_batch),
     Benchmark("suite", "every agent, ablation and table from warm caches", bench_suite),
     Benchmark("llm-replay", "NavGPT --llm-cache replay against the oracle's (issue 24)",
               bench_llm_replay),
