@@ -207,8 +207,8 @@ class DuetConfig:
     batch_size: episodes played in lockstep, as VLN-DUET's environment runs a batch: each
         round one navigation pass over every episode that decides then (padded and masked;
         episodes that have ended drop out). 1: one episode at a time. The decisions are the
-        same but for float rounding in the padded pass (``docs/batching.md`` counts how many
-        episodes a near-tie flips).
+        same but for float rounding in the padded pass (``docs/scaling.md`` says what was
+        measured).
     """
 
     train_config: str = "small"
