@@ -118,9 +118,10 @@ def _best_per_box(detections: Sequence[Detection], proposals: Sequence[Proposal]
     proposal (a detector scores one object under several labels, each with its own box), an
     unmatched box the best among the detections of that very box (ties: the first label)."""
     best: dict[tuple[object, ...], tuple[Detection, str | None]] = {}
-    index = ProposalIndex(proposals)  # match_id's answers, for hundreds of boxes
-    for d in detections:
-        oid = index.match_id(d.view, d.box)
+    dets = list(detections)
+    # match_id's answers, for hundreds of boxes at once
+    oids = ProposalIndex(proposals).match_ids([d.view for d in dets], [d.box for d in dets])
+    for d, oid in zip(dets, oids, strict=True):
         if oid is not None:
             key: tuple[object, ...] = (d.view, oid)
         else:

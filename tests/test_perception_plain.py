@@ -123,15 +123,26 @@ def test_the_proposal_index_answers_as_match_id() -> None:
         return (rng.randrange(0, 8) * 40.0, rng.randrange(0, 6) * 40.0,
                 rng.randrange(0, 5) * 40.0, rng.randrange(0, 5) * 40.0)
 
-    for _ in range(40):
-        props = tuple(Proposal(str(i), rng.randrange(0, 4), box())
+    def fine() -> tuple[float, float, float, float]:  # float32 values, as the cache holds
+        import numpy as np
+
+        return tuple(float(np.float32(rng.uniform(0, 300))) for _ in range(4))  # type: ignore[return-value]
+
+    for k in range(80):
+        make = box if k % 2 == 0 else fine
+        props = tuple(Proposal(str(i), rng.randrange(0, 4), make())
                       for i in range(rng.randrange(0, 12)))
         index = ProposalIndex(props)
-        for _ in range(60):
-            view, b = rng.randrange(0, 5), box()
-            for min_iou in (MIN_IOU, 0.0, 0.3):
-                assert index.match_id(view, b, min_iou) == match_id(view, b, props, min_iou)
+        queries = [(rng.randrange(0, 5), make()) for _ in range(60)]
+        for min_iou in (MIN_IOU, 0.0, 0.3):
+            want = [match_id(view, b, props, min_iou) for view, b in queries]
+            assert [index.match_id(view, b, min_iou) for view, b in queries] == want
+            # all of them at once, a view at a time with numpy
+            assert index.match_ids([v for v, _ in queries], [b for _, b in queries],
+                                   min_iou) == want
     assert ProposalIndex(None).match_id(0, (0.0, 0.0, 1.0, 1.0)) is None
+    assert ProposalIndex(None).match_ids([0], [(0.0, 0.0, 1.0, 1.0)]) == [None]
+    assert ProposalIndex(()).match_ids([], []) == []
 
 
 def test_an_observation_reaches_only_its_viewpoint(sim_cache) -> None:  # type: ignore[no-untyped-def]

@@ -16,6 +16,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 #: A box in view pixels: (x, y, w, h) in REVERIE's 640x480 frame.
 Box = tuple[float, float, float, float]
 
@@ -80,7 +82,7 @@ class ProposalIndex:
     proposals of a detection's view, with ``iou``'s arithmetic in the same order, so
     ``index.match_id(view, box)`` is ``match_id(view, box, proposals)``, float for float."""
 
-    __slots__ = ("_by_view",)
+    __slots__ = ("_by_view", "_arrays")
 
     def __init__(self, proposals: Sequence[Proposal] | None) -> None:
         by_view: dict[int, list[tuple[Proposal, float, float, float, float, float]]] = {}
@@ -88,6 +90,50 @@ class ProposalIndex:
             bx, by, bw, bh = (float(v) for v in p.box)
             by_view.setdefault(p.view, []).append((p, bx, by, bx + bw, by + bh, bw * bh))
         self._by_view = by_view
+        #: view -> (ids, (5, P) array of x, y, x2, y2, area): ``match_ids``'s, made on first use
+        self._arrays: dict[int, tuple[list[str], np.ndarray]] = {}
+
+    def _view_arrays(self, view: int) -> tuple[list[str], np.ndarray] | None:
+        got = self._arrays.get(view)
+        if got is None:
+            cands = self._by_view.get(view)
+            if not cands:
+                return None
+            got = ([c[0].obj_id for c in cands],
+                   np.array([c[1:] for c in cands], dtype=np.float64).T)
+            self._arrays[view] = got
+        return got
+
+    def match_ids(self, views: Sequence[int], boxes: Sequence[Sequence[float]],
+                  min_iou: float = MIN_IOU) -> list[str | None]:
+        """``match_id(view, box)`` of every (view, box), worked out a view at a time with
+        numpy: the same float64 operations in the same order, and the first proposal among
+        those of the highest IoU, so each answer is ``match_id``'s."""
+        out: list[str | None] = [None] * len(views)
+        if not len(views) or not self._by_view:
+            return out
+        v = np.asarray(views, dtype=np.int64)
+        b = np.asarray(boxes, dtype=np.float64).reshape(len(views), 4)
+        for view in np.unique(v).tolist():
+            arrays = self._view_arrays(view)
+            if arrays is None:
+                continue
+            ids, (bx, by, bx2, by2, barea) = arrays
+            rows = np.flatnonzero(v == view)
+            ax, ay, aw, ah = (b[rows, i][:, None] for i in range(4))
+            ax2, ay2, area = ax + aw, ay + ah, aw * ah
+            iw = np.minimum(bx2, ax2) - np.maximum(bx, ax)
+            ih = np.minimum(by2, ay2) - np.maximum(by, ay)
+            inter = iw * ih
+            union = area + barea - inter
+            with np.errstate(divide="ignore", invalid="ignore"):
+                iou = np.where((iw > 0) & (ih > 0) & (union > 0), inter / union, 0.0)
+            best = iou.argmax(axis=1)  # the first of the highest, as the loop keeps it
+            top = iou[np.arange(len(rows)), best]
+            for r, k, t in zip(rows.tolist(), best.tolist(), top.tolist(), strict=True):
+                if t > 0.0 and t >= min_iou:
+                    out[r] = ids[k]
+        return out
 
     def match_id(self, view: int, box: Sequence[float], min_iou: float = MIN_IOU
                  ) -> str | None:
