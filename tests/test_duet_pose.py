@@ -177,13 +177,12 @@ def test_the_agent_faces_the_pose_after_each_move(exact: bool,
     agent = A.DuetAgent(ctx, model=DuetModel(TINY))
     # the untrained model's choice does not matter here: always the first ghost node
     monkeypatch.setattr(A, "argmax_index", lambda res, i: next(
-        j for j, v in enumerate(res.gmap_vpids[i]) if j and v not in agent.ep.state.tmap.visited))
+        j for j, v in enumerate(res.gmap_vpids[i]) if j and v not in agent.episode("x").state.tmap.visited))
     agent.reset(EpisodeSpec(handle="x", scan="s", start="a", heading=0.0, instruction="go"))
     assert agent.act(_observe("a", 0.0)).viewpoint == "b"
-    assert agent.ep is not None
-    assert agent.ep.state.pose == (None if exact else Pose(R30, R30))
+    assert agent.episode("x").state.pose == (None if exact else Pose(R30, R30))
     assert agent.act(_observe("b", HEADING_AB, 1)).viewpoint == "c"
-    assert agent.ep.state.pose == (None if exact else Pose(0.0, 0.0))
+    assert agent.episode("x").state.pose == (None if exact else Pose(0.0, 0.0))
 
 
 @pytest.mark.parametrize("degrees, snapped", [
@@ -222,7 +221,7 @@ def test_the_first_decision_faces_the_start_pose(exact_start: bool,
 
     monkeypatch.setattr(agent.nav, "step", spy)
     monkeypatch.setattr(A, "argmax_index", lambda res, i: next(
-        j for j, v in enumerate(res.gmap_vpids[i]) if j and v not in agent.ep.state.tmap.visited))
+        j for j, v in enumerate(res.gmap_vpids[i]) if j and v not in agent.episode("x").state.tmap.visited))
     agent.reset(EpisodeSpec(handle="x", scan="s", start="a", heading=start, instruction="go"))
     assert agent.act(_observe("a", start)).viewpoint == "b"
     assert faced == [Pose(start) if exact_start else Pose(R30, 0.0)]

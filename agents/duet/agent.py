@@ -134,11 +134,15 @@ class DuetAgent:
         self._prepared.pop(spec.handle, None)
         self.context.log.event("ok", self.describe())
 
-    def _episode(self, obs: Observation) -> _Episode:
-        ep = self._eps.get(obs.handle)
+    def episode(self, handle: str) -> _Episode:
+        """The state of the episode of ``handle`` (one of the latest ``batch_size`` reset)."""
+        ep = self._eps.get(handle)
         if ep is None:
             raise HarnessError("duet: act() before reset()")
         return ep
+
+    def _episode(self, obs: Observation) -> _Episode:
+        return self.episode(obs.handle)
 
     def _begin(self, ep: _Episode, obs: Observation) -> EpisodeState:
         """The state of a decision on ``obs`` (the first decision faces the start pose)."""

@@ -184,26 +184,32 @@ class _Lane:
     def live(self) -> bool:
         return self.obs is not None and self.error is None
 
-    def start(self, agent: Agent, session: Session) -> None:
-        """The env's first observation and the agent's reset."""
+    @contextmanager
+    def _agent_code(self, session: Session) -> Iterator[None]:
+        """Run the agent's code in this episode's trace: its exception ends the episode (an
+        agent bug must not kill the run; the record keeps it), a cache miss stops the run."""
         session.trace.set(self.trace)
         try:
-            self.obs = self.env.reset()
-            agent.reset(EpisodeSpec.of(self.episode, self.handle))
+            yield
         except (CacheMiss, AgentProcessError):
             raise
-        except Exception as e:  # an agent bug must not kill the run; the record keeps it
+        except Exception as e:
             self.fail(e)
         finally:
             session.trace.set(None)
+
+    def start(self, agent: Agent, session: Session) -> None:
+        """The env's first observation and the agent's reset."""
+        with self._agent_code(session):
+            self.obs = self.env.reset()
+            agent.reset(EpisodeSpec.of(self.episode, self.handle))
 
     def step(self, agent: Agent, session: Session) -> None:
         """One step: the agent acts on the current observation, the env moves on."""
         obs = self.obs
         assert obs is not None
         trace = self.trace
-        session.trace.set(trace)
-        try:
+        with self._agent_code(session):
             trace.begin(obs.step, obs.viewpoint)
             try:
                 action = agent.act(obs)
@@ -214,12 +220,6 @@ class _Lane:
             if self.env.outcome is Outcome.BUDGET:
                 trace.event("budget", f"step budget of {self.env.max_steps} moves spent")
             trace.end(_action_text(action))
-        except (CacheMiss, AgentProcessError):
-            raise
-        except Exception as e:  # an agent bug must not kill the run; the record keeps it
-            self.fail(e)
-        finally:
-            session.trace.set(None)
 
     def fail(self, e: Exception, step: bool = False) -> None:
         """End the episode with the agent's error ``e`` (``step``: met before the current
