@@ -41,11 +41,18 @@ tables-real: $(STAMP)  ## the same tables on real REVERIE (REAL_ROOT) with sim p
 		$(if $(LIMIT),--limit $(LIMIT)) --workers $(WORKERS) --runs-dir $(RUNS)/real \
 		--out $(RUNS)/real/tables
 
-test: $(STAMP) check  ## the test suite CI runs: lint and type-check first, then pytest
-	$(PY) -m pytest -q
+# pytest processes (pytest-xdist): one a core of this 2-core machine; TEST_WORKERS=0 runs
+# the suite in this process alone (a debugger, -x on the first failure).
+TEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -q $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS))
 
+test: $(STAMP) check  ## the test suite CI runs: lint and type-check first, then pytest (2 processes)
+	$(PYTEST)
+
+# (a test file to one process: module fixtures are built once; it paid here, 102 s against
+# 145 s, not for the whole suite, whose longest files then finish last: 415 s against 341 s)
 test-fast: $(STAMP)  ## the edit loop: leaves out the slow tests and those needing the perception cache
-	$(PY) -m pytest -q -m "not slow and not integration and not heavy"
+	$(PYTEST) $(if $(filter-out 0,$(TEST_WORKERS)),--dist loadfile) -m "not slow and not integration and not heavy"
 
 check: $(STAMP)  ## lint and type-check
 	$(VENV)/bin/ruff check harness cache agents fixtures tests bench
