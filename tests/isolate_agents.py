@@ -84,8 +84,9 @@ class Lockstep:
 
     def __init__(self, context: AgentContext) -> None:
         self.context = context
-        self.batch_size = context.config.batch_size
         self.mode = context.config.mode
+        # ``liar``: one more than its registration says
+        self.batch_size = context.config.batch_size + (self.mode == "liar")
         self.moves: dict[str, int] = {}
         self.rounds: dict[str, str] = {}  # handle -> the round its last prepare saw
 
@@ -112,6 +113,6 @@ class Lockstep:
         return Action.move(observation.candidates[0].viewpoint)
 
 
-@agent("test-lockstep", config=LockstepConfig)
+@agent("test-lockstep", config=LockstepConfig, batch=lambda cfg: cfg.batch_size)
 def make_lockstep(context: AgentContext) -> Lockstep:
     return Lockstep(context)

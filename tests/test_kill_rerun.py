@@ -112,10 +112,17 @@ def _kill_and_rerun(name: str, args: list[str], tmp: Path, fresh: Any, output: A
     assert killed >= POINTS[name] // 2, f"{name}: only {killed} kill points hit the run"
 
 
-def test_sigkill_anywhere_then_rerun_gives_the_uninterrupted_outputs(
-        small_world: Path, small_perception: Path, tmp_path: Path) -> None:
-    rng = random.Random(SEED)
-    world = ["--source", "fixture", "--root", str(small_world)]
+def _world(small_world: Path) -> list[str]:
+    return ["--source", "fixture", "--root", str(small_world)]
+
+
+def _rng(name: str) -> random.Random:
+    """Each command's kill points from a seed of its own (its test may run in any process)."""
+    return random.Random(f"{SEED}-{name}")
+
+
+def test_sigkill_anywhere_in_precompute_then_rerun_gives_its_outputs(
+        small_world: Path, tmp_path: Path) -> None:
     from harness.world import World
 
     scans = ",".join(sorted({e.scan for e in World(small_world, "fixture").episodes(
@@ -134,22 +141,29 @@ def test_sigkill_anywhere_then_rerun_gives_the_uninterrupted_outputs(
                 for r in Catalog(pdir / CATALOG_NAME).records()]
         return rows, {k: v for k, v in _files(pdir / "data").items()}
 
-    _kill_and_rerun("precompute", lambda d: ["precompute", *world, "--cache-dir", str(d),
-                                             "--scans", scans, "--kinds", "captions,detections",
-                                             "--similarity", "fallback"],
-                    tmp_path, pre_fresh, pre_out, rng)
+    _kill_and_rerun("precompute", lambda d: ["precompute", *_world(small_world), "--cache-dir",
+                                             str(d), "--scans", scans, "--kinds",
+                                             "captions,detections", "--similarity",
+                                             "fallback"],
+                    tmp_path, pre_fresh, pre_out, _rng("precompute"))
 
+
+def test_sigkill_anywhere_in_build_dataset_then_rerun_gives_its_outputs(
+        small_world: Path, tmp_path: Path) -> None:
     # build-dataset: val_unseen with the mock rewriter and the annotation verifier.
     def bd_fresh(d: Path) -> Path:
         d.mkdir()
         return d
 
-    _kill_and_rerun("build-dataset", lambda d: ["build-dataset", *world, "--cache-dir",
-                                                str(d / "cache"), "--split", "val_unseen",
-                                                "--verifier", "annotations", "--out",
-                                                str(d / "out")],
-                    tmp_path, bd_fresh, lambda d: _files(d / "out"), rng)
+    _kill_and_rerun("build-dataset", lambda d: ["build-dataset", *_world(small_world),
+                                                "--cache-dir", str(d / "cache"), "--split",
+                                                "val_unseen", "--verifier", "annotations",
+                                                "--out", str(d / "out")],
+                    tmp_path, bd_fresh, lambda d: _files(d / "out"), _rng("build-dataset"))
 
+
+def test_sigkill_anywhere_in_train_then_rerun_gives_its_outputs(
+        small_world: Path, small_perception: Path, tmp_path: Path) -> None:
     # train: DUET's tiny recipe, smaller still, on the session perception cache.
     def tr_fresh(d: Path) -> Path:
         shutil.copytree(small_perception, d)
@@ -163,12 +177,17 @@ def test_sigkill_anywhere_then_rerun_gives_the_uninterrupted_outputs(
         names = sorted(p.name for p in (d / "run").iterdir())
         return (d / "run" / "selected.pt").read_bytes(), hist, names
 
-    _kill_and_rerun("train", lambda d: ["train", "duet", *world, "--cache-dir", str(d),
-                                        "--split", "val_unseen", "--set", "epochs=2",
+    _kill_and_rerun("train", lambda d: ["train", "duet", *_world(small_world), "--cache-dir",
+                                        str(d), "--split", "val_unseen", "--set", "epochs=2",
                                         "--set", "limit=4", "--set", "batch_size=4",
                                         "--set", "val_split=val_unseen", "--set", "val_limit=2",
                                         "--set", "threads=1", "--out", str(d / "run")],
-                    tmp_path, tr_fresh, tr_out, rng)
+                    tmp_path, tr_fresh, tr_out, _rng("train"))
+
+
+def test_sigkill_anywhere_in_replay_then_rerun_gives_its_outputs(
+        small_world: Path, small_perception: Path, tmp_path: Path) -> None:
+    rng = _rng("replay")
 
     # replay: NavGPT on the mock LLM over the cached perception, answers written to the cache.
     def rp_fresh(d: Path) -> Path:
@@ -176,8 +195,8 @@ def test_sigkill_anywhere_then_rerun_gives_the_uninterrupted_outputs(
         return d
 
     def rp_args(d: Path) -> list[str]:
-        return ["replay", *world, "--cache-dir", str(d / "cache"), "--agent", "navgpt",
-                "--perception", "sim", "--limit", "6", "--runs-dir", str(d / "runs")]
+        return ["replay", *_world(small_world), "--cache-dir", str(d / "cache"), "--agent",
+                "navgpt", "--perception", "sim", "--limit", "6", "--runs-dir", str(d / "runs")]
 
     def rp_out(d: Path) -> Any:
         runs = sorted((d / "runs").iterdir())

@@ -131,6 +131,62 @@ def test_a_replay_plays_batches_and_a_bad_batch_size_is_refused(small_world: Pat
                      tmp_path / f"b{n}", progress=False, cache_dir=str(tmp_path / "cache"))
         runs[n] = [(r.instr_id, r.trajectory, r.outcome, r.trace) for r in read_records(run)]
     assert runs[1] == runs[4]
-    with pytest.raises(HarnessError, match="batch_size must be a positive integer"):
+    with pytest.raises(HarnessError, match="its batch is 0, not a positive integer"):
         replay(w, _cfg(small_world), "test-lockstep", {"batch_size": 0}, tmp_path / "b0",
                progress=False, cache_dir=str(tmp_path / "cache"))
+    # an agent that plays other batches than its registration says would get batches that
+    # depend on the workers: refused
+    with pytest.raises(HarnessError, match="plays 4 episodes at a time but its registration"):
+        replay(w, _cfg(small_world), "test-lockstep", {"mode": "liar"}, tmp_path / "liar",
+               progress=False, cache_dir=str(tmp_path / "cache"))
+
+
+def _fake(sizes: dict[str, int]) -> list:  # type: ignore[type-arg]
+    from types import SimpleNamespace
+
+    return [SimpleNamespace(scan=s, instr_id=f"{s}_{k}") for k in range(max(sizes.values()))
+            for s, n in sizes.items() if k < n]  # interleaved, as handles order them
+
+
+def test_batches_are_formed_per_scan_and_a_resume_replays_them_whole() -> None:
+    from harness.runtime.replay import _todo, lockstep_groups
+
+    eps = _fake({"sA": 7, "sB": 3})
+    groups = [[e.instr_id for e in g] for g in lockstep_groups(eps, 3)]
+    assert groups == [["sA_0", "sA_1", "sA_2"], ["sA_3", "sA_4", "sA_5"], ["sA_6"],
+                      ["sB_0", "sB_1", "sB_2"]]
+    # sA_4 missing: its whole batch again (sA_3, sA_5 with it); sA_6's batch is done
+    done = {e.instr_id for e in eps} - {"sA_4"}
+    assert [e.instr_id for e in _todo(eps, done, 3)] == ["sA_3", "sA_4", "sA_5"]
+    assert [e.instr_id for e in _todo(eps, done, 1)] == ["sA_4"]
+    assert _todo(eps, {e.instr_id for e in eps}, 3) == []
+
+
+def test_a_scan_cut_for_the_workers_is_cut_between_batches() -> None:
+    from harness.runtime.replay import _chunks
+
+    eps = _fake({"sA": 9, "sB": 8, "sC": 11, "sD": 10})
+    for batch in (1, 3, 4):
+        units = _chunks(eps, workers=2, batch=batch)  # type: ignore[arg-type]
+        for scan in ("sA", "sB", "sC", "sD"):
+            mine = [u for u in units if u[0].startswith(scan + "_")]
+            flat = [i for u in mine for i in u]
+            assert flat == [e.instr_id for e in eps if e.scan == scan]
+            # every piece starts on a batch boundary of its scan
+            starts = [flat.index(u[0]) for u in mine]
+            assert all(k % batch == 0 for k in starts), (batch, scan, starts)
+        assert len(units) > 4  # the last scans were cut
+
+
+def test_batches_do_not_depend_on_the_workers(small_world: Path, tmp_path: Path) -> None:
+    w = World(small_world, "fixture")
+    # every train episode: four scans, so the last two are cut into pieces for the second
+    # worker (22 episodes each: pieces of 8, two batches of 4, where 6 would cut a batch)
+    cfg = ReplayConfig(split="train", source="fixture", root=str(small_world), threshold=None)
+    assert len({e.scan for e in w.episodes("train")}) > 2
+    runs = [replay(w, cfg, "test-lockstep", {"mode": "ok", "batch_size": 4},
+                   tmp_path / f"w{n}", progress=False, cache_dir=str(tmp_path / "cache"),
+                   workers=n)
+            for n in (1, 2)]
+    for n in ("episodes.parquet", "manifest.json"):
+        assert (runs[0] / n).read_bytes() == (runs[1] / n).read_bytes()

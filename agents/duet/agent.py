@@ -315,6 +315,6 @@ def checkpoint_files(cfg: DuetConfig, checkpoints: Path) -> list[Path]:
 
 
 @agent("duet", config=DuetConfig, perception=True, artifacts=checkpoint_artifacts,
-       artifact_files=checkpoint_files)
+       artifact_files=checkpoint_files, batch=lambda cfg: cfg.batch_size)
 def make_duet(context: AgentContext) -> DuetAgent:
     return DuetAgent(context)

@@ -383,8 +383,9 @@ class AgentEntry:
     """A registered agent: its factory, config dataclass, model roles, privilege, whether
     its observations must carry the view images (``images(config) -> bool``), the hashes of
     the files it loads (``artifacts``), those files (``artifact_files``: what an isolated
-    agent's private checkpoints folder holds) and how it settles the options it leaves to the
-    data (``settle``; None: it leaves none)."""
+    agent's private checkpoints folder holds), how it settles the options it leaves to the
+    data (``settle``; None: it leaves none) and how many episodes it plays in lockstep
+    (``batch(config) -> int``)."""
 
     name: str
     factory: AgentFactory
@@ -396,6 +397,7 @@ class AgentEntry:
     artifacts: Callable[[Any, Path], dict[str, str]] = lambda config, checkpoints: {}
     artifact_files: Callable[[Any, Path], list[Path]] = lambda config, checkpoints: []
     settle: Callable[[Any, frozenset[str]], Any] | None = None
+    batch: Callable[[Any], int] = lambda config: 1
 
 
 #: Agents registered outside the plugin packages: the external command (``--agent-cmd``).
@@ -409,7 +411,8 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
           perception: bool = False,
           artifacts: Callable[[Any, Path], dict[str, str]] | None = None,
           artifact_files: Callable[[Any, Path], list[Path]] | None = None,
-          settle: Callable[[Any, frozenset[str]], Any] | None = None
+          settle: Callable[[Any, frozenset[str]], Any] | None = None,
+          batch: Callable[[Any], int] | None = None
           ) -> Callable[[AgentFactory], AgentFactory]:
     """Register an agent factory: ``factory(context) -> Agent``.
 
@@ -427,7 +430,10 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
     settle: ``(config, cached kinds) -> config`` for options whose default depends on the
     data (MapGPT's ``mode=auto``: images where the run's perception caches them, else
     captions), given the perception kinds cached for every scan the run replays; the
-    manifest records the settled config and which options were settled.
+    manifest records the settled config and which options were settled. batch: ``config ->
+    n``, the episodes the agent plays in lockstep (its ``batch_size``; see ``Agent``): the
+    replay forms the batches from it before any work is handed out, so that a batch is the
+    same whatever the workers, the engine or a resume.
     """
 
     def needs(cfg: Any, flag: bool | Callable[[Any], bool] = images) -> bool:
@@ -438,7 +444,7 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
                                          needs, perception or images is True,
                                          artifacts or (lambda cfg, checkpoints: {}),
                                          artifact_files or (lambda cfg, checkpoints: []),
-                                         settle))
+                                         settle, batch or (lambda cfg: 1)))
         return factory
 
     return deco

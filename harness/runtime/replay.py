@@ -22,7 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Container, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -269,6 +269,26 @@ def batch_size(agent: Agent) -> int:
     return n
 
 
+def lockstep_groups(episodes: Sequence[Episode], n: int) -> list[list[Episode]]:
+    """The batches ``episodes`` are played in, ``n`` at a time: each scan's episodes, in the
+    order given, cut into groups of ``n`` (its last may be shorter); scans in the order they
+    first come. Every caller forms them from one order (the handles'), so a batch is the same
+    however the episodes are then shared out."""
+    by_scan: dict[str, list[Episode]] = {}
+    for e in episodes:
+        by_scan.setdefault(e.scan, []).append(e)
+    return [eps[k:k + n] for eps in by_scan.values() for k in range(0, len(eps), max(1, n))]
+
+
+def _todo(ordered: Sequence[Episode], done: Container[str], n: int) -> list[Episode]:
+    """The episodes (of ``ordered``) a run still plays: those of every batch of ``n`` with an
+    episode not ``done``, the batch whole (its finished episodes are played again, with it:
+    an episode's numbers may depend on the batch it was in), in the order given."""
+    keep = {e.instr_id for g in lockstep_groups(ordered, n)
+            if any(e.instr_id not in done for e in g) for e in g}
+    return [e for e in ordered if e.instr_id in keep]
+
+
 def _play_lockstep(world: World, agent: Agent, episodes: Sequence[Episode], max_steps: int,
                    observer: Observer | None, session: Session,
                    handles: Mapping[str, str]) -> list[tuple[EpisodeRecord, list[StepRecord]]]:
@@ -434,16 +454,20 @@ class _Runtime:
         """Each episode's record, in order: one at a time, or ``batch_size`` at a time in
         lockstep for an agent that plays a batch (``_play_lockstep``)."""
         lanes = batch_size(self.agent)
+        declared = lockstep_of(self.spec)
+        if lanes != declared:
+            raise HarnessError(f"agent {self.spec.agent} plays {lanes} episodes at a time but "
+                               f"its registration says {declared} (``@agent(..., batch=)``): "
+                               "the replay forms its batches from what the registration says")
         max_steps = self.spec.config.max_steps
         if lanes == 1:
             for ep in episodes:
                 yield _finished(*_play(self.world, self.agent, ep, max_steps, self.observer,
                                        self.session, self.handles[ep.instr_id]))
             return
-        for k in range(0, len(episodes), lanes):
-            for rec, steps in _play_lockstep(self.world, self.agent, episodes[k:k + lanes],
-                                             max_steps, self.observer, self.session,
-                                             self.handles):
+        for group in lockstep_groups(episodes, lanes):
+            for rec, steps in _play_lockstep(self.world, self.agent, group, max_steps,
+                                             self.observer, self.session, self.handles):
                 yield _finished(rec, steps)
 
 
@@ -482,7 +506,7 @@ def _chunk_shards(world: World, split: str, chunks: list[list[str]]) -> list[Sha
 _TAIL_PIECES = 4
 
 
-def _chunks(episodes: Sequence[Episode], workers: int = 1) -> list[list[str]]:
+def _chunks(episodes: Sequence[Episode], workers: int = 1, batch: int = 1) -> list[list[str]]:
     """One work unit per scan, the scans with most episodes first: a scan's world files and
     perception shards are loaded by one worker only (units of a few episodes had every worker
     load nearly every scan, which cost more than the second worker gained), and handing out
@@ -491,7 +515,8 @@ def _chunks(episodes: Sequence[Episode], workers: int = 1) -> list[list[str]]:
     With several workers the last ``workers`` scans are each cut into ``_TAIL_PIECES``
     pieces, put last: scans hold similar numbers of episodes, so whole scans alone left one
     worker idle for most of a scan at the end; a piece costs a second load of its scan only
-    when another worker takes it (about a tenth of a second)."""
+    when another worker takes it (about a tenth of a second). A piece holds whole batches of
+    ``batch`` episodes (``lockstep_groups``)."""
     by_scan: dict[str, list[str]] = {}
     for e in episodes:
         by_scan.setdefault(e.scan, []).append(e.instr_id)
@@ -502,6 +527,7 @@ def _chunks(episodes: Sequence[Episode], workers: int = 1) -> list[list[str]]:
     pieces = []
     for unit in tail:
         size = -(-len(unit) // _TAIL_PIECES)
+        size = -(-size // batch) * batch  # whole batches
         pieces += [unit[k:k + size] for k in range(0, len(unit), size)]
     return head + sorted(pieces, key=len, reverse=True)
 
@@ -551,6 +577,16 @@ def _from_partial_line(line: str) -> Finished:
     return Finished(_record_from({**d["record"], "trace": trace}),
                     tuple((str(a), int(b), int(c), str(k), str(st))
                           for a, b, c, k, st in d["calls"]), str(d["answers"]))
+
+
+def lockstep_of(spec: RunSpec) -> int:
+    """The episodes the run's agent plays in lockstep, as its registration says (``batch``)."""
+    entry = agent_entry(spec.agent)
+    cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
+    n = entry.batch(cfg)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise HarnessError(f"agent {spec.agent}: its batch is {n!r}, not a positive integer")
+    return n
 
 
 def artifacts_of(spec: RunSpec) -> dict[str, str]:
@@ -825,8 +861,8 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
         # a NOT-FOUND episode follows its FOUND twin); records keep the dataset's order.
         order = episode_handles(run_salt(world.version, config.split, config.seed),
                                 [e.instr_id for e in episodes])
-        todo = sorted((e for e in episodes if e.instr_id not in done),
-                      key=lambda e: order[e.instr_id])
+        lanes = lockstep_of(spec)
+        todo = _todo(sorted(episodes, key=lambda e: order[e.instr_id]), done, lanes)
         bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
                    desc=f"replay {agent_name}", disable=not progress)
         TIMINGS.lap("claim")
@@ -842,14 +878,16 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
                 # scan by scan, as the workers take them (the records keep the episodes'
                 # order): the cost does not depend on how the split interleaves its scans
                 by_id = {e.instr_id: e for e in todo}
-                for f in runtime.run([by_id[i] for chunk in _chunks(todo) for i in chunk]):
+                for f in runtime.run([by_id[i] for chunk in _chunks(todo, 1, lanes)
+                                      for i in chunk]):
                     keep((f,))
                     bar.update(1)
             elif todo:
                 env = thread_env(local_threads(eng, len({e.scan for e in todo})))
                 if env != job.env:  # fewer scans than workers: the threads split otherwise
                     job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=env)
-                shards = _chunk_shards(world, config.split, _chunks(todo, eng.workers or 1))
+                shards = _chunk_shards(world, config.split,
+                                       _chunks(todo, eng.workers or 1, lanes))
                 kw = {"here": runtime} if runtime is not None else {}
                 try:
                     for _, chunk in run_shards(job, shards, eng, bar.update,
