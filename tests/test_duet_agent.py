@@ -230,8 +230,9 @@ def test_the_panorama_memo_changes_no_byte_and_skips_repeated_passes(
     for size in (duet_agent.PANO_MEMO_BYTES, 0):
         monkeypatch.setattr(duet_agent, "PANO_MEMO_BYTES", size)
         passes.clear()
+        # episodes played alone: without the memo, a batch's panoramas go in one pass
         run = _replay(small_world, small_perception, tmp_path / str(size),
-                      {"checkpoint": str(ckpt)}, limit=24)
+                      {"checkpoint": str(ckpt), "batch_size": 1}, limit=24)
         decisions = sum(s.observation.startswith(f"at {s.viewpoint} (step")
                         for r in read_records(run) for s in steps_from_json(r.trace))
         runs.append((run, len(passes), decisions))

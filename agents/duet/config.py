@@ -204,11 +204,12 @@ class DuetConfig:
     exact_start: start at the episode's exact heading (this project's start before issue 22).
         Off: VLN-DUET's start, MatterSim's discretised heading, the nearest 30-degree step
         (``features.start_pose``).
-    batch_size: episodes played in lockstep, as VLN-DUET's environment runs a batch: each
-        round one navigation pass over every episode that decides then (padded and masked;
-        episodes that have ended drop out). 1: one episode at a time. The decisions are the
-        same but for float rounding in the padded pass (``docs/scaling.md`` says what was
-        measured).
+    batch_size: episodes played in lockstep, as VLN-DUET's environment runs a batch (8, its
+        ``run_reverie.sh``'s ``--batch_size``): each round one navigation pass over every
+        episode that decides then (padded and masked; episodes that have ended drop out). 1:
+        one episode at a time. The decisions are the same but for float rounding in the
+        padded pass (``docs/scaling.md`` says what was measured); the batches are formed
+        the same way whatever the workers or a resume.
     """
 
     train_config: str = "small"
@@ -221,4 +222,4 @@ class DuetConfig:
     threads: int = 1
     exact_pose: bool = False
     exact_start: bool = False
-    batch_size: int = 1
+    batch_size: int = 8
