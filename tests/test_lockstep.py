@@ -190,3 +190,26 @@ def test_batches_do_not_depend_on_the_workers(small_world: Path, tmp_path: Path)
             for n in (1, 2)]
     for n in ("episodes.parquet", "manifest.json"):
         assert (runs[0] / n).read_bytes() == (runs[1] / n).read_bytes()
+
+
+def test_run_episodes_plays_batches_and_gives_run_episodes_records(small_world: Path) -> None:
+    from harness.runtime.replay import run_episode, run_episodes
+
+    world = World(small_world, "fixture")
+    eps = world.episodes("train")[:10]  # two scans, interleaved or not
+    rounds: list[int] = []
+    records = {}
+    for batch in (1, 3):
+        session = Session()
+        agent = make_lockstep(session.context(max_steps=MAX_STEPS, config=LockstepConfig(
+            batch_size=batch, mode="quiet")))
+        real = agent.prepare
+        agent.prepare = lambda obs, real=real: (rounds.append(len(obs)), real(obs))[1]
+        records[batch] = run_episodes(world, agent, eps, MAX_STEPS, None, session)
+        if batch == 1:
+            assert records[1] == [run_episode(world, agent, e, MAX_STEPS, None, session)
+                                  for e in eps]
+            assert not rounds  # one at a time: no prepare
+    assert records[1] == records[3]
+    assert [r.instr_id for r in records[3]] == [e.instr_id for e in eps]
+    assert rounds and max(rounds) == 3

@@ -19,7 +19,7 @@ after the walk the rollout faces the pose the replay faces (``exact_pose``).
 Determinism: ``torch.use_deterministic_algorithms(True)``, ``threads`` fixed, and every epoch's
 randomness (episode order, dropout, sampling) seeded from (seed, epoch), so a run resumed from
 its per-epoch ``last.pt`` ends with the weights an uninterrupted run ends with. Each epoch is
-validated by replaying the agent (``harness.runtime.replay.run_episode``) on ``val_split`` and scoring
+validated by replaying the agent (``harness.runtime.replay.run_episodes``) on ``val_split`` and scoring
 with ``harness.scoring.score``; ``selected.pt`` keeps the epoch with the best ``select`` metric.
 """
 
@@ -284,7 +284,7 @@ def validate(model: DuetModel, world: World, observer: Observer, episodes: Seque
     """Replay the agent with ``model`` on ``episodes`` and score them (harness.scoring.score)."""
     from agents.duet.agent import DuetAgent
     from harness.runtime.host import Session
-    from harness.runtime.replay import run_episode
+    from harness.runtime.replay import run_episodes
     from harness.scoring.score import from_record, score_trajectories
 
     session = Session()
@@ -297,8 +297,9 @@ def validate(model: DuetModel, world: World, observer: Observer, episodes: Seque
     was = model.training
     model.eval()
     try:
-        records = [run_episode(world, agent, ep, cfg.max_steps, observer, session)
-                   for ep in episodes]
+        # in lockstep, batches of the agent's default (VLN-DUET's 8): the decisions of a
+        # batch are those of its episodes alone, to float rounding (docs/scaling.md)
+        records = run_episodes(world, agent, episodes, cfg.max_steps, observer, session)
     finally:
         session.close()
     model.train(was)

@@ -160,6 +160,28 @@ def run_episode(world: World, agent: Agent, episode: Episode, max_steps: int,
     return replace(rec, trace=steps_to_json(steps))
 
 
+def run_episodes(world: World, agent: Agent, episodes: Sequence[Episode], max_steps: int,
+                 observer: Observer | None = None, session: Session | None = None
+                 ) -> list[EpisodeRecord]:
+    """``run_episode`` of each of ``episodes``, in their order; an agent with a
+    ``batch_size`` above 1 plays them in lockstep, in the batches ``lockstep_groups`` forms
+    (each scan's episodes, in the order given)."""
+    own = session is None
+    sess = session if session is not None else Session()
+    try:
+        lanes = batch_size(agent)
+        handles = episode_handles(sess.salt, [e.instr_id for e in episodes])
+        played = ([_play(world, agent, e, max_steps, observer, sess, handles[e.instr_id])
+                   for e in episodes] if lanes == 1 else
+                  [x for g in lockstep_groups(episodes, lanes)
+                   for x in _play_lockstep(world, agent, g, max_steps, observer, sess, handles)])
+    finally:
+        if own:
+            sess.close()
+    by_id = {rec.instr_id: replace(rec, trace=steps_to_json(steps)) for rec, steps in played}
+    return [by_id[e.instr_id] for e in episodes]
+
+
 class _Lane:
     """One episode as the replay loop plays it: its env, its trace and the agent's error.
     ``_play`` plays one lane alone; ``_play_lockstep`` plays several a step at a time."""
