@@ -38,6 +38,8 @@ class Probe:
                 "cwd": os.getcwd(), "cwd_files": sorted(os.listdir(os.getcwd())),
                 "env": dict(os.environ), "modules": sorted(sys.modules),
                 "hosts": [type(h).__name__ for h in api._HOSTS.values()],
+                "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                else None,
                 "checkpoints": str(ck) if ck else None,
                 "checkpoint_files": sorted(str(p.relative_to(ck)) for p in ck.rglob("*")
                                            if p.is_file()) if ck else []}))

@@ -7,6 +7,7 @@ from __future__ import annotations
 import ast
 import json
 import math
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -260,6 +261,22 @@ def test_the_childs_folder_environment_and_modules_are_scrubbed(
     assert seen["checkpoint_files"][0].startswith("duet/") \
         and seen["checkpoint_files"][0].endswith("/selected.pt")
     assert not cwd.parent.exists()  # removed when the run ended
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="no CPU affinity on this OS")
+def test_a_one_worker_replay_shares_one_cpu_with_its_agent_and_gives_it_back(
+        small_world: Path, cache: Path, tmp_path: Path) -> None:
+    before = os.sched_getaffinity(0)
+    seen = {}
+    for workers in (1, 2):
+        run = replay(World(small_world, "fixture"), _cfg(small_world, limit=1),
+                     "test-isolate-probe", {}, tmp_path / f"runs{workers}", progress=False,
+                     cache_dir=str(cache), isolate=True, workers=workers)
+        seen[workers] = json.loads(json.loads(read_records(run)[0].trace)[0]["observation"])
+        assert os.sched_getaffinity(0) == before  # this process has its CPUs back
+    assert seen[1]["cpus"] == [min(before)]
+    # several workers: each process keeps the CPUs it had
+    assert seen[2]["cpus"] == sorted(before)
 
 
 def test_an_agents_error_is_the_same_record_on_either_side(small_world: Path,

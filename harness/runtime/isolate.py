@@ -107,7 +107,31 @@ def module_root(module: str) -> str:
     return str(path)
 
 
-def _shutdown(proc: subprocess.Popen[str], files: list[IO[Any]], folder: str) -> None:
+def _pin_together(child: int) -> set[int] | None:
+    """Put this process and ``child`` on one CPU (the lowest this process may use) and return
+    the CPUs this process had, to restore at the end; None where the OS has no affinity
+    call. The two take turns, one message at a time: on one CPU each hand-over is a switch
+    between two processes, not a wake-up of another CPU (the isolate benchmark: about 0.8x
+    the time of the two unpinned; docs/isolation.md)."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    try:
+        had = os.sched_getaffinity(0)
+        one = {min(had)}
+        os.sched_setaffinity(child, one)
+        os.sched_setaffinity(0, one)
+    except OSError:
+        return None
+    return had
+
+
+def _shutdown(proc: subprocess.Popen[str], files: list[IO[Any]], folder: str,
+              restore: set[int] | None = None) -> None:
+    if restore is not None:
+        try:
+            os.sched_setaffinity(0, restore)
+        except OSError:
+            pass
     try:
         if proc.poll() is None:
             try:
@@ -141,7 +165,8 @@ class IsolatedAgent:
 
     def __init__(self, name: str, argv: list[str], context: AgentContext, *,
                  config: dict[str, Any], folder: Path, cwd: Path, env: dict[str, str],
-                 checkpoints: Path | None = None, module: str | None = None) -> None:
+                 checkpoints: Path | None = None, module: str | None = None,
+                 pin: bool = False) -> None:
         self.name = name
         self.context = context
         self.privileged = isinstance(context, PrivilegedContext)
@@ -161,8 +186,9 @@ class IsolatedAgent:
             self._stderr.close()
             shutil.rmtree(folder, ignore_errors=True)
             raise HarnessError(f"agent {name}: cannot start `{shlex.join(argv)}`: {e}") from None
+        restore = _pin_together(self._proc.pid) if pin else None
         self._closer = weakref.finalize(self, _shutdown, self._proc,
-                                        [self._stderr], str(folder))
+                                        [self._stderr], str(folder), restore)
         graphs = [context.graph[s].to_dict() for s in context.graph]
         self._sent_graphs.update(context.graph)
         start = {"op": "start", "protocol": PROTOCOL_VERSION, "agent": name,
@@ -414,8 +440,10 @@ def private_checkpoints(entry: AgentEntry, config: Any, checkpoints: Path | None
 
 
 def isolated(entry: AgentEntry, config: Any, config_values: dict[str, Any],
-             context: AgentContext) -> IsolatedAgent:
-    """``entry``'s agent in a process of its own (``python -m harness.runtime.agent_child``)."""
+             context: AgentContext, pin: bool = False) -> IsolatedAgent:
+    """``entry``'s agent in a process of its own (``python -m harness.runtime.agent_child``);
+    ``pin``: this process and the agent's share one CPU while it runs (a replay that runs
+    in this process alone, one worker: ``_pin_together``)."""
     import harness
 
     folder = Path(tempfile.mkdtemp(prefix=f"vlnnf-agent-{entry.name}-"))
@@ -431,7 +459,7 @@ def isolated(entry: AgentEntry, config: Any, config_values: dict[str, Any],
         raise
     return IsolatedAgent(entry.name, [sys.executable, "-m", "harness.runtime.agent_child"], context,
                          config=config_values, folder=folder, cwd=cwd, env=env,
-                         checkpoints=ck, module=module)
+                         checkpoints=ck, module=module, pin=pin)
 
 
 # ---- an external command ---------------------------------------------------------------------

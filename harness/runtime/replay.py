@@ -394,7 +394,9 @@ def model_specs(spec: RunSpec) -> dict[str, dict[str, Any]]:
 class _Runtime:
     """One process's agent, world, references, perception and models for a RunSpec."""
 
-    def __init__(self, spec: RunSpec, world: World | None = None) -> None:
+    def __init__(self, spec: RunSpec, world: World | None = None, alone: bool = False) -> None:
+        """``alone``: this process runs the whole replay (one worker), so an isolated agent's
+        process may share its CPU (``harness.runtime.isolate.isolated``'s ``pin``)."""
         cfg = spec.config
         self.spec = spec
         self.world = world or World(cfg.root, cfg.source, dataset=cfg.dataset)
@@ -427,7 +429,8 @@ class _Runtime:
         if spec.isolate and entry.name != "external":  # the external agent is a process already
             from harness.runtime.isolate import isolated
 
-            self.agent: Agent = isolated(entry, agent_cfg, spec.agent_config, context)
+            self.agent: Agent = isolated(entry, agent_cfg, spec.agent_config, context,
+                                         pin=alone)
         else:
             self.agent = entry.factory(context)
         if cfg.perception is not None:
@@ -844,7 +847,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
         # collects
         job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=early.env)
         early.warm(job)  # the helpers build their runtime while this process builds its own
-        runtime = _Runtime(spec, world) if eng.name == "local" else None
+        runtime = _Runtime(spec, world, alone=eng.in_process) if eng.name == "local" else None
         TIMINGS.lap("runtime")
         try:
             return _replay(world, spec, job, runtime, Path(runs_dir), progress, eng, resume,
