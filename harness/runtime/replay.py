@@ -280,8 +280,6 @@ def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
     return lane.record()
 
 
-
-
 def batch_size(agent: Agent) -> int:
     """How many episodes ``agent`` plays in lockstep (its ``batch_size``; 1 when it has none)."""
     n = getattr(agent, "batch_size", 1)
@@ -482,7 +480,7 @@ class _Runtime:
         declared = lockstep_of(self.spec)
         if lanes != declared:
             raise HarnessError(f"agent {self.spec.agent} plays {lanes} episodes at a time but "
-                               f"its registration says {declared} (``@agent(..., batch=)``): "
+                               f"its registration says {declared} (@agent(..., batch=...)): "
                                "the replay forms its batches from what the registration says")
         max_steps = self.spec.config.max_steps
         if lanes == 1:
