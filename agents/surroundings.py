@@ -119,9 +119,7 @@ def _best_per_box(detections: Sequence[Detection], proposals: Sequence[Proposal]
     unmatched box the best among the detections of that very box (ties: the first label)."""
     best: dict[tuple[object, ...], tuple[Detection, str | None]] = {}
     dets = list(detections)
-    # match_id's answers, for hundreds of boxes at once
-    oids = ProposalIndex(proposals).match_ids([d.view for d in dets], [d.box for d in dets])
-    for d, oid in zip(dets, oids, strict=True):
+    for d, oid in zip(dets, ProposalIndex(proposals).detection_ids(dets), strict=True):
         if oid is not None:
             key: tuple[object, ...] = (d.view, oid)
         else:

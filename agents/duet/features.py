@@ -268,9 +268,7 @@ def object_tokens(obs: Observation, *, obj_feat_size: int, angle_feat_size: int,
     if largest:
         dets = list(p.detections or ())
         # ``p.object_of`` of every detection, at once
-        oids = ProposalIndex(p.proposals).match_ids([d.view for d in dets],
-                                                    [d.box for d in dets])
-        for d, oid in zip(dets, oids, strict=True):
+        for d, oid in zip(dets, ProposalIndex(p.proposals).detection_ids(dets), strict=True):
             if oid is not None and (oid not in seen or d.score > seen[oid][0]):
                 seen[oid] = (d.score, d.label)
     best = {oid: (*seen.get(oid, (0.0, "object")), view, box)

@@ -76,11 +76,12 @@ def match_id(view: int, box: Sequence[float], proposals: Sequence[Proposal] | No
 
 
 class ProposalIndex:
-    """A viewpoint's proposals made ready for many ``match_id`` calls: each view's proposals,
-    in their order, with their boxes' floats, ends and area worked out once. An agent that
-    matches every detection of a viewpoint (hundreds on real REVERIE) walks only the
-    proposals of a detection's view, with ``iou``'s arithmetic in the same order, so
-    ``index.match_id(view, box)`` is ``match_id(view, box, proposals)``, float for float."""
+    """A viewpoint's proposals made ready for matching many boxes: each view's proposals, in
+    their order, with their boxes' floats, ends and area worked out once. An agent that
+    matches every detection of a viewpoint (hundreds on real REVERIE) matches them all at once
+    (``detection_ids``, ``match_ids``) against the proposals of their views, with ``iou``'s
+    arithmetic in the same order, so each answer is ``match_id(view, box, proposals)``'s,
+    float for float."""
 
     __slots__ = ("_by_view", "_arrays")
 
@@ -138,28 +139,14 @@ class ProposalIndex:
     def match_id(self, view: int, box: Sequence[float], min_iou: float = MIN_IOU
                  ) -> str | None:
         """``match_id(view, box, proposals)`` of the proposals this index was made of."""
-        cands = self._by_view.get(view)
-        if not cands:
-            return None
-        ax, ay, aw, ah = map(float, box)
-        ax2, ay2, area = ax + aw, ay + ah, aw * ah
-        best: Proposal | None = None
-        best_iou = 0.0
-        for p, bx, by, bx2, by2, barea in cands:
-            # min(a, b) and max(a, b) as the builtins pick them (the first on a tie)
-            iw = (bx2 if bx2 < ax2 else ax2) - (bx if bx > ax else ax)
-            ih = (by2 if by2 < ay2 else ay2) - (by if by > ay else ay)
-            if iw <= 0 or ih <= 0:
-                continue
-            inter = iw * ih
-            union = area + barea - inter
-            v = inter / union if union > 0 else 0.0
-            if v > best_iou:
-                best, best_iou = p, v
-        if best is None or best_iou < min_iou:
-            return None
-        return best.obj_id
+        return self.match_ids([view], [box], min_iou)[0]
 
+    def detection_ids(self, detections: Sequence[Any], min_iou: float = MIN_IOU
+                      ) -> list[str | None]:
+        """The proposal id each detection (``view`` and ``box``) matches, None where none
+        does (``match_ids``)."""
+        return self.match_ids([d.view for d in detections], [d.box for d in detections],
+                              min_iou)
 
 def proposals_of(sightings: Mapping[str, Any]) -> tuple[Proposal, ...]:
     """A viewpoint's proposals from its REVERIE sightings (object id -> sighting with
