@@ -45,7 +45,7 @@ from agents.duet.checkpoint import (
 from agents.duet.config import DuetConfig
 from agents.duet.digest import weights_digest
 from agents.duet.features import encode_instruction, start_pose, view_pose
-from agents.duet.model import DuetModel
+from agents.duet.model import DuetModel, pad_stack
 from agents.duet.policy import (
     Decision,
     EpisodeState,
@@ -256,15 +256,7 @@ def _action_text(a: Action) -> str:
 def _stack_text(eps: Sequence[_Episode]) -> tuple[torch.Tensor, torch.Tensor]:
     """The episodes' instruction encodings (each made alone, at ``reset``) as one padded
     batch, with its mask: padding is masked out of every attention over the text."""
-    length = max(ep.txt.size(1) for ep in eps)
-    first = eps[0].txt
-    txt = first.new_zeros((len(eps), length, first.size(2)))
-    mask = eps[0].txt_mask.new_zeros((len(eps), length))
-    for i, ep in enumerate(eps):
-        n = ep.txt.size(1)
-        txt[i, :n] = ep.txt[0]
-        mask[i, :n] = ep.txt_mask[0]
-    return txt, mask
+    return (pad_stack([ep.txt[0] for ep in eps]), pad_stack([ep.txt_mask[0] for ep in eps]))
 
 
 def _summary(obs: Observation, res: StepResult, dec: Decision, i: int = 0) -> str:

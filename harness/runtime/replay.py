@@ -56,6 +56,7 @@ from harness.runtime.agent_api import (
     PREPARE_WHERE,
     Agent,
     AgentContext,
+    AgentEntry,
     EpisodeSpec,
     NavGraphView,
     PrivilegedContext,
@@ -169,12 +170,9 @@ def run_episodes(world: World, agent: Agent, episodes: Sequence[Episode], max_st
     own = session is None
     sess = session if session is not None else Session()
     try:
-        lanes = batch_size(agent)
         handles = episode_handles(sess.salt, [e.instr_id for e in episodes])
-        played = ([_play(world, agent, e, max_steps, observer, sess, handles[e.instr_id])
-                   for e in episodes] if lanes == 1 else
-                  [x for g in lockstep_groups(episodes, lanes)
-                   for x in _play_lockstep(world, agent, g, max_steps, observer, sess, handles)])
+        played = list(_play_all(world, agent, episodes, batch_size(agent), max_steps,
+                                observer, sess, handles))
     finally:
         if own:
             sess.close()
@@ -283,7 +281,7 @@ def _play(world: World, agent: Agent, episode: Episode, max_steps: int,
 def batch_size(agent: Agent) -> int:
     """How many episodes ``agent`` plays in lockstep (its ``batch_size``; 1 when it has none)."""
     n = getattr(agent, "batch_size", 1)
-    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+    if not _positive_int(n):
         raise HarnessError(f"agent {type(agent).__name__}: batch_size must be a positive "
                            f"integer, not {n!r}")
     return n
@@ -307,6 +305,19 @@ def _todo(ordered: Sequence[Episode], done: Container[str], n: int) -> list[Epis
     keep = {e.instr_id for g in lockstep_groups(ordered, n)
             if any(e.instr_id not in done for e in g) for e in g}
     return [e for e in ordered if e.instr_id in keep]
+
+
+def _play_all(world: World, agent: Agent, episodes: Sequence[Episode], lanes: int,
+              max_steps: int, observer: Observer | None, session: Session,
+              handles: Mapping[str, str]) -> Iterator[tuple[EpisodeRecord, list[StepRecord]]]:
+    """Each episode's record and steps, in order: one at a time (``lanes`` 1), else in the
+    lockstep batches of ``lockstep_groups``."""
+    if lanes == 1:
+        for e in episodes:
+            yield _play(world, agent, e, max_steps, observer, session, handles[e.instr_id])
+        return
+    for group in lockstep_groups(episodes, lanes):
+        yield from _play_lockstep(world, agent, group, max_steps, observer, session, handles)
 
 
 def _play_lockstep(world: World, agent: Agent, episodes: Sequence[Episode], max_steps: int,
@@ -401,6 +412,8 @@ class _Runtime:
         self.refs = References(self.world)
         entry = agent_entry(spec.agent)
         agent_cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
+        #: the episodes the agent plays in lockstep, as its registration says
+        self.batch = _declared_batch(entry, agent_cfg)
         llms: dict[str, Any] = {}
         self.model_info: dict[str, dict[str, Any]] = {}
         for role, ms in model_specs(spec).items():
@@ -477,21 +490,14 @@ class _Runtime:
         """Each episode's record, in order: one at a time, or ``batch_size`` at a time in
         lockstep for an agent that plays a batch (``_play_lockstep``)."""
         lanes = batch_size(self.agent)
-        declared = lockstep_of(self.spec)
-        if lanes != declared:
+        if lanes != self.batch:
             raise HarnessError(f"agent {self.spec.agent} plays {lanes} episodes at a time but "
-                               f"its registration says {declared} (@agent(..., batch=...)): "
+                               f"its registration says {self.batch} (@agent(..., batch=...)): "
                                "the replay forms its batches from what the registration says")
-        max_steps = self.spec.config.max_steps
-        if lanes == 1:
-            for ep in episodes:
-                yield _finished(*_play(self.world, self.agent, ep, max_steps, self.observer,
-                                       self.session, self.handles[ep.instr_id]))
-            return
-        for group in lockstep_groups(episodes, lanes):
-            for rec, steps in _play_lockstep(self.world, self.agent, group, max_steps,
-                                             self.observer, self.session, self.handles):
-                yield _finished(rec, steps)
+        for rec, steps in _play_all(self.world, self.agent, episodes, lanes,
+                                    self.spec.config.max_steps, self.observer, self.session,
+                                    self.handles):
+            yield _finished(rec, steps)
 
 
 # ---- the engine's job: chunks of one scan's episodes ------------------------------------------
@@ -606,10 +612,18 @@ def lockstep_of(spec: RunSpec) -> int:
     """The episodes the run's agent plays in lockstep, as its registration says (``batch``)."""
     entry = agent_entry(spec.agent)
     cfg: Any = resolve_config(entry.config, spec.agent_config, where=f"agent {spec.agent}")
+    return _declared_batch(entry, cfg)
+
+
+def _declared_batch(entry: AgentEntry, cfg: Any) -> int:
     n = entry.batch(cfg)
-    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-        raise HarnessError(f"agent {spec.agent}: its batch is {n!r}, not a positive integer")
+    if not _positive_int(n):
+        raise HarnessError(f"agent {entry.name}: its batch is {n!r}, not a positive integer")
     return n
+
+
+def _positive_int(n: Any) -> bool:
+    return isinstance(n, int) and not isinstance(n, bool) and n >= 1
 
 
 def artifacts_of(spec: RunSpec) -> dict[str, str]:

@@ -188,7 +188,7 @@ class Encoder:
                 return {"$lz": [packed[0], self.encode(packed[1], where)]}
         adapter = _MATERIALISED.get(name)
         if adapter is not None:
-            return {"$m": [_name(t), self.encode(adapter[0](v), where)]}
+            return {"$m": [name, self.encode(adapter[0](v), where)]}
         if isinstance(v, Sequence):  # a lazily built sequence (Deferred): its tuple
             return self.encode(tuple(v), where)
         if isinstance(v, Mapping):
