@@ -23,7 +23,8 @@ def world_root(small_world: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def cache_dir(small_perception: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    # A copy: the entries' setups train checkpoints into it, which other tests must not find.
+    # A copy: the entries' setups install the shipped checkpoints into it, which other tests
+    # must not find.
     cache = tmp_path_factory.mktemp("golden-cache") / "cache"
     shutil.copytree(small_perception, cache)
     return cache
@@ -41,12 +42,6 @@ def test_replay_matches_golden(name: str, world_root: Path, cache_dir: Path,
     assert path.exists(), f"{path} missing: run `make golden`"
     want = json.loads(path.read_text())
     got = replay_golden(world_root, name, tmp_path, cache_dir)
-    if got["inputs"]["artifacts"] != want["inputs"]["artifacts"] and \
-            {**got["inputs"], "artifacts": None} == {**want["inputs"], "artifacts": None}:
-        # Training is bit-deterministic on one CPU type (tests/test_duet_train.py checks it);
-        # another CPU may round differently, and then its checkpoint is another model.
-        pytest.skip(f"{name}: the setup trained a checkpoint with other bits on this machine "
-                    f"({got['inputs']['artifacts']} vs {want['inputs']['artifacts']})")
     assert got["inputs"] == want["inputs"], "inputs changed (world or config): `make golden`"
     assert len(got["episodes"]) == len(want["episodes"])
     for g, w in zip(got["episodes"], want["episodes"], strict=True):

@@ -32,7 +32,8 @@ FLOORS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("dataset", ("harness.dataset",)),
     ("reports", ("harness.reports",)),
     # an agent's trainer runs replays and scores them, as the suite does
-    ("suite", ("harness.suite", "fixtures.golden", "fixtures.real_llm", "agents.duet.train",
+    ("suite", ("harness.suite", "fixtures.golden", "fixtures.checkpoints",
+               "fixtures.real_llm", "agents.duet.train",
                "agents.roam.train")),
     ("cli", ("harness.cli", "agents.duet.cli", "agents.roam.cli")),
 )

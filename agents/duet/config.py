@@ -81,6 +81,12 @@ MODEL_CONFIGS: dict[str, ModelConfig] = {
                          num_l_layers=2, num_pano_layers=1, num_x_layers=1,
                          max_position_embeddings=128, image_feat_size=128, obj_feat_size=128,
                          feat_dropout=0.1),
+    # Smaller still, for the checkpoints shipped with the fixtures (fixtures/checkpoints/): the
+    # word embeddings are most of a checkpoint's bytes, and they scale with the hidden size.
+    "tiny": ModelConfig(hidden_size=16, num_attention_heads=2, intermediate_size=32,
+                        num_l_layers=1, num_pano_layers=1, num_x_layers=1,
+                        max_position_embeddings=128, image_feat_size=128, obj_feat_size=128,
+                        feat_dropout=0.1),
 }
 
 
@@ -169,6 +175,9 @@ TRAIN_CONFIGS: dict[str, TrainConfig] = {
     # DUET's REVERIE fine-tuning: DAgger with ml_weight 0.2, lr 1e-5, batch 8.
     "reverie-base": TrainConfig(model="reverie-base", train_alg="dagger", lr=1e-5,
                                 epochs=50),
+    # The recipe of the checkpoints shipped with the fixtures (``python -m fixtures.checkpoints``):
+    # seconds on the small fixture world.
+    "tiny": TrainConfig(model="tiny", epochs=3, limit=32, batch_size=4, val_limit=16),
 }
 
 

@@ -490,8 +490,8 @@ TINY_RECIPE: dict[str, Any] = dict(epochs=2, limit=16, batch_size=4, val_split="
 
 
 def tiny_checkpoint(world: World, cache_dir: str | Path, split: str = "val_unseen") -> Path:
-    """A small DUET checkpoint trained by a fixed recipe on ``split`` (for golden replays and
-    tests that need *a* trained model), left where the agent's default lookup finds it:
+    """A small DUET checkpoint trained by a fixed recipe on ``split`` (for tests
+    that need *a* trained model), left where the agent's default lookup finds it:
     ``<cache_dir>/checkpoints/duet/small-tiny/selected.pt``. Training is deterministic, so
     calling it again finds the finished run and returns the same file."""
     out = checkpoints_root(cache_dir) / "small-tiny"

@@ -1,6 +1,7 @@
 """ROAM's card: the paper's method (the hybrid row), its ablations (single stage, no FREE) and
-the tau sweep, each a config file of ``configs/``; the two-stage goldens replay a navigator
-trained by a fixed tiny recipe (``agents.roam.train.tiny_navigator``)."""
+the tau sweep, each a config file of ``configs/``; the two-stage goldens replay the tiny room
+navigator shipped with the fixtures (``fixtures.checkpoints``), so they compare on every
+machine."""
 
 from harness.runtime.agent_api import AgentCard, GoldenCase, SuiteRow
 
@@ -15,13 +16,18 @@ def _trains(stem: str) -> str | None:
     return None if stem == "ablation-single" else NAVIGATOR
 
 
+def _golden(stem: str, profile: str) -> GoldenCase:
+    if _trains(stem) is None:
+        return GoldenCase(f"{stem}-{profile}", config_file=f"configs/{stem}.toml",
+                          model=profile, perception=True, episodes=24)
+    return GoldenCase(f"{stem}-{profile}", config=(("navigator_train_config", "tiny"),),
+                      config_file=f"configs/{stem}.toml", model=profile, perception=True,
+                      episodes=24, setup="fixtures.checkpoints:install_navigator")
+
+
 CARD = AgentCard(
     method="ROAM", setting="hybrid",
-    golden=tuple(
-        GoldenCase(f"{stem}-{p}", config_file=f"configs/{stem}.toml", model=p, perception=True,
-                   episodes=24,
-                   setup=None if stem == "ablation-single" else "agents.roam.train:tiny_navigator")
-        for stem in _STEMS for p in ("mock-llm-v1", "mock-noisy")),
+    golden=tuple(_golden(stem, p) for stem in _STEMS for p in ("mock-llm-v1", "mock-noisy")),
     suite=(SuiteRow("main", "-full", profiles="each", config_file="configs/full.toml",
                     trains=NAVIGATOR),
            *(SuiteRow("ablation", f"-{c}", profiles="each", config_file=f"configs/{c}.toml",

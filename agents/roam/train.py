@@ -78,7 +78,7 @@ def train_navigator(world: Any, *, config_name: str = "small",
 
 def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen") -> Path:
     """A small room navigator trained by DUET's fixed tiny recipe (``agents.duet.train.
-    TINY_RECIPE``) on reach paths, selected by Reach SR, for golden replays and tests that need
+    TINY_RECIPE``) on reach paths, selected by Reach SR, for tests that need
     *a* trained navigator: ``<cache_dir>/checkpoints/roam-navigator/small-tiny/selected.pt``,
     where the default lookup of a replay with ``--cache-dir <cache_dir>`` finds it. Training is
     deterministic, so calling it again finds the finished run and returns the same file."""
