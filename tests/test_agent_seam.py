@@ -19,6 +19,7 @@ import pytest
 import seam_agents
 from click.testing import CliRunner
 
+from fixtures.checkpoints import AGENT_CONFIG
 from harness.cli.main import main
 from harness.core.errors import HarnessError
 from harness.references.episodes import References
@@ -178,7 +179,7 @@ def test_flipping_every_label_changes_no_non_oracle_agent(name: str, trimmed: Pa
     for world_root in (trimmed, flipped):
         w = World(world_root)
         runs.append(replay(w, _cfg(world_root, perception=perception),
-                           name, {}, tmp_path / "runs", progress=False,
+                           name, AGENT_CONFIG.get(name, {}), tmp_path / "runs", progress=False,
                            cache_dir=str(perception_cache)))
     a, b = runs
     assert a != b  # other files, so another run
@@ -238,7 +239,8 @@ def test_config_file_and_set_resolve_into_the_manifest(root: Path, tmp_path: Pat
 # ---- replay at scale -------------------------------------------------------------------------
 
 def _files(run: Path) -> dict[str, bytes]:
-    return {n: (run / n).read_bytes() for n in ("manifest.json", "episodes.parquet")}
+    return {n: (run / n).read_bytes()
+            for n in ("manifest.json", "episodes.parquet", "steps.parquet")}
 
 
 def test_two_workers_write_the_same_run_as_one(root: Path, tmp_path: Path) -> None:

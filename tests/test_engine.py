@@ -399,7 +399,7 @@ def test_ray_runs_retries_and_names_shards(ray_cluster: EngineConfig, tmp_path: 
 
 
 def _run_files(run: Path) -> dict[str, bytes]:
-    return {n: (run / n).read_bytes() for n in ("manifest.json", "episodes.parquet")}
+    return {n: (run / n).read_bytes() for n in ("manifest.json", "episodes.parquet", "steps.parquet")}
 
 
 @pytest.mark.slow

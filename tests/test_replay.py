@@ -168,8 +168,9 @@ def _manifest(run_id: str = "r1", episodes: int = 2) -> RunManifest:
 
 RECORDS = [
     EpisodeRecord(instr_id="e1", trajectory=("h0", "h1"), outcome="FOUND", decision="FOUND",
-                  pred_obj_id="2", steps=1, trace='[{"index": 0}]', prompt_tokens=12,
-                  completion_tokens=3, cost_usd=0.25),
+                  pred_obj_id="2", steps=1,
+                  trace='[{"index": 0, "viewpoint": "h0", "action": "found 2"}]',
+                  prompt_tokens=12, completion_tokens=3, cost_usd=0.25),
     EpisodeRecord(instr_id="e2", trajectory=("h0",), outcome="ERROR", decision=None,
                   pred_obj_id=None, steps=0, error="IllegalMoveError: h0 -> b0"),
 ]

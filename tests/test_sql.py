@@ -129,3 +129,69 @@ def test_formats_and_errors(runs: Path, tmp_path: Path) -> None:
     assert bad.exit_code != 0 and "bad query" in bad.output and "nope" in bad.output
     res = CliRunner().invoke(main, ["sql", q, "--runs-dir", str(runs), "--format", "parquet"])
     assert res.exit_code != 0 and "--out" in res.output
+
+
+def _traced_steps(run_dir: Path) -> list[dict[str, Any]]:
+    """Each step of each trace as steps.parquet should hold it, counted from the traces."""
+    out = []
+    for rec in read_records(run_dir):
+        for s in steps_from_json(rec.trace):
+            out.append({"instr_id": rec.instr_id, "step": s.index, "viewpoint": s.viewpoint,
+                        "kind": s.kind, "parsed": s.parsed, "action": s.action,
+                        "events": [{"kind": e.kind, "detail": e.detail} for e in s.events],
+                        "calls": len(s.calls),
+                        "prompt_tokens": sum(c.prompt_tokens for c in s.calls),
+                        "completion_tokens": sum(c.completion_tokens for c in s.calls),
+                        "observation": s.observation})
+    return out
+
+
+def test_steps_parquet_holds_every_traced_step(runs: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from harness.runtime.records import read_steps
+
+    kinds: Counter[str] = Counter()
+    for d in sorted(runs.iterdir()):
+        want = _traced_steps(d)
+        assert pq.read_table(d / "steps.parquet").to_pylist() == want, d.name
+        assert read_steps(d) == want
+        first = want[0]["instr_id"]
+        assert read_steps(d, first) == [r for r in want if r["instr_id"] == first]
+        kinds.update(r["kind"] for r in want)
+    assert kinds["ok"] > 0 and set(kinds) - {"ok"}, kinds  # failure events are exercised
+    # the SQL view is the same table
+    got = _rows(runs, "SELECT instr_id, step, kind, calls FROM steps ORDER BY run_id, "
+                      "instr_id, step")
+    assert len(got) == sum(len(_traced_steps(d)) for d in runs.iterdir())
+
+
+def test_show_prints_steps_parquet_and_refuses_one_that_disagrees(runs: Path,
+                                                                  tmp_path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from harness.core.errors import RunRecordError
+    from harness.reports.show import show_episode
+
+    src = next(d for d in sorted(runs.iterdir()) if read_manifest(d).agent == "navgpt")
+    d = tmp_path / src.name
+    shutil.copytree(src, d)
+    table = pq.read_table(d / "steps.parquet")
+    rows = table.to_pylist()
+    first = rows[0]["instr_id"]
+    rows[0]["parsed"] = "READ FROM THE STEPS TABLE"
+    pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), d / "steps.parquet")
+    assert "parsed: READ FROM THE STEPS TABLE" in show_episode(d, first)
+    # a step missing from the table: the episode is named, nothing is printed from half data
+    pq.write_table(pa.Table.from_pylist(rows[1:], schema=table.schema), d / "steps.parquet")
+    with pytest.raises(RunRecordError, match=f"episode {first}: its trace holds steps"):
+        show_episode(d, first)
+    (d / "steps.parquet").write_bytes(b"PAR1 cut short")
+    with pytest.raises(RunRecordError, match="steps.parquet: cannot read the run's steps"):
+        show_episode(d, first)
+    # a run written before steps.parquet: the same rows, made from its traces
+    (d / "steps.parquet").unlink()
+    from harness.runtime.records import read_steps
+
+    assert read_steps(d) == _traced_steps(src)

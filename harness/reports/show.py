@@ -1,6 +1,7 @@
 """``harness show``: one episode of a run as text, from the run folder alone.
 
-Each step prints where the agent stood, the observation its model saw, every model call (role,
+Each step (the run's ``steps.parquet``, with its model calls from the episode's trace) prints
+where the agent stood, the observation its model saw, every model call (role,
 model, cache status, tokens, the input's tail and the raw answer), the agent's parsed action,
 the step's events and the action the environment executed.
 """
@@ -8,6 +9,7 @@ the step's events and the action the environment executed.
 from __future__ import annotations
 
 import textwrap
+from dataclasses import dataclass
 from pathlib import Path
 
 from harness.core.errors import HarnessError, RunRecordError
@@ -17,8 +19,9 @@ from harness.runtime.records import (
     read_calls,
     read_manifest,
     read_records,
+    read_steps,
 )
-from harness.runtime.trace import steps_from_json
+from harness.runtime.trace import StepEvent, StepRecord, steps_from_json
 
 #: Characters of a model input shown without --full (its end: the current observation).
 INPUT_TAIL = 1200
@@ -44,10 +47,21 @@ def _indent(text: str, prefix: str = "      ") -> str:
     return textwrap.indent(text.rstrip("\n") or "(empty)", prefix)
 
 
-def load_episode(run_dir: Path, instr_id: str
-                 ) -> tuple[RunManifest, EpisodeRecord, dict[tuple[str, int, int], str]]:
-    """A run's manifest, one episode's record and the run's cache status per model call
-    (``harness view`` shows the same); an unknown episode names similar ids."""
+@dataclass(frozen=True)
+class LoadedEpisode:
+    """One episode of a run as ``show`` and ``view`` print it: the run's manifest, the
+    episode's record, its steps (from steps.parquet, each with its model calls from the trace)
+    and the run's cache status per model call."""
+
+    manifest: RunManifest
+    record: EpisodeRecord
+    steps: tuple[StepRecord, ...]
+    cache: dict[tuple[str, int, int], str]
+
+
+def load_episode(run_dir: Path, instr_id: str) -> LoadedEpisode:
+    """One episode of a run (``LoadedEpisode``); an unknown episode names similar ids, and a
+    trace that does not hold the steps steps.parquet lists is an error naming the episode."""
     m = read_manifest(run_dir)
     recs = {r.instr_id: r for r in read_records(run_dir)}
     r = recs.get(instr_id)
@@ -55,24 +69,35 @@ def load_episode(run_dir: Path, instr_id: str
         near = sorted(i for i in recs if i.startswith(instr_id.split("_")[0]))[:5]
         raise HarnessError(f"{run_dir}: run {m.run_id} has no episode {instr_id!r}"
                            + (f" (similar: {', '.join(near)})" if near else ""))
+    where = f"{Path(run_dir) / 'episodes.parquet'}: episode {instr_id}"
     try:  # the trace is read here, not by read_records (tables never needs it)
-        steps_from_json(r.trace)
+        traced = steps_from_json(r.trace)
     except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as e:
-        raise RunRecordError(f"{Path(run_dir) / 'episodes.parquet'}: episode {instr_id}: the "
-                             f"trace is not a list of steps ({type(e).__name__}: "
+        raise RunRecordError(f"{where}: the trace is not a list of steps ({type(e).__name__}: "
                              f"{str(e).splitlines()[0][:120]})") from None
-    return m, r, read_calls(run_dir)
+    rows = read_steps(run_dir, instr_id)
+    if [row["step"] for row in rows] != [t.index for t in traced]:
+        raise RunRecordError(f"{where}: its trace holds steps {[t.index for t in traced][:8]}, "
+                             f"steps.parquet {[row['step'] for row in rows][:8]}")
+    steps = tuple(StepRecord(
+        index=row["step"], viewpoint=row["viewpoint"], action=row["action"],
+        parsed=row["parsed"] or "", kind=row["kind"],
+        events=tuple(StepEvent(e["kind"], e["detail"] or "") for e in row["events"] or ()),
+        calls=t.calls, observation=row["observation"] or "") for row, t in zip(rows, traced,
+                                                                                  strict=True))
+    return LoadedEpisode(m, r, steps, read_calls(run_dir))
 
 
 def show_episode(run_dir: Path, instr_id: str, full: bool = False) -> str:
-    m, r, cache = load_episode(run_dir, instr_id)
+    loaded = load_episode(run_dir, instr_id)
+    m, r, cache = loaded.manifest, loaded.record, loaded.cache
     out = [f"run {m.run_id}  agent {m.agent}  episode {r.instr_id}",
            f"outcome {r.outcome}  decision {r.decision or '-'}  grounded "
            f"{r.pred_obj_id or '-'}  moves {r.steps}  tokens "
            f"{r.prompt_tokens}+{r.completion_tokens}  cost ${r.cost_usd:.4f}"]
     if r.error:
         out.append(f"error: {r.error}")
-    for step in steps_from_json(r.trace):
+    for step in loaded.steps:
         out.append(f"\n-- step {step.index} at {step.viewpoint}  [{step.kind}]")
         if step.observation:
             out.append("   observation:")

@@ -8,9 +8,10 @@
   ``decision``, ``pred_obj_id``, ``steps`` (moves), ``error``, ``prompt_tokens``,
   ``completion_tokens``, ``cost_usd``, ``trajectory`` (a list), and from the run's world the
   episode's ``label``, ``protocol``, ``scan`` and ``target``.
-* ``steps``: one row per step: ``run_id``, ``instr_id``, ``step``, ``viewpoint``, ``kind`` (the
-  step's event kind), ``parsed``, ``action``, ``observation``, ``events`` (a list of
-  ``{kind, detail}``), ``calls`` (how many), ``prompt_tokens``, ``completion_tokens``.
+* ``steps``: one row per step, the run's ``steps.parquet``: ``run_id``, ``instr_id``, ``step``,
+  ``viewpoint``, ``kind`` (the step's event kind), ``parsed``, ``action``, ``observation``,
+  ``events`` (a list of ``{kind, detail}``), ``calls`` (how many), ``prompt_tokens``,
+  ``completion_tokens``.
 * ``calls``: one row per model call: ``run_id``, ``instr_id``, ``step``, ``call``, ``role``,
   ``backend``, ``model``, ``prompt_version``, ``key``, ``cache`` (``hit`` / ``miss`` / ``off``
   as this run obtained it, from ``calls.parquet``), ``prompt_tokens``, ``completion_tokens``,
@@ -43,7 +44,7 @@ FORMATS = ("table", "csv", "json", "parquet")
 
 def _tables(runs_dir: Path) -> dict[str, pa.Table]:
     from harness.reports.tables import load_runs
-    from harness.runtime.records import read_calls
+    from harness.runtime.records import read_calls, read_steps
     from harness.runtime.trace import steps_from_json
     from harness.scoring.metrics import EpisodeScore
 
@@ -66,6 +67,7 @@ def _tables(runs_dir: Path) -> dict[str, pa.Table]:
                      "config": json.dumps(c, sort_keys=True)})
         info = {e.instr_id: e for e in r.world.episodes(c["split"])}
         status = read_calls(run_dir)
+        steps += ({"run_id": m.run_id, **row} for row in read_steps(run_dir))
         for rec in r.records:
             ep = info.get(rec.instr_id)
             episodes.append({
@@ -77,14 +79,6 @@ def _tables(runs_dir: Path) -> dict[str, pa.Table]:
                 "label": str(ep.label) if ep else None, "protocol": ep.protocol if ep else None,
                 "scan": ep.scan if ep else None, "target": ep.target if ep else None})
             for s in steps_from_json(rec.trace):
-                steps.append({
-                    "run_id": m.run_id, "instr_id": rec.instr_id, "step": s.index,
-                    "viewpoint": s.viewpoint, "kind": s.kind, "parsed": s.parsed,
-                    "action": s.action, "observation": s.observation,
-                    "events": [{"kind": e.kind, "detail": e.detail} for e in s.events],
-                    "calls": len(s.calls),
-                    "prompt_tokens": sum(x.prompt_tokens for x in s.calls),
-                    "completion_tokens": sum(x.completion_tokens for x in s.calls)})
                 for k, x in enumerate(s.calls):
                     calls.append({
                         "run_id": m.run_id, "instr_id": rec.instr_id, "step": s.index,

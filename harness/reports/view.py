@@ -32,7 +32,7 @@ from harness.core.errors import HarnessError
 from harness.core.tempfiles import write_atomic
 from harness.reports.show import load_episode
 from harness.runtime.records import EpisodeRecord, RunManifest
-from harness.runtime.trace import StepRecord, steps_from_json
+from harness.runtime.trace import StepRecord
 from harness.world.types import Episode, Scan
 
 LEVEL_GAP_M = 1.0
@@ -204,7 +204,7 @@ def _step_html(step: StepRecord, instr_id: str, cache: dict[tuple[str, int, int]
 
 
 def render(manifest: RunManifest, record: EpisodeRecord, cache: dict[tuple[str, int, int], str],
-           episode: Episode, scan: Scan) -> str:
+           episode: Episode, scan: Scan, steps: Sequence[StepRecord]) -> str:
     """The page of one episode (module docstring)."""
     from harness.references.episodes import episode_reference
     from harness.scoring.metrics import score_episode
@@ -261,7 +261,6 @@ def render(manifest: RunManifest, record: EpisodeRecord, cache: dict[tuple[str, 
                         ref_path, cap)
         body.append(f"<figure>{svg}<figcaption>{_esc(cap)}</figcaption></figure>")
     body.append("</div>")
-    steps = steps_from_json(record.trace)
     body.append(f'<div id="steps"><h2>Steps ({len(steps)})</h2>')
     body += [_step_html(st, record.instr_id, cache) for st in steps]
     if not steps:
@@ -280,14 +279,15 @@ def view_episode(run_dir: Path, instr_id: str, out: Path, root: str | Path | Non
     """
     from harness.scoring.export import run_world
 
-    m, r, cache = load_episode(Path(run_dir), instr_id)
+    loaded = load_episode(Path(run_dir), instr_id)
+    m, r, cache = loaded.manifest, loaded.record, loaded.cache
     w = run_world(Path(run_dir), m, root)
     eps = {e.instr_id: e for e in w.episodes(m.config["split"])}
     if instr_id not in eps:
         raise HarnessError(f"{w.root}: split {m.config['split']} has no episode {instr_id!r} "
                            f"(run {m.run_id} holds it: another world?)")
     ep = eps[instr_id]
-    page = render(m, r, cache, ep, w.scan(ep.scan))
+    page = render(m, r, cache, ep, w.scan(ep.scan), loaded.steps)
     out = Path(out)
     write_atomic(out, page.encode("utf-8"))
     return out

@@ -2,22 +2,27 @@
 
     <runs dir>/<run id>/manifest.json     RunManifest (format version, agent spec, config, hashes)
     <runs dir>/<run id>/episodes.parquet  one EpisodeRecord per episode, with its per-step trace
+    <runs dir>/<run id>/steps.parquet     one row per step: where, what the agent parsed, what
+                                          ran, the step's events, its calls and tokens
     <runs dir>/<run id>/calls.parquet     how this run obtained each model answer (cache status)
 
 A run folder is written to a temporary sibling and renamed into place, so a crash never leaves
 a half-written run and readers never see one. Nothing in the manifest or the episodes depends on
 the clock, the worker count or whether answers came from the LLM cache, so the same inputs,
-seed and caches give byte-identical ``manifest.json`` and ``episodes.parquet``; only
-``calls.parquet`` (hit / miss / off per call) says how this particular run got its answers.
+seed and caches give byte-identical ``manifest.json``, ``episodes.parquet`` and
+``steps.parquet``; only ``calls.parquet`` (hit / miss / off per call) says how this particular
+run got its answers. ``steps.parquet`` is the traces' steps as a table (no JSON to parse for a
+per-step question); the model calls' inputs and answers stay in the trace.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -26,6 +31,9 @@ from harness.core import inputs as infiles
 from harness.core.canonical import canonical_json
 from harness.core.errors import HarnessError, InputError, RunRecordError
 from harness.core.tempfiles import clean_stale, remove, temp_path
+
+if TYPE_CHECKING:
+    from harness.runtime.trace import StepRecord
 
 #: 3: ``inputs`` (the perception shards and LLM answers a run read) joined the manifest.
 FORMAT_VERSION = 3
@@ -149,6 +157,46 @@ _CALLS_SCHEMA = pa.schema([
 ])
 
 
+_EVENT = pa.struct([("kind", pa.string()), ("detail", pa.string())])
+_STEPS_SCHEMA = pa.schema([
+    ("instr_id", pa.string()),
+    ("step", pa.int32()),
+    ("viewpoint", pa.string()),
+    ("kind", pa.string()),
+    ("parsed", pa.string()),
+    ("action", pa.string()),
+    ("events", pa.list_(_EVENT)),
+    ("calls", pa.int32()),
+    ("prompt_tokens", pa.int64()),
+    ("completion_tokens", pa.int64()),
+    ("observation", pa.string()),
+])
+#: One row of steps.parquet, in ``_STEPS_SCHEMA``'s order; events as (kind, detail) pairs.
+StepRow = tuple[str, int, str, str, str, str, tuple[tuple[str, str], ...], int, int, int, str]
+
+
+def step_rows(instr_id: str, steps: Sequence[StepRecord]) -> tuple[StepRow, ...]:
+    """The steps.parquet rows of one episode's steps."""
+    return tuple((instr_id, s.index, s.viewpoint, s.kind, s.parsed, s.action,
+                  tuple((e.kind, e.detail) for e in s.events), len(s.calls),
+                  sum(c.prompt_tokens for c in s.calls),
+                  sum(c.completion_tokens for c in s.calls), s.observation) for s in steps)
+
+
+#: Steps per row group of steps.parquet (fixed, as ``ROW_GROUP``: never the worker count).
+_STEP_GROUP = 4096
+
+
+def _write_steps(path: Path, rows: Sequence[StepRow]) -> None:
+    with pq.ParquetWriter(path, _STEPS_SCHEMA, compression="zstd") as out:
+        for start in range(0, len(rows), _STEP_GROUP):
+            part = rows[start:start + _STEP_GROUP]
+            cols: dict[str, list[Any]] = {n: [r[i] for r in part]
+                                          for i, n in enumerate(_STEPS_SCHEMA.names)}
+            cols["events"] = [[{"kind": k, "detail": d} for k, d in ev] for ev in cols["events"]]
+            out.write_table(pa.table(cols, schema=_STEPS_SCHEMA))
+
+
 class RunExistsError(HarnessError):
     """A different run of the same id is already there (and ``overwrite`` was not given)."""
 
@@ -204,7 +252,7 @@ def _write_episodes(path: Path, records: list[EpisodeRecord]) -> None:
 
 def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord],
               calls: list[tuple[str, int, int, str, str]] | None = None,
-              overwrite: bool = False) -> Path:
+              overwrite: bool = False, steps: Sequence[StepRow] | None = None) -> Path:
     """Write a run atomically (temporary folder, then rename into place).
 
     An existing run folder is replaced only by the same run (the same episode rows, and the
@@ -214,6 +262,8 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
     by a writer killed mid-swap is put back).
 
     calls: (instr_id, step, call index, key, cache status) per model call, for calls.parquet.
+    steps: the steps.parquet rows, episode by episode in ``records``' order (``step_rows``);
+    None: made from the records' traces.
     """
     run_dir = Path(run_dir)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -224,6 +274,12 @@ def write_run(run_dir: Path, manifest: RunManifest, records: list[EpisodeRecord]
     old = None
     try:
         _write_episodes(tmp / "episodes.parquet", records)
+        if steps is None:
+            from harness.runtime.trace import steps_from_json
+
+            steps = [row for r in records for row in step_rows(r.instr_id,
+                                                               steps_from_json(r.trace))]
+        _write_steps(tmp / "steps.parquet", steps)
         rows = calls or []
         pq.write_table(pa.table({name: [r[i] for r in rows] for i, name
                                  in enumerate(_CALLS_SCHEMA.names)}, schema=_CALLS_SCHEMA),
@@ -343,6 +399,42 @@ def read_records(run_dir: Path) -> list[EpisodeRecord]:
                                     "cost_usd": r["cost_usd"] or 0.0,
                                     "trace": r["trace"] or "[]"}))
     return out
+
+
+def read_steps(run_dir: Path, instr_id: str | None = None) -> list[dict[str, Any]]:
+    """The run's steps.parquet rows (one episode's when ``instr_id``), as dicts of its
+    columns, checked against its schema: an error names the file (and the episode). A run
+    written before steps.parquet existed has its rows made from its traces, the same rows."""
+    path = Path(run_dir) / "steps.parquet"
+    if not path.exists() and (Path(run_dir) / "episodes.parquet").exists():
+        from harness.runtime.trace import steps_from_json
+
+        recs = [r for r in read_records(run_dir) if instr_id is None or r.instr_id == instr_id]
+        rows = [row for r in recs for row in step_rows(r.instr_id, steps_from_json(r.trace))]
+        return [dict(zip(_STEPS_SCHEMA.names, (*row[:6], [{"kind": k, "detail": d}
+                                                           for k, d in row[6]], *row[7:]),
+                         strict=True)) for row in rows]
+    try:
+        infiles.check_file(path)
+        filters = [("instr_id", "=", instr_id)] if instr_id is not None else None
+        table = pq.read_table(path, filters=filters)
+    except InputError as e:
+        raise RunRecordError(str(e)) from None
+    except (OSError, pa.ArrowException) as e:
+        raise RunRecordError(f"{path}: cannot read the run's steps ({infiles.brief(e, path)})"
+                             ) from None
+    for f in _STEPS_SCHEMA:
+        if f.name not in table.schema.names:
+            raise RunRecordError(f"{path}: not a run's steps: no column {f.name!r}")
+        if not table.schema.field(f.name).type.equals(f.type):
+            raise RunRecordError(f"{path}: column {f.name!r} is "
+                                 f"{table.schema.field(f.name).type}, expected {f.type}")
+    rows = table.select(_STEPS_SCHEMA.names).to_pylist()
+    for r in rows:
+        if r["instr_id"] is None or r["step"] is None or r["step"] < 0:
+            raise RunRecordError(f"{path}: episode {r['instr_id']}: a step without an episode "
+                                 "or a step number")
+    return rows
 
 
 def read_calls(run_dir: Path) -> dict[tuple[str, int, int], str]:

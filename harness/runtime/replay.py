@@ -80,8 +80,10 @@ from harness.runtime.records import (
     EpisodeRecord,
     RunExistsError,
     RunManifest,
+    StepRow,
     code_version,
     config_hash,
+    step_rows,
     write_run,
 )
 from harness.runtime.trace import (
@@ -593,8 +595,8 @@ def _read_partial(pdir: Path) -> dict[str, Finished]:
 # every prompt). Compact JSON holds no raw tab, so the first tab ends the first part.
 def _partial_line(f: Finished) -> str:
     meta = {k: getattr(f.record, k) for k in _RECORD_META}
-    return (canonical_json({"record": meta, "calls": f.calls, "answers": f.answers}) + "\t"
-            + f.record.trace + "\n")
+    return (canonical_json({"record": meta, "calls": f.calls, "answers": f.answers,
+                            "steps": f.steps}) + "\t" + f.record.trace + "\n")
 
 
 def _from_partial_line(line: str) -> Finished:
@@ -603,9 +605,15 @@ def _from_partial_line(line: str) -> Finished:
     if not tab:  # a line of a partial run written before (the whole record, statuses kept)
         rec = _record_from(d)
         return _finished(replace(rec, trace="[]"), list(steps_from_json(rec.trace)))
-    return Finished(_record_from({**d["record"], "trace": trace}),
-                    tuple((str(a), int(b), int(c), str(k), str(st))
-                          for a, b, c, k, st in d["calls"]), str(d["answers"]))
+    rec = _record_from({**d["record"], "trace": trace})
+    steps = (tuple((str(iid), int(i), str(vp), str(kind), str(parsed), str(action),
+                    tuple((str(k), str(x)) for k, x in events), int(n), int(pt), int(ct),
+                    str(obs))
+                   for iid, i, vp, kind, parsed, action, events, n, pt, ct, obs in d["steps"])
+             if "steps" in d  # a line written before steps.parquet: from its trace
+             else step_rows(rec.instr_id, steps_from_json(trace)))
+    return Finished(rec, tuple((str(a), int(b), int(c), str(k), str(st))
+                               for a, b, c, k, st in d["calls"]), str(d["answers"]), steps)
 
 
 def lockstep_of(spec: RunSpec) -> int:
@@ -954,7 +962,8 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
                                inputs={"perception": perception, "llm_answers": answers,
                                        **({"settled": spec.settled} if spec.settled else {})})
         try:
-            path = write_run(runs_dir / run_id, manifest, records, calls, overwrite=overwrite)
+            path = write_run(runs_dir / run_id, manifest, records, calls, overwrite=overwrite,
+                             steps=[row for f in kept for row in f.steps])
         except RunExistsError as e:
             raise RunExistsError(f"{e}; this replay's episodes are kept: `harness replay "
                                  f"--resume {run_id} --overwrite` writes them") from None
@@ -990,11 +999,13 @@ class Finished:
     answer was obtained is not part of what was answered). calls: its calls.parquet rows
     (instr_id, step, call index, key, cache status). answers: the canonical JSON of each of
     its calls' [key, answer, error], joined by commas ("" without a call; see
-    ``answers_hash``)."""
+    ``answers_hash``). steps: its steps.parquet rows."""
 
     record: EpisodeRecord
     calls: tuple[tuple[str, int, int, str, str], ...] = ()
     answers: str = ""
+    #: Its steps.parquet rows (``records.step_rows``).
+    steps: tuple[StepRow, ...] = ()
 
 
 _RECORD_META = tuple(f.name for f in fields(EpisodeRecord) if f.name != "trace")
@@ -1016,7 +1027,8 @@ def _finished(rec: EpisodeRecord, steps: Sequence[StepRecord]) -> Finished:
             for c in d["calls"]:
                 c["cache"] = ""
         clean.append(d)
-    return Finished(replace(rec, trace=canonical_json(clean)), tuple(rows), ",".join(answers))
+    return Finished(replace(rec, trace=canonical_json(clean)), tuple(rows), ",".join(answers),
+                    step_rows(rec.instr_id, steps))
 
 
 def answers_hash(parts: Iterable[str]) -> str | None:
