@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from fixtures.checkpoints import AGENT_CONFIG
 from harness.cli.main import main
 from harness.core.errors import AgentProcessError, CacheMiss
 from harness.runtime.agent_api import agent_folders
@@ -60,7 +61,8 @@ def _cfg(root: Path, **kw: object) -> ReplayConfig:
 
 
 def _files(run: Path) -> dict[str, bytes]:
-    return {n: (run / n).read_bytes() for n in ("episodes.parquet", "manifest.json")}
+    return {n: (run / n).read_bytes()
+            for n in ("episodes.parquet", "steps.parquet", "manifest.json")}
 
 
 # ---- the codec -------------------------------------------------------------------------------
@@ -181,6 +183,29 @@ def test_the_decoder_rebuilds_only_the_agent_apis_classes() -> None:
         Encoder().dumps({"f": open})  # noqa: SIM115
 
 
+@pytest.mark.parametrize("value", [
+    # classes an allowlisted module reaches through its imports (numpy's f2py imports
+    # subprocess; the agent API imports importlib), by attribute path and as enums
+    {"$dc": "cache.perception.proposals:np.f2py.subprocess.Popen", "f": {"args": ["true"]}},
+    {"$e": ["cache.perception.proposals:np.f2py.subprocess.Popen", ["touch", "/tmp/x"]]},
+    {"$e": ["harness.runtime.agent_api:importlib._bootstrap_external._io.FileIO",
+            "/etc/hostname"]},
+    {"$dcs": ["harness.runtime.agent_api:importlib.import_module", {"name": ["os"]}, [], 1]},
+    # a class an allowlisted module imports but does not define
+    {"$e": ["harness.runtime.agent_api:Path", "/etc"]},
+    # a dataclass is no enum, and an enum no dataclass
+    {"$e": ["harness.runtime.agent_api:EpisodeSpec", "x"]},
+    {"$dc": "harness.runtime.env:ActionKind", "f": {}},
+    # raw bytes read as object pointers
+    {"$nd": ["|O", [1], "AAAAAAAAAAA=", False]},
+    {"$ns": ["|O", "AAAAAAAAAAA="]},
+])
+def test_the_decoder_builds_no_class_an_allowed_module_merely_reaches(value: object,
+                                                                      tmp_path: Path) -> None:
+    with pytest.raises(WireError):
+        Decoder().loads(json.dumps({"log": [value]}))
+
+
 # ---- the same bytes on either side ------------------------------------------------------------
 
 @pytest.mark.parametrize("name", sorted(agent_folders()))
@@ -188,8 +213,9 @@ def test_an_isolated_agent_writes_the_same_run(name: str, small_world: Path, cac
                                                tmp_path: Path) -> None:
     cfg = _cfg(small_world, perception=None if name in NO_PERCEPTION else "sim")
     w = World(small_world, "fixture")
-    a = replay(w, cfg, name, {}, tmp_path / "in", progress=False, cache_dir=str(cache))
-    b = replay(w, cfg, name, {}, tmp_path / "iso", progress=False, cache_dir=str(cache),
+    config = AGENT_CONFIG.get(name, {})
+    a = replay(w, cfg, name, config, tmp_path / "in", progress=False, cache_dir=str(cache))
+    b = replay(w, cfg, name, config, tmp_path / "iso", progress=False, cache_dir=str(cache),
                isolate=True)
     assert a.name == b.name
     assert _files(a) == _files(b)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import enum
+import functools
 import importlib
 import json
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -221,8 +222,29 @@ def _ordered(items: Iterable[Any]) -> list[Any]:
         return out
 
 
+def _dtype(spec: Any) -> np.dtype[Any]:
+    """A numpy dtype from its ``str`` (no object fields: raw bytes are never pointers)."""
+    if not isinstance(spec, str):
+        raise WireError(f"malformed dtype {str(spec)[:40]!r}")
+    dt = np.dtype(spec)
+    if dt.hasobject:
+        raise WireError(f"dtype {spec[:40]!r} holds objects: not on the agent protocol")
+    return dt
+
+
+@functools.cache
+def _wire_classes(module: str) -> dict[str, type]:
+    """qualname -> class, for the dataclasses and enums ``module`` defines at its top level
+    (not those it imports)."""
+    mod = importlib.import_module(module)
+    return {v.__qualname__: v for v in vars(mod).values()
+            if isinstance(v, type) and v.__module__ == module
+            and (dataclasses.is_dataclass(v) or issubclass(v, enum.Enum))}
+
+
 class Decoder:
-    """JSON-able values -> values, rebuilding only classes of ``modules``."""
+    """JSON-able values -> values, rebuilding only the dataclasses and enums that ``modules``
+    define (``_wire_classes``)."""
 
     def __init__(self, modules: Iterable[str] = WIRE_MODULES) -> None:
         self.modules = frozenset(modules)
@@ -231,23 +253,30 @@ class Decoder:
     def loads(self, text: str | bytes) -> Any:
         return self.decode(json.loads(text))
 
-    def _cls(self, name: str) -> type:
+    def _cls(self, name: str, kind: str) -> type:
+        """The class ``name`` (``module:qualname``): only a dataclass (``kind`` "dataclass")
+        or an enum ("enum") *defined* in an allowlisted module, looked up by its exact name
+        among that module's own classes. Never an attribute path: ``module:a.b`` could reach
+        any class the module imports (``subprocess.Popen`` through numpy), and the decoder
+        calls what it finds."""
         cls = self._classes.get(name)
-        if cls is not None:
-            return cls
-        if not isinstance(name, str) or ":" not in name:
-            raise WireError(f"malformed class name {name!r}")
-        module, qual = name.split(":", 1)
-        if module not in self.modules:
-            raise WireError(f"class {name} is not one the agent protocol carries (modules: "
-                            f"{', '.join(sorted(self.modules))})")
-        obj: Any = importlib.import_module(module)
-        for part in qual.split("."):
-            obj = getattr(obj, part, None)
-        if not isinstance(obj, type):
-            raise WireError(f"no class {name}")
-        self._classes[name] = obj
-        return obj
+        if cls is None:
+            if not isinstance(name, str) or ":" not in name:
+                raise WireError(f"malformed class name {str(name)[:80]!r}")
+            module, qual = name.split(":", 1)
+            if module not in self.modules:
+                raise WireError(f"class {name[:120]} is not one the agent protocol carries "
+                                f"(modules: {', '.join(sorted(self.modules))})")
+            found = _wire_classes(module).get(qual)
+            if found is None:
+                raise WireError(f"no class {name[:120]} (the agent protocol carries the "
+                                f"dataclasses and enums that {module} defines)")
+            self._classes[name] = cls = found
+        if kind == "enum" and not issubclass(cls, enum.Enum):
+            raise WireError(f"{name} is not an enum")
+        if kind == "dataclass" and not dataclasses.is_dataclass(cls):
+            raise WireError(f"{name} is not a dataclass")
+        return cls
 
     def decode(self, v: Any) -> Any:
         t = type(v)
@@ -268,15 +297,11 @@ class Decoder:
             if tag == "$t":
                 return tuple([self.decode(x) for x in p])
             if tag == "$dc":
-                cls = self._cls(p)
-                if not dataclasses.is_dataclass(cls):
-                    raise WireError(f"{p} is not a dataclass")
+                cls = self._cls(p, "dataclass")
                 return cls(**{k: self.decode(x) for k, x in whole["f"].items()})
             if tag == "$dcs":
                 name, cols, tuples, count = p
-                cls = self._cls(name)
-                if not dataclasses.is_dataclass(cls):
-                    raise WireError(f"{name} is not a dataclass")
+                cls = self._cls(name, "dataclass")
                 for n in tuples:
                     cols[n] = [tuple(x) for x in cols[n]]
                 names = list(cols)
@@ -288,13 +313,13 @@ class Decoder:
             if tag == "$d":
                 return {self.decode(k): self.decode(x) for k, x in p}
             if tag == "$e":
-                return self._cls(p[0])(self.decode(p[1]))
+                return self._cls(p[0], "enum")(self.decode(p[1]))
             if tag == "$nd":
                 dtype, shape, data, writeable = p
-                a = np.frombuffer(base64.b64decode(data), dtype=np.dtype(dtype)).reshape(shape)
+                a = np.frombuffer(base64.b64decode(data), dtype=_dtype(dtype)).reshape(shape)
                 return a.copy() if writeable else a  # frombuffer's array is read-only
             if tag == "$ns":
-                return np.frombuffer(base64.b64decode(p[1]), dtype=np.dtype(p[0]))[0]
+                return np.frombuffer(base64.b64decode(p[1]), dtype=_dtype(p[0]))[0]
             if tag == "$b":
                 return base64.b64decode(p)
             if tag == "$fs":
