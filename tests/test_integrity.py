@@ -40,8 +40,13 @@ def findings(run: Path) -> dict[str, list[dict[str, Any]]]:
 
 
 def _hostile(small_world: Path, small_perception: Path, tmp: Path, isolate: bool) -> Path:
+    from harness.core.secret import KEY_FILE
+
     cache = tmp / "cache"
     shutil.copytree(small_perception, cache)
+    # one handle key for both runs (each cache root draws its own), so their handles compare
+    (cache / KEY_FILE).parent.mkdir(exist_ok=True)
+    (cache / KEY_FILE).write_text("5e" * 32 + "\n")
     world = World(small_world, "fixture")
     cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world),
                        limit=EPISODES, perception="sim")
@@ -151,3 +156,56 @@ def test_the_agents_model_calls_are_recorded_by_the_harness(
         (step,) = steps_from_json(rec.trace)
         (call,) = step.calls
         assert call.role == "llm" and "where is it?" in call.input
+
+
+def test_handles_are_keyed_by_the_cache_roots_secret(small_world: Path, small_perception: Path,
+                                                     tmp_path: Path) -> None:
+    """Handles keyed by public values alone (data version, split, seed) could be worked out
+    over the public dataset's ids; keyed by the cache root's secret they cannot. Another
+    cache root (another secret) gives other handles and the same run bytes."""
+    import os
+    import stat
+
+    from harness.core.secret import KEY_FILE, handle_key
+    from harness.runtime.host import run_salt
+
+    world = World(small_world, "fixture")
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world),
+                       limit=EPISODES, perception="sim")
+    seen, files = [], []
+    for name in ("a", "b"):
+        cache = tmp_path / name
+        shutil.copytree(small_perception, cache)
+        shutil.rmtree(cache / "secret", ignore_errors=True)
+        run = replay(world, cfg, "test-hostile", {}, tmp_path / f"runs-{name}",
+                     progress=False, cache_dir=str(cache))
+        key = handle_key(cache)
+        assert stat.S_IMODE(os.stat(cache / KEY_FILE).st_mode) == 0o600
+        salt = run_salt(world.version, "val_unseen", 0, key)
+        handles = {iid: steps[0]["ids"][0] for iid, steps in findings(run).items()}
+        assert handles == {iid: episode_handle(salt, iid) for iid in handles}
+        for guess in ("", "0" * 64, world.version):  # public guesses at the key
+            public = run_salt(world.version, "val_unseen", 0, guess)
+            assert not any(h == episode_handle(public, i) for i, h in handles.items())
+        seen.append(handles)
+        # an agent that does not write its handles down writes the same bytes in either
+        walk = replay(world, cfg, "random", {}, tmp_path / f"random-{name}", progress=False,
+                      cache_dir=str(cache))
+        files.append({n: (walk / n).read_bytes() for n in ("episodes.parquet", "steps.parquet",
+                                                           "manifest.json")})
+    assert set(seen[0]) == set(seen[1]) and not set(seen[0].values()) & set(seen[1].values())
+    assert files[0] == files[1]
+
+
+def test_the_play_order_is_the_specs_and_not_the_datasets(small_world: Path) -> None:
+    from harness.runtime.replay import play_order
+
+    eps = World(small_world, "fixture").episodes("val_unseen")
+    order = [e.instr_id for e in play_order(eps)]
+    assert order == [e.instr_id for e in play_order(list(reversed(eps)))]
+    assert sorted(order) == sorted(e.instr_id for e in eps) and order != [e.instr_id for e in eps]
+    # twins (an id and its _nf) come next to each other no more often than chance would have
+    pos = {iid: k for k, iid in enumerate(order)}
+    adjacent = sum(abs(pos[i] - pos[i + "_nf"]) == 1 for i in pos if i + "_nf" in pos)
+    pairs = sum(i + "_nf" in pos for i in pos)
+    assert pairs > 10 and adjacent <= pairs // 4

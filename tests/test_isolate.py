@@ -403,3 +403,18 @@ def test_an_external_command_gets_detections_as_the_protocol_documents_them(
     assert got.exit_code == 0, got.output
     lines = [json.loads(x) for x in seen.read_text().splitlines()]
     assert len(lines) == 2 and all(not x["lz"] and x["detections"] for x in lines)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux's")
+def test_the_harness_process_is_not_dumpable_once_it_starts_an_agent(tmp_path: Path) -> None:
+    # Non-dumpable, a process's /proc/<pid>/{environ,cwd,fd,maps,mem} are closed to another
+    # process of the same (non-root) user: the agent's, which could read the cache's and the
+    # world's paths there. PR_GET_DUMPABLE is 3.
+    import subprocess
+
+    code = ("import ctypes\nfrom harness.runtime.isolate import _undumpable\n"
+            "libc = ctypes.CDLL(None)\nbefore = libc.prctl(3, 0, 0, 0, 0)\n"
+            "print(before, _undumpable(), libc.prctl(3, 0, 0, 0, 0))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1]).stdout.split()
+    assert out == ["1", "True", "0"]

@@ -39,12 +39,14 @@ if TYPE_CHECKING:
 DEFAULT_SALT = "vlnnf-episode-handle"
 
 
-def run_salt(data_version: str, split: str, seed: int) -> str:
-    """The salt of a replay's episode handles: a hash of the world's data version, the split
-    and the run seed. Not of the agent's config, so that every variant of an agent (ROAM's tau
-    sweep, its ablations) knows an episode by the same handle and shares its memo entries."""
-    return canonical_hash({"purpose": "episode-handle", "data": data_version, "split": split,
-                           "seed": seed})
+def run_salt(data_version: str, split: str, seed: int, key: str) -> str:
+    """The salt of a replay's episode handles: a hash of the cache root's secret ``key``
+    (``harness.core.secret.handle_key``: without it, a salt of public values could be inverted
+    over the public dataset's ids), the world's data version, the split and the run seed. Not
+    of the agent's config, so that every variant of an agent (ROAM's tau sweep, its ablations)
+    knows an episode by the same handle and shares its memo entries."""
+    return canonical_hash({"purpose": "episode-handle", "key": key, "data": data_version,
+                           "split": split, "seed": seed})
 
 
 class Session:

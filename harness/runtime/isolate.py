@@ -107,6 +107,27 @@ def module_root(module: str) -> str:
     return str(path)
 
 
+#: prctl(2)'s PR_SET_DUMPABLE.
+_PR_SET_DUMPABLE = 4
+
+
+def _undumpable() -> bool:
+    """Make this (the harness's) process non-dumpable, as it starts an agent's process: then
+    another process of the same user that is not root (the agent's) cannot read its
+    ``/proc/<pid>/`` environ, cwd, fd links, maps or memory, which name the cache, the world
+    and the partial run's files. Linux only; False where prctl is not there. Root reads them
+    regardless (``docs/isolation.md``: run the agent as another user)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return bool(libc.prctl(_PR_SET_DUMPABLE, 0, 0, 0, 0) == 0)
+    except (OSError, AttributeError):
+        return False
+
+
 def _pin_together(child: int) -> set[int] | None:
     """Put this process and ``child`` on one CPU (the lowest this process may use) and return
     the CPUs this process had, to restore at the end; None where the OS has no affinity
@@ -179,6 +200,7 @@ class IsolatedAgent:
         self._where = "start"
         self._stderr = tempfile.TemporaryFile()
         try:
+            _undumpable()
             self._proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                           stderr=self._stderr, cwd=cwd, env=env, text=True,
                                           encoding="utf-8", bufsize=1 << 16, close_fds=True)

@@ -36,6 +36,7 @@ from harness.core.errors import AgentProcessError, CacheMiss, HarnessError
 from harness.core.memo import MEMO_DIR
 from harness.core.paths import cache_root, checkpoints_dir
 from harness.core.safepath import component
+from harness.core.secret import handle_key
 from harness.core.tempfiles import clean_stale, remove, write_atomic
 from harness.core.timings import TIMINGS
 from harness.engine import (
@@ -289,10 +290,22 @@ def batch_size(agent: Agent) -> int:
     return n
 
 
+def play_order(episodes: Sequence[Episode]) -> list[Episode]:
+    """The order an agent meets ``episodes`` in: by a hash of what its spec shows (scan,
+    start, heading, instruction), then by dataset id where two specs are the same. Not the
+    dataset's order, where a NOT-FOUND episode follows its FOUND twin, and not the handles'
+    (keyed by the cache root's secret): an order of what the agent is told anyway tells it
+    nothing more, and it is the same in every cache root, so are the lockstep batches."""
+    def key(e: Episode) -> tuple[str, str]:
+        shown = canonical_json([e.scan, e.start, e.heading, e.instruction])
+        return hashlib.sha256(shown.encode()).hexdigest(), e.instr_id
+    return sorted(episodes, key=key)
+
+
 def lockstep_groups(episodes: Sequence[Episode], n: int) -> list[list[Episode]]:
     """The batches ``episodes`` are played in, ``n`` at a time: each scan's episodes, in the
     order given, cut into groups of ``n`` (its last may be shorter); scans in the order they
-    first come. Every caller forms them from one order (the handles'), so a batch is the same
+    first come. Every caller forms them from one order (``play_order``), so a batch is the same
     however the episodes are then shared out."""
     by_scan: dict[str, list[Episode]] = {}
     for e in episodes:
@@ -427,7 +440,8 @@ class _Runtime:
                                      "endpoint": str(getattr(llm.backend, "endpoint", ""))}
         self.observer: Observer | None = None
         self.session = Session(llms, self._agent_memo() if agent_memo.enabled() else None,
-                               salt=run_salt(self.world.version, cfg.split, cfg.seed))
+                               salt=run_salt(self.world.version, cfg.split, cfg.seed,
+                                             handle_key(spec.cache_dir)))
         episodes = self.world.episodes(cfg.split)
         #: instr_id -> the handle the agent knows it by
         self.handles = episode_handles(self.session.salt, [e.instr_id for e in episodes])
@@ -902,12 +916,8 @@ def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, run
             for p in pdir.iterdir():  # a killed run's episodes: started over
                 remove(p)
         write_atomic(pdir / "spec.json", (spec.to_json() + "\n").encode())
-        # The agent meets the episodes in the order of their handles, not the dataset's (where
-        # a NOT-FOUND episode follows its FOUND twin); records keep the dataset's order.
-        order = episode_handles(run_salt(world.version, config.split, config.seed),
-                                [e.instr_id for e in episodes])
         lanes = lockstep_of(spec)
-        todo = _todo(sorted(episodes, key=lambda e: order[e.instr_id]), done, lanes)
+        todo = _todo(play_order(episodes), done, lanes)
         bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo),
                    desc=f"replay {agent_name}", disable=not progress)
         TIMINGS.lap("claim")
