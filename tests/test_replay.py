@@ -292,8 +292,8 @@ def make_teleporter(context: AgentContext) -> Teleporter:
 
 
 def test_illegal_move_is_an_error_record_and_the_run_goes_on(root: Path, tmp_path: Path) -> None:
-    from harness.runtime.agent_api import episode_handle
     from harness.core.secret import handle_key
+    from harness.runtime.agent_api import episode_handle
     from harness.runtime.host import run_salt
 
     salt = run_salt(World(root).version, "val_unseen", 0, handle_key())
