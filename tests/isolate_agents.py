@@ -118,3 +118,31 @@ class Lockstep:
 @agent("test-lockstep", config=LockstepConfig, batch=lambda cfg: cfg.batch_size)
 def make_lockstep(context: AgentContext) -> Lockstep:
     return Lockstep(context)
+
+
+class MemoProbe:
+    """Stores a value under one memo key at every episode (``write``), or says FOUND when it
+    finds a value under that key (``read``): the memo probe of ``tests/test_isolate.py``."""
+
+    def __init__(self, context: AgentContext, write: bool) -> None:
+        self.memo, self.write = context.memo, write
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.scan = spec.scan
+
+    def act(self, observation: Observation) -> Action:
+        if self.write:
+            self.memo.put("probe", self.scan, "the-key", "left by the writer")
+            return Action.not_found()
+        found = self.memo.get("probe", self.scan, "the-key")
+        return Action.found() if found == "left by the writer" else Action.not_found()
+
+
+@agent("test-memo-writer")
+def make_memo_writer(context: AgentContext) -> MemoProbe:
+    return MemoProbe(context, write=True)
+
+
+@agent("test-memo-reader")
+def make_memo_reader(context: AgentContext) -> MemoProbe:
+    return MemoProbe(context, write=False)

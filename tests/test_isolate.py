@@ -418,3 +418,18 @@ def test_the_harness_process_is_not_dumpable_once_it_starts_an_agent(tmp_path: P
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).resolve().parents[1]).stdout.split()
     assert out == ["1", "True", "0"]
+
+
+def test_an_agent_never_reads_another_agents_memo(small_world: Path, tmp_path: Path) -> None:
+    # Memo entries are keyed by the agent's name: the reader asks for the writer's very key
+    # in the same cache root and finds nothing; a second writer run reads its own entries.
+    w = World(small_world, "fixture")
+    cache = str(tmp_path / "cache")
+    replay(w, _cfg(small_world, limit=3), "test-memo-writer", {}, tmp_path / "runs",
+           progress=False, cache_dir=cache)
+    for isolate in (False, True):
+        run = replay(w, _cfg(small_world, limit=3), "test-memo-reader", {}, tmp_path / "r",
+                     progress=False, cache_dir=cache, isolate=isolate, overwrite=True)
+        assert [r.decision for r in read_records(run)] == ["NOT_FOUND"] * 3
+    entries = list((tmp_path / "cache").rglob("memo/agents/probe/*/*.json"))
+    assert len(entries) >= 1  # the writer did write

@@ -5,8 +5,9 @@ Some of an agent's work is the same in many runs. ROAM's room navigator, for one
 same first stage in every run that shares its checkpoint, whatever the explorer's threshold,
 prompt or LLM (the paper's tau sweep and ablations). An agent asks ``memo.get(name, scan,
 key)`` with a key of its own (its model's hash, the episode's spec) and stores what it computed
-with ``memo.put``. The harness adds to that key what the agent cannot see but what decides its
-observations: the code version (every project source), the world's data version and source,
+with ``memo.put``. The harness adds to that key the agent's registered name (one agent never
+reads another's entries) and what the agent cannot see but what decides its observations: the
+code version (every project source), the world's data version and source,
 the step budget, and the perception backend, kinds and shard hashes of the episode's scan. So
 an entry is found again only where the same agent code would observe the same episode
 identically; anything else is another entry.

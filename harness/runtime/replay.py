@@ -473,13 +473,15 @@ class _Runtime:
                                "precompute`)")
 
     def _agent_memo(self) -> agent_memo.MemoStore:
-        """The agent's memo: keyed also by the code, the world, the step budget and the
-        perception shards of each scan the observations read (``harness.core.agent_memo``)."""
+        """The agent's memo: keyed also by the agent's name, the code, the world, the step
+        budget and the perception shards of each scan the observations read
+        (``harness.core.agent_memo``)."""
         cfg = self.spec.config
 
         def inputs() -> dict[str, Any]:
-            return {"code": code_version(), "data": self.world.version, "source": cfg.source,
-                    "max_steps": cfg.max_steps}
+            # the agent's name too: one agent never reads what another one stored
+            return {"agent": self.spec.agent, "code": code_version(), "data": self.world.version,
+                    "source": cfg.source, "max_steps": cfg.max_steps}
 
         def scan_inputs(scan: str) -> dict[str, Any] | None:
             if self.observer is None:
