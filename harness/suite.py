@@ -7,9 +7,11 @@ or builds it, in this order (each step reads only what the ones before it wrote)
    ``fixture.json`` names the same size, seed and generator version; on real data
    (``source="reverie"``) the user's folder, never written.
 2. **perception**: the sim perception cache of every scan (``harness precompute``); it is
-   resumable and a no-op when valid, so "reused" means it computed nothing. Only the default
-   kinds: without the optional ``summaries``, NavGPT's ``observation=auto`` settles to
-   ``nearest-caption``, the prompts the shipped SmolLM2 answers are for.
+   resumable and a no-op when valid, so "reused" means it computed nothing. The default kinds
+   and the optional ``summaries`` (by the deterministic mock summariser), so NavGPT's
+   ``observation=auto`` settles to ``summaries``, its original's observation; the real
+   model's NavGPT row sets ``observation=nearest-caption``, the prompts the shipped SmolLM2
+   answers are for (``fixtures.shipped.NAVGPT_SETS``).
 3. **dataset**: VLN-NF built by rewrite-and-verify (``harness build-dataset``, mock LLM,
    perception verifier) into ``<cache>/datasets/vlnnf-<world>``, reused when its stamp (world
    content hash, build settings, LLM) matches. The transfer runs read the world's own
@@ -243,10 +245,14 @@ def _world_step(cfg: SuiteConfig, cache: Path) -> tuple[Path, bool]:
 
 def _perception_step(cfg: SuiteConfig, root: Path, cache: Path) -> bool:
     from cache.perception import PrecomputeConfig, precompute
+    from cache.perception.types import ALL_KINDS, SUMMARIES
     from harness.world import World
 
+    # the default kinds and NavGPT's caption summaries (its observation, as the original
+    # builds it offline; the deterministic mock summariser), so its rows run its defaults
     report = precompute(World(root, cfg.source), cache,
-                        PrecomputeConfig(workers=cfg.workers, progress=False))
+                        PrecomputeConfig(kinds=(*ALL_KINDS, SUMMARIES), workers=cfg.workers,
+                                         progress=False))
     return report.computed > 0
 
 
