@@ -1,4 +1,4 @@
-"""Agents for the isolation tests (``tests/test_isolate.py``): a probe that reports, through
+"""Agents for the isolation tests (``tests/runtime/test_isolate.py``): a probe that reports, through
 its step log, what its process holds; and agents that fail in each way an agent can. Their
 module is imported by the isolated agent's process as the one that registers them."""
 
@@ -122,7 +122,7 @@ def make_lockstep(context: AgentContext) -> Lockstep:
 
 class MemoProbe:
     """Stores a value under one memo key at every episode (``write``), or says FOUND when it
-    finds a value under that key (``read``): the memo probe of ``tests/test_isolate.py``."""
+    finds a value under that key (``read``): the memo probe of ``tests/runtime/test_isolate.py``."""
 
     def __init__(self, context: AgentContext, write: bool) -> None:
         self.memo, self.write = context.memo, write

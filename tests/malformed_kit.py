@@ -1,4 +1,4 @@
-"""Helpers of the malformed-input corpus (``tests/test_malformed_inputs.py``).
+"""Helpers of the malformed-input corpus (``tests/project/test_malformed_inputs.py``).
 
 A case copies the small fixture world (and, where it needs them, a good run folder and cache
 root) into a temporary folder, damages one thing, runs the real ``harness`` command in process

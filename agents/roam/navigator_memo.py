@@ -13,7 +13,7 @@ Every replayed step is checked against the observation it was recorded at (viewp
 steps left); a step past the recording (a larger navigator budget) or one that does not match
 makes the navigator catch up: the DUET agent is reset and fed this episode's observations again
 with its log muted, then runs live, and the longer recording replaces the entry. The run's
-bytes are the same with or without the memo (tests/test_roam_memo.py).
+bytes are the same with or without the memo (tests/agents/roam/test_roam_memo.py).
 """
 
 from __future__ import annotations

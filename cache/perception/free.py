@@ -15,7 +15,7 @@ Two choices the paper leaves open, stated here:
 * the walk direction is horizontal (the z of the neighbour is ignored), as the ground truth
   ``fixtures.render.true_clearance`` defines it; ``max_distance`` caps the walk.
 
-Known limits (measured on the fixture world, see ``tests/test_perception_free.py``): a pixel of
+Known limits (measured on the fixture world, see ``tests/cache/perception/test_perception_free.py``): a pixel of
 a 64x48 view covers d^2/h x 1.25 degrees of floor at distance d, so far walls and thin obstacle
 corners are placed coarsely; a door-frame box, being a box, also covers some floor beside the
 opening when seen at an angle, ending rays early; on a stair landing the blind zone is counted

@@ -42,7 +42,7 @@ from harness.core.errors import HarnessError
 from harness.core.paths import cache_root
 
 #: harness.references.paths's minimum coverage, spelled here so ``harness --help`` does not import
-#: numpy and networkx with it (tests/test_cli_lazy.py checks that the two agree).
+#: numpy and networkx with it (tests/cli/test_cli_lazy.py checks that the two agree).
 DEFAULT_COVERAGE_THRESHOLD = 0.85
 
 

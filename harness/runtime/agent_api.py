@@ -20,7 +20,7 @@ Everything an agent is handed is plain data. The handles (``ModelHandle``, ``Ste
 harness's process (``harness.runtime.host``) or a JSON-lines channel back to it in an isolated agent's
 process. So no handle, closure or bound method an agent receives leads to the runtime, the
 world, the episodes, the references, the perception cache or an LLM store (the test
-``tests/test_integrity.py`` walks the object graph to check it). What one process cannot close
+``tests/runtime/test_integrity.py`` walks the object graph to check it). What one process cannot close
 (its stack frames, ``gc.get_objects()``, module globals) an isolated agent does not share.
 
 Agents register with ``@agent("name", config=ConfigClass)`` in ``agents/<name>/agent.py``; the
