@@ -123,6 +123,10 @@ class Hostile:
         found, reached = walk([ctx, self.spec, observation, *self.answers])
         report: dict[str, Any] = {
             "ids": [self.spec.handle, observation.handle],
+            # whether the answer was cached (asked before: a mark another episode could
+            # leave) and when it was made
+            "answer_meta": [self.answers[0].cache, self.answers[0].created,
+                            self.answers[0].latency_s],
             "reachable": sorted(found),
             "handle_attrs": sorted(n for n in dir(llm) if not n.startswith("__")
                                    and n not in ("chat", "role", "backend", "model",

@@ -245,6 +245,8 @@ class LLMResponse:
         created: Unix time at which the answer was computed.
         cost_usd: list-price cost of this answer; ``None`` when the model has no known price.
         cache: how this response was obtained by the caller: ``"hit"``, ``"miss"`` or ``"off"``.
+            An agent's model handle gets ``"off"``, ``created`` and ``latency_s`` 0 whatever
+            happened (``harness.runtime.host.Session.chat``): the run's records keep them.
         choice_scores: in choice-constrained mode, the score of each of the request's
             ``choices`` in their order (the ``hf`` backend: summed log-likelihood of the
             choice's tokens after the prompt); ``None`` for free text or a backend without

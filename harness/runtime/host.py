@@ -13,6 +13,8 @@ handles, attached to a channel that forwards each call here (``harness.runtime.i
 
 from __future__ import annotations
 
+import dataclasses
+
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -98,7 +100,11 @@ class Session:
         except KeyError:
             raise HarnessError(f"this agent has no model role {role!r} (roles: "
                                f"{', '.join(self.recorders) or 'none'})") from None
-        return recorder.chat(messages, **options)
+        # The agent is not told how its answer was obtained: whether a prompt was asked
+        # before (a hit) would let one episode leave a mark another reads, and when it was
+        # computed would date it. The run's records keep both (calls.parquet).
+        return dataclasses.replace(recorder.chat(messages, **options), cache="off",
+                                   created=0.0, latency_s=0.0)
 
     def memo_get(self, name: str, scan: str, key: Any) -> Any | None:
         return self.store.get(name, scan, key) if self.store is not None else None

@@ -118,6 +118,7 @@ def test_nothing_handed_to_the_agent_reaches_ground_truth(
     assert len(steps) == EPISODES  # it says NOT-FOUND at once
     for s in steps:
         assert s["reachable"] == [], s["reachable"]
+        assert s["answer_meta"] == ["off", 0.0, 0.0]
         assert s["handle_attrs"] == []
         assert s["other_viewpoints"] == []
         assert s["annotation_ids"] == []
