@@ -14,7 +14,6 @@ handles, attached to a channel that forwards each call here (``harness.runtime.i
 from __future__ import annotations
 
 import dataclasses
-
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
