@@ -146,3 +146,36 @@ def make_memo_writer(context: AgentContext) -> MemoProbe:
 @agent("test-memo-reader")
 def make_memo_reader(context: AgentContext) -> MemoProbe:
     return MemoProbe(context, write=False)
+
+
+#: What ``test-remember`` has seen in this process, as a module global would keep it.
+SEEN_IN_MODULE: list[str] = []
+
+
+class Remember:
+    """Keeps each episode's instruction (an attribute and a module global) and a memo entry
+    under one key for every episode; its step log says how much of earlier episodes it still
+    has: the fresh-mode probe of ``tests/runtime/test_isolate.py``."""
+
+    def __init__(self, context: AgentContext) -> None:
+        self.context, self.seen = context, []
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        self.spec = spec
+        self.seen.append(spec.instruction)
+        SEEN_IN_MODULE.append(spec.instruction)
+
+    def act(self, observation: Observation) -> Action:
+        memo = self.context.memo
+        left = memo.get("remember", self.spec.scan, "one-key-for-all") if memo else None
+        if memo is not None:
+            memo.put("remember", self.spec.scan, "one-key-for-all", self.spec.handle)
+        self.context.log.observation(json.dumps({
+            "attribute": len(self.seen), "module": len(SEEN_IN_MODULE),
+            "memo_from_another": left is not None and left != self.spec.handle}))
+        return Action.not_found()
+
+
+@agent("test-remember")
+def make_remember(context: AgentContext) -> Remember:
+    return Remember(context)

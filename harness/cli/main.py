@@ -273,6 +273,11 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
               help="Run the agent in a process of its own that gets no path to the caches, "
                    "the world or the runs, and talks to the harness in JSON lines "
                    "(docs/isolation.md); the run is the same bytes.")
+@click.option("--fresh", is_flag=True, envvar="HARNESS_FRESH",
+              help="With --isolate: play each episode in a fresh fork of the agent's process, "
+                   "made before its first episode, and keep its memo entries to the episode, "
+                   "so nothing it learns in one episode (a twin's instruction, say) reaches "
+                   "another; an agent with lockstep batches needs batch 1. Same bytes.")
 @click.option("--agent-cmd", default=None, metavar="COMMAND",
               help="Replay an external agent: COMMAND starts a process that speaks the agent "
                    "protocol (docs/agent-protocol.md; agents/external/client.py is one). The "
@@ -286,8 +291,8 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
            agent_name: str | None, config_file: str | None, sets: tuple[str, ...], split: str,
            max_steps: int | None, seed: int, limit: int | None, all_episodes: bool,
            runs_dir: str, perception: str | None, workers: int, resume_run: str | None,
-           overwrite: bool, isolate: bool, agent_cmd: str | None, timings: bool,
-           llm_backend: str,
+           overwrite: bool, isolate: bool, fresh: bool, agent_cmd: str | None,
+           timings: bool, llm_backend: str,
            llm_model: str | None, llm_cache_mode: str, llm_replay: bool, engine: str,
            ray_address: str | None) -> None:
     """Run an agent over a split and write one run (manifest + one Parquet row per episode,
@@ -350,7 +355,7 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
                          progress=sys.stderr.isatty(),
                          llm_cache_mode=llm_cache_mode_of(llm_replay, llm_cache_mode),
                          cache_dir=cache_dir, workers=workers, overwrite=overwrite,
-                         engine=eng, helpers=helpers, isolate=isolate)
+                         engine=eng, helpers=helpers, isolate=isolate, fresh=fresh)
     TIMINGS.lap("helpers")
     click.echo(str(path))
     if timings:

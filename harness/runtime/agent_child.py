@@ -198,8 +198,64 @@ def serve(inp: IO[str], out: IO[str]) -> int:
         return 1
     batch = getattr(agent, "batch_size", 1)
     prepare = getattr(agent, "prepare", None)
+    fresh = bool(start.get("fresh"))
     channel.send({"op": "ready", "reuse": KEEP, "batch": batch,
-                  "prepare": callable(prepare) and batch != 1})
+                  "prepare": callable(prepare) and batch != 1, "fresh": fresh})
+    if fresh:
+        return _forked(lambda: _loop(agent, ctx, channel, prepare), out)
+    return _loop(agent, ctx, channel, prepare)
+
+
+#: A worker's exit status when the harness asked for a fresh one (``fresh``).
+_FRESH_STATUS = 75
+#: prctl(2)'s PR_SET_PDEATHSIG.
+_PR_SET_PDEATHSIG = 1
+
+
+def _forked(loop: Any, out: IO[str]) -> int:
+    """Fresh mode (``harness replay --isolate --fresh``): this process, its agent made and
+    before any episode, forks a worker that serves the harness's messages until the harness
+    asks for a fresh one (``{"op": "fresh"}``, sent before each episode after the first);
+    the worker then exits and a new fork of this unchanged process takes its place. Nothing
+    an agent keeps from one episode (its attributes, module globals, files under its working
+    folder are the exception) reaches the next. The worker's exit status is this process's
+    when it ends otherwise (``close``, an error)."""
+    import signal
+
+    out.flush()
+    sys.stderr.flush()
+    while True:
+        pid = os.fork()
+        if pid == 0:  # the worker
+            code = 1
+            try:
+                if sys.platform.startswith("linux"):
+                    import ctypes
+
+                    ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+                result = loop()
+                code = _FRESH_STATUS if result is _FRESH else int(result)
+            except BaseException:  # noqa: BLE001 - the worker ends here, whatever happened
+                traceback.print_exc()
+            finally:
+                try:
+                    out.flush()
+                    sys.stderr.flush()
+                finally:
+                    os._exit(code)
+        _, status = os.waitpid(pid, 0)
+        code = os.waitstatus_to_exitcode(status)
+        if code != _FRESH_STATUS:
+            return code
+
+
+#: What ``_loop`` returns when the harness asks for a fresh worker.
+_FRESH = object()
+
+
+def _loop(agent: Any, ctx: AgentContext, channel: Channel, prepare: Any) -> Any:
+    """Serve the harness's messages until ``close`` (0), the end of input (0) or, in fresh
+    mode, ``fresh`` (``_FRESH``)."""
     kept: dict[int, Any] = {}  # slot -> a viewpoint's perception the harness sent
 
     def observation(m: dict[str, Any]) -> Any:
@@ -215,6 +271,9 @@ def serve(inp: IO[str], out: IO[str]) -> int:
             return 0
         op = msg.get("op")
         try:
+            if op == "fresh":
+                channel.send({"op": "done"})
+                return _FRESH
             if op == "reset":
                 if msg.get("graph"):
                     ctx.graph.add(NavGraphView.from_dict(msg["graph"]))

@@ -187,8 +187,15 @@ class IsolatedAgent:
     def __init__(self, name: str, argv: list[str], context: AgentContext, *,
                  config: dict[str, Any], folder: Path, cwd: Path, env: dict[str, str],
                  checkpoints: Path | None = None, module: str | None = None,
-                 pin: bool = False) -> None:
+                 pin: bool = False, fresh: bool = False) -> None:
         self.name = name
+        #: Fresh mode: each episode in a fresh fork of the agent's process (``agent_child.
+        #: _forked``), memo entries scoped to the episode.
+        self.fresh = fresh
+        #: Whether the current worker has been acted on (the next reset asks for a fresh one).
+        self._used = False
+        #: The episode whose messages are being served (fresh mode scopes memo keys by it).
+        self._episode: str | None = None
         self.context = context
         self.privileged = isinstance(context, PrivilegedContext)
         modules = WIRE_MODULES | PRIVILEGED_MODULES if self.privileged else WIRE_MODULES
@@ -213,13 +220,15 @@ class IsolatedAgent:
                                         [self._stderr], str(folder), restore)
         graphs = [context.graph[s].to_dict() for s in context.graph]
         self._sent_graphs.update(context.graph)
+        self._start_graphs = frozenset(self._sent_graphs)
         start = {"op": "start", "protocol": PROTOCOL_VERSION, "agent": name,
                  "module": module, "config": config, "seed": context.seed,
                  "max_steps": context.max_steps,
                  "models": {r: {"backend": h.backend, "model": h.model}
                             for r, h in context.models.items()},
                  "graphs": graphs, "checkpoints": str(checkpoints) if checkpoints else None,
-                 "memo": context.memo is not None, "privileged": self.privileged}
+                 "memo": context.memo is not None, "privileged": self.privileged,
+                 **({"fresh": True} if fresh else {})}
         # Its answer is read at the first reset: the process imports the agent and builds it
         # while this one opens the perception cache and selects the episodes.
         self._send(start)
@@ -253,6 +262,15 @@ class IsolatedAgent:
                                                "integer)"))
         self._batch = batch
         self._prepares = bool(reply.get("prepare"))
+        if self.fresh and not reply.get("fresh"):
+            raise AgentProcessError(self._died("did not say fresh in ready: it cannot play each "
+                                               "episode in a fresh process"))
+        if self.fresh and batch != 1:
+            self.close()
+            raise HarnessError(f"agent {self.name} plays {batch} episodes in lockstep, which "
+                               "one fresh process would see together: --fresh plays one "
+                               "episode per process (set its batch to 1, e.g. --set "
+                               "batch_size=1)")
         self._ready = True
 
     @property
@@ -265,6 +283,14 @@ class IsolatedAgent:
 
     def reset(self, spec: EpisodeSpec) -> None:
         self.wait_ready()
+        if self.fresh and self._used:
+            # a fresh worker: nothing of the one before reaches it, nor what it was sent
+            self._where = f"fresh process for episode {spec.handle}"
+            self._answer(self._exchange({"op": "fresh"}), "done")
+            self._slots.clear()
+            self._sent_graphs = set(self._start_graphs)
+        self._used = True
+        self._episode = spec.handle
         self._where = f"reset of episode {spec.handle}"
         graph = None
         if spec.scan not in self._sent_graphs and spec.scan in self.context.graph:
@@ -286,6 +312,7 @@ class IsolatedAgent:
         self._answer(self._exchange({"op": "prepare", "observations": entries}), "done")
 
     def act(self, observation: Observation) -> Action:
+        self._episode = observation.handle
         self._where = f"step {observation.step} of episode {observation.handle}"
         reply = self._answer(self._exchange(self._act_message(observation)), "action")
         action = reply.get("action")
@@ -390,6 +417,14 @@ class IsolatedAgent:
                                                    "and memo_put go there)"))
             self._serve(op, m)
 
+    def _memo_key(self, key: Any) -> Any:
+        """The key as the memo store files it: in fresh mode within the current episode's
+        (an entry one episode writes is read only by the same episode, in this run or
+        another: the memo is then no path from one episode to the next)."""
+        if not self.fresh:
+            return key
+        return {"episode": self._episode, "key": key}
+
     def _serve(self, op: str, m: dict[str, Any]) -> Any:
         ctx = self.context
         if op == "log":
@@ -406,10 +441,11 @@ class IsolatedAgent:
                                    f"{', '.join(ctx.models) or 'none'})")
             return handle.chat(tuple(m.get("messages") or ()), **dict(m.get("options") or {}))
         if op == "memo_get":
-            return None if ctx.memo is None else ctx.memo.get(m["name"], m["scan"], m["key"])
+            return None if ctx.memo is None else ctx.memo.get(m["name"], m["scan"],
+                                                              self._memo_key(m["key"]))
         if op == "memo_put":
             if ctx.memo is not None:
-                ctx.memo.put(m["name"], m["scan"], m["key"], m["value"])
+                ctx.memo.put(m["name"], m["scan"], self._memo_key(m["key"]), m["value"])
             return None
         if not isinstance(ctx, PrivilegedContext) or ctx.episode is None \
                 or ctx.reference is None:
@@ -462,7 +498,7 @@ def private_checkpoints(entry: AgentEntry, config: Any, checkpoints: Path | None
 
 
 def isolated(entry: AgentEntry, config: Any, config_values: dict[str, Any],
-             context: AgentContext, pin: bool = False) -> IsolatedAgent:
+             context: AgentContext, pin: bool = False, fresh: bool = False) -> IsolatedAgent:
     """``entry``'s agent in a process of its own (``python -m harness.runtime.agent_child``);
     ``pin``: this process and the agent's share one CPU while it runs (a replay that runs
     in this process alone, one worker: ``_pin_together``)."""
@@ -481,7 +517,7 @@ def isolated(entry: AgentEntry, config: Any, config_values: dict[str, Any],
         raise
     return IsolatedAgent(entry.name, [sys.executable, "-m", "harness.runtime.agent_child"], context,
                          config=config_values, folder=folder, cwd=cwd, env=env,
-                         checkpoints=ck, module=module, pin=pin)
+                         checkpoints=ck, module=module, pin=pin, fresh=fresh)
 
 
 # ---- an external command ---------------------------------------------------------------------

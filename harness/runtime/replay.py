@@ -375,8 +375,10 @@ class RunSpec:
 
     isolate: run the agent in a process of its own (``harness.runtime.isolate``). Like the
     cache mode and the workers it says how the run is made, not what it is: the same run id,
-    the same records and manifest either way. settled: the options of ``agent_config`` the
-    data settled (``AgentEntry.settle``), with their values.
+    the same records and manifest either way. fresh: with isolate, each episode in a fresh
+    fork of the agent's process (``harness.runtime.agent_child._forked``); the same bytes too.
+    settled: the options of ``agent_config`` the data settled (``AgentEntry.settle``), with
+    their values.
     """
 
     agent: str
@@ -386,6 +388,7 @@ class RunSpec:
     cache_dir: str | None = None
     isolate: bool = False
     settled: dict[str, Any] = field(default_factory=dict)
+    fresh: bool = False
 
     def to_json(self) -> str:
         return canonical_json({"agent": self.agent, "agent_config": self.agent_config,
@@ -393,6 +396,7 @@ class RunSpec:
                                "llm_cache_mode": self.llm_cache_mode,
                                "cache_dir": self.cache_dir,
                                **({"isolate": True} if self.isolate else {}),
+                               **({"fresh": True} if self.fresh else {}),
                                **({"settled": self.settled} if self.settled else {})})
 
     @staticmethod
@@ -401,7 +405,7 @@ class RunSpec:
         return RunSpec(agent=d["agent"], agent_config=d["agent_config"],
                        config=ReplayConfig(**d["config"]), llm_cache_mode=d["llm_cache_mode"],
                        cache_dir=d["cache_dir"], isolate=bool(d.get("isolate", False)),
-                       settled=dict(d.get("settled", {})))
+                       settled=dict(d.get("settled", {})), fresh=bool(d.get("fresh", False)))
 
 
 def model_specs(spec: RunSpec) -> dict[str, dict[str, Any]]:
@@ -457,7 +461,7 @@ class _Runtime:
             from harness.runtime.isolate import isolated
 
             self.agent: Agent = isolated(entry, agent_cfg, spec.agent_config, context,
-                                         pin=alone)
+                                         pin=alone, fresh=spec.fresh)
         else:
             self.agent = entry.factory(context)
         if cfg.perception is not None:
@@ -854,7 +858,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
            llm_cache_mode: str = "read-write", cache_dir: str | None = None,
            workers: int = 1, resume: bool = False, overwrite: bool = False,
            engine: EngineConfig | None = None, helpers: Helpers | None = None,
-           isolate: bool = False) -> Path:
+           isolate: bool = False, fresh: bool = False) -> Path:
     """Run ``agent_name`` over the selected episodes; returns the run folder.
 
     ``agent_config`` is the agent's config as values (validated and completed with the
@@ -868,8 +872,16 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     ``helpers``: this replay's helper processes, started ahead (``replay_helpers``; the CLI
     starts them before it loads the world); without, they are started here. They are ended
     when the replay ends. ``isolate``: every runtime's agent runs in a process of its own
-    (``harness.runtime.isolate``); the run is the same bytes.
+    (``harness.runtime.isolate``); the run is the same bytes. ``fresh`` (with ``isolate``):
+    each episode in a fresh fork of that process, made before its first episode, so that
+    nothing an agent learns in one episode reaches another (``docs/isolation.md``).
     """
+    if fresh and not isolate:
+        raise HarnessError("--fresh plays each episode in a fresh fork of the agent's own "
+                           "process: it needs --isolate")
+    if fresh and agent_name == "external":
+        raise HarnessError("--fresh forks the harness's own agent process; an --agent-cmd "
+                           "process is the command's own, and keeps what it keeps")
     eng = engine if engine is not None else EngineConfig(workers=workers)
     check_perception_backend(config.perception)
     config = resolved_replay_config(config, world, agent_name)
@@ -878,7 +890,7 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
                                               cache_dir)
         TIMINGS.lap("agent config")
         spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate,
-                       settled)
+                       settled, fresh)
         # locally this process is one of the workers (harness.engine); under Ray it only
         # collects
         job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=early.env)
@@ -1071,5 +1083,5 @@ def resume_replay(runs_dir: Path, run: str, progress: bool = True, workers: int 
     given = {k: v for k, v in spec.agent_config.items() if k not in spec.settled}
     return replay(world, cfg, spec.agent, given, pdir.parent, progress=progress,
                   llm_cache_mode=spec.llm_cache_mode, cache_dir=spec.cache_dir,
-                  isolate=spec.isolate,
+                  isolate=spec.isolate, fresh=spec.fresh,
                   workers=workers, resume=True, overwrite=overwrite, engine=engine)

@@ -21,11 +21,12 @@ from where import REPO
 
 from fixtures.checkpoints import AGENT_CONFIG
 from harness.cli.main import main
-from harness.core.errors import AgentProcessError, CacheMiss
+from harness.core.errors import AgentProcessError, CacheMiss, HarnessError
 from harness.runtime.agent_api import agent_folders
 from harness.runtime.env import Action, ActionKind, Candidate, Observation
 from harness.runtime.records import read_calls, read_records
 from harness.runtime.replay import ReplayConfig, replay
+from harness.runtime.trace import steps_from_json
 from harness.runtime.wire import Decoder, Encoder, WireError
 from harness.world import World
 
@@ -433,3 +434,44 @@ def test_an_agent_never_reads_another_agents_memo(small_world: Path, tmp_path: P
         assert [r.decision for r in read_records(run)] == ["NOT_FOUND"] * 3
     entries = list((tmp_path / "cache").rglob("memo/agents/probe/*/*.json"))
     assert len(entries) >= 1  # the writer did write
+
+
+def _remembered(run: Path) -> list[dict[str, object]]:
+    return [json.loads(s.observation) for r in read_records(run)
+            for s in steps_from_json(r.trace)]
+
+
+def test_fresh_mode_lets_no_episode_learn_from_another(small_world: Path,
+                                                       tmp_path: Path) -> None:
+    # The probe keeps every instruction it saw, in an attribute and a module global, and
+    # stores a memo entry under one key in every episode. Isolated, it remembers the
+    # earlier episodes (a twin's instruction would be among them); isolated and fresh, each
+    # episode sees only itself, and the memo brings nothing of another episode.
+    w = World(small_world, "fixture")
+    cache = str(tmp_path / "cache")
+    got = {}
+    for fresh in (False, True):
+        run = replay(w, _cfg(small_world, limit=4), "test-remember", {}, tmp_path / f"r{fresh}",
+                     progress=False, cache_dir=cache, isolate=True, fresh=fresh)
+        got[fresh] = _remembered(run)
+    assert sorted(x["attribute"] for x in got[False]) == [1, 2, 3, 4]
+    assert any(x["memo_from_another"] for x in got[False])
+    assert [x["attribute"] for x in got[True]] == [1] * 4
+    assert [x["module"] for x in got[True]] == [1] * 4
+    assert not any(x["memo_from_another"] for x in got[True])
+
+
+def test_fresh_mode_writes_the_in_process_bytes_and_refuses_what_it_cannot_do(
+        small_world: Path, cache: Path, tmp_path: Path) -> None:
+    w = World(small_world, "fixture")
+    cfg = _cfg(small_world, perception="sim", limit=4)
+    a = replay(w, cfg, "navgpt", {}, tmp_path / "in", progress=False, cache_dir=str(cache))
+    b = replay(w, cfg, "navgpt", {}, tmp_path / "fresh", progress=False, cache_dir=str(cache),
+               isolate=True, fresh=True)
+    assert _files(a) == _files(b)
+    with pytest.raises(HarnessError, match="it needs --isolate"):
+        replay(w, cfg, "navgpt", {}, tmp_path / "x", progress=False, cache_dir=str(cache),
+               fresh=True)
+    with pytest.raises(HarnessError, match="plays 8 episodes in lockstep"):
+        replay(w, cfg, "duet", AGENT_CONFIG["duet"], tmp_path / "y", progress=False,
+               cache_dir=str(cache), isolate=True, fresh=True)
