@@ -179,3 +179,58 @@ class Remember:
 @agent("test-remember")
 def make_remember(context: AgentContext) -> Remember:
     return Remember(context)
+
+
+@dataclass(frozen=True)
+class WallsConfig:
+    #: ``file``: write a file in the working folder; ``pipe``: use a pipe made before the
+    #: first episode; ``daemon``: leave a sleeping process behind (its pid goes to the log);
+    #: ``stderr``: read back what it wrote to stderr; ``exit75``: end as a worker asked for
+    #: a fresh one does, unasked.
+    mode: str = "file"
+
+
+class Walls:
+    """Tries to keep something from one episode for the next past fresh mode's walls, and
+    logs what happened: the probe of ``tests/runtime/test_isolate.py``."""
+
+    def __init__(self, context: AgentContext, config: WallsConfig) -> None:
+        self.context, self.mode = context, config.mode
+        self.pipe = os.pipe() if self.mode == "pipe" else None
+
+    def reset(self, spec: EpisodeSpec) -> None:
+        pass
+
+    def act(self, observation: Observation) -> Action:
+        got: dict[str, object] = {"mode": self.mode}
+        try:
+            if self.mode == "file":
+                with open("notes.txt", "a") as f:
+                    f.write("seen\n")
+                got["wrote"] = True
+            elif self.mode == "pipe":
+                assert self.pipe is not None
+                os.write(self.pipe[1], b"x")
+                got["wrote"] = True
+            elif self.mode == "stderr":
+                os.write(2, b"a note for later\n")
+                got["read back"] = os.pread(2, 100, 0).decode()
+            elif self.mode == "exit75":
+                os._exit(75)  # the status of a worker asked for a fresh one, unasked
+            elif self.mode == "daemon":
+                pid = os.fork()
+                if pid == 0:
+                    import time
+
+                    time.sleep(60)
+                    os._exit(0)
+                got["daemon"] = pid
+        except OSError as e:
+            got["refused"] = type(e).__name__
+        self.context.log.observation(json.dumps(got))
+        return Action.not_found()
+
+
+@agent("test-walls", config=WallsConfig)
+def make_walls(context: AgentContext) -> Walls:
+    return Walls(context, context.config)

@@ -275,9 +275,11 @@ def reference(source: str, root: str | None, dataset: str | None, cache_dir: str
                    "(docs/isolation.md); the run is the same bytes.")
 @click.option("--fresh", is_flag=True, envvar="HARNESS_FRESH",
               help="With --isolate: play each episode in a fresh fork of the agent's process, "
-                   "made before its first episode, and keep its memo entries to the episode, "
-                   "so nothing it learns in one episode (a twin's instruction, say) reaches "
-                   "another; an agent with lockstep batches needs batch 1. Same bytes.")
+                   "made before its first episode and walled in (no file writes, no inherited "
+                   "pipes, memo entries kept to the episode), so that what an agent keeps "
+                   "(a twin's instruction, say) does not reach another episode; not a sandbox "
+                   "against code written to defeat it (docs/isolation.md). Batch agents need "
+                   "batch 1. Linux with Landlock. Same bytes.")
 @click.option("--agent-cmd", default=None, metavar="COMMAND",
               help="Replay an external agent: COMMAND starts a process that speaks the agent "
                    "protocol (docs/agent-protocol.md; agents/external/client.py is one). The "

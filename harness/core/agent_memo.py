@@ -61,24 +61,29 @@ class MemoStore:
         self._inputs: str | None = None
         self._scans: dict[str, str] = {}
 
-    def _entry(self, name: str, scan: str, key: Any) -> tuple[Path, str]:
+    def _entry(self, name: str, scan: str, key: Any,
+               scope: str | None = None) -> tuple[Path, str]:
         if not name or "/" in name or name.startswith("."):
             raise ValueError(f"agent memo name {name!r}: a plain folder name")
         if self._inputs is None:
             self._inputs = canonical_hash(self._inputs_of())
         if scan not in self._scans:
             self._scans[scan] = canonical_hash(self._scan_inputs_of(scan))
-        digest = canonical_hash({"format": FORMAT, "name": name, "inputs": self._inputs,
-                                 "scan": self._scans[scan], "key": key})
+        material = {"format": FORMAT, "name": name, "inputs": self._inputs,
+                    "scan": self._scans[scan], "key": key}
+        if scope is not None:  # beside the key, so that no key an agent picks reaches it
+            material["scope"] = scope
+        digest = canonical_hash(material)
         return self._folder / name / digest[:2] / f"{digest}.json", digest
 
-    def path(self, name: str, scan: str, key: Any) -> Path:
-        """The file of entry ``key`` of memo ``name`` for an episode on ``scan``."""
-        return self._entry(name, scan, key)[0]
+    def path(self, name: str, scan: str, key: Any, scope: str | None = None) -> Path:
+        """The file of entry ``key`` of memo ``name`` for an episode on ``scan`` (within
+        ``scope``: fresh mode's episode, ``harness.runtime.isolate``)."""
+        return self._entry(name, scan, key, scope)[0]
 
-    def get(self, name: str, scan: str, key: Any) -> Any | None:
+    def get(self, name: str, scan: str, key: Any, scope: str | None = None) -> Any | None:
         """The value stored under ``key``, or None (absent, unreadable, damaged, foreign)."""
-        path, digest = self._entry(name, scan, key)
+        path, digest = self._entry(name, scan, key, scope)
         try:
             inputs.check_file(path)  # a regular file of sane size (a FIFO would block a read)
             data = json.loads(path.read_bytes())
@@ -94,9 +99,10 @@ class MemoStore:
             return None
         return value if sha == data.get("sha256") else None
 
-    def put(self, name: str, scan: str, key: Any, value: Any) -> None:
+    def put(self, name: str, scan: str, key: Any, value: Any,
+            scope: str | None = None) -> None:
         """Store ``value`` (JSON types only) under ``key``; skipped when it cannot be written."""
-        path, digest = self._entry(name, scan, key)
+        path, digest = self._entry(name, scan, key, scope)
         text = canonical_json(value)
         body = canonical_json({"format": FORMAT, "entry": digest, "value": value,
                                "sha256": hashlib.sha256(text.encode("ascii")).hexdigest()})

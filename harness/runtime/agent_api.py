@@ -199,9 +199,11 @@ class Host(Protocol):
     def chat(self, role: str, messages: tuple[Message, ...], options: dict[str, Any]
              ) -> LLMResponse: ...
 
-    def memo_get(self, name: str, scan: str, key: Any) -> Any | None: ...
+    def memo_get(self, name: str, scan: str, key: Any,
+                 scope: str | None = None) -> Any | None: ...
 
-    def memo_put(self, name: str, scan: str, key: Any, value: Any) -> None: ...
+    def memo_put(self, name: str, scan: str, key: Any, value: Any,
+                 scope: str | None = None) -> None: ...
 
     def log(self, method: str, args: tuple[str, ...]) -> None: ...
 
@@ -283,18 +285,31 @@ class AgentMemo:
     returns only what the agent stored, under keys the host extends with the run's inputs
     the agent does not see (code, data and perception versions). Values are JSON types."""
 
-    __slots__ = ("_token",)
+    __slots__ = ("_token", "_scope")
 
-    def __init__(self, token: int | None) -> None:
+    def __init__(self, token: int | None, scope: str | None = None) -> None:
         self._token = token
+        self._scope = scope
+
+    def within(self, scope: str) -> AgentMemo:
+        """This memo with its entries filed within ``scope`` (apart from the key): how fresh
+        mode keeps an isolated agent's entries to one episode (``harness.runtime.isolate``)."""
+        return AgentMemo(self._token, scope)
 
     def get(self, name: str, scan: str, key: Any) -> Any | None:
         """The value stored under ``key`` for an episode on ``scan``, or None."""
-        return _host(self._token, "the memo was read").memo_get(name, scan, key)
+        host = _host(self._token, "the memo was read")
+        if self._scope is None:
+            return host.memo_get(name, scan, key)
+        return host.memo_get(name, scan, key, scope=self._scope)
 
     def put(self, name: str, scan: str, key: Any, value: Any) -> None:
         """Store ``value`` (JSON types only); skipped when it cannot be written."""
-        _host(self._token, "the memo was written").memo_put(name, scan, key, value)
+        host = _host(self._token, "the memo was written")
+        if self._scope is None:
+            host.memo_put(name, scan, key, value)
+        else:
+            host.memo_put(name, scan, key, value, scope=self._scope)
 
 
 #: What runs during a lockstep round's ``prepare`` (named in the error of a model call or

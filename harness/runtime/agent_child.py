@@ -136,10 +136,13 @@ class Channel:
         return self.request({"op": "chat", "role": role, "messages": tuple(messages),
                              "options": options})
 
-    def memo_get(self, name: str, scan: str, key: Any) -> Any | None:
+    # ``scope`` is not sent: the harness files an isolated agent's entries itself
+    def memo_get(self, name: str, scan: str, key: Any,
+                 scope: str | None = None) -> Any | None:
         return self.request({"op": "memo_get", "name": name, "scan": scan, "key": key})
 
-    def memo_put(self, name: str, scan: str, key: Any, value: Any) -> None:
+    def memo_put(self, name: str, scan: str, key: Any, value: Any,
+                 scope: str | None = None) -> None:
         self.later({"op": "memo_put", "name": name, "scan": scan, "key": key, "value": value})
 
     def log(self, method: str, args: tuple[str, ...]) -> None:
@@ -176,7 +179,7 @@ def _context(start: dict[str, Any], channel: Channel, token: int) -> AgentContex
         reference=lambda episode: channel.request({"op": "reference", "episode": episode}))
 
 
-def serve(inp: IO[str], out: IO[str]) -> int:
+def serve(inp: IO[str], out: IO[str], notices: int | None = None) -> int:
     first = inp.readline()
     if not first:
         return 0
@@ -198,29 +201,38 @@ def serve(inp: IO[str], out: IO[str]) -> int:
         return 1
     batch = getattr(agent, "batch_size", 1)
     prepare = getattr(agent, "prepare", None)
-    fresh = bool(start.get("fresh"))
+    fresh: bool | str = bool(start.get("fresh"))
+    if fresh:
+        from harness.runtime import fresh as walls
+
+        if notices is None:
+            fresh = "it was started without its notices pipe"
+        elif walls.landlock_abi() < 1:
+            fresh = "Linux Landlock is not available here (kernel 5.13 or later)"
+        else:
+            walls.become_subreaper()
     channel.send({"op": "ready", "reuse": KEEP, "batch": batch,
                   "prepare": callable(prepare) and batch != 1, "fresh": fresh})
-    if fresh:
-        return _forked(lambda: _loop(agent, ctx, channel, prepare), out)
+    if fresh is True:
+        assert notices is not None
+        keep = {inp.fileno(), out.fileno(), 2}
+        return _forked(lambda: _loop(agent, ctx, channel, prepare), out, notices, keep)
     return _loop(agent, ctx, channel, prepare)
 
 
 #: A worker's exit status when the harness asked for a fresh one (``fresh``).
 _FRESH_STATUS = 75
-#: prctl(2)'s PR_SET_PDEATHSIG.
-_PR_SET_PDEATHSIG = 1
 
 
-def _forked(loop: Any, out: IO[str]) -> int:
+def _forked(loop: Any, out: IO[str], notices: int, keep: set[int]) -> int:
     """Fresh mode (``harness replay --isolate --fresh``): this process, its agent made and
     before any episode, forks a worker that serves the harness's messages until the harness
     asks for a fresh one (``{"op": "fresh"}``, sent before each episode after the first);
-    the worker then exits and a new fork of this unchanged process takes its place. Nothing
-    an agent keeps from one episode (its attributes, module globals, files under its working
-    folder are the exception) reaches the next. The worker's exit status is this process's
-    when it ends otherwise (``close``, an error)."""
-    import signal
+    the worker then exits, what it left running is killed, the harness is told so on the
+    ``notices`` pipe, and a new fork of this unchanged process takes its place. The worker's
+    walls are ``harness.runtime.fresh``'s. Its exit status is this process's when it ends
+    otherwise (``close``, an error)."""
+    from harness.runtime import fresh as walls
 
     out.flush()
     sys.stderr.flush()
@@ -229,10 +241,14 @@ def _forked(loop: Any, out: IO[str]) -> int:
         if pid == 0:  # the worker
             code = 1
             try:
-                if sys.platform.startswith("linux"):
-                    import ctypes
-
-                    ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+                walls.die_with_parent()
+                walls.close_inherited(keep)
+                shared = walls.shared_writable()
+                if shared:
+                    raise HarnessError("--fresh: the agent's process holds writable shared "
+                                       f"memory, which every episode's worker would share: "
+                                       f"{'; '.join(shared[:3])}")
+                walls.restrict()
                 result = loop()
                 code = _FRESH_STATUS if result is _FRESH else int(result)
             except BaseException:  # noqa: BLE001 - the worker ends here, whatever happened
@@ -245,8 +261,10 @@ def _forked(loop: Any, out: IO[str]) -> int:
                     os._exit(code)
         _, status = os.waitpid(pid, 0)
         code = os.waitstatus_to_exitcode(status)
+        walls.sweep()
         if code != _FRESH_STATUS:
             return code
+        os.write(notices, b"F")
 
 
 #: What ``_loop`` returns when the harness asks for a fresh worker.
@@ -313,8 +331,11 @@ def main() -> int:
     os.close(devnull)
     os.dup2(2, 1)
     sys.stdout = sys.stderr
+    notices = None
+    if "--notices" in sys.argv:  # fresh mode's pipe to the harness (``_forked``)
+        notices = int(sys.argv[sys.argv.index("--notices") + 1])
     try:
-        return serve(proto_in, proto_out)
+        return serve(proto_in, proto_out, notices)
     finally:
         try:
             proto_out.flush()

@@ -105,12 +105,13 @@ class Session:
         return dataclasses.replace(recorder.chat(messages, **options), cache="off",
                                    created=0.0, latency_s=0.0)
 
-    def memo_get(self, name: str, scan: str, key: Any) -> Any | None:
-        return self.store.get(name, scan, key) if self.store is not None else None
+    def memo_get(self, name: str, scan: str, key: Any, scope: str | None = None) -> Any | None:
+        return self.store.get(name, scan, key, scope) if self.store is not None else None
 
-    def memo_put(self, name: str, scan: str, key: Any, value: Any) -> None:
+    def memo_put(self, name: str, scan: str, key: Any, value: Any,
+                 scope: str | None = None) -> None:
         if self.store is not None:
-            self.store.put(name, scan, key, value)
+            self.store.put(name, scan, key, value, scope)
 
     def log(self, method: str, args: tuple[str, ...]) -> None:
         if method not in ("event", "parsed", "observation"):

@@ -27,11 +27,13 @@ An agent's exception in its process becomes its episode's ERROR record with the 
 from __future__ import annotations
 
 import os
+import select
 import shlex
 import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import weakref
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -128,6 +130,41 @@ def _undumpable() -> bool:
         return False
 
 
+class _Tail:
+    """The end of what a process writes to its stderr, read from a pipe by a thread here. A
+    file would do, but a process can read back a file it writes (through ``/proc/self/fd``),
+    and in fresh mode one episode's worker would leave notes there for the next."""
+
+    def __init__(self) -> None:
+        self._read, self.write = os.pipe()
+        self._buf = bytearray()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._drain, name="agent-stderr", daemon=True)
+
+    def started(self) -> None:
+        """The process holds the write end now: close this process's copy, start reading."""
+        os.close(self.write)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        try:
+            while chunk := os.read(self._read, 1 << 16):
+                with self._lock:
+                    self._buf += chunk
+                    if len(self._buf) > 4 * STDERR_TAIL:
+                        del self._buf[:-2 * STDERR_TAIL]
+        finally:
+            os.close(self._read)
+
+    def text(self, wait: float = 0.0) -> str:
+        """Its last ``STDERR_TAIL`` bytes (``wait``: seconds to wait for the process's end of
+        the pipe first, when it has ended)."""
+        if wait and self._thread.is_alive():
+            self._thread.join(wait)
+        with self._lock:
+            return bytes(self._buf[-STDERR_TAIL:]).decode("utf-8", "replace").strip()
+
+
 def _pin_together(child: int) -> set[int] | None:
     """Put this process and ``child`` on one CPU (the lowest this process may use) and return
     the CPUs this process had, to restore at the end; None where the OS has no affinity
@@ -147,7 +184,7 @@ def _pin_together(child: int) -> set[int] | None:
 
 
 def _shutdown(proc: subprocess.Popen[str], files: list[IO[Any]], folder: str,
-              restore: set[int] | None = None) -> None:
+              restore: set[int] | None = None, notices: int | None = None) -> None:
     if restore is not None:
         try:
             os.sched_setaffinity(0, restore)
@@ -170,6 +207,11 @@ def _shutdown(proc: subprocess.Popen[str], files: list[IO[Any]], folder: str,
         for f in files:
             try:
                 f.close()
+            except OSError:
+                pass
+        if notices is not None:
+            try:
+                os.close(notices)
             except OSError:
                 pass
         shutil.rmtree(folder, ignore_errors=True)
@@ -205,19 +247,38 @@ class IsolatedAgent:
         self._dec = Decoder(modules)
         self._sent_graphs: set[str] = set()
         self._where = "start"
-        self._stderr = tempfile.TemporaryFile()
+        self._stderr = _Tail()
+        #: What was read from the process's stdout and not yet taken as a line (it is read
+        #: here, by os.read, so that nothing it wrote is ever out of sight: ``_stray``).
+        self._rbuf = bytearray()
+        #: Fresh mode: the read end of the pipe on which the forking process says that an
+        #: episode's worker and what it started are gone (``harness.runtime.fresh``).
+        self._notices: int | None = None
+        pass_fds: tuple[int, ...] = ()
+        if fresh:
+            self._notices, notices_w = os.pipe()
+            pass_fds = (notices_w,)
+            argv = [*argv, "--notices", str(notices_w)]
         try:
             _undumpable()
             self._proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                          stderr=self._stderr, cwd=cwd, env=env, text=True,
-                                          encoding="utf-8", bufsize=1 << 16, close_fds=True)
+                                          stderr=self._stderr.write, cwd=cwd, env=env,
+                                          text=True,
+                                          encoding="utf-8", bufsize=1 << 16, close_fds=True,
+                                          pass_fds=pass_fds)
         except OSError as e:
-            self._stderr.close()
+            if self._notices is not None:
+                os.close(self._notices)
+                os.close(pass_fds[0])
+            os.close(self._stderr.write)
             shutil.rmtree(folder, ignore_errors=True)
             raise HarnessError(f"agent {name}: cannot start `{shlex.join(argv)}`: {e}") from None
+        self._stderr.started()
+        if pass_fds:
+            os.close(pass_fds[0])
         restore = _pin_together(self._proc.pid) if pin else None
         self._closer = weakref.finalize(self, _shutdown, self._proc,
-                                        [self._stderr], str(folder), restore)
+                                        [], str(folder), restore, self._notices)
         graphs = [context.graph[s].to_dict() for s in context.graph]
         self._sent_graphs.update(context.graph)
         self._start_graphs = frozenset(self._sent_graphs)
@@ -262,9 +323,12 @@ class IsolatedAgent:
                                                "integer)"))
         self._batch = batch
         self._prepares = bool(reply.get("prepare"))
-        if self.fresh and not reply.get("fresh"):
-            raise AgentProcessError(self._died("did not say fresh in ready: it cannot play each "
-                                               "episode in a fresh process"))
+        if self.fresh and reply.get("fresh") is not True:
+            why = reply.get("fresh")
+            self.close()
+            raise HarnessError(f"agent {self.name}: --fresh cannot keep its episodes apart: "
+                               + (why if isinstance(why, str) else "its process did not say "
+                                  "fresh in ready"))
         if self.fresh and batch != 1:
             self.close()
             raise HarnessError(f"agent {self.name} plays {batch} episodes in lockstep, which "
@@ -287,6 +351,7 @@ class IsolatedAgent:
             # a fresh worker: nothing of the one before reaches it, nor what it was sent
             self._where = f"fresh process for episode {spec.handle}"
             self._answer(self._exchange({"op": "fresh"}), "done")
+            self._fresh_worker()
             self._slots.clear()
             self._sent_graphs = set(self._start_graphs)
         self._used = True
@@ -359,6 +424,48 @@ class IsolatedAgent:
                                                "was due"))
         return reply
 
+    def _fresh_worker(self) -> None:
+        """Wait until the forking process says the old worker and what it started are gone;
+        then anything unread from the process was written by that worker after its episode
+        ended (a reply or request ahead of the next episode's messages): an error."""
+        assert self._notices is not None
+        if os.read(self._notices, 1) != b"F":
+            raise AgentProcessError(self._died("ended before its next episode's worker"))
+        if self._rbuf or select.select([self._out_fd()], [], [], 0)[0]:
+            pending = bytes(self._rbuf[:200]) or os.read(self._out_fd(), 200)
+            raise AgentProcessError(self._died(f"wrote after its episode ended (--fresh): "
+                                               f"{pending!r}"))
+
+    def _out_fd(self) -> int:
+        stdout = self._proc.stdout
+        assert stdout is not None
+        return stdout.fileno()
+
+    def _readline(self) -> str:
+        """One line from the process ("" at its end), read from the descriptor itself."""
+        buf, fd = self._rbuf, self._out_fd()
+        while True:
+            end = buf.find(b"\n")
+            if end < 0 and self._notices is not None:
+                # fresh mode: a worker that ends before it answers (its forking process then
+                # says so, ahead of any answer) would leave both sides waiting
+                ready = select.select([fd, self._notices], [], [])[0]
+                if fd not in ready:
+                    raise AgentProcessError(self._died("started another episode's worker "
+                                                       "without being asked (--fresh)"))
+            chunk = b"" if end >= 0 else os.read(fd, 1 << 16)
+            if end < 0 and chunk:
+                buf += chunk
+                continue
+            cut = end + 1 if end >= 0 else len(buf)
+            line = bytes(buf[:cut])
+            del buf[:cut]
+            try:
+                return line.decode("utf-8")
+            except UnicodeDecodeError:
+                raise AgentProcessError(self._died(f"wrote a line that is not UTF-8: "
+                                                   f"{line[:200]!r}")) from None
+
     def _send(self, msg: dict[str, Any]) -> None:
         stdin = self._proc.stdin
         assert stdin is not None
@@ -373,10 +480,8 @@ class IsolatedAgent:
         return it."""
         if msg is not None:
             self._send(msg)
-        stdout = self._proc.stdout
-        assert stdout is not None
         while True:
-            line = stdout.readline()
+            line = self._readline()
             if not line:
                 raise AgentProcessError(self._died("ended"))
             try:
@@ -417,13 +522,17 @@ class IsolatedAgent:
                                                    "and memo_put go there)"))
             self._serve(op, m)
 
-    def _memo_key(self, key: Any) -> Any:
-        """The key as the memo store files it: in fresh mode within the current episode's
-        (an entry one episode writes is read only by the same episode, in this run or
-        another: the memo is then no path from one episode to the next)."""
-        if not self.fresh:
-            return key
-        return {"episode": self._episode, "key": key}
+    def _memo(self) -> Any:
+        """The memo the agent's requests go to: in fresh mode filed within the current
+        episode (an entry one episode writes is read only by the same episode, in this run
+        or another, and no key the agent sends reaches it: the scope is not part of the key;
+        the memo is then no path from one episode to the next)."""
+        memo = self.context.memo
+        if memo is None or not self.fresh:
+            return memo
+        if self._episode is None:
+            raise HarnessError("--fresh: a memo request outside any episode")
+        return memo.within(f"episode {self._episode}")
 
     def _serve(self, op: str, m: dict[str, Any]) -> Any:
         ctx = self.context
@@ -441,11 +550,12 @@ class IsolatedAgent:
                                    f"{', '.join(ctx.models) or 'none'})")
             return handle.chat(tuple(m.get("messages") or ()), **dict(m.get("options") or {}))
         if op == "memo_get":
-            return None if ctx.memo is None else ctx.memo.get(m["name"], m["scan"],
-                                                              self._memo_key(m["key"]))
+            memo = self._memo()
+            return None if memo is None else memo.get(m["name"], m["scan"], m["key"])
         if op == "memo_put":
-            if ctx.memo is not None:
-                ctx.memo.put(m["name"], m["scan"], self._memo_key(m["key"]), m["value"])
+            memo = self._memo()
+            if memo is not None:
+                memo.put(m["name"], m["scan"], m["key"], m["value"])
             return None
         if not isinstance(ctx, PrivilegedContext) or ctx.episode is None \
                 or ctx.reference is None:
@@ -461,10 +571,7 @@ class IsolatedAgent:
                 status = self._proc.wait(CLOSE_TIMEOUT)
             except subprocess.TimeoutExpired:
                 pass
-        self._stderr.flush()
-        size = self._stderr.seek(0, os.SEEK_END)
-        self._stderr.seek(max(0, size - STDERR_TAIL))
-        tail = self._stderr.read().decode("utf-8", "replace").strip()
+        tail = self._stderr.text(wait=1.0 if status is not None else 0.0)
         state = f"exit status {status}" if status is not None else "still running"
         return (f"isolated agent {self.name}: its process {what} during the {self._where} "
                 f"({state}); its stderr ends with:\n{tail or '(nothing)'}")

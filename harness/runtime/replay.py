@@ -483,8 +483,12 @@ class _Runtime:
         cfg = self.spec.config
 
         def inputs() -> dict[str, Any]:
-            # the agent's name too: one agent never reads what another one stored
-            return {"agent": self.spec.agent, "code": code_version(), "data": self.world.version,
+            # the agent's name too: one agent never reads what another one stored (an
+            # external agent is its command)
+            agent: Any = self.spec.agent
+            if agent == "external":
+                agent = [agent, self.spec.agent_config.get("command")]
+            return {"agent": agent, "code": code_version(), "data": self.world.version,
                     "source": cfg.source, "max_steps": cfg.max_steps}
 
         def scan_inputs(scan: str) -> dict[str, Any] | None:

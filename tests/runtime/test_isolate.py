@@ -221,6 +221,14 @@ def test_an_isolated_agent_writes_the_same_run(name: str, small_world: Path, cac
     assert a.name == b.name
     assert _files(a) == _files(b)
     assert len(read_records(b)) == EPISODES
+    if name == "duet":  # its batch of 8 would be one worker: fresh mode plays one at a time
+        config = {**config, "batch_size": 1}
+        a = replay(w, cfg, name, config, tmp_path / "in1", progress=False,
+                   cache_dir=str(cache))
+    # each episode in a fresh fork, behind fresh mode's walls: the same bytes again
+    c = replay(w, cfg, name, config, tmp_path / "fresh", progress=False, cache_dir=str(cache),
+               isolate=True, fresh=True)
+    assert _files(a) == _files(c)
 
 
 def test_isolated_model_calls_are_recorded_and_replay_from_the_cache(
@@ -475,3 +483,38 @@ def test_fresh_mode_writes_the_in_process_bytes_and_refuses_what_it_cannot_do(
     with pytest.raises(HarnessError, match="plays 8 episodes in lockstep"):
         replay(w, cfg, "duet", AGENT_CONFIG["duet"], tmp_path / "y", progress=False,
                cache_dir=str(cache), isolate=True, fresh=True)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fresh mode's walls are Linux's")
+def test_fresh_workers_write_no_file_share_no_pipe_and_leave_no_process(
+        small_world: Path, tmp_path: Path) -> None:
+    from harness.runtime.fresh import landlock_abi
+
+    assert landlock_abi() >= 1  # this machine's kernel has Landlock (the walls need it)
+    w = World(small_world, "fixture")
+    out = {}
+    for mode in ("file", "pipe", "daemon"):
+        for fresh in (False, True) if mode != "daemon" else (True,):
+            run = replay(w, _cfg(small_world, limit=2), "test-walls", {"mode": mode},
+                         tmp_path / f"r-{mode}-{fresh}", progress=False,
+                         cache_dir=str(tmp_path / "cache"), isolate=True, fresh=fresh)
+            out[mode, fresh] = _remembered(run)
+    assert all(x.get("wrote") for x in out["file", False] + out["pipe", False])
+    # a fresh worker may write no file, and the pipe made before the first episode is closed
+    assert [x.get("refused") for x in out["file", True]] == ["PermissionError"] * 2
+    assert [x.get("refused") for x in out["pipe", True]] == ["OSError"] * 2
+    # stderr is a pipe the harness drains: nothing written there can be read back
+    run = replay(w, _cfg(small_world, limit=1), "test-walls", {"mode": "stderr"},
+                 tmp_path / "r-stderr", progress=False, cache_dir=str(tmp_path / "cache"),
+                 isolate=True, fresh=True)
+    assert [x.get("refused") for x in _remembered(run)] == ["OSError"]
+    # a worker that ends unasked stops the run, it does not leave both sides waiting
+    with pytest.raises(AgentProcessError, match="without being asked"):
+        replay(w, _cfg(small_world, limit=2), "test-walls", {"mode": "exit75"},
+               tmp_path / "r-exit", progress=False, cache_dir=str(tmp_path / "cache"),
+               isolate=True, fresh=True)
+    # a process a worker leaves behind is killed before the next worker starts
+    for x in out["daemon", True]:
+        pid = int(str(x["daemon"]))
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
