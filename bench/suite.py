@@ -678,38 +678,44 @@ def bench_llm_replay(ctx: Context) -> list[Figure]:
 
 def bench_isolate(ctx: Context) -> list[Figure]:
     """The cost of running the agent in a process of its own: a NavGPT replay answered from
-    its LLM cache (filled once, untimed), in-process against ``--isolate``, alternating, with
-    the runs' bytes compared. On real val_unseen when its sim perception is in the bench's
-    cache, else on the pass's fixture world."""
+    its LLM cache (filled once, untimed), in-process against ``--isolate`` and against
+    ``--isolate --fresh`` (a fresh fork per episode), alternating, with the runs' bytes
+    compared. On real val_unseen when its sim perception is in the bench's cache, else on
+    the pass's fixture world."""
     root, cache, label, extra = _llm_world(ctx, "llm-isolate")
+    modes = ("", "isolate", "fresh")
+    flags = {"": [], "isolate": ["--isolate"], "fresh": ["--isolate", "--fresh"]}
 
-    def navgpt(runs: Path, isolate: bool | None) -> list[str]:
-        argv = _navgpt_argv(ctx, root, cache, runs, None if isolate is None else 1, *extra)
-        return [*argv, "--isolate"] if isolate else argv
+    def navgpt(runs: Path, mode: str | None) -> list[str]:
+        argv = _navgpt_argv(ctx, root, cache, runs, None if mode is None else 1, *extra)
+        return [*argv, *flags[mode or ""]]
 
     if not (cache / "llm").exists():
         run_cmd(navgpt(_fresh(ctx, "llm-isolate-fill"), None), ctx, timeout=3600)
-    times: dict[bool, list[float]] = {False: [], True: []}
-    files: dict[bool, dict[str, bytes]] = {}
+    times: dict[str, list[float]] = {m: [] for m in modes}
+    files: dict[str, dict[str, bytes]] = {}
     for i in range(ctx.repeat + 1):  # the first round warms up, uncounted
-        for iso in (False, True):
-            runs = _fresh(ctx, f"isolate-{iso}")
-            t, out = run_cmd(navgpt(runs, iso), ctx, timeout=3600)
+        for mode in modes:
+            runs = _fresh(ctx, f"isolate-{mode or 'in'}")
+            t, out = run_cmd(navgpt(runs, mode), ctx, timeout=3600)
             if i:
-                times[iso].append(t)
+                times[mode].append(t)
             run = _run_path(out)
-            files[iso] = {n: (run / n).read_bytes() for n in ("manifest.json",
-                                                              "episodes.parquet")}
-    same = files[False] == files[True]
+            files[mode] = {n: (run / n).read_bytes() for n in ("manifest.json",
+                                                               "episodes.parquet")}
+    same = {m: files[m] == files[""] for m in modes[1:]}
     note = f"{label}, mock-llm-v1 answers cached"
-    figs = [Figure(f"replay NavGPT --llm-cache{' --isolate' if iso else ''}", "s",
-                   tuple(times[iso]), show(navgpt(Path("RUNS"), iso)), note=note)
-            for iso in (False, True)]
-    figs.append(Figure("isolated / in-process", "x", tuple(
-        b / a for a, b in zip(times[False], times[True], strict=True)), goal="<= 1.3x",
-        note=f"manifest.json and episodes.parquet identical: {'yes' if same else 'NO'}"))
-    if not same:
-        raise BenchError("replay --isolate wrote another run than the in-process replay")
+    figs = [Figure(f"replay NavGPT --llm-cache {' '.join(flags[m])}".rstrip(), "s",
+                   tuple(times[m]), show(navgpt(Path("RUNS"), m)), note=note) for m in modes]
+    for mode, what, goal in (("isolate", "isolated / in-process", "<= 1.3x"),
+                             ("fresh", "isolated --fresh / in-process", "")):
+        figs.append(Figure(what, "x", tuple(
+            b / a for a, b in zip(times[""], times[mode], strict=True)), goal=goal,
+            note=f"manifest.json and episodes.parquet identical: "
+                 f"{'yes' if same[mode] else 'NO'}"))
+    if not all(same.values()):
+        raise BenchError("replay --isolate (--fresh) wrote another run than the in-process "
+                         "replay")
     return figs
 
 
