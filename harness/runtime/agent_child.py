@@ -232,10 +232,15 @@ def _forked(loop: Any, out: IO[str], notices: int, keep: set[int]) -> int:
     ``notices`` pipe, and a new fork of this unchanged process takes its place. The worker's
     walls are ``harness.runtime.fresh``'s. Its exit status is this process's when it ends
     otherwise (``close``, an error)."""
+    import gc
+
     from harness.runtime import fresh as walls
 
     out.flush()
     sys.stderr.flush()
+    # what exists now is never collected in a worker: the collector would otherwise write to
+    # every object's header, and a fork then copies every page of the heap
+    gc.freeze()
     while True:
         pid = os.fork()
         if pid == 0:  # the worker

@@ -123,6 +123,13 @@ def become_subreaper() -> None:
 
 
 def _children(pid: int) -> list[int]:
+    """The children of process ``pid`` (this one): its main thread's ``children`` file
+    (orphans reparented to a subreaper are its children too), else a scan of ``/proc``."""
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(x) for x in f.read().split()]
+    except OSError:
+        pass
     out = []
     for name in os.listdir("/proc"):
         if not name.isdigit():
