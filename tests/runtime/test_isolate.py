@@ -24,6 +24,7 @@ from harness.cli.main import main
 from harness.core.errors import AgentProcessError, CacheMiss, HarnessError
 from harness.runtime.agent_api import agent_folders
 from harness.runtime.env import Action, ActionKind, Candidate, Observation
+from harness.runtime.fresh import landlock_abi
 from harness.runtime.records import read_calls, read_records
 from harness.runtime.replay import ReplayConfig, replay
 from harness.runtime.trace import steps_from_json
@@ -221,11 +222,24 @@ def test_an_isolated_agent_writes_the_same_run(name: str, small_world: Path, cac
     assert a.name == b.name
     assert _files(a) == _files(b)
     assert len(read_records(b)) == EPISODES
+
+
+#: Fresh mode's walls are Linux Landlock's (kernel 5.13 or later); without it --fresh refuses.
+needs_landlock = pytest.mark.skipif(landlock_abi() < 1,
+                                    reason="Linux Landlock is not available (--fresh needs it)")
+
+
+@needs_landlock
+@pytest.mark.parametrize("name", sorted(agent_folders()))
+def test_a_fresh_agent_writes_the_same_run(name: str, small_world: Path, cache: Path,
+                                           tmp_path: Path) -> None:
+    # each episode in a fresh fork, behind fresh mode's walls: the in-process bytes
+    cfg = _cfg(small_world, perception=None if name in NO_PERCEPTION else "sim")
+    w = World(small_world, "fixture")
+    config = AGENT_CONFIG.get(name, {})
     if name == "duet":  # its batch of 8 would be one worker: fresh mode plays one at a time
         config = {**config, "batch_size": 1}
-        a = replay(w, cfg, name, config, tmp_path / "in1", progress=False,
-                   cache_dir=str(cache))
-    # each episode in a fresh fork, behind fresh mode's walls: the same bytes again
+    a = replay(w, cfg, name, config, tmp_path / "in", progress=False, cache_dir=str(cache))
     c = replay(w, cfg, name, config, tmp_path / "fresh", progress=False, cache_dir=str(cache),
                isolate=True, fresh=True)
     assert _files(a) == _files(c)
@@ -449,6 +463,7 @@ def _remembered(run: Path) -> list[dict[str, object]]:
             for s in steps_from_json(r.trace)]
 
 
+@needs_landlock
 def test_fresh_mode_lets_no_episode_learn_from_another(small_world: Path,
                                                        tmp_path: Path) -> None:
     # The probe keeps every instruction it saw, in an attribute and a module global, and
@@ -469,6 +484,7 @@ def test_fresh_mode_lets_no_episode_learn_from_another(small_world: Path,
     assert not any(x["memo_from_another"] for x in got[True])
 
 
+@needs_landlock
 def test_fresh_mode_writes_the_in_process_bytes_and_refuses_what_it_cannot_do(
         small_world: Path, cache: Path, tmp_path: Path) -> None:
     w = World(small_world, "fixture")
@@ -485,12 +501,9 @@ def test_fresh_mode_writes_the_in_process_bytes_and_refuses_what_it_cannot_do(
                cache_dir=str(cache), isolate=True, fresh=True)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fresh mode's walls are Linux's")
+@needs_landlock
 def test_fresh_workers_write_no_file_share_no_pipe_and_leave_no_process(
         small_world: Path, tmp_path: Path) -> None:
-    from harness.runtime.fresh import landlock_abi
-
-    assert landlock_abi() >= 1  # this machine's kernel has Landlock (the walls need it)
     w = World(small_world, "fixture")
     out = {}
     for mode in ("file", "pipe", "daemon"):
