@@ -234,6 +234,10 @@ def _forked(loop: Any, out: IO[str], notices: int, keep: set[int]) -> int:
     otherwise (``close``, an error)."""
     import gc
 
+    # np.unique (the proposal matcher's) imports numpy.ma on first use: once here, not in
+    # every episode's worker
+    import numpy.ma  # noqa: F401
+
     from harness.runtime import fresh as walls
 
     out.flush()
