@@ -305,6 +305,12 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
     if timings:
         TIMINGS.start()
         click.get_current_context().call_on_close(TIMINGS.stop)
+    if fresh and not isolate:
+        raise click.UsageError("--fresh plays each episode in a fresh fork of the agent's "
+                               "own process: give --isolate too")
+    if fresh and agent_cmd is not None:
+        raise click.UsageError("--fresh forks the harness's own agent process; an --agent-cmd "
+                               "process is the command's own, and keeps what it keeps")
     from harness.runtime.agent_config import parse_sets, read_config_file, resolve_config
     from harness.runtime.env import DEFAULT_MAX_STEPS
     from harness.runtime.replay import ReplayConfig, replay_helpers, resume_replay

@@ -499,6 +499,11 @@ def test_fresh_mode_writes_the_in_process_bytes_and_refuses_what_it_cannot_do(
     with pytest.raises(HarnessError, match="plays 8 episodes in lockstep"):
         replay(w, cfg, "duet", AGENT_CONFIG["duet"], tmp_path / "y", progress=False,
                cache_dir=str(cache), isolate=True, fresh=True)
+    assert not (tmp_path / "y").exists()  # refused before anything was written
+    # on the command line: one line, before the world is even loaded
+    res = CliRunner().invoke(main, ["replay", "--agent", "random", "--fresh", "--runs-dir",
+                                    str(tmp_path / "z")])
+    assert res.exit_code == 2 and "give --isolate too" in res.output
 
 
 @needs_landlock
