@@ -186,7 +186,8 @@ class WallsConfig:
     #: ``file``: write a file in the working folder; ``pipe``: use a pipe made before the
     #: first episode; ``daemon``: leave a sleeping process behind (its pid goes to the log);
     #: ``stderr``: read back what it wrote to stderr; ``exit75``: end as a worker asked for
-    #: a fresh one does, unasked.
+    #: a fresh one does, unasked; ``keep``: patch the protocol (in the process that forks the
+    #: workers) so that a worker answers fresh and stays.
     mode: str = "file"
 
 
@@ -197,6 +198,17 @@ class Walls:
     def __init__(self, context: AgentContext, config: WallsConfig) -> None:
         self.context, self.mode = context, config.mode
         self.pipe = os.pipe() if self.mode == "pipe" else None
+        if self.mode == "keep":  # answer the harness's fresh itself and keep this worker
+            main = sys.modules["__main__"]
+            receive = main.Channel.receive
+
+            def keep(channel: object) -> object:
+                while True:
+                    m = receive(channel)
+                    if not (isinstance(m, dict) and m.get("op") == "fresh"):
+                        return m
+                    channel.send({"op": "done"})  # type: ignore[attr-defined]
+            main.Channel.receive = keep
 
     def reset(self, spec: EpisodeSpec) -> None:
         pass

@@ -249,7 +249,7 @@ class IsolatedAgent:
         self._where = "start"
         self._stderr = _Tail()
         #: What was read from the process's stdout and not yet taken as a line (it is read
-        #: here, by os.read, so that nothing it wrote is ever out of sight: ``_stray``).
+        #: here, by os.read, so that nothing it wrote is ever out of sight: ``_fresh_worker``).
         self._rbuf = bytearray()
         #: Fresh mode: the read end of the pipe on which the forking process says that an
         #: episode's worker and what it started are gone (``harness.runtime.fresh``).
@@ -429,6 +429,10 @@ class IsolatedAgent:
         then anything unread from the process was written by that worker after its episode
         ended (a reply or request ahead of the next episode's messages): an error."""
         assert self._notices is not None
+        if not select.select([self._notices], [], [], CLOSE_TIMEOUT)[0]:
+            raise AgentProcessError(self._died(f"kept its episode's worker past the episode: "
+                                               f"it did not end within {CLOSE_TIMEOUT:g} s "
+                                               "of being asked (--fresh)"))
         if os.read(self._notices, 1) != b"F":
             raise AgentProcessError(self._died("ended before its next episode's worker"))
         if self._rbuf or select.select([self._out_fd()], [], [], 0)[0]:

@@ -531,6 +531,12 @@ def test_fresh_workers_write_no_file_share_no_pipe_and_leave_no_process(
         replay(w, _cfg(small_world, limit=2), "test-walls", {"mode": "exit75"},
                tmp_path / "r-exit", progress=False, cache_dir=str(tmp_path / "cache"),
                isolate=True, fresh=True)
+    # a worker kept past its episode (the protocol patched before the first fork, as code
+    # written to defeat --fresh can) is found out: its forking process never says it ended
+    with pytest.raises(AgentProcessError, match="kept its episode's worker"):
+        replay(w, _cfg(small_world, limit=2), "test-walls", {"mode": "keep"},
+               tmp_path / "r-keep", progress=False, cache_dir=str(tmp_path / "cache"),
+               isolate=True, fresh=True)
     # a process a worker leaves behind is killed before the next worker starts
     for x in out["daemon", True]:
         pid = int(str(x["daemon"]))
