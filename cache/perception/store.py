@@ -232,7 +232,7 @@ def read_shard(pdir: Path, rec: ShardRecord) -> pa.Table:
         _check_digest(where, fix, len(data), hashlib.sha256(data).hexdigest(), rec)
         _VERIFIED[key] = rec.sha256
     try:
-        table = pq.read_table(pa.BufferReader(data))
+        table = pq.read_table(pa.BufferReader(data), use_threads=False)
     except (pa.ArrowException, OSError, ValueError) as e:
         raise CorruptShardError(f"{where}: not a readable Parquet file ({e}); {fix}") from None
     _check_table(where, fix, table.schema, table.num_rows, rec)
@@ -285,7 +285,7 @@ class LazyShard:
             try:
                 pf = pq.ParquetFile(f)
                 schema = pf.schema_arrow
-                vps = pf.read(columns=["viewpoint"]).column(0).to_pylist()
+                vps = pf.read(columns=["viewpoint"], use_threads=False).column(0).to_pylist()
             except (pa.ArrowException, OSError, ValueError) as e:
                 raise CorruptShardError(f"{where}: not a readable Parquet file ({e}); "
                                         f"{fix}") from None
@@ -321,7 +321,7 @@ class LazyShard:
             # opened again, and checked again against its catalogue row
             self._open()
         try:
-            t = self._pf.read_row_groups(groups)
+            t = self._pf.read_row_groups(groups, use_threads=False)
         except (pa.ArrowException, OSError, ValueError) as e:
             raise CorruptShardError(f"{self._where}: not a readable Parquet file ({e}); "
                                     f"{self._fix}") from None
