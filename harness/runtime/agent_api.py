@@ -298,18 +298,13 @@ class AgentMemo:
 
     def get(self, name: str, scan: str, key: Any) -> Any | None:
         """The value stored under ``key`` for an episode on ``scan``, or None."""
-        host = _host(self._token, "the memo was read")
-        if self._scope is None:
-            return host.memo_get(name, scan, key)
-        return host.memo_get(name, scan, key, scope=self._scope)
+        return _host(self._token, "the memo was read").memo_get(name, scan, key,
+                                                                 scope=self._scope)
 
     def put(self, name: str, scan: str, key: Any, value: Any) -> None:
         """Store ``value`` (JSON types only); skipped when it cannot be written."""
-        host = _host(self._token, "the memo was written")
-        if self._scope is None:
-            host.memo_put(name, scan, key, value)
-        else:
-            host.memo_put(name, scan, key, value, scope=self._scope)
+        _host(self._token, "the memo was written").memo_put(name, scan, key, value,
+                                                            scope=self._scope)
 
 
 #: What runs during a lockstep round's ``prepare`` (named in the error of a model call or

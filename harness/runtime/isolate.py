@@ -329,12 +329,6 @@ class IsolatedAgent:
             raise HarnessError(f"agent {self.name}: --fresh cannot keep its episodes apart: "
                                + (why if isinstance(why, str) else "its process did not say "
                                   "fresh in ready"))
-        if self.fresh and batch != 1:
-            self.close()
-            raise HarnessError(f"agent {self.name} plays {batch} episodes in lockstep, which "
-                               "one fresh process would see together: --fresh plays one "
-                               "episode per process (set its batch to 1, e.g. --set "
-                               "batch_size=1)")
         self._ready = True
 
     @property

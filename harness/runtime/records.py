@@ -351,6 +351,20 @@ def read_manifest(run_dir: Path) -> RunManifest:
     return RunManifest(**data)
 
 
+def _check_columns(path: Path, table: pa.Table, schema: pa.Schema, what: str) -> None:
+    """Every column of ``schema`` in ``table``, of its type; an error names the file."""
+    names = set(table.schema.names)
+    missing = [n for n in schema.names if n not in names]
+    if missing:
+        raise RunRecordError(f"{path}: not a run's {what}: no column {missing[0]!r}"
+                             + (f" (it has {', '.join(sorted(names - set(schema.names)))})"
+                                if names - set(schema.names) else ""))
+    for f in schema:
+        if not table.schema.field(f.name).type.equals(f.type):
+            raise RunRecordError(f"{path}: column {f.name!r} is {table.schema.field(f.name).type}"
+                                 f", expected {f.type}")
+
+
 def read_records(run_dir: Path) -> list[EpisodeRecord]:
     """The run's episode records, checked against the record schema: a renamed or retyped
     column, an unknown outcome or decision, an empty trajectory or an episode recorded twice
@@ -364,16 +378,7 @@ def read_records(run_dir: Path) -> list[EpisodeRecord]:
     except (OSError, pa.ArrowException) as e:
         raise RunRecordError(f"{path}: cannot read run records ({infiles.brief(e, path)})"
                              ) from None
-    names = set(table.schema.names)
-    missing = [n for n in _SCHEMA.names if n not in names]
-    if missing:
-        raise RunRecordError(f"{path}: not a run's records: no column {missing[0]!r}"
-                             + (f" (it has {', '.join(sorted(names - set(_SCHEMA.names)))})"
-                                if names - set(_SCHEMA.names) else ""))
-    for f in _SCHEMA:
-        if not table.schema.field(f.name).type.equals(f.type):
-            raise RunRecordError(f"{path}: column {f.name!r} is {table.schema.field(f.name).type}"
-                                 f", expected {f.type}")
+    _check_columns(path, table, _SCHEMA, "records")
     out: list[EpisodeRecord] = []
     seen: set[str] = set()
     for r in table.select(_SCHEMA.names).to_pylist():
@@ -423,12 +428,7 @@ def read_steps(run_dir: Path, instr_id: str | None = None) -> list[dict[str, Any
     except (OSError, pa.ArrowException) as e:
         raise RunRecordError(f"{path}: cannot read the run's steps ({infiles.brief(e, path)})"
                              ) from None
-    for f in _STEPS_SCHEMA:
-        if f.name not in table.schema.names:
-            raise RunRecordError(f"{path}: not a run's steps: no column {f.name!r}")
-        if not table.schema.field(f.name).type.equals(f.type):
-            raise RunRecordError(f"{path}: column {f.name!r} is "
-                                 f"{table.schema.field(f.name).type}, expected {f.type}")
+    _check_columns(path, table, _STEPS_SCHEMA, "steps")
     rows = table.select(_STEPS_SCHEMA.names).to_pylist()
     for r in rows:
         if r["instr_id"] is None or r["step"] is None or r["step"] < 0:

@@ -895,8 +895,8 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
         TIMINGS.lap("agent config")
         spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate,
                        settled, fresh)
-        if fresh and lockstep_of(spec) > 1:  # refused before anything is written
-            raise HarnessError(f"agent {agent_name} plays {lockstep_of(spec)} episodes in "
+        if fresh and (lanes := lockstep_of(spec)) > 1:  # refused before anything is written
+            raise HarnessError(f"agent {agent_name} plays {lanes} episodes in "
                                "lockstep, which one fresh process would see together: "
                                "--fresh plays one episode per process (set its batch to 1, "
                                "e.g. --set batch_size=1)")
