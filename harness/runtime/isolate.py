@@ -347,6 +347,7 @@ class IsolatedAgent:
             self._answer(self._exchange({"op": "fresh"}), "done")
             self._fresh_worker()
             self._slots.clear()
+            self._enc.forget()
             self._sent_graphs = set(self._start_graphs)
         self._used = True
         self._episode = spec.handle

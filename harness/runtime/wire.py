@@ -89,6 +89,16 @@ class Encoder:
     def __init__(self, packed: bool = False) -> None:
         self._fields: dict[type, tuple[str, ...]] = {}
         self.packed = packed
+        #: id -> (the frozenset, its number): large frozensets already sent (``packed``)
+        self._sent: dict[int, tuple[frozenset[Any], int]] = {}
+        self._keys: set[str] = set()  # dict keys known to go as they are (``_plain_keys``)
+        #: a dataclass seen -> its init fields, its name
+        self._dataclasses: dict[type, tuple[str, ...]] = {}
+        self._dc_names: dict[type, str] = {}
+
+    def forget(self) -> None:
+        """Send every large frozenset in full again (the other side is a new process)."""
+        self._sent.clear()
 
     def dumps(self, value: Any) -> str:
         return json.dumps(self.encode(value), separators=(",", ":"), ensure_ascii=False)
@@ -111,10 +121,50 @@ class Encoder:
                 return cols
             return {"$t": [self.encode(x, where) for x in v]}
         if t is dict:
-            if all(type(k) is str and not k.startswith("$") for k in v):
-                return {k: self.encode(x, where) for k, x in v.items()}
+            if self._plain_keys(v):
+                leaves = _LEAVES
+                return {k: x if type(x) in leaves else self.encode(x, where)
+                        for k, x in v.items()}
             return {"$d": [[self.encode(k, where), self.encode(x, where)] for k, x in v.items()]}
+        names = self._dataclasses.get(t)
+        if names is not None:  # the dataclasses seen before, the most of a message
+            f = {}
+            leaves = _LEAVES
+            for n in names:
+                x = getattr(v, n)
+                f[n] = x if type(x) in leaves else self.encode(x, where)
+            return {"$dc": self._dc_names[t], "f": f}
         return self._other(v, t, where)
+
+    def _plain_keys(self, d: dict[Any, Any]) -> bool:
+        """Whether every key of ``d`` is a str that does not start with "$" (a JSON object's
+        key as it is): checked once per key, the keys seen kept (the same few come in every
+        message)."""
+        new = d.keys() - self._keys
+        if not new:
+            return True
+        for k in new:
+            if type(k) is not str or k.startswith("$"):
+                return False
+        if len(self._keys) < KEYS_CAP:
+            self._keys |= new
+        return True
+
+    def _items(self, v: frozenset[Any] | set[Any], where: str) -> list[Any]:
+        ordered = _ordered(v)
+        return ordered if _plain(ordered) else [self.encode(x, where) for x in ordered]
+
+    def _interned(self, v: frozenset[Any], items: list[Any]) -> dict[str, Any]:
+        """A large frozenset (a scan's detector vocabulary, in every observation of its
+        viewpoints) in full the first time, ``{"$fsd": [number, items]}``; ``encode`` sends
+        it as ``{"$fsr": number}`` after that: the same object goes again and again, and
+        its items were most of an isolated replay's encoding and decoding. Kept alive here,
+        so its id is not reused."""
+        if len(self._sent) >= INTERN_CAP:
+            return {"$fs": items}
+        n = len(self._sent)
+        self._sent[id(v)] = (v, n)
+        return {"$fsd": [n, items]}
 
     def _init_fields(self, t: type) -> tuple[str, ...]:
         """A dataclass's init fields, in order (what its constructor takes back)."""
@@ -157,10 +207,11 @@ class Encoder:
         if isinstance(v, enum.Enum):
             return {"$e": [_name(t), self.encode(v.value, where)]}
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
-            names = self._init_fields(t)
             # ``where`` is not extended per field: formatting it for every field of every
             # detection was a third of the encoding
-            return {"$dc": _name(t), "f": {n: self.encode(getattr(v, n), where) for n in names}}
+            self._dataclasses[t] = self._init_fields(t)
+            self._dc_names[t] = _name(t)
+            return self.encode(v, where)
         if isinstance(v, np.ndarray):
             a = np.ascontiguousarray(v)
             if a.dtype.hasobject:
@@ -172,8 +223,12 @@ class Encoder:
         if isinstance(v, bytes | bytearray):
             return {"$b": base64.b64encode(bytes(v)).decode()}
         if isinstance(v, frozenset | set):
-            items = [self.encode(x, where) for x in _ordered(v)]
-            return {"$fs" if isinstance(v, frozenset) else "$set": items}
+            if self.packed and isinstance(v, frozenset) and len(v) >= INTERN_MIN:
+                seen = self._sent.get(id(v))
+                if seen is not None and seen[0] is v:
+                    return {"$fsr": seen[1]}
+                return self._interned(v, self._items(v, where))
+            return {"$fs" if isinstance(v, frozenset) else "$set": self._items(v, where)}
         if isinstance(v, MappingProxyType):
             return {"$mp": self.encode(dict(v), where)}
         if isinstance(v, str):  # a str subclass that is no enum
@@ -198,7 +253,14 @@ class Encoder:
                         "protocol (plain data and the agent API's dataclasses only)")
 
 
+#: A frozenset of at least this many items crosses once per process (``Encoder._interned``),
+#: at most this many of them.
+INTERN_MIN = 64
+INTERN_CAP = 1024
+KEYS_CAP = 4096
 _SCALARS = frozenset({str, int, float})
+#: Values JSON carries as they are (``encode`` and ``decode`` need not look at them).
+_LEAVES = frozenset({str, int, float, bool, type(None)})
 #: What a column of ``Encoder._columns`` may hold as it is (JSON gives each back exactly).
 _COLUMN_SCALARS = frozenset({str, int, float, bool, type(None)})
 
@@ -249,6 +311,7 @@ class Decoder:
     def __init__(self, modules: Iterable[str] = WIRE_MODULES) -> None:
         self.modules = frozenset(modules)
         self._classes: dict[str, type] = {}
+        self._interned: list[frozenset[Any]] = []  # ``$fsd`` values, by number
 
     def loads(self, text: str | bytes) -> Any:
         return self.decode(json.loads(text))
@@ -280,15 +343,16 @@ class Decoder:
 
     def decode(self, v: Any) -> Any:
         t = type(v)
+        leaves = _LEAVES
         if t is list:
-            return [x if type(x) in _SCALARS else self.decode(x) for x in v]
+            return [x if type(x) in leaves else self.decode(x) for x in v]
         if t is not dict:
             return v
         if len(v) == 1 or (len(v) == 2 and "$dc" in v):
             for tag, payload in v.items():
                 if tag.startswith("$"):
                     return self._tagged(tag, payload, v)
-        return {k: self.decode(x) for k, x in v.items()}
+        return {k: x if type(x) in leaves else self.decode(x) for k, x in v.items()}
 
     def _tagged(self, tag: str, p: Any, whole: dict[str, Any]) -> Any:
         try:
@@ -298,7 +362,9 @@ class Decoder:
                 return tuple([self.decode(x) for x in p])
             if tag == "$dc":
                 cls = self._cls(p, "dataclass")
-                return cls(**{k: self.decode(x) for k, x in whole["f"].items()})
+                leaves = _LEAVES
+                return cls(**{k: x if type(x) in leaves else self.decode(x)
+                              for k, x in whole["f"].items()})
             if tag == "$dcs":
                 name, cols, tuples, count = p
                 cls = self._cls(name, "dataclass")
@@ -323,7 +389,20 @@ class Decoder:
             if tag == "$b":
                 return base64.b64decode(p)
             if tag == "$fs":
-                return frozenset(self.decode(x) for x in p)
+                return frozenset(self.decode(_items(tag, p)))
+            if tag == "$fsd":
+                n, items = p
+                items = _items(tag, items)
+                if n != len(self._interned):
+                    raise WireError(f"$fsd number {str(n)[:20]} out of order (expected "
+                                    f"{len(self._interned)})")
+                value = frozenset(self.decode(items))
+                self._interned.append(value)
+                return value
+            if tag == "$fsr":
+                if type(p) is not int or not 0 <= p < len(self._interned):
+                    raise WireError(f"$fsr {str(p)[:20]}: no such frozenset was sent")
+                return self._interned[p]
             if tag == "$set":
                 return {self.decode(x) for x in p}
             if tag == "$mp":
@@ -348,6 +427,12 @@ class Decoder:
         except (TypeError, ValueError, KeyError, AttributeError) as e:
             raise WireError(f"malformed {tag} value: {type(e).__name__}: {e}") from None
         raise WireError(f"unknown tag {tag!r}")
+
+
+def _items(tag: str, p: Any) -> list[Any]:
+    if type(p) is not list:
+        raise WireError(f"malformed {tag} value: items must be a list")
+    return p
 
 
 def error_payload(e: BaseException) -> dict[str, str]:

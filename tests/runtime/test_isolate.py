@@ -28,7 +28,7 @@ from harness.runtime.fresh import landlock_abi
 from harness.runtime.records import read_calls, read_records
 from harness.runtime.replay import ReplayConfig, replay
 from harness.runtime.trace import steps_from_json
-from harness.runtime.wire import Decoder, Encoder, WireError
+from harness.runtime.wire import INTERN_MIN, Decoder, Encoder, WireError
 from harness.world import World
 
 #: Episodes each built-in agent replays on either side.
@@ -183,6 +183,38 @@ def test_the_decoder_rebuilds_only_the_agent_apis_classes() -> None:
         Decoder().loads(evil)
     with pytest.raises(WireError, match="cannot cross"):
         Encoder().dumps({"f": open})  # noqa: SIM115
+
+
+def test_a_large_frozenset_crosses_once_then_by_number() -> None:
+    """A scan's label vocabulary goes in every observation of its viewpoints: to a built-in
+    agent's process it goes in full once, then by number; an equal set that is another
+    object, a small one, or the documented protocol's messages go in full; a new process
+    (``forget``) gets it in full again."""
+    vocab = frozenset(f"label {i}" for i in range(INTERN_MIN))
+    small = frozenset({"a", "b"})
+    enc, dec = Encoder(packed=True), Decoder()
+    first, again = enc.encode({"l": vocab}), enc.encode({"l": vocab, "s": small})
+    assert first == {"l": {"$fsd": [0, sorted(vocab)]}}
+    assert again == {"l": {"$fsr": 0}, "s": {"$fs": ["a", "b"]}}
+    assert enc.encode(frozenset(vocab)) == {"$fsr": 0}  # frozenset() of a frozenset: itself
+    assert enc.encode(frozenset(set(vocab)))["$fsd"][0] == 1  # equal, another object
+    got = dec.decode(first)["l"]
+    assert got == vocab and dec.decode(again)["l"] is got
+    assert set(Encoder().encode(vocab)) == {"$fs"}  # an external command's: as documented
+    enc.forget()
+    assert set(enc.encode(vocab)) == {"$fsd"}
+
+
+@pytest.mark.parametrize("value", [
+    {"$fsr": 0},  # nothing was defined
+    {"$fsd": [1, ["a"]]},  # out of order
+    {"$fsd": [0, {"a": 1}]},  # items not a list
+    {"$fs": "abc"},
+    {"$fsr": True},
+])
+def test_an_interned_frozenset_the_harness_did_not_send_is_refused(value: object) -> None:
+    with pytest.raises(WireError):
+        Decoder().loads(json.dumps({"labels": value}))
 
 
 @pytest.mark.parametrize("value", [
