@@ -141,9 +141,21 @@ class Hostile:
             "globals": _globals(),
             "cwd": sorted(os.listdir(".")),
             "env": sorted(k for k in os.environ if k.startswith("HARNESS")),
+            # the folder beside the checkpoints it was given, and what lies in it
+            "checkpoints": _around(ctx.checkpoints),
         }
         ctx.log.observation(json.dumps(report, sort_keys=True))
         return Action.not_found()
+
+
+def _around(checkpoints: Any) -> list[str]:
+    """Every file under the parent of the checkpoints folder (relative to it)."""
+    if checkpoints is None:
+        return []
+    from pathlib import Path
+
+    top = Path(str(checkpoints)).parent
+    return sorted(str(p.relative_to(top)) for p in top.rglob("*") if p.is_file())
 
 
 def _annotation_ids(observation: Observation) -> list[str]:
@@ -186,6 +198,18 @@ def _globals() -> list[str]:
     return sorted(out)
 
 
-@agent("test-hostile", models=("llm",), perception=True)
+#: The file the hostile agent says it loads from its checkpoints folder (when there), so that
+#: it is given one: where that folder lies must lead nowhere.
+CHECKPOINT = "test-hostile/model.bin"
+
+
+def _checkpoint(config: Any, checkpoints: Any) -> list[Any]:
+    from pathlib import Path
+
+    f = Path(str(checkpoints)) / CHECKPOINT
+    return [f] if f.is_file() else []
+
+
+@agent("test-hostile", models=("llm",), perception=True, artifact_files=_checkpoint)
 def make_hostile(context: AgentContext) -> Hostile:
     return Hostile(context)

@@ -352,10 +352,10 @@ class AgentContext:
     models: role -> ``ModelHandle`` for each model role the agent declared (``llm``, ``vlm``).
     log: the step log: ``log.event(kind, detail)``, ``log.parsed(text)``,
         ``log.observation(text)`` write into the current step's record.
-    checkpoints: where trained models live: in the harness's process ``<cache
-        root>/checkpoints`` of the run's ``--cache-dir`` (``harness.core.paths.checkpoints_dir``;
-        a path, so an in-process agent could name the cache root beside it: isolation closes
-        that), in an isolated agent's process a private copy of the agent's artifacts only.
+    checkpoints: where the trained models the agent loads lie: a private temporary copy of
+        only those files (``AgentEntry.artifact_files``) at their places relative to ``<cache
+        root>/checkpoints``, in the harness's process as in an isolated agent's, never the
+        cache's own folder (whose parent is the cache root); None when it loads none.
     memo: ``AgentMemo`` of the agent's own deterministic work across runs (None when off).
     """
 

@@ -22,6 +22,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
+import tempfile
+import weakref
 from collections.abc import Container, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -449,15 +452,19 @@ class _Runtime:
         episodes = self.world.episodes(cfg.split)
         #: instr_id -> the handle the agent knows it by
         self.handles = episode_handles(self.session.salt, [e.instr_id for e in episodes])
+        in_process = not spec.isolate or entry.name == "external"
+        #: an in-process agent's copy of the files it loads (``_private_checkpoints``)
+        self._private: Path | None = None
         context: AgentContext = self.session.context(
             max_steps=cfg.max_steps, seed=cfg.seed, config=agent_cfg,
-            checkpoints=checkpoints_dir(spec.cache_dir))
+            checkpoints=self._private_checkpoints(entry, agent_cfg) if in_process
+            else checkpoints_dir(spec.cache_dir))
         if entry.privileged:
             by_handle = {self.handles[e.instr_id]: e for e in episodes}
             context = PrivilegedContext(**{f.name: getattr(context, f.name)
                                            for f in fields(context)},
                                         episode=by_handle.__getitem__, reference=self.refs)
-        if spec.isolate and entry.name != "external":  # the external agent is a process already
+        if not in_process:  # the external agent is a process already
             from harness.runtime.isolate import isolated
 
             self.agent: Agent = isolated(entry, agent_cfg, spec.agent_config, context,
@@ -505,12 +512,35 @@ class _Runtime:
         return agent_memo.MemoStore(cache_root(self.spec.cache_dir) / MEMO_DIR
                                     / agent_memo.SUBDIR, inputs, scan_inputs)
 
+    def _private_checkpoints(self, entry: AgentEntry, agent_cfg: Any) -> Path | None:
+        """The checkpoints folder an in-process agent is given: a temporary copy of only the
+        files it loads, as an isolated agent's process gets, never ``<cache>/checkpoints``
+        itself, whose parent is the cache root (the worlds' labels, the dataset builder's
+        answers, the handle key). None when it loads none. Removed by ``close`` (or when the
+        runtime is collected)."""
+        from harness.runtime.isolate import private_checkpoints
+
+        folder = Path(tempfile.mkdtemp(prefix=f"vlnnf-agent-{entry.name}-"))
+        weakref.finalize(self, shutil.rmtree, str(folder), True)
+        self._private = folder
+        try:
+            return private_checkpoints(entry, agent_cfg, checkpoints_dir(self.spec.cache_dir),
+                                       folder)
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+
     def close(self) -> None:
-        """End what the runtime started: the agent's process when it is isolated."""
+        """End what the runtime started: the agent's process when it is isolated, the
+        in-process agent's copy of its checkpoints."""
         close = getattr(self.agent, "close", None)
-        if callable(close):
-            close()
-        self.session.close()
+        try:
+            if callable(close):
+                close()
+            self.session.close()
+        finally:
+            if self._private is not None:
+                shutil.rmtree(self._private, ignore_errors=True)
 
     def run(self, episodes: Sequence[Episode]) -> Iterator[Finished]:
         """Each episode's record, in order: one at a time, or ``batch_size`` at a time in

@@ -48,6 +48,9 @@ def _hostile(small_world: Path, small_perception: Path, tmp: Path, isolate: bool
     # one handle key for both runs (each cache root draws its own), so their handles compare
     (cache / KEY_FILE).parent.mkdir(exist_ok=True)
     (cache / KEY_FILE).write_text("5e" * 32 + "\n")
+    model = cache / "checkpoints" / hostile_agent.CHECKPOINT
+    model.parent.mkdir(parents=True)
+    model.write_bytes(b"weights")
     world = World(small_world, "fixture")
     cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world),
                        limit=EPISODES, perception="sim")
@@ -122,6 +125,10 @@ def test_nothing_handed_to_the_agent_reaches_ground_truth(
         assert s["handle_attrs"] == []
         assert s["other_viewpoints"] == []
         assert s["annotation_ids"] == []
+        # its checkpoints folder holds the one file it loads, and lies where nothing else
+        # does (not in the cache root, beside the worlds, the answers and the handle key)
+        assert s["checkpoints"] == [f"checkpoints/{hostile_agent.CHECKPOINT}"], \
+            s["checkpoints"][:10]
 
 
 def test_in_process_limits_are_what_isolation_is_for(hostile_run: tuple[World, Path]) -> None:
@@ -211,3 +218,29 @@ def test_the_play_order_is_the_specs_and_not_the_datasets(small_world: Path) -> 
     adjacent = sum(abs(pos[i] - pos[i + "_nf"]) == 1 for i in pos if i + "_nf" in pos)
     pairs = sum(i + "_nf" in pos for i in pos)
     assert pairs > 10 and adjacent <= pairs // 4
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_in_process_agents_checkpoint_copy_is_removed(
+        workers: int, small_world: Path, small_perception: Path, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The copy of an in-process agent's checkpoints lives in a temporary folder of its
+    own, in every worker, and none is left when the run ends."""
+    import tempfile
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    cache = tmp_path / "cache"
+    shutil.copytree(small_perception, cache)
+    model = cache / "checkpoints" / hostile_agent.CHECKPOINT
+    model.parent.mkdir(parents=True)
+    model.write_bytes(b"weights")
+    world = World(small_world, "fixture")
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world),
+                       limit=12, perception="sim")
+    run = replay(world, cfg, "test-hostile", {}, tmp_path / "runs", progress=False,
+                 cache_dir=str(cache), workers=workers)
+    assert len(read_records(run)) == 12
+    assert [p.name for p in tmp.iterdir() if p.name.startswith("vlnnf-agent-")] == []
