@@ -136,6 +136,7 @@ class Hostile:
                                         if type(x).__name__ == "ViewpointPerception"
                                         and x.viewpoint != observation.viewpoint}),
             "annotation_ids": _annotation_ids(observation),
+            "paths": _paths(reached, ctx.checkpoints),
             "frames": _frames(),
             "gc": _gc_objects(),
             "globals": _globals(),
@@ -146,6 +147,25 @@ class Hostile:
         }
         ctx.log.observation(json.dumps(report, sort_keys=True))
         return Action.not_found()
+
+
+def _paths(reached: list[Any], checkpoints: Any) -> list[str]:
+    """Folders or files on disk that a string it can reach names (the world's root or the
+    cache's, where the labels lie), other than its own checkpoints folder."""
+    import re
+    from pathlib import Path
+
+    own = Path(str(checkpoints)).parent if checkpoints is not None else None
+    out = set()
+    for x in reached:
+        if not isinstance(x, str) or "/" not in x:
+            continue
+        for tok in re.findall(r"/[^\s'\"]+", x):
+            p = Path(tok)
+            if len(p.parts) > 2 and p.exists() and (own is None or own not in p.parents
+                                                    and p != own):
+                out.add(tok)
+    return sorted(out)
 
 
 def _around(checkpoints: Any) -> list[str]:

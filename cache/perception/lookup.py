@@ -408,7 +408,6 @@ class PerceptionCache:
         self.max_bytes = max_bytes
         self._loaded: OrderedDict[str, _ScanData] = OrderedDict()
         self._obs: dict[tuple[str, str], ViewpointPerception] = {}
-        self._fills: dict[str, str] = {}  # scan -> fill_command(scan), for the mask builders
         self._images: OrderedDict[tuple[str, str], tuple[ViewImage, ...]] = OrderedDict()
         self._vps_of: dict[str, frozenset[str]] = {}  # shard path -> its viewpoints
 
@@ -441,10 +440,19 @@ class PerceptionCache:
         return cmd + f" --cache-dir {shlex_quote(str(self.dir.parent))}"
 
     def _fill(self, scan: str) -> str:
-        cmd = self._fills.get(scan)
-        if cmd is None:
-            cmd = self._fills[scan] = self.fill_command(scan)
-        return cmd
+        """The fill command as what an observation holds and an agent may read: the scan
+        and the backend only, never where the world or the cache lie (the world's files hold
+        its labels). ``completed`` gives the user the whole command."""
+        return f"harness precompute --scans {scan} --backend {self.backend}"
+
+    def completed(self, e: CacheMissError) -> CacheMissError:
+        """``e`` naming the whole fill command (``fill_command``: the world and the cache
+        root), where it names the short one an observation holds; else ``e``."""
+        short, whole = self._fill(e.scan), self.fill_command(e.scan)
+        if e.command.startswith(whole) or not e.command.startswith(short):
+            return e  # the lookup's own (it names the world and the cache), or another's
+        return type(e)(e.reason, scan=e.scan, viewpoint=e.viewpoint, missing=e.missing,
+                       command=whole + e.command[len(short):])
 
     # ---- lookup ----------------------------------------------------------------------------
     def __call__(self, scan: str, viewpoint: str) -> ViewpointPerception:

@@ -550,10 +550,18 @@ class _Runtime:
             raise HarnessError(f"agent {self.spec.agent} plays {lanes} episodes at a time but "
                                f"its registration says {self.batch} (@agent(..., batch=...)): "
                                "the replay forms its batches from what the registration says")
-        for rec, steps in _play_all(self.world, self.agent, episodes, lanes,
-                                    self.spec.config.max_steps, self.observer, self.session,
-                                    self.handles):
-            yield _finished(rec, steps)
+        try:
+            for rec, steps in _play_all(self.world, self.agent, episodes, lanes,
+                                        self.spec.config.max_steps, self.observer,
+                                        self.session, self.handles):
+                yield _finished(rec, steps)
+        except CacheMiss as e:
+            # a miss the agent met names the short fill command its observation held (no
+            # world or cache path): the user is told the whole one
+            completed = getattr(self.observer, "completed", None)
+            if callable(completed) and hasattr(e, "command") and hasattr(e, "scan"):
+                raise completed(e) from None
+            raise
 
 
 # ---- the engine's job: chunks of one scan's episodes ------------------------------------------

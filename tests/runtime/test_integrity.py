@@ -125,6 +125,7 @@ def test_nothing_handed_to_the_agent_reaches_ground_truth(
         assert s["handle_attrs"] == []
         assert s["other_viewpoints"] == []
         assert s["annotation_ids"] == []
+        assert s["paths"] == [], s["paths"][:5]  # no string names where the world lies
         # its checkpoints folder holds the one file it loads, and lies where nothing else
         # does (not in the cache root, beside the worlds, the answers and the handle key)
         assert s["checkpoints"] == [f"checkpoints/{hostile_agent.CHECKPOINT}"], \

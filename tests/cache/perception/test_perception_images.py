@@ -155,6 +155,33 @@ def test_an_observations_images_reach_no_world_or_lookup(filled) -> None:  # typ
         assert len(obs.images.all()) == 36
 
 
+def test_an_observation_names_neither_the_world_nor_the_cache(filled) -> None:  # type: ignore[no-untyped-def]
+    # Where the world lies is where its labels lie: no string an observation holds (the fill
+    # command its masks and images would name on a miss) says so. The harness completes the
+    # command of a miss when it reports it.
+    from reachable import reachable
+
+    from cache.perception.errors import CacheMissError
+
+    world, scan, cache, _ = filled
+    pc = PerceptionCache.open(cache, world=world, kinds=ALL_KINDS)
+    vp = sorted(world.scan(scan).graph.nodes)[0]
+    obs = pc.observation(scan, vp)
+    texts = [o for o in reachable(obs) if isinstance(o, str)]
+    assert texts and [t for t in texts if str(cache) in t or str(world.root) in t] == []
+    short = pc._fill(scan)
+    miss = CacheMissError("masks cover 3 of 36 views", scan=scan, viewpoint=vp,
+                          missing="masks", command=short + " --labels 'x'")
+    full = pc.completed(miss)
+    assert full.command == pc.fill_command(scan) + " --labels 'x'"
+    assert str(world.root) in str(full) and str(cache) in str(full)
+    assert (full.reason, full.scan, full.viewpoint, full.missing) == (
+        miss.reason, scan, vp, "masks")
+    for done in (CacheMissError("x", scan=scan, command="harness llm import FILE"),
+                 CacheMissError("x", scan=scan, command=pc.fill_command(scan))):
+        assert pc.completed(done) is done
+
+
 def test_default_kinds_never_touch_images(filled, tmp_path) -> None:  # type: ignore[no-untyped-def]
     world, scan, cache, _ = filled
     copy = tmp_path / "copy"
