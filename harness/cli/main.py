@@ -18,12 +18,9 @@ from click.core import ParameterSource
 
 # Arrow's allocator in the harness's processes (its helpers inherit it), unless the user chose
 # one: mimalloc (the pyarrow wheels' default). A replay writes its traces in row groups of 256
-# episodes (harness.runtime.records). On the 2-core AMD EPYC machine the write of a real val_unseen
-# NavGPT replay took 0.4-0.8 s under mimalloc, 1.05-1.2 s under the C library's allocator and
-# 1.15-1.45 s under jemalloc (the replay's page faults: 370,000, 792,000 and 959,000), on the
-# paper fixture 0.33-0.35 s against 0.56-0.60 s (C library); the bytes the same. (When the run
-# was one table, written at once, the C library's allocator was the faster.) Arrow reads this
-# at its first allocation.
+# episodes (harness.runtime.records), and of the three allocators mimalloc page-faults least
+# on that pattern, so the write is fastest under it (docs/measurements.md has the figures); the
+# bytes are the same under any. Arrow reads this at its first allocation.
 os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "mimalloc")
 
 from harness.cli.options import (

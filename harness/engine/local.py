@@ -41,10 +41,10 @@ def _local_init(started: Any, units: Any, preload: tuple[str, ...] = (),
     base._SHARED = (started, units, results)
     # Registered before any job's module loads, so it runs after their exit hooks (atexit
     # runs them last-registered first): those still run (the reference memo is written), and
-    # then the helper ends, with status 0, without the interpreter's teardown. That teardown
-    # took 0.7 s in a helper with torch and a world loaded, and the caller's own exit waited
-    # for it. Hooks registered before this one (logging's, loaded with concurrent.futures) do
-    # not run: a helper writes no log file, and its stdout and stderr are flushed here.
+    # then the helper ends, with status 0, without the interpreter's teardown, which with
+    # torch and a world loaded is long, and which the caller's own exit would wait for. Hooks
+    # registered before this one (logging's, loaded with concurrent.futures) do not run: a
+    # helper writes no log file, and its stdout and stderr are flushed here.
     atexit.register(_end_now)
     for name in preload:
         try:
@@ -239,10 +239,10 @@ def _thread_limits(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
 #: A ready helper is handed no more shards once this process would do all that is left in
 #: less than this many seconds at its own pace (see ``_run_local``).
 _HAND_OVER_S = 0.3
-#: The GIL switch interval while this process works beside its helpers (Python's default is
-#: 5 ms): the thread that receives a helper's result reads it from a pipe 64 KB at a time and
-#: waits for the GIL before each read, so with the default a 10 MB result took 0.2 s to come
-#: in, and the helper waited for its next shard meanwhile.
+#: The GIL switch interval while this process works beside its helpers (shorter than Python's
+#: default): the thread that receives a helper's result reads it from a pipe 64 KB at a time
+#: and waits for the GIL before each read, so with the default a large result comes in slowly,
+#: and the helper waits for its next shard meanwhile.
 _SWITCH_INTERVAL = 0.0002
 
 
