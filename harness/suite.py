@@ -53,11 +53,12 @@ from harness.core.tempfiles import clean_stale, temp_path, write_atomic
 
 #: The mock LLM profiles of the main table's LLM rows (stand-ins for the paper's two LLMs).
 PROFILES = ("mock-llm-v1", "mock-noisy")
-#: ROAM's detector thresholds of the tau sweep (ROAM's default tau is 0.75).
 #: DUET train-config overrides per fixture size: the small world trains a few epochs (CI
-#: minutes on 2 cores); the paper-scale world and real data use the config's own schedule.
+#: minutes on 2 cores); the paper-scale world uses the config's own schedule; real REVERIE
+#: two epochs, so that the whole real suite fits in about two hours of one core (what each
+#: part cost: docs/tables.md).
 TRAIN_RECIPES: dict[str, dict[str, Any]] = {"small": {"epochs": 3, "threads": 1},
-                                            "paper": {}, "real": {}}
+                                            "paper": {}, "real": {"epochs": 2}}
 REVERIE_ONLY = "reverie-only"
 #: The train config (of DUET and of ROAM's navigator) the suite trains, with TRAIN_RECIPES.
 TRAIN_CONFIG = "small"
@@ -312,6 +313,7 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
     if step not in trainers:
         raise HarnessError(f"suite: no agent ships the trainer {step!r} "
                            f"(found: {', '.join(sorted(trainers)) or 'none'})")
+    _own_training(out, key)
     # A trainer may print one line per epoch: they go to a log beside the stamp.
     logf = _stamp_path(cache, step).with_suffix(".log")
     logf.parent.mkdir(parents=True, exist_ok=True)
@@ -320,6 +322,28 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
                        out_dir=out, progress=False)
     _write_stamp(cache, step, key)
     return True
+
+
+#: The file in a suite training's folder that says which training (its step key) it holds.
+TRAINING_KEY = ".suite-key.json"
+
+
+def _own_training(out: Path, key: dict[str, Any]) -> None:
+    """Make ``out`` the folder of the training ``key`` names: one the suite left for another
+    recipe (a ``--limit`` look, a changed ``TRAIN_RECIPES``) is emptied, since the trainer
+    refuses to resume another training's ``last.pt``; the same training's, interrupted, is
+    kept, and the trainer resumes it."""
+    marker = out / TRAINING_KEY
+    want = json.dumps(key, sort_keys=True)
+    try:
+        had = marker.read_text()
+    except FileNotFoundError:
+        had = None
+    if had is not None and had != want:
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if had != want:
+        write_atomic(marker, want.encode())
 
 
 def suite_checkpoint_name(cfg: SuiteConfig) -> str:

@@ -145,3 +145,44 @@ def test_a_changed_train_config_default_trains_again(tmp_path: Path,
     default["exact_start"] = True  # the trainer's default changed: the stamp does not hold
     assert S._train_step("t", cfg, root, root / "vlnnf", tmp_path / "cache")
     assert trained == [{"exact_start": False}, {"exact_start": True}]
+
+
+def test_another_recipe_retrains_from_scratch_and_an_interrupted_one_resumes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The suite trains every recipe of a world into one folder; a trainer refuses to resume
+    another training's ``last.pt`` (a ``--limit`` look, then the full run, once failed so):
+    the folder of another recipe is emptied first, the same recipe's kept for the trainer to
+    resume."""
+    import harness.core.plugins as plugins
+
+    root = wk.write_house(tmp_path / "world")
+    seen: list[bool] = []
+
+    def trainer(world: object, *, config_name: str, settings: dict[str, object],
+                cache_dir: str, out_dir: Path, progress: bool) -> None:
+        last = Path(out_dir) / "last.pt"
+        me = json.dumps(settings, sort_keys=True).encode()
+        seen.append(last.exists())
+        if last.exists() and last.read_bytes() != me:
+            raise S.HarnessError(f"{last} belongs to another training")
+        last.write_bytes(me)
+        if settings.get("crash"):
+            raise KeyboardInterrupt  # killed after its first epoch
+        (Path(out_dir) / "selected.pt").write_bytes(b"weights")
+
+    monkeypatch.setattr(plugins, "collect", lambda role, attr: {
+        "TRAINERS": {"t": trainer}, "TRAIN_CONFIGS": {}}[attr])
+    cache = tmp_path / "cache"
+
+    def train(**recipe: object) -> bool:
+        monkeypatch.setattr(S, "train_recipe", lambda cfg: dict(recipe))
+        cfg = S.SuiteConfig(source="fixture", root=str(root))
+        return S._train_step("t", cfg, root, root / "vlnnf", cache)
+
+    assert train(epochs=2, limit=80)
+    assert train(epochs=2)  # another recipe: trained from scratch, not refused
+    with pytest.raises(KeyboardInterrupt):
+        train(epochs=3, crash=True)
+    with pytest.raises(KeyboardInterrupt):
+        train(epochs=3, crash=True)  # the same recipe again: its last.pt is kept, to resume
+    assert seen == [False, False, False, True]
