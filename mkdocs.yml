@@ -12,6 +12,7 @@ nav:
       - LLMs: llms.md
       - Agents: agents.md
       - Tables: tables.md
+      - Tables on real REVERIE: tables-real.md
       - Scaling out: scaling.md
       - Extending: extending.md
   - Reference:
