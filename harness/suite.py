@@ -317,7 +317,8 @@ def _train_step(step: str, cfg: SuiteConfig, root: Path, dataset: Path, cache: P
     # A trainer may print one line per epoch: they go to a log beside the stamp.
     logf = _stamp_path(cache, step).with_suffix(".log")
     logf.parent.mkdir(parents=True, exist_ok=True)
-    with open(logf, "w") as fh, contextlib.redirect_stdout(fh):
+    # line-buffered, so the log says how far a long training is while it runs
+    with open(logf, "w", buffering=1) as fh, contextlib.redirect_stdout(fh):
         trainers[step](world, config_name=TRAIN_CONFIG, settings=recipe, cache_dir=str(cache),
                        out_dir=out, progress=False)
     _write_stamp(cache, step, key)
@@ -486,7 +487,8 @@ def build_suite(cfg: SuiteConfig, progress: bool = True,
         bar.set_postfix_str(f"{name}: {'built' if built else 'reused'}")
         bar.update(1)
         if log is not None:
-            log(f"{name}: {'built' if built else 'reused'}")
+            log(f"suite: {name}: " + (f"built in {time.perf_counter() - t0:.0f} s" if built
+                                      else "reused"))
 
     t0 = time.perf_counter()
     bar.set_description("suite: world")

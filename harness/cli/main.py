@@ -645,7 +645,10 @@ def suite(source: str, size: str, seed: int, root: str | None, cache_dir: str | 
     cfg = S.SuiteConfig(source=source, size=size, seed=seed, root=root, cache_dir=cache_dir,
                         runs_dir=runs_dir, split=split, limit=limit, workers=workers,
                         isolate=isolate)
-    res = S.build_suite(cfg, progress=sys.stderr.isatty())
+    # a progress bar on a terminal; elsewhere (a log file, CI) one line per step as it ends
+    tty = sys.stderr.isatty()
+    res = S.build_suite(cfg, progress=tty,
+                        log=None if tty else (lambda line: click.echo(line, err=True)))
     dest = Path(out) if out else Path(runs_dir) / "tables"
     import time
 
