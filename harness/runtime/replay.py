@@ -521,14 +521,18 @@ class _Runtime:
         from harness.runtime.isolate import private_checkpoints
 
         folder = Path(tempfile.mkdtemp(prefix=f"vlnnf-agent-{entry.name}-"))
-        weakref.finalize(self, shutil.rmtree, str(folder), True)
-        self._private = folder
         try:
-            return private_checkpoints(entry, agent_cfg, checkpoints_dir(self.spec.cache_dir),
-                                       folder)
+            got = private_checkpoints(entry, agent_cfg, checkpoints_dir(self.spec.cache_dir),
+                                      folder)
         except BaseException:
             shutil.rmtree(folder, ignore_errors=True)
             raise
+        if got is None:  # it loads nothing: no folder at all
+            shutil.rmtree(folder, ignore_errors=True)
+            return None
+        weakref.finalize(self, shutil.rmtree, str(folder), True)
+        self._private = folder
+        return got
 
     def close(self) -> None:
         """End what the runtime started: the agent's process when it is isolated, the
