@@ -245,15 +245,23 @@ def test_the_decoder_builds_no_class_an_allowed_module_merely_reaches(value: obj
 @pytest.mark.parametrize("name", sorted(agent_folders()))
 def test_an_isolated_agent_writes_the_same_run(name: str, small_world: Path, cache: Path,
                                                tmp_path: Path) -> None:
-    cfg = _cfg(small_world, perception=None if name in NO_PERCEPTION else "sim")
-    w = World(small_world, "fixture")
-    config = AGENT_CONFIG.get(name, {})
-    a = replay(w, cfg, name, config, tmp_path / "in", progress=False, cache_dir=str(cache))
-    b = replay(w, cfg, name, config, tmp_path / "iso", progress=False, cache_dir=str(cache),
-               isolate=True)
+    a, b = _in_process_and(name, small_world, cache, tmp_path, {}, isolate=True)
     assert a.name == b.name
     assert _files(a) == _files(b)
     assert len(read_records(b)) == EPISODES
+
+
+def _in_process_and(name: str, small_world: Path, cache: Path, tmp_path: Path,
+                    extra: dict[str, object], **mode: bool) -> tuple[Path, Path]:
+    """The agent's run in process, and again under ``mode`` (``isolate``, ``fresh``), with
+    its golden config and ``extra`` on top."""
+    cfg = _cfg(small_world, perception=None if name in NO_PERCEPTION else "sim")
+    w = World(small_world, "fixture")
+    config = {**AGENT_CONFIG.get(name, {}), **extra}
+    a = replay(w, cfg, name, config, tmp_path / "in", progress=False, cache_dir=str(cache))
+    b = replay(w, cfg, name, config, tmp_path / "other", progress=False, cache_dir=str(cache),
+               **mode)
+    return a, b
 
 
 #: Fresh mode's walls are Linux Landlock's (kernel 5.13 or later); without it --fresh refuses.
@@ -266,14 +274,9 @@ needs_landlock = pytest.mark.skipif(landlock_abi() < 1,
 def test_a_fresh_agent_writes_the_same_run(name: str, small_world: Path, cache: Path,
                                            tmp_path: Path) -> None:
     # each episode in a fresh fork, behind fresh mode's walls: the in-process bytes
-    cfg = _cfg(small_world, perception=None if name in NO_PERCEPTION else "sim")
-    w = World(small_world, "fixture")
-    config = AGENT_CONFIG.get(name, {})
-    if name == "duet":  # its batch of 8 would be one worker: fresh mode plays one at a time
-        config = {**config, "batch_size": 1}
-    a = replay(w, cfg, name, config, tmp_path / "in", progress=False, cache_dir=str(cache))
-    c = replay(w, cfg, name, config, tmp_path / "fresh", progress=False, cache_dir=str(cache),
-               isolate=True, fresh=True)
+    # its batch of 8 would be one worker: fresh mode plays one at a time
+    extra: dict[str, object] = {"batch_size": 1} if name == "duet" else {}
+    a, c = _in_process_and(name, small_world, cache, tmp_path, extra, isolate=True, fresh=True)
     assert _files(a) == _files(c)
 
 
