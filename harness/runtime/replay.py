@@ -562,9 +562,11 @@ class _Runtime:
         except CacheMiss as e:
             # a miss the agent met names the short fill command its observation held (no
             # world or cache path): the user is told the whole one
-            completed = getattr(self.observer, "completed", None)
-            if callable(completed) and hasattr(e, "command") and hasattr(e, "scan"):
-                raise completed(e) from None
+            from cache.perception import PerceptionCache
+            from cache.perception.errors import CacheMissError
+
+            if isinstance(e, CacheMissError) and isinstance(self.observer, PerceptionCache):
+                raise self.observer.completed(e) from None
             raise
 
 

@@ -92,9 +92,8 @@ class Encoder:
         #: id -> (the frozenset, its number): large frozensets already sent (``packed``)
         self._sent: dict[int, tuple[frozenset[Any], int]] = {}
         self._keys: set[str] = set()  # dict keys known to go as they are (``_plain_keys``)
-        #: a dataclass seen -> its init fields, its name
-        self._dataclasses: dict[type, tuple[str, ...]] = {}
-        self._dc_names: dict[type, str] = {}
+        #: a dataclass seen -> its name, its init fields
+        self._dataclasses: dict[type, tuple[str, tuple[str, ...]]] = {}
 
     def forget(self) -> None:
         """Send every large frozenset in full again (the other side is a new process)."""
@@ -126,14 +125,14 @@ class Encoder:
                 return {k: x if type(x) in leaves else self.encode(x, where)
                         for k, x in v.items()}
             return {"$d": [[self.encode(k, where), self.encode(x, where)] for k, x in v.items()]}
-        names = self._dataclasses.get(t)
-        if names is not None:  # the dataclasses seen before, the most of a message
+        seen = self._dataclasses.get(t)
+        if seen is not None:  # the dataclasses seen before, the most of a message
             f = {}
             leaves = _LEAVES
-            for n in names:
+            for n in seen[1]:
                 x = getattr(v, n)
                 f[n] = x if type(x) in leaves else self.encode(x, where)
-            return {"$dc": self._dc_names[t], "f": f}
+            return {"$dc": seen[0], "f": f}
         return self._other(v, t, where)
 
     def _plain_keys(self, d: dict[Any, Any]) -> bool:
@@ -209,8 +208,7 @@ class Encoder:
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
             # ``where`` is not extended per field: formatting it for every field of every
             # detection was a third of the encoding
-            self._dataclasses[t] = self._init_fields(t)
-            self._dc_names[t] = _name(t)
+            self._dataclasses[t] = (_name(t), self._init_fields(t))
             return self.encode(v, where)
         if isinstance(v, np.ndarray):
             a = np.ascontiguousarray(v)
