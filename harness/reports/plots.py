@@ -2,7 +2,10 @@
 
 * ``coverage-vs-length.png``: per run, mean in-room Coverage against mean exploration length
   Len (explore), both over the room-reaching episodes, with 95% bootstrap intervals on both
-  axes (``harness.reports.stats``), over that run's room-reaching episodes as faint dots.
+  axes (``harness.reports.stats``), over that run's room-reaching episodes as faint dots. The
+  legend lies below the axes and the figure grows with it, so that the suite's 25 runs on real
+  data cover neither the points nor the title; past 10 runs the colours repeat with another
+  marker.
 * ``rev-spl.png``: REV-SPL per run with its 95% bootstrap interval: the agents as bars, the
   sanity runs (oracle, random) as reference lines, so that the oracle's near 100 does not
   squeeze the agents' bars.
@@ -75,6 +78,29 @@ def _empty(ax: Axes, text: str) -> None:
     ax.set_yticks([])
 
 
+#: The coverage plot's legend: columns and font size (points).
+LEGEND_COLUMNS = 2
+LEGEND_FONT = 7
+#: Marker shapes, one per cycle of the 10 default colours, so that runs 1 and 11 differ.
+MARKERS = "osD^v<>"
+
+
+def _colour(k: int) -> str:
+    return f"C{k % 10}"
+
+
+def _marker(k: int) -> str:
+    return MARKERS[(k // 10) % len(MARKERS)]
+
+
+def _legend_height(entries: Sequence[str], columns: int) -> float:
+    """Inches a legend of ``entries`` (wrapped labels) in ``columns`` columns takes: each row
+    as tall as its tallest entry, lines at 1.3x the font size, plus the rows' padding."""
+    rows = [entries[i:i + columns] for i in range(0, len(entries), columns)]
+    lines = sum(max(e.count("\n") + 1 for e in row) for row in rows)
+    return (lines * 1.3 * LEGEND_FONT + len(rows) * 0.5 * LEGEND_FONT) / 72 + 0.2 * bool(rows)
+
+
 def _pct(x: float) -> float:
     return 100.0 * x
 
@@ -83,30 +109,33 @@ def coverage_vs_length(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
     """``coverage-vs-length.png`` (module docstring)."""
     from harness.reports.stats import metric_intervals
     labels = run_labels(runs)
+    # (run index, wrapped legend entry, coverage and length intervals) of each run placed: one
+    # with no room-reaching episode has nothing to place
+    placed = []
+    for k, (r, label) in enumerate(zip(runs, labels, strict=True)):
+        cis = metric_intervals(r.scored.scores, ["coverage", "len_explore"])
+        if cis["coverage"].episodes:
+            placed.append((k, f"{_wrap(label)} (n={cis['coverage'].episodes})",
+                           cis["coverage"], cis["len_explore"]))
 
     def draw() -> Figure:
-        fig, ax = _figure(4.8)
-        drawn = 0
-        for k, (r, label) in enumerate(zip(runs, labels, strict=True)):
-            cis = metric_intervals(r.scored.scores, ["coverage", "len_explore"])
-            cov, le = cis["coverage"], cis["len_explore"]
-            if cov.episodes == 0:  # no episode reached the room: nothing to place
-                continue
-            reached = [e for e in r.scored.scores if e.reached]
+        fig, ax = _figure(4.8 + _legend_height([p[1] for p in placed], LEGEND_COLUMNS))
+        for k, entry, cov, le in placed:
+            reached = [e for e in runs[k].scored.scores if e.reached]
             ax.scatter([e.len_explore for e in reached], [_pct(e.coverage) for e in reached],
-                       s=6, alpha=0.25, color=f"C{k % 10}", linewidths=0)
+                       s=6, alpha=0.25, color=_colour(k), linewidths=0)
             ax.errorbar([le.estimate], [_pct(cov.estimate)],
                         xerr=[[le.estimate - le.low], [le.high - le.estimate]],
                         yerr=[[_pct(cov.estimate - cov.low)], [_pct(cov.high - cov.estimate)]],
-                        fmt="o", capsize=3, color=f"C{k % 10}",
-                        label=f"{_wrap(label)} (n={cov.episodes})")
-            drawn += 1
-        if drawn:
+                        fmt=_marker(k), capsize=3, color=_colour(k), label=entry)
+        if placed:
             ax.set_xlabel("Len (explore), m (room-reaching episodes)")
             ax.set_ylabel("Coverage, % (room-reaching episodes)")
             ax.set_ylim(0, 105)
             ax.grid(True, alpha=0.3)
-            ax.legend(fontsize=7, loc="lower right")
+            # below the axes, outside them: a legend of many runs covers neither the points
+            # nor the title
+            fig.legend(fontsize=LEGEND_FONT, loc="outside lower center", ncols=LEGEND_COLUMNS)
         else:
             _empty(ax, "no run reached a target room")
         ax.set_title("Coverage vs exploration length (95% bootstrap intervals)")
