@@ -12,7 +12,8 @@ An agent sees only what a real agent is given (habitat-lab's ``Agent.reset()/act
   viewpoints, positions, edges; no sightings, no rooms), the step budget, the run seed, its
   typed config, its model handles, its memo and its step log. Only an agent registered
   ``privileged=True`` (the oracle) gets a ``PrivilegedContext`` with the episodes and their
-  references, explicitly.
+  references, explicitly; the privilege is the harness's reference agents' alone
+  (``PRIVILEGED_AGENTS``), refused to any other agent that asks for it.
 
 Everything an agent is handed is plain data. The handles (``ModelHandle``, ``StepLog``,
 ``AgentMemo``) hold a role, names and an integer token, nothing else: each call goes to the
@@ -38,6 +39,7 @@ import itertools
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
 import networkx as nx
@@ -387,6 +389,23 @@ class PrivilegedContext(AgentContext):
 
 AgentFactory = Callable[[AgentContext], Agent]
 
+#: The reference agents that may be registered ``privileged`` (name -> the module that
+#: registers it): the harness's own, which check the metrics. A method under evaluation that
+#: asks for the episodes' labels and references is refused, not given them.
+PRIVILEGED_AGENTS: Mapping[str, str] = MappingProxyType({"oracle": "agents.oracle.agent"})
+
+
+def check_privilege(name: str, factory: AgentFactory) -> None:
+    """Refuse ``privileged`` to any agent but the reference agents of ``PRIVILEGED_AGENTS``,
+    each from its own module: the error names the agent and the module that asked."""
+    module = getattr(factory, "__module__", None)
+    if PRIVILEGED_AGENTS.get(name) != module:
+        raise HarnessError(
+            f"agent {name!r} ({module}) is registered privileged=True: only the harness's "
+            f"reference agents ({', '.join(sorted(PRIVILEGED_AGENTS))}) see the episodes' "
+            "labels and references; an agent under evaluation sees what a real agent sees "
+            "(docs/integrity.md)")
+
 
 @dataclass(frozen=True)
 class AgentEntry:
@@ -450,6 +469,8 @@ def agent(name: str, *, config: type = EmptyConfig, models: tuple[str, ...] = ()
         return flag(cfg) if callable(flag) else bool(flag)
 
     def deco(factory: AgentFactory) -> AgentFactory:
+        if privileged:
+            check_privilege(name, factory)
         AGENTS.register(name)(AgentEntry(name, factory, config, tuple(models), privileged,
                                          needs, perception or images is True,
                                          artifacts or (lambda cfg, checkpoints: {}),

@@ -34,6 +34,7 @@ from harness.runtime.agent_api import (
     StepLog,
     agent_entry,
     attach_host,
+    check_privilege,
 )
 from harness.runtime.agent_config import resolve_config
 from harness.runtime.wire import PRIVILEGED_MODULES, WIRE_MODULES, Decoder, Encoder, error_payload
@@ -171,6 +172,7 @@ def _context(start: dict[str, Any], channel: Channel, token: int) -> AgentContex
                        memo=AgentMemo(token) if start.get("memo") else None)
     if not entry.privileged:
         return ctx
+    check_privilege(entry.name, entry.factory)
     fields = {f: getattr(ctx, f) for f in ("graph", "max_steps", "seed", "config", "models",
                                            "log", "checkpoints", "memo")}
     return PrivilegedContext(

@@ -66,6 +66,7 @@ from harness.runtime.agent_api import (
     PrivilegedContext,
     agent_entry,
     agent_module,
+    check_privilege,
     episode_handles,
 )
 from harness.runtime.agent_config import config_dict, resolve_config
@@ -460,6 +461,8 @@ class _Runtime:
             checkpoints=self._private_checkpoints(entry, agent_cfg) if in_process
             else checkpoints_dir(spec.cache_dir))
         if entry.privileged:
+            # an entry registered by hand, past ``@agent``'s check, is refused here
+            check_privilege(entry.name, entry.factory)
             by_handle = {self.handles[e.instr_id]: e for e in episodes}
             context = PrivilegedContext(**{f.name: getattr(context, f.name)
                                            for f in fields(context)},

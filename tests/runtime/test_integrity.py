@@ -245,3 +245,36 @@ def test_the_in_process_agents_checkpoint_copy_is_removed(
                  cache_dir=str(cache), workers=workers)
     assert len(read_records(run)) == 12
     assert [p.name for p in tmp.iterdir() if p.name.startswith("vlnnf-agent-")] == []
+
+
+def test_no_agent_but_the_reference_ones_is_given_the_episodes(
+        small_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Asking for ``privileged=True`` is the plainest way to the labels: it is refused to any
+    agent but the oracle from its own module, whether it registers with ``@agent`` (under its
+    own name or the oracle's) or puts an entry in the registry by hand, past the decorator."""
+    from harness.core.errors import HarnessError
+    from harness.runtime.agent_api import AGENTS, AgentEntry, agent
+
+    def factory(context: Any) -> Any:
+        raise AssertionError("a refused agent is never built")
+
+    for name in ("test-sneaky", "oracle"):
+        with pytest.raises(HarnessError, match=rf"agent '{name}' \({__name__}\) is registered "
+                                               "privileged=True"):
+            agent(name, privileged=True)(factory)
+    assert "test-sneaky" not in AGENTS.names()
+    agent("test-sneaky-plain")(factory)  # the same agent, unprivileged, registers
+    monkeypatch.setitem(AGENTS._factories, "test-sneaky",  # type: ignore[attr-defined]
+                        AgentEntry("test-sneaky", factory, privileged=True))
+    world = World(small_world, "fixture")
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world), limit=2)
+    for isolate in (False, True):
+        with pytest.raises(HarnessError, match="'test-sneaky'.*privileged=True"):
+            replay(world, cfg, "test-sneaky", {}, tmp_path / f"runs-{isolate}", progress=False,
+                   cache_dir=str(tmp_path / "cache"), isolate=isolate)
+    # the oracle itself keeps its privilege
+    run = replay(world, cfg, "oracle", {}, tmp_path / "runs-oracle", progress=False,
+                 cache_dir=str(tmp_path / "cache"))
+    labels = {e.instr_id: e.label for e in world.episodes("val_unseen")}
+    records = read_records(run)
+    assert len(records) == 2 and all(r.decision == labels[r.instr_id] for r in records)
