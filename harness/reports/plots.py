@@ -10,7 +10,8 @@
   sanity runs (oracle, random) as reference lines, so that the oracle's near 100 does not
   squeeze the agents' bars.
 * ``tau-sweep.png``: Reach&Decision SR and REV-SPL of ROAM against the detector threshold tau,
-  one line pair per sweep (``harness.reports.sweep``), REV-SPL with its interval band.
+  one line pair per sweep (``harness.reports.sweep``), REV-SPL with its interval band; its
+  legend below the axes too.
 
 Deterministic: the same runs give byte-identical files. The figure is built without pyplot's
 global state, under matplotlib's default style (a user's matplotlibrc cannot change it), at a
@@ -196,16 +197,18 @@ def tau_sweep(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
         rev = [metric_intervals(r.scored.scores, ["rev_spl"])["rev_spl"] for _, r in sw.points]
         series.append((sw.name, taus, rd, rev))
 
+    entries = [_wrap(f"{name}: {what}") for name, *_ in series
+               for what in ("Reach&Decision SR", "REV-SPL")]
+
     def draw() -> Figure:
-        fig, ax = _figure(4.2)
+        fig, ax = _figure(4.2 + _legend_height(entries, LEGEND_COLUMNS))
         if not series:
             _empty(ax, "no ROAM runs at two tau values or more")
-        for k, (name, taus, rd, rev) in enumerate(series):
-            c = f"C{k % 10}"
-            ax.plot(taus, rd, marker="s", linestyle="--", color=c,
-                    label=f"{name}: Reach&Decision SR")
+        for k, (_, taus, rd, rev) in enumerate(series):
+            c = _colour(k)
+            ax.plot(taus, rd, marker="s", linestyle="--", color=c, label=entries[2 * k])
             ax.plot(taus, [_pct(i.estimate) for i in rev], marker="o", color=c,
-                    label=f"{name}: REV-SPL")
+                    label=entries[2 * k + 1])
             ax.fill_between(taus, [_pct(i.low) for i in rev], [_pct(i.high) for i in rev],
                             color=c, alpha=0.15, linewidth=0)
         if series:
@@ -214,7 +217,8 @@ def tau_sweep(runs: Sequence[LoadedRun], out_dir: Path) -> list[Path]:
             ax.set_ylabel("%")
             ax.set_ylim(0, 100)
             ax.grid(True, alpha=0.3)
-            ax.legend(fontsize=7)
+            # below the axes, as the coverage plot's: many sweeps cover neither lines nor title
+            fig.legend(fontsize=LEGEND_FONT, loc="outside lower center", ncols=LEGEND_COLUMNS)
         ax.set_title("ROAM's grounding-threshold sweep (REV-SPL band: 95% bootstrap)")
         return fig
 

@@ -172,15 +172,16 @@ def test_a_legend_of_many_runs_covers_neither_the_points_nor_the_title(
         tmp_path: Path) -> None:
     """Real data's suite has about 25 runs in coverage-vs-length.png: the legend lies outside
     the axes, inside the figure, clear of the title, and run 11 is told from run 1 by its
-    marker although the 10 colours repeat."""
+    marker although the 10 colours repeat. The same for tau-sweep.png's legend of 6 sweeps."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     root = wk.write_house(tmp_path_factory.mktemp("house-many") / "world")
     d = tmp_path_factory.mktemp("runs-many")
-    for i in range(11):
-        write_hand_run(d, root, "roam", _run({"1_2_0": "FOUND"}), run_id=f"roam{i:02d}",
-                       agent_config={"tau": 0.5 + i / 100},
-                       models={"llm": {"backend": "mock", "model": f"mock-model-number-{i}"}})
+    for i in range(6):  # 6 models, each a sweep of two taus: 12 runs
+        for tau in (0.5, 0.8):
+            write_hand_run(d, root, "roam", _run({"1_2_0": "FOUND"}), run_id=f"roam{i}-{tau}",
+                           agent_config={"tau": tau},
+                           models={"llm": {"backend": "mock", "model": f"mock-model-{i}"}})
     figures = {}
 
     def capture(path: Path, draw: Callable[[], object]) -> Path:
@@ -188,21 +189,25 @@ def test_a_legend_of_many_runs_covers_neither_the_points_nor_the_title(
         return path
 
     monkeypatch.setattr(plots, "_render", capture)
-    plots.coverage_vs_length(load_runs(d), tmp_path)
-    fig = figures["coverage-vs-length.png"]
-    canvas = FigureCanvasAgg(fig)  # type: ignore[arg-type]
-    canvas.draw()
-    renderer = canvas.get_renderer()
-    (ax,) = fig.axes  # type: ignore[attr-defined]
-    (legend,) = fig.legends  # type: ignore[attr-defined]
-    assert len(legend.get_texts()) == 11
-    leg = legend.get_window_extent(renderer)
-    axes_box = ax.get_window_extent(renderer)
-    title = ax.title.get_window_extent(renderer)
-    figure_box = fig.bbox  # type: ignore[attr-defined]
-    assert figure_box.x0 - 1 <= leg.x0 and leg.x1 <= figure_box.x1 + 1
-    assert figure_box.y0 - 1 <= leg.y0 and leg.y1 <= figure_box.y1 + 1
-    assert not leg.overlaps(axes_box) and not leg.overlaps(title)
-    assert axes_box.height > 0.3 * figure_box.height  # the legend did not squeeze the points
+    loaded = load_runs(d)
+    plots.coverage_vs_length(loaded, tmp_path)
+    plots.tau_sweep(loaded, tmp_path)
+    for name, entries in (("coverage-vs-length.png", 12), ("tau-sweep.png", 12)):
+        fig = figures[name]
+        canvas = FigureCanvasAgg(fig)  # type: ignore[arg-type]
+        canvas.draw()
+        renderer = canvas.get_renderer()
+        (ax,) = fig.axes  # type: ignore[attr-defined]
+        (legend,) = fig.legends  # type: ignore[attr-defined]
+        assert len(legend.get_texts()) == entries, name
+        leg = legend.get_window_extent(renderer)
+        axes_box = ax.get_window_extent(renderer)
+        title = ax.title.get_window_extent(renderer)
+        box = fig.bbox  # type: ignore[attr-defined]
+        assert box.x0 - 1 <= leg.x0 and leg.x1 <= box.x1 + 1, name
+        assert box.y0 - 1 <= leg.y0 and leg.y1 <= box.y1 + 1, name
+        assert not leg.overlaps(axes_box) and not leg.overlaps(title), name
+        assert axes_box.height > 0.3 * box.height, name  # the legend did not squeeze the axes
+    ax = figures["coverage-vs-length.png"].axes[0]  # type: ignore[attr-defined]
     markers = [c.lines[0].get_marker() for c in ax.containers]  # each run's errorbar point
     assert markers[0] != markers[10] and markers[0] == markers[9]
