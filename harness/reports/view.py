@@ -224,12 +224,16 @@ def render(manifest: RunManifest, record: EpisodeRecord, cache: dict[tuple[str, 
         ref_path = list(ref.reach_path) + list(ref.explore_path[1:])
         decision = Decision(record.decision) if record.decision else None
         s = score_episode(episode, record.trajectory, decision, record.pred_obj_id, scan, ref)
+        # coverage and the exploration length are the room's: undefined where the agent never
+        # entered it (the means of `harness score` leave such an episode out)
+        away = "n/a (the target room was not reached)"
+        coverage = f"{100 * s.coverage:.1f}%" if s.reached else away
+        explore = f"{s.len_explore:.1f} m" if s.reached else away
         scores = (f"Reach {'yes' if s.reached else 'no'}, decision "
-                  f"{'right' if s.decision_correct else 'wrong'}, coverage "
-                  f"{100 * s.coverage:.1f}% (reference {100 * ref.coverage:.1f}%), "
-                  f"Len reach / explore {s.len_reach:.1f} / {s.len_explore:.1f} m (reference "
-                  f"{ref.reach_length:.1f} / {ref.explore_length:.1f} m), REV-SPL "
-                  f"{100 * s.rev_spl:.1f}%")
+                  f"{'right' if s.decision_correct else 'wrong'}, coverage {coverage} "
+                  f"(reference {100 * ref.coverage:.1f}%), Len reach {s.len_reach:.1f} m, "
+                  f"explore {explore} (reference {ref.reach_length:.1f} / "
+                  f"{ref.explore_length:.1f} m), REV-SPL {100 * s.rev_spl:.1f}%")
     lv = levels(scan)
     title = f"{manifest.run_id} / {record.instr_id}"
     meta = [("run", manifest.run_id), ("agent", manifest.agent),

@@ -198,3 +198,24 @@ def test_page_in_headless_chromium(page: Path, tmp_path: Path) -> None:
             browser.close()
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 10_000
     assert requests == [page.as_uri()]
+
+
+def test_an_episode_that_never_reached_the_room_shows_na_not_zero(
+        tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Coverage and the exploration length are the target room's: for an agent that stopped
+    in the hall they are undefined (as `harness score` leaves them out), not 0."""
+    root = wk.write_house(tmp_path_factory.mktemp("house-away") / "world")
+    rec = EpisodeRecord(instr_id="1_2_0", trajectory=("h0", "h1"), outcome="NOT_FOUND",
+                        decision="NOT_FOUND", pred_obj_id=None, steps=1)
+    m = RunManifest(format_version=FORMAT_VERSION, run_id="random-val_unseen-away",
+                    agent="random", agent_config={},
+                    config={"split": "val_unseen", "source": "reverie", "root": str(root),
+                            "dataset": None},
+                    config_hash="hand", data_version=World(root).version, code_version="hand",
+                    episodes=1, outcomes={"NOT_FOUND": 1}, models={})
+    run = write_run(tmp_path_factory.mktemp("runs-away") / m.run_id, m, [rec])
+    text = view_episode(run, "1_2_0", tmp_path_factory.mktemp("v") / "a.html").read_text()
+    assert "Reach no" in text
+    assert "coverage n/a (the target room was not reached) (reference 100.0%)" in text
+    assert "explore n/a (the target room was not reached)" in text
+    assert "coverage 0.0%" not in text
