@@ -125,10 +125,16 @@ def load_runs(runs_dir: Path, split: str | None = None, root: str | Path | None 
     return out
 
 
+#: How a note shows an option the data settled to a fallback (``_fallbacks``).
+FALLBACK_NOTE = "{value} (fallback: what the default needs is not cached)"
+
+
 def _changed_config(m: RunManifest) -> dict[str, object]:
     """The run's config entries that differ from the agent's defaults (all when the agent is
-    not registered here); an option the cached perception settled (``inputs.settled``) is the
-    default's own choice."""
+    not registered here). An option the cached perception settled (``inputs.settled``) is the
+    default's own choice, and shown only where the data settled it to a fallback
+    (``_fallbacks``): MapGPT in text mode where no images are cached is not the paper's
+    image-based MapGPT, and its row says so."""
     try:
         from harness.runtime.agent_api import agent_entry
         from harness.runtime.agent_config import config_dict, resolve_config
@@ -137,8 +143,32 @@ def _changed_config(m: RunManifest) -> dict[str, object]:
     except HarnessError:
         defaults = {}
     settled = (m.inputs or {}).get("settled") or {}  # the data's choice, not the user's
-    return {k: v for k, v in m.agent_config.items()
-            if k not in settled and defaults.get(k, object()) != v}
+    changed: dict[str, object] = {k: v for k, v in m.agent_config.items()
+                                  if k not in settled and defaults.get(k, object()) != v}
+    changed.update({k: FALLBACK_NOTE.format(value=v) for k, v in _fallbacks(m).items()})
+    return changed
+
+
+def _fallbacks(m: RunManifest) -> dict[str, object]:
+    """The options the data settled to another value than it settles them to where every
+    perception kind is cached (the agent's preferred choice, ``AgentEntry.settle``)."""
+    settled = (m.inputs or {}).get("settled") or {}
+    if not settled:
+        return {}
+    try:
+        from cache.perception.types import EVERY_KIND
+        from harness.runtime.agent_api import agent_entry
+        from harness.runtime.agent_config import config_dict, resolve_config
+
+        entry = agent_entry(m.agent)
+        if entry.settle is None:
+            return {}
+        given = {k: v for k, v in m.agent_config.items() if k not in settled}
+        preferred = config_dict(entry.settle(resolve_config(entry.config, given),
+                                             frozenset(EVERY_KIND)))
+    except HarnessError:
+        return {}
+    return {k: v for k, v in sorted(settled.items()) if preferred.get(k) != v}
 
 
 #: Config keys that only fit the LLM calls to a model (a weak local one answers choice-

@@ -390,3 +390,26 @@ def test_each_main_column_holds_its_own_metric(house: tuple[Path, Path]) -> None
     row = next(x for x in T.main_table(loaded).frame.iter_rows(named=True)
                if x["Method"] == "Random walk")
     assert {c: row[c] for c in want} == want
+
+
+@pytest.mark.parametrize(("agent", "key", "preferred", "fallback"), [
+    ("mapgpt", "mode", "image", "text"),
+    ("navgpt", "observation", "summaries", "nearest-caption")])
+def test_an_option_the_data_settled_to_a_fallback_is_a_note(
+        agent: str, key: str, preferred: str, fallback: str) -> None:
+    """The paper's MapGPT reads images and its NavGPT the per-direction summaries; where the
+    data lacks them the default falls back, and the row says which option it ran with. The
+    preferred choice is no note, and a user's explicit choice is a note as before."""
+    from harness.runtime.records import FORMAT_VERSION, RunManifest
+
+    def manifest(value: str, settled: bool) -> RunManifest:
+        return RunManifest(format_version=FORMAT_VERSION, run_id="r", agent=agent,
+                           agent_config={key: value}, config={"split": "val_unseen"},
+                           config_hash="h", data_version="d", code_version="c", episodes=0,
+                           outcomes={}, models={},
+                           inputs={"settled": {key: value}} if settled else {})
+
+    assert T._changed_config(manifest(preferred, True)) == {}
+    assert T._changed_config(manifest(fallback, True)) == {
+        key: f"{fallback} (fallback: what the default needs is not cached)"}
+    assert T._changed_config(manifest(fallback, False)) == {key: fallback}
