@@ -465,13 +465,20 @@ def _cannot_run(cfg: SuiteConfig, run: SuiteRun) -> str | None:
 def build_suite(cfg: SuiteConfig, progress: bool = True,
                 runs: Sequence[SuiteRun] | None = None,
                 log: Callable[[str], None] | None = None) -> SuiteResult:
-    """Build what is missing for the tables and reuse the rest (see the module docstring)."""
+    """Build what is missing for the tables and reuse the rest (see the module docstring).
+    Every cache of every step lies under ``cfg.cache_dir`` (``cache_scope``)."""
+    from harness.core.paths import cache_scope
+
+    with cache_scope(cfg.cache_dir) as cache:
+        return _build_suite(cfg, cache, progress, runs, log)
+
+
+def _build_suite(cfg: SuiteConfig, cache: Path, progress: bool,
+                 runs: Sequence[SuiteRun] | None, log: Callable[[str], None] | None
+                 ) -> SuiteResult:
     from tqdm import tqdm
 
-    from harness.core.paths import cache_root
-
     t_all = time.perf_counter()
-    cache = cache_root(cfg.cache_dir).resolve()
     todo = list(runs) if runs is not None else suite_runs(cfg.profiles,
                                                            real_llm=real_llm_applies(cfg))
     res = SuiteResult()

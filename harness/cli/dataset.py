@@ -14,7 +14,7 @@ from typing import Any
 
 import click
 
-from harness.cli.options import FRACTION, llm_options
+from harness.cli.options import FRACTION, cache_dir_option, llm_options
 from harness.cli.options import llm_cache_mode as llm_cache_mode_of
 from harness.dataset.build import BuildConfig
 from harness.dataset.verify import DEFAULT_THRESHOLD, make_verifier
@@ -58,8 +58,7 @@ def _splits(requested: Sequence[str], available: Sequence[str]) -> list[str]:
 @click.option("--root", envvar="HARNESS_ROOT", default=None, type=click.Path(file_okay=False),
               help="World folder laid out like ../shared/data (default for fixture: the built "
                    "small fixture world under the cache dir).")
-@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-              help="Root of every cache of the project (default: ./.harness-cache).")
+@cache_dir_option
 @llm_options
 @click.option("--verifier", envvar="HARNESS_VERIFIER", default="perception", show_default=True,
               type=click.Choice(VERIFIERS),

@@ -18,10 +18,10 @@ from cache.llm.cache import (
     export_cache,
     import_cache,
 )
+from harness.cli.options import cache_dir_option
 from harness.runtime.records import run_call_keys
 
-_cache_dir = click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-                          help="Root of every cache of the project (LLM answers in <root>/llm).")
+_cache_dir = cache_dir_option
 _store = click.option("--store", type=click.Choice(sorted(STORES)), default="agents",
                       show_default=True,
                       help="Whose answers: the agents' (<root>/llm) or the dataset builder's "

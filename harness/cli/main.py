@@ -130,6 +130,11 @@ class TrainGroup(HarnessGroup):
     plugin_attr = "TRAIN"
 
 
+#: ``--cache-dir`` of a command that reads runs.
+RUNS_CACHE_HELP = ("The cache root the runs were made with (default: ./.harness-cache): the "
+                   "memos of their worlds' digests and references lie under it.")
+
+
 @click.group(cls=HarnessGroup)
 @click.option("--debug", is_flag=True, envvar="HARNESS_DEBUG",
               help="On an error, print the traceback too (also HARNESS_DEBUG=1).")
@@ -373,13 +378,14 @@ def replay(source: str, root: str | None, dataset: str | None, cache_dir: str | 
               help="The episode's instr_id (default: list the run's episodes).")
 @click.option("--full", is_flag=True, help="Print every model input whole (default: the last "
                                            "part of each, where the step's observation is).")
-def show(run_dir: str, instr_id: str | None, full: bool) -> None:
+@cache_dir_option(help=RUNS_CACHE_HELP)
+def show(run_dir: str, instr_id: str | None, full: bool, cache_dir: str | None) -> None:
     """Print a run's episode step by step: observation, model input and answer, parsed action,
     event kind and the executed action (from the run folder alone)."""
     from harness.reports.show import list_episodes, show_episode
 
     click.echo(show_episode(Path(run_dir), instr_id, full=full) if instr_id
-               else list_episodes(Path(run_dir)))
+               else list_episodes(Path(run_dir), cache_dir))
 
 
 @main.command()
@@ -390,7 +396,9 @@ def show(run_dir: str, instr_id: str | None, full: bool) -> None:
               help="The HTML file to write (default: <run id>-<episode>.html here).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Read the scan from this world folder instead of the one the run names.")
-def view(run_dir: str, instr_id: str, out: str | None, root: str | None) -> None:
+@cache_dir_option(help=RUNS_CACHE_HELP)
+def view(run_dir: str, instr_id: str, out: str | None, root: str | None,
+         cache_dir: str | None) -> None:
     """Write one episode as a self-contained HTML page: the floor plan with the agent's and
     the reference path and the target room, and every step's observation, model answer and
     parsed action."""
@@ -406,7 +414,8 @@ def view(run_dir: str, instr_id: str, out: str | None, root: str | None) -> None
               help="The JSON file to write (REVERIE's submission format, plus the decision).")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Read the world from this folder instead of the one the run names.")
-def export_run(run_dir: str, out: str, root: str | None) -> None:
+@cache_dir_option(help=RUNS_CACHE_HELP)
+def export_run(run_dir: str, out: str, root: str | None, cache_dir: str | None) -> None:
     """Write a run as REVERIE-format predictions (instr_id, trajectory of [viewpoint,
     heading, elevation], predObjId) with each episode's decision: what REVERIE's evaluation
     and leaderboards take, and what `harness score --predictions` reads."""
@@ -424,7 +433,9 @@ def export_run(run_dir: str, out: str, root: str | None) -> None:
               default="table", show_default=True)
 @click.option("--out", type=click.Path(dir_okay=False), default=None,
               help="Write the result to this file (needed for --format parquet).")
-def sql_command(query: str, runs_dir: str, fmt: str, out: str | None) -> None:
+@cache_dir_option(help=RUNS_CACHE_HELP)
+def sql_command(query: str, runs_dir: str, fmt: str, out: str | None,
+                cache_dir: str | None) -> None:
     """Run a DuckDB SQL QUERY over every run under --runs-dir, through the views runs,
     episodes, steps, calls and scores (their columns: harness.reports.sql; worked queries:
     docs/sql.md). For example: harness sql "SELECT agent, count(*) FROM runs GROUP BY 1"."""
@@ -557,8 +568,7 @@ def score(source: str, root: str | None, dataset: str | None, cache_dir: str | N
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Rescore on this world folder instead of the one the runs name (it moved, "
                    "or the runs came from another machine).")
-@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-              help="The cache root the runs read (named in the --commands it prints).")
+@cache_dir_option(help=RUNS_CACHE_HELP + " The --commands it prints name it.")
 @click.option("--paper", is_flag=True,
               help="Add the paper's reported numbers (its Table 2) beside each method's row of "
                    "the main table, labelled as the paper's.")

@@ -13,7 +13,7 @@ from typing import Any
 
 import click
 
-from harness.core.paths import cache_root
+from harness.core.paths import CACHE_DIR_ENV, cache_root, cache_scope
 
 DEFAULT_FIXTURE_SIZE = "small"
 DEFAULT_FIXTURE_SEED = 0
@@ -25,11 +25,33 @@ def default_fixture_root(cache_dir: str | None) -> Path:
     return default_world_dir(cache_root(cache_dir), DEFAULT_FIXTURE_SIZE, DEFAULT_FIXTURE_SEED)
 
 
-def cache_dir_option(f: Callable[..., Any]) -> Callable[..., Any]:
-    return click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-                        help="Root of every cache of the project (default: "
-                             "./.harness-cache): perception in <root>/perception, LLM "
-                             "answers in <root>/llm, fixture worlds in <root>/worlds.")(f)
+#: The ``--cache-dir`` help of a command that says nothing more about it.
+CACHE_DIR_HELP = ("Root of every cache of the project (default: ./.harness-cache): perception "
+                  "in <root>/perception, LLM answers in <root>/llm, fixture worlds in "
+                  "<root>/worlds, memos in <root>/memo.")
+
+
+def _resolved_cache_dir(ctx: click.Context, param: click.Parameter, value: str | None
+                        ) -> str | None:
+    """The cache root, resolved once for the whole command (``cache_scope``, closed when the
+    command ends): every cache of the command lies under it. The command gets it as an
+    absolute folder when the user named one (the option or its variable), None for the
+    default root (which the commands it prints then leave out)."""
+    root = ctx.with_resource(cache_scope(value))
+    given = ctx.get_parameter_source(param.name or "cache_dir")
+    return None if given is click.core.ParameterSource.DEFAULT else str(root)
+
+
+def cache_dir_option(f: Callable[..., Any] | None = None, *, help: str = CACHE_DIR_HELP
+                     ) -> Any:
+    """``--cache-dir`` (also ``$HARNESS_CACHE_DIR``), the one spelling of every command's:
+    resolved once (``_resolved_cache_dir``), and every cache the command opens, down to the
+    memos, lies under it. ``@cache_dir_option`` or ``@cache_dir_option(help=...)``."""
+    def deco(g: Callable[..., Any]) -> Callable[..., Any]:
+        return click.option("--cache-dir", envvar=CACHE_DIR_ENV, default=None,
+                            callback=_resolved_cache_dir, help=help)(g)
+
+    return deco(f) if f is not None else deco
 
 
 def world_options(f: Callable[..., Any]) -> Callable[..., Any]:

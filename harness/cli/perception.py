@@ -19,6 +19,7 @@ import click
 
 from harness.cli.options import (
     POSITIVE_LENGTH,
+    cache_dir_option,
     engine_config,
     engine_options,
     llm_options,
@@ -59,8 +60,7 @@ def cache_group() -> None:
 
 
 @cache_group.command("info")
-@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-              help="Root of every cache of the project.")
+@cache_dir_option
 @click.option("--verify", is_flag=True, envvar="HARNESS_CACHE_VERIFY",
               help="Also check every shard's size and sha256 against the catalogue.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
@@ -80,8 +80,7 @@ def cache_info_cmd(cache_dir: str | None, verify: bool, as_json: bool) -> None:
 
 @cache_group.command("path")
 @click.argument("which", required=False, default=None)
-@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-              help="Root of every cache of the project.")
+@cache_dir_option
 def cache_path_cmd(which: str | None, cache_dir: str | None) -> None:
     """Print the cache root, or the folder of one cache (e.g. `perception`, `llm`)."""
     root = cache_root(cache_dir)
@@ -89,8 +88,7 @@ def cache_path_cmd(which: str | None, cache_dir: str | None) -> None:
 
 
 @cache_group.command("clear")
-@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-              help="Root of every cache of the project.")
+@cache_dir_option
 @click.option("--backend", default=None, help="Only this backend's shards.")
 @click.option("--kind", "kinds", multiple=True, help="Only these kinds (repeat or comma-list).")
 @click.option("--scans", "scans", multiple=True, help="Only these scans (repeat or comma-list).")
@@ -143,8 +141,7 @@ def cache_clear_cmd(cache_dir: str | None, backend: str | None, kinds: tuple[str
 
 
 @cache_group.command("clear-memo")
-@click.option("--cache-dir", envvar="HARNESS_CACHE_DIR", default=None,
-              help="Root of every cache of the project.")
+@cache_dir_option
 @click.option("--agents", "agents_only", is_flag=True,
               help="Only the agents' memos (memo/agents: ROAM's stage 1, ...), not the file "
                    "digests and reference paths.")

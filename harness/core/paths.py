@@ -2,12 +2,15 @@
 
 Owns one decision: the cache root. Every cache (LLM answers under ``<root>/llm/``, perception
 and others beside it) lives below the directory this module returns, so one environment
-variable moves all of them.
+variable moves all of them. A command resolves it once, at its edge (``cache_scope``: the
+``--cache-dir`` option, ``replay``, the suite), and every cache below finds the same root.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 #: Environment variable that overrides the cache root.
@@ -33,6 +36,27 @@ def cache_root(override: str | Path | None = None) -> Path:
     if env:
         return _checked(Path(env).expanduser())
     return _checked(Path.cwd() / DEFAULT_CACHE_DIR)
+
+
+@contextmanager
+def cache_scope(override: str | Path | None = None) -> Iterator[Path]:
+    """The cache root resolved once (``cache_root(override)``, absolute) and made the default
+    of this process and of the helpers it spawns while the scope lasts: ``$HARNESS_CACHE_DIR``
+    names it, so that every cache below resolves to it, however deep the call that opens it
+    (the memos a world's digests, its references and a checkpoint's facts keep, which no
+    caller hands a cache root), and never to the working folder's ``.harness-cache``. The
+    variable is restored on exit. An isolated agent's process is started with an environment
+    of its own, without it."""
+    root = cache_root(override).resolve()
+    before = os.environ.get(CACHE_DIR_ENV)
+    os.environ[CACHE_DIR_ENV] = str(root)
+    try:
+        yield root
+    finally:
+        if before is None:
+            os.environ.pop(CACHE_DIR_ENV, None)
+        else:
+            os.environ[CACHE_DIR_ENV] = before
 
 
 def _checked(root: Path) -> Path:

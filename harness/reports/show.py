@@ -27,14 +27,16 @@ from harness.runtime.trace import StepEvent, StepRecord, steps_from_json
 INPUT_TAIL = 1200
 
 
-def list_episodes(run_dir: Path) -> str:
+def list_episodes(run_dir: Path, cache_dir: str | None = None) -> str:
+    """The run's episodes, with the command that replays it (naming ``cache_dir`` when
+    given)."""
     from harness.scoring.export import replay_command, run_world
 
     m = read_manifest(run_dir)
     lines = [f"run {m.run_id}: agent {m.agent}, {m.episodes} episodes "
              f"({', '.join(f'{k} {v}' for k, v in m.outcomes.items())})"]
     try:
-        lines.append(f"replay it with: {replay_command(m, run_world(run_dir, m))}")
+        lines.append(f"replay it with: {replay_command(m, run_world(run_dir, m), cache_dir)}")
     except HarnessError as e:
         lines.append(f"(no replay command: {e})")
     for r in read_records(run_dir):

@@ -26,7 +26,7 @@ import shutil
 import tempfile
 import weakref
 from collections.abc import Container, Iterable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, cast
@@ -37,7 +37,7 @@ from harness.core import agent_memo
 from harness.core.canonical import canonical_hash, canonical_json
 from harness.core.errors import AgentProcessError, CacheMiss, HarnessError
 from harness.core.memo import MEMO_DIR
-from harness.core.paths import cache_root, checkpoints_dir
+from harness.core.paths import cache_root, cache_scope, checkpoints_dir
 from harness.core.safepath import component
 from harness.core.secret import handle_key
 from harness.core.tempfiles import clean_stale, remove, write_atomic
@@ -933,6 +933,19 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     if fresh and agent_name == "external":
         raise HarnessError("--fresh forks the harness's own agent process; an --agent-cmd "
                            "process is the command's own, and keeps what it keeps")
+    # every cache of the run under ``cache_dir``, the memos deep in the world and the helpers
+    # it spawns included (a command has entered the scope at its option already)
+    with cache_scope(cache_dir) if cache_dir is not None else nullcontext():
+        return _replay_in_scope(world, config, agent_name, agent_config, runs_dir, progress,
+                                llm_cache_mode, cache_dir, workers, resume, overwrite, engine,
+                                helpers, isolate, fresh)
+
+
+def _replay_in_scope(world: World, config: ReplayConfig, agent_name: str,
+                     agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool,
+                     llm_cache_mode: str, cache_dir: str | None, workers: int, resume: bool,
+                     overwrite: bool, engine: EngineConfig | None, helpers: Helpers | None,
+                     isolate: bool, fresh: bool) -> Path:
     eng = engine if engine is not None else EngineConfig(workers=workers)
     check_perception_backend(config.perception)
     config = resolved_replay_config(config, world, agent_name)
