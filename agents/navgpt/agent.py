@@ -28,7 +28,10 @@ Failure paths, each an event of its own kind in the step record, never a silent 
   the parser's error appended as its Observation, as NavGPT's ``handle_parsing_errors`` does;
 * a viewpoint id that is not a candidate: ``invalid_viewpoint``; the agent stays where it is
   and is asked again with NavGPT's "not valid, agent not moved" message (``retry``);
-* at most ``max_retries`` re-asks per step: after that the agent gives up (``Action.give_up``);
+* re-asks are bounded by ``max_iterations`` alone, as in NavGPT (its ``AgentExecutor`` feeds
+  every parsing error back and counts it as an iteration); ``max_retries=N`` is this
+  project's former per-step cap (after N re-asks in one step the agent gives up,
+  ``Action.give_up``), off by default;
 * ``max_iterations`` (NavGPT's default 10) caps the navigator calls of an episode, re-asks
   included, as LangChain's ``AgentExecutor`` counts them; the planner and history calls are
   outside the cap, as in NavGPT (no history call is made when no navigator call may follow).
@@ -81,7 +84,9 @@ class NavGPTConfig:
     """The NavGPT agent's options (``--set key=value``).
 
     max_iterations: navigator calls per episode, re-asks included (NavGPT's default 10).
-    max_retries: re-asks per step after an unreadable answer or an invented viewpoint id.
+    max_retries: re-asks per step after an unreadable answer or an invented viewpoint id,
+        then the agent gives up (None, the default: no per-step cap, as NavGPT; the
+        max_iterations cap bounds them).
     temperature: sampling temperature of every call (NavGPT: 0).
     constrained: choice-constrained navigator calls (see the module docstring), compared by
         choice_norm (per_char: log-likelihood per character, so short answers are not
@@ -112,7 +117,7 @@ class NavGPTConfig:
     """
 
     max_iterations: int = 10
-    max_retries: int = 3
+    max_retries: int | None = None
     temperature: float = 0.0
     constrained: bool = False
     choice_norm: Literal["sum", "per_char"] = "per_char"
@@ -135,7 +140,7 @@ class NavGPTConfig:
                      "max_scratchpad_chars"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.max_retries < 0:
+        if self.max_retries is not None and self.max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
         if self.temperature < 0:
             raise ValueError(f"temperature must be >= 0, got {self.temperature}")
@@ -300,7 +305,8 @@ class NavGPTAgent:
                 return Action.give_up()
             text = self._ask(observation, current)
             self.calls += 1
-            out_of_retries = retries >= self.config.max_retries
+            cap = self.config.max_retries
+            out_of_retries = cap is not None and retries >= cap
             tail = "; no re-ask left, the agent gives up" if out_of_retries else ""
             try:
                 decision: Decision | None = parse_answer(text, strict=self.config.strict_ids)
@@ -322,8 +328,8 @@ class NavGPTAgent:
                     log.parsed("give_up")
                     return Action.give_up()
                 retries += 1
-                log.event("retry", f"asking again ({retries}/{self.config.max_retries}) with "
-                                   "the error as the observation")
+                log.event("retry", f"asking again ({retries}{'' if cap is None else f'/{cap}'}) "
+                                   "with the error as the observation")
                 continue
             return self._finish(decision, text, observation)
 

@@ -232,6 +232,20 @@ def test_retries_are_bounded_then_the_agent_gives_up(world: World, episode: Epis
     assert (step.parsed, step.action) == ("give_up", "give_up")
 
 
+def test_by_default_only_the_iteration_cap_bounds_the_re_asks(world: World,
+                                                              episode: Episode) -> None:
+    """As NavGPT's AgentExecutor (``handle_parsing_errors=True``, ``max_iterations``): every
+    unreadable answer is fed back and costs an iteration, with no per-step cap, so a model that
+    never answers in form uses the episode's 10 calls in its first step and stops there."""
+    agent, log, llm = agent_for(world, ["??"] * 10, use_plan=False, max_retries=None)
+    rec, steps = run(world, episode, agent, log)
+    assert (rec.outcome, rec.decision, rec.trajectory) == ("GAVE_UP", None, ("h0",))
+    (step,) = steps
+    assert kinds(step) == ["parse_error", "retry"] * 10 + ["iteration_cap"]
+    assert step.events[1].detail == "asking again (1) with the error as the observation"
+    assert len(llm.calls) == 10 and NavGPTConfig().max_retries is None
+
+
 def test_iteration_cap_counts_every_navigator_call(world: World, episode: Episode) -> None:
     agent, log, llm = agent_for(world, [PLAN, "hmm", move("h1"), "S1", move("b0")],
                                 max_iterations=3)

@@ -343,7 +343,8 @@ def test_parse_answer_errors(text: str, reason: str) -> None:
 
 def test_config_defaults_and_validation() -> None:
     c = NavGPTConfig()
-    assert (c.max_iterations, c.max_retries, c.temperature, c.constrained) == (10, 3, 0.0, False)
+    assert (c.max_iterations, c.max_retries, c.temperature, c.constrained) == (10, None, 0.0,
+                                                                               False)
     assert resolve_config(NavGPTConfig, sets={"constrained": "true", "max_iterations": "4"},
                           where="agent navgpt") == NavGPTConfig(constrained=True,
                                                                 max_iterations=4)
