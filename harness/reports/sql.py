@@ -21,8 +21,8 @@
   ``harness.scoring.metrics.EpisodeScore`` (``rev_spl``, ``rd_success``, ``reached``, ...).
 
 The views are built in memory from the run folders (their records are read and checked as
-``harness show`` reads them); nothing is written to the runs. Worked queries:
-``docs/sql.md``.
+``harness show`` reads them), only those a query names (``views_named``); nothing is written
+to the runs. Worked queries: ``docs/sql.md``.
 """
 
 from __future__ import annotations
@@ -42,20 +42,46 @@ VIEWS = ("runs", "episodes", "steps", "calls", "scores")
 FORMATS = ("table", "csv", "json", "parquet")
 
 
-def _tables(runs_dir: Path) -> dict[str, pa.Table]:
+def views_named(query: str) -> tuple[str, ...]:
+    """The views ``query`` reads (DuckDB's parser, else every view a word of it names), in
+    ``VIEWS`` order: only those are built, so that a question about runs reads no prompt."""
+    import re
+
+    import duckdb
+
+    try:
+        named = {n.lower() for n in duckdb.get_table_names(query)}
+    except duckdb.Error:  # a statement its parser does not resolve alone (``USING``, ...)
+        named = {w.lower() for w in re.findall(r"[A-Za-z_]+", query)}
+    return tuple(v for v in VIEWS if v in named)
+
+
+def _tables(runs_dir: Path, names: Sequence[str] = VIEWS) -> dict[str, pa.Table]:
+    """The views ``names`` over every run under ``runs_dir``: each reads only what it shows
+    (``runs`` the manifests, ``steps`` the steps tables, ``episodes`` and ``calls`` the records,
+    ``scores`` rescores), so a query over the runs of a whole real-data suite needs the memory
+    of its own views only."""
     from harness.reports.tables import load_runs
-    from harness.runtime.records import read_calls, read_steps
+    from harness.runtime.records import (
+        list_runs,
+        read_calls,
+        read_manifest,
+        read_records,
+        read_steps,
+    )
     from harness.runtime.trace import steps_from_json
     from harness.scoring.metrics import EpisodeScore
+    from harness.world import World
 
+    want = set(names)
     runs: list[dict[str, Any]] = []
     episodes: list[dict[str, Any]] = []
     steps: list[dict[str, Any]] = []
     calls: list[dict[str, Any]] = []
     scores: list[dict[str, Any]] = []
-    for r in load_runs(runs_dir):
-        m = r.manifest
-        run_dir = runs_dir / m.run_id
+    worlds: dict[tuple[str, str, str | None], Any] = {}
+    for run_dir in list_runs(runs_dir):
+        m = read_manifest(run_dir)
         c = m.config
         runs.append({"run_id": m.run_id, "agent": m.agent, "split": c["split"],
                      "source": c["source"], "world": Path(c["root"]).name,
@@ -65,31 +91,44 @@ def _tables(runs_dir: Path) -> dict[str, pa.Table]:
                      "episodes": m.episodes, "data_version": m.data_version,
                      "agent_config": json.dumps(m.agent_config, sort_keys=True),
                      "config": json.dumps(c, sort_keys=True)})
-        info = {e.instr_id: e for e in r.world.episodes(c["split"])}
-        status = read_calls(run_dir)
-        steps += ({"run_id": m.run_id, **row} for row in read_steps(run_dir))
-        for rec in r.records:
-            ep = info.get(rec.instr_id)
-            episodes.append({
-                "run_id": m.run_id, "instr_id": rec.instr_id, "outcome": rec.outcome,
-                "decision": rec.decision, "pred_obj_id": rec.pred_obj_id, "steps": rec.steps,
-                "error": rec.error, "prompt_tokens": rec.prompt_tokens,
-                "completion_tokens": rec.completion_tokens, "cost_usd": rec.cost_usd,
-                "trajectory": list(rec.trajectory),
-                "label": str(ep.label) if ep else None, "protocol": ep.protocol if ep else None,
-                "scan": ep.scan if ep else None, "target": ep.target if ep else None})
-            for s in steps_from_json(rec.trace):
-                for k, x in enumerate(s.calls):
-                    calls.append({
-                        "run_id": m.run_id, "instr_id": rec.instr_id, "step": s.index,
-                        "call": k, "role": x.role, "backend": x.backend, "model": x.model,
-                        "prompt_version": x.prompt_version, "key": x.key,
-                        "cache": status.get((rec.instr_id, s.index, k)),
-                        "prompt_tokens": x.prompt_tokens,
-                        "completion_tokens": x.completion_tokens, "cost_usd": x.cost_usd,
-                        "error": x.error, "input": x.input, "output": x.output})
-        for sc in r.scored.scores:
-            scores.append({"run_id": m.run_id, **dataclasses.asdict(sc)})
+        if "steps" in want:
+            steps += ({"run_id": m.run_id, **row} for row in read_steps(run_dir))
+        if not want & {"episodes", "calls"}:
+            continue
+        records = read_records(run_dir)
+        if "episodes" in want:
+            key = (c["source"], c["root"], c.get("dataset"))
+            if key not in worlds:
+                worlds[key] = World(c["root"], c["source"], dataset=c.get("dataset"))
+            info = {e.instr_id: e for e in worlds[key].episodes(c["split"])}
+            for rec in records:
+                ep = info.get(rec.instr_id)
+                episodes.append({
+                    "run_id": m.run_id, "instr_id": rec.instr_id, "outcome": rec.outcome,
+                    "decision": rec.decision, "pred_obj_id": rec.pred_obj_id,
+                    "steps": rec.steps, "error": rec.error, "prompt_tokens": rec.prompt_tokens,
+                    "completion_tokens": rec.completion_tokens, "cost_usd": rec.cost_usd,
+                    "trajectory": list(rec.trajectory),
+                    "label": str(ep.label) if ep else None,
+                    "protocol": ep.protocol if ep else None, "scan": ep.scan if ep else None,
+                    "target": ep.target if ep else None})
+        if "calls" in want:
+            status = read_calls(run_dir)
+            for rec in records:
+                for st in steps_from_json(rec.trace):
+                    for k, x in enumerate(st.calls):
+                        calls.append({
+                            "run_id": m.run_id, "instr_id": rec.instr_id, "step": st.index,
+                            "call": k, "role": x.role, "backend": x.backend,
+                            "model": x.model, "prompt_version": x.prompt_version,
+                            "key": x.key, "cache": status.get((rec.instr_id, st.index, k)),
+                            "prompt_tokens": x.prompt_tokens,
+                            "completion_tokens": x.completion_tokens, "cost_usd": x.cost_usd,
+                            "error": x.error, "input": x.input, "output": x.output})
+    if "scores" in want:
+        for r in load_runs(runs_dir):  # the tables' scoring, with its checks of every walk
+            scores += ({"run_id": r.manifest.run_id, **dataclasses.asdict(sc)}
+                       for sc in r.scored.scores)
     schemas = {
         "runs": pa.schema([("run_id", pa.string()), ("agent", pa.string()),
                            ("split", pa.string()), ("source", pa.string()),
@@ -128,18 +167,20 @@ def _tables(runs_dir: Path) -> dict[str, pa.Table]:
     }
     rows = {"runs": runs, "episodes": episodes, "steps": steps, "calls": calls,
             "scores": scores}
-    return {name: pa.Table.from_pylist(rows[name], schema=schemas[name]) for name in VIEWS}
+    return {name: pa.Table.from_pylist(rows[name], schema=schemas[name])
+            for name in VIEWS if name in want}
 
 
-def connect(runs_dir: Path) -> Any:
-    """An in-memory DuckDB connection with the views over every run under ``runs_dir``."""
+def connect(runs_dir: Path, names: Sequence[str] = VIEWS) -> Any:
+    """An in-memory DuckDB connection with the views ``names`` over every run under
+    ``runs_dir``."""
     import duckdb
 
     runs_dir = Path(runs_dir)
     if not runs_dir.is_dir():
         raise HarnessError(f"{runs_dir}: no such runs folder")
     con = duckdb.connect(":memory:")
-    for name, table in _tables(runs_dir).items():
+    for name, table in _tables(runs_dir, names).items():
         con.register(f"_{name}", table)
         con.execute(f"CREATE VIEW {name} AS SELECT * FROM _{name}")
     return con
@@ -150,7 +191,7 @@ def run_query(runs_dir: Path, query: str) -> Any:
     message (its first line)."""
     import duckdb
 
-    con = connect(runs_dir)
+    con = connect(runs_dir, views_named(query))
     try:
         return con.sql(query).pl()
     except duckdb.Error as e:

@@ -196,3 +196,24 @@ def test_show_prints_steps_parquet_and_refuses_one_that_disagrees(runs: Path,
     from harness.runtime.records import read_steps
 
     assert read_steps(d) == _traced_steps(src)
+
+
+def test_a_query_builds_only_the_views_it_names(runs: Path, tmp_path: Path) -> None:
+    """A question about runs reads the manifests alone: with every episodes.parquet damaged it
+    still answers, while a query on episodes names the damaged file. The parser's names, or
+    (where it does not resolve a statement alone, as with USING) every view a word names."""
+    from harness.core.errors import HarnessError
+    from harness.reports.sql import run_query, views_named
+
+    assert views_named("SELECT count(*) FROM runs") == ("runs",)
+    assert views_named("WITH x AS (SELECT * FROM steps) SELECT * FROM x") == ("steps",)
+    assert views_named("SELECT * FROM runs JOIN episodes USING (run_id)") == ("runs",
+                                                                              "episodes")
+    assert views_named("SELECT 1") == ()
+    damaged = tmp_path / "runs"
+    shutil.copytree(runs, damaged)
+    for d in damaged.iterdir():
+        (d / "episodes.parquet").write_bytes(b"not parquet")
+    assert run_query(damaged, "SELECT count(*) AS n FROM runs")["n"].to_list() == [2]
+    with pytest.raises(HarnessError, match="episodes.parquet"):
+        run_query(damaged, "SELECT count(*) FROM episodes")
