@@ -21,6 +21,7 @@ from typing import Any
 from click.testing import CliRunner
 
 from harness.cli.main import main
+from harness.core.memo import MEMO_DIR
 
 
 @dataclass
@@ -108,9 +109,13 @@ def write_bytes(path: Path, data: bytes) -> None:
 
 def snapshot(root: Path) -> dict[str, str]:
     """Relative path -> sha256 of every regular file under ``root`` (FIFOs and loops skipped,
-    unreadable files by their mode), so a case can check nothing was written or replaced."""
+    unreadable files by their mode), so a case can check nothing was written or replaced.
+    A cache root's memos (``<cache>/memo/``: the digests of the world's files, read before a
+    damaged input is met) are left out: a memo only saves time, and what it holds is what a
+    fresh computation gives, whatever the command then finds (``harness.core.memo``)."""
     out: dict[str, str] = {}
     for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = [d for d in dirnames if d != MEMO_DIR]
         for name in filenames + [d for d in dirnames if os.path.islink(os.path.join(dirpath, d))]:
             p = os.path.join(dirpath, name)
             rel = os.path.relpath(p, root)
