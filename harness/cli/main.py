@@ -598,8 +598,10 @@ def tables(runs_dir: str, split: str | None, names: tuple[str, ...], fmt: str,
         from harness.scoring.export import replay_command
 
         for r, label in zip(runs, T.run_labels(runs), strict=True):
-            click.echo(f"{label} ({r.manifest.run_id}):\n  "
-                       f"{replay_command(r.manifest, r.world, cache_dir)}")
+            # a label that had to name its run id to be unique names it once
+            named = label if label.endswith(f"({r.manifest.run_id})") \
+                else f"{label} ({r.manifest.run_id})"
+            click.echo(f"{named}:\n  {replay_command(r.manifest, r.world, cache_dir)}")
         return
     chosen = [n for n in (names or tuple(specs)) if n in specs]
     for name in chosen:

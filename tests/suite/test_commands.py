@@ -51,3 +51,20 @@ def test_each_runs_command_rebuilds_it(small_world: Path, small_perception: Path
     # show names the same command
     shown = _cli("show", str(made_dirs[0]))
     assert any(line.startswith("replay it with: harness replay") for line in shown.splitlines())
+
+
+def test_a_label_made_unique_by_its_run_id_names_it_once(small_world: Path,
+                                                         tmp_path: Path) -> None:
+    """Two runs alike but for their episode limit share a label, which then carries the run
+    id; the --commands header names that id once, not twice."""
+    runs = tmp_path / "runs"
+    for limit in ("2", "3"):
+        _cli("replay", "--source", "fixture", "--root", str(small_world), "--runs-dir",
+             str(runs), "--cache-dir", str(tmp_path / "cache"), "--agent", "random",
+             "--limit", limit)
+    listing = _cli("tables", "--runs-dir", str(runs), "--commands")
+    heads = [line for line in listing.splitlines() if line and not line.startswith("  ")]
+    assert len(heads) == 2
+    for d in runs.iterdir():
+        (head,) = [h for h in heads if d.name in h]
+        assert head == f"Random walk ({d.name}):"
