@@ -23,7 +23,14 @@ from typing import TYPE_CHECKING
 
 import polars as pl
 
-from harness.reports.tables import LoadedRun, Table, _pct, register_table, run_labels
+from harness.reports.tables import (
+    LoadedRun,
+    Table,
+    _pct,
+    label_notes,
+    register_table,
+    run_labels,
+)
 from harness.scoring.metrics import EpisodeScore, aggregate
 from harness.world.types import Episode, Protocol
 
@@ -112,7 +119,7 @@ def _breakdown_report(runs: Sequence[LoadedRun]) -> Table:
         "Split by protocol (landmark-cued: Alg. 2's TSP reference; coverage: Alg. 3), target "
         "room type, and reference length l_reach + l_explore in the buckets "
         f"{', '.join(length_buckets())}. Coverage and Len (explore) are over each group's "
-        "room-reaching episodes. Rates in %, lengths in metres.",))
+        "room-reaching episodes. Rates in %, lengths in metres.", *label_notes(runs)))
 
 
 register_table("breakdown", "Every main metric by protocol, target room type and reference "

@@ -37,6 +37,7 @@ from harness.reports.tables import (
     LoadedRun,
     Table,
     _changed_config,
+    label_notes,
     register_table,
     run_labels,
     world_label,
@@ -419,7 +420,8 @@ def _ci_report(runs: Sequence[LoadedRun]) -> Table:
     return Table(ci_table(runs), (
         f"Estimate [95% interval]: percentile bootstrap over episodes ({DEFAULT_RESAMPLES} "
         f"resamples, seed {DEFAULT_SEED}); Coverage and Len (explore) are means over the "
-        "room-reaching episodes, recomputed in every resample. Rates in %, lengths in metres.",))
+        "room-reaching episodes, recomputed in every resample. Rates in %, lengths in metres.",
+        *label_notes(runs)))
 
 
 def _ci_reverie_report(runs: Sequence[LoadedRun]) -> Table:
@@ -427,7 +429,7 @@ def _ci_reverie_report(runs: Sequence[LoadedRun]) -> Table:
         f"REVERIE's metrics over the FOUND episodes (Episodes: their count), estimate [95% "
         f"interval]: percentile bootstrap over all episodes ({DEFAULT_RESAMPLES} resamples, "
         f"seed {DEFAULT_SEED}), the FOUND subset recomputed in every resample. Rates in %, "
-        "Length in metres.",))
+        "Length in metres.", *label_notes(runs)))
 
 
 def _paired_report(runs: Sequence[LoadedRun]) -> Table:
@@ -442,7 +444,7 @@ def _paired_report(runs: Sequence[LoadedRun]) -> Table:
     if df.is_empty():
         notes += ("No pair: the runs hold no ROAM run of the full method with a baseline "
                   "under its models (or none) on the same world and split.",)
-    return Table(df, notes)
+    return Table(df, (*notes, *label_notes(runs)))
 
 
 register_table("ci", "95% bootstrap confidence intervals of the main table's metrics.",

@@ -217,31 +217,48 @@ def _config_numbers(runs: Sequence[LoadedRun]) -> dict[str, int]:
     return out
 
 
+def _world_of(r: LoadedRun) -> str:
+    return f"{world_label(r.manifest)}, split {r.manifest.config['split']}"
+
+
+def _world_tags(runs: Sequence[LoadedRun]) -> dict[str, str]:
+    """Each world and split of these runs -> its tag "W1", "W2", ... (in the order the runs
+    first show it), when there are several; {} when they share one."""
+    worlds = list(dict.fromkeys(_world_of(r) for r in runs))
+    return {w: f"W{k}" for k, w in enumerate(worlds, 1)} if len(worlds) > 1 else {}
+
+
 def run_labels(runs: Sequence[LoadedRun]) -> list[str]:
     """One short, unique label per run: the method and its model, "[n]" when its config
-    differs from the agent's defaults (note n says how: ``label_notes``), the world and split
-    when the runs come from several, and the run id when that still leaves two alike."""
+    differs from the agent's defaults (note n says how: ``label_notes``), "[Wk]" naming its
+    world and split (note Wk) when the runs come from several, and the run id when that still
+    leaves two alike."""
     numbers = _config_numbers(runs)
-    methods = []
+    tags = _world_tags(runs)
+    labels = []
     for r in runs:
         text = _config_text(r.manifest)
-        method = _label(r.manifest)[1]
-        methods.append(f"{method} [{numbers[text]}]" if text else method)
-    worlds = [f"{world_label(r.manifest)} {r.manifest.config['split']}" for r in runs]
-    labels = ([f"{m} [{w}]" for m, w in zip(methods, worlds, strict=True)]
-              if len(set(worlds)) > 1 else methods)
+        label = _label(r.manifest)[1]
+        if text:
+            label += f" [{numbers[text]}]"
+        if tags:
+            label += f" [{tags[_world_of(r)]}]"
+        labels.append(label)
     return [f"{lab} ({r.manifest.run_id})" if labels.count(lab) > 1 else lab
             for lab, r in zip(labels, runs, strict=True)]
 
 
-def label_notes(runs: Sequence[LoadedRun]) -> list[str]:
-    """The numbered notes of ``run_labels``: "[n] key=value, ..." (the config entries that
-    differ from the agent's defaults), and the runs' world and split when they share one."""
-    out = [f"[{n}] {text}." for text, n in _config_numbers(runs).items()]
-    worlds = sorted({f"{world_label(r.manifest)}, split {r.manifest.config['split']}"
-                     for r in runs})
-    if len(worlds) == 1:
-        out.insert(0, f"Runs on {worlds[0]}.")
+def label_notes(runs: Sequence[LoadedRun], configs: bool = True) -> list[str]:
+    """The notes of ``run_labels``: "[n] key=value, ..." (the config entries that differ from
+    the agent's defaults; ``configs=False``: a table whose rows say their configs otherwise
+    has none), and the runs' world and split: in words when they share one, else
+    "[Wk] world, split s" for each tag."""
+    out = [f"[{n}] {text}." for text, n in _config_numbers(runs).items()] if configs else []
+    tags = _world_tags(runs)
+    if tags:
+        out += [f"[{tag}] Runs on {world}." for world, tag in tags.items()]
+    elif runs:
+        out.insert(0, f"Runs on {_world_of(runs[0])}.")
     return out
 
 
@@ -339,12 +356,12 @@ def _dataset_note(r: LoadedRun) -> str:
             f"{ver.get('backend')} verifier ({ver.get('detector', '-')} detector)")
 
 
-def _notes(runs: Sequence[LoadedRun], *lines: str) -> tuple[str, ...]:
+def _notes(runs: Sequence[LoadedRun], *lines: str, configs: bool = True) -> tuple[str, ...]:
     """A table's notes: ``lines``, then the runs' world and the numbered configs of their
     labels (``label_notes``), what was simulated, and the shipped real-LLM runs."""
     from fixtures.shipped import shipped_note
 
-    return tuple(x for x in (*lines, *label_notes(runs), inputs_note(runs),
+    return tuple(x for x in (*lines, *label_notes(runs, configs), inputs_note(runs),
                              shipped_note([r.manifest for r in runs])) if x)
 
 
@@ -405,8 +422,11 @@ def ablation_table(runs: Sequence[LoadedRun]) -> Table:
                      "Episodes": int(s["episodes"]), "Coverage": _pct(s["coverage"]),
                      "Reach SR": _pct(s["reached"]), "R&D SR": _pct(s["rd_success"]),
                      "Reach SPL": _pct(s["reach_spl"]), "REV-SPL": _pct(s["rev_spl"])})
+    # the rows are numbered by the paper's variants: each number's config, as a note of its own
+    variants = dict.fromkeys(f"{ABLATION_ROWS[k][0]} {_config_text(r.manifest) or 'defaults'}."
+                             for k, r in chosen)
     return Table(pl.DataFrame(rows), _notes(
-        [r for _, r in chosen], f"Episodes: {episode_set(0.85)}."))
+        [r for _, r in chosen], f"Episodes: {episode_set(0.85)}.", *variants, configs=False))
 
 
 def sensitivity_table(runs: Sequence[LoadedRun]) -> Table:

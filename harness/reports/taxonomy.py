@@ -43,7 +43,7 @@ from dataclasses import dataclass, fields
 
 import polars as pl
 
-from harness.reports.tables import LoadedRun, Table, register_table, run_labels
+from harness.reports.tables import LoadedRun, Table, label_notes, register_table, run_labels
 from harness.runtime.records import EpisodeRecord
 from harness.runtime.trace import steps_from_json
 from harness.scoring.metrics import EpisodeScore
@@ -165,7 +165,7 @@ def _taxonomy_report(runs: Sequence[LoadedRun]) -> Table:
         "holds: Wrong room (never entered the target room), Hallucinated FOUND (FOUND on a "
         "NOT-FOUND episode, or with the target never in view), Missed detection (NOT-FOUND "
         "with the target in view), Premature NOT-FOUND (in-room coverage below the "
-        "reference's). Rules: harness/reports/taxonomy.py.",))
+        "reference's). Rules: harness/reports/taxonomy.py.", *label_notes(runs)))
 
 
 register_table("taxonomy", "Error taxonomy per run, counted from the per-step records.",

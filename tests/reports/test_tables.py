@@ -183,6 +183,10 @@ def test_roam_variants_go_to_the_ablation_table_not_main(house: tuple[Path, Path
         ("(3)", "yes", "yes", "mock-llm-v1")]
     # The same (oracle) trajectories under each config: the oracle's REV-SPL 20/21 = 95.2.
     assert abl.frame["REV-SPL"].to_list() == [95.2, 95.2, 95.2]
+    # each row number's config is a note of its own; no "[n]" note that no row names
+    assert [n for n in abl.notes if n.startswith(("(", "["))] == [
+        "(1) explore_budget=30, max_iterations=60, stages=single, use_free=False.",
+        "(2) use_free=False.", "(3) defaults."]
     note = T.inputs_note(loaded)
     assert "LLM: mock-llm-v1 (mock LLMs: deterministic stand-ins, not real models)." in note
     assert "VLN-NF dataset: pairs from vlnnf (no build manifest)." in note

@@ -422,8 +422,8 @@ def test_tables_keep_runs_of_different_worlds_apart(tmp_path: Path) -> None:
         assert res.exit_code == 0, res.output
     res = CliRunner().invoke(main, ["tables", "--runs-dir", str(runs)])
     assert res.exit_code == 0, res.output
-    assert "Oracle (reference paths) [reverie:w1 val_unseen]" in res.output
-    assert "Oracle (reference paths) [reverie:w2 val_unseen]" in res.output
+    assert "Oracle (reference paths) [W1]" in res.output and "[W1] Runs on reverie:w1, split val_unseen." in res.output
+    assert "Oracle (reference paths) [W2]" in res.output and "[W2] Runs on reverie:w2, split val_unseen." in res.output
     sens = res.output.split("## sensitivity")[1].split("## reverie")[0]
     header = sens.strip().splitlines()[0]
     assert header.count("R&D / REV") == 2
