@@ -805,24 +805,61 @@ def _tex(s: str) -> str:
 #: A table of more columns than this is set across the text width (``table*``) and scaled
 #: down to fit it.
 WIDE_COLUMNS = 6
+#: Characters per line of a stacked LaTeX header (``_tex_stack``).
+TEX_HEADER_WIDTH = 7
+#: More rows than this make a LaTeX table a ``longtable``, which breaks across pages (a float
+#: that tall cannot be placed).
+LONG_ROWS = 40
+
+
+def _tex_stack(lines: Sequence[str], align: str) -> str:
+    """``lines`` (escaped) one above the other in one cell (``\\shortstack``, plain LaTeX); a
+    line opening with "[" gets ``{}`` first, so the line break does not read it as a skip."""
+    if len(lines) == 1:
+        return lines[0]
+    body = "\\\\".join(("{}" + x) if x.startswith("[") else x for x in lines)
+    return f"\\shortstack[{align}]{{{body}}}"
+
+
+def _tex_header(name: str, align: str) -> str:
+    """A column name wrapped at spaces into lines of about ``TEX_HEADER_WIDTH`` characters,
+    stacked: the width of a column of short numbers is then the numbers'."""
+    import textwrap
+
+    lines = textwrap.wrap(name, TEX_HEADER_WIDTH, break_long_words=False, break_on_hyphens=False)
+    return _tex_stack([_tex(x) for x in lines] or [""], align)
 
 
 def to_latex(df: pl.DataFrame, caption: str = "") -> str:
-    """The frame as a booktabs table for a paper (needs ``booktabs`` and, for a wide table,
-    ``graphicx``): a wide one is a ``table*`` scaled to the text width, so it never runs off
-    the page; the caption holds the notes (world, configs, episode set)."""
-    cols = "l" * 2 + "r" * max(0, len(df.columns) - 2)
-    wide = len(df.columns) > WIDE_COLUMNS
-    env = "table*" if wide else "table"
-    body = [f"\\begin{{tabular}}{{@{{}}{cols}@{{}}}}", "\\toprule",
-            " & ".join(_tex(c) for c in df.columns) + " \\\\", "\\midrule"]
-    body += [" & ".join(_tex(_cell(v)) for v in row) + " \\\\" for row in df.iter_rows()]
-    body += ["\\bottomrule", "\\end{tabular}"]
-    if wide:
-        body = ["\\resizebox{\\textwidth}{!}{%", *body, "}"]
-    lines = [f"\\begin{{{env}}}[t]", "\\centering", "\\small", *body]
-    if caption:
-        lines.append(f"\\caption{{{_tex(caption)}}}")
+    """The frame as a booktabs table for a paper (needs ``booktabs``, ``graphicx`` and, for a
+    table of more than ``LONG_ROWS`` rows, ``longtable``). Headers are wrapped at spaces and
+    stacked, so that a column of short numbers is about as wide as its numbers; a table still
+    wider than the text is scaled down to the text width (never up), so it never runs off the
+    page. A wide one is a ``table*`` (both columns of a two-column paper); a long one a
+    ``longtable`` that breaks across pages, in a smaller font (not scaled: a table of as many
+    rows and a long first column, such as the breakdown, can still be wider than one narrow
+    column). The caption holds the notes (world, configs, episode set)."""
+    aligns = ["l"] * min(2, len(df.columns)) + ["r"] * max(0, len(df.columns) - 2)
+    cols = "".join(aligns) or "ll"  # a table of no columns (no runs) still compiles
+    head = " & ".join(_tex_header(c, a) for c, a in zip(df.columns, aligns, strict=True))
+    rows = [" & ".join(_tex(_cell(v)) for v in row) + " \\\\" for row in df.iter_rows()]
+    text = f"\\caption{{{_tex(caption)}}}" if caption else ""
+    if len(rows) > LONG_ROWS:
+        lines = ["\\begingroup\\scriptsize\\setlength{\\tabcolsep}{2pt}",
+                 f"\\begin{{longtable}}{{@{{}}{cols}@{{}}}}"]
+        if text:
+            lines.append(text + " \\\\")
+        lines += ["\\toprule", head + " \\\\", "\\midrule", "\\endhead", "\\bottomrule",
+                  "\\endfoot", *rows, "\\end{longtable}", "\\endgroup"]
+        return "\n".join(lines) + "\n"
+    env = "table*" if len(df.columns) > WIDE_COLUMNS else "table"
+    body = ["\\resizebox{\\ifdim\\width>\\textwidth\\textwidth\\else\\width\\fi}{!}{%",
+            f"\\begin{{tabular}}{{@{{}}{cols}@{{}}}}", "\\toprule", head + " \\\\",
+            "\\midrule", *rows, "\\bottomrule", "\\end{tabular}}"]
+    lines = [f"\\begin{{{env}}}[t]", "\\centering", "\\small", "\\setlength{\\tabcolsep}{3pt}",
+             *body]
+    if text:
+        lines.append(text)
     lines.append(f"\\end{{{env}}}")
     return "\n".join(lines) + "\n"
 

@@ -290,6 +290,7 @@ def test_every_latex_table_compiles_without_an_overfull_box(house: tuple[Path, P
         assert ">=" not in tex.read_text()
         doc = tmp_path / f"doc-{tex.stem}.tex"
         doc.write_text("\\documentclass{article}\\usepackage{booktabs}\\usepackage{graphicx}"
+                       "\\usepackage{longtable}"
                        f"\\begin{{document}}\\input{{{tex}}}\\end{{document}}\n")
         res = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error",
                               doc.name], cwd=tmp_path, capture_output=True, text=True,
@@ -298,6 +299,34 @@ def test_every_latex_table_compiles_without_an_overfull_box(house: tuple[Path, P
         assert res.returncode == 0, (tex.name, res.stdout[-2000:])
         assert "Overfull" not in log, (tex.name, [ln for ln in log.splitlines()
                                                   if "Overfull" in ln])
+        assert "Float too large" not in log, tex.name
+
+
+@pytest.mark.skipif(shutil.which("pdflatex") is None,
+                    reason="pdflatex is not installed (.ci/run installs it where it can)")
+def test_a_long_latex_table_breaks_across_pages_and_headers_stack(tmp_path: Path) -> None:
+    """A table of more rows than a page holds (the breakdown on real data has 600) is a
+    longtable, which pdflatex breaks across pages, where a float that tall would not be
+    placed; a multi-word header is stacked at spaces, never inside a word."""
+    import subprocess
+
+    df = pl.DataFrame({"Method": [f"run {k}" for k in range(T.LONG_ROWS * 3)],
+                       "Split by": ["room type"] * (T.LONG_ROWS * 3),
+                       "Reach&Decision SR": [float(k) for k in range(T.LONG_ROWS * 3)]})
+    tex = T.to_latex(df, caption="A long one: Reach SR >= 0.85.")
+    assert "\\begin{longtable}" in tex and "\\resizebox" not in tex
+    assert "\\shortstack[r]{Reach\\&Decision\\\\SR}" in tex
+    short = T.to_latex(df.head(3))
+    assert "\\begin{table}" in short and "longtable" not in short
+    doc = tmp_path / "doc.tex"
+    doc.write_text("\\documentclass{article}\\usepackage{booktabs}\\usepackage{graphicx}"
+                   "\\usepackage{longtable}\\begin{document}" + tex + "\\end{document}\n")
+    res = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", doc.name],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    log = (tmp_path / "doc.log").read_text(errors="replace")
+    assert res.returncode == 0, res.stdout[-2000:]
+    assert "Overfull" not in log and "Float too large" not in log
+    assert re.search(r"Output written on doc\.pdf \(([2-9]|\d\d+) pages", log), log[-500:]
 
 
 PAPER = REPO.parent / "shared" / "paper" / "vln-nf.tex"
