@@ -697,9 +697,23 @@ def plot_specs() -> list[PlotSpec]:
     return list(_REGISTRY.plots.values())
 
 
+#: The note of a table that prints "n/a" in some cell.
+NA_NOTE = ("n/a: undefined for that row (Coverage and Len (explore): no episode reached the "
+           "target room; REVERIE's metrics: no FOUND episode; a share: nothing to share out).")
+
+
+def _has_na(df: pl.DataFrame) -> bool:
+    return any(_cell(v) == "n/a" or (isinstance(v, str) and v.startswith("n/a"))
+               for row in df.iter_rows() for v in row)
+
+
 def build_table(spec: TableSpec, runs: Sequence[LoadedRun]) -> Table:
+    """The table ``spec`` builds over ``runs``, with ``NA_NOTE`` where a cell is "n/a"."""
     out = spec.builder(runs)
-    return out if isinstance(out, Table) else Table(out)
+    t = out if isinstance(out, Table) else Table(out)
+    if _has_na(t.frame) and NA_NOTE not in t.notes:
+        t = Table(t.frame, (*t.notes, NA_NOTE))
+    return t
 
 
 def with_paper(t: Table, runs: Sequence[LoadedRun]) -> Table:

@@ -264,6 +264,11 @@ def test_every_cell_is_a_number_or_says_n_a_and_configs_are_notes(
     nav = main.frame.row(1, named=True)
     assert math.isnan(nav["Coverage"])  # undefined, printed as n/a
     assert "| n/a |" in T.to_markdown(main.frame)
+    # and the table says why a cell is n/a; a table without one does not
+    built = {spec.name: T.build_table(spec, loaded) for spec in T.table_specs()}
+    assert T.NA_NOTE in built["main"].notes
+    for name, t in built.items():
+        assert (T.NA_NOTE in t.notes) == ("n/a" in T.to_markdown(t.frame)), name
     sens = T.sensitivity_table(loaded)
     assert sens.frame.null_count().sum_horizontal().item() == 0
 
