@@ -8,10 +8,10 @@ or builds it, in this order (each step reads only what the ones before it wrote)
    (``source="reverie"``) the user's folder, never written.
 2. **perception**: the sim perception cache of every scan (``harness precompute``); it is
    resumable and a no-op when valid, so "reused" means it computed nothing. The default kinds
-   and the optional ``summaries`` (by the deterministic mock summariser), so NavGPT's
-   ``observation=auto`` settles to ``summaries``, its original's observation; the real
-   model's NavGPT row sets ``observation=nearest-caption``, the prompts the shipped SmolLM2
-   answers are for (``fixtures.shipped.NAVGPT_SETS``).
+   and the optional ``summaries`` (by the deterministic mock summariser), so NavGPT's and
+   ROAM's explorer's ``observation=auto`` settles to ``summaries``, NavGPT's own observation;
+   the real model's NavGPT and ROAM rows set ``observation=nearest-caption``, the prompts the
+   shipped SmolLM2 answers are for (``fixtures.shipped.NAVGPT_SETS``, ``ROAM_SETS``).
 3. **dataset**: VLN-NF built by rewrite-and-verify (``harness build-dataset``, mock LLM,
    perception verifier) into ``<cache>/datasets/vlnnf-<world>``, reused when its stamp (world
    content hash, build settings, LLM) matches. The transfer runs read the world's own

@@ -45,13 +45,17 @@ is left), listed in the prompt too, so a weak local model always gives a valid a
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
 
 from agents.grounding import ground, object_id
-from agents.navgpt.observation import ViewpointSummary, summarise
+from agents.navgpt.observation import (
+    ViewpointSummary,
+    scene_of,
+    settle_observation,
+    summarise,
+)
 from agents.navgpt.parser import AnswerError, Decision, parse_answer
 from agents.navgpt.prompts import (
     EXPLORER_VERSION,
@@ -73,9 +77,7 @@ from agents.navgpt.prompts import (
 from agents.perception_memo import PerceptionMemo
 from agents.react import format_scratchpad
 from cache.llm import Message
-from cache.perception.types import SUMMARIES
 from harness.runtime.agent_api import AgentContext, EpisodeSpec, agent
-from harness.runtime.agent_config import ConfigError
 from harness.runtime.env import Action, Observation
 
 
@@ -176,10 +178,7 @@ def _summary(obs: Observation, height: float, radius_m: float, min_score: float,
 def _scene(config: NavGPTConfig, obs: Observation) -> str:
     """Where this observation's scene descriptions come from (``observation``; ``auto`` is
     settled by a replay, and by what the observation carries elsewhere)."""
-    if config.observation != "auto":
-        return config.observation
-    p = obs.perception
-    return "summaries" if p is not None and p.summaries is not None else "nearest-caption"
+    return scene_of(config.observation, obs.perception)
 
 
 def _strip_plan(text: str) -> str:
@@ -359,17 +358,9 @@ class NavGPTAgent:
 
 def _settle(config: NavGPTConfig, cached: frozenset[str]) -> NavGPTConfig:
     """``observation=auto``: the summaries where the run's perception caches them for every
-    scan it replays, else the nearest caption; ``observation=summaries`` without them cached
-    is refused before the run."""
-    if config.observation == "summaries" and SUMMARIES not in cached:
-        raise ConfigError("navgpt: observation=summaries needs the summaries kind cached for "
-                          "every scan the run replays: harness precompute --kinds summaries "
-                          "(same --backend, world and --cache-dir), or observation="
-                          "nearest-caption")
-    if config.observation != "auto":
-        return config
-    return dataclasses.replace(config, observation="summaries" if SUMMARIES in cached
-                               else "nearest-caption")
+    scan it replays, else the nearest caption (``settle_observation``)."""
+    settled: NavGPTConfig = settle_observation(config, cached, "navgpt")
+    return settled
 
 
 @agent("navgpt", config=NavGPTConfig, models=("llm",), perception=True, settle=_settle)

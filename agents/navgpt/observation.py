@@ -36,8 +36,10 @@ Conventions (MP3D's):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from agents.surroundings import (
     DIRECTIONS,
@@ -49,10 +51,36 @@ from agents.surroundings import (
     nearest_level_views,
 )
 from cache.perception.types import FREE, N_HEADINGS, SUMMARIES, ViewpointPerception
+from harness.runtime.agent_config import ConfigError
 from harness.runtime.env import Observation
 
 #: Where a direction's scene description comes from (NavGPT's ``observation`` option).
 SCENES: tuple[str, ...] = ("nearest-caption", "summaries")
+
+
+def scene_of(option: str, perception: ViewpointPerception | None) -> str:
+    """The scene rule an ``observation`` option gives for this perception: ``auto`` (which a
+    replay settles before the run, ``settle_observation``) is ``summaries`` where the
+    perception carries them, else ``nearest-caption``; the others are themselves."""
+    if option != "auto":
+        return option
+    return "summaries" if perception is not None and perception.summaries is not None \
+        else "nearest-caption"
+
+
+def settle_observation(config: Any, cached: frozenset[str], agent: str) -> Any:
+    """``config`` with its ``observation=auto`` settled by the kinds a run's perception caches
+    for every scan it replays: ``summaries`` (NavGPT's) where they are, else
+    ``nearest-caption``. ``observation=summaries`` without them is refused before the run."""
+    if config.observation == "summaries" and SUMMARIES not in cached:
+        raise ConfigError(f"{agent}: observation=summaries needs the summaries kind cached for "
+                          "every scan the run replays: harness precompute --kinds summaries "
+                          "(same --backend, world and --cache-dir), or observation="
+                          "nearest-caption")
+    if config.observation != "auto":
+        return config
+    return dataclasses.replace(config, observation="summaries" if SUMMARIES in cached
+                               else "nearest-caption")
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+from agents.navgpt.observation import settle_observation
 from agents.roam.config import ROAMConfig
 from agents.roam.explorer import Explorer
 from agents.roam.extractor import Extraction, extract
@@ -124,7 +125,14 @@ class ROAMAgent:
         return None
 
 
+def _settle(config: ROAMConfig, cached: frozenset[str]) -> ROAMConfig:
+    """``observation=auto``: NavGPT's summaries where the run's perception caches them for
+    every scan it replays, else the nearest caption (``settle_observation``)."""
+    settled: ROAMConfig = settle_observation(config, cached, "roam")
+    return settled
+
+
 @agent("roam", config=ROAMConfig, models=("llm",), perception=True,
-       artifacts=navigator_artifacts, artifact_files=navigator_files)
+       artifacts=navigator_artifacts, artifact_files=navigator_files, settle=_settle)
 def make_roam(context: AgentContext) -> ROAMAgent:
     return ROAMAgent(context)

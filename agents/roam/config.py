@@ -63,6 +63,12 @@ class ROAMConfig:
     object_radius_m / object_min_score: objects listed in an observation (estimated distance,
         detector score), as NavGPT lists them.
     max_scratchpad_chars: the explorer's scratchpad keeps its last this many characters.
+    observation: a direction's scene description in the explorer's observation, as NavGPT's
+        (the explorer is NavGPT plus FREE): ``summaries`` (NavGPT's per-direction summary of
+        the captions, ``harness precompute --kinds summaries``), ``nearest-caption`` (the
+        caption of the nearest level view: this project's former rule), or ``auto`` (the
+        default: ``summaries`` where the run's perception caches them for every scan, else
+        ``nearest-caption``; the replay settles it before the run id).
     llm_backend / llm_model: override the run's --llm-backend / --llm-model for role "llm".
     """
 
@@ -88,6 +94,7 @@ class ROAMConfig:
     object_radius_m: float = 3.0
     object_min_score: float = 0.5
     max_scratchpad_chars: int = 7000
+    observation: Literal["auto", "summaries", "nearest-caption"] = "auto"
     llm_backend: str | None = None
     llm_model: str | None = None
 

@@ -36,6 +36,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from agents.navgpt.observation import scene_of
 from agents.perception_memo import PerceptionMemo
 from agents.react import format_scratchpad
 from agents.roam.config import ROAMConfig
@@ -173,7 +174,8 @@ class Explorer:
         shown = dict(free_shown=st.free_shown, tau=cfg.tau, target=st.label, score=score,
                      target_note=st.label_note, free_note=free_note,
                      radius_m=cfg.object_radius_m, min_score=cfg.object_min_score,
-                     confidence_shown=cfg.show_confidence)
+                     confidence_shown=cfg.show_confidence,
+                     scene=scene_of(cfg.observation, obs.perception))
         args = (obs.viewpoint, obs.heading, obs.candidates, height, *sorted(shown.items()))
         text, rendered = _SEEN.get(obs.perception, args, lambda: _described(obs, height, shown))
         objects = None if text.objects is None else [o.label for o in text.objects]

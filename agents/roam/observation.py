@@ -2,9 +2,9 @@
 candidates with FREE clearance, and the detector's confidence D(v_t, o') for the target.
 
 The geometry is NavGPT's (``agents.navgpt.observation``: eight 45-degree directions around the
-agent's heading, each described by the caption of its nearest level view; objects within 3 m
-estimated from the box's bottom edge, one entry per physical object), reused rather than
-copied. What is ROAM's own:
+agent's heading, each described by NavGPT's summary of its nearest heading column, or by the
+caption of its nearest level view (``observation``); objects within 3 m estimated from the
+box's bottom edge, one entry per physical object), reused rather than copied. What is ROAM's own:
 
 * **FREE** (paper, Sec. 4.3): the clearance ``obs.perception.free[neighbour].clearance`` per
   candidate, shown only in the full mode (``use_free`` and FREE in the cache). On a world
@@ -31,7 +31,15 @@ from agents.surroundings import (
     nearby_objects,
     nearest_level_views,
 )
-from cache.perception.types import DETECTIONS, FREE, Detection, ViewpointPerception
+from cache.perception.types import (
+    CAPTIONS,
+    DETECTIONS,
+    FREE,
+    N_HEADINGS,
+    SUMMARIES,
+    Detection,
+    ViewpointPerception,
+)
 from cache.perception.vocab import canonical_label, singular
 from harness.runtime.env import Observation
 
@@ -103,19 +111,22 @@ def detections_status(perception: ViewpointPerception | None) -> str | None:
 def describe(obs: Observation, camera_height: float, *, free_shown: bool, tau: float,
              target: str | None, score: float | None, target_note: str | None,
              free_note: str | None, radius_m: float, min_score: float,
-             confidence_shown: bool = True) -> ObservationText:
-    """The observation as the explorer shows it (``prompts.format_observation``)."""
+             confidence_shown: bool = True, scene: str = "nearest-caption") -> ObservationText:
+    """The observation as the explorer shows it (``prompts.format_observation``); ``scene``:
+    a direction's description is the caption of its nearest level views, or (``summaries``,
+    NavGPT's) the summary of their heading columns."""
     p = obs.perception
     heading = math.degrees(obs.heading)
     captions = None
     caption_note = None
-    if p is not None and p.captions is not None:
-        captions = tuple((name, tuple(p.captions[v] for v in nearest_level_views(
+    kind, offset = (SUMMARIES, N_HEADINGS) if scene == "summaries" else (CAPTIONS, 0)
+    texts = None if p is None else p.summaries if kind == SUMMARIES else p.captions
+    if p is not None and texts is not None:
+        captions = tuple((name, tuple(texts[v - offset] for v in nearest_level_views(
             i * SECTOR_DEG, heading))) for i, name in enumerate(DIRECTIONS))
     else:
         caption_note = ("no perception is attached to this replay" if p is None else
-                        p.unavailable.get("captions", "captions are not in the perception "
-                                                      "cache"))
+                        p.unavailable.get(kind, f"{kind} are not in the perception cache"))
     objects = None
     object_note = detections_status(p)
     if p is not None and object_note is None:

@@ -210,3 +210,49 @@ def test_config_is_validated() -> None:
         ROAMConfig(tau=0.0)
     with pytest.raises(ValueError, match="explore_budget"):
         ROAMConfig(explore_budget=0)
+
+
+def test_the_explorer_sees_navgpts_summaries_as_navgpt_does() -> None:
+    """The explorer is NavGPT plus FREE: with observation=summaries (what auto settles to
+    where they are cached) a direction shows NavGPT's summary of its nearest heading column,
+    the same text NavGPT's own observation shows for it; nearest-caption keeps the caption.
+    A ROAM replay settles auto by the cached kinds as NavGPT's does."""
+    import dataclasses
+    import math
+
+    from agents.navgpt.observation import summarise
+    from agents.roam.agent import _settle
+    from agents.roam.observation import describe
+    from cache.perception.types import ViewpointPerception
+    from harness.runtime.agent_config import ConfigError
+    from harness.runtime.env import Candidate, Observation
+
+    def _obs(**kinds: object) -> Observation:
+        p = ViewpointPerception(scan="s", viewpoint="vp0", backend="test",  # type: ignore[arg-type]
+                                captions=tuple(f"view {v}" for v in range(36)), detections=None,
+                                labels=frozenset(), masks=None, free=None, **kinds)
+        return Observation(handle="e", instruction="find the lamp", scan="s", viewpoint="vp0",
+                           heading=0.0, step=0, steps_left=40,
+                           candidates=(Candidate("vp1", math.radians(91.0), 0.0, 2.5),),
+                           perception=p)
+
+    sums = tuple(f"summary of column {h}" for h in range(12))
+    obs = _obs(summaries=sums)
+    common = dict(free_shown=True, tau=0.75, target=None, score=None, target_note=None,
+                  free_note=None, radius_m=3.0, min_score=0.5)
+    roam = describe(obs, 1.5, scene="summaries", **common)  # type: ignore[arg-type]
+    nav = summarise(obs, 1.5, scene="summaries")
+    assert roam.captions is not None
+    assert [c for _, c in roam.captions] == [d.captions for d in nav.directions]
+    assert roam.captions[0] == ("Front", ("summary of column 0",))
+    caps = describe(obs, 1.5, **common)  # type: ignore[arg-type]
+    assert caps.captions is not None and caps.captions[0] == ("Front", ("view 12",))
+    none = describe(_obs(), 1.5, scene="summaries", **common)  # type: ignore[arg-type]
+    assert none.captions is None and none.caption_note == \
+        "summaries are not in the perception cache"
+    auto = ROAMConfig()
+    assert auto.observation == "auto"
+    assert _settle(auto, frozenset({"captions", "summaries"})).observation == "summaries"
+    assert _settle(auto, frozenset({"captions"})).observation == "nearest-caption"
+    with pytest.raises(ConfigError, match="roam: observation=summaries needs"):
+        _settle(dataclasses.replace(auto, observation="summaries"), frozenset({"captions"}))
