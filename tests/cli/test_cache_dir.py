@@ -22,12 +22,19 @@ def _ok(args: list[str]) -> str:
     return res.output
 
 
-def test_every_command_that_reads_a_world_keeps_its_memos_under_cache_dir(
-        small_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture
+def elsewhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A working folder of its own, with no cache root named by the environment."""
     monkeypatch.delenv(CACHE_DIR_ENV, raising=False)
     here = tmp_path / "elsewhere"
     here.mkdir()
     monkeypatch.chdir(here)
+    return here
+
+
+def test_every_command_that_reads_a_world_keeps_its_memos_under_cache_dir(
+        small_world: Path, tmp_path: Path, elsewhere: Path) -> None:
+    here = elsewhere
     cache, runs = tmp_path / "cache", tmp_path / "runs"
     world = ["--source", "fixture", "--root", str(small_world), "--cache-dir", str(cache)]
     _ok(["world", "check", *world])
@@ -72,15 +79,12 @@ def test_the_scope_resolves_once_and_restores_the_environment(
 
 
 def test_a_replay_called_as_a_function_keeps_its_memos_under_its_cache_dir(
-        small_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        small_world: Path, tmp_path: Path, elsewhere: Path) -> None:
     from harness.references import cache as references_memo
     from harness.runtime.replay import ReplayConfig, replay
     from harness.world import World
 
-    monkeypatch.delenv(CACHE_DIR_ENV, raising=False)
-    here = tmp_path / "elsewhere"
-    here.mkdir()
-    monkeypatch.chdir(here)
+    here = elsewhere
     references_memo.clear_process_memo()
     cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(small_world), limit=2)
     for workers in (1, 2):  # this process, and a spawned helper
