@@ -48,3 +48,34 @@ def test_short_replay_commands_rebuild_the_suite_rows(tmp_path: Path,
         if row.model is not None:
             assert set(calls[0].column("cache").to_pylist()) == {"hit"}, row.name
         assert read_manifest(made).run_id == read_manifest(run_dir).run_id
+
+
+@pytest.mark.slow
+def test_every_suite_rows_printed_command_rebuilds_it(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every row the suite builds with the mock LLMs, its command from ``harness tables
+    --commands`` run as printed: the same run id and the same episodes and manifest bytes,
+    the LLM rows from the cached answers alone. (The shipped SmolLM2 rows replay their own
+    answers at their own episode counts: tests/fixtures/test_real_llm.py.)"""
+    import shlex
+
+    from harness import suite as S
+
+    cache, runs, again = tmp_path / "cache", tmp_path / "runs", tmp_path / "again"
+    monkeypatch.setenv("HARNESS_CACHE_DIR", str(cache))
+    cfg = S.SuiteConfig(cache_dir=str(cache), runs_dir=str(runs), limit=2)
+    rows = S.suite_runs(cfg.profiles, real_llm=False)
+    res = S.build_suite(cfg, progress=False, runs=rows)
+    assert not res.skipped, res.skipped
+    listing = CliRunner().invoke(cli, ["tables", "--runs-dir", str(runs), "--commands"])
+    assert listing.exit_code == 0, listing.output
+    commands = [ln.strip() for ln in listing.output.splitlines() if ln.startswith("  harness")]
+    assert len(commands) == len(res.run_dirs) == len(rows)
+    by_id = {d.name: d for d in res.run_dirs}
+    for command in commands:
+        out = CliRunner().invoke(cli, [*shlex.split(command)[1:], "--runs-dir", str(again)])
+        assert out.exit_code == 0, (command, out.output)
+        made = Path(out.output.strip().splitlines()[-1])
+        assert made.name in by_id, (command, made.name)
+        for f in ("episodes.parquet", "manifest.json"):
+            assert (made / f).read_bytes() == (by_id[made.name] / f).read_bytes(), (command, f)
