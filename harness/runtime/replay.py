@@ -933,45 +933,35 @@ def replay(world: World, config: ReplayConfig, agent_name: str,
     if fresh and agent_name == "external":
         raise HarnessError("--fresh forks the harness's own agent process; an --agent-cmd "
                            "process is the command's own, and keeps what it keeps")
+    eng = engine if engine is not None else EngineConfig(workers=workers)
+    check_perception_backend(config.perception)
     # every cache of the run under ``cache_dir``, the memos deep in the world and the helpers
     # it spawns included (a command has entered the scope at its option already)
     with cache_scope(cache_dir) if cache_dir is not None else nullcontext():
-        return _replay_in_scope(world, config, agent_name, agent_config, runs_dir, progress,
-                                llm_cache_mode, cache_dir, workers, resume, overwrite, engine,
-                                helpers, isolate, fresh)
-
-
-def _replay_in_scope(world: World, config: ReplayConfig, agent_name: str,
-                     agent_config: dict[str, Any] | None, runs_dir: Path, progress: bool,
-                     llm_cache_mode: str, cache_dir: str | None, workers: int, resume: bool,
-                     overwrite: bool, engine: EngineConfig | None, helpers: Helpers | None,
-                     isolate: bool, fresh: bool) -> Path:
-    eng = engine if engine is not None else EngineConfig(workers=workers)
-    check_perception_backend(config.perception)
-    config = resolved_replay_config(config, world, agent_name)
-    with helpers if helpers is not None else replay_helpers(eng, agent_name) as early:
-        agent_cfg, settled = run_agent_config(agent_name, agent_config, config, world,
-                                              cache_dir)
-        TIMINGS.lap("agent config")
-        spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate,
-                       settled, fresh)
-        if fresh and (lanes := lockstep_of(spec)) > 1:  # refused before anything is written
-            raise HarnessError(f"agent {agent_name} plays {lanes} episodes in "
-                               "lockstep, which one fresh process would see together: "
-                               "--fresh plays one episode per process (set its batch to 1, "
-                               "e.g. --set batch_size=1)")
-        # locally this process is one of the workers (harness.engine); under Ray it only
-        # collects
-        job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=early.env)
-        early.warm(job)  # the helpers build their runtime while this process builds its own
-        runtime = _Runtime(spec, world, alone=eng.in_process) if eng.name == "local" else None
-        TIMINGS.lap("runtime")
-        try:
-            return _replay(world, spec, job, runtime, Path(runs_dir), progress, eng, resume,
-                           overwrite, early)
-        finally:
-            if runtime is not None:
-                runtime.close()
+        config = resolved_replay_config(config, world, agent_name)
+        with helpers if helpers is not None else replay_helpers(eng, agent_name) as early:
+            agent_cfg, settled = run_agent_config(agent_name, agent_config, config, world,
+                                                  cache_dir)
+            TIMINGS.lap("agent config")
+            spec = RunSpec(agent_name, agent_cfg, config, llm_cache_mode, cache_dir, isolate,
+                           settled, fresh)
+            if fresh and (lanes := lockstep_of(spec)) > 1:  # refused before anything is written
+                raise HarnessError(f"agent {agent_name} plays {lanes} episodes in "
+                                   "lockstep, which one fresh process would see together: "
+                                   "--fresh plays one episode per process (set its batch to 1, "
+                                   "e.g. --set batch_size=1)")
+            # locally this process is one of the workers (harness.engine); under Ray it only
+            # collects
+            job = Job(_setup_runtime, (spec.to_json(),), _run_chunk, env=early.env)
+            early.warm(job)  # the helpers build their runtime while this process builds its own
+            runtime = _Runtime(spec, world, alone=eng.in_process) if eng.name == "local" else None
+            TIMINGS.lap("runtime")
+            try:
+                return _replay(world, spec, job, runtime, Path(runs_dir), progress, eng, resume,
+                               overwrite, early)
+            finally:
+                if runtime is not None:
+                    runtime.close()
 
 
 def _replay(world: World, spec: RunSpec, job: Job, runtime: _Runtime | None, runs_dir: Path,
