@@ -50,7 +50,7 @@ from agents.surroundings import (
     nearby_objects,
     nearest_level_views,
 )
-from cache.perception.types import FREE, N_HEADINGS, SUMMARIES, ViewpointPerception
+from cache.perception.types import CAPTIONS, FREE, N_HEADINGS, SUMMARIES, ViewpointPerception
 from harness.runtime.agent_config import ConfigError
 from harness.runtime.env import Observation
 
@@ -66,6 +66,16 @@ def scene_of(option: str, perception: ViewpointPerception | None) -> str:
         return option
     return "summaries" if perception is not None and perception.summaries is not None \
         else "nearest-caption"
+
+
+def scene_texts(perception: ViewpointPerception | None, scene: str
+                ) -> tuple[str, int, tuple[str, ...] | None]:
+    """(the kind, the offset, the texts) a direction's description reads under ``scene``: a
+    level view v's is ``texts[v - offset]``, its caption, or (``summaries``) the summary of
+    its heading column (view 12 + h: column h); the texts are None when not cached."""
+    if scene == "summaries":
+        return SUMMARIES, N_HEADINGS, perception.summaries if perception is not None else None
+    return CAPTIONS, 0, perception.captions if perception is not None else None
 
 
 def settle_observation(config: Any, cached: frozenset[str], agent: str) -> Any:
@@ -159,12 +169,7 @@ def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
     heading = math.degrees(obs.heading)
     # The texts by level view: a caption per view, or heading column h's summary for its
     # level view 12 + h.
-    if scene == "summaries":
-        scene_kind, offset = SUMMARIES, N_HEADINGS
-        texts = p.summaries if p is not None else None
-    else:
-        scene_kind, offset = "captions", 0
-        texts = p.captions if p is not None else None
+    scene_kind, offset, texts = scene_texts(p, scene)
     detections = p.detections if p is not None and p.detections is not None else None
     free = p.free if use_free and p is not None and p.free is not None \
         and FREE not in p.unavailable else None

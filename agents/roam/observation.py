@@ -23,6 +23,7 @@ import math
 import re
 from collections.abc import Iterable
 
+from agents.navgpt.observation import scene_texts
 from agents.roam.prompts import ListedObject, ListedViewpoint, ObservationText
 from agents.surroundings import (
     DIRECTIONS,
@@ -31,15 +32,7 @@ from agents.surroundings import (
     nearby_objects,
     nearest_level_views,
 )
-from cache.perception.types import (
-    CAPTIONS,
-    DETECTIONS,
-    FREE,
-    N_HEADINGS,
-    SUMMARIES,
-    Detection,
-    ViewpointPerception,
-)
+from cache.perception.types import DETECTIONS, FREE, Detection, ViewpointPerception
 from cache.perception.vocab import canonical_label, singular
 from harness.runtime.env import Observation
 
@@ -119,8 +112,7 @@ def describe(obs: Observation, camera_height: float, *, free_shown: bool, tau: f
     heading = math.degrees(obs.heading)
     captions = None
     caption_note = None
-    kind, offset = (SUMMARIES, N_HEADINGS) if scene == "summaries" else (CAPTIONS, 0)
-    texts = None if p is None else p.summaries if kind == SUMMARIES else p.captions
+    kind, offset, texts = scene_texts(p, scene)
     if p is not None and texts is not None:
         captions = tuple((name, tuple(texts[v - offset] for v in nearest_level_views(
             i * SECTOR_DEG, heading))) for i, name in enumerate(DIRECTIONS))
