@@ -21,7 +21,6 @@ from cache.llm.cache import (
 from harness.cli.options import cache_dir_option
 from harness.runtime.records import run_call_keys
 
-_cache_dir = cache_dir_option
 _store = click.option("--store", type=click.Choice(sorted(STORES)), default="agents",
                       show_default=True,
                       help="Whose answers: the agents' (<root>/llm) or the dataset builder's "
@@ -37,7 +36,7 @@ def llm_group() -> None:
 
 
 @llm_group.command("info")
-@_cache_dir
+@cache_dir_option
 @_store
 def llm_info(cache_dir: str | None, store: str) -> None:
     """Where the LLM cache is, how many answers it holds and its size."""
@@ -49,7 +48,7 @@ def llm_info(cache_dir: str | None, store: str) -> None:
 @click.argument("out", type=click.Path(dir_okay=False))
 @click.option("--run", "runs", multiple=True, type=click.Path(file_okay=False, exists=True),
               help="Only the answers this run folder's calls used (repeatable).")
-@_cache_dir
+@cache_dir_option
 @_store
 def llm_export(out: str, runs: tuple[str, ...], cache_dir: str | None, store: str) -> None:
     """Write every cached answer (or only those of --run RUN) to one Parquet file OUT."""
@@ -61,7 +60,7 @@ def llm_export(out: str, runs: tuple[str, ...], cache_dir: str | None, store: st
 @llm_group.command("import")
 @click.argument("src", type=click.Path(dir_okay=False, exists=True))
 @click.option("--overwrite", is_flag=True, help="Replace answers already cached under a key.")
-@_cache_dir
+@cache_dir_option
 @_store
 def llm_import(src: str, overwrite: bool, cache_dir: str | None, store: str) -> None:
     """Add the answers of a Parquet export SRC (rows whose key does not match are refused)."""
@@ -70,7 +69,7 @@ def llm_import(src: str, overwrite: bool, cache_dir: str | None, store: str) -> 
 
 
 @llm_group.command("clear")
-@_cache_dir
+@cache_dir_option
 @_store
 @click.confirmation_option(prompt="Delete every cached LLM answer of the store?")
 def llm_clear(cache_dir: str | None, store: str) -> None:

@@ -703,8 +703,7 @@ NA_NOTE = ("n/a: undefined for that row (Coverage and Len (explore): no episode 
 
 
 def _has_na(df: pl.DataFrame) -> bool:
-    return any(_cell(v) == "n/a" or (isinstance(v, str) and v.startswith("n/a"))
-               for row in df.iter_rows() for v in row)
+    return any(_cell(v).startswith("n/a") for row in df.iter_rows() for v in row)
 
 
 def build_table(spec: TableSpec, runs: Sequence[LoadedRun]) -> Table:
