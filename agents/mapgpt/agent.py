@@ -81,9 +81,10 @@ class MapGPTConfig:
     object_threshold: minimum detection score of an object listed under Current Place.
     max_images: images per prompt in image mode (MapGPT's GPT-4o limit of 20).
     image_limit: what image mode does when the map holds more than ``max_images`` images:
-        ``drop`` sends this step's options and the places seen most recently, ``max_images``
-        in all; ``stop`` is MapGPT's code for GPT-4o, which then asks nothing and stops
-        (option 0): here STOP, a FOUND at the current place, grounded as a chosen STOP is.
+        ``stop`` (the default) is MapGPT's code for GPT-4o, whose JSON answers this agent
+        asks for: it then asks nothing and stops (option 0), here STOP, a FOUND at the
+        current place, grounded as a chosen STOP is; ``drop`` (a departure) keeps querying
+        with this step's options and the places seen most recently, ``max_images`` in all.
     llm_backend, llm_model: override the run's LLM for role ``llm``.
     """
 
@@ -99,7 +100,7 @@ class MapGPTConfig:
     stop_after: int = 3
     object_threshold: float = 0.5
     max_images: int = 20
-    image_limit: Literal["drop", "stop"] = "drop"
+    image_limit: Literal["drop", "stop"] = "stop"
     llm_backend: str | None = None
     llm_model: str | None = None
 

@@ -331,16 +331,17 @@ def test_image_limit_stop_is_mapgpts_stop_without_a_query(world: World,
                                                           episode: Episode) -> None:
     # step 0 maps 3 places with images (not over 3); at h1 the map holds 6: MapGPT's GPT-4o
     # run asks nothing then and stops (option 0), here a STOP, i.e. FOUND where it stands
+    assert MapGPTConfig().image_limit == "stop"
     record, steps, scripted = run(world, episode, [answer("B"), answer("B")], mode="image",
-                                  stop_after=1, obs=observer("png"), max_images=3,
-                                  image_limit="stop")
+                                  stop_after=1, obs=observer("png"), max_images=3)
     assert len(scripted.calls) == 1
     assert [s.viewpoint for s in steps] == ["h0", "h1"]
     assert "budget" in events(steps[1]) and steps[1].calls == ()
     assert any("image limit: 6 images on the map, over 3" in e.detail for e in steps[1].events)
     assert steps[1].parsed.startswith("found")
-    # the default keeps querying with the 3 images it may send
+    # image_limit=drop (a departure) keeps querying with the 3 images it may send
     _, steps, scripted = run(world, episode, [answer("B"), answer("B")], mode="image",
-                             stop_after=1, obs=observer("png"), max_images=3)
+                             stop_after=1, obs=observer("png"), max_images=3,
+                             image_limit="drop")
     assert len(scripted.calls) == 2
     assert sum(isinstance(p, ImagePart) for p in scripted.calls[1].messages[1].content) == 3
