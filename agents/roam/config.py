@@ -35,10 +35,10 @@ class ROAMConfig:
     navigator_exact_pose: the navigator's pose after a move (DUET's ``exact_pose``): False,
         VLN-DUET's (the centre of the view the viewpoint was seen in); True, the exact
         direction of the move at elevation 0 (the pose before issue 22).
-    navigator_exact_start: the navigator's pose at the start (DUET's ``exact_start``): True,
-        the episode's exact heading, as the shipped SmolLM2 ROAM answers were made (and as
-        ``harness train roam-navigator`` trains by default); False, VLN-DUET's start, the
-        heading on its nearest 30-degree step, for a navigator trained so.
+    navigator_exact_start: the navigator's pose at the start (DUET's ``exact_start``):
+        False (the default), VLN-DUET's start, the episode's heading on its nearest 30-degree
+        step, as ``harness train roam-navigator`` trains by default; True, the episode's
+        exact heading (the default before issue 22), for a navigator trained so.
     navigator_budget_handoff: what happens when the navigator's budget ends before it stops:
         False (the appendix: "otherwise, the episode terminates when the navigation step
         budget is exhausted") ends the episode without a decision (``give_up``); True hands
@@ -79,7 +79,7 @@ class ROAMConfig:
     navigator_checkpoint: str | None = None
     navigator_train_config: str = "small"
     navigator_exact_pose: bool = False
-    navigator_exact_start: bool = True
+    navigator_exact_start: bool = False
     navigator_budget_handoff: bool = False
     show_confidence: bool = False
     explore_budget: int = 15

@@ -98,7 +98,7 @@ class DuetRoomNavigator:
         self.targets = check_navigator_targets(checkpoint, trained_targets(loaded.provenance))
         self.checkpoint = loaded
         self.exact_pose = bool(getattr(context.config, "navigator_exact_pose", False))
-        self.exact_start = bool(getattr(context.config, "navigator_exact_start", True))
+        self.exact_start = bool(getattr(context.config, "navigator_exact_start", False))
         duet_cfg = DuetConfig(checkpoint=str(checkpoint), exact_pose=self.exact_pose,
                               exact_start=self.exact_start)
         self.agent: Agent = DuetAgent(dataclasses.replace(context, config=duet_cfg, models={}),

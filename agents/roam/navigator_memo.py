@@ -106,7 +106,7 @@ class MemoNavigator:
         self._context, self._checkpoint = context, Path(checkpoint)
         self._inner: DuetRoomNavigator | None = None  # built at the first step not replayed
         exact_pose = bool(getattr(context.config, "navigator_exact_pose", False))
-        exact_start = bool(getattr(context.config, "navigator_exact_start", True))
+        exact_start = bool(getattr(context.config, "navigator_exact_start", False))
         # What decides the navigator's numbers and lines besides its observations, known
         # without loading the model (nor importing torch): the checkpoint file's content (its
         # provenance, which the navigator's first line shows, included), its name as that line

@@ -43,7 +43,8 @@ def navigator_run_dir(cache_dir: str | Path | None, config_name: str, cfg: Any, 
 def navigator_train_config(config_name: str = "small",
                            settings: dict[str, Any] | None = None) -> Any:
     """DUET's train config ``config_name`` with ``settings`` on top, as the navigator trains:
-    reach targets always, ``select`` ``reached`` and ``exact_start`` True unless given."""
+    reach targets always, ``select`` ``reached`` unless given, and ``exact_start`` as ROAM's
+    navigator replays by default (``ROAMConfig.navigator_exact_start``) unless given."""
     from agents.duet.config import train_config
 
     over = dict(settings or {})
@@ -51,8 +52,11 @@ def navigator_train_config(config_name: str = "small",
         raise HarnessError("roam-navigator training: targets is always reach (the navigator "
                            "stops at room entry)")
     over.setdefault("select", "reached")
-    # the exact start heading, as ROAM's navigator replays by default (navigator_exact_start)
-    over.setdefault("exact_start", True)
+    from agents.roam.config import ROAMConfig
+
+    # the start pose ROAM's navigator replays by default (navigator_exact_start): trained and
+    # replayed alike
+    over.setdefault("exact_start", ROAMConfig().navigator_exact_start)
     over["targets"] = "reach"
     return train_config(config_name, **over)
 
@@ -63,7 +67,8 @@ def train_navigator(world: Any, *, config_name: str = "small",
                     init: str | Path | None = None, progress: bool = False) -> Any:
     """Train (or resume) ROAM's room navigator: DUET's train config ``config_name`` with
     ``settings`` on top (any TrainConfig field but ``targets``, always reach here; ``select``
-    defaults to ``reached``, Reach SR; ``exact_start`` to True), into ``out_dir`` (default ``navigator_run_dir``).
+    defaults to ``reached``, Reach SR; ``exact_start`` to ROAM's replay default), into
+    ``out_dir`` (default ``navigator_run_dir``).
     Returns DUET's ``TrainResult``."""
     from agents.duet.train import train
     from cache.perception import PerceptionCache
@@ -86,8 +91,10 @@ def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen")
     from agents.duet.train import TINY_RECIPE, train
     from agents.roam.navigator import checkpoints_root
 
+    from agents.roam.config import ROAMConfig
+
     cfg = train_config("small", **{**TINY_RECIPE, "targets": "reach", "select": "reached",
-                                   "exact_start": True})
+                                   "exact_start": ROAMConfig().navigator_exact_start})
     return Path(train(cfg, world, split, cache_dir=cache_dir,
                       out_dir=checkpoints_root(cache_dir) / "small-tiny",
                       progress=False).selected)
