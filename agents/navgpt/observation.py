@@ -157,11 +157,12 @@ def _unavailable(p: ViewpointPerception | None, kind: str, present: bool) -> str
     return None if present else f"{kind} are not in the perception cache"
 
 
-def summarise(obs: Observation, camera_height: float, *, radius_m: float = 3.0,
-              min_score: float = 0.5, use_free: bool = True,
+def summarise(obs: Observation, camera_height: float, *, use_free: bool,
+              radius_m: float = 3.0, min_score: float = 0.5,
               scene: str = "nearest-caption") -> ViewpointSummary:
-    """The eight-direction summary of an observation (see the module docstring); without
-    ``use_free`` it says nothing of FREE (NavGPT's own observation); ``scene`` is where the
+    """The eight-direction summary of an observation (see the module docstring). ``use_free``
+    has no default, so that no caller gets FREE by omission: False is NavGPT's own
+    observation (nothing of FREE), True ROAM's explorer's; ``scene`` is where the
     directions' scene descriptions come from (``SCENES``)."""
     if scene not in SCENES:
         raise ValueError(f"scene must be one of {SCENES}, got {scene!r}")

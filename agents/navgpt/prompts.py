@@ -156,7 +156,9 @@ FREE_TEXT = (' "free space" is how far the floor extends towards a viewpoint bef
 
 
 @functools.cache  # one text per use_free, the same for every call of a run
-def explorer_system(use_free: bool = True) -> str:
+def explorer_system(use_free: bool) -> str:
+    """The system prompt; ``use_free`` (no default: NavGPT's is False, ROAM's explorer's
+    True) adds what the agent is told of FREE."""
     return EXPLORER_SYSTEM.render(marker=EXPLORER_MARKER, found=FOUND_ANSWER,
                                   not_found=NOT_FOUND_ANSWER, tool=ACTION_MAKER,
                                   tool_description=TOOL_DESCRIPTION,

@@ -89,9 +89,8 @@ def tiny_navigator(world: Any, cache_dir: str | Path, split: str = "val_unseen")
     deterministic, so calling it again finds the finished run and returns the same file."""
     from agents.duet.config import train_config
     from agents.duet.train import TINY_RECIPE, train
-    from agents.roam.navigator import checkpoints_root
-
     from agents.roam.config import ROAMConfig
+    from agents.roam.navigator import checkpoints_root
 
     cfg = train_config("small", **{**TINY_RECIPE, "targets": "reach", "select": "reached",
                                    "exact_start": ROAMConfig().navigator_exact_start})

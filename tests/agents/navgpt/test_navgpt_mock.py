@@ -56,11 +56,11 @@ def prompt_for(p: ViewpointPerception, scratchpad: str = "", constrained: bool =
     obs = Observation("e", INSTRUCTION, "s", "vp0", 0.0, 0, 40, (
         Candidate("vp1", math.radians(90), 0.0, 2.0), Candidate("vp2", math.radians(-90), 0.0,
                                                                  2.0)), p)
-    text = format_observation(summarise(obs, 1.5))
+    text = format_observation(summarise(obs, 1.5, use_free=True))
     choices = allowed_answers(["vp1", "vp2"]) if constrained else ()
     user = explorer_user(INSTRUCTION, "1. Go to the kitchen.", init or text, scratchpad,
                          choices=choices)
-    return explorer_system() + "\n\n" + user
+    return explorer_system(True) + "\n\n" + user
 
 
 def read(prompt: str, profile: MockProfile = SENSIBLE) -> str:

@@ -160,7 +160,7 @@ def _obs(perception: ViewpointPerception | None, heading: float = 0.0) -> Observ
 
 
 def test_format_observation_by_hand() -> None:
-    text = format_observation(summarise(_obs(_perception()), H))
+    text = format_observation(summarise(_obs(_perception()), H, use_free=True))
     lines = text.splitlines()
     assert lines[0] == 'Current Viewpoint "vp0":'
     assert lines[1:5] == [
@@ -183,11 +183,11 @@ def test_format_observation_by_hand() -> None:
 def test_format_observation_says_what_is_unavailable() -> None:
     reason = "real REVERIE data has no depth"
     p = _perception(free=None, unavailable={"free": reason, "masks": reason})
-    text = format_observation(summarise(_obs(p), H))
+    text = format_observation(summarise(_obs(p), H, use_free=True))
     assert f"Free space (FREE clearance) is unavailable: {reason}." in text
     assert "{'vp1': 'right 91.00, 2.50m'}" in text and "free space" not in text.split(
         "Navigable")[1].split("\n")[0]
-    text = format_observation(summarise(_obs(None), H))
+    text = format_observation(summarise(_obs(None), H, use_free=True))
     assert "(scene description unavailable)" in text
     assert "Front Objects in 3m: unavailable" in text
     assert "Scene descriptions are unavailable: no perception is attached" in text
@@ -200,7 +200,7 @@ SUMS = tuple(f"summary of column {h}" for h in range(12))
 def test_the_summaries_describe_each_direction_by_its_nearest_heading_column() -> None:
     """observation=summaries (NavGPT's): a direction shows the summary of its nearest level
     view's heading column (view 12 + h: column h), not a caption."""
-    text = format_observation(summarise(_obs(_perception(summaries=SUMS)), H,
+    text = format_observation(summarise(_obs(_perception(summaries=SUMS)), H, use_free=True,
                                         scene="summaries"))
     lines = text.splitlines()
     # Facing 0 deg: Front is view 12 (column 0); Front Right (45) is equally near columns
@@ -219,26 +219,27 @@ def test_the_summaries_describe_each_direction_by_its_nearest_heading_column() -
     assert "view " not in text and "unavailable" not in text
     # Facing 100 deg: Front (100) is column 3 (90 deg); Left (10) is column 0.
     turned = format_observation(summarise(_obs(_perception(summaries=SUMS), math.radians(100)),
-                                          H, scene="summaries")).splitlines()
+                                          H, use_free=True, scene="summaries")).splitlines()
     assert turned[2] == "'summary of column 3'"
     left = turned.index("Left, range (left 112.50 to left 67.50):")
     assert turned[left + 1] == "'summary of column 0'"
 
 
 def test_summaries_asked_for_and_not_there_are_said_to_be_unavailable() -> None:
-    text = format_observation(summarise(_obs(_perception()), H, scene="summaries"))
+    text = format_observation(summarise(_obs(_perception()), H, use_free=True, scene="summaries"))
     assert "'view" not in text and "(scene description unavailable)" in text
     assert "Scene descriptions are unavailable: summaries are not in the perception cache." \
         in text
     why = "made from the captions, which are unavailable: no images"
     text = format_observation(summarise(_obs(_perception(unavailable={"summaries": why})), H,
+                                        use_free=True,
                                         scene="summaries"))
     assert f"Scene descriptions are unavailable: {why}." in text
     # nearest-caption (the former rule) ignores the summaries
-    text = format_observation(summarise(_obs(_perception(summaries=SUMS)), H))
+    text = format_observation(summarise(_obs(_perception(summaries=SUMS)), H, use_free=True))
     assert "'view 12'" in text and "summary of column" not in text
     with pytest.raises(ValueError):
-        summarise(_obs(_perception()), H, scene="both")
+        summarise(_obs(_perception()), H, use_free=True, scene="both")
 
 
 def test_observation_auto_is_settled_by_the_cached_kinds() -> None:

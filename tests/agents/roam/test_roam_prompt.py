@@ -241,7 +241,7 @@ def test_the_explorer_sees_navgpts_summaries_as_navgpt_does() -> None:
     common = dict(free_shown=True, tau=0.75, target=None, score=None, target_note=None,
                   free_note=None, radius_m=3.0, min_score=0.5)
     roam = describe(obs, 1.5, scene="summaries", **common)  # type: ignore[arg-type]
-    nav = summarise(obs, 1.5, scene="summaries")
+    nav = summarise(obs, 1.5, use_free=True, scene="summaries")
     assert roam.captions is not None
     assert [c for _, c in roam.captions] == [d.captions for d in nav.directions]
     assert roam.captions[0] == ("Front", ("summary of column 0",))
