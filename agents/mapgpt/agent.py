@@ -8,13 +8,15 @@ carried to the next step. ``image`` mode (the default) sends the views themselve
 GPT-4V / GPT-4o mode); ``text`` mode describes places by captions. As in MapGPT, the decision options are offered only
 from step ``stop_after`` on (and always when no move is left).
 
-Failure paths, all inside one ``act`` and all recorded as step events: an unreadable answer
-(``parse_error``) or one naming a place / viewpoint that is not an option (``invalid_viewpoint``:
-refused, the agent stays) is re-asked with the reason shown (``retry``), at most
-``max_retries`` times per step; when those run out the agent gives up (no decision, never a
-silent STOP). The model calls of an episode are capped at ``max_iterations``
-(``iteration_cap``, then give up), and its decisions at MapGPT's own ``max_action_len`` of 15
-(``max_actions``: the rollout ends there, with no decision).
+Failure paths, all inside one ``act`` and all recorded as step events. An answer the agent
+cannot use, unreadable (``parse_error``) or naming a place / viewpoint that is not an option
+(``invalid_viewpoint``), is by default read as MapGPT's ``parse_json_action`` reads it: as
+option 0 (``unusable_answer``), the first option of the step, which is STOP (here FOUND) from
+step ``stop_after`` on and the first move before. ``on_unusable="retry"`` (this project's
+former rule) re-asks with the reason shown (``retry``), at most ``max_retries`` times per
+step, then gives up (no decision). The model calls of an episode are capped at
+``max_iterations`` (``iteration_cap``, then give up), and its decisions at MapGPT's own
+``max_action_len`` of 15 (``max_actions``: the rollout ends there, with no decision).
 
 FOUND grounds the object of the detection with the highest score among the labels the
 instruction names (``agents.grounding``: REVERIE gives agents the annotated boxes as grounding
@@ -28,7 +30,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 from agents.grounding import ground, object_id
-from agents.mapgpt.parser import AnswerError, InvalidOption, parse_answer
+from agents.mapgpt.parser import AnswerError, InvalidOption, parse_answer, planning_of
 from agents.mapgpt.prompts import (
     INIT_HISTORY,
     INIT_PLANNING,
@@ -71,7 +73,13 @@ class MapGPTConfig:
     constrained: choice-constrained calls: the allowed answers are one canonical JSON answer
         per option letter (``prompts.canonical_answer``), compared by ``choice_norm``
         (``per_char`` or ``sum`` of log-likelihood; see ``LLMRequest.choice_norm``).
-    max_retries: re-asks per step after a refused answer.
+    strict_letters: MapGPT's parser: ``Action`` must be exactly one option letter; off, also
+        "C.", "Option C", "Place 3" or an option's viewpoint id (``parser.parse_answer``).
+    on_unusable: what an answer the agent cannot use becomes: ``first-option`` (MapGPT's
+        ``parse_json_action``: option 0, STOP from step ``stop_after`` on, else the first
+        move; recorded as an ``unusable_answer`` event) or ``retry`` (re-ask with the reason,
+        at most ``max_retries`` times, then give up: this project's former rule).
+    max_retries: re-asks per step after a refused answer (``on_unusable="retry"``).
     max_iterations: model calls per episode (the iteration cap).
     max_actions: decisions per episode, MapGPT's ``max_action_len`` (15): MapGPT's rollout
         runs that many steps and ends, so at step ``max_actions`` the episode ends without a
@@ -92,6 +100,8 @@ class MapGPTConfig:
     direction_words: DirectionWords = "views"
     constrained: bool = False
     choice_norm: Literal["sum", "per_char"] = "per_char"
+    strict_letters: bool = True
+    on_unusable: Literal["first-option", "retry"] = "first-option"
     max_retries: int = 2
     max_iterations: int = 80
     max_actions: int = 15
@@ -294,7 +304,7 @@ class MapGPTAgent:
                 messages, prompt_version=PROMPT_VERSION, max_tokens=cfg.max_tokens,
                 temperature=cfg.temperature, **options_kw)
             try:
-                answer = parse_answer(response.text, options)
+                answer = parse_answer(response.text, options, strict=cfg.strict_letters)
             except InvalidOption as e:
                 log.event("invalid_viewpoint", e.reason)
                 reason = e.reason
@@ -303,6 +313,9 @@ class MapGPTAgent:
                 reason = e.reason
             else:
                 return self._accept(obs, answer.option, answer.planning)
+            if cfg.on_unusable == "first-option":  # MapGPT's parse_json_action: option 0
+                return self._accept(obs, options[0], planning_of(response.text),
+                                    unusable=True)
             if retries >= cfg.max_retries:
                 log.parsed(f"give_up: no usable answer after {retries} re-asks")
                 return Action.give_up()
@@ -319,24 +332,29 @@ class MapGPTAgent:
         self.context.log.parsed("give_up: iteration cap")
         return Action.give_up()
 
-    def _accept(self, obs: Observation, option: Option, planning: str) -> Action:
+    def _accept(self, obs: Observation, option: Option, planning: str,
+                unusable: bool = False) -> Action:
+        """Take ``option``; ``unusable``: the answer could not be used (its ``parse_error`` or
+        ``invalid_viewpoint`` event is recorded) and ``option`` is MapGPT's reading of it,
+        option 0, which the parsed line says instead of an ``ok`` event."""
         log = self.context.log
         self.planning = planning
+        ok = (lambda detail: None) if unusable else (lambda detail: log.event("ok", detail))
+        how = (f"option {option.letter}: the unusable answer read as MapGPT's parser reads it"
+               if unusable else f"option {option.letter}")
         if option.kind == "move":
             assert option.viewpoint is not None
             self.history.append(f"step {obs.step}: {option.text}{option.description}")
-            log.event("ok", f"{option.letter}: {option.text}")
-            log.parsed(f'move "{option.viewpoint}" (option {option.letter}, Place '
-                       f"{option.place})")
+            ok(f"{option.letter}: {option.text}")
+            log.parsed(f'move "{option.viewpoint}" ({how}, Place {option.place})')
             return Action.move(option.viewpoint)
         if option.kind == "found":
             obj = self._grounded(obs)
-            log.event("ok", f"{option.letter}: FOUND, object {obj or 'none'}")
-            log.parsed(f'found "{obj}" (option {option.letter})' if obj
-                       else f"found (option {option.letter}, no object grounded)")
+            ok(f"{option.letter}: FOUND, object {obj or 'none'}")
+            log.parsed(f'found "{obj}" ({how})' if obj else f"found ({how}, no object grounded)")
             return Action.found(obj)
-        log.event("ok", f"{option.letter}: NOT-FOUND")
-        log.parsed(f"not_found (option {option.letter})")
+        ok(f"{option.letter}: NOT-FOUND")
+        log.parsed(f"not_found ({how})")
         return Action.not_found()
 
 

@@ -1,6 +1,6 @@
 """Reading MapGPT's JSON answer: ``{"Thought": ..., "New Planning": ..., "Action": "C"}``.
 
-``parse_answer(text, options)`` returns the chosen option and the new plan, or raises:
+``parse_answer(text, options, strict)`` returns the chosen option and the new plan, or raises:
 
 - ``AnswerError`` (a ``cache.llm.prompts.ParseError``) when the answer cannot be read: no JSON
   object, no ``Action`` field, or an option letter that this step does not have (the agent
@@ -8,10 +8,15 @@
 - ``InvalidOption`` (an ``AnswerError``) when ``Action`` names a place or a viewpoint id that is
   not one of this step's options: a made-up move, refused (the agent stays where it is).
 
-JSON is found as MapGPT's parser finds it, leniently: code fences and text around the object
+The JSON object is found leniently (MapGPT asks GPT-4o for a JSON object, so its answers are
+JSON by construction; a local model's need not be): code fences and text around the object
 are ignored, a Python-dict literal with single quotes is accepted, field names match case- and
-space-insensitively. ``Action`` may be a letter (``"C"``, ``"C."``, ``"C. turn left ..."``,
-``"Option C"``), ``"Place 3"`` when Place 3 is an option, or an option's viewpoint id.
+space-insensitively. With ``strict`` (MapGPT's ``parse_json_action``) ``Action`` must be
+exactly one of this step's option letters (``str(answer["Action"])`` among them); without it
+(this project's former reading) it may also be ``"C."``, ``"C. turn left ..."``,
+``"Option C"``, ``"Place 3"`` when Place 3 is an option, or an option's viewpoint id.
+``planning_of(text)`` is the plan an answer carries whether or not its action is usable
+(MapGPT's ``parse_json_planning``).
 """
 
 from __future__ import annotations
@@ -91,7 +96,18 @@ _LETTER = re.compile(r"^(?i:option\s+)?\(?([A-Z]{1,2})\)?(?:$|[\s.:,)\-])")
 _PLACE = re.compile(r"^(?:go\s+to\s+)?place\s*(\d+)\b", re.IGNORECASE)
 
 
-def parse_answer(text: str, options: Sequence[Option]) -> Answer:
+def planning_of(text: str) -> str:
+    """The ``New Planning`` of an answer's JSON object (the last one with an ``Action``, else
+    the last one), or MapGPT's "No plans currently." when it has none."""
+    objs = _json_objects(text)
+    with_action = [o for o in objs if _field(o, "Action") is not None]
+    found = with_action or objs
+    planning = _field(found[-1], "New Planning") if found else None
+    plan = " ".join(str(planning).split()) if planning not in (None, "") else ""
+    return plan or NO_PLANNING
+
+
+def parse_answer(text: str, options: Sequence[Option], strict: bool = True) -> Answer:
     """The option an answer chooses (see the module docstring for what raises)."""
     objs = [o for o in _json_objects(text) if _field(o, "Action") is not None]
     if not objs:
@@ -100,11 +116,18 @@ def parse_answer(text: str, options: Sequence[Option]) -> Answer:
         raise AnswerError(text, "no JSON object in the answer")
     obj = objs[-1]  # a model that restates its answer means the last one
     raw = _field(obj, "Action")
+    by_letter = {o.letter: o for o in options}
+    letters = ", ".join(by_letter)
+    if strict:
+        if str(raw) not in by_letter:
+            raise AnswerError(text, f"'Action' must be exactly one option letter ({letters}), "
+                               f"got {str(raw)[:40]!r}")
+        return Answer(option=by_letter[str(raw)],
+                      thought=" ".join(str(_field(obj, "Thought") or "").split()),
+                      planning=planning_of(text))
     action = " ".join(str(raw).split()) if not isinstance(raw, dict | list) else ""
     if not action:
         raise AnswerError(text, "'Action' is empty")
-    by_letter = {o.letter: o for o in options}
-    letters = ", ".join(by_letter)
     chosen = next((o for o in options if o.viewpoint is not None and o.viewpoint == action),
                   None)
     m = _LETTER.match(action)
@@ -134,7 +157,5 @@ def parse_answer(text: str, options: Sequence[Option]) -> Answer:
         raise AnswerError(text, f"'Action' must be one option letter ({letters}), got "
                            f"{action[:40]!r}")
     thought = _field(obj, "Thought")
-    planning = _field(obj, "New Planning")
-    plan = " ".join(str(planning).split()) if planning not in (None, "") else ""
     return Answer(option=chosen, thought=" ".join(str(thought or "").split()),
-                  planning=plan or NO_PLANNING)
+                  planning=planning_of(text))

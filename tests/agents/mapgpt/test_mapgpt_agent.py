@@ -177,9 +177,28 @@ def test_decisions_only_from_stop_after(world: World, episode: Episode) -> None:
     assert record.outcome == "NOT_FOUND" and record.steps == 3
 
 
+def test_an_unusable_answer_is_option_0_as_mapgpts_parser_reads_it(world: World,
+                                                                   episode: Episode) -> None:
+    """MapGPT's parse_json_action: an answer without a usable Action is option 0, asked
+    nothing more; its New Planning is still carried (parse_json_planning)."""
+    # step 0 (before stop_after): option A is the first move, to Place 1 (b4); "C." is not
+    # exactly a letter, so MapGPT's parser cannot use it
+    record, steps, scripted = run(world, episode, [
+        '{"Thought": "t", "New Planning": "look left", "Action": "C."}', "no JSON here"],
+        stop_after=1)
+    assert events(steps[0]) == ["parse_error"] and len(steps[0].calls) == 1
+    assert "must be exactly one option letter" in steps[0].events[0].detail
+    assert steps[0].action == "move b4"
+    assert "option A: the unusable answer read as MapGPT's parser reads it" in steps[0].parsed
+    assert "Previous Planning:\nlook left\n" in scripted.calls[1].messages[1].text
+    # from stop_after on option A is STOP, here FOUND where the agent stands (b4)
+    assert events(steps[1]) == ["parse_error"] and steps[1].action.startswith("found")
+    assert record.outcome == "FOUND" and len(scripted.calls) == 2 and record.steps == 1
+
+
 def test_parse_error_is_re_asked_with_the_reason(world: World, episode: Episode) -> None:
     record, steps, scripted = run(world, episode, ["I would go right.", answer("B")],
-                                  stop_after=0)
+                                  stop_after=0, on_unusable="retry")
     assert record.outcome == "NOT_FOUND"
     assert events(steps[0]) == ["parse_error", "retry", "ok"]
     assert steps[0].kind == "parse_error"
@@ -195,7 +214,7 @@ def test_parse_error_is_re_asked_with_the_reason(world: World, episode: Episode)
 
 def test_made_up_move_is_refused_and_the_agent_stays(world: World, episode: Episode) -> None:
     record, steps, _ = run(world, episode, ['{"Action": "Place 9"}', answer("C"), answer("B")],
-                           stop_after=0)
+                           stop_after=0, on_unusable="retry", strict_letters=False)
     assert events(steps[0]) == ["invalid_viewpoint", "retry", "ok"]
     assert "Place 9 is not one of this step's options" in steps[0].events[0].detail
     # Nothing moved on the refused answer: the step's one action is the re-asked one.
@@ -204,9 +223,10 @@ def test_made_up_move_is_refused_and_the_agent_stays(world: World, episode: Epis
 
 
 def test_retries_run_out_then_give_up(world: World, episode: Episode) -> None:
-    record, steps, scripted = run(world, episode, ["x", '{"Action": "Z"}'], max_retries=1)
+    record, steps, scripted = run(world, episode, ["x", '{"Action": "Z"}'], max_retries=1,
+                                  on_unusable="retry")
     assert events(steps[0]) == ["parse_error", "retry", "parse_error"]
-    assert "option 'Z' does not exist at this step" in steps[0].events[2].detail
+    assert "must be exactly one option letter (A, B, C), got 'Z'" in steps[0].events[2].detail
     assert record.outcome == "GAVE_UP" and record.decision is None
     assert steps[0].action == "give_up" and "no usable answer" in steps[0].parsed
     assert len(scripted.calls) == 2
@@ -219,7 +239,8 @@ def test_iteration_cap(world: World, episode: Episode) -> None:
     assert events(steps[2]) == ["iteration_cap"] and steps[2].calls == ()
     assert record.outcome == "GAVE_UP"
     # Re-asks count too: the cap ends a step's retries.
-    record, steps, _ = run(world, episode, ["x", "y"], max_iterations=2, max_retries=5)
+    record, steps, _ = run(world, episode, ["x", "y"], max_iterations=2, max_retries=5,
+                           on_unusable="retry")
     assert events(steps[0]) == ["parse_error", "retry", "parse_error", "iteration_cap"]
     assert record.outcome == "GAVE_UP"
 

@@ -47,13 +47,16 @@ def _check(run: Path, world: World) -> list[Any]:
             assert s.calls or s.kind == "iteration_cap"
             kind = s.action.split()[0]
             assert kind in ("move", "found", "not_found", "give_up"), s.action
+            # an unusable answer read as option 0 (MapGPT's parser) says so, never silently
+            fallback = (s.events[-1].kind in ("parse_error", "invalid_viewpoint")
+                        and "the unusable answer read as MapGPT's parser reads it" in s.parsed)
             if kind == "move":
                 assert scan.graph.has_edge(s.viewpoint, s.action.split()[1])
-                assert s.kind == "ok" or any(e.kind == "ok" for e in s.events)
+                assert s.kind == "ok" or any(e.kind == "ok" for e in s.events) or fallback
             if kind == "give_up":  # never silent: the step says why
                 assert s.kind in ("parse_error", "invalid_viewpoint", "iteration_cap")
             if kind in ("found", "not_found"):
-                assert s.events[-1].kind == "ok"
+                assert s.events[-1].kind == "ok" or fallback
     return records
 
 
@@ -67,7 +70,17 @@ def test_every_profile_finishes_without_errors(setup: tuple[World, Path], tmp_pa
         assert all(r.outcome in ("FOUND", "NOT_FOUND") for r in records)
     else:
         kinds = {e.kind for r in records for s in steps_from_json(r.trace) for e in s.events}
-        assert model != "mock-noisy" or {"parse_error", "retry"} <= kinds
+        # MapGPT's rule: an unusable answer is option 0, never asked again
+        assert model != "mock-noisy" or ("parse_error" in kinds and "retry" not in kinds)
+
+
+def test_the_former_rule_asks_again(setup: tuple[World, Path], tmp_path: Path) -> None:
+    run = _replay(setup, tmp_path / "runs", "mock-noisy", {"on_unusable": "retry"})
+    records = _check(run, setup[0])
+    kinds = {e.kind for r in records for s in steps_from_json(r.trace) for e in s.events}
+    assert {"parse_error", "retry"} <= kinds
+    assert not any("unusable answer" in s.parsed for r in records
+                   for s in steps_from_json(r.trace))
 
 
 def test_replay_from_the_llm_cache_is_identical(setup: tuple[World, Path],

@@ -1,11 +1,12 @@
-"""MapGPT's answer parser: what it accepts, what is a parse error (re-asked) and what is a
-made-up move (refused as invalid_viewpoint)."""
+"""MapGPT's answer parser: what it accepts (MapGPT's rule, an exact option letter, and the
+lenient former reading), what is a parse error and what is a made-up move
+(invalid_viewpoint)."""
 
 from __future__ import annotations
 
 import pytest
 
-from agents.mapgpt.parser import AnswerError, InvalidOption, parse_answer
+from agents.mapgpt.parser import AnswerError, InvalidOption, parse_answer, planning_of
 from agents.mapgpt.prompts import NO_PLANNING, PlaceView, build_options
 from cache.llm.prompts import ParseError
 
@@ -13,6 +14,38 @@ VP3 = "0123456789abcdef0123456789abcdef"
 OPTIONS = build_options([PlaceView(3, VP3, "turn left", "a bed"),
                          PlaceView(5, "h1", "go forward", "a sofa")], decide=True, mode="text")
 # A: found, B: not found, C: Place 3 (VP3), D: Place 5 (h1)
+
+
+#: Answers MapGPT's parse_json_action reads too: str(answer["Action"]) is an option letter.
+EXACT = [
+    ('{"Thought": "t", "New Planning": "p", "Action": "C"}', "C"),
+    ('```json\n{"Thought": "t", "New Planning": "p", "Action": "D"}\n```', "D"),
+    ("Sure. {'Thought': 'a {brace} inside', 'New Planning': 'p', 'Action': 'A',}", "A"),
+    ('{"Thought": "x", "Action": "C"} On second thought: {"Thought": "y", "Action": "D"}', "D"),
+    ('{"Thought": "brace } in a string", "Action": "A"}', "A"),
+]
+
+
+@pytest.mark.parametrize("text, letter", EXACT)
+def test_mapgpts_rule_takes_exact_letters(text: str, letter: str) -> None:
+    assert parse_answer(text, OPTIONS).option.letter == letter
+
+
+@pytest.mark.parametrize("action", ["B. not found", "C. turn left to Place 3", "Option D",
+                                    "(C)", "Place 5", VP3, "h1", "c", " C", "E"])
+def test_mapgpts_rule_refuses_anything_but_a_letter(action: str) -> None:
+    with pytest.raises(AnswerError) as err:
+        parse_answer(f'{{"Action": "{action}"}}', OPTIONS)
+    assert not isinstance(err.value, InvalidOption)
+    assert err.value.reason == ("'Action' must be exactly one option letter (A, B, C, D), got "
+                                f"{action!r}")
+
+
+def test_the_plan_is_read_whether_or_not_the_action_is_usable() -> None:
+    assert planning_of('{"New Planning": " go\\n left ", "Action": "Z"}') == "go left"
+    assert planning_of('{"New Planning": "a"} then {"New Planning": "b", "Action": 1}') == "b"
+    assert planning_of('{"New Planning": "only"}') == "only"
+    assert planning_of("no JSON") == NO_PLANNING == planning_of('{"Action": "A"}')
 
 
 @pytest.mark.parametrize("text, letter", [
@@ -30,8 +63,8 @@ OPTIONS = build_options([PlaceView(3, VP3, "turn left", "a bed"),
     ('{"Thought": "x", "Action": "C"} On second thought: {"Thought": "y", "Action": "D"}', "D"),
     ('{"Thought": "brace } in a string", "Action": "A"}', "A"),
 ])
-def test_accepted(text: str, letter: str) -> None:
-    assert parse_answer(text, OPTIONS).option.letter == letter
+def test_the_lenient_reading_accepts(text: str, letter: str) -> None:
+    assert parse_answer(text, OPTIONS, strict=False).option.letter == letter
 
 
 def test_fields_carried() -> None:
@@ -55,7 +88,7 @@ def test_fields_carried() -> None:
 ])
 def test_parse_errors(text: str, reason: str) -> None:
     with pytest.raises(AnswerError) as err:
-        parse_answer(text, OPTIONS)
+        parse_answer(text, OPTIONS, strict=False)
     assert not isinstance(err.value, InvalidOption)
     assert isinstance(err.value, ParseError)  # the harness's parser error type
     assert err.value.reason == reason
@@ -68,6 +101,6 @@ def test_parse_errors(text: str, reason: str) -> None:
 ])
 def test_made_up_moves(text: str, named: str) -> None:
     with pytest.raises(InvalidOption) as err:
-        parse_answer(text, OPTIONS)
+        parse_answer(text, OPTIONS, strict=False)
     assert err.value.named == named
     assert "is not one of this step's options (options: A, B, C, D)" in err.value.reason
