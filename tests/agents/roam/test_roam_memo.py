@@ -23,6 +23,8 @@ from harness.world import World
 
 LIMIT = 6
 CONFIGS = REPO / "agents" / "roam" / "configs"
+#: Enough episodes that the tiny navigator walks more than one step in at least two of them.
+LONG_LIMIT = 24
 RUN_FILES = ("manifest.json", "episodes.parquet")  # calls.parquet: the LLM cache statuses
 
 
@@ -39,9 +41,9 @@ def cache(world: World, small_perception: Path, tmp_path_factory: pytest.TempPat
 
 
 def _run(world: World, cache: Path, runs: Path, monkeypatch: pytest.MonkeyPatch,
-         memo: bool = True, **extra: Any) -> Path:
+         memo: bool = True, limit: int = LIMIT, **extra: Any) -> Path:
     monkeypatch.setenv("HARNESS_AGENT_MEMO", "on" if memo else "off")
-    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(world.root), limit=LIMIT,
+    cfg = ReplayConfig(split="val_unseen", source="fixture", root=str(world.root), limit=limit,
                        perception="sim", llm_backend="mock", llm_model="mock-llm-v1")
     args = {**read_config_file(CONFIGS / "full.toml"), **extra}
     return replay(world, cfg, "roam", args, runs, progress=False, cache_dir=str(cache))
@@ -118,8 +120,9 @@ def _rewrite(path: Path, change: Any) -> None:
 def test_damaged_altered_or_short_entries_are_computed_again(
         world: World, cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     shutil.rmtree(cache / "memo" / "agents", ignore_errors=True)
-    computed = _run(world, cache, tmp_path / "computed", monkeypatch, memo=False)
-    _run(world, cache, tmp_path / "fill", monkeypatch)
+    computed = _run(world, cache, tmp_path / "computed", monkeypatch, memo=False,
+                    limit=LONG_LIMIT)
+    _run(world, cache, tmp_path / "fill", monkeypatch, limit=LONG_LIMIT)
     entries = _entries(cache)
     good = {p: p.read_bytes() for p in entries}
     long = [p for p in entries if len(json.loads(p.read_text())["value"]["steps"]) >= 2]
@@ -132,7 +135,7 @@ def test_damaged_altered_or_short_entries_are_computed_again(
     data = json.loads(tampered.read_text())
     data["value"]["steps"][0]["detail"] = "edited"  # without its sha256
     tampered.write_text(canonical_json(data))
-    again = _run(world, cache, tmp_path / "again", monkeypatch)
+    again = _run(world, cache, tmp_path / "again", monkeypatch, limit=LONG_LIMIT)
     _same_run(computed, again)
     # each one was computed and written again
     assert {p: p.read_bytes() for p in _entries(cache)} == good
