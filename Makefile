@@ -46,8 +46,10 @@ tables-real: $(STAMP)  ## the same tables on real REVERIE (REAL_ROOT) with sim p
 TEST_WORKERS ?= 2
 PYTEST := $(PY) -m pytest -q $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS))
 
+# --dist loadgroup: tests marked with one xdist_group (those reading one expensive build)
+# run in one process; every other test goes to whichever process is free.
 test: $(STAMP) check  ## the test suite CI runs: lint and type-check first, then pytest (2 processes)
-	$(PYTEST)
+	$(PYTEST) $(if $(filter-out 0,$(TEST_WORKERS)),--dist loadgroup)
 
 # (a test file to one process: module fixtures are built once; it paid here, 102 s against
 # 145 s, not for the whole suite, whose longest files then finish last: 415 s against 341 s)

@@ -6,7 +6,9 @@ cached answers alone; so do the other agents' short commands."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pyarrow.parquet as pq
 import pytest
@@ -15,23 +17,45 @@ from click.testing import CliRunner
 from harness.cli.main import main as cli
 from harness.runtime.records import read_manifest
 
-LIMIT = 3
+#: Episodes a suite row replays here (the suite's own episode limit).
+LIMIT = 2
+#: Both tests read one suite build, so they run in one pytest process (``--dist loadgroup``).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("suite-build")]
 
 
-@pytest.mark.slow
-def test_short_replay_commands_rebuild_the_suite_rows(tmp_path: Path,
-                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+@dataclass(frozen=True)
+class Built:
+    cache: Path
+    runs: Path
+    rows: tuple[Any, ...]
+    run_dirs: tuple[Path, ...]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> Built:
+    """Every row the suite builds with the mock LLMs, at ``LIMIT`` episodes, from an empty
+    cache (the world, perception, dataset and checkpoints included)."""
     from harness import suite as S
 
-    cache, runs, again = tmp_path / "cache", tmp_path / "runs", tmp_path / "again"
-    monkeypatch.setenv("HARNESS_CACHE_DIR", str(cache))
-    rows = {r.name: r for r in S.suite_runs()}
-    chosen = [rows[n] for n in ("main/oracle", "main/navgpt-mock-llm-v1",
-                                "main/roam-full-mock-llm-v1")]
-    cfg = S.SuiteConfig(cache_dir=str(cache), runs_dir=str(runs), limit=LIMIT)
-    res = S.build_suite(cfg, progress=False, runs=chosen)
+    tmp = tmp_path_factory.mktemp("suite-build")
+    cache, runs = tmp / "cache", tmp / "runs"
+    with pytest.MonkeyPatch.context() as m:
+        m.setenv("HARNESS_CACHE_DIR", str(cache))
+        cfg = S.SuiteConfig(cache_dir=str(cache), runs_dir=str(runs), limit=LIMIT)
+        rows = S.suite_runs(cfg.profiles, real_llm=False)
+        res = S.build_suite(cfg, progress=False, runs=rows)
     assert not res.skipped, res.skipped
-    for run_dir, row in zip(res.run_dirs, chosen, strict=True):
+    return Built(cache, runs, tuple(rows), tuple(res.run_dirs))
+
+
+def test_short_replay_commands_rebuild_the_suite_rows(built: Built, tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    again = tmp_path / "again"
+    monkeypatch.setenv("HARNESS_CACHE_DIR", str(built.cache))
+    dirs = {row.name: d for row, d in zip(built.rows, built.run_dirs, strict=True)}
+    rows = {row.name: row for row in built.rows}
+    for name in ("main/oracle", "main/navgpt-mock-llm-v1", "main/roam-full-mock-llm-v1"):
+        row, run_dir = rows[name], dirs[name]
         args = ["replay", "--agent", row.agent, "--limit", str(LIMIT), "--runs-dir", str(again)]
         if row.model is not None:
             args.append("--llm-cache")  # every answer from the suite's cache, or an error
@@ -50,8 +74,7 @@ def test_short_replay_commands_rebuild_the_suite_rows(tmp_path: Path,
         assert read_manifest(made).run_id == read_manifest(run_dir).run_id
 
 
-@pytest.mark.slow
-def test_every_suite_rows_printed_command_rebuilds_it(tmp_path: Path,
+def test_every_suite_rows_printed_command_rebuilds_it(built: Built, tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     """Every row the suite builds with the mock LLMs, its command from ``harness tables
     --commands`` run as printed: the same run id and the same episodes and manifest bytes,
@@ -59,19 +82,13 @@ def test_every_suite_rows_printed_command_rebuilds_it(tmp_path: Path,
     answers at their own episode counts: tests/fixtures/test_real_llm.py.)"""
     import shlex
 
-    from harness import suite as S
-
-    cache, runs, again = tmp_path / "cache", tmp_path / "runs", tmp_path / "again"
-    monkeypatch.setenv("HARNESS_CACHE_DIR", str(cache))
-    cfg = S.SuiteConfig(cache_dir=str(cache), runs_dir=str(runs), limit=2)
-    rows = S.suite_runs(cfg.profiles, real_llm=False)
-    res = S.build_suite(cfg, progress=False, runs=rows)
-    assert not res.skipped, res.skipped
-    listing = CliRunner().invoke(cli, ["tables", "--runs-dir", str(runs), "--commands"])
+    again = tmp_path / "again"
+    monkeypatch.setenv("HARNESS_CACHE_DIR", str(built.cache))
+    listing = CliRunner().invoke(cli, ["tables", "--runs-dir", str(built.runs), "--commands"])
     assert listing.exit_code == 0, listing.output
     commands = [ln.strip() for ln in listing.output.splitlines() if ln.startswith("  harness")]
-    assert len(commands) == len(res.run_dirs) == len(rows)
-    by_id = {d.name: d for d in res.run_dirs}
+    assert len(commands) == len(built.run_dirs) == len(built.rows)
+    by_id = {d.name: d for d in built.run_dirs}
     for command in commands:
         out = CliRunner().invoke(cli, [*shlex.split(command)[1:], "--runs-dir", str(again)])
         assert out.exit_code == 0, (command, out.output)
