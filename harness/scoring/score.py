@@ -104,8 +104,11 @@ def score_trajectories(world: World, episodes: Sequence[Episode],
 
 def load_predictions(path: Path, require_decision: bool = False) -> list[Trajectory]:
     """Read ``[{"instr_id", "trajectory": [[vp, heading, elevation], ...], "predObjId" (or
-    VLN-DUET's "pred_objid"; see ``prediction_object``), "decision"}]``; consecutive repeats
-    of a viewpoint (turning in place) collapse to one. ``require_decision`` (VLN-NF episodes,
+    VLN-DUET's "pred_objid"; see ``prediction_object``), "decision"}]``. A trajectory entry
+    whose items are all strings is VLN-DUET's: one move's path of viewpoints, ``[["a"],
+    ["b", "c"]]``, which VLN-DUET's evaluation joins (``sum(path, [])``); any other entry is
+    REVERIE's ``[viewpoint, heading, elevation]``. Consecutive repeats of a viewpoint
+    (turning in place) collapse to one. ``require_decision`` (VLN-NF episodes,
     whose score needs it): a prediction without the ``decision`` key is an error naming it;
     ``"decision": null`` is an explicit no-decision, scored as a wrong one. REVERIE's own
     files carry none, and REVERIE's own episodes need none."""
@@ -131,12 +134,13 @@ def load_predictions(path: Path, require_decision: bool = False) -> list[Traject
         if not isinstance(traj, list) or not traj or not all(
                 isinstance(s, list | tuple) and s and isinstance(s[0], str) for s in traj):
             problems.append(f"{iid}: trajectory must be a non-empty list of [viewpoint, heading, "
-                            "elevation]")
+                            "elevation] (or of VLN-DUET's lists of viewpoints)")
             continue
         vps: list[str] = []
         for s in traj:
-            if not vps or vps[-1] != s[0]:
-                vps.append(s[0])
+            for vp in (s if all(isinstance(v, str) for v in s) else s[:1]):
+                if not vps or vps[-1] != vp:
+                    vps.append(vp)
         if require_decision and "decision" not in item:
             problems.append(f"{iid}: no decision (FOUND, NOT-FOUND, or null for none); "
                             "VLN-NF episodes are scored on it")
@@ -165,10 +169,10 @@ OBJECT_KEYS = ("predObjId", "pred_objid")
 
 def prediction_object(item: dict[str, Any]) -> str | None:
     """The object id a prediction grounds, as REVERIE's evaluation compares it
-    (``str(pred) == str(target)``): an integer >= 0 or a string of digits is that id; -1 or
-    null (or no key) is no object, which is never a grounding success. ValueError for
-    anything else (a float, a bool, a list, another negative number, other text) and for
-    both keys given with different values."""
+    (``str(pred) == str(target)``): a number is its ``str`` (so ``2.0``, ``"2.0"``, or ``-2``
+    never equals a target's id, as there), a string of digits is that id; -1 or null (or no
+    key) is no object, which is never a grounding success. ValueError for anything else (a
+    bool, a list, an object, other text) and for both keys given with different values."""
     given = [(k, item[k]) for k in OBJECT_KEYS if k in item]
     if len(given) == 2 and _object_id(*given[0]) != _object_id(*given[1]):
         raise ValueError(f"predObjId {given[0][1]!r} and pred_objid {given[1][1]!r} differ")
@@ -178,12 +182,12 @@ def prediction_object(item: dict[str, Any]) -> str | None:
 def _object_id(key: str, x: object) -> str | None:
     if x is None or (type(x) is int and x == -1):
         return None
-    if type(x) is int and x >= 0:
+    if type(x) is int or type(x) is float:  # REVERIE's evaluation compares str(pred)
         return str(x)
     if isinstance(x, str) and x.isascii() and x.isdigit():
         return x
-    raise ValueError(f"{key} must be an object id (an integer >= 0 or a string of digits), -1 "
-                     f"or null; got {type(x).__name__} {str(x)[:30]}")
+    raise ValueError(f"{key} must be an object id (a number or a string of digits), -1 or "
+                     f"null; got {type(x).__name__} {str(x)[:30]}")
 
 
 def _problem_report(source: str, problems: list[str], what: str = "problems",

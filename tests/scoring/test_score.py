@@ -252,7 +252,9 @@ def test_cli_score_threshold_excludes_partial_references(root: Path, tmp_path: P
     ("predObjId", 2, 2 / 4), ("predObjId", "2", 2 / 4), ("pred_objid", 2, 2 / 4),
     ("pred_objid", "2", 2 / 4), ("predObjId", 0, 1 / 4), ("predObjId", "7", 1 / 4),
     ("predObjId", -1, 1 / 4), ("pred_objid", -1, 1 / 4), ("predObjId", None, 1 / 4),
-    ("pred_objid", None, 1 / 4), (None, None, 1 / 4)])
+    ("pred_objid", None, 1 / 4), (None, None, 1 / 4),
+    # any other number is str(pred) there: "2.0", "3.5", "-2" equal no target id
+    ("predObjId", 2.0, 1 / 4), ("pred_objid", 3.5, 1 / 4), ("predObjId", -2, 1 / 4)])
 def test_each_object_id_form_scores_as_reveries_evaluation(
         root: Path, tmp_path: Path, key: str | None, value: object, rgs: float) -> None:
     preds = [dict(p) for p in PREDICTIONS]
@@ -265,7 +267,7 @@ def test_each_object_id_form_scores_as_reveries_evaluation(
     assert scored.summary["rgs"] == pytest.approx(rgs)
 
 
-@pytest.mark.parametrize("value", [3.5, 2.0, True, [2], {"id": 2}, -2, "-1", "two", " 2"])
+@pytest.mark.parametrize("value", [True, False, [2], {"id": 2}, "-1", "2.0", "two", " 2"])
 def test_other_object_ids_are_errors_naming_the_episode(root: Path, tmp_path: Path,
                                                         value: object) -> None:
     preds = [dict(p) for p in PREDICTIONS]
@@ -273,6 +275,31 @@ def test_other_object_ids_are_errors_naming_the_episode(root: Path, tmp_path: Pa
     del preds[1]["predObjId"]
     with pytest.raises(PredictionError, match=r"1_2_1: pred_objid must be an object id"):
         load_predictions(write_preds(tmp_path / "p.json", preds))
+
+
+def test_vln_duets_trajectory_of_path_segments_scores_as_the_same_walk(root: Path,
+                                                                       tmp_path: Path) -> None:
+    """VLN-DUET writes a trajectory as one list of viewpoints per move (``[["h0"], ["h1",
+    "b0"], ...]``) and joins them to score (``sum(path, [])``): every viewpoint of a segment
+    is walked, not only its first."""
+    def segments(*moves: tuple[str, ...]) -> list[list[str]]:
+        return [list(m) for m in moves]
+
+    duet = [dict(p) for p in PREDICTIONS]
+    duet[0]["trajectory"] = segments(("h0",), ("h1", "b0"), ("b1",))
+    duet[1]["trajectory"] = segments(("h0",), ("h1", "b0", "b3"), ("b2", "b1"))
+    duet[2]["trajectory"] = segments(("h0",), ("k0", "k1"))
+    for p in duet:
+        p["pred_objid"] = p.pop("predObjId", None)
+    a = load_predictions(write_preds(tmp_path / "a.json", PREDICTIONS))
+    b = load_predictions(write_preds(tmp_path / "b.json", duet))
+    assert [t.viewpoints for t in b[:3]] == [("h0", "h1", "b0", "b1"),
+                                           ("h0", "h1", "b0", "b3", "b2", "b1"),
+                                           ("h0", "k0", "k1")]
+    assert a == b
+    w = World(root, "reverie")
+    scored = score_trajectories(w, w.episodes("val_unseen"), b)
+    assert scored.summary == pytest.approx(EXPECTED)
 
 
 def test_both_object_keys_must_agree(root: Path, tmp_path: Path) -> None:
