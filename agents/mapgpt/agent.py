@@ -287,7 +287,7 @@ class MapGPTAgent:
         options, messages, text = self._observe(obs)
         log.observation(text)
         if self._over_image_limit():  # MapGPT's GPT-4o rule: no query, STOP
-            log.event("budget", f"MapGPT's image limit: {self._map_images()} images on the "
+            log.event("budget", f"MapGPT's image limit: {len(self.map.nodes)} places on the "
                                 f"map, over {cfg.max_images} (image_limit=stop)")
             return self._stop(obs)
         here = self.map.place(obs.viewpoint)
@@ -314,7 +314,8 @@ class MapGPTAgent:
             else:
                 return self._accept(obs, answer.option, answer.planning)
             if cfg.on_unusable == "first-option":  # MapGPT's parse_json_action: option 0
-                return self._accept(obs, options[0], planning_of(response.text),
+                return self._accept(obs, options[0],
+                                    planning_of(response.text, cfg.strict_letters),
                                     unusable=True)
             if retries >= cfg.max_retries:
                 log.parsed(f"give_up: no usable answer after {retries} re-asks")
@@ -363,12 +364,11 @@ class MapGPTAgent:
         """The object a STOP here is grounded on (the instruction's, by the detections)."""
         return object_id(obs.perception, ground(obs.perception, obs.instruction))
 
-    def _map_images(self) -> int:
-        return sum(1 for v in self.map.nodes if self.map.info[v].image is not None)
-
     def _over_image_limit(self) -> bool:
+        """MapGPT's test, ``len(image_list) > 20``: its image list holds one entry a place of
+        the map, the start's empty (None), so it counts places, not images."""
         return (self.mode == "image" and self.config.image_limit == "stop"
-                and self._map_images() > self.config.max_images)
+                and len(self.map.nodes) > self.config.max_images)
 
     def _stop(self, obs: Observation) -> Action:
         obj = self._grounded(obs)

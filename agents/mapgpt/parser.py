@@ -10,10 +10,11 @@
 
 The JSON object is found leniently (MapGPT asks GPT-4o for a JSON object, so its answers are
 JSON by construction; a local model's need not be): code fences and text around the object
-are ignored, a Python-dict literal with single quotes is accepted, field names match case- and
-space-insensitively. With ``strict`` (MapGPT's ``parse_json_action``) ``Action`` must be
-exactly one of this step's option letters (``str(answer["Action"])`` among them); without it
-(this project's former reading) it may also be ``"C."``, ``"C. turn left ..."``,
+are ignored, a Python-dict literal with single quotes is accepted. With ``strict`` (MapGPT's ``parse_json_action`` and ``parse_json_planning``) the
+fields are read by their exact names, ``Action`` must be exactly one of this step's option
+letters (``str(answer["Action"])`` among them) and the plan is kept as written; without it
+(this project's former reading) names match case- and space-insensitively, the plan's
+whitespace is folded, and ``Action`` may also be ``"C."``, ``"C. turn left ..."``,
 ``"Option C"``, ``"Place 3"`` when Place 3 is an option, or an option's viewpoint id.
 ``planning_of(text)`` is the plan an answer carries whether or not its action is usable
 (MapGPT's ``parse_json_planning``).
@@ -84,7 +85,11 @@ def _json_objects(text: str) -> list[dict[object, object]]:
     return out
 
 
-def _field(obj: dict[object, object], name: str) -> object | None:
+def _field(obj: dict[object, object], name: str, strict: bool = False) -> object | None:
+    """Field ``name`` of ``obj``: by its exact name with ``strict`` (MapGPT's
+    ``json_output[name]``), else matched case-, space-, "_"- and "-"-insensitively."""
+    if strict:
+        return obj.get(name)
     want = re.sub(r"[\s_-]", "", name.lower())
     for k, v in obj.items():
         if isinstance(k, str) and re.sub(r"[\s_-]", "", k.lower()) == want:
@@ -96,26 +101,30 @@ _LETTER = re.compile(r"^(?i:option\s+)?\(?([A-Z]{1,2})\)?(?:$|[\s.:,)\-])")
 _PLACE = re.compile(r"^(?:go\s+to\s+)?place\s*(\d+)\b", re.IGNORECASE)
 
 
-def planning_of(text: str) -> str:
+def planning_of(text: str, strict: bool = False) -> str:
     """The ``New Planning`` of an answer's JSON object (the last one with an ``Action``, else
-    the last one), or MapGPT's "No plans currently." when it has none."""
+    the last one), or MapGPT's "No plans currently." when it has none. With ``strict``
+    (MapGPT's ``parse_json_planning``) the field's exact name and its text as it is; without,
+    whitespace folded and an empty plan read as none."""
     objs = _json_objects(text)
-    with_action = [o for o in objs if _field(o, "Action") is not None]
+    with_action = [o for o in objs if _field(o, "Action", strict) is not None]
     found = with_action or objs
-    planning = _field(found[-1], "New Planning") if found else None
+    planning = _field(found[-1], "New Planning", strict) if found else None
+    if strict:
+        return NO_PLANNING if planning is None else str(planning)
     plan = " ".join(str(planning).split()) if planning not in (None, "") else ""
     return plan or NO_PLANNING
 
 
 def parse_answer(text: str, options: Sequence[Option], strict: bool = True) -> Answer:
     """The option an answer chooses (see the module docstring for what raises)."""
-    objs = [o for o in _json_objects(text) if _field(o, "Action") is not None]
+    objs = [o for o in _json_objects(text) if _field(o, "Action", strict) is not None]
     if not objs:
         if _json_objects(text):
             raise AnswerError(text, "the JSON answer has no 'Action' field")
         raise AnswerError(text, "no JSON object in the answer")
     obj = objs[-1]  # a model that restates its answer means the last one
-    raw = _field(obj, "Action")
+    raw = _field(obj, "Action", strict)
     by_letter = {o.letter: o for o in options}
     letters = ", ".join(by_letter)
     if strict:
@@ -123,8 +132,8 @@ def parse_answer(text: str, options: Sequence[Option], strict: bool = True) -> A
             raise AnswerError(text, f"'Action' must be exactly one option letter ({letters}), "
                                f"got {str(raw)[:40]!r}")
         return Answer(option=by_letter[str(raw)],
-                      thought=" ".join(str(_field(obj, "Thought") or "").split()),
-                      planning=planning_of(text))
+                      thought=" ".join(str(_field(obj, "Thought", True) or "").split()),
+                      planning=planning_of(text, strict=True))
     action = " ".join(str(raw).split()) if not isinstance(raw, dict | list) else ""
     if not action:
         raise AnswerError(text, "'Action' is empty")

@@ -350,15 +350,20 @@ def test_the_action_cap_ends_the_episode_without_a_decision(world: World,
 
 def test_image_limit_stop_is_mapgpts_stop_without_a_query(world: World,
                                                           episode: Episode) -> None:
-    # step 0 maps 3 places with images (not over 3); at h1 the map holds 6: MapGPT's GPT-4o
-    # run asks nothing then and stops (option 0), here a STOP, i.e. FOUND where it stands
+    # step 0 maps 4 places, the start and 3 with images (MapGPT's image list: one entry a
+    # place, the start's None; not over 4); at h1 the map holds 6: MapGPT's GPT-4o run asks
+    # nothing then and stops (option 0), here a STOP, i.e. FOUND where it stands
     assert MapGPTConfig().image_limit == "stop"
     record, steps, scripted = run(world, episode, [answer("B"), answer("B")], mode="image",
-                                  stop_after=1, obs=observer("png"), max_images=3)
+                                  stop_after=1, obs=observer("png"), max_images=4)
     assert len(scripted.calls) == 1
     assert [s.viewpoint for s in steps] == ["h0", "h1"]
     assert "budget" in events(steps[1]) and steps[1].calls == ()
-    assert any("image limit: 6 images on the map, over 3" in e.detail for e in steps[1].events)
+    assert any("image limit: 6 places on the map, over 4" in e.detail for e in steps[1].events)
+    # with 3, the start's empty entry already makes 4: stopped before the first query
+    _, at_once, none_asked = run(world, episode, [answer("B")], mode="image", stop_after=1,
+                                 obs=observer("png"), max_images=3)
+    assert none_asked.calls == [] and at_once[0].action.startswith("found")
     assert steps[1].parsed.startswith("found")
     # image_limit=drop (a departure) keeps querying with the 3 images it may send
     _, steps, scripted = run(world, episode, [answer("B"), answer("B")], mode="image",

@@ -42,10 +42,26 @@ def test_mapgpts_rule_refuses_anything_but_a_letter(action: str) -> None:
 
 
 def test_the_plan_is_read_whether_or_not_the_action_is_usable() -> None:
+    # MapGPT's parse_json_planning: the exact field, its text as written, else its default
+    assert planning_of('{"New Planning": " go\\n left ", "Action": "Z"}', True) == " go\n left "
+    assert planning_of('{"New Planning": "", "Action": "Z"}', True) == ""
+    assert planning_of('{"new planning": "p", "Action": "A"}', True) == NO_PLANNING
+    assert planning_of('{"New Planning": "a"} then {"New Planning": "b", "Action": 1}',
+                       True) == "b"
+    assert planning_of('{"New Planning": "only"}', True) == "only"
+    assert planning_of("no JSON", True) == NO_PLANNING == planning_of('{"Action": "A"}', True)
+    # the former reading folds whitespace and matches the name loosely
     assert planning_of('{"New Planning": " go\\n left ", "Action": "Z"}') == "go left"
-    assert planning_of('{"New Planning": "a"} then {"New Planning": "b", "Action": 1}') == "b"
-    assert planning_of('{"New Planning": "only"}') == "only"
-    assert planning_of("no JSON") == NO_PLANNING == planning_of('{"Action": "A"}')
+    assert planning_of('{"new_planning": "p", "Action": "A"}') == "p"
+    assert planning_of('{"New Planning": "", "Action": "Z"}') == NO_PLANNING
+
+
+def test_mapgpts_rule_reads_the_exact_field_names() -> None:
+    # MapGPT reads json_output["Action"]: "action" is no such field (option 0 there)
+    with pytest.raises(AnswerError, match="no 'Action' field"):
+        parse_answer('{"Thought": "t", "action": "B"}', OPTIONS)
+    assert parse_answer('{"Thought": "t", "action": "B"}', OPTIONS,
+                        strict=False).option.letter == "B"
 
 
 @pytest.mark.parametrize("text, letter", [
@@ -68,13 +84,17 @@ def test_the_lenient_reading_accepts(text: str, letter: str) -> None:
 
 
 def test_fields_carried() -> None:
-    a = parse_answer('{"Thought": " I see\\n a bed ", "New Planning": "Go to Place 3,\\nthen '
-                     'Place 5.", "Action": "C"}', OPTIONS)
-    assert (a.thought, a.planning) == ("I see a bed", "Go to Place 3, then Place 5.")
+    text = ('{"Thought": " I see\\n a bed ", "New Planning": "Go to Place 3,\\nthen Place 5.", '
+            '"Action": "C"}')
+    a = parse_answer(text, OPTIONS)
+    assert (a.thought, a.planning) == ("I see a bed", "Go to Place 3,\nthen Place 5.")
     assert (a.option.kind, a.option.place, a.option.viewpoint) == ("move", 3, VP3)
-    # No plan: MapGPT's default text.
+    assert parse_answer(text, OPTIONS, strict=False).planning == "Go to Place 3, then Place 5."
+    # No plan: MapGPT's default text; an empty one is kept as MapGPT keeps it.
     assert parse_answer('{"Action": "A"}', OPTIONS).planning == NO_PLANNING
-    assert parse_answer('{"Action": "A", "New Planning": ""}', OPTIONS).planning == NO_PLANNING
+    assert parse_answer('{"Action": "A", "New Planning": ""}', OPTIONS).planning == ""
+    assert parse_answer('{"Action": "A", "New Planning": ""}', OPTIONS,
+                        strict=False).planning == NO_PLANNING
 
 
 @pytest.mark.parametrize("text, reason", [
