@@ -235,7 +235,9 @@ class DuetAgent:
 
     def _found(self, ep: _Episode, obs: Observation, st: EpisodeState) -> Action:
         here = obs.viewpoint
-        node, score = max(st.tmap.scores.items(), key=lambda kv: (kv[1].stop, kv[0] == here))
+        # VLN-DUET's rollout: the first node, in the order the map scored them, of the highest
+        # stop score (a strict ">" over node_stop_scores); max keeps the first of equal keys
+        node, score = max(st.tmap.scores.items(), key=lambda kv: kv[1].stop)
         if self.cfg.return_to_best and node != here:
             path = st.tmap.path(here, node)
             if path and len(path) <= obs.steps_left:
