@@ -19,6 +19,7 @@ Episode sets, explicitly:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -169,10 +170,11 @@ OBJECT_KEYS = ("predObjId", "pred_objid")
 
 def prediction_object(item: dict[str, Any]) -> str | None:
     """The object id a prediction grounds, as REVERIE's evaluation compares it
-    (``str(pred) == str(target)``): a number is its ``str`` (so ``2.0``, ``"2.0"``, or ``-2``
-    never equals a target's id, as there), a string of digits is that id; -1 or null (or no
-    key) is no object, which is never a grounding success. ValueError for anything else (a
-    bool, a list, an object, other text) and for both keys given with different values."""
+    (``str(pred) == str(target)``): a finite number is its ``str`` (so ``2.0`` or ``-2`` never
+    equals a target's id, as there), a string of digits is that id; -1 or null (or no key) is
+    no object, which is never a grounding success. ValueError for anything else (a bool, a
+    list, an object, other text, a non-finite number) and for both keys given with different
+    values."""
     given = [(k, item[k]) for k in OBJECT_KEYS if k in item]
     if len(given) == 2 and _object_id(*given[0]) != _object_id(*given[1]):
         raise ValueError(f"predObjId {given[0][1]!r} and pred_objid {given[1][1]!r} differ")
@@ -182,12 +184,14 @@ def prediction_object(item: dict[str, Any]) -> str | None:
 def _object_id(key: str, x: object) -> str | None:
     if x is None or (type(x) is int and x == -1):
         return None
-    if type(x) is int or type(x) is float:  # REVERIE's evaluation compares str(pred)
+    # REVERIE's evaluation compares str(pred); an integer too long for Python's json (read
+    # here as inf) or another non-finite number is no id it could read
+    if type(x) is int or (type(x) is float and math.isfinite(x)):
         return str(x)
     if isinstance(x, str) and x.isascii() and x.isdigit():
         return x
-    raise ValueError(f"{key} must be an object id (a number or a string of digits), -1 or "
-                     f"null; got {type(x).__name__} {str(x)[:30]}")
+    raise ValueError(f"{key} must be an object id (a finite number or a string of digits), -1 "
+                     f"or null; got {type(x).__name__} {str(x)[:30]}")
 
 
 def _problem_report(source: str, problems: list[str], what: str = "problems",

@@ -267,7 +267,8 @@ def test_each_object_id_form_scores_as_reveries_evaluation(
     assert scored.summary["rgs"] == pytest.approx(rgs)
 
 
-@pytest.mark.parametrize("value", [True, False, [2], {"id": 2}, "-1", "2.0", "two", " 2"])
+@pytest.mark.parametrize("value", [True, False, [2], {"id": 2}, "-1", "2.0", "two", " 2",
+                                   float("nan"), float("inf")])
 def test_other_object_ids_are_errors_naming_the_episode(root: Path, tmp_path: Path,
                                                         value: object) -> None:
     preds = [dict(p) for p in PREDICTIONS]
