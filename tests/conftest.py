@@ -45,9 +45,27 @@ def small_perception(small_world: Path, tmp_path_factory: pytest.TempPathFactory
 HEAVY_FIXTURES = frozenset({"small_perception"})
 
 
+#: Test modules whose module-scoped fixtures take seconds to build (a trained checkpoint, a
+#: dataset, a perception cache of their own): each runs in one pytest process under ``make
+#: test``'s ``--dist loadgroup``, so its fixtures are built once, not once per process that
+#: happens to get one of its tests (measured with ``--durations=0``: the DUET agent's 28 s
+#: and the dataset fixture's 19 s setups were built twice).
+SHARED_FIXTURE_MODULES = frozenset({
+    "tests/agents/duet/test_duet_agent.py", "tests/agents/roam/test_roam_e2e.py",
+    "tests/fixtures/test_dataset_fixture.py", "tests/fixtures/test_golden.py",
+    "tests/cache/perception/test_perception_precompute.py",
+    "tests/cache/perception/test_perception_images.py",
+    "tests/cache/perception/test_perception_features.py", "tests/engine/test_engine.py",
+})
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Tiers: ``make test`` runs everything; ``make test-fast`` (the edit loop) leaves out the
-    ``slow`` tests and the ``heavy`` ones, those that need the session's perception cache."""
+    ``slow`` tests and the ``heavy`` ones, those that need the session's perception cache.
+    The modules of ``SHARED_FIXTURE_MODULES`` are each one xdist group."""
     for item in items:
         if HEAVY_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.heavy)
+        module = item.nodeid.split("::", 1)[0]
+        if module in SHARED_FIXTURE_MODULES:
+            item.add_marker(pytest.mark.xdist_group(module))
