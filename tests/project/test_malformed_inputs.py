@@ -412,7 +412,7 @@ CASES: list[Case] = [
       lambda e: ("preds.json", first_instr(e), "predObjId")),
     C("pred-objid-list", pred0(lambda p: p.__setitem__("predObjId", [3])), score_preds,
       lambda e: ("preds.json", first_instr(e), "predObjId")),
-    C("pred-objid-bool", pred0(lambda p: p.__setitem__("predObjId", True)), score_preds,
+    C("pred-objid-nan", pred0(lambda p: p.__setitem__("predObjId", float("nan"))), score_preds,
       lambda e: ("preds.json", first_instr(e), "predObjId")),
     C("pred-duplicate", lambda e: make_predictions(e, lambda p: p.append(p[0])), score_preds,
       lambda e: ("preds.json", first_instr(e), "predicted twice")),
