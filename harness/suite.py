@@ -333,14 +333,16 @@ def _own_training(out: Path, key: dict[str, Any]) -> None:
     """Make ``out`` the folder of the training ``key`` names: one the suite left for another
     recipe (a ``--limit`` look, a changed ``TRAIN_RECIPES``) is emptied, since the trainer
     refuses to resume another training's ``last.pt``; the same training's, interrupted, is
-    kept, and the trainer resumes it."""
+    kept, and the trainer resumes it. A folder with files but no marker (a cache from before
+    the marker) holds a training of unknown key: it is emptied too."""
     marker = out / TRAINING_KEY
     want = json.dumps(key, sort_keys=True)
     try:
         had = marker.read_text()
     except FileNotFoundError:
         had = None
-    if had is not None and had != want:
+    unknown = had is None and out.is_dir() and any(out.iterdir())
+    if unknown or (had is not None and had != want):
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     if had != want:

@@ -147,6 +147,22 @@ def test_a_changed_train_config_default_trains_again(tmp_path: Path,
     assert trained == [{"exact_start": False}, {"exact_start": True}]
 
 
+def test_a_suite_training_folder_without_its_key_is_emptied(tmp_path: Path) -> None:
+    """A suite checkpoint folder from before the key marker holds a training of unknown
+    recipe, whose last.pt the trainer would refuse to resume: it is emptied; one holding the
+    same key is kept for the trainer to resume."""
+    out = tmp_path / "roam-navigator" / "small-real-suite"
+    out.mkdir(parents=True)
+    (out / "last.pt").write_bytes(b"an older training")
+    S._own_training(out, {"recipe": 1})
+    assert sorted(p.name for p in out.iterdir()) == [S.TRAINING_KEY]
+    (out / "last.pt").write_bytes(b"this training, interrupted")
+    S._own_training(out, {"recipe": 1})
+    assert (out / "last.pt").read_bytes() == b"this training, interrupted"
+    S._own_training(out, {"recipe": 2})  # another recipe: emptied
+    assert sorted(p.name for p in out.iterdir()) == [S.TRAINING_KEY]
+
+
 def test_another_recipe_retrains_from_scratch_and_an_interrupted_one_resumes(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The suite trains every recipe of a world into one folder; a trainer refuses to resume
