@@ -239,24 +239,6 @@ def _thread_limits(env: tuple[tuple[str, str], ...]) -> Iterator[None]:
 #: A ready helper is handed no more shards once this process would do all that is left in
 #: less than this many seconds at its own pace (see ``_run_local``).
 _HAND_OVER_S = 0.3
-#: The GIL switch interval while this process works beside its helpers (shorter than Python's
-#: default): the thread that receives a helper's result reads it from a pipe 64 KB at a time
-#: and waits for the GIL before each read, so with the default a large result comes in slowly,
-#: and the helper waits for its next shard meanwhile.
-_SWITCH_INTERVAL = 0.0002
-
-
-@contextmanager
-def _quick_switches(on: bool) -> Iterator[None]:
-    before = sys.getswitchinterval()
-    if on:
-        sys.setswitchinterval(min(before, _SWITCH_INTERVAL))
-    try:
-        yield
-    finally:
-        sys.setswitchinterval(before)
-
-
 def worth_a_helper(left: float, done_here: float, seconds_here: float,
                    threshold: float = _HAND_OVER_S) -> bool:
     """Whether a ready helper should get one of the shards left (``left`` progress units in
@@ -417,7 +399,7 @@ def _run_local(job: Job, shards: Sequence[Shard], config: EngineConfig, progress
         return made
 
     try:
-        with _thread_limits(job.env if with_here else ()), _quick_switches(with_here):
+        with _thread_limits(job.env if with_here else ()):
             if with_here:
                 pool = new_pool()  # the helpers start now, while this process works
                 thread = threading.Thread(target=here_loop, name="engine-here", daemon=True)
