@@ -11,8 +11,8 @@ from step ``stop_after`` on (and always when no move is left).
 Failure paths, all inside one ``act`` and all recorded as step events. An answer the agent
 cannot use, unreadable (``parse_error``) or naming a place / viewpoint that is not an option
 (``invalid_viewpoint``), is by default read as MapGPT's ``parse_json_action`` reads it: as
-option 0 (``unusable_answer``), the first option of the step, which is STOP (here FOUND) from
-step ``stop_after`` on and the first move before. ``on_unusable="retry"`` (this project's
+option 0, the first option of the step, which is STOP (here FOUND) from step ``stop_after``
+on and the first move before (the step keeps that event; its parsed line says so). ``on_unusable="retry"`` (this project's
 former rule) re-asks with the reason shown (``retry``), at most ``max_retries`` times per
 step, then gives up (no decision). The model calls of an episode are capped at
 ``max_iterations`` (``iteration_cap``, then give up), and its decisions at MapGPT's own
@@ -77,8 +77,9 @@ class MapGPTConfig:
         "C.", "Option C", "Place 3" or an option's viewpoint id (``parser.parse_answer``).
     on_unusable: what an answer the agent cannot use becomes: ``first-option`` (MapGPT's
         ``parse_json_action``: option 0, STOP from step ``stop_after`` on, else the first
-        move; recorded as an ``unusable_answer`` event) or ``retry`` (re-ask with the reason,
-        at most ``max_retries`` times, then give up: this project's former rule).
+        move; the step keeps its parse event, its parsed line says so) or ``retry`` (re-ask
+        with the reason, at most ``max_retries`` times, then give up: this project's former
+        rule).
     max_retries: re-asks per step after a refused answer (``on_unusable="retry"``).
     max_iterations: model calls per episode (the iteration cap).
     max_actions: decisions per episode, MapGPT's ``max_action_len`` (15): MapGPT's rollout

@@ -109,7 +109,12 @@ def planning_of(text: str, strict: bool = False) -> str:
     objs = _json_objects(text)
     with_action = [o for o in objs if _field(o, "Action", strict) is not None]
     found = with_action or objs
-    planning = _field(found[-1], "New Planning", strict) if found else None
+    return _plan(found[-1], strict) if found else NO_PLANNING
+
+
+def _plan(obj: dict[object, object], strict: bool) -> str:
+    """``planning_of`` for the answer's object ``obj``."""
+    planning = _field(obj, "New Planning", strict)
     if strict:
         return NO_PLANNING if planning is None else str(planning)
     plan = " ".join(str(planning).split()) if planning not in (None, "") else ""
@@ -118,9 +123,10 @@ def planning_of(text: str, strict: bool = False) -> str:
 
 def parse_answer(text: str, options: Sequence[Option], strict: bool = True) -> Answer:
     """The option an answer chooses (see the module docstring for what raises)."""
-    objs = [o for o in _json_objects(text) if _field(o, "Action", strict) is not None]
+    found = _json_objects(text)
+    objs = [o for o in found if _field(o, "Action", strict) is not None]
     if not objs:
-        if _json_objects(text):
+        if found:
             raise AnswerError(text, "the JSON answer has no 'Action' field")
         raise AnswerError(text, "no JSON object in the answer")
     obj = objs[-1]  # a model that restates its answer means the last one
@@ -133,7 +139,7 @@ def parse_answer(text: str, options: Sequence[Option], strict: bool = True) -> A
                                f"got {str(raw)[:40]!r}")
         return Answer(option=by_letter[str(raw)],
                       thought=" ".join(str(_field(obj, "Thought", True) or "").split()),
-                      planning=planning_of(text, strict=True))
+                      planning=_plan(obj, strict=True))
     action = " ".join(str(raw).split()) if not isinstance(raw, dict | list) else ""
     if not action:
         raise AnswerError(text, "'Action' is empty")
@@ -167,4 +173,4 @@ def parse_answer(text: str, options: Sequence[Option], strict: bool = True) -> A
                            f"{action[:40]!r}")
     thought = _field(obj, "Thought")
     return Answer(option=chosen, thought=" ".join(str(thought or "").split()),
-                  planning=planning_of(text))
+                  planning=_plan(obj, strict=False))
